@@ -1,0 +1,3 @@
+from drivelog.cli import main
+
+raise SystemExit(main())
