@@ -1,0 +1,91 @@
+"""Ego drivers: who chooses the ego's action each tick.
+
+``idm``: SUMO's own car-following and lane-change models drive (no actions). ``random``: uniform random actions
+through the same interface a policy uses. ``policy:<checkpoint>``: a trained policy; the loader is provided by a
+higher layer (``drivelog.train``) through :class:`PolicyLoader`, since ``ingest`` must not import ``train``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from drivelog.errors import UsageError
+from drivelog.ingest.shaping import N_ACTIONS
+from drivelog.store.codec import Ego
+
+
+@dataclass(frozen=True, slots=True)
+class Decision:
+    """A driver's choice at one tick: the action index and, for policies, its log-prob, value and version."""
+
+    action: int
+    logprob: float = math.nan
+    value: float = math.nan
+    policy_version: int = -1
+
+
+class Driver(Protocol):
+    """Chooses actions for the ego. ``controls`` False means SUMO drives and :meth:`act` is never called."""
+
+    name: str
+    version: str
+    controls: bool
+
+    def reset(self, episode_seed: int) -> None: ...
+
+    def act(self, ego: Ego) -> Decision: ...
+
+
+class IdmDriver:
+    """SUMO drives the ego with its own models (Krauss car following, LC2013 lane changes)."""
+
+    name, version, controls = "idm", "sumo", False
+
+    def reset(self, episode_seed: int) -> None:
+        pass
+
+    def act(self, ego: Ego) -> Decision:
+        raise AssertionError("IdmDriver does not choose actions")
+
+
+class RandomDriver:
+    """Uniform random actions, seeded per episode so a run is repeatable."""
+
+    name, version, controls = "random", "1", True
+
+    def __init__(self) -> None:
+        self._rng = np.random.default_rng(0)
+
+    def reset(self, episode_seed: int) -> None:
+        self._rng = np.random.default_rng(episode_seed)
+
+    def act(self, ego: Ego) -> Decision:
+        return Decision(int(self._rng.integers(N_ACTIONS)), logprob=-math.log(N_ACTIONS))
+
+
+PolicyLoader = Callable[[Path], Driver]
+"""Builds a driver from a checkpoint path (filled by ``drivelog.train``)."""
+
+DRIVER_SPECS = ("idm", "random", "policy:<checkpoint.pt>")
+
+
+def make_driver(spec: str, policy_loader: PolicyLoader | None = None) -> Driver:
+    """A driver from its command-line spec: ``idm``, ``random`` or ``policy:<path>``."""
+    if spec == "idm":
+        return IdmDriver()
+    if spec == "random":
+        return RandomDriver()
+    if spec.startswith("policy:"):
+        path = Path(spec.removeprefix("policy:"))
+        if not str(path):
+            raise UsageError("policy driver needs a checkpoint: policy:<path.pt>", flag="--driver")
+        if policy_loader is None:
+            raise UsageError("policy drivers need drivelog.train, which is not wired here", flag="--driver")
+        return policy_loader(path)
+    raise UsageError(f"unknown driver {spec!r}; choose one of: {', '.join(DRIVER_SPECS)}", flag="--driver")

@@ -1,0 +1,211 @@
+"""The recorder: drive a session with a driver, write every tick to the run's MCAP file and to extra sinks.
+
+Each record is encoded once; the MCAP file and every :class:`Sink` (Kafka) get the same payload bytes.
+Within a tick, messages are written in a fixed order: ``episode_start``/``run_start`` events, ``ego``,
+``actors``, ``tls``, then the tick's other events (collision, emergency brake, red light, ``episode_end``).
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import secrets
+import socket
+import sys
+import time
+from collections import Counter
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+from drivelog.errors import ConfigError
+from drivelog.ingest.drivers import Driver
+from drivelog.ingest.scenarios import episode_seed, get_scenario
+from drivelog.ingest.session import Session, SessionConfig, Tick
+from drivelog.ingest.sumo import sumo_version
+from drivelog.store import codec
+from drivelog.store.channels import Channel
+from drivelog.store.home import Home
+from drivelog.store.mcap_io import RUN_METADATA, RunWriter, WriterConfig
+from drivelog.store.metrics import EpisodeMetrics
+
+START_KINDS = ("run_start", "episode_start")
+
+
+class Sink(Protocol):
+    """Somewhere besides the MCAP file that a run's payloads go (a Kafka producer, say)."""
+
+    def start_run(self, run_id: str, info: dict[str, Any]) -> None: ...
+
+    def send(self, channel: Channel, record: codec.Record, payload: bytes) -> None: ...
+
+    def end_run(self, run_id: str) -> None: ...
+
+
+@dataclass(frozen=True, kw_only=True)
+class RunConfig:
+    """One recording session."""
+
+    scenario: str
+    """Scenario name (see ``drivelog scenarios``)."""
+    driver: str
+    """Driver spec: idm, random or policy:<checkpoint.pt>."""
+    seed: int = 0
+    """Run seed; episode k uses seed × 1000 + k."""
+    episodes: int = 1
+    """Episodes to record (1–999)."""
+    session: SessionConfig = field(default_factory=SessionConfig)
+    writer: WriterConfig = field(default_factory=WriterConfig)
+    run_id: str | None = None
+    """Run id; default ``<scenario>-<driver>-s<seed>-<UTC time>-<random>``."""
+
+    def __post_init__(self) -> None:
+        get_scenario(self.scenario)
+        if not 1 <= self.episodes <= 999:
+            raise ConfigError(f"episodes must be between 1 and 999, got {self.episodes}", flag="--episodes")
+        if self.seed < 0:
+            raise ConfigError("seed must be non-negative", flag="--seed")
+
+    def make_run_id(self, driver_name: str) -> str:
+        if self.run_id:
+            return self.run_id
+        stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
+        return f"{self.scenario}-{driver_name}-s{self.seed}-{stamp}-{secrets.token_hex(2)}"
+
+
+@dataclass(frozen=True, slots=True)
+class EpisodeSummary:
+    episode: int
+    seed: int
+    metrics: EpisodeMetrics
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    run_id: str
+    path: Path | None
+    episodes: list[EpisodeSummary]
+    ticks: int
+    messages: int
+    actor_states: int
+    wall_s: float
+
+
+TickCallback = Callable[[Tick], None]
+
+
+class Recorder:
+    """Records runs of one config. ``record()`` returns a :class:`RunSummary`."""
+
+    def __init__(self, home: Home, config: RunConfig, driver: Driver, *, sinks: Sequence[Sink] = (),
+                 write_mcap: bool = True, on_tick: TickCallback | None = None,
+                 on_episode: Callable[[EpisodeSummary], None] | None = None) -> None:
+        self.home, self.config, self.driver = home, config, driver
+        self.sinks, self.write_mcap = list(sinks), write_mcap
+        self.on_tick, self.on_episode = on_tick, on_episode
+        self._writer: RunWriter | None = None
+        self._counts = Counter[str]()
+
+    def record(self) -> RunSummary:
+        cfg, home = self.config, self.home
+        home.ensure_writable()
+        scenario = get_scenario(cfg.scenario)
+        network = scenario.network(home.networks)
+        run_id = cfg.make_run_id(self.driver.name)
+        path = home.run_file(run_id) if self.write_mcap else None
+        started = time.perf_counter()
+        episodes: list[EpisodeSummary] = []
+        with Session(scenario, network, cfg.session) as session:
+            run_start = self._run_config(network.sha256, network.build_command, network.path.name)
+            info = self._provenance(run_id, run_start)
+            self._writer = RunWriter(path, cfg.writer) if path else None
+            try:
+                if self._writer:
+                    self._writer.open()
+                    self._writer.add_metadata(RUN_METADATA, info)
+                    self._writer.add_attachment(network.path.name, network.path.read_bytes(), "application/xml")
+                for sink in self.sinks:
+                    sink.start_run(run_id, info)
+                self._emit(codec.Event(0, 0, 0, "run_start", detail_json=json.dumps(run_start, sort_keys=True)))
+                for k in range(cfg.episodes):
+                    episodes.append(self._episode(session, k))
+                outcomes = Counter(e.metrics.outcome for e in episodes)
+                self._emit(codec.Event(cfg.episodes - 1, 0, session.sim_time_ns, "run_end", detail_json=json.dumps(
+                    {"episodes": len(episodes), "outcomes": dict(sorted(outcomes.items()))}, sort_keys=True)))
+                for sink in self.sinks:
+                    sink.end_run(run_id)
+            finally:
+                if self._writer:
+                    self._writer.close()
+        return RunSummary(run_id, path, episodes, self._counts["ticks"], self._counts["messages"],
+                          self._counts["actor_states"], time.perf_counter() - started)
+
+    def _episode(self, session: Session, k: int) -> EpisodeSummary:
+        seed = episode_seed(self.config.seed, k)
+        self.driver.reset(seed)
+        tick = session.begin_episode(k, seed, controlled=self.driver.controls)
+        if self._writer:
+            self._writer.add_attachment(f"episode-{k:04d}.rou.xml", session.plan.routes_xml.encode(),
+                                        "application/xml", log_time_ns=tick.ego.sim_time_ns)
+        while True:
+            action: int | None = None
+            if self.driver.controls and not tick.done:
+                decision = self.driver.act(tick.ego)
+                action = decision.action
+                tick.ego.action, tick.ego.behaviour_logprob = decision.action, decision.logprob
+                tick.ego.value, tick.ego.policy_version = decision.value, decision.policy_version
+            self._write_tick(tick)
+            if tick.done:
+                break
+            tick = session.step(action)
+        if self._writer:
+            self._writer.flush()  # a finished episode is on disk even if the process dies later
+        assert tick.metrics is not None
+        summary = EpisodeSummary(k, seed, tick.metrics)
+        if self.on_episode:
+            self.on_episode(summary)
+        return summary
+
+    def _write_tick(self, tick: Tick) -> None:
+        for event in tick.events:
+            if event.kind in START_KINDS:
+                self._emit(event)
+        self._emit(tick.ego)
+        self._emit(tick.actors)
+        self._emit(tick.tls)
+        for event in tick.events:
+            if event.kind not in START_KINDS:
+                self._emit(event)
+        self._counts["ticks"] += 1
+        self._counts["actor_states"] += len(tick.actors)
+        if self.on_tick:
+            self.on_tick(tick)
+
+    def _emit(self, record: codec.Record) -> None:
+        payload = codec.encode(record)
+        channel = codec.channel_of(record)
+        if self._writer:
+            self._writer.write(channel, record.sim_time_ns, payload)
+        for sink in self.sinks:
+            sink.send(channel, record, payload)
+        self._counts["messages"] += 1
+
+    def _run_config(self, net_sha: str, build_cmd: Sequence[str], net_name: str) -> dict[str, Any]:
+        """The deterministic part of the run's description (carried by the run_start event)."""
+        from drivelog.version import __version__
+
+        cfg = self.config
+        return {
+            "scenario": cfg.scenario, "driver": cfg.driver, "driver_name": self.driver.name,
+            "driver_version": self.driver.version, "seed": cfg.seed, "episodes": cfg.episodes,
+            "session": asdict(cfg.session), "network": {"file": net_name, "sha256": net_sha,
+                                                        "build_command": list(build_cmd)},
+            "episode_seed": "seed * 1000 + episode", "sumo_version": sumo_version(),
+            "drivelog_version": __version__, "format_version": codec.FORMAT_VERSION,
+        }
+
+    def _provenance(self, run_id: str, run_start: dict[str, Any]) -> dict[str, Any]:
+        """Run id plus what differs between identical runs (wall clock, host): MCAP metadata, Kafka headers."""
+        return {"run_id": run_id, **run_start, "created_at_ns": time.time_ns(), "host": socket.gethostname(),
+                "python": sys.version.split()[0], "platform": platform.platform()}

@@ -1,0 +1,312 @@
+"""MCAP files of runs: writing (durable, chunked, compressed, indexed), reading, checking and recovering.
+
+The only module that imports ``mcap``. One file per run; every channel of :mod:`drivelog.store.channels` has a
+protobuf schema registered; ``log_time`` is the record's ``sim_time_ns`` (integer nanoseconds since the run
+started) and ``publish_time`` the wall clock in integer nanoseconds.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import TracebackType
+from typing import Any, BinaryIO
+
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap.records import Attachment, Channel as McapChannel, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from drivelog.errors import FormatError, NotFoundError, TruncatedError, UsageError
+from drivelog.store import codec
+from drivelog.store.channels import ALL_CHANNELS, Channel
+
+MAGIC = b"\x89MCAP0\r\n"
+PROFILE = "drivelog"
+RUN_METADATA = "drivelog.run"
+"""Metadata record holding the run id and provenance (JSON values as strings)."""
+RECOVERED_METADATA = "drivelog.recovered"
+_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+
+
+class _DurableFile:
+    """Unbuffered file for the MCAP writer: every record the writer emits reaches the OS at once, so a killed
+    recorder leaves every finished chunk on disk (the writer keeps the unfinished chunk in memory)."""
+
+    def __init__(self, path: Path) -> None:
+        self._raw = io.FileIO(path, "wb")
+        self._pos = 0
+
+    def write(self, data: bytes | bytearray | memoryview) -> int:
+        view = memoryview(data)
+        while view:
+            written = self._raw.write(view) or 0
+            view = view[written:]
+            self._pos += written
+        return len(data)
+
+    def tell(self) -> int:
+        return self._pos
+
+    def flush(self) -> None:
+        pass
+
+    def fsync(self) -> None:
+        os.fsync(self._raw.fileno())
+
+    def close(self) -> None:
+        self._raw.close()
+
+
+@dataclass(frozen=True, kw_only=True)
+class WriterConfig:
+    """How run files are written."""
+
+    chunk_size: int = 1 << 20
+    """Uncompressed chunk size in bytes; a crash loses at most the chunk being filled."""
+    compression: str = "zstd"
+    """Chunk compression: zstd, lz4 or none."""
+
+    def __post_init__(self) -> None:
+        if self.compression not in _COMPRESSION:
+            raise UsageError(f"unknown compression {self.compression!r}; use zstd, lz4 or none", flag="--compression")
+        if self.chunk_size < 1024:
+            raise UsageError("chunk size must be at least 1024 bytes", flag="--chunk-size")
+
+
+class RunWriter:
+    """Writes one run's MCAP file. Use as a context manager; :meth:`close` writes the summary and indexes."""
+
+    def __init__(self, path: Path, config: WriterConfig = WriterConfig()) -> None:
+        self.path = Path(path)
+        self._config = config
+        self._file: _DurableFile | None = None
+        self._writer: Writer | None = None
+        self._channel_ids: dict[Channel, int] = {}
+        self._sequence = 0
+        self.message_count = 0
+
+    def __enter__(self) -> RunWriter:
+        self.open()
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+    def open(self) -> None:
+        from drivelog.version import __version__
+
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._file = _DurableFile(self.path)
+        except OSError as exc:
+            raise UsageError(f"cannot write {self.path}: {exc.strerror}", flag="--home") from exc
+        self._writer = Writer(self._file, chunk_size=self._config.chunk_size,  # type: ignore[arg-type]
+                              compression=_COMPRESSION[self._config.compression])
+        self._writer.start(profile=PROFILE, library=f"drivelog {__version__}")
+        data = codec.schema_data()
+        for channel in ALL_CHANNELS:
+            schema_id = self._writer.register_schema(codec.schema_name(channel), codec.ENCODING, data)
+            self._channel_ids[channel] = self._writer.register_channel(
+                channel.topic, codec.ENCODING, schema_id, {"drivelog.format": codec.FORMAT_VERSION})
+
+    def write(self, channel: Channel, log_time_ns: int, data: bytes, publish_time_ns: int | None = None) -> None:
+        """Append one payload. ``log_time_ns`` is the record's ``sim_time_ns``."""
+        assert self._writer is not None, "RunWriter used outside its context"
+        self._sequence += 1
+        self._writer.add_message(self._channel_ids[channel], log_time_ns, data,
+                                 publish_time_ns if publish_time_ns is not None else time.time_ns(),
+                                 self._sequence)
+        self.message_count += 1
+
+    def write_record(self, record: codec.Record, publish_time_ns: int | None = None) -> bytes:
+        """Encode and append a record; returns the payload so other sinks can send the same bytes."""
+        payload = codec.encode(record)
+        self.write(codec.channel_of(record), record.sim_time_ns, payload, publish_time_ns)
+        return payload
+
+    def add_metadata(self, name: str, values: dict[str, Any]) -> None:
+        """A metadata record; non-string values are stored as JSON."""
+        assert self._writer is not None
+        self._writer.add_metadata(name, {k: v if isinstance(v, str) else json.dumps(v, sort_keys=True)
+                                         for k, v in values.items()})
+
+    def add_attachment(self, name: str, data: bytes, media_type: str = "application/octet-stream",
+                       log_time_ns: int = 0) -> None:
+        assert self._writer is not None
+        self._writer.add_attachment(time.time_ns(), log_time_ns, name, media_type, data)
+
+    def flush(self) -> None:
+        """Finish the chunk in progress and hand it to the OS (call at episode ends)."""
+        if self._writer is not None:
+            self._writer.flush()
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.finish()
+            self._writer = None
+        if self._file is not None:
+            self._file.fsync()
+            self._file.close()
+            self._file = None
+
+
+# ------------------------------------------------------------------------------------------------ reading
+@dataclass(frozen=True, slots=True)
+class RawMessage:
+    """One stored message: channel, times in integer nanoseconds, payload bytes."""
+
+    channel: Channel
+    log_time_ns: int
+    publish_time_ns: int
+    sequence: int
+    data: bytes
+
+
+def _check_magic(path: Path) -> None:
+    if not path.exists():
+        raise NotFoundError(f"no such file: {path}")
+    if path.is_dir():
+        raise UsageError(f"{path} is a directory, not an MCAP file")
+    with open(path, "rb") as f:
+        if f.read(len(MAGIC)) != MAGIC:
+            raise FormatError(f"{path} is not an MCAP file")
+
+
+class RunFile:
+    """A finished run file, read with CRC validation. Raises :class:`TruncatedError` for a crashed recording."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        _check_magic(self.path)
+        self._f: BinaryIO = open(self.path, "rb")
+        try:
+            self._reader = make_reader(self._f, validate_crcs=True)
+            self.summary = self._reader.get_summary()
+        except (McapError, ValueError, EOFError) as exc:
+            self._f.close()
+            raise TruncatedError(f"{self.path} has no valid summary (crashed recorder?); "
+                                 f"run: drivelog doctor --recover {self.path}") from exc
+        if self.summary is None:
+            self._f.close()
+            raise TruncatedError(f"{self.path} has no summary (crashed recorder?); "
+                                 f"run: drivelog doctor --recover {self.path}")
+
+    def __enter__(self) -> RunFile:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._f.close()
+
+    def metadata(self) -> dict[str, dict[str, str]]:
+        return {m.name: dict(m.metadata) for m in self._reader.iter_metadata()}
+
+    def run_info(self) -> dict[str, Any]:
+        """The run's id and provenance from the ``drivelog.run`` metadata, JSON values decoded."""
+        raw = self.metadata().get(RUN_METADATA)
+        if raw is None:
+            raise FormatError(f"{self.path} has no {RUN_METADATA} metadata: not a drivelog recording")
+        return {k: _maybe_json(v) for k, v in raw.items()}
+
+    def attachments(self) -> dict[str, bytes]:
+        return {a.name: a.data for a in self._reader.iter_attachments()}
+
+    def message_counts(self) -> dict[Channel, int]:
+        stats = self.summary.statistics if self.summary else None
+        if stats is None:
+            return {}
+        topics = {cid: ch.topic for cid, ch in self.summary.channels.items()}
+        return {Channel.parse(topics[cid]): n for cid, n in stats.channel_message_counts.items()}
+
+    def messages(self, channels: Iterable[Channel] | None = None, start_ns: int | None = None,
+                 end_ns: int | None = None) -> Iterator[RawMessage]:
+        """Messages in log-time order (ties in write order); ``end_ns`` is exclusive."""
+        topics = [c.topic for c in channels] if channels is not None else None
+        try:
+            for _schema, channel, message in self._reader.iter_messages(
+                    topics=topics, start_time=start_ns, end_time=end_ns, log_time_order=True):
+                yield RawMessage(Channel.parse(channel.topic), message.log_time, message.publish_time,
+                                 message.sequence, message.data)
+        except (McapError, ValueError, EOFError) as exc:
+            raise FormatError(f"{self.path} is corrupt: {exc}") from exc
+
+    def records(self, channels: Iterable[Channel] | None = None) -> Iterator[tuple[Channel, codec.Record]]:
+        for msg in self.messages(channels):
+            yield msg.channel, codec.decode(msg.channel, msg.data)
+
+
+def _maybe_json(value: str) -> Any:
+    try:
+        return json.loads(value)
+    except ValueError:
+        return value
+
+
+# ----------------------------------------------------------------------------------------------- recovery
+@dataclass
+class Salvage:
+    """What a sequential read of a (possibly truncated) file found."""
+
+    schemas: dict[int, Schema] = field(default_factory=dict)
+    channels: dict[int, McapChannel] = field(default_factory=dict)
+    messages: list[Message] = field(default_factory=list)
+    metadata: list[Metadata] = field(default_factory=list)
+    attachments: list[Attachment] = field(default_factory=list)
+    complete: bool = False
+    error: str = ""
+
+
+def salvage(path: Path) -> Salvage:
+    """Read every whole record from the start of ``path``, stopping at the first damaged or missing one."""
+    from mcap.records import Footer
+
+    _check_magic(path)
+    found = Salvage()
+    with open(path, "rb") as f:
+        try:
+            for rec in StreamReader(f, validate_crcs=True).records:
+                if isinstance(rec, Schema):
+                    found.schemas[rec.id] = rec
+                elif isinstance(rec, McapChannel):
+                    found.channels[rec.id] = rec
+                elif isinstance(rec, Message):
+                    found.messages.append(rec)
+                elif isinstance(rec, Metadata):
+                    found.metadata.append(rec)
+                elif isinstance(rec, Attachment):
+                    found.attachments.append(rec)
+                elif isinstance(rec, Footer):
+                    found.complete = True
+        except (McapError, ValueError, EOFError, OSError) as exc:  # the torn tail of a crashed recording
+            found.error = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+    return found
+
+
+def recover(src: Path, dst: Path, config: WriterConfig = WriterConfig()) -> Salvage:
+    """Write every whole message of ``src`` into a new, finished file ``dst``."""
+    found = salvage(src)
+    with RunWriter(dst, config) as out:
+        writer = out._writer
+        assert writer is not None
+        topic_ids = {ch.topic: cid for ch, cid in out._channel_ids.items()}
+        for meta in found.metadata:
+            writer.add_metadata(meta.name, dict(meta.metadata))
+        for att in found.attachments:
+            writer.add_attachment(att.create_time, att.log_time, att.name, att.media_type, att.data)
+        for msg in found.messages:
+            topic = found.channels[msg.channel_id].topic
+            writer.add_message(topic_ids[topic], msg.log_time, msg.data, msg.publish_time, msg.sequence)
+        last = max((m.log_time for m in found.messages), default=0)
+        out.add_metadata(RECOVERED_METADATA, {"source": str(src), "messages": len(found.messages),
+                                              "last_log_time_ns": last, "reason": found.error or "no footer"})
+    return found
