@@ -239,7 +239,8 @@ def _first_error(text: str) -> str:
     return (errors[0] if errors else lines[-1] if lines else "")[:300]
 
 
-def _java() -> str:
+def find_java() -> str:
+    """The ``java`` on PATH; raises ``KafkaError`` naming what to install when there is none."""
     java = shutil.which("java")
     if java is None:
         raise KafkaError("java not found on PATH: install Java 17+ (apt-get install openjdk-17-jre-headless)")
@@ -352,7 +353,7 @@ def start(config: BrokerConfig) -> BrokerHandle:
         return _attach(config, running)
     _check_port_free(config.port, "--port")
     _check_port_free(config.controller_port, "--controller-port")
-    java = _java()
+    java = find_java()
     fetch_jars(config)
     config.data_dir.mkdir(parents=True, exist_ok=True)
     config.file(PROPERTIES_FILE).write_text(render_server_properties(config))

@@ -88,6 +88,7 @@ def _up(args: argparse.Namespace, data_dir: Path) -> int:
     controller_port = args.controller_port if args.controller_port is not None else args.port + 1
     config = broker.BrokerConfig(data_dir=data_dir, port=args.port, controller_port=controller_port,
                                  ready_timeout_s=args.timeout, **options)  # type: ignore[arg-type]
+    broker.find_java()  # fail on a missing java before announcing a jar fetch
     if not broker.jars_ready(config):
         print(f"kafka: fetching Kafka {config.kafka_version} jars with mvn into {config.libs_dir} (once)...",
               file=sys.stderr, flush=True)
