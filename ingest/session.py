@@ -160,7 +160,10 @@ class Session:
         routes = Path(self._tmp.name) / f"episode-{episode:04d}.rou.xml"
         routes.write_text(plan.routes_xml)
         self._sim.load(sumo_args(str(self.network.path), str(routes), seed))
+        if self._ep is not None:
+            self._tick += 1  # the next episode's first tick follows the last one's: time never repeats
         self._ep = _Episode(episode, seed, plan, controlled)
+        self._last = None
         t = self._sim.t
         deadline = self.scenario.warmup_s + self.config.insert_timeout_s
         while EGO_ID not in t.vehicle.getIDList():
@@ -222,9 +225,7 @@ class Session:
         actors = self._actors_record(states, k, ego)
         tls = Tls(ep.index, ep.step, self.sim_time_ns, self._tls_ids, self._sim.tls_states(self._tls_ids),
                   self._tls_xy[:, 0], self._tls_xy[:, 1])
-        mask = np.ones(len(ids), dtype=bool)
-        mask[k] = False
-        ego.obs = observe(view, self.roadnet.bounds, states.xyz_m[mask, :2], states.speed_mps[mask])
+        ego.obs = observe(view, self.roadnet.bounds, actors.x_m, actors.y_m, actors.speed_mps, actors.distance_m)
         return self._finish_tick(ego, actors, tls, events, arrived)
 
     def _ego_record(self, states: VehicleStates, k: int) -> tuple[Ego, EgoView]:
@@ -277,18 +278,16 @@ class Session:
     def _actors_record(self, states: VehicleStates, k: int, ego: Ego) -> Actors:
         ep = self._ep
         assert ep is not None
-        xy = states.xyz_m[:, :2]
-        dist = np.hypot(xy[:, 0] - ego.x_m, xy[:, 1] - ego.y_m)
-        mask = np.ones(len(states.ids), dtype=bool)
-        mask[k] = False
+        src = states.block
+        block = np.empty((7, src.shape[1]), dtype=np.float32)  # x y z speed accel angle distance
+        block[:6] = src
+        block[6] = np.hypot(src[0] - ego.x_m, src[1] - ego.y_m)
+        ids = states.ids[:k] + states.ids[k + 1:]
+        block = np.delete(block, k, axis=1)  # every actor but the ego; rows stay contiguous
         if self.config.actor_radius_m is not None:
-            mask &= dist <= self.config.actor_radius_m
-        idx = np.flatnonzero(mask)
-        f32 = np.float32
-        return Actors(ep.index, ep.step, self.sim_time_ns, [states.ids[i] for i in idx],
-                      states.xyz_m[idx, 0].astype(f32), states.xyz_m[idx, 1].astype(f32),
-                      states.xyz_m[idx, 2].astype(f32), states.speed_mps[idx].astype(f32),
-                      states.accel_mps2[idx].astype(f32), states.angle_deg[idx].astype(f32), dist[idx].astype(f32))
+            keep = np.flatnonzero(block[6] <= self.config.actor_radius_m)
+            block, ids = block[:, keep], [ids[i] for i in keep.tolist()]
+        return Actors(ep.index, ep.step, self.sim_time_ns, ids, *block)
 
     def _finish_tick(self, ego: Ego, actors: Actors, tls: Tls, events: list[Event], arrived: bool) -> Tick:
         ep = self._ep

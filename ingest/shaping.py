@@ -67,8 +67,8 @@ class EgoView:
     heading_deg: float
 
 
-def observe(ego: EgoView, bounds: tuple[float, float, float, float], actor_xy: np.ndarray,
-            actor_speed: np.ndarray) -> list[float]:
+def observe(ego: EgoView, bounds: tuple[float, float, float, float], actor_x: np.ndarray, actor_y: np.ndarray,
+            actor_speed: np.ndarray, actor_distance: np.ndarray) -> list[float]:
     """The normalised observation vector (length :data:`OBS_DIM`, roughly in [−1, 1])."""
     xmin, ymin, xmax, ymax = bounds
     has_leader = math.isfinite(ego.leader_gap_m)
@@ -87,19 +87,24 @@ def observe(ego: EgoView, bounds: tuple[float, float, float, float], actor_xy: n
         math.sin(head), math.cos(head),
     ]
     # SUMO angles: 0 = north, clockwise. Express actor offsets in the ego frame (forward, left), vectorised.
-    near = np.tile(np.array([1.0, 1.0, 0.0]), (NEAREST_ACTORS, 1))
-    if len(actor_xy):
-        rel = actor_xy - np.array([ego.x_m, ego.y_m])
-        d2 = np.einsum("ij,ij->i", rel, rel)
-        k = min(NEAREST_ACTORS, len(d2))
-        order = np.argpartition(d2, k - 1)[:k] if len(d2) > k else np.arange(len(d2))
-        order = order[np.argsort(d2[order], kind="stable")]
+    # Numpy only for the selection; per-actor arithmetic on six values is cheaper in plain Python.
+    near: list[float] = []
+    n = len(actor_distance)
+    if n:
+        k = min(NEAREST_ACTORS, n)
+        idx = np.argpartition(actor_distance, k - 1)[:k] if n > k else np.arange(n)
+        rows = sorted(zip(actor_distance[idx].tolist(), idx.tolist(), (actor_x[idx] - ego.x_m).tolist(),
+                          (actor_y[idx] - ego.y_m).tolist(), actor_speed[idx].tolist()))
         sin_h, cos_h = math.sin(head), math.cos(head)
-        r = rel[order]
-        near[:k, 0] = np.clip((r[:, 0] * sin_h + r[:, 1] * cos_h) / 50.0, -1.0, 1.0)
-        near[:k, 1] = np.clip((-r[:, 0] * cos_h + r[:, 1] * sin_h) / 50.0, -1.0, 1.0)
-        near[:k, 2] = (actor_speed[order] - ego.speed_mps) / 20.0
-    return obs + near.ravel().tolist()
+        for _d, _i, dx, dy, speed in rows:
+            near += [_clip1((dx * sin_h + dy * cos_h) / 50.0), _clip1((dy * sin_h - dx * cos_h) / 50.0),
+                     (speed - ego.speed_mps) / 20.0]
+    near += [1.0, 1.0, 0.0] * (NEAREST_ACTORS - len(near) // 3)
+    return obs + near
+
+
+def _clip1(value: float) -> float:
+    return -1.0 if value < -1.0 else (1.0 if value > 1.0 else value)
 
 
 @dataclass(frozen=True, kw_only=True)

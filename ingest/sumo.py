@@ -47,13 +47,26 @@ def sumo_version() -> str:
 
 @dataclass(frozen=True, slots=True)
 class VehicleStates:
-    """All vehicles at one tick, as columns (metres, m/s, m/s², degrees)."""
+    """All vehicles at one tick. ``block`` rows: x, y, z (m), speed (m/s), accel (m/s²), angle (deg)."""
 
     ids: list[str]
-    xyz_m: np.ndarray  # shape (n, 3)
-    speed_mps: np.ndarray
-    accel_mps2: np.ndarray
-    angle_deg: np.ndarray
+    block: np.ndarray  # shape (6, n), float64
+
+    @property
+    def xyz_m(self) -> np.ndarray:
+        return self.block[:3].T
+
+    @property
+    def speed_mps(self) -> np.ndarray:
+        return self.block[3]
+
+    @property
+    def accel_mps2(self) -> np.ndarray:
+        return self.block[4]
+
+    @property
+    def angle_deg(self) -> np.ndarray:
+        return self.block[5]
 
 
 @dataclass(frozen=True, slots=True)
@@ -125,8 +138,11 @@ class SumoSim:
         speed = [v.getSpeed(i) for i in ids]
         accel = [v.getAcceleration(i) for i in ids]
         angle = [v.getAngle(i) for i in ids]
-        xyz = np.array(pos, dtype=np.float64).reshape(len(ids), 3)
-        return VehicleStates(ids, xyz, np.array(speed), np.array(accel), np.array(angle))
+        block = np.empty((6, len(ids)))
+        if ids:
+            block[:3] = np.array(pos).T
+        block[3], block[4], block[5] = speed, accel, angle
+        return VehicleStates(ids, block)
 
     def collisions(self) -> list[Collision]:
         return [Collision(c.collider, c.victim, c.type) for c in self._t.simulation.getCollisions()]

@@ -261,6 +261,25 @@ def _varint(value: int) -> bytes:
     return bytes(out)
 
 
+_VARINTS = [bytes([v]) if v < 0x80 else bytes([(v & 0x7F) | 0x80, v >> 7]) for v in range(1 << 14)]
+_LAST_STRINGS: dict[int, tuple[list[str], bytes]] = {}
+
+
+def _vi(value: int) -> bytes:
+    return _VARINTS[value] if value < 16384 else _varint(value)
+
+
+def _strings_blob(number: int, texts: list[str]) -> bytes:
+    """Wire bytes of a repeated string field; reuses the last blob when the list did not change (ids)."""
+    last = _LAST_STRINGS.get(number)
+    if last is not None and last[0] == texts:
+        return last[1]
+    cache = _STRING_CACHE.get(number, {})
+    blob = b"".join([cache.get(text) or _encoded_string(number, text) for text in texts])
+    _LAST_STRINGS[number] = (list(texts), blob)
+    return blob
+
+
 def _encoded_string(number: int, text: str) -> bytes:
     """Wire bytes of one string field; cached, since vehicle and light ids repeat every tick."""
     cache = _STRING_CACHE.setdefault(number, {})
@@ -271,22 +290,23 @@ def _encoded_string(number: int, text: str) -> bytes:
     return hit
 
 
+_TAGS = {ch: {name: _varint(n << 3 | (_WIRE_LEN if kind.startswith("repeated") else _WIRE_VARINT))
+              for n, (name, kind) in enumerate(fields, start=1)} for ch, fields in _FIELDS.items()}
+
+
 def _encode_columnar(channel: Channel, record: Record) -> bytes:
-    numbers = _NUMBERS[channel]
+    tags = _TAGS[channel]
     parts: list[bytes] = []
     for name, _ in _HEADER:
         value = int(getattr(record, name))
         if value:
-            parts += (_varint(numbers[name] << 3 | _WIRE_VARINT), _varint(value))
+            parts += (tags[name], _vi(value) if value < 16384 else _varint(value))
     for name in _COLUMN_FIELDS[channel]:
-        column = np.ascontiguousarray(getattr(record, name), dtype="<f4")
-        if column.size:
-            raw = column.tobytes()
-            parts += (_varint(numbers[name] << 3 | _WIRE_LEN), _varint(len(raw)), raw)
+        raw = np.ascontiguousarray(getattr(record, name), dtype="<f4").tobytes()
+        if raw:
+            parts += (tags[name], _vi(len(raw)), raw)
     for name in _STRING_COLUMNS[channel]:
-        number = numbers[name]
-        cache = _STRING_CACHE.get(number, {})
-        parts += [cache.get(text) or _encoded_string(number, text) for text in getattr(record, name)]
+        parts.append(_strings_blob(_NUMBERS[channel][name], getattr(record, name)))
     return b"".join(parts)
 
 

@@ -1,0 +1,56 @@
+#!/usr/bin/env bash
+# drivelog's set-up-and-run script: everything a fresh clone needs, from the project's own files.
+#
+#   bash dev.sh demo     # install, then run `drivelog demo` on embedded defaults (no Kafka)
+#   bash dev.sh test     # install (with dev extras), start a local Kafka broker, run the tests and the
+#                        # benchmarks' --quick mode, stop the broker
+#   bash dev.sh install  # install only
+set -euo pipefail
+cd "$(dirname "$0")"
+
+PYTHON=${PYTHON:-python3}
+VENV=.venv
+
+need_python() {
+  "$PYTHON" -c 'import sys; sys.exit(sys.version_info < (3, 11))' 2>/dev/null || {
+    echo "dev.sh: Python 3.11+ is required (set PYTHON=/path/to/python3.11)" >&2; exit 2; }
+}
+
+install() {
+  need_python
+  [ -x "$VENV/bin/python" ] || "$PYTHON" -m venv "$VENV"
+  "$VENV/bin/python" -m pip install -q --upgrade pip
+  "$VENV/bin/python" -m pip install -q -e ".[dev]"
+}
+
+need_java() {  # Kafka runs from Maven Central jars on Java 17
+  if ! command -v java >/dev/null || ! command -v mvn >/dev/null; then
+    if command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
+      apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q openjdk-17-jre-headless maven
+    else
+      echo "dev.sh: Kafka tests need java 17 and mvn on PATH" >&2; exit 2
+    fi
+  fi
+}
+
+run_tests() {
+  export RERUN=off RERUN_ANALYTICS=false MPLBACKEND=Agg
+  need_java
+  local kdir
+  kdir=$(mktemp -d "${TMPDIR:-/tmp}/drivelog-ci-kafka.XXXXXX")
+  trap '"$VENV/bin/drivelog" kafka down --data-dir "'"$kdir"'" >/dev/null 2>&1 || true; rm -rf "'"$kdir"'"' EXIT
+  "$VENV/bin/drivelog" kafka up --port 19092 --data-dir "$kdir"
+  export DRIVELOG_KAFKA=127.0.0.1:19092
+  "$VENV/bin/python" -m pytest -q -p no:cacheprovider
+  for bench in bench/*.py; do
+    echo "== $bench --quick"
+    "$VENV/bin/python" "$bench" --quick
+  done
+}
+
+case "${1:-}" in
+  install) install ;;
+  demo) shift; install; "$VENV/bin/drivelog" demo "$@" ;;
+  test) install; run_tests ;;
+  *) echo "usage: bash dev.sh demo|test|install" >&2; exit 2 ;;
+esac

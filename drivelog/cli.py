@@ -1,0 +1,80 @@
+"""The ``drivelog`` command line: one verb per module under ``drivelog.commands``.
+
+Each command module exposes ``register(subparsers)`` which adds its parser and sets ``func`` to a function
+``run(args) -> int``. Heavy libraries are imported inside ``run`` so that ``drivelog --help`` stays instant.
+Errors from drivelog become one line on stderr and an exit code (2 for bad input, 1 otherwise).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from drivelog.errors import DrivelogError
+from drivelog.version import __version__
+
+# Explicit list: a command exists because it is named here, not because a module was imported.
+COMMAND_MODULES = (
+    "scenarios",
+    "record",
+    "doctor",
+    "demo",
+    "kafka",
+)
+
+HOME_ENV = "DRIVELOG_HOME"
+DEFAULT_HOME = "drivelog-data"
+
+
+def resolve_home(value: str | None) -> Path:
+    """``--home`` wins, then ``$DRIVELOG_HOME``, then ``./drivelog-data``."""
+    return Path(value or os.environ.get(HOME_ENV) or DEFAULT_HOME)
+
+
+def add_home(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--home",
+        default=None,
+        help=f"data home (default: ${HOME_ENV}, else ./{DEFAULT_HOME})",
+    )
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, exit 2, like every other bad input
+        self.exit(2, f"drivelog: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="drivelog", description=__doc__.splitlines()[0] if __doc__ else None)
+    parser.add_argument("--version", action="version", version=f"drivelog {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    for name in COMMAND_MODULES:
+        module = importlib.import_module(f"drivelog.commands.{name}")
+        module.register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except DrivelogError as exc:
+        print(f"drivelog {args.command}: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print(f"drivelog {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,130 @@
+"""Recording real SUMO episodes: determinism, the tick grid, readability, metrics in events, crash recovery."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+from mcap.reader import make_reader
+
+from drivelog.store import codec, metrics
+from drivelog.store.channels import ALL_CHANNELS, TICK_NS, Channel
+from drivelog.store.mcap_io import RUN_METADATA, RunFile
+
+from .conftest import run_cli
+
+
+def _payloads(path: Path) -> list[tuple[str, int, bytes]]:
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        return [(ch.topic, m.log_time, m.data) for _s, ch, m in reader.iter_messages(log_time_order=False)]
+
+
+def test_same_arguments_give_identical_payloads(make_run) -> None:
+    a = make_run(driver="random", episodes=2, max_steps=120)
+    b = make_run(driver="random", episodes=2, max_steps=120)
+    assert a.run_id != b.run_id  # distinct runs ...
+    pa, pb = _payloads(a.path), _payloads(b.path)
+    assert len(pa) == len(pb) > 4 * 120
+    assert pa == pb  # ... with byte-identical payloads and log times
+
+
+def test_every_tick_on_the_50ms_grid_and_channels_readable(make_run) -> None:
+    run = make_run(episodes=2, max_steps=150)
+    with open(run.path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        summary = reader.get_summary()
+        assert summary is not None and summary.chunk_indexes and summary.statistics
+        topics = {ch.topic: summary.schemas[ch.schema_id] for ch in summary.channels.values()}
+        assert set(topics) == {c.topic for c in ALL_CHANNELS}
+        assert all(s.encoding == "protobuf" and s.data for s in topics.values())
+        assert {c.compression for c in summary.chunk_indexes} == {"zstd"}
+    by_channel: dict[str, list[int]] = defaultdict(list)
+    steps: dict[int, list[int]] = defaultdict(list)
+    with RunFile(run.path) as rf:
+        assert rf.run_info()["run_id"] == run.run_id
+        attachments = rf.attachments()
+        for msg in rf.messages():
+            by_channel[msg.channel.value].append(msg.log_time_ns)
+            rec = codec.decode(msg.channel, msg.data)
+            assert rec.sim_time_ns == msg.log_time_ns
+            if msg.channel is Channel.EGO:
+                steps[rec.episode].append(rec.step)
+    ego_times = by_channel["ego"]
+    assert ego_times == [ego_times[0] + k * TICK_NS for k in range(len(ego_times))]
+    assert by_channel["actors"] == ego_times and by_channel["tls"] == ego_times
+    assert sorted(steps) == [0, 1]
+    for ep, s in steps.items():
+        assert s == list(range(len(s)))
+        assert len(s) == next(e.metrics.steps for e in run.episodes if e.episode == ep)
+    assert any(n.endswith(".net.xml") for n in attachments)
+    assert {"episode-0000.rou.xml", "episode-0001.rou.xml"} <= set(attachments)
+
+
+def test_episode_events_carry_outcome_and_metrics(make_run) -> None:
+    run = make_run(episodes=1, max_steps=200)
+    ego: list[codec.Ego] = []
+    ends, starts = [], []
+    with RunFile(run.path) as rf:
+        for channel, rec in rf.records([Channel.EGO, Channel.EVENTS]):
+            if isinstance(rec, codec.Ego):
+                ego.append(rec)
+            elif rec.kind == "episode_end":
+                ends.append(rec)
+            elif rec.kind in ("episode_start", "run_start"):
+                starts.append(json.loads(rec.detail_json))
+    assert len(ends) == 1 and ends[0].outcome in metrics.OUTCOMES
+    recorded = metrics.EpisodeMetrics.from_dict(json.loads(ends[0].detail_json))
+    arr = {k: np.array([getattr(e, k) for e in ego]) for k in (
+        "accel_mps2", "ttc_s", "speed_mps", "distance_m", "route_progress", "reward", "collision", "red_light")}
+    again = metrics.summarize_episode(
+        outcome=ends[0].outcome, accel_mps2=arr["accel_mps2"], ttc=arr["ttc_s"], speed_mps=arr["speed_mps"],
+        distance_m=arr["distance_m"], route_progress=arr["route_progress"], reward=arr["reward"],
+        collision=arr["collision"], red_light=arr["red_light"])
+    assert again == recorded
+    assert starts[0]["scenario"] == "urban" and starts[0]["network"]["sha256"]
+    assert "--step-length" in starts[1]["sumo_args"] and starts[1]["seed"] == 7000
+
+
+def test_sigkill_mid_episode_is_recovered_by_doctor(tmp_path: Path, make_run) -> None:
+    home = tmp_path / "crash"
+    args = ["record", "--scenario", "urban", "--driver", "idm", "--episodes", "3", "--seed", "7", "--home",
+            str(home), "--run-id", "crash", "--quiet"]
+    proc = subprocess.Popen([sys.executable, "-m", "drivelog", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE)
+    path = home / "runs" / "crash.mcap"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and (not path.exists() or path.stat().st_size < 3_000_000):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert path.stat().st_size >= 3_000_000, "recorder wrote too little before the kill"
+    check = run_cli("doctor", str(path))
+    assert check.returncode == 1 and "truncated" in check.stdout
+    fixed = run_cli("doctor", "--recover", str(path))
+    assert fixed.returncode == 0, fixed.stderr
+    assert (home / "runs" / "crash.mcap.crashed").exists()
+    recovered = _payloads(path)
+    full = make_run(episodes=3, seed=7, max_steps=2000, root=tmp_path / "full")
+    complete = _payloads(full.path)
+    assert 0 < len(recovered) < len(complete)
+    assert recovered == complete[:len(recovered)]  # an exact prefix: nothing reordered or corrupted
+    crashed_size = (home / "runs" / "crash.mcap.crashed").stat().st_size
+    recovered_bytes = sum(len(p) for _t, _l, p in recovered)
+    assert recovered_bytes > 0.5 * crashed_size  # what reached the disk was salvaged, not just a header
+    assert run_cli("doctor", str(path)).returncode == 1  # recovered, but the run_end event is honestly missing
+
+
+def test_run_metadata_has_provenance(make_run) -> None:
+    run = make_run(episodes=1, max_steps=50)
+    with RunFile(run.path) as rf:
+        info = rf.metadata()[RUN_METADATA]
+    for key in ("run_id", "scenario", "seed", "driver", "sumo_version", "drivelog_version", "network", "host"):
+        assert key in info
+    assert json.loads(info["network"])["build_command"][0] == "netgenerate"
