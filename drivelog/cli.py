@@ -21,9 +21,20 @@ from drivelog.version import __version__
 COMMAND_MODULES = (
     "scenarios",
     "record",
+    "index",
+    "sql",
+    "runs",
+    "episodes",
+    "replay",
+    "view",
     "doctor",
-    "demo",
     "kafka",
+    "archive",
+    "train",
+    "actor",
+    "eval",
+    "compare",
+    "demo",
 )
 
 HOME_ENV = "DRIVELOG_HOME"
@@ -53,7 +64,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"drivelog {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name in COMMAND_MODULES:
-        module = importlib.import_module(f"drivelog.commands.{name}")
+        try:
+            module = importlib.import_module(f"drivelog.commands.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name == f"drivelog.commands.{name}":  # a verb not built yet
+                continue
+            raise
         module.register(sub)
     return parser
 
