@@ -19,7 +19,7 @@ from drivelog.errors import ConfigError, SimulationError
 from drivelog.ingest.networks import NetworkFiles
 from drivelog.ingest.roadnet import RoadNet
 from drivelog.ingest.scenarios import EGO_ID, EpisodePlan, Scenario, plan_episode
-from drivelog.ingest.shaping import ACTIONS, EgoView, RewardConfig, observe
+from drivelog.ingest.shaping import ACTIONS, RewardConfig, observe
 from drivelog.ingest.sumo import SumoSim, VehicleStates
 from drivelog.store import metrics
 from drivelog.store.channels import TICK_NS, TICK_S
@@ -105,7 +105,7 @@ class Session:
         self._tick = 0  # run-wide tick counter: sim_time_ns = tick * TICK_NS, never goes back
         self._ep: _Episode | None = None
         self._tls_ids: list[str] = []
-        self._tls_xy = np.zeros((0, 2), dtype=np.float32)
+        self._tls_x = self._tls_y = np.zeros(0, dtype=np.float32)
         self._last: Tick | None = None
         self._route_cache: dict[tuple[str, str], float] = {}
 
@@ -174,7 +174,8 @@ class Session:
             t.vehicle.setSpeedMode(EGO_ID, SPEED_MODE_CONTROLLED)
             t.vehicle.setLaneChangeMode(EGO_ID, LANE_CHANGE_MODE_CONTROLLED)
         self._tls_ids = self._sim.tls_ids()
-        self._tls_xy = np.array([self.roadnet.tls_position(i) for i in self._tls_ids], dtype=np.float32)
+        xy = np.array([self.roadnet.tls_position(i) for i in self._tls_ids], dtype=np.float32).reshape(-1, 2)
+        self._tls_x, self._tls_y = xy[:, 0].copy(), xy[:, 1].copy()  # contiguous: encoded every tick
         self._ep.route_total_m = self._remaining_m()
         self._ep.prev_distance_m = float(t.vehicle.getDistance(EGO_ID))
         start = Event(episode, 0, self.sim_time_ns, "episode_start", detail_json=json.dumps({
@@ -221,14 +222,16 @@ class Session:
             return self._vanished(events, arrived)
         states = self._sim.vehicle_states(ids)
         k = ids.index(EGO_ID)
-        ego, view = self._ego_record(states, k)
+        ego, lane_count = self._ego_record(states, k)
         actors = self._actors_record(states, k, ego)
         tls = Tls(ep.index, ep.step, self.sim_time_ns, self._tls_ids, self._sim.tls_states(self._tls_ids),
-                  self._tls_xy[:, 0], self._tls_xy[:, 1])
-        ego.obs = observe(view, self.roadnet.bounds, actors.x_m, actors.y_m, actors.speed_mps, actors.distance_m)
+                  self._tls_x, self._tls_y)
+        ego.obs = observe(ego, lane_count, self.roadnet.bounds, actors.x_m, actors.y_m, actors.speed_mps,
+                          actors.distance_m)
         return self._finish_tick(ego, actors, tls, events, arrived)
 
-    def _ego_record(self, states: VehicleStates, k: int) -> tuple[Ego, EgoView]:
+    def _ego_record(self, states: VehicleStates, k: int) -> tuple[Ego, int]:
+        """The ego's record (without obs/action) and the lane count of its edge."""
         ep = self._ep
         assert ep is not None
         v = self._sim.t.vehicle
@@ -249,19 +252,14 @@ class Session:
             x_m=float(states.xyz_m[k, 0]), y_m=float(states.xyz_m[k, 1]), z_m=float(states.xyz_m[k, 2]),
             heading_deg=float(states.angle_deg[k]), speed_mps=speed, accel_mps2=accel,
             jerk_mps3=metrics.jerk_mps3(accel, ep.prev_accel), lane_id=lane_id, lane_index=lane_index,
-            route_progress=float(np.clip(1.0 - remaining / total, 0.0, 1.0)) if math.isfinite(remaining) else 0.0,
+            route_progress=min(1.0, max(0.0, 1.0 - remaining / total)) if math.isfinite(remaining) else 0.0,
             distance_m=float(v.getDistance(EGO_ID)), route_remaining_m=remaining,
             leader_id=leader_id, leader_gap_m=gap, leader_speed_mps=leader_speed,
             ttc_s=metrics.ttc_s(gap, speed, leader_speed), tls_state=tls_state, tls_distance_m=tls_dist,
             speed_limit_mps=float(v.getAllowedSpeed(EGO_ID)),
         )
         ego.red_light = self._crossed_red(lane_id, next_tls)
-        view = EgoView(speed_mps=speed, accel_mps2=accel, speed_limit_mps=ego.speed_limit_mps,
-                       route_progress=ego.route_progress, route_remaining_m=remaining, lane_index=lane_index,
-                       lane_count=len(edge.lanes) if edge else 1, leader_gap_m=gap, leader_speed_mps=leader_speed,
-                       ttc_s=ego.ttc_s, tls_state=tls_state, tls_distance_m=tls_dist, x_m=ego.x_m, y_m=ego.y_m,
-                       heading_deg=ego.heading_deg)
-        return ego, view
+        return ego, len(edge.lanes) if edge else 1
 
     def _crossed_red(self, lane_id: str, next_tls: list) -> bool:  # type: ignore[type-arg]
         """True on the tick the ego enters a junction (normal lane -> internal lane) through a link whose light
@@ -283,7 +281,7 @@ class Session:
         block[:6] = src
         block[6] = np.hypot(src[0] - ego.x_m, src[1] - ego.y_m)
         ids = states.ids[:k] + states.ids[k + 1:]
-        block = np.delete(block, k, axis=1)  # every actor but the ego; rows stay contiguous
+        block = np.concatenate((block[:, :k], block[:, k + 1:]), axis=1)  # all but the ego, rows contiguous
         if self.config.actor_radius_m is not None:
             keep = np.flatnonzero(block[6] <= self.config.actor_radius_m)
             block, ids = block[:, keep], [ids[i] for i in keep.tolist()]
@@ -363,5 +361,5 @@ class Session:
         ego.route_remaining_m = 0.0 if arrived else ego.route_remaining_m
         actors = Actors(ep.index, ep.step, self.sim_time_ns, [], *([np.zeros(0, np.float32)] * 7))
         tls = Tls(ep.index, ep.step, self.sim_time_ns, self._tls_ids, self._sim.tls_states(self._tls_ids),
-                  self._tls_xy[:, 0], self._tls_xy[:, 1])
+                  self._tls_x, self._tls_y)
         return self._finish_tick(ego, actors, tls, events, arrived or True)

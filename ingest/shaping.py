@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drivelog.store.codec import Ego
+
 
 @dataclass(frozen=True, slots=True)
 class Action:
@@ -46,30 +48,9 @@ OBS_FIELDS: tuple[str, ...] = (
 OBS_DIM = len(OBS_FIELDS)
 
 
-@dataclass(frozen=True, kw_only=True)
-class EgoView:
-    """What the observation is built from (SI units; +inf for none)."""
-
-    speed_mps: float
-    accel_mps2: float
-    speed_limit_mps: float
-    route_progress: float
-    route_remaining_m: float
-    lane_index: int
-    lane_count: int
-    leader_gap_m: float
-    leader_speed_mps: float
-    ttc_s: float
-    tls_state: str
-    tls_distance_m: float
-    x_m: float
-    y_m: float
-    heading_deg: float
-
-
-def observe(ego: EgoView, bounds: tuple[float, float, float, float], actor_x: np.ndarray, actor_y: np.ndarray,
-            actor_speed: np.ndarray, actor_distance: np.ndarray) -> list[float]:
-    """The normalised observation vector (length :data:`OBS_DIM`, roughly in [−1, 1])."""
+def observe(ego: Ego, lane_count: int, bounds: tuple[float, float, float, float], actor_x: np.ndarray,
+            actor_y: np.ndarray, actor_speed: np.ndarray, actor_distance: np.ndarray) -> list[float]:
+    """The normalised observation vector (length :data:`OBS_DIM`, roughly in [−1, 1]) of one ego tick."""
     xmin, ymin, xmax, ymax = bounds
     has_leader = math.isfinite(ego.leader_gap_m)
     tls = ego.tls_state.lower()[:1]
@@ -77,7 +58,7 @@ def observe(ego: EgoView, bounds: tuple[float, float, float, float], actor_x: np
     obs = [
         ego.speed_mps / 20.0, ego.accel_mps2 / 5.0, ego.speed_limit_mps / 20.0, ego.route_progress,
         min(ego.route_remaining_m, 1000.0) / 1000.0, ego.lane_index / 3.0,
-        float(ego.lane_index + 1 < ego.lane_count), float(ego.lane_index > 0),
+        float(ego.lane_index + 1 < lane_count), float(ego.lane_index > 0),
         float(has_leader), min(ego.leader_gap_m, 100.0) / 100.0 if has_leader else 1.0,
         (ego.speed_mps - ego.leader_speed_mps) / 20.0 if has_leader else 0.0,
         min(ego.ttc_s, 10.0) / 10.0,
@@ -86,17 +67,17 @@ def observe(ego: EgoView, bounds: tuple[float, float, float, float], actor_x: np
         2.0 * (ego.x_m - xmin) / max(xmax - xmin, 1.0) - 1.0, 2.0 * (ego.y_m - ymin) / max(ymax - ymin, 1.0) - 1.0,
         math.sin(head), math.cos(head),
     ]
-    # SUMO angles: 0 = north, clockwise. Express actor offsets in the ego frame (forward, left), vectorised.
     # Numpy only for the selection; per-actor arithmetic on six values is cheaper in plain Python.
     near: list[float] = []
     n = len(actor_distance)
     if n:
         k = min(NEAREST_ACTORS, n)
-        idx = np.argpartition(actor_distance, k - 1)[:k] if n > k else np.arange(n)
+        # np.partition + a mask is cheaper than argpartition on ~100-element arrays
+        idx = np.flatnonzero(actor_distance <= np.partition(actor_distance, k - 1)[k - 1]) if n > k else np.arange(n)
         rows = sorted(zip(actor_distance[idx].tolist(), idx.tolist(), (actor_x[idx] - ego.x_m).tolist(),
                           (actor_y[idx] - ego.y_m).tolist(), actor_speed[idx].tolist()))
         sin_h, cos_h = math.sin(head), math.cos(head)
-        for _d, _i, dx, dy, speed in rows:
+        for _d, _i, dx, dy, speed in rows[:k]:
             near += [_clip1((dx * sin_h + dy * cos_h) / 50.0), _clip1((dy * sin_h - dx * cos_h) / 50.0),
                      (speed - ego.speed_mps) / 20.0]
     near += [1.0, 1.0, 0.0] * (NEAREST_ACTORS - len(near) // 3)
