@@ -21,18 +21,18 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Attachment, Channel as McapChannel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
-from mcap.writer import CompressionType, Writer
 
 from drivelog.errors import FormatError, NotFoundError, TruncatedError, UsageError
 from drivelog.store import codec
 from drivelog.store.channels import ALL_CHANNELS, Channel
+from drivelog.store.mcap_writer import FastWriter
 
 MAGIC = b"\x89MCAP0\r\n"
 PROFILE = "drivelog"
 RUN_METADATA = "drivelog.run"
 """Metadata record holding the run id and provenance (JSON values as strings)."""
 RECOVERED_METADATA = "drivelog.recovered"
-_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+_COMPRESSION = ("zstd", "lz4", "none")
 
 
 class _DurableFile:
@@ -87,7 +87,7 @@ class RunWriter:
         self.path = Path(path)
         self._config = config
         self._file: _DurableFile | None = None
-        self._writer: Writer | None = None
+        self._writer: FastWriter | None = None
         self._channel_ids: dict[Channel, int] = {}
         self._sequence = 0
         self.message_count = 0
@@ -108,8 +108,8 @@ class RunWriter:
             self._file = _DurableFile(self.path)
         except OSError as exc:
             raise UsageError(f"cannot write {self.path}: {exc.strerror}", flag="--home") from exc
-        self._writer = Writer(self._file, chunk_size=self._config.chunk_size,  # type: ignore[arg-type]
-                              compression=_COMPRESSION[self._config.compression])
+        self._writer = FastWriter(self._file, chunk_size=self._config.chunk_size,
+                                  compression=self._config.compression)
         self._writer.start(profile=PROFILE, library=f"drivelog {__version__}")
         data = codec.schema_data()
         for channel in ALL_CHANNELS:
