@@ -262,21 +262,22 @@ def _varint(value: int) -> bytes:
 
 
 _VARINTS = [bytes([v]) if v < 0x80 else bytes([(v & 0x7F) | 0x80, v >> 7]) for v in range(1 << 14)]
-_LAST_STRINGS: dict[int, tuple[list[str], bytes]] = {}
+_LAST_STRINGS: dict[tuple[Channel, int], tuple[list[str], bytes]] = {}
 
 
 def _vi(value: int) -> bytes:
     return _VARINTS[value] if value < 16384 else _varint(value)
 
 
-def _strings_blob(number: int, texts: list[str]) -> bytes:
-    """Wire bytes of a repeated string field; reuses the last blob when the list did not change (ids)."""
-    last = _LAST_STRINGS.get(number)
+def _strings_blob(channel: Channel, number: int, texts: list[str]) -> bytes:
+    """Wire bytes of a repeated string field; reuses the channel's last blob when the list did not change."""
+    key = (channel, number)
+    last = _LAST_STRINGS.get(key)
     if last is not None and last[0] == texts:
         return last[1]
     cache = _STRING_CACHE.get(number, {})
     blob = b"".join([cache.get(text) or _encoded_string(number, text) for text in texts])
-    _LAST_STRINGS[number] = (list(texts), blob)
+    _LAST_STRINGS[key] = (list(texts), blob)
     return blob
 
 
@@ -306,7 +307,7 @@ def _encode_columnar(channel: Channel, record: Record) -> bytes:
         if raw:
             parts += (tags[name], _vi(len(raw)), raw)
     for name in _STRING_COLUMNS[channel]:
-        parts.append(_strings_blob(_NUMBERS[channel][name], getattr(record, name)))
+        parts.append(_strings_blob(channel, _NUMBERS[channel][name], getattr(record, name)))
     return b"".join(parts)
 
 
