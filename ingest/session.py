@@ -287,7 +287,8 @@ class Session:
             block, ids = block[:, keep], [ids[i] for i in keep.tolist()]
         return Actors(ep.index, ep.step, self.sim_time_ns, ids, *block)
 
-    def _finish_tick(self, ego: Ego, actors: Actors, tls: Tls, events: list[Event], arrived: bool) -> Tick:
+    def _finish_tick(self, ego: Ego, actors: Actors, tls: Tls, events: list[Event], arrived: bool,
+                     vanished: bool = False) -> Tick:
         ep = self._ep
         assert ep is not None
         hits = [c for c in self._sim.collisions() if EGO_ID in (c.collider, c.victim)]
@@ -304,7 +305,7 @@ class Session:
         if ego.red_light:
             events.append(Event(ep.index, ep.step, ego.sim_time_ns, "red_light"))
         ep.stopped_ticks = ep.stopped_ticks + 1 if ego.speed_mps < 0.1 else 0
-        outcome = self._outcome(ego, arrived)
+        outcome = self._outcome(ego, arrived, vanished)
         progress_m = max(0.0, ego.distance_m - ep.prev_distance_m) if ep.step else 0.0
         ego.reward = 0.0 if ep.step == 0 and outcome is None else self.config.reward.tick_reward(
             progress_m=progress_m, jerk_mps3=ego.jerk_mps3, ttc_s=ego.ttc_s, speed_mps=ego.speed_mps,
@@ -323,7 +324,7 @@ class Session:
         self._last = tick
         return tick
 
-    def _outcome(self, ego: Ego, arrived: bool) -> str | None:
+    def _outcome(self, ego: Ego, arrived: bool, vanished: bool) -> str | None:
         ep = self._ep
         assert ep is not None
         if ego.collision:
@@ -332,7 +333,7 @@ class Session:
             return "red_light"
         if arrived or ego.route_remaining_m <= max(3.0, 2 * ego.speed_mps * TICK_S):
             return "success"
-        if ep.stopped_ticks >= self.config.stall_ticks or EGO_ID in self._sim.teleporting_ids():
+        if vanished or ep.stopped_ticks >= self.config.stall_ticks or EGO_ID in self._sim.teleporting_ids():
             return "stalled"
         if ep.step >= self.config.max_steps - 1:
             return "timeout"
@@ -351,7 +352,8 @@ class Session:
                                  detail_json=json.dumps(summary.to_dict(), sort_keys=True)))
 
     def _vanished(self, events: list[Event], arrived: bool) -> Tick:
-        """The ego left the network between ticks (arrived or removed): repeat its last state as the end."""
+        """The ego left the network between ticks: arrived (success) or removed/teleported (stalled). Its last
+        state is repeated as the episode's final tick."""
         ep, last = self._ep, self._last
         assert ep is not None
         if last is None:
@@ -362,4 +364,4 @@ class Session:
         actors = Actors(ep.index, ep.step, self.sim_time_ns, [], *([np.zeros(0, np.float32)] * 7))
         tls = Tls(ep.index, ep.step, self.sim_time_ns, self._tls_ids, self._sim.tls_states(self._tls_ids),
                   self._tls_x, self._tls_y)
-        return self._finish_tick(ego, actors, tls, events, arrived or True)
+        return self._finish_tick(ego, actors, tls, events, arrived, vanished=True)
