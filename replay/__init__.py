@@ -1,1 +1,33 @@
-"""drivelog.replay"""
+"""drivelog.replay: recorded runs as paced streams into sinks (null, stdout, Kafka) and rerun views.
+
+What a trainer consumes::
+
+    from drivelog.replay import open_replay
+    with open_replay(run_id, home=home, channels=["ego"], rate=None) as replay:
+        for ego in replay.records():      # drivelog.store.codec.Ego, in recorded order
+            ...
+
+``open_replay`` returns a :class:`Replay`; iterating it yields :class:`ReplayRecord` (run id, channel, times,
+recorded payload bytes, lazily decoded ``record``). :class:`Pacer` releases records at absolute deadlines.
+The rerun view lives in :mod:`drivelog.replay.rerun_view` (the only module importing rerun), fed by
+:mod:`drivelog.replay.view_data`; neither is imported here, so replay stays light.
+"""
+
+from drivelog.replay.pacer import Pacer, PacerConfig, PaceStats, parse_rate
+from drivelog.replay.replayer import Replay, open_replay
+from drivelog.replay.sinks import KafkaSink, NullSink, Publisher, Sink, StdoutSink, record_json
+from drivelog.replay.source import (
+    ReplayRecord,
+    RunSource,
+    Selection,
+    episode_spans,
+    parse_channels,
+    parse_episodes,
+    resolve_run,
+)
+
+__all__ = [
+    "KafkaSink", "NullSink", "PaceStats", "Pacer", "PacerConfig", "Publisher", "Replay", "ReplayRecord",
+    "RunSource", "Selection", "Sink", "StdoutSink", "episode_spans", "open_replay", "parse_channels",
+    "parse_episodes", "parse_rate", "record_json", "resolve_run",
+]

@@ -1,0 +1,172 @@
+"""A run's data gathered into columns for viewing (no rerun here): one pass over a replay, numpy out.
+
+Times are integer nanoseconds of sim time (the replay's ``log_time_ns``), positions metres in SUMO network
+coordinates. Per-tick variable-length data (actors, traffic lights) is flattened, with a count per tick, so a
+viewer can send whole series at once.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tempfile
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from drivelog.ingest.roadnet import RoadNet
+from drivelog.replay.source import ReplayRecord
+from drivelog.store import codec
+
+EGO_SERIES = ("speed_mps", "accel_mps2", "jerk_mps3", "ttc_s")
+"""Ego fields plotted as time series, one sample per tick."""
+
+
+@dataclass(frozen=True)
+class RunSeries:
+    """Columns of one run (or its selected episodes), in recorded order."""
+
+    run_id: str
+    network_name: str | None
+    """The SUMO network file attached to the recording; None when the file has none."""
+    lanes: list[np.ndarray]
+    """Lane centre lines, each (n, 2) metres (normal and internal lanes)."""
+    ego_time_ns: np.ndarray
+    """(ticks,) int64."""
+    ego_xy: np.ndarray
+    """(ticks, 2) float64 metres."""
+    ego_episode: np.ndarray
+    """(ticks,) int64 episode of each tick."""
+    ego_series: dict[str, np.ndarray]
+    """:data:`EGO_SERIES` name → (ticks,) float64 (TTC +inf when not closing)."""
+    actor_time_ns: np.ndarray
+    actor_counts: np.ndarray
+    """(actor ticks,) int64 vehicles per tick; ``actor_xy`` holds them tick after tick."""
+    actor_xy: np.ndarray
+    """(actor states, 2) float32 metres."""
+    tls_time_ns: np.ndarray
+    tls_counts: np.ndarray
+    tls_xy: np.ndarray
+    """(lights × ticks, 2) float32 metres."""
+    tls_state: list[str]
+    """SUMO state string of each light on each tick (one char per controlled link)."""
+    event_time_ns: np.ndarray
+    event_kind: list[str]
+    event_text: list[str]
+
+    @property
+    def ticks(self) -> int:
+        return len(self.ego_time_ns)
+
+    @property
+    def actor_states(self) -> int:
+        return len(self.actor_xy)
+
+
+def event_text(event: codec.Event) -> str:
+    """One human line for an event: ``episode 1 end: success (412 steps, min TTC 3.20 s)``."""
+    detail: dict[str, object] = {}
+    if event.detail_json:
+        try:
+            detail = json.loads(event.detail_json)
+        except ValueError:
+            detail = {}
+    head = f"episode {event.episode} step {event.step}: "
+    if event.kind == "episode_end":
+        ttc = detail.get("min_ttc_s")
+        ttc_text = f"{ttc:.2f} s" if isinstance(ttc, (int, float)) and math.isfinite(ttc) else "inf"
+        return f"{head}end: {event.outcome} ({detail.get('steps', '?')} steps, min TTC {ttc_text})"
+    if event.kind == "episode_start":
+        return f"{head}start (seed {detail.get('seed', '?')}, {detail.get('ego_from', '?')} → " \
+               f"{detail.get('ego_to', '?')})"
+    if event.kind == "collision":
+        return f"{head}collision with {event.other_id or '?'}"
+    if event.kind == "run_start":
+        return f"run start: {detail.get('scenario', '?')} / {detail.get('driver', '?')} seed {detail.get('seed', '?')}"
+    if event.kind == "run_end":
+        return f"run end: {detail.get('episodes', '?')} episodes, outcomes {detail.get('outcomes', {})}"
+    return f"{head}{event.kind.replace('_', ' ')}"
+
+
+def load_lanes(attachments: dict[str, bytes]) -> tuple[str | None, list[np.ndarray]]:
+    """The attached SUMO network's name and lane shapes (empty when the recording carries no network)."""
+    name = next((n for n in sorted(attachments) if n.endswith(".net.xml")), None)
+    if name is None:
+        return None, []
+    with tempfile.TemporaryDirectory(prefix="drivelog-view-") as tmp:
+        path = Path(tmp) / name
+        path.write_bytes(attachments[name])
+        return name, RoadNet.load(path).lane_shapes(include_internal=True)
+
+
+class _Columns:
+    """Accumulates one pass of records; :meth:`finish` builds the :class:`RunSeries`."""
+
+    def __init__(self) -> None:
+        self.ego_t: list[int] = []
+        self.ego: dict[str, list[float]] = {n: [] for n in ("x_m", "y_m", *EGO_SERIES)}
+        self.ego_ep: list[int] = []
+        self.act_t: list[int] = []
+        self.act_n: list[int] = []
+        self.act_x: list[np.ndarray] = []
+        self.act_y: list[np.ndarray] = []
+        self.tls_t: list[int] = []
+        self.tls_n: list[int] = []
+        self.tls_x: list[np.ndarray] = []
+        self.tls_y: list[np.ndarray] = []
+        self.tls_s: list[str] = []
+        self.ev_t: list[int] = []
+        self.ev_kind: list[str] = []
+        self.ev_text: list[str] = []
+
+    def add(self, rec: ReplayRecord) -> None:
+        r = rec.record
+        if isinstance(r, codec.Ego):
+            self.ego_t.append(rec.log_time_ns)
+            self.ego_ep.append(r.episode)
+            for name, values in self.ego.items():
+                values.append(getattr(r, name))
+        elif isinstance(r, codec.Actors):
+            self.act_t.append(rec.log_time_ns)
+            self.act_n.append(len(r.x_m))
+            self.act_x.append(r.x_m)
+            self.act_y.append(r.y_m)
+        elif isinstance(r, codec.Tls):
+            self.tls_t.append(rec.log_time_ns)
+            self.tls_n.append(len(r.state))
+            self.tls_x.append(r.x_m)
+            self.tls_y.append(r.y_m)
+            self.tls_s.extend(r.state)
+        elif isinstance(r, codec.Event):
+            self.ev_t.append(rec.log_time_ns)
+            self.ev_kind.append(r.kind)
+            self.ev_text.append(event_text(r))
+
+    def finish(self, run_id: str, network_name: str | None, lanes: list[np.ndarray]) -> RunSeries:
+        def xy(xs: list[np.ndarray], ys: list[np.ndarray]) -> np.ndarray:
+            if not xs:
+                return np.zeros((0, 2), np.float32)
+            return np.column_stack([np.concatenate(xs), np.concatenate(ys)]).astype(np.float32, copy=False)
+
+        def ns(values: list[int]) -> np.ndarray:
+            return np.asarray(values, dtype=np.int64)
+
+        return RunSeries(
+            run_id=run_id, network_name=network_name, lanes=lanes, ego_time_ns=ns(self.ego_t),
+            ego_xy=np.column_stack([np.asarray(self.ego["x_m"], float), np.asarray(self.ego["y_m"], float)])
+            if self.ego_t else np.zeros((0, 2)),
+            ego_episode=ns(self.ego_ep), ego_series={n: np.asarray(self.ego[n], float) for n in EGO_SERIES},
+            actor_time_ns=ns(self.act_t), actor_counts=ns(self.act_n), actor_xy=xy(self.act_x, self.act_y),
+            tls_time_ns=ns(self.tls_t), tls_counts=ns(self.tls_n), tls_xy=xy(self.tls_x, self.tls_y),
+            tls_state=self.tls_s, event_time_ns=ns(self.ev_t), event_kind=self.ev_kind, event_text=self.ev_text)
+
+
+def collect(run_id: str, records: Iterable[ReplayRecord], attachments: dict[str, bytes]) -> RunSeries:
+    """Gather a replay's records (any channels; usually unpaced) into a :class:`RunSeries`."""
+    columns = _Columns()
+    for rec in records:
+        columns.add(rec)
+    network_name, lanes = load_lanes(attachments)
+    return columns.finish(run_id, network_name, lanes)
