@@ -142,9 +142,10 @@ def log_plots(rec: rr.RecordingStream, prefix: str, run: RunSeries, color: tuple
 
 
 def event_level(kind: str) -> str:
+    """rerun's text-log level of an event kind: collisions are errors, braking and red lights warnings."""
     if kind == "collision":
-        return rr.TextLogLevel.ERROR
-    return rr.TextLogLevel.WARN if kind in ("red_light", "emergency_brake") else rr.TextLogLevel.INFO
+        return "ERROR"
+    return "WARN" if kind in ("red_light", "emergency_brake") else "INFO"
 
 
 def log_events(rec: rr.RecordingStream, prefix: str, run: RunSeries) -> None:

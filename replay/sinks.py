@@ -124,13 +124,14 @@ def _media_type(name: str) -> str:
 class KafkaSink(_Closing):
     """Republishes a replayed run through a :class:`Publisher`, one published run per replay pass.
 
-    Pass 0 is published under the recorded run id with the recorded headers: ``seq`` = the MCAP sequence,
-    ``wall_time_ns`` = the MCAP publish time, ``sim_time_ns`` = the recorded log time. Pass ``i ≥ 1`` of a
-    ``--loop`` replay is the same copy under run id ``<run_id>+loop<i>`` (its info says ``replay_of``), so
-    downstream dedup on (run, channel, episode, step) keeps every pass. Attachments follow the recorder's
-    order: the network before the first message, ``episode-NNNN.rou.xml`` just before that episode's
-    ``episode_start`` event. :meth:`close` sends each pass's ``end`` record and flushes (raising
-    ``KafkaError`` if anything was not delivered).
+    Pass 0 is published under the recorded run id with the recorded key and headers: ``wall_time_ns`` = the
+    MCAP publish time, ``sim_time_ns`` = the recorded log time, ``seq`` = 1, 2, ... in replay order — which,
+    for a whole run, is exactly the MCAP sequence (a replay is in write order), and for a partial selection
+    numbers the published run 1..N so an archiver can complete it. Pass ``i ≥ 1`` of a ``--loop`` replay is
+    the same copy under run id ``<run_id>+loop<i>`` (its info adds ``replay_of`` and ``loop``), so downstream
+    dedup on (run, channel, episode, step) keeps every pass. Attachments follow the recorder's order: the
+    network before the first message, ``episode-NNNN.rou.xml`` just before that episode's ``episode_start``
+    event. :meth:`close` sends each pass's ``end`` record and flushes (``KafkaError`` if anything was lost).
     """
 
     def __init__(self, publisher: Publisher, *, info: Mapping[str, Any], attachments: Mapping[str, bytes]) -> None:
@@ -166,11 +167,11 @@ class KafkaSink(_Closing):
         event = record.kind if isinstance(record, codec.Event) else ""
         if event == "episode_start" and _route_name(record.episode) in self._attachments:
             self._attach(_route_name(record.episode), self._attachments[_route_name(record.episode)],
-                         log_time_ns=rec.original_log_time_ns, after_sequence=rec.sequence - 1)
-        self.publisher.publish(self._pass[0], rec.channel, rec.payload, episode=record.episode, step=record.step,
-                               sim_time_ns=rec.original_log_time_ns, sequence=rec.sequence,
-                               wall_time_ns=rec.publish_time_ns, event=event)
+                         log_time_ns=rec.original_log_time_ns, after_sequence=self._sent)
         self._sent += 1
+        self.publisher.publish(self._pass[0], rec.channel, rec.payload, episode=record.episode, step=record.step,
+                               sim_time_ns=rec.original_log_time_ns, sequence=self._sent,
+                               wall_time_ns=rec.publish_time_ns, event=event)
         self.records += 1
 
     def _end_pass(self) -> None:

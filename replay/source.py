@@ -233,28 +233,25 @@ class RunSource:
         return self._passes()
 
     def _passes(self) -> Iterator[ReplayRecord]:
-        first = last = None
+        # One generator for all passes and intervals: this loop is the replay's per-message cost.
+        run_id, channels, messages = self.run_id, self.selection.channels, self._run.messages
+        first = last = -1
         for loop in range(self.selection.loop):
-            shift = 0 if loop == 0 or first is None or last is None else loop * (last - first + TICK_NS)
-            count = 0
-            for record in self._one_pass(loop, shift):
-                count += 1
-                if loop == 0:
-                    last = record.log_time_ns
-                    if first is None:
-                        first = last
-                yield record
-            if loop == 0 and count == 0:
-                names = ",".join(c.value for c in self.selection.channels)
+            shift = loop * (last - first + TICK_NS) if loop else 0
+            rec: ReplayRecord | None = None
+            for lo, hi in self.intervals:
+                for m in messages(channels, lo, hi):
+                    rec = ReplayRecord(run_id, m.channel, m.log_time_ns + shift, m.publish_time_ns, m.sequence,
+                                       m.data, m.log_time_ns, loop)
+                    if first < 0:
+                        first = m.log_time_ns
+                    yield rec
+            if rec is None:
+                names = ",".join(c.value for c in channels)
                 raise UsageError(f"the selection is empty: no {names} records in it",
                                  flag="--channels/--start/--end/--episodes")
-
-    def _one_pass(self, loop: int, shift: int) -> Iterator[ReplayRecord]:
-        run_id, channels = self.run_id, self.selection.channels
-        for lo, hi in self.intervals:
-            for m in self._run.messages(channels, lo, hi):
-                yield ReplayRecord(run_id, m.channel, m.log_time_ns + shift, m.publish_time_ns, m.sequence,
-                                   m.data, m.log_time_ns, loop)
+            if loop == 0:
+                last = rec.original_log_time_ns
 
 
 def iter_records(records: Iterable[ReplayRecord]) -> Iterator[codec.Record]:

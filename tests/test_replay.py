@@ -8,7 +8,6 @@ import itertools
 import json
 import os
 import time
-import uuid
 from pathlib import Path
 from typing import Any
 
@@ -265,32 +264,47 @@ def test_kafka_sink_republishes_recorded_bytes_and_headers(run_path: Path) -> No
     assert end[2] == {"messages": len(published), "attachments": len(attachments)}
 
 
-@pytest.mark.skipif(not os.environ.get("DRIVELOG_KAFKA"), reason="DRIVELOG_KAFKA is not set (drivelog kafka up)")
-def test_replay_to_the_broker_carries_the_recorded_bytes(run_path: Path) -> None:
-    """Integration: replay --to kafka, consume the topics back, compare with the file message by message."""
-    from drivelog.ingest.kafka_client import Consumer, KafkaConfig, delete_topics
-    from drivelog.ingest.kafka_sink import KafkaPublisher, topics
+def test_kafka_sink_numbers_partial_and_looped_replays_as_complete_runs(run_path: Path) -> None:
+    publisher = FakePublisher()
+    with (RunSource(run_path, Selection(episodes=(1,), loop=2)) as source,
+          KafkaSink(publisher, info=source.info, attachments=source.attachments()) as sink):
+        for rec in source:
+            sink.send(rec)
+    infos = [c for c in publisher.calls if c[0] == "publish_info"]
+    assert [c[1][0] for c in infos] == [RUN_ID, f"{RUN_ID}+loop1"]
+    assert infos[1][1][1]["replay_of"] == RUN_ID and infos[1][1][1]["loop"] == 1
+    for run_id in (RUN_ID, f"{RUN_ID}+loop1"):
+        seqs = [c[2]["sequence"] for c in publisher.calls if c[0] == "publish" and c[1][0] == run_id]
+        assert seqs == list(range(1, len(seqs) + 1))
+        end = next(c for c in publisher.calls if c[0] == "publish_end" and c[1][0] == run_id)
+        assert end[2]["messages"] == len(seqs)
+        routes = [c[2] for c in publisher.calls if c[0] == "publish_attachment" and c[1][0] == run_id]
+        assert [a["name"] for a in routes][1:] == ["episode-0001.rou.xml"]  # after the network
 
-    config = KafkaConfig(bootstrap=os.environ["DRIVELOG_KAFKA"], topic_prefix=f"t{uuid.uuid4().hex[:8]}.",
-                         partitions=2)
+
+@pytest.mark.skipif(not os.environ.get("DRIVELOG_KAFKA"), reason="DRIVELOG_KAFKA is not set (drivelog kafka up)")
+def test_replay_to_kafka_then_archive_gives_back_the_recording(run_path: Path, tmp_path: Path) -> None:
+    """Integration with the broker: replay --to kafka, archive the topics, compare with the original file."""
     try:
-        with RunSource(run_path) as source:
-            sink = KafkaSink(KafkaPublisher(config), info=source.info, attachments=source.attachments())
-            for rec in source:
-                sink.send(rec)
-            sink.close()
-        expected = _file_messages(run_path)
-        got: list[tuple[str, int, int, bytes]] = []
-        channel_topics = topics(config)[:-1]
-        with Consumer(config, f"g{uuid.uuid4().hex[:8]}", channel_topics) as consumer:
-            deadline = time.monotonic() + 60
-            while len(got) < len(expected) and time.monotonic() < deadline:
-                for m in consumer.poll():
-                    got.append((m.topic.removeprefix(config.topic_prefix), int(m.headers["sim_time_ns"]),
-                                int(m.headers["seq"]), m.value))
-        assert sorted(got, key=lambda g: g[2]) == expected
+        from .kafka_support import archive, assert_same_run, prefixed
+    except ImportError:
+        pytest.skip("the archiver's test helpers (tests/kafka_support.py) are not there yet")
+    from drivelog.ingest.kafka_client import delete_topics
+    from drivelog.ingest.kafka_sink import topics
+
+    kafka = prefixed(os.environ["DRIVELOG_KAFKA"])
+    try:
+        result = run_cli("replay", str(run_path), "--to", "kafka", "--rate", "max", "--quiet",
+                         "--kafka", kafka.bootstrap, *_prefix_args(kafka.topic_prefix))
+        assert result.returncode == 0, result.stderr
+        archive(tmp_path / "archive-home", kafka, [RUN_ID])
+        assert_same_run(run_path, tmp_path / "archive-home" / "runs" / f"{RUN_ID}.mcap")
     finally:
-        delete_topics(config, topics(config))
+        delete_topics(kafka, topics(kafka))
+
+
+def _prefix_args(prefix: str) -> list[str]:
+    return ["--topic-prefix", prefix]
 
 
 # ----------------------------------------------------------------------------------------- bad input

@@ -27,8 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--episodes", default=None, help="episodes, e.g. 0,3 or 0-2 (default all)")
     p.add_argument("--loop", type=int, default=1, metavar="N",
                    help="replay the selection N times; replayed time keeps moving forward (default 1)")
-    p.add_argument("--kafka", default=None, metavar="HOST:PORT",
-                   help=f"with --to kafka: bootstrap servers (default ${KAFKA_ENV})")
+    _add_kafka_args(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_home(p)
     p.set_defaults(func=run)
@@ -71,9 +70,30 @@ def run(args: argparse.Namespace) -> int:
     return 0 if sent else 1
 
 
-def _make_sink(args: argparse.Namespace, source: Any) -> Any:
+def _add_kafka_args(p: argparse.ArgumentParser) -> None:
+    help_text = f"with --to kafka: bootstrap servers (default ${KAFKA_ENV})"
+    try:  # the Kafka commands' shared flags (--kafka, --kafka-config, -X, --topic-prefix)
+        from drivelog.commands._kafka_args import add_kafka_args
+    except ImportError:  # older checkouts without them: the bootstrap alone
+        p.add_argument("--kafka", default=None, metavar="HOST:PORT", help=help_text)
+        return
+    add_kafka_args(p, bootstrap_help=help_text)
+
+
+def _kafka_config(args: argparse.Namespace) -> Any:
     import os
 
+    try:
+        from drivelog.commands._kafka_args import kafka_config
+    except ImportError:
+        from drivelog.ingest.kafka_client import KafkaConfig
+
+        bootstrap = args.kafka or os.environ.get(KAFKA_ENV)
+        return KafkaConfig(bootstrap=bootstrap) if bootstrap else None
+    return kafka_config(args, use_env=True)
+
+
+def _make_sink(args: argparse.Namespace, source: Any) -> Any:
     from drivelog.errors import UsageError
     from drivelog.replay import KafkaSink, NullSink, StdoutSink
 
@@ -81,14 +101,12 @@ def _make_sink(args: argparse.Namespace, source: Any) -> Any:
         return StdoutSink(sys.stdout)
     if args.to == "null":
         return NullSink()
-    bootstrap = args.kafka or os.environ.get(KAFKA_ENV)
-    if not bootstrap:
+    config = _kafka_config(args)
+    if config is None:
         raise UsageError(f"--to kafka needs --kafka HOST:PORT (or ${KAFKA_ENV})", flag="--kafka")
-    from drivelog.ingest.kafka_client import KafkaConfig
     from drivelog.ingest.kafka_sink import KafkaPublisher
 
-    publisher = KafkaPublisher(KafkaConfig(bootstrap=bootstrap))
-    return KafkaSink(publisher, info=source.info, attachments=source.attachments())
+    return KafkaSink(KafkaPublisher(config), info=source.info, attachments=source.attachments())
 
 
 def _pump(source: Any, pacer: Any, sink: Any, quiet: bool) -> int:
