@@ -18,6 +18,7 @@ touches rerun's global recording. Analytics: the caller's environment decides (`
 
 from __future__ import annotations
 
+import os
 import re
 import uuid
 from collections.abc import Sequence
@@ -192,7 +193,7 @@ def write_view(runs: Sequence[RunSeries], *, out: Path | None = None, spawn: boo
     rec = new_stream([r.run_id for r in runs])
     layout = blueprint(prefixes)
     if out is not None:
-        out.parent.mkdir(parents=True, exist_ok=True)
+        check_out(out)
         rec.save(out, default_blueprint=layout)
     else:
         rec.spawn(default_blueprint=layout)
@@ -201,4 +202,18 @@ def write_view(runs: Sequence[RunSeries], *, out: Path | None = None, spawn: boo
         log_run(rec, prefix, run, RUN_COLORS[k % len(RUN_COLORS)])
     rec.flush()
     rec.disconnect()
+    if out is not None and not out.is_file():
+        raise UsageError(f"rerun could not write {out}", flag="--out")
     return prefixes
+
+
+def check_out(out: Path) -> None:
+    """Fail before any work when ``out`` cannot be written (one clear line naming ``--out``)."""
+    if out.is_dir():
+        raise UsageError(f"{out} is a directory; give a file name ending in .rrd", flag="--out")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"cannot create {out.parent}: {exc.strerror}", flag="--out") from exc
+    if not os.access(out.parent, os.W_OK):
+        raise UsageError(f"{out.parent} is not writable", flag="--out")

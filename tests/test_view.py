@@ -139,7 +139,11 @@ def test_demo_hook_writes_the_rrd(home: Path) -> None:
 
 
 def test_view_bad_input(home: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    for args, needle in ((["view", "ghost-run", "--home", str(home)], "unknown run 'ghost-run'"),
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a directory")
+    for args, needle in ((["view", RUNS[0], "--home", str(home), "--out", str(blocker / "x.rrd")], "--out"),
+                         (["view", RUNS[0], "--home", str(home), "--out", str(tmp_path)], "is a directory"),
+                         (["view", "ghost-run", "--home", str(home)], "unknown run 'ghost-run'"),
                          (["view", RUNS[0], "--home", str(home), "--episodes", "4"], "not in this run"),
                          (["view", str(tmp_path / "missing.mcap")], "no such file")):
         assert main(args) == 2

@@ -53,16 +53,18 @@ def write_rrd(home: Home, runs: list[str], *, episodes: str | None = None, out: 
     """Collect each run (all channels, unpaced) and write the view; returns the file (None when spawned) and
     the entity prefixes."""
     from drivelog.replay import RunSource, Selection, parse_episodes, resolve_run
-    from drivelog.replay.rerun_view import write_view
+    from drivelog.replay.rerun_view import check_out, write_view
     from drivelog.replay.view_data import collect
 
     selection = Selection(episodes=parse_episodes(episodes))
-    paths = [resolve_run(r, home) for r in runs]  # every run is checked before any work
+    paths = [resolve_run(r, home) for r in runs]  # every input is checked before any work
+    target = None if spawn else (out or default_out(home, runs))
+    if target is not None:
+        check_out(target)
     series = []
     for path in paths:
         with RunSource(path, selection) as source:
             series.append(collect(source.run_id, source, source.attachments()))
-    target = None if spawn else (out or default_out(home, [s.run_id for s in series]))
     return target, write_view(series, out=target, spawn=spawn)
 
 
