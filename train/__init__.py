@@ -1,1 +1,34 @@
-"""drivelog.train"""
+"""drivelog.train: the driving env, PPO/LFPPO, sources, the training loop and the policy driver.
+
+Public names are imported lazily (PEP 562), so ``import drivelog.train.config`` (what ``drivelog --help``
+needs) does not load torch or libsumo::
+
+    from drivelog.train import DriveEnv, TrainConfig, Trainer
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_EXPORTS = {
+    "DriveEnv": "env", "EnvConfig": "env",
+    "PPOConfig": "config", "LevyConfig": "config", "ALGOS": "config",
+    "TrainConfig": "run_config", "SimConfig": "run_config",
+    "Trainer": "trainer", "TrainResult": "trainer",
+    "resolve_resume": "checkpoints", "latest_checkpoint": "checkpoints", "checkpoint_path": "checkpoints",
+    "Source": "sources", "SimSource": "sources", "Rollout": "sources", "make_source": "sources",
+    "PolicySnapshot": "rollout", "EpisodeStats": "rollout",
+    "PolicyDriver": "policy_driver", "load_policy_driver": "policy_driver",
+    "ActorCritic": "policy", "save_checkpoint": "policy", "load_checkpoint": "policy", "state_hash": "policy",
+    "PPO": "ppo", "LFPPO": "ppo", "Batch": "ppo", "make_learner": "ppo",
+    "demo_train": "demo",
+}
+__all__ = list(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'drivelog.train' has no attribute {name!r}")
+    return getattr(importlib.import_module(f"{__name__}.{module}"), name)

@@ -15,6 +15,8 @@ from typing import Literal
 from drivelog.errors import ConfigError
 
 DecayTarget = Literal["scale", "lambda"]
+ALGOS: tuple[str, ...] = ("ppo", "lfppo", "ppo_gauss")
+"""Learners: PPO, LFPPO (Lévy-flight jumps after each update) and ppo_gauss (Gaussian jumps, the ablation)."""
 
 MANTEGNA_LAMBDA_MIN = 0.3
 """Smallest Lévy index for which Mantegna (1994) validated his algorithm (0.3 <= lambda <= 1.99)."""

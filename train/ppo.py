@@ -32,12 +32,11 @@ import torch
 
 from drivelog.errors import ConfigError, FormatError, TrainError
 
-from .config import LevyConfig, PPOConfig
+from .config import ALGOS, LevyConfig, PPOConfig
 from .levy import gaussian_steps, mantegna_steps
 from .policy import ActorCritic
 
 Algo = Literal["ppo", "lfppo", "ppo_gauss"]
-ALGOS: tuple[str, ...] = ("ppo", "lfppo", "ppo_gauss")
 _SHUFFLE_STREAM = 0
 _NOISE_STREAM = 1
 

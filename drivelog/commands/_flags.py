@@ -1,0 +1,99 @@
+"""Command-line flags generated from config dataclasses: one flag per field, its docstring as ``--help``.
+
+CleanRL-style: the dataclass is the single place a hyper-parameter, its default and its meaning are written.
+A field ``foo_bar`` becomes ``--foo-bar`` (or what ``flag_of`` says), typed from its annotation; defaults
+show in ``--help``; :func:`build` reads the parsed values back into the dataclass, whose validation names the
+flag to change.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import inspect
+import itertools
+import math
+import textwrap
+import types
+import typing
+from collections.abc import Callable, Collection, Mapping
+from typing import Any, TypeVar
+
+T = TypeVar("T")
+FlagOf = Callable[[str], str]
+
+
+def default_flag(name: str) -> str:
+    """``foo_bar`` -> ``--foo-bar``."""
+    return "--" + name.replace("_", "-")
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """The docstring under each field of a dataclass (the string literal right after its annotation)."""
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    body = next(n for n in tree.body if isinstance(n, ast.ClassDef)).body
+    docs: dict[str, str] = {}
+    for node, after in itertools.pairwise(body):
+        if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and isinstance(after, ast.Expr)
+                and isinstance(after.value, ast.Constant) and isinstance(after.value.value, str)):
+            docs[node.target.id] = " ".join(after.value.value.split())
+    return docs
+
+
+def _parse_float(text: str) -> float:
+    try:
+        return float(text)  # accepts inf, nan (rejected by the config's own validation)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+
+
+def _argument(hint: Any, default: Any) -> dict[str, Any]:
+    """argparse keyword arguments for a field of type ``hint``."""
+    args = typing.get_args(hint)
+    if typing.get_origin(hint) in (typing.Union, types.UnionType) and type(None) in args:
+        inner = next(a for a in args if a is not type(None))
+        return {**_argument(inner, default), "default": default}
+    if typing.get_origin(hint) is typing.Literal:
+        return {"choices": list(args), "default": default}
+    if hint is bool:
+        return {"action": argparse.BooleanOptionalAction, "default": default}
+    if hint is float:
+        return {"type": _parse_float, "default": default, "metavar": "X"}
+    if hint is int:
+        return {"type": int, "default": default, "metavar": "N"}
+    return {"type": str, "default": default, "metavar": "TEXT"}
+
+
+def _show(value: Any) -> str:
+    if isinstance(value, float) and math.isinf(value):
+        return "inf"
+    return repr(value) if isinstance(value, str) else str(value)
+
+
+def add_fields(group: argparse._ActionsContainer, cls: type, *, prefix: str = "",
+               flag_of: FlagOf = default_flag, skip: Collection[str] = (),
+               overrides: Mapping[str, Mapping[str, Any]] | None = None) -> None:
+    """Add one flag per field of ``cls`` (dest ``prefix + name``); ``overrides`` patches argparse kwargs."""
+    docs, hints = field_docs(cls), typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        if f.name in skip:
+            continue
+        default = f.default if f.default is not dataclasses.MISSING else None
+        kwargs = _argument(hints[f.name], default)
+        kwargs.update((overrides or {}).get(f.name, {}))
+        if "choices" in kwargs:
+            kwargs.pop("metavar", None)
+        flags = kwargs.pop("flags", (flag_of(f.name),))
+        shown = "" if kwargs.get("default") is None else f" (default: {_show(kwargs['default'])})"
+        text = f"{docs.get(f.name, '')}{shown}".strip()
+        kwargs["help"] = text.replace("%", "%%")  # argparse formats help with %
+        group.add_argument(*flags, dest=prefix + f.name, **kwargs)
+
+
+def build(cls: type[T], args: argparse.Namespace, *, prefix: str = "", skip: Collection[str] = (),
+          **extra: Any) -> T:
+    """An instance of ``cls`` from the flags :func:`add_fields` added, plus ``extra`` fields."""
+    values = {f.name: getattr(args, prefix + f.name) for f in dataclasses.fields(cls)  # type: ignore[arg-type]
+              if f.name not in skip and f.name not in extra}
+    return cls(**values, **extra)

@@ -1,0 +1,115 @@
+"""``drivelog train``: PPO or LFPPO on rollouts from the simulator (later: Kafka actors, a replay)."""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any
+
+from drivelog.cli import add_home, resolve_home
+from drivelog.commands._flags import add_fields, build
+from drivelog.train.config import ALGOS, LevyConfig, PPOConfig, levy_flag, ppo_flag
+from drivelog.train.run_config import TrainConfig, require_available
+
+_TRAIN_OVERRIDES: dict[str, dict[str, Any]] = {
+    "algo": {"choices": list(ALGOS)},
+    "actor_radius_m": {"flags": ("--actor-radius",), "metavar": "M"},
+    "source": {"metavar": "sim|kafka|replay:RUN"},
+    "scenario": {"metavar": "NAME"},
+    "run_name": {"metavar": "NAME"},
+}
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("train", help="train PPO or LFPPO; every rollout is recorded as a run",
+                       description=inspect.cleandoc(run.__doc__ or ""), formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_fields(p.add_argument_group("training"), TrainConfig, skip=("ppo", "levy"),
+               overrides=_TRAIN_OVERRIDES)
+    p.add_argument("--resume", nargs="?", const="latest", default=None, metavar="RUN|CHECKPOINT",
+                   help="continue a training run: its name, one of its .pt checkpoints, or nothing for the "
+                        "latest run of this scenario, algo and seed (its config comes from the checkpoint)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_home(p)
+    add_fields(p.add_argument_group("PPO (defaults: the paper's Table 1)"), PPOConfig, prefix="ppo.",
+               flag_of=ppo_flag)
+    add_fields(p.add_argument_group("LFPPO Lévy-flight jumps (lfppo, ppo_gauss)"), LevyConfig, prefix="levy.",
+               flag_of=levy_flag)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Train a policy; checkpoints go to <home>/checkpoints/<run>/, metrics to the train_iterations table.
+
+    examples:
+      drivelog train --algo lfppo --scenario urban --source sim --iterations 50 --seed 1
+      drivelog train --algo ppo --iterations 5 --episodes-per-iteration 4 --max-steps 300 --lr 3e-4 --envs 2
+      drivelog train --algo ppo --iterations 10 --seed 1 --resume          # continue the latest run
+      drivelog record --driver policy:drivelog-data/checkpoints/<run>/iter-0050.pt   # drive a checkpoint
+    """
+    from drivelog.store.home import Home
+    from drivelog.train.checkpoints import resolve_resume
+
+    config = build(TrainConfig, args, skip=("ppo", "levy"), ppo=build(PPOConfig, args, prefix="ppo."),
+                   levy=build(LevyConfig, args, prefix="levy."))
+    require_available(config.source)
+    home = Home(resolve_home(args.home)).ensure_writable()
+    resume = resolve_resume(home, args.resume, config) if args.resume else None
+    from drivelog.train.trainer import Trainer  # torch loads here, after the flags were checked
+
+    trainer = Trainer(home, config, resume=resume, indexer=run_indexer())
+    cfg = trainer.config
+    if resume is not None:
+        print(f"resuming {trainer.train_run} from {resume} at iteration {trainer.iteration} of {cfg.iterations}",
+              file=sys.stderr)
+    with _progress(cfg.iterations, trainer.iteration, f"train {cfg.scenario}/{cfg.algo}", args.quiet) as bar:
+        result = trainer.run(bar)
+    last = result.rows[-1] if result.rows else None
+    print(f"train run {result.train_run}: {result.iterations} iterations ({cfg.algo}, {cfg.scenario}, "
+          f"seed {cfg.seed}, source {cfg.source})")
+    if last is not None:
+        print(f"last iteration: return {last['return_mean']:.2f}, success {last['success_rate']:.0%}, "
+              f"collisions {last['collision_rate']:.0%}, entropy {last['entropy']:.3f}, "
+              f"{last['steps_per_s']:.0f} env steps/s")
+    print(f"checkpoint {result.checkpoint}")
+    print(f"weights {result.state_hash}")
+    return 0
+
+
+def run_indexer() -> Any:
+    """The store's run indexer when this build has one (``drivelog.store.indexer.index_runs``), else None."""
+    try:
+        from drivelog.store.indexer import index_runs  # type: ignore[import-not-found,attr-defined]
+    except ImportError:
+        return None
+    return index_runs
+
+
+class _Progress:
+    """tqdm over iterations with reward, success and steps/s in the postfix (no bar when quiet)."""
+
+    def __init__(self, bar: Any) -> None:
+        self._bar = bar
+
+    def __call__(self, row: dict[str, Any]) -> None:
+        if self._bar is None:
+            return
+        self._bar.set_postfix_str(f"return {row['return_mean']:.1f} reward {row['reward_mean']:.3f} "
+                                  f"success {row['success_rate']:.0%} {row['steps_per_s']:.0f} steps/s",
+                                  refresh=False)
+        self._bar.update(1)
+
+
+@contextmanager
+def _progress(total: int, initial: int, desc: str, quiet: bool) -> Iterator[_Progress]:
+    """A tqdm bar on stderr counting iterations from ``initial`` (disabled when quiet or not a terminal)."""
+    if quiet:
+        yield _Progress(None)
+        return
+    from tqdm import tqdm
+
+    with tqdm(total=total, initial=initial, desc=desc, unit="it", file=sys.stderr, dynamic_ncols=True,
+              disable=None) as bar:
+        yield _Progress(bar)

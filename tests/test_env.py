@@ -1,0 +1,90 @@
+"""DriveEnv: gymnasium's checker, terminated vs truncated, and the env seeing exactly what a recording holds."""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from drivelog.errors import ConfigError, SimulationError
+from drivelog.ingest.shaping import N_ACTIONS, OBS_DIM, OBS_FIELDS
+from drivelog.store import codec
+from drivelog.store.channels import Channel
+from drivelog.store.mcap_io import RunFile
+from drivelog.train.env import DriveEnv, EnvConfig, obs_bounds
+
+from .conftest import SHARED_NETWORKS
+
+ACCEL_HARD, KEEP = 5, 3
+
+
+@pytest.fixture
+def env() -> Iterator[DriveEnv]:
+    with DriveEnv(EnvConfig(max_steps=120), networks_dir=SHARED_NETWORKS) as made:
+        yield made
+
+
+def test_passes_gymnasiums_checker(env: DriveEnv) -> None:
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env)
+    # the only warning: no registered spec, so the checker cannot re-make the env (one SUMO per process)
+    assert [str(w.message) for w in caught if "spec" not in str(w.message)] == []
+    assert env.observation_space.shape == (OBS_DIM,) and env.observation_space.dtype == np.float32
+    assert env.action_space.n == N_ACTIONS
+
+
+def test_bounds_cover_every_field() -> None:
+    low, high = obs_bounds()
+    assert low.shape == high.shape == (len(OBS_FIELDS),) and bool(np.all(low < high))
+
+
+def test_truncated_at_the_time_limit_terminated_at_a_real_end(env: DriveEnv) -> None:
+    obs, info = env.reset(seed=7002)
+    assert obs.dtype == np.float32 and env.observation_space.contains(obs) and info["step"] == 0
+    flags = []
+    while True:
+        obs, reward, terminated, truncated, info = env.step(KEEP)
+        flags.append((terminated, truncated))
+        assert env.observation_space.contains(obs) and np.isfinite(reward)
+        if terminated or truncated:
+            break
+    assert flags[-1] == (False, True) and info["outcome"] == "timeout" and len(flags) == 119
+    assert not any(a or b for a, b in flags[:-1]) and info["metrics"]["steps"] == 120
+    with pytest.raises(SimulationError):
+        env.step(KEEP)
+    env.reset(seed=7006)  # full throttle through the grid runs a red light at step 113
+    for _ in range(119):
+        _obs, reward, terminated, truncated, info = env.step(ACCEL_HARD)
+        if terminated or truncated:
+            break
+    assert (terminated, truncated) == (True, False) and info["outcome"] in ("red_light", "collision")
+    assert reward < -15.0  # the terminal penalty is in the last step's reward
+
+
+def test_env_sees_exactly_what_a_recording_holds(make_run, env: DriveEnv) -> None:
+    env.close()  # one simulation per process: the recorder needs it
+    run = make_run(driver="random", seed=7, episodes=1, max_steps=80)
+    with RunFile(run.path) as rf:
+        ego = [rec for _c, rec in rf.records([Channel.EGO]) if isinstance(rec, codec.Ego)]
+    with DriveEnv(EnvConfig(max_steps=80), networks_dir=Path(run.path).parents[1] / "networks") as again:
+        obs, _ = again.reset(seed=7000)  # run seed 7, episode 0
+        assert np.array_equal(obs, np.asarray(ego[0].obs, dtype=np.float32))
+        for k in range(len(ego) - 1):  # step k's action, then message k + 1's state and reward
+            obs, reward, terminated, truncated, _ = again.step(ego[k].action)
+            nxt = ego[k + 1]
+            assert np.array_equal(obs, np.asarray(nxt.obs, dtype=np.float32)), k
+            assert (reward, terminated, truncated) == (nxt.reward, nxt.terminated, nxt.truncated), k
+    assert ego[-1].terminated or ego[-1].truncated
+
+
+def test_bad_seed_and_action_are_refused(env: DriveEnv) -> None:
+    with pytest.raises(ConfigError):
+        env.reset(seed=2**31)
+    env.reset(seed=1)
+    with pytest.raises(ConfigError):
+        env.step(N_ACTIONS)

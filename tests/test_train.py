@@ -1,0 +1,211 @@
+"""Training from the simulator: determinism, resume, recorded rollouts, checkpoints, metrics rows, learning."""
+
+from __future__ import annotations
+
+import statistics
+from dataclasses import replace
+from pathlib import Path
+
+import duckdb
+import pytest
+import torch
+
+from drivelog.ingest.drivers import make_driver
+from drivelog.ingest.recorder import Recorder, RunConfig
+from drivelog.ingest.session import SessionConfig
+from drivelog.store import codec
+from drivelog.store.channels import Channel
+from drivelog.store.home import Home
+from drivelog.store.mcap_io import RunFile
+from drivelog.train.checkpoints import resolve_resume
+from drivelog.train.config import PPOConfig
+from drivelog.train.demo import demo_train
+from drivelog.train.iterations import COLUMNS, TABLE
+from drivelog.train.policy import ActorCritic, load_checkpoint, state_hash
+from drivelog.train.policy_driver import PolicyDriver, load_policy_driver
+from drivelog.train.rollout import PolicySnapshot, RolloutPart, TransitionCollector, to_batch
+from drivelog.train.run_config import SimConfig, TrainConfig
+from drivelog.train.seeds import EVAL_RUN_SEED_BASE, TRAIN_RUN_SEEDS, rollout_run_seed
+from drivelog.train.sources import SimSource
+from drivelog.train.trainer import Trainer, TrainResult
+
+from .conftest import run_cli
+
+torch.set_num_threads(1)
+
+TINY = TrainConfig(algo="lfppo", iterations=2, episodes_per_iteration=2, max_steps=60, seed=5,
+                   ppo=PPOConfig(lr=3e-4))
+TINY_FLAGS = ("--algo", "lfppo", "--episodes-per-iteration", "2", "--max-steps", "60", "--seed", "5",
+              "--lr", "3e-4", "--quiet")
+BATCH_FIELDS = ("obs", "actions", "behaviour_logprobs", "rewards", "terminated", "truncated", "values",
+                "next_values")
+
+
+INDEXED: list[tuple[Path, list[Path]]] = []
+
+
+def fake_indexer(home: Home, paths: object) -> None:
+    INDEXED.append((home.root, list(paths)))  # type: ignore[call-overload]
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory: pytest.TempPathFactory) -> tuple[Home, TrainResult]:
+    home = Home(tmp_path_factory.mktemp("tiny"))
+    return home, Trainer(home, TINY, indexer=fake_indexer).run()
+
+
+def snapshot_of(seed: int = 0) -> PolicySnapshot:
+    state = ActorCritic(39, 8, 128, seed=seed).state_dict()
+    return PolicySnapshot(state=state, policy_version=3, version=state_hash(state)[:12])
+
+
+def test_same_seed_twice_gives_identical_weights(tiny, tmp_path: Path) -> None:
+    _home, first = tiny
+    again = Trainer(Home(tmp_path / "again"), TINY).run()
+    assert again.state_hash == first.state_hash
+    assert [r["return_mean"] for r in again.rows] == [r["return_mean"] for r in first.rows]
+    other = Trainer(Home(tmp_path / "other"), replace(TINY, seed=6, iterations=1)).run()
+    assert other.rows[0]["state_hash"] != first.rows[0]["state_hash"]
+
+
+def test_resumed_run_ends_bit_identical_to_the_uninterrupted_one(tiny, tmp_path: Path) -> None:
+    _home, full = tiny
+    home = Home(tmp_path / "resume")
+    Trainer(home, replace(TINY, iterations=1)).run()
+    checkpoint = resolve_resume(home, "latest", TINY)
+    assert checkpoint.name == "iter-0001.pt"
+    resumed = Trainer(home, TINY, resume=checkpoint)
+    assert resumed.iteration == 1
+    result = resumed.run()
+    assert result.state_hash == full.state_hash and result.iterations == 2
+    assert [r["state_hash"] for r in result.rows] == [r["state_hash"] for r in full.rows]
+
+
+def test_cli_trains_resumes_and_matches_the_api(tiny, tmp_path: Path) -> None:
+    _home, full = tiny
+    home = str(tmp_path / "cli")
+    first = run_cli("train", "--home", home, "--iterations", "1", *TINY_FLAGS)
+    assert first.returncode == 0, first.stderr
+    second = run_cli("train", "--home", home, "--iterations", "2", "--resume", *TINY_FLAGS)
+    assert second.returncode == 0, second.stderr
+    assert "resuming" in second.stderr and f"weights {full.state_hash}" in second.stdout
+    for flags, needle in ((("--source", "kafka"), "--source"), (("--source", "tape"), "--source"),
+                          (("--envs", "0"), "--envs"), (("--iterations", "0"), "--iterations"),
+                          (("--resume", "no-such-run"), "--resume")):
+        bad = run_cli("train", "--home", home, *flags, "--quiet")
+        assert bad.returncode == 2 and needle in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_checkpoints_hold_model_config_versions_and_drive_as_policies(tiny) -> None:
+    home, result = tiny
+    names = sorted(p.name for p in (home.checkpoints / result.train_run).iterdir())
+    assert names == ["iter-0000.pt", "iter-0001.pt", "iter-0002.pt"]
+    payload = load_checkpoint(result.checkpoint)
+    assert {"model", "config", "versions", "state_hash", "learner", "iteration", "history"} <= set(payload)
+    assert payload["state_hash"] == result.state_hash and payload["iteration"] == 2
+    assert set(payload["versions"]) >= {"drivelog", "torch"}
+    assert TrainConfig.from_dict(payload["config"]) == replace(TINY, run_name=result.train_run)
+    driver = load_policy_driver(result.checkpoint)
+    assert (driver.name, driver.version, driver.policy_version) == ("policy", result.state_hash[:12], 2)
+    ego = codec.Ego(episode=0, step=0, sim_time_ns=0, obs=[0.1] * 39)
+    greedy = driver.act(ego)
+    assert greedy.logprob == 0.0 and greedy == driver.act(ego)  # deterministic: probability 1
+    sampler = load_policy_driver(result.checkpoint, mode="sample", sample_seed=9)
+    sampler.reset(1234)
+    first = [sampler.act(ego) for _ in range(20)]
+    sampler.reset(1234)
+    assert first == [sampler.act(ego) for _ in range(20)] and all(d.logprob < 0 for d in first)
+
+
+def test_every_iteration_is_a_row_of_train_iterations(tiny) -> None:
+    home, result = tiny
+    glob = str(home.tables / TABLE / "*.parquet")
+    con = duckdb.connect()
+    rel = con.sql(f"SELECT * FROM read_parquet('{glob}', union_by_name = true) ORDER BY iteration")
+    assert tuple(rel.columns) == COLUMNS
+    rows = [dict(zip(rel.columns, r, strict=True)) for r in rel.fetchall()]
+    assert [r["iteration"] for r in rows] == [1, 2] and [r["policy_version"] for r in rows] == [0, 1]
+    runs = sorted(p.stem for p in home.runs.glob("*.mcap"))
+    assert [i for r in rows for i in r["rollout_run_ids"]] == runs
+    assert runs == [f"{result.train_run}-i0000-e00", f"{result.train_run}-i0001-e00"]
+    for r in rows:
+        assert (home.root / r["checkpoint"]).is_file() and r["episodes"] == 2 and r["env_steps"] > 0
+        assert r["wall_s"] > 0 and r["steps_per_s"] > 0 and 0 <= r["success_rate"] <= 1
+        assert r["entropy"] > 0 and r["levy_lambda"] == 1.5
+    assert rows[1]["levy_beta"] == pytest.approx(rows[0]["levy_beta"] * 0.95)
+    assert rows[-1]["state_hash"] == result.state_hash
+    assert INDEXED == [(home.root, [home.run_file(run)]) for run in runs]  # each iteration's runs, once
+
+
+def test_the_batch_is_exactly_what_the_rollout_recorded(tmp_path: Path) -> None:
+    snap = snapshot_of()
+    config = SimConfig(home=tmp_path, scenario="urban", train_run="t", seed=3,
+                       session=SessionConfig(max_steps=50), episodes=2)
+    rollout = SimSource(config, start_iteration=4).next_batch(snap)
+    assert rollout.run_ids == ["t-i0004-e00"] and len(rollout.episodes) == 2
+    collector = TransitionCollector(PolicyDriver(ActorCritic(39, 8, 128, seed=0), policy_version=3).value_of)
+    with RunFile(rollout.run_paths[0]) as rf:
+        info = rf.run_info()
+        for _channel, rec in rf.records([Channel.EGO]):
+            assert isinstance(rec, codec.Ego)
+            assert rec.policy_version == (3 if rec.action >= 0 else -1)
+            collector.add(rec)
+    assert info["driver_name"] == "policy" and info["driver_version"] == snap.version
+    assert info["seed"] == rollout_run_seed(3, 4, 0)
+    from_file = to_batch([_part(collector)])
+    for name in BATCH_FIELDS:
+        assert torch.equal(getattr(from_file, name), getattr(rollout.batch, name)), name
+
+
+def _part(collector: TransitionCollector) -> RolloutPart:
+    return RolloutPart(run_id="", path=None, **collector.arrays(), episodes=[], ticks=0, wall_s=0.0)
+
+
+def test_worker_processes_give_the_same_batch_as_one_process(tmp_path: Path) -> None:
+    snap = snapshot_of(1)
+    base = SimConfig(home=tmp_path / "a", scenario="urban", train_run="w", seed=2,
+                     session=SessionConfig(max_steps=40), envs=2, episodes=3)
+    with SimSource(base) as pooled:
+        assert base.use_processes
+        parallel = pooled.next_batch(snap)
+    serial = SimSource(replace(base, home=tmp_path / "b", processes=False)).next_batch(snap)
+    assert parallel.run_ids == serial.run_ids == ["w-i0000-e00", "w-i0000-e01"]
+    assert [e.seed for e in parallel.episodes] == [e.seed for e in serial.episodes]
+    assert len(parallel.episodes) == 3 and base.env_episodes == (2, 1)
+    for name in BATCH_FIELDS:
+        assert torch.equal(getattr(parallel.batch, name), getattr(serial.batch, name)), name
+
+
+def test_training_seeds_stay_out_of_the_evaluation_range() -> None:
+    seeds = {rollout_run_seed(s, i, e) for s in (0, 1, 99) for i in range(2000) for e in range(4)}
+    assert len(seeds) == 3 * 2000 * 4 and max(seeds) < TRAIN_RUN_SEEDS <= EVAL_RUN_SEED_BASE
+
+
+def _eval_returns(home: Home, driver_spec: str, driver: object, max_steps: int) -> list[float]:
+    config = RunConfig(scenario="urban", driver=driver_spec, seed=EVAL_RUN_SEED_BASE + 1, episodes=4,
+                       session=SessionConfig(max_steps=max_steps))
+    summary = Recorder(home, config, driver, write_mcap=False).record()  # type: ignore[arg-type]
+    return [e.metrics.reward_sum for e in summary.episodes]
+
+
+@pytest.mark.slow
+def test_ppo_learns_to_drive_better_than_random(tmp_path: Path) -> None:
+    # CI budget: 8 iterations x 4 episodes x 150 ticks (~4,800 transitions). Table 1's lr 3e-5 barely moves in
+    # that budget, so this run uses 1e-3. Measured (seeds 1, 2): random -11.7 / -12.1, this PPO -3.2 / -3.3;
+    # a no-op learner (lr 1e-12, same budget) -12.1, i.e. random: the margin below is out of its reach.
+    home = Home(tmp_path)
+    config = TrainConfig(algo="ppo", iterations=8, episodes_per_iteration=4, max_steps=150, seed=1,
+                         ppo=PPOConfig(lr=1e-3))
+    result = Trainer(home, config).run()
+    policy = load_policy_driver(result.checkpoint, mode="sample", sample_seed=1)
+    learned = _eval_returns(home, "policy", policy, 150)
+    random = _eval_returns(home, "random", make_driver("random"), 150)
+    assert statistics.mean(learned) > statistics.mean(random) + 5.0, (learned, random)
+
+
+def test_demo_hook_trains_a_few_lfppo_iterations(tmp_path: Path) -> None:
+    home = Home(tmp_path)
+    checkpoint, lines = demo_train(home, "urban", 7)
+    assert checkpoint.is_file() and checkpoint.name == "iter-0003.pt"
+    assert load_checkpoint(checkpoint)["algo"] == "lfppo"
+    assert len(lines) == 6 and "policy:" in lines[-1] and len(list(home.runs.glob("*.mcap"))) == 3

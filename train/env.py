@@ -1,0 +1,163 @@
+"""``DriveEnv``: the gymnasium API over one scenario session (one SUMO simulation, so one env per process).
+
+Observation: ``Box(float32, [39])``, the normalised vector of ``drivelog.ingest.shaping.OBS_FIELDS`` (the
+recorder logs exactly this vector as ``ego.obs``). Actions: ``Discrete(8)``, indices into
+``shaping.ACTIONS`` (brake_hard, brake, ease, keep, accel, accel_hard, lane_left, lane_right). Reward: the
+session's shaped per-tick reward for arriving at the new state (``shaping.RewardConfig``, docs/training.md).
+``terminated`` is a real end (success, collision, red light, stalled); ``truncated`` is the time limit
+(``max_steps`` ticks). The values :meth:`DriveEnv.step` returns for step k are the ones a recording holds on
+ego message k + 1 (docs/telemetry.md, "ego: one transition step").
+
+Seeds: ``reset(seed=s)`` plays SUMO episode seed ``s`` (the recorder's run seed r, episode k is
+``s = r * 1000 + k``), so an env episode and a recorded episode with the same seed are the same traffic.
+``reset()`` without a seed draws the next episode seed from ``self.np_random`` inside the training range
+(see ``drivelog.train.seeds``).
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Self
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from drivelog.errors import ConfigError, SimulationError
+from drivelog.ingest.scenarios import get_scenario
+from drivelog.ingest.session import Session, SessionConfig, Tick
+from drivelog.ingest.shaping import N_ACTIONS, OBS_DIM, OBS_FIELDS, RewardConfig
+from drivelog.store.metrics import MAX_EPISODE_TICKS
+
+from .seeds import MAX_EPISODE_SEED, TRAIN_RUN_SEEDS
+
+_OBS_BOUNDS: dict[str, tuple[float, float]] = {
+    "speed": (0.0, 2.5), "accel": (-10.0, 10.0), "speed_limit": (0.0, 2.5), "route_progress": (0.0, 1.0),
+    "route_remaining": (0.0, 1.0), "lane_index": (0.0, 3.0), "can_left": (0.0, 1.0), "can_right": (0.0, 1.0),
+    "has_leader": (0.0, 1.0), "leader_gap": (-1.0, 1.0), "leader_rel_speed": (-3.0, 3.0), "ttc": (0.0, 1.0),
+    "tls_distance": (-1.0, 1.0), "tls_red": (0.0, 1.0), "tls_yellow": (0.0, 1.0), "tls_green": (0.0, 1.0),
+    "tls_none": (0.0, 1.0), "x": (-2.0, 2.0), "y": (-2.0, 2.0), "heading_sin": (-1.0, 1.0),
+    "heading_cos": (-1.0, 1.0),
+}
+"""Bounds of each observation field, from its normalisation (``shaping.observe``) with a margin; the
+``actor*_dx/dy`` offsets are clipped to [-1, 1], ``actor*_rel_speed`` is a speed difference / 20 m/s."""
+
+
+def obs_bounds() -> tuple[np.ndarray, np.ndarray]:
+    """(low, high) float32 arrays [OBS_DIM] of the observation space, in ``OBS_FIELDS`` order."""
+    low, high = [], []
+    for name in OBS_FIELDS:
+        if name in _OBS_BOUNDS:
+            lo, hi = _OBS_BOUNDS[name]
+        else:  # actor{k}_dx / _dy / _rel_speed
+            lo, hi = (-3.0, 3.0) if name.endswith("rel_speed") else (-1.0, 1.0)
+        low.append(lo)
+        high.append(hi)
+    return np.array(low, dtype=np.float32), np.array(high, dtype=np.float32)
+
+
+@dataclass(frozen=True, kw_only=True)
+class EnvConfig:
+    """A training environment: scenario, episode length and reward."""
+
+    scenario: str = "urban"
+    """Scenario name (see ``drivelog scenarios``)."""
+    max_steps: int = MAX_EPISODE_TICKS
+    """Ticks (0.05 s each) before an episode is truncated; 2,000 (100 s) is the success time limit."""
+    actor_radius_m: float | None = None
+    """Consider (and, when recording, record) only actors within this distance of the ego (m); None: all."""
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    """Reward weights (``drivelog.ingest.shaping.RewardConfig``)."""
+
+    def __post_init__(self) -> None:
+        get_scenario(self.scenario)  # NotFoundError naming --scenario
+        if self.max_steps < 2:
+            raise ConfigError(f"max_steps must be >= 2, got {self.max_steps}", flag="--max-steps")
+
+    @property
+    def session(self) -> SessionConfig:
+        """The session config this env runs."""
+        return SessionConfig(max_steps=self.max_steps, actor_radius_m=self.actor_radius_m, reward=self.reward)
+
+
+class DriveEnv(gym.Env[np.ndarray, np.int64]):
+    """One ego in a SUMO scenario as a gymnasium environment. Call :meth:`close` (or use ``with``) when done.
+
+    ``info`` holds ``episode_seed``, ``step`` (ticks since reset),
+    ``outcome`` ("" while running; success, collision, timeout, red_light or stalled at the end) and, at the
+    end, ``metrics`` (the episode's ``EpisodeMetrics`` as a dict). ``last_tick`` is the session's full
+    :class:`~drivelog.ingest.session.Tick` (actors, lights, events) for callers that want more.
+    """
+
+    metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 - declared so by gymnasium.Env
+
+    def __init__(self, config: EnvConfig = EnvConfig(), *, networks_dir: Path | None = None) -> None:
+        self.config = config
+        self.observation_space = spaces.Box(*obs_bounds(), shape=(OBS_DIM,), dtype=np.float32)
+        self.action_space = spaces.Discrete(N_ACTIONS)
+        scenario = get_scenario(config.scenario)
+        cache = networks_dir or Path(tempfile.gettempdir()) / "drivelog-networks"
+        self._session: Session | None = Session(scenario, scenario.network(cache), config.session).__enter__()
+        self._episode = -1
+        self._episode_seed = -1
+        self.last_tick: Tick | None = None
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
+              ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Start an episode: SUMO episode seed ``seed``, or one drawn from ``np_random`` when None."""
+        super().reset(seed=seed)
+        if seed is None:
+            seed = int(self.np_random.integers(0, TRAIN_RUN_SEEDS * 1000))
+        if not 0 <= seed <= MAX_EPISODE_SEED:
+            raise ConfigError(f"episode seed must be in [0, {MAX_EPISODE_SEED}], got {seed}", flag="--seed")
+        self._episode += 1
+        self._episode_seed = seed
+        tick = self._require_session().begin_episode(self._episode, seed, controlled=True)
+        self.last_tick = tick
+        return self._obs(tick), self._info(tick)
+
+    def step(self, action: int | np.integer) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:  # type: ignore[override]
+        """Apply ``action`` for one tick (0.05 s); returns (obs, reward, terminated, truncated, info)."""
+        if self.last_tick is None or self.last_tick.done:
+            raise SimulationError("step() called without a running episode; call reset() first")
+        if not self.action_space.contains(action):
+            raise ConfigError(f"action must be an int in [0, {N_ACTIONS}), got {action!r}")
+        self.last_tick.ego.action = int(action)
+        tick = self._require_session().step(int(action))
+        self.last_tick = tick
+        ego = tick.ego
+        return self._obs(tick), float(ego.reward), bool(ego.terminated), bool(ego.truncated), self._info(tick)
+
+    def close(self) -> None:
+        """End the simulation; safe to call twice."""
+        if self._session is not None:
+            self._session.close()
+            self._session = None
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> Literal[False]:
+        self.close()
+        return False
+
+    def _require_session(self) -> Session:
+        if self._session is None:
+            raise SimulationError("the environment is closed")
+        return self._session
+
+    @staticmethod
+    def _obs(tick: Tick) -> np.ndarray:
+        # float32, exactly the values a recording stores (packed repeated float on the wire)
+        return np.asarray(tick.ego.obs, dtype=np.float32)
+
+    def _info(self, tick: Tick) -> dict[str, Any]:
+        info: dict[str, Any] = {"episode_seed": self._episode_seed, "step": int(tick.ego.step),
+                                "outcome": tick.outcome or ""}
+        if tick.metrics is not None:
+            info["metrics"] = {k: (v if not isinstance(v, float) or math.isfinite(v) else None)
+                               for k, v in tick.metrics.to_dict().items()}
+        return info

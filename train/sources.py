@@ -1,0 +1,136 @@
+"""Sources: where the learner's batches come from, behind one interface.
+
+The learner calls ``source.next_batch(policy)`` once per iteration with the weights that should act (a
+:class:`~drivelog.train.rollout.PolicySnapshot`) and gets a :class:`Rollout`: a PPO
+:class:`~drivelog.train.ppo.Batch` plus the episodes it came from and the runs that recorded them. A source
+owns its position (the sim source its iteration counter, a Kafka source its consumer offsets, a replay source
+its place in the recording), so a resumed trainer builds its source at the position it stopped.
+
+``sim`` (:class:`SimSource`) records rollouts in the learner's process (``envs=1``) or in ``envs`` worker
+processes (libsumo allows one simulation per process; workers are spawned, not forked, because torch and
+fork do not mix). ``kafka`` and ``replay:<run>`` are specified in DESIGN.md and slot in here through
+:func:`make_source`; this build refuses them with a clear message.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import time
+from collections.abc import Sequence
+from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import Protocol, Self
+
+import torch
+
+from drivelog.errors import TrainError
+
+from .ppo import Batch, derive_seed
+from .rollout import EpisodeStats, PolicySnapshot, RolloutPart, RolloutTask, run_rollout, to_batch
+from .run_config import SimConfig, require_available
+from .seeds import rollout_run_seed
+
+_SAMPLE_STREAM = 2
+"""``derive_seed`` stream of the rollouts' action sampling (0 and 1 are the learner's shuffle and noise)."""
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """What a source hands the learner for one iteration."""
+
+    batch: Batch
+    """Transitions [T] in a fixed order (env 0's episodes, then env 1's, ...)."""
+    episodes: list[EpisodeStats]
+    """Every episode the batch came from, in the same order."""
+    run_ids: list[str]
+    """The recorded runs holding these transitions (one per env)."""
+    run_paths: list[Path]
+    """Their MCAP files."""
+    ticks: int
+    """Ticks recorded (transitions plus one terminal tick per episode)."""
+    wall_s: float
+    """Wall time of :meth:`Source.next_batch`, seconds."""
+
+    @property
+    def env_steps(self) -> int:
+        """Transitions in the batch (environment steps with an action)."""
+        return self.batch.size
+
+
+class Source(Protocol):
+    """Batches for the learner. ``next_batch`` blocks until one is ready; ``close`` releases workers."""
+
+    name: str
+
+    def next_batch(self, policy: PolicySnapshot) -> Rollout: ...
+
+    def close(self) -> None: ...
+
+
+class SimSource:
+    """Rollouts recorded from SUMO with the current weights; iteration ``start_iteration`` comes first."""
+
+    name = "sim"
+
+    def __init__(self, config: SimConfig, *, start_iteration: int = 0) -> None:
+        self.config = config
+        self.iteration = start_iteration
+        self.sample_seed = derive_seed(config.seed, _SAMPLE_STREAM)
+        """Base seed of the rollout policies' action sampling."""
+        self._pool: ProcessPoolExecutor | None = None
+
+    def tasks(self, policy: PolicySnapshot, iteration: int) -> list[RolloutTask]:
+        """The rollout tasks of ``iteration``, one per env, in env order."""
+        cfg = self.config
+        return [RolloutTask(home=cfg.home, scenario=cfg.scenario, run_id=f"{cfg.train_run}-i{iteration:04d}-e{e:02d}",
+                            run_seed=rollout_run_seed(cfg.seed, iteration, e), episodes=n,
+                            session=cfg.session, policy=policy, sample_seed=self.sample_seed,
+                            threads=cfg.threads)
+                for e, n in enumerate(cfg.env_episodes)]
+
+    def next_batch(self, policy: PolicySnapshot) -> Rollout:
+        """Record this iteration's episodes with ``policy``; returns them as one batch (env order)."""
+        started = time.perf_counter()
+        tasks = self.tasks(policy, self.iteration)
+        parts = self._run(tasks) if self.config.use_processes else [run_rollout(t) for t in tasks]
+        self.iteration += 1
+        return _assemble(parts, time.perf_counter() - started)
+
+    def _run(self, tasks: Sequence[RolloutTask]) -> list[RolloutPart]:
+        if self._pool is None:
+            context = multiprocessing.get_context("spawn")
+            self._pool = ProcessPoolExecutor(max_workers=self.config.envs, mp_context=context,
+                                             initializer=torch.set_num_threads, initargs=(self.config.threads,))
+        futures: list[Future[RolloutPart]] = [self._pool.submit(run_rollout, t) for t in tasks]
+        try:
+            return [f.result() for f in futures]  # env order, whatever order they finish in
+        except BrokenProcessPool as exc:
+            self.close()
+            raise TrainError(f"a rollout worker process died ({exc})") from exc
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+
+def _assemble(parts: Sequence[RolloutPart], wall_s: float) -> Rollout:
+    return Rollout(batch=to_batch(parts), episodes=[e for p in parts for e in p.episodes],
+                   run_ids=[p.run_id for p in parts], run_paths=[p.path for p in parts if p.path is not None],
+                   ticks=sum(p.ticks for p in parts), wall_s=wall_s)
+
+
+def make_source(spec: str, sim: SimConfig, *, start_iteration: int = 0) -> Source:
+    """The source a ``--source`` value names, positioned at ``start_iteration``."""
+    require_available(spec)
+    return SimSource(sim, start_iteration=start_iteration)

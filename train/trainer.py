@@ -1,0 +1,159 @@
+"""The training loop: rollout -> update (LFPPO jumps inside the learner) -> metrics -> checkpoint, per iteration.
+
+Reading order: :class:`TrainConfig` (every field is a ``drivelog train`` flag), :class:`Trainer` (set-up,
+:meth:`Trainer.run`, one :meth:`Trainer.iterate` per iteration), then the checkpoint helpers.
+
+Per iteration i (0-based; ``policy_version`` i = updates behind the acting weights):
+  1. the source records the rollout with the weights of ``iter-<i>.pt`` (sampling, seeded per episode);
+  2. the learner updates on that batch (PPO; LFPPO adds its Lévy jump and decays its scale);
+  3. ``iter-<i+1>.pt`` is written (weights, config, versions, learner state, history), atomically;
+  4. the run's ``train_iterations`` Parquet file is rewritten with one more row; the rollout runs are indexed.
+
+Determinism: the weights' init, the learner's shuffles and jumps, the rollouts' SUMO seeds and action sampling
+all derive from ``seed`` and the iteration (``drivelog.train.seeds``); nothing reads the global RNG. So the
+same config gives bit-identical weights, and a run resumed from ``iter-<k>.pt`` ends where the uninterrupted
+run ends (same ``threads`` and the same machine: float reductions depend on both).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from drivelog.ingest.shaping import N_ACTIONS, OBS_DIM
+from drivelog.store.home import Home
+
+from . import iterations
+from .checkpoints import checkpoint_path
+from .policy import ActorCritic, load_checkpoint, save_checkpoint, state_hash
+from .policy_driver import VERSION_DIGITS
+from .ppo import PPO, derive_seed, make_learner
+from .rollout import PolicySnapshot
+from .run_config import TrainConfig, require_available
+from .sources import Rollout, Source, make_source
+
+_INIT_STREAM = 3
+"""``derive_seed`` stream of the weights' initialisation (0-2: shuffles, jumps, rollout sampling)."""
+RunIndexer = Callable[[Home, Sequence[Path]], object]
+"""Indexes recorded runs into the store (filled by the CLI from ``drivelog.store``)."""
+IterationCallback = Callable[[dict[str, Any]], None]
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """What a finished :meth:`Trainer.run` leaves: the run, its last checkpoint and the weights' hash."""
+
+    train_run: str
+    checkpoint: Path
+    state_hash: str
+    iterations: int
+    rows: list[dict[str, Any]]
+
+
+class Trainer:
+    """Trains one run into ``home``: new, or resumed from a checkpoint of the run (``resume``).
+
+    A resumed trainer takes its config from the checkpoint; only ``iterations`` (the new total),
+    ``index_after`` and ``threads`` come from ``config``.
+    """
+
+    def __init__(self, home: Home, config: TrainConfig, *, resume: Path | None = None,
+                 indexer: RunIndexer | None = None, source: Source | None = None) -> None:
+        if source is None:
+            require_available(config.source)  # before anything is written
+        self.home = home.ensure_writable()
+        self.indexer = indexer
+        payload = load_checkpoint(resume) if resume is not None else None
+        if payload is not None:
+            config = replace(TrainConfig.from_dict(payload["config"]), iterations=config.iterations,
+                             index_after=config.index_after, threads=config.threads)
+        torch.set_num_threads(config.threads)
+        self.train_run: str = payload["train_run"] if payload else config.make_run_name()
+        self.config = replace(config, run_name=self.train_run)
+        self.model = ActorCritic(OBS_DIM, N_ACTIONS, config.ppo.hidden, seed=derive_seed(config.seed, _INIT_STREAM))
+        self.learner: PPO = make_learner(config.algo, self.model, config.ppo, config.levy, config.seed)
+        self.rows: list[dict[str, Any]] = []
+        self.iteration = 0
+        if payload is not None:
+            self.model.load_state_dict(payload["model"])
+            self.learner.load_state_dict(payload["learner"])
+            self.iteration, self.rows = int(payload["iteration"]), list(payload["history"])
+        else:
+            self._save(0)
+        self.source = source or make_source(config.source, config.sim_config(self.home.root, self.train_run),
+                                            start_iteration=self.iteration)
+
+    def checkpoint_path(self, iteration: int) -> Path:
+        """``<home>/checkpoints/<train_run>/iter-<iteration>.pt``."""
+        return checkpoint_path(self.home, self.train_run, iteration)
+
+    def run(self, on_iteration: IterationCallback | None = None) -> TrainResult:
+        """Iterate until ``config.iterations`` updates are done; ``on_iteration`` gets each new row."""
+        try:
+            while self.iteration < self.config.iterations:
+                row = self.iterate()
+                if on_iteration is not None:
+                    on_iteration(row)
+        finally:
+            self.source.close()
+        return TrainResult(self.train_run, self.checkpoint_path(self.iteration), state_hash(self.model),
+                           self.iteration, list(self.rows))
+
+    def iterate(self) -> dict[str, Any]:
+        """One iteration: rollout with the current weights, update, checkpoint, metrics row, index."""
+        started = time.perf_counter()
+        i = self.iteration
+        acting = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
+        snapshot = PolicySnapshot(state=acting, policy_version=i, version=state_hash(acting)[:VERSION_DIGITS],
+                                  checkpoint=self.checkpoint_path(i))
+        rollout = self.source.next_batch(snapshot)
+        update_started = time.perf_counter()
+        metrics = self.learner.update(rollout.batch)
+        update_s = time.perf_counter() - update_started
+        self.iteration = i + 1
+        row = self._row(rollout, metrics, snapshot, update_s, time.perf_counter() - started)
+        self.rows.append(row)
+        self._save(self.iteration)
+        iterations.write_rows(self.home, self.train_run, self.rows)
+        if self.config.index_after and self.indexer is not None:
+            self.indexer(self.home, rollout.run_paths)
+        return row
+
+    def _row(self, rollout: Rollout, metrics: dict[str, float], acted: PolicySnapshot, update_s: float,
+             wall_s: float) -> dict[str, Any]:
+        cfg, episodes = self.config, rollout.episodes
+        n = max(len(episodes), 1)
+        total = (self.rows[-1]["total_env_steps"] if self.rows else 0) + rollout.env_steps
+        levy = cfg.algo != "ppo"
+        return {
+            "train_run": self.train_run, "algo": cfg.algo, "scenario": cfg.scenario, "source": cfg.source,
+            "seed": cfg.seed, "iteration": self.iteration, "env_steps": rollout.env_steps,
+            "total_env_steps": total, "episodes": len(episodes),
+            "reward_mean": float(rollout.batch.rewards.double().mean()),
+            "return_mean": float(np.mean([e.reward_sum for e in episodes])) if episodes else float("nan"),
+            "success_rate": sum(e.success for e in episodes) / n,
+            "collision_rate": sum(e.collision for e in episodes) / n,
+            **{k: float(metrics[k]) for k in ("entropy", "policy_loss", "value_loss", "approx_kl",
+                                               "clip_fraction", "grad_norm")},
+            "levy_beta": float(metrics["levy_beta"]) if levy else None,
+            "levy_lambda": float(metrics["levy_lambda"]) if cfg.algo == "lfppo" else None,
+            "steps_per_s": rollout.env_steps / wall_s if wall_s > 0 else 0.0,
+            "rollout_s": rollout.wall_s, "update_s": update_s, "wall_s": wall_s,
+            "rollout_run_ids": list(rollout.run_ids),
+            "checkpoint": str(self.checkpoint_path(self.iteration).relative_to(self.home.root)),
+            "policy_version": acted.policy_version, "policy_hash": acted.version,
+            "state_hash": state_hash(self.model),
+        }
+
+    def _save(self, iteration: int) -> Path:
+        path = self.checkpoint_path(iteration)
+        save_checkpoint(path, self.model, self.config.to_dict(), extra={
+            "train_run": self.train_run, "algo": self.config.algo, "scenario": self.config.scenario,
+            "iteration": iteration, "learner": self.learner.state_dict(), "history": list(self.rows)})
+        return path
