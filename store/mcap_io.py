@@ -159,7 +159,7 @@ class RunWriter:
 
 
 # ------------------------------------------------------------------------------------------------ reading
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class RawMessage:
     """One stored message: channel, times in integer nanoseconds, payload bytes."""
 
@@ -230,13 +230,15 @@ class RunFile:
 
     def messages(self, channels: Iterable[Channel] | None = None, start_ns: int | None = None,
                  end_ns: int | None = None) -> Iterator[RawMessage]:
-        """Messages in log-time order (ties in write order); ``end_ns`` is exclusive."""
+        """Messages in log-time order (ties in write order); ``start_ns`` inclusive, ``end_ns`` exclusive."""
         topics = [c.topic for c in channels] if channels is not None else None
+        assert self.summary is not None
+        by_id = {cid: Channel.parse(ch.topic) for cid, ch in self.summary.channels.items()}
         try:
             for _schema, channel, message in self._reader.iter_messages(
-                    topics=topics, start_time=start_ns, end_time=end_ns, log_time_order=True):
-                yield RawMessage(Channel.parse(channel.topic), message.log_time, message.publish_time,
-                                 message.sequence, message.data)
+                    topics=topics, starting_at=start_ns, ending_before=end_ns, log_time_order=True):
+                yield RawMessage(by_id[channel.id], message.log_time, message.publish_time, message.sequence,
+                                 message.data)
         except (McapError, ValueError, EOFError) as exc:
             raise FormatError(f"{self.path} is corrupt: {exc}") from exc
 
