@@ -1,0 +1,214 @@
+"""One run file -> its Parquet parts (ego, actors, tls, events) and its catalog rows (runs, episodes).
+
+The payloads stream through the channel decoders of :mod:`drivelog.store.columns` into one
+:class:`~drivelog.store.tables.PartWriter` per channel, a batch of ticks at a time, so memory stays bounded by
+the batch, not the run. The episode rows are computed from the ego columns with
+:func:`drivelog.store.metrics.summarize_episode` (the one definition) and set beside what the recorder wrote
+in each ``episode_end`` event. Only complete episodes (with an ``episode_end``) are kept: the rows of an
+episode a crash cut short are dropped from every part.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from drivelog.errors import FormatError
+from drivelog.store import codec
+from drivelog.store.channels import ALL_CHANNELS, TICK_S, Channel
+from drivelog.store.columns import EventColumns, make_columns
+from drivelog.store.metrics import EpisodeMetrics, summarize_episode
+from drivelog.store.tables import EPISODES_SCHEMA, RUNS_SCHEMA, PartWriter, part_path, rows_table
+
+_METRIC_COLUMNS = ("episode", "step", "sim_time_ns", "accel_mps2", "ttc_s", "speed_mps", "distance_m",
+                   "route_progress", "reward", "collision", "red_light", "policy_version")
+_TOPICS = {c.topic: c for c in ALL_CHANNELS}
+
+
+@dataclass
+class BuiltRun:
+    """What indexing one file produced: committed parts and the catalog rows that make them visible."""
+
+    run_id: str
+    parts: list[dict[str, Any]]
+    runs: pa.Table
+    episodes: pa.Table
+    ticks: int
+    actor_states: int
+    complete: bool
+    dropped_episodes: list[int] = field(default_factory=list)
+
+
+class RunBuilder:
+    """Feeds one run's messages into its parts; :meth:`finish` commits them and returns the rows."""
+
+    def __init__(self, tables: Path, info: dict[str, Any], *, source: Path, sha256: str,
+                 batch_ticks: int = 2048) -> None:
+        self.run_id = str(info["run_id"])
+        self.source = source
+        self.info = info
+        self.scenario = str(info.get("scenario", "unknown"))
+        self.batch_ticks = batch_ticks
+        self.tables = tables
+        self.columns = {c: make_columns(c, self.run_id) for c in ALL_CHANNELS}
+        self.writers = {c: PartWriter(tables / part_path(c, self.scenario, self.run_id, sha256), c)
+                        for c in ALL_CHANNELS}
+        self._add = {c.topic: self.columns[c].add for c in ALL_CHANNELS}
+        self._metrics: list[dict[str, np.ndarray]] = []
+        self._ego_pending = 0
+        self.messages = 0
+
+    def feed(self, messages: Iterable[tuple[str, int, bytes]]) -> None:
+        """Consume (topic, log time ns, payload) tuples; unknown topics are skipped."""
+        add, batch, ego = self._add, self.batch_ticks, Channel.EGO.topic
+        for topic, _log_time, data in messages:
+            adder = add.get(topic)
+            if adder is None:
+                continue
+            adder(data)
+            self.messages += 1
+            if topic == ego:
+                self._ego_pending += 1
+                if self._ego_pending >= batch:
+                    self._flush()
+
+    def _flush(self) -> None:
+        for channel, cols in self.columns.items():
+            if len(cols) or channel is Channel.EGO:
+                batch = cols.take()
+                if channel is Channel.EGO:
+                    self._metrics.append({n: batch.column(n).to_numpy(zero_copy_only=False) for n in _METRIC_COLUMNS})
+                self.writers[channel].write(batch)
+        self._ego_pending = 0
+
+    def abort(self) -> None:
+        for writer in self.writers.values():
+            writer.abort()
+
+    def finish(self, *, complete_file: bool, recovered: bool) -> BuiltRun:
+        """Close the parts (dropping incomplete episodes), commit them, and build the catalog rows."""
+        self._flush()
+        events = self.columns[Channel.EVENTS]
+        assert isinstance(events, EventColumns)
+        series = _by_episode(self._metrics)
+        ends = {e.episode: e for e in events.records if e.kind == "episode_end"}
+        starts = {e.episode: e for e in events.records if e.kind == "episode_start"}
+        keep = sorted(ep for ep in series if ep in ends)
+        dropped = sorted(set(series) - set(keep))
+        parts = []
+        for channel, writer in self.writers.items():
+            writer.finish()
+            if dropped or not writer.sorted:
+                writer.rewrite(set(keep) if dropped else None)
+            size = writer.commit()
+            parts.append({"run_id": self.run_id, "channel": channel.value,
+                          "path": writer.path.relative_to(self.tables).as_posix(), "rows": writer.rows,
+                          "bytes": size})
+        rows = [self._episode_row(ep, series[ep], starts.get(ep), ends[ep]) for ep in keep]
+        run_end = any(e.kind == "run_end" for e in events.records)
+        complete = complete_file and run_end and not dropped
+        ticks = sum(len(series[ep]["step"]) for ep in keep)
+        actor_states = self.writers[Channel.ACTORS].rows
+        run = self._run_row(len(rows), complete, recovered, ticks, actor_states)
+        return BuiltRun(self.run_id, parts, rows_table(RUNS_SCHEMA, [run]), rows_table(EPISODES_SCHEMA, rows),
+                        ticks, actor_states, complete, dropped)
+
+    def _episode_row(self, episode: int, s: dict[str, np.ndarray], start: codec.Event | None,
+                     end: codec.Event) -> dict[str, Any]:
+        try:
+            m = summarize_episode(
+                outcome=end.outcome, accel_mps2=s["accel_mps2"], ttc=s["ttc_s"], speed_mps=s["speed_mps"],
+                distance_m=s["distance_m"], route_progress=s["route_progress"], reward=s["reward"],
+                collision=s["collision"].astype(bool), red_light=s["red_light"].astype(bool))
+        except ValueError as exc:
+            raise FormatError(f"run {self.run_id} episode {episode}: {exc}") from exc
+        try:
+            match = EpisodeMetrics.from_dict(json.loads(end.detail_json)) == m
+        except (TypeError, ValueError):
+            match = False
+        detail = _json(start.detail_json) if start is not None else {}
+        info = self.info
+        t0, t1 = int(s["sim_time_ns"][0]), int(s["sim_time_ns"][-1])
+        return {
+            "run_id": self.run_id, "scenario": self.scenario, "run_seed": info.get("seed"), "episode": episode,
+            "seed": detail.get("seed"), "driver": info.get("driver"), "driver_name": info.get("driver_name"),
+            "driver_version": _text(info.get("driver_version")),
+            "policy_version": int(s["policy_version"].max()), "ego_from": detail.get("ego_from"),
+            "ego_to": detail.get("ego_to"), "route_length_m": detail.get("route_length_m"),
+            "outcome": m.outcome, "success": m.success, "steps": m.steps, "collisions": m.collisions,
+            "red_light_violations": m.red_light_violations, "emergency_brakes": m.emergency_brakes,
+            "min_ttc_s": m.min_ttc_s, "ttc_class": m.ttc_class, "mean_abs_jerk_mps3": m.mean_abs_jerk_mps3,
+            "p95_abs_jerk_mps3": m.p95_abs_jerk_mps3, "min_abs_jerk_mps3": m.min_abs_jerk_mps3,
+            "max_abs_jerk_mps3": m.max_abs_jerk_mps3,
+            "jerk_range_mps3": m.max_abs_jerk_mps3 - m.min_abs_jerk_mps3, "mean_speed_mps": m.mean_speed_mps,
+            "distance_m": m.distance_m, "route_completion": m.route_completion, "reward_sum": m.reward_sum,
+            "start_sim_time_ns": t0, "end_sim_time_ns": t1, "duration_s": m.steps * TICK_S,
+            "recorded_json": end.detail_json, "metrics_match": match,
+        }
+
+    def _run_row(self, episodes: int, complete: bool, recovered: bool, ticks: int,
+                 actor_states: int) -> dict[str, Any]:
+        info = self.info
+        network = _dict(info.get("network"))
+        session = _dict(info.get("session"))
+        created = info.get("created_at_ns")
+        return {
+            "run_id": self.run_id, "scenario": self.scenario, "seed": info.get("seed"),
+            "driver": info.get("driver"), "driver_name": info.get("driver_name"),
+            "driver_version": _text(info.get("driver_version")), "episodes_planned": info.get("episodes"),
+            "episodes": episodes, "complete": complete, "recovered": recovered, "ticks": ticks,
+            "actor_states": actor_states, "messages": self.messages, "max_steps": session.get("max_steps"),
+            "created_at": int(created) // 1000 if isinstance(created, int) else None, "host": info.get("host"),
+            "sumo_version": _text(info.get("sumo_version")),
+            "drivelog_version": _text(info.get("drivelog_version")),
+            "format_version": _text(info.get("format_version")), "network_sha256": network.get("sha256"),
+            "path": str(self.source), "info_json": json.dumps(_finite(info), sort_keys=True, default=str),
+        }
+
+
+def _by_episode(batches: list[dict[str, np.ndarray]]) -> dict[int, dict[str, np.ndarray]]:
+    """The ego metric series of each episode, in step order."""
+    if not batches:
+        return {}
+    cols = {n: np.concatenate([b[n] for b in batches]) for n in _METRIC_COLUMNS}
+    order = np.lexsort((cols["step"], cols["episode"]))
+    cols = {n: v[order] for n, v in cols.items()}
+    episodes, first = np.unique(cols["episode"], return_index=True)
+    bounds = list(first) + [len(order)]
+    return {int(ep): {n: v[bounds[i]:bounds[i + 1]] for n, v in cols.items()} for i, ep in enumerate(episodes)}
+
+
+def _json(text: str) -> dict[str, Any]:
+    try:
+        value = json.loads(text) if text else {}
+    except ValueError:
+        return {}
+    return value if isinstance(value, dict) else {}
+
+
+def _dict(value: Any) -> dict[str, Any]:
+    return value if isinstance(value, dict) else {}
+
+
+def _text(value: Any) -> str | None:
+    return None if value is None else str(value)
+
+
+def _finite(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    return value
+
+
+def now_us() -> int:
+    return time.time_ns() // 1000

@@ -1,0 +1,223 @@
+"""The DuckDB side of the store; the only module that imports ``duckdb``.
+
+Two roles:
+
+- :class:`CatalogWriter`: ``catalog.duckdb`` with the tables ``runs``, ``episodes``, ``files``, ``parts`` and
+  ``meta``. Only the indexer opens it, for one short transaction per commit (DuckDB allows one writing
+  process, and a read-only open fails while it is held); a busy file is retried until ``lock_timeout_s``.
+- :class:`QueryConnection`: an in-memory DuckDB whose views read the Parquet parts and catalog snapshots
+  named by the published manifest. It never opens ``catalog.duckdb``, so queries run while an index runs. It
+  is sandboxed after the views are made: file access only below ``tables/``, configuration locked.
+
+DuckDB's errors become drivelog's here (:class:`StoreError`, or :class:`UsageError` for bad SQL).
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Self
+
+import duckdb
+import pyarrow as pa
+
+from drivelog.errors import NotFoundError, StoreError, UsageError
+from drivelog.store.tables import CATALOG_SCHEMAS, STORE_VERSION
+
+_KEYS = {"runs": "run_id", "episodes": "run_id", "parts": "run_id", "files": "path"}
+
+
+def _exec(con: duckdb.DuckDBPyConnection, sql: str, params: list[Any] | None = None) -> list[tuple[Any, ...]]:
+    """Execute and drain (DuckDB refuses other work on a connection while a result is unfinished)."""
+    return con.execute(sql, params).fetchall()
+
+
+def _sql_string(value: str) -> str:
+    return "'" + value.replace("'", "''") + "'"
+
+
+class CatalogWriter:
+    """``catalog.duckdb`` opened for writing; use as a context manager and keep the ``with`` block short."""
+
+    def __init__(self, path: Path, *, lock_timeout_s: float = 30.0) -> None:
+        self.path = path
+        self.lock_timeout_s = lock_timeout_s
+        self._con: duckdb.DuckDBPyConnection | None = None
+
+    def __enter__(self) -> Self:
+        deadline = time.monotonic() + self.lock_timeout_s
+        while True:
+            try:
+                self._con = duckdb.connect(str(self.path))
+                break
+            except duckdb.IOException as exc:  # another process holds the file
+                if time.monotonic() > deadline:
+                    raise StoreError(f"{self.path} is locked by another process: {_first_line(exc)}") from exc
+                time.sleep(0.1)
+            except duckdb.Error as exc:
+                raise StoreError(f"cannot open {self.path}: {_first_line(exc)}") from exc
+        self._ensure_tables()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._con is not None:
+            self._con.close()
+            self._con = None
+
+    @property
+    def con(self) -> duckdb.DuckDBPyConnection:
+        assert self._con is not None, "CatalogWriter used outside its context"
+        return self._con
+
+    def _ensure_tables(self) -> None:
+        con = self.con
+        _exec(con, "CREATE TABLE IF NOT EXISTS meta (key VARCHAR PRIMARY KEY, value VARCHAR)")
+        for name, schema in CATALOG_SCHEMAS.items():
+            con.register("_empty", schema.empty_table())
+            _exec(con, f"CREATE TABLE IF NOT EXISTS {name} AS SELECT * FROM _empty")
+            con.unregister("_empty")
+
+    def meta(self, key: str) -> str | None:
+        rows = _exec(self.con, "SELECT value FROM meta WHERE key = ?", [key])
+        return str(rows[0][0]) if rows else None
+
+    def generation(self) -> int:
+        return int(self.meta("generation") or 0)
+
+    def rows(self, table: str) -> list[dict[str, Any]]:
+        """Every row of a catalog table, as dicts."""
+        return self.con.sql(f"SELECT * FROM {table}").to_arrow_table().to_pylist()
+
+    def table(self, table: str) -> pa.Table:
+        """A catalog table as Arrow, ordered by its key (what snapshots hold)."""
+        order = "run_id, episode" if table == "episodes" else _KEYS[table]
+        return self.con.sql(f"SELECT * FROM {table} ORDER BY {order}").to_arrow_table()
+
+    def commit(self, new: dict[str, pa.Table], *, drop_runs: set[str] = frozenset(),  # type: ignore[assignment]
+               drop_paths: set[str] = frozenset()) -> int:  # type: ignore[assignment]
+        """Replace rows in one transaction: for each table, rows whose key is in ``new`` (or in the drop sets)
+        are deleted and ``new``'s rows inserted. Returns the new generation."""
+        con = self.con
+        generation = self.generation() + 1
+        try:
+            _exec(con, "BEGIN TRANSACTION")
+            for name, table in new.items():
+                key = _KEYS[name]
+                keys = set(table.column(key).to_pylist()) | (drop_paths if key == "path" else drop_runs)
+                if keys:
+                    _exec(con, f"DELETE FROM {name} WHERE {key} IN (SELECT unnest(?))", [sorted(keys)])
+                if table.num_rows:
+                    con.register("_incoming", table)
+                    _exec(con, f"INSERT INTO {name} BY NAME SELECT * FROM _incoming")
+                    con.unregister("_incoming")
+            for key, value in (("generation", str(generation)), ("store_version", STORE_VERSION)):
+                _exec(con, "INSERT OR REPLACE INTO meta VALUES (?, ?)", [key, value])
+            _exec(con, "COMMIT")
+        except duckdb.Error as exc:
+            _exec(con, "ROLLBACK")
+            raise StoreError(f"cannot update {self.path}: {_first_line(exc)}") from exc
+        return generation
+
+    def reset(self) -> None:
+        """Drop every catalog row (a store written by another major version is rebuilt from the runs)."""
+        for name in CATALOG_SCHEMAS:
+            _exec(self.con, f"DROP TABLE IF EXISTS {name}")
+        _exec(self.con, "DELETE FROM meta WHERE key = 'store_version'")
+        self._ensure_tables()
+
+
+def _first_line(exc: BaseException) -> str:
+    return str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+
+
+# ------------------------------------------------------------------------------------------------ readers
+@dataclass(frozen=True, kw_only=True)
+class ViewSpec:
+    """Where a view reads from: Parquet files (absolute paths), or nothing yet (an empty view of ``schema``)."""
+
+    schema: pa.Schema
+    """Columns of the empty view when there are no files."""
+    files: list[str] = field(default_factory=list)
+    hive: bool = False
+    """Files lie under ``scenario=<name>/`` folders: add the ``scenario`` column after ``run_id``."""
+
+
+_DUCK_TYPES = {"string": "VARCHAR", "large_string": "VARCHAR", "int32": "INTEGER", "int64": "BIGINT",
+               "float": "FLOAT", "double": "DOUBLE", "bool": "BOOLEAN", "timestamp[us]": "TIMESTAMP",
+               "list<item: float>": "FLOAT[]"}
+
+
+def _view_sql(name: str, spec: ViewSpec) -> str:
+    if not spec.files:
+        columns = [(f.name, _DUCK_TYPES.get(str(f.type), "VARCHAR")) for f in spec.schema]
+        if spec.hive:
+            columns.insert(1, ("scenario", "VARCHAR"))
+        select = ", ".join(f"CAST(NULL AS {kind}) AS {col}" for col, kind in columns)
+        return f"CREATE VIEW {name} AS SELECT {select} LIMIT 0"
+    files = "[" + ", ".join(_sql_string(f) for f in spec.files) + "]"
+    if spec.hive:
+        return (f"CREATE VIEW {name} AS SELECT run_id, scenario, * EXCLUDE (run_id, scenario) FROM read_parquet("
+                f"{files}, hive_partitioning = true, hive_types = {{'scenario': VARCHAR}}, union_by_name = true)")
+    return f"CREATE VIEW {name} AS SELECT * FROM read_parquet({files}, union_by_name = true)"
+
+
+class QueryConnection:
+    """An in-memory, sandboxed DuckDB with one view per :class:`ViewSpec`; it cannot write the catalog."""
+
+    def __init__(self, views: dict[str, ViewSpec], sandbox: Path) -> None:
+        self.views = dict(views)
+        self._con = duckdb.connect(":memory:")
+        try:
+            for name, spec in views.items():
+                _exec(self._con, _view_sql(name, spec))
+            _exec(self._con, f"SET allowed_directories = [{_sql_string(str(sandbox.resolve()) + '/')}]")
+            _exec(self._con, "SET enable_external_access = false")
+            _exec(self._con, "SET lock_configuration = true")
+        except duckdb.IOException as exc:  # a part vanished under us (a newer generation): caller retries
+            self._con.close()
+            raise StaleError(_first_line(exc)) from exc
+        except duckdb.Error as exc:
+            self._con.close()
+            raise StoreError(f"cannot open the store's views: {_first_line(exc)}") from exc
+
+    def close(self) -> None:
+        self._con.close()
+
+    def statement_types(self, sql: str) -> list[tuple[str, str]]:
+        """(DuckDB statement type, text) of each statement in ``sql``, from DuckDB's own parser."""
+        try:
+            return [(s.type.name, s.query) for s in self._con.extract_statements(sql)]
+        except duckdb.Error as exc:
+            raise UsageError(f"SQL {_first_line(exc).removeprefix('Parser Error: ')}") from exc
+
+    def query(self, sql: str, params: list[Any] | None = None) -> pa.Table:
+        """Run one (already checked) statement; the result as an Arrow table."""
+        try:
+            return self._con.sql(sql, params=params).to_arrow_table()
+        except duckdb.CatalogException as exc:
+            raise self._unknown(exc) from exc
+        except duckdb.IOException as exc:
+            raise StaleError(_first_line(exc)) from exc
+        except duckdb.PermissionException as exc:
+            raise UsageError(f"not allowed: {_first_line(exc).split(': ', 1)[-1]}") from exc
+        except duckdb.Error as exc:
+            raise UsageError(_first_line(exc)) from exc
+
+    def relation(self, view: str) -> duckdb.DuckDBPyRelation:
+        """A lazy DuckDB relation over one view."""
+        if view not in self.views:
+            raise NotFoundError(f"no view named {view}; views are: {', '.join(self.views)}")
+        return self._con.table(view)
+
+    def _unknown(self, exc: duckdb.Error) -> Exception:
+        message = _first_line(exc)
+        match = re.search(r"Table with name (\S+) does not exist", message)
+        if match:
+            return NotFoundError(f"no view named {match.group(1)}; views are: {', '.join(self.views)}")
+        return UsageError(message)
+
+
+class StaleError(StoreError):
+    """A Parquet file named by the manifest went away (a newer index generation replaced it): reopen."""
