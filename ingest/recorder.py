@@ -42,6 +42,9 @@ class Sink(Protocol):
 
     def end_run(self, run_id: str) -> None: ...
 
+    # Optional: a sink with ``attach(name, data, media_type, log_time_ns)`` also gets the run's attachments
+    # (network, route files), called in the MCAP file's order, between ``start_run`` and ``end_run``.
+
 
 @dataclass(frozen=True, kw_only=True)
 class RunConfig:
@@ -124,9 +127,9 @@ class Recorder:
                 if self._writer:
                     self._writer.open()
                     self._writer.add_metadata(RUN_METADATA, info)
-                    self._writer.add_attachment(network.path.name, network.path.read_bytes(), "application/xml")
                 for sink in self.sinks:
                     sink.start_run(run_id, info)
+                self._attach(network.path.name, network.path.read_bytes(), "application/xml", 0)
                 self._emit(codec.Event(0, 0, 0, "run_start", detail_json=json.dumps(run_start, sort_keys=True)))
                 for k in range(cfg.episodes):
                     episodes.append(self._episode(session, k))
@@ -145,9 +148,8 @@ class Recorder:
         seed = episode_seed(self.config.seed, k)
         self.driver.reset(seed)
         tick = session.begin_episode(k, seed, controlled=self.driver.controls)
-        if self._writer:
-            self._writer.add_attachment(f"episode-{k:04d}.rou.xml", session.plan.routes_xml.encode(),
-                                        "application/xml", log_time_ns=tick.ego.sim_time_ns)
+        self._attach(f"episode-{k:04d}.rou.xml", session.plan.routes_xml.encode(), "application/xml",
+                     tick.ego.sim_time_ns)
         while True:
             action: int | None = None
             if self.driver.controls and not tick.done:
@@ -181,6 +183,15 @@ class Recorder:
         self._counts["actor_states"] += len(tick.actors)
         if self.on_tick:
             self.on_tick(tick)
+
+    def _attach(self, name: str, data: bytes, media_type: str, log_time_ns: int) -> None:
+        """An attachment for the MCAP file and every sink that takes attachments (``attach``)."""
+        if self._writer:
+            self._writer.add_attachment(name, data, media_type, log_time_ns=log_time_ns)
+        for sink in self.sinks:
+            attach = getattr(sink, "attach", None)
+            if attach is not None:
+                attach(name, data, media_type, log_time_ns)
 
     def _emit(self, record: codec.Record) -> None:
         payload = codec.encode(record)

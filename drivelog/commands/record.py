@@ -4,13 +4,19 @@ from __future__ import annotations
 
 import argparse
 import sys
+from contextlib import ExitStack
+from typing import TYPE_CHECKING
 
 from drivelog.cli import add_home, resolve_home
+from drivelog.commands._kafka_args import add_kafka_args, kafka_config
+
+if TYPE_CHECKING:
+    from drivelog.ingest.kafka_sink import KafkaSink
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser(
-        "record", help="record SUMO episodes to MCAP",
+        "record", help="record SUMO episodes to MCAP (and Kafka)",
         description=run.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scenario", default="urban", help="scenario name (see drivelog scenarios; default urban)")
     p.add_argument("--driver", default="idm", help="idm, random or policy:<checkpoint.pt> (default idm)")
@@ -22,6 +28,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--run-id", default=None, help="run id (default: scenario-driver-seed-time-random)")
     p.add_argument("--compression", default="zstd", help="MCAP chunk compression: zstd, lz4, none")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_kafka_args(p, bootstrap_help="also publish every channel to Kafka at these bootstrap servers")
+    p.add_argument("--no-mcap", action="store_true", help="write no MCAP file: Kafka only (needs --kafka)")
     add_home(p)
     p.set_defaults(func=run)
 
@@ -32,25 +40,47 @@ def run(args: argparse.Namespace) -> int:
     examples:
       drivelog record --scenario urban --driver idm --episodes 3 --seed 7
       drivelog record --scenario suburban --driver random --episodes 1 --home /tmp/dl
+      drivelog record --scenario urban --episodes 2 --kafka 127.0.0.1:19092            # MCAP and Kafka
+      drivelog record --scenario urban --kafka 127.0.0.1:19092 --no-mcap               # Kafka only
+      drivelog record --kafka broker:9093 --kafka-config client.properties -X client.id=car-7
+
+    With --kafka every message also goes to drivelog.<channel> (same payload bytes, headers for run, episode,
+    step, schema, encoding and write order; see docs/kafka.md); the run only counts as recorded when the
+    cluster acknowledged every message, else it fails with "N messages not delivered".
     """
+    from drivelog.commands._wiring import episode_line, policy_loader, progress
+    from drivelog.errors import UsageError
     from drivelog.ingest.drivers import make_driver
     from drivelog.ingest.recorder import Recorder, RunConfig
     from drivelog.ingest.session import SessionConfig
     from drivelog.store.home import Home
     from drivelog.store.mcap_io import WriterConfig
 
-    from drivelog.commands._wiring import episode_line, policy_loader, progress
-
+    kafka = kafka_config(args, use_env=False)
+    if args.no_mcap and kafka is None:
+        raise UsageError("--no-mcap records to Kafka only: give --kafka HOST:PORT too", flag="--kafka")
     config = RunConfig(
         scenario=args.scenario, driver=args.driver, seed=args.seed, episodes=args.episodes,
         session=SessionConfig(max_steps=args.max_steps, actor_radius_m=args.actor_radius),
         writer=WriterConfig(compression=args.compression), run_id=args.run_id)
     home = Home(resolve_home(args.home)).ensure_writable()
-    driver = make_driver(args.driver, policy_loader())
-    with progress(config.episodes, f"record {config.scenario}/{driver.name}", args.quiet) as bar:
-        summary = Recorder(home, config, driver, on_tick=bar.on_tick, on_episode=bar.on_episode).record()
+    with ExitStack() as stack:
+        sinks: list[KafkaSink] = []
+        if kafka is not None:  # before the driver and SUMO load: an unreachable cluster fails in seconds
+            from drivelog.ingest.kafka_sink import KafkaPublisher, KafkaSink, check_run_id
+
+            if args.run_id:
+                check_run_id(args.run_id)
+            sinks.append(KafkaSink(stack.enter_context(KafkaPublisher(kafka))))
+        driver = make_driver(args.driver, policy_loader())
+        with progress(config.episodes, f"record {config.scenario}/{driver.name}", args.quiet) as bar:
+            summary = Recorder(home, config, driver, sinks=sinks, write_mcap=not args.no_mcap,
+                               on_tick=bar.on_tick, on_episode=bar.on_episode).record()
     print(f"run {summary.run_id}")
-    print(f"file {summary.path}")
+    if summary.path is not None:
+        print(f"file {summary.path}")
+    if kafka is not None:
+        print(f"kafka {sinks[0].messages} messages to {kafka.topic_prefix}<channel> at {kafka.bootstrap}")
     for ep in summary.episodes:
         print(episode_line(ep))
     rate = summary.ticks / summary.wall_s if summary.wall_s else 0.0

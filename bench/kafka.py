@@ -1,0 +1,264 @@
+"""Kafka producer throughput and produce -> archiver latency: raw confluent-kafka vs drivelog's publisher.
+
+(a) raw: a bare ``confluent_kafka.Producer`` with drivelog's producer settings (idempotent, acks=all,
+    linger 5 ms, zstd, poll(0) per message, a counting delivery callback) producing the same messages drivelog
+    sends: same payload bytes, same key, the nine contract headers built inline per message;
+(a0) bare: the same producer with payload and key only, no headers (what the headers themselves cost);
+(b) drivelog: ``KafkaSink.send`` -> ``KafkaPublisher`` -> ``kafka_client.Producer`` (the recorder's path).
+    Rounds run a0, a, b in turn; each produces N messages and flushes (drained = delivered).
+    throughput_ratio = b/a msg/s, median over rounds (target >= 0.8); bare_throughput_ratio = b/a0.
+(c) latency: the same sink paced at 20 Hz (ego + actors + tls [+ events] per tick) into an Archiver running
+    in this process; latency = the archiver consumer's receipt time - the ``wall_time_ns`` header
+    (p50/p99, target p99 < 20 ms). The archived run must come out complete.
+
+Payloads are real: a short urban recording, its actor columns widened to --actors vehicles per tick (copies
+of the recorded vehicles, offset a few metres) to match a dense Town-10-like tick.
+
+    python bench/kafka.py                          # uses $DRIVELOG_KAFKA, else starts its own broker
+    python bench/kafka.py --bootstrap 127.0.0.1:19092
+    python bench/kafka.py --quick                  # CI: < 60 s
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import statistics
+import tempfile
+import threading
+import time
+import uuid
+from contextlib import ExitStack
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from drivelog.ingest import broker
+from drivelog.ingest.archiver import Archiver, ArchiverConfig
+from drivelog.ingest.drivers import make_driver
+from drivelog.ingest.kafka_client import KafkaConfig, Received, delete_topics, ensure_topics
+from drivelog.ingest.kafka_sink import KafkaPublisher, KafkaSink, topics
+from drivelog.ingest.recorder import Recorder, RunConfig
+from drivelog.ingest.session import SessionConfig
+from drivelog.store import codec
+from drivelog.store.channels import Channel
+from drivelog.store.home import Home
+from drivelog.store.mcap_io import RunFile
+
+WARM_UP_TICKS = 20
+"""Ticks (1 s) sent before latency counts."""
+
+
+@dataclass(frozen=True)
+class Message:
+    channel: Channel
+    record: codec.Record
+    payload: bytes
+
+
+def widen(actors: codec.Actors, n: int) -> codec.Actors:
+    """The tick's actors tiled to ``n`` vehicles: copies get ids ``<id>~k`` and are offset by 3.7 m × k."""
+    if not len(actors) or len(actors) >= n:
+        return actors
+    idx = np.resize(np.arange(len(actors)), n)
+    copy = np.repeat(np.arange(-(-n // len(actors))), len(actors))[:n]
+    shift = (copy * 3.7).astype(np.float32)
+    ids = [actors.id[i] if c == 0 else f"{actors.id[i]}~{c}" for i, c in zip(idx.tolist(), copy.tolist())]
+    return codec.Actors(actors.episode, actors.step, actors.sim_time_ns, ids, actors.x_m[idx] + shift,
+                        actors.y_m[idx] + shift, actors.z_m[idx], actors.speed_mps[idx], actors.accel_mps2[idx],
+                        actors.angle_deg[idx], actors.distance_m[idx])
+
+
+def urban_ticks(root: Path, steps: int, n_actors: int) -> tuple[list[list[Message]], dict[str, object]]:
+    """A real urban recording as ticks of messages in write order, plus the run's metadata."""
+    config = RunConfig(scenario="urban", driver="idm", seed=7, episodes=1, session=SessionConfig(max_steps=steps))
+    summary = Recorder(Home(root), config, make_driver("idm")).record()
+    assert summary.path is not None
+    ticks: list[list[Message]] = []
+    with RunFile(summary.path) as run_file:
+        info = run_file.run_info()
+        for msg in sorted(run_file.messages(), key=lambda m: m.sequence):
+            record = codec.decode(msg.channel, msg.data)
+            payload = msg.data
+            if isinstance(record, codec.Actors):
+                record = widen(record, n_actors)
+                payload = codec.encode(record)
+            if msg.channel is Channel.EGO or not ticks:
+                ticks.append([])
+            ticks[-1].append(Message(msg.channel, record, payload))
+    return ticks, info
+
+
+def raw_round(kafka: KafkaConfig, stream: list[Message], run_id: str, *, headers: bool) -> float:
+    """(a) seconds to produce and flush ``stream`` with a bare confluent-kafka producer: with ``headers``, the
+    same messages drivelog sends (key and the nine contract headers, built inline); without, payload and key."""
+    from confluent_kafka import Producer
+
+    producer = Producer({"bootstrap.servers": kafka.bootstrap, "enable.idempotence": True, "acks": "all",
+                         "linger.ms": kafka.linger_ms, "compression.type": kafka.compression,
+                         "message.timeout.ms": int(kafka.message_timeout_s * 1000)})
+    names = {c: kafka.topic(c.value) for c in Channel}
+    schemas = {c: codec.schema_name(c).encode() for c in Channel}
+    failed = [0]
+
+    def on_delivery(err: object, _msg: object) -> None:
+        if err is not None:
+            failed[0] += 1
+
+    producer.produce(names[Channel.EVENTS], b"warm-up", b"warm-up", on_delivery=on_delivery)
+    producer.flush(30)
+    rid, version = run_id.encode(), codec.FORMAT_VERSION.encode()
+    began = time.perf_counter()
+    for seq, m in enumerate(stream, start=1):
+        r = m.record
+        hdrs = [("run_id", rid), ("episode", b"%d" % r.episode), ("step", b"%d" % r.step),
+                ("sim_time_ns", b"%d" % r.sim_time_ns), ("wall_time_ns", b"%d" % time.time_ns()),
+                ("schema", schemas[m.channel]), ("encoding", b"protobuf"), ("format", version),
+                ("seq", b"%d" % seq)] if headers else None
+        while True:
+            try:
+                producer.produce(names[m.channel], m.payload, b"%s/%d" % (rid, r.episode), headers=hdrs,
+                                 on_delivery=on_delivery)
+                break
+            except BufferError:
+                producer.poll(0.05)
+        producer.poll(0)
+    left = producer.flush(120)
+    elapsed = time.perf_counter() - began
+    assert left == 0 and failed[0] == 0, f"raw producer lost {left + failed[0]} messages"
+    return elapsed
+
+
+def drivelog_round(kafka: KafkaConfig, stream: list[Message], run_id: str) -> float:
+    """(b) seconds to send and flush ``stream`` through the recorder's Kafka sink."""
+    with KafkaPublisher(kafka, create_topics=False) as publisher:
+        sink = KafkaSink(publisher)
+        sink.start_run(run_id, {"run_id": run_id})
+        publisher.flush(30)
+        began = time.perf_counter()
+        for m in stream:
+            sink.send(m.channel, m.record, m.payload)
+        publisher.flush(120)
+        return time.perf_counter() - began
+
+
+def latency(kafka: KafkaConfig, ticks: list[list[Message]], info: dict[str, object], home: Path,
+            seconds: float) -> dict[str, float]:
+    """(c) produce -> archiver receipt latency (ms) at 20 Hz; checks the archived run is complete."""
+    samples: list[float] = []
+    warm_up = sum(len(tick) for tick in ticks[:WARM_UP_TICKS])
+
+    def on_receive(batch: list[Received]) -> None:
+        # the first second is left out: a new producer and consumer still resolve metadata and offsets
+        samples.extend((m.receipt_ns - int(m.headers["wall_time_ns"])) / 1e6 for m in batch
+                       if "wall_time_ns" in m.headers and int(m.headers["seq"]) > warm_up)
+
+    archiver = Archiver(Home(home), ArchiverConfig(kafka=kafka, group=f"bench-{uuid.uuid4().hex[:8]}"),
+                        on_receive=on_receive)
+    stop = threading.Event()
+    worker = threading.Thread(target=archiver.run, args=(stop,), daemon=True)
+    worker.start()
+    deadline = time.monotonic() + 60
+    while len(archiver.assignment) < kafka.partitions * len(topics(kafka)) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    run_id = f"bench-latency-{uuid.uuid4().hex[:8]}"
+    n_ticks = min(len(ticks), int(seconds * 20) + WARM_UP_TICKS)
+    with KafkaPublisher(kafka, create_topics=False) as publisher:
+        sink = KafkaSink(publisher)
+        sink.start_run(run_id, {**info, "run_id": run_id})
+        t0 = time.perf_counter()
+        for k, tick in enumerate(ticks[:n_ticks]):
+            pause = t0 + k * 0.05 - time.perf_counter()
+            if pause > 0:
+                time.sleep(pause)
+            for m in tick:
+                sink.send(m.channel, m.record, m.payload)
+        sink.end_run(run_id)
+    out = home / "runs" / f"{run_id}.mcap"
+    while not out.exists() and time.monotonic() < deadline + seconds + 60:
+        time.sleep(0.05)
+    stop.set()
+    worker.join(30)
+    with RunFile(out) as run_file:
+        archived = sum(run_file.message_counts().values())
+    assert archived == sink.messages, f"archive holds {archived} of {sink.messages} messages"
+    q = np.percentile(np.array(samples), [50, 99])
+    return {"n": float(len(samples)), "p50_ms": float(q[0]), "p99_ms": float(q[1]), "max_ms": max(samples),
+            "ticks": float(n_ticks)}
+
+
+def free_port_pair(first: int = 35092) -> tuple[int, int]:
+    for port in range(first, first + 400, 2):
+        try:
+            for candidate in (port, port + 1):
+                with socket.socket() as sock:
+                    sock.bind((broker.HOST, candidate))
+        except OSError:
+            continue
+        return port, port + 1
+    raise RuntimeError("no free port pair")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--bootstrap", default=None, help="broker to use (default $DRIVELOG_KAFKA, else own)")
+    parser.add_argument("--quick", action="store_true", help="CI mode: fewer messages and a 4 s latency run")
+    parser.add_argument("--actors", type=int, default=150, help="actors per tick (default 150)")
+    args = parser.parse_args()
+    rounds, messages, steps, lat_s = (2, 8_000, 100, 4.0) if args.quick else (5, 40_000, 600, 30.0)
+    with ExitStack() as stack:
+        tmp = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="drivelog-bench-kafka-")))
+        bootstrap = args.bootstrap or os.environ.get("DRIVELOG_KAFKA")
+        if not bootstrap:
+            port, controller = free_port_pair()
+            own = broker.start(broker.BrokerConfig(data_dir=tmp / "kafka", port=port, controller_port=controller))
+            stack.callback(broker.stop, own.config)
+            bootstrap = own.bootstrap
+            print(f"started a broker at {bootstrap} (ready in {own.ready_s:.1f} s)")
+        ticks, info = urban_ticks(tmp / "rec", steps, args.actors)
+        flat = [m for tick in ticks for m in tick]
+        stream = (flat * (messages // len(flat) + 1))[:messages]
+        mean_bytes = statistics.fmean(len(m.payload) for m in stream)
+        actors = statistics.fmean(len(m.record) for m in flat if isinstance(m.record, codec.Actors))
+        tag = uuid.uuid4().hex[:8]
+        raw_cfg, ours_cfg, lat_cfg = (KafkaConfig(bootstrap=bootstrap, topic_prefix=f"drivelog.bench{tag}{v}.")
+                                      for v in ("a", "b", "c"))
+        for cfg in (raw_cfg, ours_cfg, lat_cfg):
+            ensure_topics(cfg, topics(cfg))
+            stack.callback(delete_topics, cfg, topics(cfg))
+        print(f"bootstrap {bootstrap}; {len(stream)} messages per round, mean {mean_bytes:,.0f} B "
+              f"({actors:.0f} actors per tick)")
+        rates: dict[str, list[float]] = {"bare": [], "raw": [], "drivelog": []}
+        for r in range(rounds):
+            times = {"bare": raw_round(raw_cfg, stream, f"bare-{tag}-{r}", headers=False),
+                     "raw": raw_round(raw_cfg, stream, f"raw-{tag}-{r}", headers=True),
+                     "drivelog": drivelog_round(ours_cfg, stream, f"ours-{tag}-{r}")}
+            for name, seconds in times.items():
+                rates[name].append(len(stream) / seconds)
+            print(f"round {r}: " + ", ".join(f"{k} {v[-1]:,.0f} msg/s" for k, v in rates.items())
+                  + f", ratio {rates['drivelog'][-1] / rates['raw'][-1]:.3f}")
+        bare, a, b = (statistics.median(rates[k]) for k in ("bare", "raw", "drivelog"))
+        lat = latency(lat_cfg, ticks, info, tmp / "lake", lat_s)
+    ratio, bare_ratio = b / a, b / bare
+    print(f"(a) raw, same messages {a:,.0f} msg/s ({a * mean_bytes / 1e6:.1f} MB/s); (b) drivelog {b:,.0f} msg/s "
+          f"({b * mean_bytes / 1e6:.1f} MB/s): throughput ratio b/a {ratio:.3f} (target >= 0.8)")
+    print(f"(a0) raw, payload and key only (no headers) {bare:,.0f} msg/s: b/a0 {bare_ratio:.3f} "
+          f"(the nine contract headers' own cost)")
+    print(f"produce -> archiver receipt at 20 Hz over {lat['ticks']:.0f} ticks ({lat['n']:.0f} messages after "
+          f"a 1 s warm-up): p50 {lat['p50_ms']:.2f} ms, p99 {lat['p99_ms']:.2f} ms, max {lat['max_ms']:.2f} ms "
+          f"(target p99 < 20 ms)")
+    print(json.dumps({"bench": "kafka", "quick": args.quick, "messages_per_round": len(stream), "rounds": rounds,
+                      "mean_payload_bytes": round(mean_bytes), "actors_per_tick": round(actors),
+                      "raw_msgs_per_s": round(a), "drivelog_msgs_per_s": round(b), "bare_msgs_per_s": round(bare),
+                      "throughput_ratio": round(ratio, 4), "target_throughput_ratio": 0.8,
+                      "bare_throughput_ratio": round(bare_ratio, 4),
+                      "latency_p50_ms": round(lat["p50_ms"], 3), "latency_p99_ms": round(lat["p99_ms"], 3),
+                      "latency_max_ms": round(lat["max_ms"], 3), "latency_messages": int(lat["n"]),
+                      "target_latency_p99_ms": 20.0}))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,344 @@
+"""The archiver: consume drivelog's Kafka topics and write one MCAP file per run, exactly once.
+
+At-least-once consumption, exactly-once files: each batch is validated, appended to the run's spool part
+file (:mod:`drivelog.ingest.spool`) and fsynced, and only then are its offsets committed. A killed archiver
+resumes at the last commit and re-spools at most one batch, which assembly drops again (dedup on run,
+channel, episode, step; events add the run's seq). A run's file is assembled when its ``end`` record, its
+metadata, every message seq 1..N and every attachment part are spooled — by whichever archiver of the group
+(sharing the data home) sees the last piece, under a file lock — sorted into the recorder's write order, and
+renamed into ``<home>/runs/<run_id>.mcap``. Messages that break the contract are skipped, counted and logged
+once per reason.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import secrets
+import shutil
+import socket
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from drivelog.errors import FormatError, KafkaError
+from drivelog.ingest import kafka_sink as contract
+from drivelog.ingest.kafka_client import (
+    SESSION_TIMEOUT_S,
+    Consumer,
+    KafkaConfig,
+    Received,
+    TopicOffsets,
+    check_reachable,
+    ensure_topics,
+)
+from drivelog.ingest.spool import ATTACHMENT, END, INFO, MESSAGE, Entry, PartWriter, RunIndex, Spool, assemble
+from drivelog.store import codec
+from drivelog.store.channels import ALL_CHANNELS, Channel
+from drivelog.store.home import Home
+from drivelog.store.mcap_io import WriterConfig
+
+log = logging.getLogger(__name__)
+
+DEFAULT_GROUP = "drivelog-archiver"
+_FORMAT_MAJOR = codec.FORMAT_VERSION.split(".")[0]
+
+
+@dataclass(frozen=True, kw_only=True)
+class ArchiverConfig:
+    """One archiver process."""
+
+    kafka: KafkaConfig
+    """Cluster and topic prefix to consume."""
+    group: str = DEFAULT_GROUP
+    """Consumer group; archivers in one group (and one data home) split the partitions."""
+    until_idle_s: float | None = None
+    """Exit after this many seconds without a new message; None runs until stopped."""
+    batch_max: int = 1000
+    """Most messages spooled (and committed) per batch."""
+    sweep_interval_s: float = 5.0
+    """How often to look for runs another archiver of the group completed."""
+    writer: WriterConfig = field(default_factory=WriterConfig)
+    """How the run files are written."""
+
+
+@dataclass(frozen=True)
+class ArchivedRun:
+    run_id: str
+    path: str
+    messages: int
+    duplicates: int
+    attachments: int
+
+
+@dataclass
+class ArchiveStats:
+    """What an archiver did. ``skipped`` counts contract-breaking messages per reason."""
+
+    consumed: int = 0
+    spooled: int = 0
+    already_archived: int = 0
+    skipped: Counter[str] = field(default_factory=Counter)
+    runs: list[ArchivedRun] = field(default_factory=list)
+    pending: list[str] = field(default_factory=list)
+    """Runs still incomplete in the spool when the archiver stopped."""
+
+
+class Skip(Exception):
+    """A message that breaks the contract; the argument is the reason (a count key)."""
+
+
+def _int(headers: dict[str, bytes], name: str) -> int:
+    try:
+        return int(headers[name])
+    except (KeyError, ValueError):
+        raise Skip("bad headers") from None
+
+
+def _text(headers: dict[str, bytes], name: str) -> str:
+    try:
+        return headers[name].decode()
+    except (KeyError, UnicodeDecodeError):
+        raise Skip("bad headers") from None
+
+
+def parse_channel_message(channel: Channel, msg: Received) -> tuple[str, Entry]:
+    """(run id, spool entry) of a channel message; raises :class:`Skip` naming what is wrong."""
+    h = msg.headers
+    missing = [name for name in contract.CHANNEL_HEADERS if name not in h]
+    if missing:
+        raise Skip("missing headers")
+    if h[contract.H_ENCODING] != codec.ENCODING.encode():
+        raise Skip("wrong encoding")
+    if _text(h, contract.H_SCHEMA) != codec.schema_name(channel):
+        raise Skip("wrong schema")
+    if _text(h, contract.H_FORMAT).split(".")[0] != _FORMAT_MAJOR:
+        raise Skip("unsupported format version")
+    run_id = _text(h, contract.H_RUN)
+    if not contract.RUN_ID_PATTERN.match(run_id):
+        raise Skip("bad run id")
+    entry = Entry(MESSAGE, channel, _int(h, contract.H_SEQ), _int(h, contract.H_SIM_TIME),
+                  _int(h, contract.H_WALL_TIME), _int(h, contract.H_EPISODE), _int(h, contract.H_STEP),
+                  data=msg.value)
+    try:
+        record = codec.decode(channel, msg.value)
+    except FormatError:
+        raise Skip("undecodable payload") from None
+    if (record.episode, record.step, record.sim_time_ns) != (entry.episode, entry.step, entry.log_time_ns):
+        raise Skip("headers disagree with payload")
+    if entry.seq < 1:
+        raise Skip("bad headers")
+    return run_id, entry
+
+
+def parse_meta_message(msg: Received) -> tuple[str, Entry]:
+    """(run id, spool entry) of a runmeta message; raises :class:`Skip`."""
+    h = msg.headers
+    run_id = _text(h, contract.H_RUN) if contract.H_RUN in h else ""
+    if not contract.RUN_ID_PATTERN.match(run_id) or contract.H_META not in h:
+        raise Skip("missing headers" if not run_id else "bad run id")
+    kind = _text(h, contract.H_META)
+    if kind == contract.META_ATTACHMENT:
+        meta = {"name": _text(h, contract.H_NAME), "media_type": _text(h, contract.H_MEDIA),
+                **{k: _int(h, k) for k in (contract.H_LOG_TIME, contract.H_INDEX, contract.H_PART,
+                                           contract.H_PARTS, contract.H_AFTER)}}
+        return run_id, Entry(ATTACHMENT, meta=meta, data=msg.value)
+    try:
+        body = json.loads(msg.value)
+    except ValueError:
+        raise Skip("bad run metadata") from None
+    if kind == contract.META_INFO and isinstance(body, dict):
+        return run_id, Entry(INFO, data=msg.value)
+    if kind == contract.META_END and isinstance(body, dict):
+        try:
+            counts = {"messages": int(body["messages"]), "attachments": int(body["attachments"])}
+        except (KeyError, TypeError, ValueError):
+            raise Skip("bad run metadata") from None
+        return run_id, Entry(END, meta=counts)
+    raise Skip("bad run metadata")
+
+
+class Archiver:
+    """Consumes ``config.kafka``'s drivelog topics into ``home``. ``run()`` returns :class:`ArchiveStats`.
+
+    ``on_receive(batch)`` is called with every non-empty batch as it arrives (before spooling; latency
+    probes), ``on_run(run)`` after each run file is in place, ``on_batch(stats)`` after each batch.
+    """
+
+    def __init__(self, home: Home, config: ArchiverConfig, *,
+                 on_receive: Callable[[list[Received]], None] | None = None,
+                 on_run: Callable[[ArchivedRun], None] | None = None,
+                 on_batch: Callable[[ArchiveStats], None] | None = None) -> None:
+        self.home, self.config = home, config
+        self.on_receive, self.on_run, self.on_batch = on_receive, on_run, on_batch
+        instance = f"{socket.gethostname()}-{os.getpid()}-{secrets.token_hex(4)}"
+        self.spool = Spool(home.root / "archive", instance)
+        self.stats = ArchiveStats()
+        self._channels = {config.kafka.topic(c.value): c for c in ALL_CHANNELS}
+        self._meta_topic = config.kafka.topic(contract.META_SUFFIX)
+        self._writers: dict[str, PartWriter] = {}
+        self._indexes: dict[str, RunIndex] = {}
+        self._done: set[str] = set()
+        self._pending: TopicOffsets = {}
+        self._consumer: Consumer | None = None
+        self.assignment: frozenset[tuple[str, int]] = frozenset()
+
+    def run(self, stop: threading.Event | None = None) -> ArchiveStats:
+        """Consume until ``stop`` is set or ``until_idle_s`` passes without a message."""
+        cfg = self.config
+        check_reachable(cfg.kafka)
+        ensure_topics(cfg.kafka, contract.topics(cfg.kafka))
+        self.home.ensure_writable()
+        idle_since = last_sweep = time.monotonic()
+        self._sweep()
+        with Consumer(cfg.kafka, cfg.group, contract.topics(cfg.kafka), on_revoke=self._revoked) as consumer:
+            self._consumer = consumer
+            try:
+                while stop is None or not stop.is_set():
+                    batch = consumer.poll(cfg.batch_max, 0.1)
+                    now = time.monotonic()
+                    if batch or consumer.assignment != self.assignment:
+                        idle_since = now  # the idle clock runs from the last message or (re)assignment
+                        self.assignment = consumer.assignment
+                    if batch:
+                        self._handle(batch)
+                    elif self._idle_expired(now - idle_since):
+                        break
+                    self._commit()
+                    if now - last_sweep >= cfg.sweep_interval_s:
+                        self._sweep()
+                        last_sweep = now
+                self._sweep()
+                self._commit()
+            finally:
+                self._consumer = None
+                for writer in self._writers.values():
+                    writer.close()
+                self._writers.clear()
+        self.stats.pending = self.spool.pending_runs()
+        return self.stats
+
+    def _idle_expired(self, idle_s: float) -> bool:
+        """``until_idle_s`` passed without a message; before any assignment, allow for a group join that
+        waits out a killed member's session."""
+        limit = self.config.until_idle_s
+        if limit is None:
+            return False
+        return idle_s >= (limit if self.assignment else limit + SESSION_TIMEOUT_S + 5.0)
+
+    def _handle(self, batch: list[Received]) -> None:
+        if self.on_receive:
+            self.on_receive(batch)
+        touched: set[str] = set()
+        ended: set[str] = set()
+        for msg in batch:
+            self.stats.consumed += 1
+            self._pending[(msg.topic, msg.partition)] = msg.offset + 1
+            try:
+                channel = self._channels.get(msg.topic)
+                run_id, entry = (parse_channel_message(channel, msg) if channel is not None
+                                 else parse_meta_message(msg))
+            except Skip as skip:
+                self._skip(str(skip), msg)
+                continue
+            if self._is_done(run_id):
+                self.stats.already_archived += 1
+                continue
+            writer = self._writers.get(run_id)
+            if writer is None:
+                writer = self._writers[run_id] = self.spool.part_writer(run_id)
+            writer.append(entry)
+            self.stats.spooled += 1
+            touched.add(run_id)
+            if entry.kind == END:
+                ended.add(run_id)
+        for run_id in touched:
+            self._writers[run_id].sync()  # durable before the offsets are committed
+        for run_id in ended:
+            self.spool.mark_ended(run_id)
+        self._commit()
+        for run_id in sorted(touched):
+            if self.spool.ended(run_id):
+                self._try_finish(run_id)
+        if self.on_batch:
+            self.on_batch(self.stats)
+
+    def _skip(self, reason: str, msg: Received) -> None:
+        if not self.stats.skipped[reason]:
+            log.warning("skipping %s[%d]@%d: %s (further ones are only counted)", msg.topic, msg.partition,
+                        msg.offset, reason)
+        self.stats.skipped[reason] += 1
+
+    def _is_done(self, run_id: str) -> bool:
+        if run_id in self._done:
+            return True
+        if self.spool.is_done(run_id) or (self.home.run_file(run_id).exists()
+                                          and not self.spool.run_dir(run_id).exists()):
+            self._done.add(run_id)
+            return True
+        return False
+
+    def _commit(self) -> None:
+        if not self._pending or self._consumer is None:
+            return
+        try:
+            self._consumer.commit(self._pending)
+            self._pending = {}
+        except KafkaError as exc:  # spooled already: a later commit (or a re-read after restart) covers it
+            log.info("commit deferred: %s", exc)
+
+    def _revoked(self, partitions: list[tuple[str, int]]) -> None:
+        """Rebalance: all consumed messages are spooled and synced; commit the revoked partitions now."""
+        revoked = {p: self._pending.pop(p) for p in partitions if p in self._pending}
+        if revoked and self._consumer is not None:
+            try:
+                self._consumer.commit(revoked)
+            except KafkaError as exc:
+                log.info("commit on revoke failed (the next owner re-reads, dedup drops): %s", exc)
+
+    def _sweep(self) -> None:
+        """Finish runs whose last piece another archiver spooled; drop leftovers of finished runs."""
+        for run_id in self.spool.pending_runs():
+            if self.spool.ended(run_id):
+                self._try_finish(run_id)
+        for path in (self.spool.root / "spool").iterdir():
+            if path.is_dir() and self.spool.is_done(path.name):  # late duplicates after the run finished
+                self._finish_spool(path.name, None)
+
+    def _try_finish(self, run_id: str) -> None:
+        index = self._indexes.setdefault(run_id, RunIndex(self.spool.run_dir(run_id)))
+        index.update()
+        if index.missing():
+            return
+        with self.spool.locked(run_id) as mine:
+            if not mine or self.spool.is_done(run_id):
+                return
+            out = self.home.run_file(run_id)
+            if out.exists():  # written before (crash after the rename) or by a recorder into this home
+                self._finish_spool(run_id, {"kept_existing": str(out)})
+                return
+            archive_meta = {"source": "kafka", "bootstrap": self.config.kafka.bootstrap,
+                            "group": self.config.group, "topic_prefix": self.config.kafka.topic_prefix}
+            done = assemble(self.spool.run_dir(run_id), out, self.config.writer, archive_meta)
+            run = ArchivedRun(run_id, str(done.path), done.messages, done.duplicates, done.attachments)
+            self._finish_spool(run_id, {"path": run.path, "messages": run.messages,
+                                        "duplicates": run.duplicates, "attachments": run.attachments})
+        self.stats.runs.append(run)
+        log.info("archived %s: %d messages (%d duplicates dropped)", run_id, run.messages, run.duplicates)
+        if self.on_run:
+            self.on_run(run)
+
+    def _finish_spool(self, run_id: str, summary: dict[str, Any] | None) -> None:
+        writer = self._writers.pop(run_id, None)
+        if writer is not None:
+            writer.close()
+        self._indexes.pop(run_id, None)
+        self._done.add(run_id)
+        if summary is None:
+            shutil.rmtree(self.spool.run_dir(run_id), ignore_errors=True)
+        else:
+            self.spool.finish(run_id, summary)

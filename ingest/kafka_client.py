@@ -1,0 +1,372 @@
+"""The Kafka client adapter: the one module of drivelog that talks to ``confluent_kafka`` (librdkafka).
+
+Everything above it sees our types: :class:`KafkaConfig`, :class:`Producer`, :class:`Consumer`,
+:class:`Received` and :class:`~drivelog.errors.KafkaError`. (The broker launcher keeps its own small
+AdminClient readiness probe.) librdkafka's log lines go to the ``drivelog.kafka`` logger instead of stderr.
+
+Delivery guarantees set here: the producer is idempotent with ``acks=all`` (a broker restart within
+``message_timeout_s`` neither loses nor duplicates), and every delivery failure is counted and raised by
+:meth:`Producer.flush`. Consumers never auto-commit: callers commit offsets after they stored the data.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+import time
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Any, Self
+
+from confluent_kafka import Consumer as _Consumer
+from confluent_kafka import KafkaError as _RdKafkaError
+from confluent_kafka import KafkaException, TopicPartition
+from confluent_kafka import Producer as _Producer
+from confluent_kafka.admin import AdminClient, NewTopic
+
+from drivelog.errors import ConfigError, KafkaError
+from drivelog.store.channels import KAFKA_PREFIX
+
+log = logging.getLogger("drivelog.kafka")
+
+
+class _ClientLog:
+    """librdkafka's log sink: its lines become DEBUG records of ``drivelog.kafka.client``.
+
+    Its warnings are routine while a broker restarts ("Connection refused", "Coordinator load in progress");
+    what matters reaches the caller as a :class:`KafkaError` (unreachable, undelivered) instead.
+    """
+
+    _logger = logging.getLogger("drivelog.kafka.client")
+
+    def log(self, level: int, msg: str, *args: object) -> None:
+        self._logger.log(logging.DEBUG if level < logging.CRITICAL else level, msg, *args)
+
+
+_CLIENT_LOG = _ClientLog()
+
+COMPRESSIONS = ("zstd", "lz4", "gzip", "snappy", "none")
+_HOST_PORT = re.compile(r"^[A-Za-z0-9_.\-\[\]:]+:\d{1,5}$")
+_TOPIC = re.compile(r"^[A-Za-z0-9._\-]*$")
+# Set by drivelog itself; a pass-through option may not change them (they carry the delivery guarantees).
+_RESERVED = frozenset({"bootstrap.servers", "enable.idempotence", "acks", "enable.auto.commit", "group.id"})
+
+SESSION_TIMEOUT_S = 6.0
+"""Consumer-group session timeout (the broker's minimum): a killed member's partitions move then."""
+
+TopicOffsets = dict[tuple[str, int], int]
+"""Next offset to read (last handled + 1) per (topic, partition)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class KafkaConfig:
+    """How drivelog reaches a Kafka cluster: the local broker or an existing one."""
+
+    bootstrap: str
+    """Bootstrap servers, ``host:port[,host:port...]``."""
+    options: Mapping[str, str] = field(default_factory=dict)
+    """librdkafka properties passed through to every client: ``security.protocol``, ``sasl.*``, ``ssl.*``,
+    ``client.id``... (``-X KEY=VALUE`` / ``--kafka-config FILE`` on the command line)."""
+    topic_prefix: str = KAFKA_PREFIX
+    """Topics are ``<prefix><channel>`` (default ``drivelog.ego`` ...) plus ``<prefix>runmeta``."""
+    partitions: int = 6
+    """Partitions of each topic drivelog creates (existing topics are left as they are)."""
+    replication_factor: int = -1
+    """Replicas of each created topic; -1 = the cluster's ``default.replication.factor``."""
+    connect_timeout_s: float = 5.0
+    """Seconds the start-up metadata request may take before the cluster counts as unreachable."""
+    linger_ms: float = 5.0
+    """Producer batching delay (ms), well under a 50 ms tick."""
+    compression: str = "zstd"
+    """Producer batch compression: zstd, lz4, gzip, snappy or none."""
+    message_timeout_s: float = 120.0
+    """Seconds the producer keeps retrying a message (a broker restart within it loses nothing)."""
+
+    def __post_init__(self) -> None:
+        servers = [s.strip() for s in self.bootstrap.split(",") if s.strip()]
+        if not servers or not all(_HOST_PORT.match(s) for s in servers):
+            raise ConfigError(f"bootstrap {self.bootstrap!r} is not host:port[,host:port...]", flag="--kafka")
+        reserved = sorted(_RESERVED & set(self.options))
+        if reserved:
+            raise ConfigError(f"{', '.join(reserved)} is set by drivelog and cannot be passed through",
+                              flag="-X")
+        options = MappingProxyType({str(k): str(v) for k, v in self.options.items()})
+        object.__setattr__(self, "options", options)
+        if not _TOPIC.match(self.topic_prefix):
+            raise ConfigError(f"topic prefix {self.topic_prefix!r} has characters Kafka does not allow",
+                              flag="--topic-prefix")
+        if self.partitions < 1:
+            raise ConfigError("partitions must be at least 1", flag="--partitions")
+        if self.compression not in COMPRESSIONS:
+            raise ConfigError(f"compression {self.compression!r}: use one of {', '.join(COMPRESSIONS)}",
+                              flag="--kafka-compression")
+        if self.connect_timeout_s <= 0 or self.message_timeout_s <= 0 or self.linger_ms < 0:
+            raise ConfigError("Kafka timeouts must be positive", flag="--kafka")
+
+    def topic(self, suffix: str) -> str:
+        """Full topic name of a channel (``ego``) or of ``runmeta``."""
+        return f"{self.topic_prefix}{suffix}"
+
+    def client_settings(self) -> dict[str, Any]:
+        """Settings shared by every client: bootstrap, pass-through options, logging to ``drivelog.kafka``."""
+        return {**self.options, "bootstrap.servers": self.bootstrap, "logger": _CLIENT_LOG,
+                "error_cb": _log_client_error}
+
+    def producer_settings(self) -> dict[str, Any]:
+        return {**self.client_settings(), "enable.idempotence": True, "acks": "all",
+                "linger.ms": self.linger_ms, "compression.type": self.compression,
+                "message.timeout.ms": int(self.message_timeout_s * 1000)}
+
+
+def _log_client_error(err: _RdKafkaError) -> None:
+    # Transport errors are routine while a broker restarts; the client reconnects by itself.
+    log.debug("kafka client: %s", err)
+
+
+def _translate(exc: KafkaException, what: str) -> KafkaError:
+    err = exc.args[0] if exc.args else None
+    detail = err.str() if isinstance(err, _RdKafkaError) else str(exc)
+    return KafkaError(f"{what}: {detail}")
+
+
+def check_reachable(config: KafkaConfig) -> int:
+    """Ask the cluster for metadata within ``connect_timeout_s``; return its broker count.
+
+    Raises ``KafkaError("cannot reach Kafka at HOST:PORT ...")`` in seconds when nobody answers.
+    """
+    admin = AdminClient(config.client_settings())
+    try:
+        metadata = admin.list_topics(timeout=config.connect_timeout_s)
+    except KafkaException as exc:
+        raise KafkaError(f"cannot reach Kafka at {config.bootstrap} (no answer in "
+                         f"{config.connect_timeout_s:g} s; check --kafka and the security settings)") from exc
+    if not metadata.brokers:
+        raise KafkaError(f"cannot reach Kafka at {config.bootstrap}: no broker in the metadata")
+    return len(metadata.brokers)
+
+
+def ensure_topics(config: KafkaConfig, topics: Iterable[str]) -> list[str]:
+    """Create the topics that do not exist yet (``partitions`` each); return the ones created. Idempotent."""
+    admin = AdminClient(config.client_settings())
+    try:
+        existing = set(admin.list_topics(timeout=config.connect_timeout_s).topics)
+    except KafkaException as exc:
+        raise KafkaError(f"cannot reach Kafka at {config.bootstrap} to create topics") from exc
+    missing = [t for t in dict.fromkeys(topics) if t not in existing]
+    if not missing:
+        return []
+    futures = admin.create_topics([NewTopic(t, num_partitions=config.partitions,
+                                            replication_factor=config.replication_factor) for t in missing])
+    for topic, future in futures.items():
+        try:
+            future.result(timeout=30)
+        except KafkaException as exc:
+            err = exc.args[0] if exc.args else None
+            if not (isinstance(err, _RdKafkaError) and err.code() == _RdKafkaError.TOPIC_ALREADY_EXISTS):
+                raise _translate(exc, f"cannot create topic {topic}") from exc
+    return missing
+
+
+def delete_topics(config: KafkaConfig, topics: Iterable[str]) -> None:
+    """Delete topics (missing ones are ignored); for tests and benchmarks that made their own."""
+    admin = AdminClient(config.client_settings())
+    for future in admin.delete_topics(list(topics), operation_timeout=30).values():
+        try:
+            future.result(timeout=30)
+        except KafkaException as exc:
+            log.debug("delete topic: %s", exc)
+
+
+class Producer:
+    """An idempotent, ``acks=all`` producer that counts every delivery failure. A context manager.
+
+    ``produce`` never blocks longer than it takes the local queue to make room; :meth:`flush` waits until
+    every message is acknowledged or failed and raises ``KafkaError("N messages not delivered ...")``.
+    """
+
+    def __init__(self, config: KafkaConfig) -> None:
+        self.config = config
+        self._producer = _Producer(config.producer_settings())
+        # Bound methods looked up once: produce() is the per-message hot path (see bench/kafka.py).
+        self._produce, self._poll = self._producer.produce, self._producer.poll
+        self._callback = self._on_delivery
+        self.delivered = 0
+        self.failed = 0
+        self.first_error = ""
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, *exc: object) -> None:
+        if exc_type is None:
+            self.flush()
+        else:  # already failing: give queued messages a moment, report nothing more
+            self._producer.flush(min(5.0, self.config.message_timeout_s))
+
+    def _on_delivery(self, err: _RdKafkaError | None, _msg: object) -> None:
+        if err is None:
+            self.delivered += 1
+            return
+        self.failed += 1
+        if not self.first_error:
+            self.first_error = err.str()
+            log.warning("kafka delivery failed: %s", self.first_error)
+
+    def produce(self, topic: str, value: bytes, key: bytes, headers: list[tuple[str, bytes]],
+                timestamp_ms: int = 0) -> None:
+        """Queue one message (asynchronous) and serve delivery reports with ``poll(0)``.
+
+        ``timestamp_ms``: the Kafka timestamp (CreateTime); 0 = now. Waits only while the local queue is full.
+        """
+        try:
+            if timestamp_ms:
+                self._produce(topic, value, key, on_delivery=self._callback,
+                              headers=headers, timestamp=timestamp_ms)  # type: ignore[arg-type]  # list invariance
+            else:
+                self._produce(topic, value, key, on_delivery=self._callback,
+                              headers=headers)  # type: ignore[arg-type]
+        except BufferError:
+            self._produce_when_room(topic, value, key, headers, timestamp_ms)
+        except KafkaException as exc:
+            raise _translate(exc, f"cannot produce to {topic}") from exc
+        self._poll(0)
+
+    def _produce_when_room(self, topic: str, value: bytes, key: bytes, headers: list[tuple[str, bytes]],
+                           timestamp_ms: int) -> None:
+        while True:
+            self._poll(0.05)  # local queue full: let librdkafka send, then retry
+            try:
+                self._producer.produce(topic, value, key, on_delivery=self._callback,
+                                       headers=headers, timestamp=timestamp_ms)  # type: ignore[arg-type]
+                return
+            except BufferError:
+                continue
+            except KafkaException as exc:
+                raise _translate(exc, f"cannot produce to {topic}") from exc
+
+    def queued(self) -> int:
+        """Messages not yet acknowledged or failed."""
+        return len(self._producer)
+
+    def flush(self, timeout_s: float | None = None) -> None:
+        """Wait for every queued message; raise ``KafkaError`` if any is undelivered or failed."""
+        timeout = timeout_s if timeout_s is not None else self.config.message_timeout_s + 15.0
+        remaining = self._producer.flush(timeout)
+        lost = remaining + self.failed
+        if lost:
+            reason = self.first_error or f"still queued after {timeout:.0f} s"
+            raise KafkaError(f"{lost} messages not delivered to Kafka at {self.config.bootstrap}: {reason}")
+
+
+@dataclass(frozen=True, slots=True)
+class Received:
+    """One consumed message. ``receipt_ns``: wall clock (integer ns) when the poll returned it."""
+
+    topic: str
+    partition: int
+    offset: int
+    key: bytes | None
+    value: bytes
+    headers: dict[str, bytes]
+    timestamp_ms: int
+    receipt_ns: int
+
+
+Rebalance = Callable[[list[tuple[str, int]]], None]
+
+
+def _header_dict(headers: Mapping[str, str | bytes | None] | list[tuple[str, str | bytes | None]] | None,
+                 ) -> dict[str, bytes]:
+    """A message's headers by name (the last wins), values as bytes (a missing value is b"")."""
+    pairs = headers.items() if isinstance(headers, Mapping) else headers or ()
+    return {k: v.encode() if isinstance(v, str) else v or b"" for k, v in pairs}
+
+
+class Consumer:
+    """A consumer-group member that never auto-commits. A context manager (closing leaves the group)."""
+
+    def __init__(self, config: KafkaConfig, group: str, topics: list[str], *,
+                 on_assign: Rebalance | None = None, on_revoke: Rebalance | None = None) -> None:
+        self.config = config
+        settings = {**config.client_settings(), "group.id": group, "enable.auto.commit": False,
+                    "auto.offset.reset": "earliest", "enable.partition.eof": False,
+                    "session.timeout.ms": int(SESSION_TIMEOUT_S * 1000), "heartbeat.interval.ms": 1_000,
+                    "fetch.wait.max.ms": 100}
+        self._consumer = _Consumer(settings)
+        self._on_assign, self._on_revoke = on_assign, on_revoke
+        self._assigned: set[tuple[str, int]] = set()
+        self._consumer.subscribe(topics, on_assign=self._assign, on_revoke=self._revoke, on_lost=self._revoke)
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _assign(self, _consumer: object, partitions: list[TopicPartition]) -> None:
+        parts = [(p.topic, p.partition) for p in partitions]
+        self._assigned.update(parts)
+        if self._on_assign:
+            self._on_assign(parts)
+
+    def _revoke(self, _consumer: object, partitions: list[TopicPartition]) -> None:
+        parts = [(p.topic, p.partition) for p in partitions]
+        if self._on_revoke:
+            self._on_revoke(parts)
+        self._assigned.difference_update(parts)
+
+    @property
+    def assignment(self) -> frozenset[tuple[str, int]]:
+        """The (topic, partition) pairs this member owns now."""
+        return frozenset(self._assigned)
+
+    def poll(self, max_messages: int = 500, timeout_s: float = 0.1) -> list[Received]:
+        """Up to ``max_messages`` messages, waiting at most ``timeout_s`` for the first; errors are logged.
+
+        Returns as soon as one message is there (``consume(n, timeout)`` alone would wait for all ``n`` or the
+        whole timeout, adding up to ``timeout_s`` of latency), plus whatever else is already fetched.
+        """
+        try:
+            first = self._consumer.poll(timeout_s)
+            batch = [] if first is None else [first]
+            if first is not None and max_messages > 1:
+                batch += self._consumer.consume(max_messages - 1, 0)
+        except KafkaException as exc:
+            raise _translate(exc, "cannot consume") from exc
+        now = time.time_ns()
+        out: list[Received] = []
+        for msg in batch:
+            err = msg.error()
+            if err is not None:
+                if err.fatal():
+                    raise KafkaError(f"consumer failed: {err.str()}")
+                log.debug("consumer: %s", err.str())
+                continue
+            _kind, ts = msg.timestamp()
+            key, value = msg.key(), msg.value()
+            out.append(Received(msg.topic() or "", msg.partition() or 0, msg.offset() or 0,
+                                key.encode() if isinstance(key, str) else key,
+                                value.encode() if isinstance(value, str) else value or b"",
+                                _header_dict(msg.headers()), ts, now))
+        return out
+
+    def commit(self, offsets: TopicOffsets) -> None:
+        """Commit ``offsets`` synchronously (each the next offset to read); raises ``KafkaError``."""
+        if not offsets:
+            return
+        parts = [TopicPartition(t, p, o) for (t, p), o in offsets.items()]
+        try:
+            done = self._consumer.commit(offsets=parts, asynchronous=False) or []
+        except KafkaException as exc:
+            raise _translate(exc, "cannot commit offsets") from exc
+        failed = [p for p in done if p.error is not None]
+        if failed:
+            raise KafkaError(f"cannot commit offsets of {failed[0].topic}[{failed[0].partition}]: "
+                             f"{failed[0].error}")
+
+    def close(self) -> None:
+        try:
+            self._consumer.close()
+        except (KafkaException, RuntimeError) as exc:
+            log.debug("consumer close: %s", exc)
