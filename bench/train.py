@@ -5,14 +5,14 @@
 (b) train: ``Trainer`` with ``--source sim`` (policy forward passes, every tick recorded to MCAP, the PPO
     update, a checkpoint and the train_iterations row per iteration): environment steps / wall time;
     learner_overhead_ratio = time per step of (b) / time per step of (a);
-(c) PPO and LFPPO trained with the same config, alternating rounds: wall time per iteration and
+(c) PPO and LFPPO trained with the same config, one iteration of each in turn: wall time per iteration and
     lfppo_over_ppo_ratio (target <= 1.05; the paper's LFPPO took 4.46x PPO's time), plus the update alone on one
     identical batch (lfppo_over_ppo_update_ratio).
 Kafka actor-learner throughput (one and two actors) is not measured yet: its keys are absent and listed under
 ``not_measured``. The last line is JSON.
 
-    python bench/train.py            # 2 rounds x 3 iterations x 8 episodes x 300 ticks (a few minutes)
-    python bench/train.py --quick    # CI: 1 round x 1 iteration x 2 episodes x 100 ticks
+    python bench/train.py            # 6 iterations of each x 8 episodes x 300 ticks (a few minutes)
+    python bench/train.py --quick    # CI: 1 iteration of each x 2 episodes x 100 ticks
 """
 
 from __future__ import annotations
@@ -66,11 +66,21 @@ def bare_env(home: Home, scenario: str, seed: int, episodes: int, max_steps: int
     return elapsed, steps
 
 
-def train(home: Home, algo: str, scenario: str, seed: int, iterations: int, episodes: int,
-          max_steps: int) -> list[dict[str, Any]]:
-    config = TrainConfig(algo=algo, scenario=scenario, seed=seed, iterations=iterations,
-                         episodes_per_iteration=episodes, max_steps=max_steps, ppo=PPOConfig(lr=3e-4))
-    return Trainer(home, config).run().rows
+def interleaved(home: Home, scenario: str, seed: int, iterations: int, episodes: int,
+                max_steps: int) -> dict[str, list[dict[str, Any]]]:
+    """PPO and LFPPO trained side by side, one iteration of each in turn (the order alternating), so that
+    other load on the machine falls on both alike; every iteration's row, per algo."""
+    trainers = {algo: Trainer(home, TrainConfig(algo=algo, scenario=scenario, seed=seed, iterations=iterations,
+                                                episodes_per_iteration=episodes, max_steps=max_steps,
+                                                ppo=PPOConfig(lr=3e-4)))
+                for algo in ("ppo", "lfppo")}
+    rows: dict[str, list[dict[str, Any]]] = {"ppo": [], "lfppo": []}
+    for i in range(iterations):
+        for algo in ("ppo", "lfppo") if i % 2 == 0 else ("lfppo", "ppo"):
+            rows[algo].append(trainers[algo].iterate())
+    for trainer in trainers.values():
+        trainer.source.close()
+    return rows
 
 
 def update_ratio(home: Home, scenario: str, seed: int, episodes: int, max_steps: int, repeats: int) -> float:
@@ -97,33 +107,29 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=7)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    rounds, iterations, episodes, max_steps = (1, 1, 2, 100) if args.quick else (2, 3, 8, 300)
+    iterations, episodes, max_steps = (1, 2, 100) if args.quick else (6, 8, 300)
     with tempfile.TemporaryDirectory() as root:
         home = Home(Path(root)).ensure_writable()
         bare_env(home, args.scenario, args.seed, 1, 20)  # build the network, warm caches
         bare_s, bare_steps = bare_env(home, args.scenario, args.seed, episodes, max_steps)
-        walls: dict[str, list[float]] = {"ppo": [], "lfppo": []}
-        ppo_rows: list[dict[str, Any]] = []
-        for r in range(rounds):
-            for algo in ("ppo", "lfppo") if r % 2 == 0 else ("lfppo", "ppo"):
-                rows = train(home, algo, args.scenario, args.seed, iterations, episodes, max_steps)
-                walls[algo] += [float(row["wall_s"]) for row in rows]
-                ppo_rows += rows if algo == "ppo" else []
-                print(f"round {r} {algo}: " + ", ".join(f"{row['wall_s']:.2f} s ({row['env_steps']} steps)"
-                                                       for row in rows))
+        rows = interleaved(home, args.scenario, args.seed, iterations, episodes, max_steps)
         update = update_ratio(home, args.scenario, args.seed, episodes, max_steps, 1 if args.quick else 5)
+    for algo, algo_rows in rows.items():
+        print(f"{algo}: " + ", ".join(f"{r['wall_s']:.2f} s ({r['env_steps']} steps)" for r in algo_rows))
+    ppo_rows = rows["ppo"]
     bare_rate = bare_steps / bare_s
     train_steps = sum(int(row["env_steps"]) for row in ppo_rows)
     train_rate = train_steps / sum(float(row["wall_s"]) for row in ppo_rows)
     rollout_rate = train_steps / sum(float(row["rollout_s"]) for row in ppo_rows)
-    ppo_it, lfppo_it = statistics.median(walls["ppo"]), statistics.median(walls["lfppo"])
+    ppo_it = statistics.median(float(r["wall_s"]) for r in ppo_rows)
+    lfppo_it = statistics.median(float(r["wall_s"]) for r in rows["lfppo"])
     print(f"bare env {bare_rate:,.0f} steps/s; train --source sim {train_rate:,.0f} steps/s "
           f"(rollout alone {rollout_rate:,.0f}); learner overhead ratio {bare_rate / train_rate:.2f}")
     print(f"wall per iteration: ppo {ppo_it:.2f} s, lfppo {lfppo_it:.2f} s, ratio {lfppo_it / ppo_it:.3f} "
           f"(target <= 1.05; paper {PAPER_RATIO:.2f}); update alone {update:.3f}")
     print(json.dumps({
         "bench": "train", "scenario": args.scenario, "quick": args.quick, "iterations": iterations,
-        "episodes_per_iteration": episodes, "max_steps": max_steps, "rounds": rounds,
+        "episodes_per_iteration": episodes, "max_steps": max_steps,
         "bare_env_steps_per_s": round(bare_rate, 1), "train_steps_per_s": round(train_rate, 1),
         "train_rollout_steps_per_s": round(rollout_rate, 1),
         "learner_overhead_ratio": round(bare_rate / train_rate, 4),

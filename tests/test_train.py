@@ -209,3 +209,16 @@ def test_demo_hook_trains_a_few_lfppo_iterations(tmp_path: Path) -> None:
     assert checkpoint.is_file() and checkpoint.name == "iter-0003.pt"
     assert load_checkpoint(checkpoint)["algo"] == "lfppo"
     assert len(lines) == 6 and "policy:" in lines[-1] and len(list(home.runs.glob("*.mcap"))) == 3
+
+
+def test_rollouts_are_indexed_and_rows_reach_the_sql_view(tmp_path: Path) -> None:
+    indexer = pytest.importorskip("drivelog.store.indexer")
+    query = pytest.importorskip("drivelog.store.query")
+    home = Home(tmp_path)
+    result = Trainer(home, replace(TINY, iterations=1), indexer=indexer.index_runs).run()
+    with query.open_store(home) as store:
+        rows = store.sql("SELECT iteration, rollout_run_ids, policy_hash FROM train_iterations").to_pylist()
+        runs = store.sql("SELECT run_id, driver_version FROM runs").to_pylist()
+    run_id = f"{result.train_run}-i0000-e00"
+    assert rows == [{"iteration": 1, "rollout_run_ids": [run_id], "policy_hash": runs[0]["driver_version"]}]
+    assert [r["run_id"] for r in runs] == [run_id]

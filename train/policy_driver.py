@@ -15,11 +15,13 @@ The driver's ``name`` is "policy" and its ``version`` the first 12 hex digits of
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any, Literal
 
 import numpy as np
 import torch
+import torch.nn.functional as F
+from torch import nn
 
 from drivelog.errors import FormatError, NotFoundError
 from drivelog.ingest.drivers import Decision
@@ -57,6 +59,7 @@ class PolicyDriver:
         self.sample_seed = int(sample_seed)
         self.version = version or state_hash(model)[:VERSION_DIGITS]
         self._generator = torch.Generator().manual_seed(episode_generator_seed(self.sample_seed, 0))
+        self._actor, self._critic = _tanh_mlp(model.actor), _tanh_mlp(model.critic)
 
     def reset(self, episode_seed: int) -> None:
         """Reseed the sampling generator for the episode with SUMO seed ``episode_seed``."""
@@ -66,8 +69,8 @@ class PolicyDriver:
     def act(self, ego: Ego) -> Decision:
         """The action at ``ego.obs`` (read as float32, as recorded) with its log-prob (nats) and value."""
         obs = torch.from_numpy(np.asarray(ego.obs, dtype=np.float32))
-        value = float(self.model.critic(obs)[0])
-        logits = self.model.actor(obs)
+        value = float(self._critic(obs)[0])
+        logits = self._actor(obs)
         if self.mode == "greedy":
             return Decision(int(logits.argmax()), 0.0, value, self.policy_version)
         # Categorical's maths (log-softmax, then a multinomial draw from the probabilities) without its
@@ -79,7 +82,27 @@ class PolicyDriver:
     @torch.no_grad()
     def value_of(self, obs: np.ndarray) -> float:
         """V(obs) for one float32 observation [OBS_DIM] (the bootstrap value of a truncated episode)."""
-        return float(self.model.critic(torch.from_numpy(np.asarray(obs, dtype=np.float32)))[0])
+        return float(self._critic(torch.from_numpy(np.asarray(obs, dtype=np.float32)))[0])
+
+
+def _tanh_mlp(seq: nn.Sequential) -> Callable[[torch.Tensor], torch.Tensor]:
+    """``seq``'s forward pass as plain ``F.linear``/``tanh`` calls on its own weights: the same operations, so
+    bit-identical results, without nn.Module's per-call overhead (half the cost at one row per tick).
+    Falls back to ``seq`` itself for any other layout than Linear, Tanh, ..., Linear."""
+    modules = list(seq)
+    linear = modules[::2]
+    if not (all(isinstance(m, nn.Linear) for m in linear) and all(isinstance(m, nn.Tanh) for m in modules[1::2])
+            and len(modules) % 2 == 1):
+        return seq
+    layers: list[tuple[torch.Tensor, torch.Tensor]] = [(m.weight, m.bias) for m in linear]  # type: ignore[misc]
+    last_weight, last_bias = layers[-1]
+
+    def forward(x: torch.Tensor) -> torch.Tensor:
+        for weight, bias in layers[:-1]:
+            x = torch.tanh(F.linear(x, weight, bias))
+        return F.linear(x, last_weight, last_bias)
+
+    return forward
 
 
 def model_from_state(state: Mapping[str, torch.Tensor], hidden: int) -> ActorCritic:
