@@ -3,8 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import time
 
 from drivelog.cli import add_home, resolve_home
+
+FINAL_QUERY = ("SELECT iteration, round(return_mean, 2) AS return_mean, round(success_rate, 2) AS success, "
+               "round(entropy, 3) AS entropy, round(steps_per_s) AS steps_per_s FROM train_iterations "
+               "ORDER BY iteration")
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -19,7 +24,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run drivelog's main job end to end on embedded defaults (no Kafka).
+    """Run drivelog's main job end to end on embedded defaults (no Kafka):
+    record -> index -> train (LFPPO) -> eval -> view (rerun .rrd) -> sql.
 
     examples:
       drivelog demo
@@ -28,9 +34,13 @@ def run(args: argparse.Namespace) -> int:
     from drivelog.ingest.drivers import make_driver
     from drivelog.ingest.recorder import Recorder, RunConfig
     from drivelog.store.home import Home
+    from drivelog.store.indexer import index_runs
 
     from drivelog.commands._wiring import episode_line, progress
+    from drivelog.commands.index import demo_index_and_query
+    from drivelog.commands.view import demo_view
 
+    started = time.perf_counter()
     home = Home(resolve_home(args.home)).ensure_writable()
     print(f"drivelog demo: data home {home.root.resolve()}")
     config = RunConfig(scenario=args.scenario, driver="idm", seed=args.seed, episodes=args.episodes)
@@ -41,5 +51,43 @@ def run(args: argparse.Namespace) -> int:
           f"{summary.actor_states} actor states -> {summary.path}")
     for ep in summary.episodes:
         print(f"   {episode_line(ep)}")
-    print(f"   check it:  drivelog doctor {summary.path}")
+    _show(demo_index_and_query(home))
+    checkpoint = _train(home, args, index_runs)
+    _evaluate(home, checkpoint, args.scenario)
+    _show([f"5. {line}" if i == 0 else f"   {line}" for i, line in enumerate(demo_view(home, summary.run_id))])
+    _final_sql(home)
+    print(f"done in {time.perf_counter() - started:.0f} s. Explore: drivelog runs --home {home.root}")
     return 0
+
+
+def _show(lines: list[str]) -> None:
+    for line in lines:
+        print(line)
+
+
+def _train(home: object, args: argparse.Namespace, indexer: object) -> object:
+    from drivelog.train.demo import demo_train
+
+    checkpoint, lines = demo_train(home, args.scenario, args.seed, indexer=indexer)  # type: ignore[arg-type]
+    _show([f"3. {line}" if i == 0 else line for i, line in enumerate(lines)])
+    return checkpoint
+
+
+def _evaluate(home: object, checkpoint: object, scenario: str) -> None:
+    try:
+        from drivelog.train.evaluate import demo_eval
+    except ImportError:
+        print("4. evaluation: not available in this build")
+        return
+    lines = demo_eval(home, checkpoint, scenario)  # type: ignore[arg-type]
+    _show([f"4. {line}" if i == 0 else f"   {line}" for i, line in enumerate(lines)])
+
+
+def _final_sql(home: object) -> None:
+    from drivelog.commands.sql import render_table
+    from drivelog.store.query import open_store
+
+    with open_store(home) as store:  # type: ignore[arg-type]
+        table = store.sql(FINAL_QUERY)
+    print(f"6. SQL over the training run: {FINAL_QUERY}")
+    _show([f"   {line}" for line in render_table(table, max_rows=20)])

@@ -1,0 +1,25 @@
+"""`drivelog demo` end to end on embedded defaults: every stage leaves real output behind."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from .conftest import run_cli
+
+
+@pytest.mark.slow
+def test_demo_runs_every_stage(tmp_path: Path) -> None:
+    home = tmp_path / "demo"
+    result = run_cli("demo", "--home", str(home), "--episodes", "1", "--quiet",
+                     env={"RERUN": "on", "RERUN_ANALYTICS": "false"}, timeout=600)
+    assert result.returncode == 0, result.stderr[-2000:]
+    out = result.stdout
+    for stage in ("1. recorded run", "2. indexed 1 recording", "3. trained", "5. wrote rerun recording",
+                  "6. SQL over the training run"):
+        assert stage in out, out
+    assert len(list((home / "runs").glob("*.mcap"))) >= 2  # the idm run plus the training rollouts
+    assert list((home / "rerun").glob("*.rrd"))
+    assert list((home / "checkpoints").rglob("iter-0003.pt"))
+    assert "(3 rows)" in out.split("6. SQL over the training run")[1]
