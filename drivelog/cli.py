@@ -37,6 +37,17 @@ COMMAND_MODULES = (
     "demo",
 )
 
+DESCRIPTION = ("drivelog: record SUMO driving sessions at 20 Hz to MCAP and Kafka, query them with SQL, replay "
+               "them, train PPO/LFPPO from the stream, and inspect them in rerun.")
+EPILOG = """examples:
+  drivelog demo                                    the whole loop on embedded defaults
+  drivelog record --scenario urban --driver idm --episodes 3 --seed 7
+  drivelog index && drivelog sql "SELECT outcome, count(*) FROM episodes GROUP BY 1"
+  drivelog train --algo lfppo --scenario urban --iterations 10 --seed 1
+  drivelog view RUN_ID
+
+every command takes --home DIR (else $DRIVELOG_HOME, else ./drivelog-data); 'drivelog COMMAND -h' for more."""
+
 HOME_ENV = "DRIVELOG_HOME"
 DEFAULT_HOME = "drivelog-data"
 
@@ -60,7 +71,8 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="drivelog", description=__doc__.splitlines()[0] if __doc__ else None)
+    parser = _Parser(prog="drivelog", description=DESCRIPTION, epilog=EPILOG,
+                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--version", action="version", version=f"drivelog {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name in COMMAND_MODULES:
