@@ -24,7 +24,7 @@ import pyarrow as pa
 from drivelog.errors import FormatError
 from drivelog.store import codec
 from drivelog.store.channels import ALL_CHANNELS, TICK_S, Channel
-from drivelog.store.columns import EventColumns, make_columns
+from drivelog.store.columns import EventColumns, column_set
 from drivelog.store.metrics import EpisodeMetrics, summarize_episode
 from drivelog.store.tables import EPISODES_SCHEMA, RUNS_SCHEMA, PartWriter, part_path, rows_table
 
@@ -58,7 +58,7 @@ class RunBuilder:
         self.scenario = str(info.get("scenario", "unknown"))
         self.batch_ticks = batch_ticks
         self.tables = tables
-        self.columns = {c: make_columns(c, self.run_id) for c in ALL_CHANNELS}
+        self.columns = column_set(self.run_id)
         self.writers = {c: PartWriter(tables / part_path(c, self.scenario, self.run_id, sha256), c)
                         for c in ALL_CHANNELS}
         self._add = {c.topic: self.columns[c].add for c in ALL_CHANNELS}
@@ -85,7 +85,8 @@ class RunBuilder:
             if len(cols) or channel is Channel.EGO:
                 batch = cols.take()
                 if channel is Channel.EGO:
-                    self._metrics.append({n: batch.column(n).to_numpy(zero_copy_only=False) for n in _METRIC_COLUMNS})
+                    self._metrics.append({n: batch.column(n).to_numpy(zero_copy_only=False)
+                                          for n in _METRIC_COLUMNS})
                 self.writers[channel].write(batch)
         self._ego_pending = 0
 
@@ -138,7 +139,8 @@ class RunBuilder:
         info = self.info
         t0, t1 = int(s["sim_time_ns"][0]), int(s["sim_time_ns"][-1])
         return {
-            "run_id": self.run_id, "scenario": self.scenario, "run_seed": info.get("seed"), "episode": episode,
+            "run_id": self.run_id, "scenario": self.scenario, "run_seed": info.get("seed"),
+            "episode": episode,
             "seed": detail.get("seed"), "driver": info.get("driver"), "driver_name": info.get("driver_name"),
             "driver_version": _text(info.get("driver_version")),
             "policy_version": int(s["policy_version"].max()), "ego_from": detail.get("ego_from"),
@@ -166,7 +168,8 @@ class RunBuilder:
             "driver_version": _text(info.get("driver_version")), "episodes_planned": info.get("episodes"),
             "episodes": episodes, "complete": complete, "recovered": recovered, "ticks": ticks,
             "actor_states": actor_states, "messages": self.messages, "max_steps": session.get("max_steps"),
-            "created_at": int(created) // 1000 if isinstance(created, int) else None, "host": info.get("host"),
+            "created_at": int(created) // 1000 if isinstance(created, int) else None,
+            "host": info.get("host"),
             "sumo_version": _text(info.get("sumo_version")),
             "drivelog_version": _text(info.get("drivelog_version")),
             "format_version": _text(info.get("format_version")), "network_sha256": network.get("sha256"),
@@ -183,7 +186,8 @@ def _by_episode(batches: list[dict[str, np.ndarray]]) -> dict[int, dict[str, np.
     cols = {n: v[order] for n, v in cols.items()}
     episodes, first = np.unique(cols["episode"], return_index=True)
     bounds = list(first) + [len(order)]
-    return {int(ep): {n: v[bounds[i]:bounds[i + 1]] for n, v in cols.items()} for i, ep in enumerate(episodes)}
+    return {int(ep): {n: v[bounds[i]:bounds[i + 1]] for n, v in cols.items()}
+            for i, ep in enumerate(episodes)}
 
 
 def _json(text: str) -> dict[str, Any]:

@@ -95,8 +95,8 @@ class CatalogWriter:
         order = "run_id, episode" if table == "episodes" else _KEYS[table]
         return self.con.sql(f"SELECT * FROM {table} ORDER BY {order}").to_arrow_table()
 
-    def commit(self, new: dict[str, pa.Table], *, drop_runs: set[str] = frozenset(),  # type: ignore[assignment]
-               drop_paths: set[str] = frozenset()) -> int:  # type: ignore[assignment]
+    def commit(self, new: dict[str, pa.Table], *, drop_runs: frozenset[str] | set[str] = frozenset(),
+               drop_paths: frozenset[str] | set[str] = frozenset()) -> int:
         """Replace rows in one transaction: for each table, rows whose key is in ``new`` (or in the drop sets)
         are deleted and ``new``'s rows inserted. Returns the new generation."""
         con = self.con
@@ -135,7 +135,7 @@ def _first_line(exc: BaseException) -> str:
 # ------------------------------------------------------------------------------------------------ readers
 @dataclass(frozen=True, kw_only=True)
 class ViewSpec:
-    """Where a view reads from: Parquet files (absolute paths), or nothing yet (an empty view of ``schema``)."""
+    """Where a view reads: Parquet files (absolute paths), or none yet (an empty view of ``schema``)."""
 
     schema: pa.Schema
     """Columns of the empty view when there are no files."""
@@ -158,8 +158,9 @@ def _view_sql(name: str, spec: ViewSpec) -> str:
         return f"CREATE VIEW {name} AS SELECT {select} LIMIT 0"
     files = "[" + ", ".join(_sql_string(f) for f in spec.files) + "]"
     if spec.hive:
-        return (f"CREATE VIEW {name} AS SELECT run_id, scenario, * EXCLUDE (run_id, scenario) FROM read_parquet("
-                f"{files}, hive_partitioning = true, hive_types = {{'scenario': VARCHAR}}, union_by_name = true)")
+        return (f"CREATE VIEW {name} AS SELECT run_id, scenario, * EXCLUDE (run_id, scenario) "
+                f"FROM read_parquet({files}, hive_partitioning = true, hive_types = {{'scenario': VARCHAR}}, "
+                f"union_by_name = true)")
     return f"CREATE VIEW {name} AS SELECT * FROM read_parquet({files}, union_by_name = true)"
 
 

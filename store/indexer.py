@@ -59,8 +59,9 @@ class IndexConfig:
     """How long to wait for another index of the same data home to finish (s)."""
     batch_ticks: int = 2048
     """Ticks decoded per Arrow batch (memory per channel ~ batch × actors per tick)."""
-    commit_interval_s: float = 1.0
-    """Publish a new generation at most this often while indexing many files (s); always at the end."""
+    commit_interval_s: float = 5.0
+    """Publish a new generation at most this often while indexing many files (s); always at the end. A
+    commit costs ~0.2 s (open catalog.duckdb, one transaction, three snapshots, the manifest)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -106,7 +107,7 @@ FileCallback = Callable[[FileResult], None]
 
 @contextmanager
 def index_lock(home: Home, timeout_s: float) -> Iterator[None]:
-    """Hold ``<home>/.index.lock`` (one index per data home); raises :class:`StoreError` after ``timeout_s``."""
+    """Hold ``<home>/.index.lock`` (one index per data home); :class:`StoreError` after ``timeout_s``."""
     home.root.mkdir(parents=True, exist_ok=True)
     with open(home.root / ".index.lock", "a+") as f:
         deadline = time.monotonic() + timeout_s
@@ -239,7 +240,8 @@ def _index_file(home: Home, path: Path, state: _State, config: IndexConfig) -> F
     except FileNotFoundError:
         return FileResult(path=path, status="failed", message=f"no such file: {path}")
     known = state.files.get(key)
-    if known and not config.force and (known["size_bytes"], known["mtime_ns"]) == (stat.st_size, stat.st_mtime_ns):
+    same_stat = known and (known["size_bytes"], known["mtime_ns"]) == (stat.st_size, stat.st_mtime_ns)
+    if known and same_stat and not config.force:
         return _unchanged(path, known, stat)
     try:
         sha = _sha256(path)
@@ -271,7 +273,8 @@ def _unchanged(path: Path, known: dict[str, Any], stat: os.stat_result) -> FileR
 
 
 def _incomplete_message(built: BuiltRun) -> str:
-    dropped = f"; dropped the unfinished episode(s) {built.dropped_episodes}" if built.dropped_episodes else ""
+    dropped = (f"; dropped the unfinished episode(s) {built.dropped_episodes}"
+               if built.dropped_episodes else "")
     return f"incomplete recording: indexed {built.episodes.num_rows} complete episode(s){dropped}"
 
 

@@ -24,7 +24,7 @@ MAGIC = b"\x89MCAP0\r\n"
 _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_DATA_END, _OP_FOOTER = 0x04, 0x05, 0x06, 0x0F, 0x02
 _RECORD = struct.Struct("<BQ")  # opcode, record length
 _MESSAGE = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
-_CHUNK = struct.Struct("<QQQII")  # start time, end time, uncompressed size, uncompressed crc, compression length
+_CHUNK = struct.Struct("<QQQII")  # start, end time, uncompressed size and crc, compression name length
 _U16, _U32 = struct.Struct("<H"), struct.Struct("<I")
 
 
@@ -48,18 +48,6 @@ def _channel_topic(body: bytes) -> tuple[int, str]:
     return channel_id, body[8:8 + length].decode()
 
 
-def _records(buf: bytes) -> Iterator[tuple[int, int, int]]:
-    """(opcode, body start, body end) of the records in ``buf`` (a chunk's records)."""
-    pos, end = 0, len(buf)
-    while pos < end:
-        opcode, length = _RECORD.unpack_from(buf, pos)
-        pos += 9
-        yield opcode, pos, pos + length
-        pos += length
-    if pos != end:
-        raise FormatError("a record runs past the end of its chunk")
-
-
 def _chunk_messages(body: bytes, topics: dict[int, str]) -> Iterator[tuple[str, int, bytes]]:
     _start, _end, size, crc, clen = _CHUNK.unpack_from(body, 0)
     compression = body[32:32 + clen].decode()
@@ -68,14 +56,19 @@ def _chunk_messages(body: bytes, topics: dict[int, str]) -> Iterator[tuple[str, 
     records = _decompress(compression, body[pos + 8:pos + 8 + rlen], size)
     if len(records) != size or (crc and zlib.crc32(records) != crc):
         raise FormatError("a chunk's CRC or size does not match its records")
-    unpack = _MESSAGE.unpack_from
-    for opcode, start, end in _records(records):
+    unpack, record = _MESSAGE.unpack_from, _RECORD.unpack_from
+    pos = 0
+    while pos < size:
+        opcode, length = record(records, pos)
+        start, pos = pos + 9, pos + 9 + length
         if opcode == _OP_MESSAGE:
             channel_id, _seq, log_time, _pub = unpack(records, start)
-            yield topics[channel_id], log_time, records[start + 22:end]
+            yield topics[channel_id], log_time, records[start + 22:pos]
         elif opcode == _OP_CHANNEL:
-            cid, topic = _channel_topic(records[start:end])
+            cid, topic = _channel_topic(records[start:pos])
             topics[cid] = topic
+    if pos != size:
+        raise FormatError("a record runs past the end of its chunk")
 
 
 def scan_messages(path: Path) -> Iterator[tuple[str, int, bytes]]:

@@ -7,13 +7,13 @@
     with open_store("drivelog-data") as store:
         table = store.sql("SELECT outcome, count(*) AS n FROM episodes GROUP BY outcome")  # pyarrow.Table
         ego = store.table("ego")                       # a whole view as Arrow
-        rel = store.relation("actors")                 # a lazy DuckDB relation (filter/aggregate, then .arrow())
+        rel = store.relation("actors")                 # a lazy DuckDB relation (.filter(), .aggregate())
 
-Views: ``runs``, ``episodes``, ``files`` (catalog), ``ego``, ``actors``, ``tls``, ``events`` (one row per record,
-with ``run_id`` and ``scenario``), ``train_iterations`` and ``evaluations`` (whatever Parquet files trainers
-and evaluators left under ``tables/``; empty until then). A :class:`Store` reads the generation published
-when it was opened (or last :meth:`Store.refresh`-ed); it never opens ``catalog.duckdb``, so it works while
-an index runs.
+Views: ``runs``, ``episodes``, ``files`` (catalog), ``ego``, ``actors``, ``tls``, ``events`` (one row per
+record, with ``run_id`` and ``scenario``), ``train_iterations`` and ``evaluations`` (whatever Parquet files
+trainers and evaluators left under ``tables/``; empty until then). A :class:`Store` reads the generation
+published when it was opened (or last :meth:`Store.refresh`-ed); it never opens ``catalog.duckdb``, so it
+works while an index runs.
 """
 
 from __future__ import annotations
@@ -114,8 +114,8 @@ class Store:
         tables = self.home.tables
         manifest = read_manifest(tables)
         if manifest is not None and manifest.store_version.split(".")[0] != STORE_VERSION.split(".")[0]:
-            raise StoreError(f"the store in {self.home.root} has version {manifest.store_version}, this drivelog "
-                             f"reads {STORE_VERSION}; run: drivelog index --force")
+            raise StoreError(f"the store in {self.home.root} has version {manifest.store_version}, this "
+                             f"drivelog reads {STORE_VERSION}; run: drivelog index --force")
         self.generation = manifest.generation if manifest else 0
         specs: dict[str, ViewSpec] = {}
         for name in CATALOG_VIEWS:
@@ -135,7 +135,7 @@ class Store:
         return self._con
 
     def sql(self, query: str, params: list[Any] | None = None) -> pa.Table:
-        """Run one read-only statement (SELECT, WITH, EXPLAIN, DESCRIBE, SHOW, SUMMARIZE); the result as Arrow.
+        """Run one read-only statement (SELECT, WITH, EXPLAIN, DESCRIBE, SHOW, SUMMARIZE) into Arrow.
 
         ``params`` fill ``?`` placeholders. Raises :class:`UsageError` for writing or malformed SQL and
         :class:`NotFoundError` for an unknown view (the message lists the views).
@@ -156,7 +156,7 @@ class Store:
         return self.sql(f"SELECT * FROM {view}")
 
     def relation(self, view: str) -> Any:
-        """A lazy DuckDB relation over ``view`` (``.filter()``, ``.aggregate()``, ``.to_arrow_table()``...)."""
+        """A lazy DuckDB relation over ``view`` (``.filter()``, ``.aggregate()``, ``.to_arrow_table()``)."""
         self._check_view(view)
         return self.con.relation(view)
 

@@ -42,7 +42,8 @@ COMPRESSION = "zstd"
 EXTERNAL_VIEWS = ("train_iterations", "evaluations")
 """Views over Parquet files that other components write under ``tables/<view>/``."""
 
-_F64, _F32, _I32, _I64, _STR, _BOOL = pa.float64(), pa.float32(), pa.int32(), pa.int64(), pa.string(), pa.bool_()
+_F64, _F32, _I32, _I64 = pa.float64(), pa.float32(), pa.int32(), pa.int64()
+_STR, _BOOL = pa.string(), pa.bool_()
 _TS = pa.timestamp("us")
 _HEADER = [("episode", _I32), ("step", _I32), ("sim_time_ns", _I64)]
 
@@ -58,7 +59,8 @@ CHANNEL_SCHEMAS: dict[Channel, pa.Schema] = {
         ("value", _F64), ("policy_version", _I64), ("collision", _BOOL), ("emergency_brake", _BOOL),
         ("red_light", _BOOL)]),
     Channel.ACTORS: pa.schema([("run_id", _STR), *_HEADER, ("id", _STR)] + [
-        (name, _F32) for name in ("x_m", "y_m", "z_m", "speed_mps", "accel_mps2", "angle_deg", "distance_m")]),
+        (name, _F32)
+        for name in ("x_m", "y_m", "z_m", "speed_mps", "accel_mps2", "angle_deg", "distance_m")]),
     Channel.TLS: pa.schema([("run_id", _STR), *_HEADER, ("id", _STR), ("state", _STR), ("x_m", _F32),
                             ("y_m", _F32)]),
     Channel.EVENTS: pa.schema([("run_id", _STR), *_HEADER, ("kind", _STR), ("outcome", _STR),
@@ -178,7 +180,8 @@ class PartWriter:
         if self.channel is Channel.EVENTS:  # events are in time order (run_end comes after the last step)
             keys = batch.column("sim_time_ns").to_numpy()
         else:
-            keys = (batch.column("episode").to_numpy().astype(np.int64) << 32) | batch.column("step").to_numpy()
+            episode = batch.column("episode").to_numpy().astype(np.int64)
+            keys = (episode << 32) | batch.column("step").to_numpy()
         if self.sorted and (keys[0] < self._last_key or bool(np.any(np.diff(keys) < 0))):
             self.sorted = False
         self._last_key = int(keys[-1])
@@ -186,13 +189,17 @@ class PartWriter:
         self._buffered += batch.num_rows
         self.rows += batch.num_rows
         if self._buffered >= ROW_GROUP_ROWS:
-            self._drain()
+            self._drain(final=False)
 
-    def _drain(self) -> None:
+    def _drain(self, *, final: bool = True) -> None:
+        """Write the buffered rows in whole row groups (all of them when ``final``), keep the remainder."""
         if not self._buffer:
             return
         table = pa.Table.from_batches(self._buffer, self.schema)
-        self._buffer, self._buffered = [], 0
+        keep = 0 if final else table.num_rows % ROW_GROUP_ROWS
+        rest = table.slice(table.num_rows - keep)
+        table = table.slice(0, table.num_rows - keep)
+        self._buffer, self._buffered = rest.to_batches(), keep
         try:
             self._open().write_table(table, row_group_size=ROW_GROUP_ROWS)
         except (OSError, pa.ArrowException) as exc:
@@ -205,7 +212,7 @@ class PartWriter:
         return self._writer
 
     def finish(self) -> None:
-        """Write what is buffered and close the temp file (an empty part still gets a file with the schema)."""
+        """Write what is buffered and close the temp file (an empty part still gets the schema)."""
         self._drain()
         try:
             self._open().close()
@@ -277,7 +284,7 @@ def snapshot_path(table: str, generation: int) -> str:
 
 
 def garbage_collect(tables: Path, keep: set[str]) -> int:
-    """Delete our Parquet files (parts, snapshots, stale temps) that ``keep`` does not name; returns the count.
+    """Delete our Parquet files (parts, snapshots, stale temps) not named in ``keep``; returns the count.
 
     Only the channel folders and ``_catalog`` are touched; trainers' and evaluators' folders are theirs.
     """

@@ -1,4 +1,4 @@
-"""The store on real recordings: index (idempotent, incremental), episode metrics, SQL, bad input, concurrency."""
+"""The store on real recordings: index (idempotent, incremental), metrics, SQL, bad input, concurrency."""
 
 from __future__ import annotations
 
@@ -74,7 +74,8 @@ def test_index_twice_changes_nothing_and_a_new_run_is_the_only_one_read(tmp_path
     home = _home(tmp_path, recordings, "a", "b")
     first = index_runs(home)
     assert [r.status for r in first.results] == ["indexed", "indexed"] and first.exit_code == 0
-    before, parts, manifest = _contents(home), _part_stats(home), (home.tables / "_catalog/manifest.json").read_bytes()
+    manifest_path = home.tables / "_catalog/manifest.json"
+    before, parts, manifest = _contents(home), _part_stats(home), manifest_path.read_bytes()
     assert len(before["ego"]) == sum(recordings[n].ticks for n in "ab")
     assert len(before["actors"]) == sum(recordings[n].actor_states for n in "ab")
 
@@ -82,7 +83,7 @@ def test_index_twice_changes_nothing_and_a_new_run_is_the_only_one_read(tmp_path
     assert [r.status for r in second.results] == ["unchanged", "unchanged"]
     assert second.generation == first.generation
     assert _contents(home) == before and _part_stats(home) == parts
-    assert (home.tables / "_catalog/manifest.json").read_bytes() == manifest
+    assert manifest_path.read_bytes() == manifest
 
     shutil.copy2(recordings["c"].path, home.runs)
     third = index_runs(home)
@@ -150,7 +151,8 @@ def test_tables_hold_exactly_what_the_file_holds(tmp_path: Path, recordings) -> 
     assert actors["id"] == [i for r in recs for i in r.id]
     assert actors["step"] == [r.step for r in recs for _ in r.id]
     for name in codec.column_fields(Channel.ACTORS):
-        assert np.array_equal(np.array(actors[name], np.float32), np.concatenate([getattr(r, name) for r in recs]))
+        want = np.concatenate([getattr(r, name) for r in recs])
+        assert np.array_equal(np.array(actors[name], np.float32), want)
     assert tls["state"] == [s for r in decoded[Channel.TLS] for s in r.state]
     assert len(ego) == len(decoded[Channel.EGO])
     for row, rec in zip(ego, decoded[Channel.EGO]):
@@ -199,7 +201,8 @@ def test_truncated_and_foreign_files_keep_what_is_indexed(tmp_path: Path, record
 
 def _episode(home: Home, run_id: str, episode: int) -> dict[str, object]:
     with open_store(home) as store:
-        row = store.sql("SELECT * FROM episodes WHERE run_id = ? AND episode = ?", [run_id, episode]).to_pylist()[0]
+        query = "SELECT * FROM episodes WHERE run_id = ? AND episode = ?"
+        row = store.sql(query, [run_id, episode]).to_pylist()[0]
     return {k: row[k] for k in METRIC_FIELDS}
 
 
@@ -274,10 +277,12 @@ def test_python_api_views_relations_and_training_tables(indexed_home: Home, tmp_
         assert isinstance(store.sql("SELECT * FROM runs"), pa.Table)
     folder = home.tables / "train_iterations"
     folder.mkdir()
-    pq.write_table(pa.table({"train_run": ["t1"], "iteration": [0], "reward_mean": [1.5]}), folder / "t1.parquet")
+    pq.write_table(pa.table({"train_run": ["t1"], "iteration": [0], "reward_mean": [1.5]}),
+                   folder / "t1.parquet")
     pq.write_table(pa.table({"train_run": ["t2"], "iteration": [0], "entropy": [0.7]}), folder / "t2.parquet")
     with open_store(home) as store:
-        rows = store.sql("SELECT train_run, reward_mean, entropy FROM train_iterations ORDER BY 1").to_pylist()
+        table = store.sql("SELECT train_run, reward_mean, entropy FROM train_iterations ORDER BY 1")
+    rows = table.to_pylist()
     assert rows == [{"train_run": "t1", "reward_mean": 1.5, "entropy": None},
                     {"train_run": "t2", "reward_mean": None, "entropy": 0.7}]
 
@@ -285,15 +290,17 @@ def test_python_api_views_relations_and_training_tables(indexed_home: Home, tmp_
 def test_queries_work_while_another_process_indexes(tmp_path: Path, recordings) -> None:
     home = _home(tmp_path, recordings, "a", "b", "c")
     index_runs(home)
+    query = "SELECT (SELECT count(*) FROM episodes), (SELECT count(*) FROM actors)"
     with open_store(home) as store:
-        expected = store.sql("SELECT (SELECT count(*) FROM episodes), (SELECT count(*) FROM actors)").to_pylist()
-    script = ("import sys\nfrom drivelog.store.home import Home\nfrom drivelog.store.indexer import IndexConfig, "
-              "index_runs\nfrom pathlib import Path\nprint('ready', flush=True)\nfor _ in range(6):\n"
-              "    index_runs(Home(Path(sys.argv[1])), config=IndexConfig(force=True, commit_interval_s=0))\n")
+        expected = store.sql(query).to_pylist()
+    script = ("import sys\nfrom pathlib import Path\nfrom drivelog.store.home import Home\n"
+              "from drivelog.store.indexer import IndexConfig, index_runs\nprint('ready', flush=True)\n"
+              "for _ in range(6):\n"
+              "    index_runs(Home(Path(sys.argv[1])),\n"
+              "               config=IndexConfig(force=True, commit_interval_s=0))\n")
     proc = subprocess.Popen([sys.executable, "-c", script, str(home.root)], stdout=subprocess.PIPE, text=True)
     assert proc.stdout is not None and proc.stdout.readline().strip() == "ready"
     seen, cli_runs = [], 0
-    query = "SELECT (SELECT count(*) FROM episodes), (SELECT count(*) FROM actors)"
     while proc.poll() is None:
         with open_store(home) as store:
             seen.append(store.sql(query).to_pylist())
@@ -302,7 +309,7 @@ def test_queries_work_while_another_process_indexes(tmp_path: Path, recordings) 
             assert cli.returncode == 0, cli.stderr
             cli_runs += 1
     assert proc.wait() == 0
-    assert len(seen) >= 3 and all(s == expected for s in seen)  # every generation complete, never a half state
+    assert len(seen) >= 3 and all(s == expected for s in seen)  # every generation whole, never half
 
 
 def test_sql_works_while_the_catalog_file_is_locked(indexed_home: Home) -> None:
@@ -321,7 +328,8 @@ def test_index_cli_lines_and_demo_hook(tmp_path: Path, recordings) -> None:
     home = _home(tmp_path, recordings, "a")
     cli = run_cli("index", "--home", str(home.root))
     assert cli.returncode == 0, cli.stderr
-    assert cli.stdout.splitlines()[0].startswith(f"indexed    {home.run_file('run-a')}  run run-a: 2 episode(s)")
+    first = cli.stdout.splitlines()[0]
+    assert first.startswith(f"indexed    {home.run_file('run-a')}  run run-a: 2 episode(s)")
     shutil.copy2(recordings["b"].path, home.runs)
     lines = demo_index_and_query(home)
     assert lines[0].startswith("2. indexed 2 recording(s): 2 new episode(s)")
@@ -345,8 +353,10 @@ def test_another_index_of_the_same_home_waits(tmp_path: Path) -> None:
 
     home = Home(tmp_path / "h")
     home.runs.mkdir(parents=True)
-    script = ("import sys, time\nfrom pathlib import Path\nfrom drivelog.store.home import Home\nfrom drivelog.store.indexer import index_lock"
-              "\nwith index_lock(Home(Path(sys.argv[1])), 5):\n    print('held', flush=True)\n    time.sleep(3)\n")
+    script = ("import sys, time\nfrom pathlib import Path\nfrom drivelog.store.home import Home\n"
+              "from drivelog.store.indexer import index_lock\n"
+              "with index_lock(Home(Path(sys.argv[1])), 5):\n"
+              "    print('held', flush=True)\n    time.sleep(3)\n")
     proc = subprocess.Popen([sys.executable, "-c", script, str(home.root)], stdout=subprocess.PIPE, text=True,
                             env={**os.environ})
     assert proc.stdout is not None and proc.stdout.readline().strip() == "held"

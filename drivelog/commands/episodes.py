@@ -49,8 +49,8 @@ def run(args: argparse.Namespace) -> int:
         conditions.append(f"({args.where})")
     where = f"WHERE {' AND '.join(conditions)}" if conditions else ""
     with open_store(Home(resolve_home(args.home))) as store:
-        if args.run and not store.sql("SELECT count(*) AS n FROM runs WHERE run_id = ? OR starts_with(run_id, ?)",
-                                      [args.run, args.run]).column(0)[0].as_py():
+        known = "SELECT count(*) AS n FROM runs WHERE run_id = ? OR starts_with(run_id, ?)"
+        if args.run and not store.sql(known, [args.run, args.run]).column(0)[0].as_py():
             raise NotFoundError(f"no indexed run {args.run!r} (see drivelog runs)", flag="--run")
         table = store.sql(f"SELECT {COLUMNS} FROM episodes {where} ORDER BY run_id, episode", params or None)
     emit(table, fmt, args.out, args.max_rows)

@@ -47,7 +47,8 @@ def run(args: argparse.Namespace) -> int:
         raise NotFoundError(f"no data home at {home.root} (record a run first, or pass files)", flag="--home")
     files = find_files(home, args.paths or None)
     if not files:
-        print(f"nothing to index: no recordings in {home.runs if not args.paths else ' '.join(map(str, args.paths))}")
+        where = " ".join(map(str, args.paths)) if args.paths else home.runs
+        print(f"nothing to index: no recordings in {where}")
         return 0
     with _Progress(files, args.quiet) as bar:
         report = index_runs(home, files, IndexConfig(force=args.force), on_file=bar.on_file)

@@ -1,4 +1,4 @@
-"""``drivelog sql``: one read-only SQL statement over the store's views; results as a table, CSV, JSON or Parquet.
+"""``drivelog sql``: one read-only SQL statement over the store's views, as a table, CSV, JSON or Parquet.
 
 Also the output helpers that ``drivelog runs`` and ``drivelog episodes`` share.
 """
@@ -97,7 +97,8 @@ def _write(table: Any, fmt: str, stream: TextIO, max_rows: int) -> None:
     if fmt == "csv":
         _csv(table, stream)
     elif fmt == "json":
-        stream.writelines(json.dumps({k: _json_value(v) for k, v in row.items()}) + "\n" for row in table.to_pylist())
+        stream.writelines(json.dumps({k: _json_value(v) for k, v in row.items()}) + "\n"
+                          for row in table.to_pylist())
     else:
         stream.writelines(line + "\n" for line in render_table(table, max_rows=max_rows))
 

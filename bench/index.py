@@ -1,0 +1,211 @@
+"""Store benchmark: indexing throughput next to a bare MCAP read-and-decode of the same files, then queries.
+
+(a) bare: the ``mcap`` library's reader (file order, CRCs checked) and ``codec.decode`` of every message;
+(b) drivelog: ``index_runs`` of the same files into a fresh data home (sha256, read, decode into Arrow
+    columns, Parquet parts, episode metrics, catalog commit, manifest);
+(c) drivelog's read-and-decode alone (``mcap_scan`` + the column decoders, no Parquet) to show where (b)'s
+    time goes.
+Rounds alternate a, b and c; the best round of each counts. Then, on the indexed store: the episode-summary
+query over every episode (cold: a fresh ``open_store``; warm: again) and a jerk window query over every actor
+row (lag over each vehicle's acceleration), with rows/s. The last line is JSON (ratio = time per actor state
+of b / a; target <= 1.5 and >= 1M actor-states/s).
+
+The store is recorded once (urban, idm; runs of many short episodes, two recorder processes at a time) into
+``--cache`` (default ``~/.cache/drivelog/bench-index``) and reused by later runs.
+
+    python bench/index.py                 # 10 runs x 100 episodes x 100 ticks (~7.8M actor rows)
+    python bench/index.py --quick         # CI: 2 runs x 10 episodes x 40 ticks
+    python bench/index.py --record-only   # only make (or check) the cached recordings
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from pathlib import Path
+
+from mcap.reader import make_reader
+
+from drivelog.store import codec
+from drivelog.store.channels import Channel
+from drivelog.store.columns import column_set
+from drivelog.store.home import Home
+from drivelog.store.indexer import index_runs
+from drivelog.store.mcap_scan import scan_messages
+from drivelog.store.query import open_store
+
+SUMMARY_QUERY = """
+SELECT scenario, driver, outcome, ttc_class, count(*) AS episodes,
+       avg(min_ttc_s) FILTER (WHERE isfinite(min_ttc_s)) AS mean_min_ttc_s,
+       avg(mean_abs_jerk_mps3) AS mean_abs_jerk_mps3, quantile_cont(p95_abs_jerk_mps3, 0.95) AS p95_jerk_mps3,
+       sum(emergency_brakes) AS emergency_brakes, sum(red_light_violations) AS red_lights,
+       avg(route_completion) AS route_completion, avg(mean_speed_mps) AS mean_speed_mps,
+       avg(reward_sum) AS reward
+FROM episodes GROUP BY ALL ORDER BY ALL
+"""
+WINDOW_QUERY = """
+WITH jerk AS (
+  SELECT (accel_mps2 - lag(accel_mps2) OVER w) / 0.05 AS jerk_mps3
+  FROM actors WINDOW w AS (PARTITION BY run_id, episode, id ORDER BY step))
+SELECT count(*) AS rows, avg(abs(jerk_mps3)) AS mean_abs_jerk_mps3, max(abs(jerk_mps3)) AS max_abs_jerk_mps3,
+       count(*) FILTER (WHERE abs(jerk_mps3) > 10) AS harsh
+FROM jerk
+"""
+
+
+def record_one(cache: str, seed: int, episodes: int, max_steps: int) -> str:
+    """One recorder process: a run of ``episodes`` short urban episodes (idm) into ``cache``."""
+    from drivelog.ingest.drivers import make_driver
+    from drivelog.ingest.recorder import Recorder, RunConfig
+    from drivelog.ingest.session import SessionConfig
+
+    config = RunConfig(scenario="urban", driver="idm", seed=seed, episodes=episodes,
+                       session=SessionConfig(max_steps=max_steps),
+                       run_id=f"bench-s{seed}-{episodes}x{max_steps}")
+    summary = Recorder(Home(Path(cache)), config, make_driver("idm")).record()
+    return str(summary.path)
+
+
+def ensure_store(cache: Path, runs: int, episodes: int, max_steps: int) -> list[Path]:
+    """The benchmark's recordings, made once (at most two recorder processes at a time) and reused."""
+    home = Home(cache)
+    wanted = [home.run_file(f"bench-s{seed}-{episodes}x{max_steps}") for seed in range(1, runs + 1)]
+    missing = [seed for seed, path in zip(range(1, runs + 1), wanted) if not path.exists()]
+    if missing:
+        print(f"recording {len(missing)} run(s) of {episodes} x {max_steps} ticks into {cache} (once)",
+              flush=True)
+        started = time.perf_counter()
+        with ProcessPoolExecutor(max_workers=2, mp_context=get_context("spawn")) as pool:
+            for path in pool.map(record_one, [str(cache)] * len(missing), missing, [episodes] * len(missing),
+                                 [max_steps] * len(missing)):
+                print(f"  recorded {path}", flush=True)
+        print(f"  {time.perf_counter() - started:.0f} s", flush=True)
+    return wanted
+
+
+def bare_read_decode(files: list[Path]) -> tuple[float, int]:
+    """Seconds and actor states for the mcap library's reader plus codec.decode of every message."""
+    started, actors = time.perf_counter(), 0
+    for path in files:
+        with open(path, "rb") as f:
+            reader = make_reader(f, validate_crcs=True)
+            for _schema, channel, message in reader.iter_messages(log_time_order=False):
+                record = codec.decode(Channel(channel.topic), message.data)
+                if isinstance(record, codec.Actors):
+                    actors += len(record.id)
+    return time.perf_counter() - started, actors
+
+
+def drivelog_decode(files: list[Path]) -> tuple[float, int]:
+    """Seconds and actor states for drivelog's scan and column decoders alone (no Parquet, no catalog)."""
+    started, actors = time.perf_counter(), 0
+    for path in files:
+        columns = {c.topic: cols for c, cols in column_set(path.stem).items()}
+        ego = 0
+        for topic, _t, data in scan_messages(path):
+            columns[topic].add(data)
+            ego += topic == "ego"
+            if ego == 2048:
+                actors += sum(c.take().num_rows for t, c in columns.items() if t == "actors")
+                for t, c in columns.items():
+                    if t != "actors":
+                        c.take()
+                ego = 0
+        actors += columns["actors"].take().num_rows
+    return time.perf_counter() - started, actors
+
+
+def index_once(files: list[Path]) -> tuple[float, int, Path]:
+    root = Path(tempfile.mkdtemp(prefix="drivelog-bench-index-"))
+    started = time.perf_counter()
+    report = index_runs(Home(root), files)
+    elapsed = time.perf_counter() - started
+    assert report.exit_code == 0, [r.message for r in report.results if r.message]
+    return elapsed, report.actor_states, root
+
+
+def queries(root: Path) -> dict[str, float]:
+    started = time.perf_counter()
+    with open_store(Home(root)) as store:
+        store.sql(SUMMARY_QUERY)
+        cold = time.perf_counter() - started
+        started = time.perf_counter()
+        summary = store.sql(SUMMARY_QUERY)
+        warm = time.perf_counter() - started
+        episodes = store.sql("SELECT count(*) FROM episodes").column(0)[0].as_py()
+        started = time.perf_counter()
+        window = store.sql(WINDOW_QUERY).to_pylist()[0]
+        window_s = time.perf_counter() - started
+    print(f"episode summary over {episodes} episodes: {summary.num_rows} groups, cold {cold:.3f} s "
+          f"(open_store + query), warm {warm:.3f} s (target < 0.5 s)")
+    rows = window["rows"]
+    print(f"jerk window over {rows:,} actor rows: {window_s:.2f} s ({rows / window_s:,.0f} rows/s); "
+          f"mean |jerk| {window['mean_abs_jerk_mps3']:.2f} m/s3, {window['harsh']:,} harsh (> 10 m/s3)")
+    return {"episodes": episodes, "summary_query_cold_s": cold, "summary_query_s": warm,
+            "window_rows": rows, "window_query_s": window_s, "window_rows_per_s": rows / window_s}
+
+
+def layout(root: Path, files: list[Path]) -> dict[str, float]:
+    import pyarrow.parquet as pq
+
+    parts = [p for p in (root / "tables").rglob("*.parquet") if "_catalog" not in p.parts]
+    groups = [pq.ParquetFile(p).metadata.num_row_groups for p in parts]
+    parquet = sum(p.stat().st_size for p in parts)
+    mcap = sum(p.stat().st_size for p in files)
+    actors = [p for p in parts if p.parts[-3] == "actors"]
+    rows = sum(pq.ParquetFile(p).metadata.num_rows for p in actors)
+    print(f"layout: {len(parts)} parts, {sum(groups)} row groups, Parquet {parquet / 1e6:.1f} MB vs MCAP "
+          f"{mcap / 1e6:.1f} MB; actors {sum(p.stat().st_size for p in actors) / rows:.1f} bytes/row")
+    return {"parquet_bytes": parquet, "mcap_bytes": mcap, "parts": len(parts), "row_groups": sum(groups)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="tiny store, one round (CI)")
+    default_cache = Path(os.path.expanduser("~/.cache/drivelog/bench-index"))
+    parser.add_argument("--cache", type=Path, default=default_cache,
+                        help="where the recordings are kept (default ~/.cache/drivelog/bench-index)")
+    parser.add_argument("--rounds", type=int, default=None, help="rounds of a, b, c (default 2; quick 1)")
+    parser.add_argument("--record-only", action="store_true", help="make the cached recordings and stop")
+    args = parser.parse_args()
+    runs, episodes, max_steps = (2, 10, 40) if args.quick else (10, 100, 100)
+    rounds = args.rounds or (1 if args.quick else 2)
+    files = ensure_store(args.cache / ("quick" if args.quick else "full"), runs, episodes, max_steps)
+    if args.record_only:
+        return
+    best = {"bare": 1e9, "index": 1e9, "decode": 1e9}
+    roots: list[Path] = []
+    for r in range(rounds):
+        ta, na = bare_read_decode(files)
+        tb, nb, root = index_once(files)
+        tc, nc = drivelog_decode(files)
+        assert na == nb == nc, (na, nb, nc)
+        roots.append(root)
+        best = {k: min(best[k], t) for k, t in (("bare", ta), ("index", tb), ("decode", tc))}
+        print(f"round {r}: bare read+decode {na / ta:,.0f} actor-states/s ({ta:.2f} s), index {nb / tb:,.0f} "
+              f"actor-states/s ({tb:.2f} s), drivelog read+decode {nc / tc:,.0f} actor-states/s ({tc:.2f} s)")
+    rates = {k: na / v for k, v in best.items()}
+    ratio = best["index"] / best["bare"]
+    print(f"index {rates['index']:,.0f} actor-states/s vs bare read+decode {rates['bare']:,.0f}: "
+          f"ratio (time per actor state, index/bare) {ratio:.3f} "
+          f"(target <= 1.5, and >= 1,000,000 actor-states/s)")
+    figures = {**queries(roots[-1]), **layout(roots[-1], files)}
+    for root in roots:
+        shutil.rmtree(root, ignore_errors=True)
+    print(json.dumps({
+        "bench": "index", "quick": args.quick, "files": len(files), "actor_states": na,
+        "bare_actor_states_per_s": round(rates["bare"]), "index_actor_states_per_s": round(rates["index"]),
+        "decode_actor_states_per_s": round(rates["decode"]), "index_vs_bare_ratio": round(ratio, 4),
+        "index_vs_decode_ratio": round(best["index"] / best["decode"], 4), "target_ratio": 1.5,
+        **{k: (round(v, 4) if isinstance(v, float) else v) for k, v in figures.items()}}))
+
+
+if __name__ == "__main__":
+    main()
