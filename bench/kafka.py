@@ -30,6 +30,7 @@ import tempfile
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
@@ -49,7 +50,7 @@ from drivelog.store.home import Home
 from drivelog.store.mcap_io import RunFile
 
 WARM_UP_TICKS = 20
-"""Ticks (1 s) sent before latency counts."""
+"""Warm-up ticks (1 s) after the archiver's first receipt, before latency counts."""
 
 
 @dataclass(frozen=True)
@@ -99,7 +100,8 @@ def raw_round(kafka: KafkaConfig, stream: list[Message], run_id: str, *, headers
 
     producer = Producer({"bootstrap.servers": kafka.bootstrap, "enable.idempotence": True, "acks": "all",
                          "linger.ms": kafka.linger_ms, "compression.type": kafka.compression,
-                         "message.timeout.ms": int(kafka.message_timeout_s * 1000)})
+                         "message.timeout.ms": int(kafka.message_timeout_s * 1000),
+                         "log_level": 3})  # errors only: a fresh broker's "coordinator load" notices are noise
     names = {c: kafka.topic(c.value) for c in Channel}
     schemas = {c: codec.schema_name(c).encode() for c in Channel}
     failed = [0]
@@ -145,16 +147,37 @@ def drivelog_round(kafka: KafkaConfig, stream: list[Message], run_id: str) -> fl
         return time.perf_counter() - began
 
 
+def paced(sink: KafkaSink, ticks: list[list[Message]], done: Callable[[int], bool]) -> int:
+    """Send ticks at 20 Hz until ``done(ticks sent)`` or the ticks run out; return how many were sent."""
+    t0 = time.perf_counter()
+    for k, tick in enumerate(ticks):
+        if done(k):
+            return k
+        pause = t0 + k * 0.05 - time.perf_counter()
+        if pause > 0:
+            time.sleep(pause)
+        for m in tick:
+            sink.send(m.channel, m.record, m.payload)
+    return len(ticks)
+
+
 def latency(kafka: KafkaConfig, ticks: list[list[Message]], info: dict[str, object], home: Path,
             seconds: float) -> dict[str, float]:
-    """(c) produce -> archiver receipt latency (ms) at 20 Hz; checks the archived run is complete."""
+    """(c) produce -> archiver receipt latency (ms) at 20 Hz; checks the archived run is complete.
+
+    A warm-up run (not counted, never ended) goes first until the archiver has received messages for
+    WARM_UP_TICKS ticks: a new producer, consumer or broker still resolves metadata, PIDs and offsets.
+    """
+    run_id, warm_id = (f"bench-{kind}-{uuid.uuid4().hex[:8]}" for kind in ("latency", "warm-up"))
     samples: list[float] = []
-    warm_up = sum(len(tick) for tick in ticks[:WARM_UP_TICKS])
+    warm_received = [0]
 
     def on_receive(batch: list[Received]) -> None:
-        # the first second is left out: a new producer and consumer still resolve metadata and offsets
-        samples.extend((m.receipt_ns - int(m.headers["wall_time_ns"])) / 1e6 for m in batch
-                       if "wall_time_ns" in m.headers and int(m.headers["seq"]) > warm_up)
+        for m in batch:
+            if m.headers.get("run_id") == run_id.encode() and "wall_time_ns" in m.headers:  # not runmeta
+                samples.append((m.receipt_ns - int(m.headers["wall_time_ns"])) / 1e6)
+            elif m.headers.get("run_id") == warm_id.encode():
+                warm_received[0] += 1
 
     archiver = Archiver(Home(home), ArchiverConfig(kafka=kafka, group=f"bench-{uuid.uuid4().hex[:8]}"),
                         on_receive=on_receive)
@@ -164,18 +187,20 @@ def latency(kafka: KafkaConfig, ticks: list[list[Message]], info: dict[str, obje
     deadline = time.monotonic() + 60
     while len(archiver.assignment) < kafka.partitions * len(topics(kafka)) and time.monotonic() < deadline:
         time.sleep(0.05)
-    run_id = f"bench-latency-{uuid.uuid4().hex[:8]}"
-    n_ticks = min(len(ticks), int(seconds * 20) + WARM_UP_TICKS)
+    n_ticks = min(len(ticks), int(seconds * 20))
     with KafkaPublisher(kafka, create_topics=False) as publisher:
         sink = KafkaSink(publisher)
+        sink.start_run(warm_id, {**info, "run_id": warm_id})
+        seen_at: list[int] = []
+
+        def warmed(k: int) -> bool:
+            if warm_received[0] and not seen_at:
+                seen_at.append(k)
+            return bool(seen_at) and k - seen_at[0] >= WARM_UP_TICKS or time.monotonic() > deadline
+
+        paced(sink, ticks, warmed)
         sink.start_run(run_id, {**info, "run_id": run_id})
-        t0 = time.perf_counter()
-        for k, tick in enumerate(ticks[:n_ticks]):
-            pause = t0 + k * 0.05 - time.perf_counter()
-            if pause > 0:
-                time.sleep(pause)
-            for m in tick:
-                sink.send(m.channel, m.record, m.payload)
+        paced(sink, ticks[:n_ticks], lambda k: False)
         sink.end_run(run_id)
     out = home / "runs" / f"{run_id}.mcap"
     while not out.exists() and time.monotonic() < deadline + seconds + 60:
@@ -247,8 +272,8 @@ def main() -> None:
           f"({b * mean_bytes / 1e6:.1f} MB/s): throughput ratio b/a {ratio:.3f} (target >= 0.8)")
     print(f"(a0) raw, payload and key only (no headers) {bare:,.0f} msg/s: b/a0 {bare_ratio:.3f} "
           f"(the nine contract headers' own cost)")
-    print(f"produce -> archiver receipt at 20 Hz over {lat['ticks']:.0f} ticks ({lat['n']:.0f} messages after "
-          f"a 1 s warm-up): p50 {lat['p50_ms']:.2f} ms, p99 {lat['p99_ms']:.2f} ms, max {lat['max_ms']:.2f} ms "
+    print(f"produce -> archiver receipt at 20 Hz over {lat['ticks']:.0f} ticks ({lat['n']:.0f} messages, after "
+          f"a warm-up run): p50 {lat['p50_ms']:.2f} ms, p99 {lat['p99_ms']:.2f} ms, max {lat['max_ms']:.2f} ms "
           f"(target p99 < 20 ms)")
     print(json.dumps({"bench": "kafka", "quick": args.quick, "messages_per_round": len(stream), "rounds": rounds,
                       "mean_payload_bytes": round(mean_bytes), "actors_per_tick": round(actors),

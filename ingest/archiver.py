@@ -183,7 +183,8 @@ class Archiver:
         self._writers: dict[str, PartWriter] = {}
         self._indexes: dict[str, RunIndex] = {}
         self._done: set[str] = set()
-        self._pending: TopicOffsets = {}
+        self._pending: TopicOffsets = {}  # handled since the last commit
+        self._handled: TopicOffsets = {}  # every partition's next offset, for the final and revoke commits
         self._consumer: Consumer | None = None
         self.assignment: frozenset[tuple[str, int]] = frozenset()
 
@@ -213,7 +214,7 @@ class Archiver:
                         self._sweep()
                         last_sweep = now
                 self._sweep()
-                self._commit()
+                self._commit(final=True)
             finally:
                 self._consumer = None
                 for writer in self._writers.values():
@@ -237,7 +238,8 @@ class Archiver:
         ended: set[str] = set()
         for msg in batch:
             self.stats.consumed += 1
-            self._pending[(msg.topic, msg.partition)] = msg.offset + 1
+            partition = (msg.topic, msg.partition)
+            self._pending[partition] = self._handled[partition] = msg.offset + 1
             try:
                 channel = self._channels.get(msg.topic)
                 run_id, entry = (parse_channel_message(channel, msg) if channel is not None
@@ -282,18 +284,27 @@ class Archiver:
             return True
         return False
 
-    def _commit(self) -> None:
-        if not self._pending or self._consumer is None:
+    def _commit(self, *, final: bool = False) -> None:
+        """Commit what was spooled: asynchronously per batch (no round trip in the poll loop: a lost commit
+        only means a re-read that dedup drops), synchronously for every owned partition at the end."""
+        consumer = self._consumer
+        if consumer is None:
+            return
+        offsets = ({p: o for p, o in self._handled.items() if p in consumer.assignment} if final
+                   else self._pending)
+        if not offsets:
             return
         try:
-            self._consumer.commit(self._pending)
+            consumer.commit(offsets, asynchronous=not final)
             self._pending = {}
         except KafkaError as exc:  # spooled already: a later commit (or a re-read after restart) covers it
             log.info("commit deferred: %s", exc)
 
     def _revoked(self, partitions: list[tuple[str, int]]) -> None:
         """Rebalance: all consumed messages are spooled and synced; commit the revoked partitions now."""
-        revoked = {p: self._pending.pop(p) for p in partitions if p in self._pending}
+        revoked = {p: self._handled[p] for p in partitions if p in self._handled}
+        for p in partitions:
+            self._pending.pop(p, None)
         if revoked and self._consumer is not None:
             try:
                 self._consumer.commit(revoked)

@@ -276,6 +276,11 @@ class Received:
 Rebalance = Callable[[list[tuple[str, int]]], None]
 
 
+def _log_commit(err: _RdKafkaError | None, _partitions: list[TopicPartition]) -> None:
+    if err is not None:  # an asynchronous commit: the next one, or a re-read after a restart, covers it
+        log.info("offset commit failed: %s", err.str())
+
+
 def _header_dict(headers: Mapping[str, str | bytes | None] | list[tuple[str, str | bytes | None]] | None,
                  ) -> dict[str, bytes]:
     """A message's headers by name (the last wins), values as bytes (a missing value is b"")."""
@@ -292,7 +297,7 @@ class Consumer:
         settings = {**config.client_settings(), "group.id": group, "enable.auto.commit": False,
                     "auto.offset.reset": "earliest", "enable.partition.eof": False,
                     "session.timeout.ms": int(SESSION_TIMEOUT_S * 1000), "heartbeat.interval.ms": 1_000,
-                    "fetch.wait.max.ms": 100}
+                    "fetch.wait.max.ms": 100, "on_commit": _log_commit}
         self._consumer = _Consumer(settings)
         self._on_assign, self._on_revoke = on_assign, on_revoke
         self._assigned: set[tuple[str, int]] = set()
@@ -351,12 +356,16 @@ class Consumer:
                                 _header_dict(msg.headers()), ts, now))
         return out
 
-    def commit(self, offsets: TopicOffsets) -> None:
-        """Commit ``offsets`` synchronously (each the next offset to read); raises ``KafkaError``."""
+    def commit(self, offsets: TopicOffsets, *, asynchronous: bool = False) -> None:
+        """Commit ``offsets`` (each the next offset to read). Synchronous: waits and raises ``KafkaError``;
+        asynchronous: returns at once, a failure is only logged (``drivelog.kafka``)."""
         if not offsets:
             return
         parts = [TopicPartition(t, p, o) for (t, p), o in offsets.items()]
         try:
+            if asynchronous:
+                self._consumer.commit(offsets=parts, asynchronous=True)
+                return
             done = self._consumer.commit(offsets=parts, asynchronous=False) or []
         except KafkaException as exc:
             raise _translate(exc, "cannot commit offsets") from exc
