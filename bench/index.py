@@ -4,16 +4,19 @@
 (b) drivelog: ``index_runs`` of the same files into a fresh data home (sha256, read, decode into Arrow
     columns, Parquet parts, episode metrics, catalog commit, manifest);
 (c) drivelog's read-and-decode alone (``mcap_scan`` + the column decoders, no Parquet) to show where (b)'s
-    time goes.
-Rounds alternate a, b and c; the best round of each counts. Then, on the indexed store: the episode-summary
-query over every episode (cold: a fresh ``open_store``; warm: again) and a jerk window query over every actor
-row (lag over each vehicle's acceleration), with rows/s. The last line is JSON (ratio = time per actor state
-of b / a; target <= 1.5 and >= 1M actor-states/s).
+    time goes;
+(d) ``index_runs`` with two worker processes (``drivelog index --jobs 2``), for the throughput on both cores.
+Rounds alternate a, b, c and d; the best round of each counts (the ratio compares the single-process b).
+Then, on the indexed store: the episode-summary query over every episode (cold: a fresh ``open_store``;
+warm: again) and a jerk window query over every actor row (lag over each vehicle's acceleration), with
+rows/s. The last line is JSON (ratio = time per actor state of b / a; target <= 1.5 and >= 1M actor-states/s).
+In ``--quick`` the fixed costs (catalog, first calls, worker start-up) dominate: it only proves the script
+works.
 
 The store is recorded once (urban, idm; runs of many short episodes, two recorder processes at a time) into
 ``--cache`` (default ``~/.cache/drivelog/bench-index``) and reused by later runs.
 
-    python bench/index.py                 # 10 runs x 100 episodes x 100 ticks (~7.8M actor rows)
+    python bench/index.py                 # 10 runs x 100 episodes x 100 ticks (~7.3M actor rows)
     python bench/index.py --quick         # CI: 2 runs x 10 episodes x 40 ticks
     python bench/index.py --record-only   # only make (or check) the cached recordings
 """
@@ -36,7 +39,7 @@ from drivelog.store import codec
 from drivelog.store.channels import Channel
 from drivelog.store.columns import column_set
 from drivelog.store.home import Home
-from drivelog.store.indexer import index_runs
+from drivelog.store.indexer import IndexConfig, index_runs
 from drivelog.store.mcap_scan import scan_messages
 from drivelog.store.query import open_store
 
@@ -121,10 +124,10 @@ def drivelog_decode(files: list[Path]) -> tuple[float, int]:
     return time.perf_counter() - started, actors
 
 
-def index_once(files: list[Path]) -> tuple[float, int, Path]:
+def index_once(files: list[Path], jobs: int = 1) -> tuple[float, int, Path]:
     root = Path(tempfile.mkdtemp(prefix="drivelog-bench-index-"))
     started = time.perf_counter()
-    report = index_runs(Home(root), files)
+    report = index_runs(Home(root), files, IndexConfig(jobs=jobs))
     elapsed = time.perf_counter() - started
     assert report.exit_code == 0, [r.message for r in report.results if r.message]
     return elapsed, report.actor_states, root
@@ -180,29 +183,32 @@ def main() -> None:
     files = ensure_store(args.cache / ("quick" if args.quick else "full"), runs, episodes, max_steps)
     if args.record_only:
         return
-    best = {"bare": 1e9, "index": 1e9, "decode": 1e9}
+    best = {"bare": 1e9, "index": 1e9, "decode": 1e9, "jobs2": 1e9}
     roots: list[Path] = []
     for r in range(rounds):
         ta, na = bare_read_decode(files)
         tb, nb, root = index_once(files)
         tc, nc = drivelog_decode(files)
-        assert na == nb == nc, (na, nb, nc)
-        roots.append(root)
-        best = {k: min(best[k], t) for k, t in (("bare", ta), ("index", tb), ("decode", tc))}
+        td, nd, root2 = index_once(files, jobs=2)
+        assert na == nb == nc == nd, (na, nb, nc, nd)
+        roots += [root, root2]
+        best = {k: min(best[k], t) for k, t in (("bare", ta), ("index", tb), ("decode", tc), ("jobs2", td))}
         print(f"round {r}: bare read+decode {na / ta:,.0f} actor-states/s ({ta:.2f} s), index {nb / tb:,.0f} "
-              f"actor-states/s ({tb:.2f} s), drivelog read+decode {nc / tc:,.0f} actor-states/s ({tc:.2f} s)")
+              f"({tb:.2f} s), drivelog read+decode {nc / tc:,.0f} ({tc:.2f} s), "
+              f"index --jobs 2 {nd / td:,.0f} ({td:.2f} s)")
     rates = {k: na / v for k, v in best.items()}
     ratio = best["index"] / best["bare"]
     print(f"index {rates['index']:,.0f} actor-states/s vs bare read+decode {rates['bare']:,.0f}: "
           f"ratio (time per actor state, index/bare) {ratio:.3f} "
           f"(target <= 1.5, and >= 1,000,000 actor-states/s)")
-    figures = {**queries(roots[-1]), **layout(roots[-1], files)}
+    figures = {**queries(roots[0]), **layout(roots[0], files)}
     for root in roots:
         shutil.rmtree(root, ignore_errors=True)
     print(json.dumps({
         "bench": "index", "quick": args.quick, "files": len(files), "actor_states": na,
         "bare_actor_states_per_s": round(rates["bare"]), "index_actor_states_per_s": round(rates["index"]),
-        "decode_actor_states_per_s": round(rates["decode"]), "index_vs_bare_ratio": round(ratio, 4),
+        "decode_actor_states_per_s": round(rates["decode"]),
+        "index_jobs2_actor_states_per_s": round(rates["jobs2"]), "index_vs_bare_ratio": round(ratio, 4),
         "index_vs_decode_ratio": round(best["index"] / best["decode"], 4), "target_ratio": 1.5,
         **{k: (round(v, 4) if isinstance(v, float) else v) for k, v in figures.items()}}))
 

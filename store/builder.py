@@ -50,7 +50,7 @@ class BuiltRun:
 class RunBuilder:
     """Feeds one run's messages into its parts; :meth:`finish` commits them and returns the rows."""
 
-    def __init__(self, tables: Path, info: dict[str, Any], *, source: Path, sha256: str,
+    def __init__(self, tables: Path, info: dict[str, Any], *, source: Path, tag: str,
                  batch_ticks: int = 2048) -> None:
         self.run_id = str(info["run_id"])
         self.source = source
@@ -59,7 +59,7 @@ class RunBuilder:
         self.batch_ticks = batch_ticks
         self.tables = tables
         self.columns = column_set(self.run_id)
-        self.writers = {c: PartWriter(tables / part_path(c, self.scenario, self.run_id, sha256), c)
+        self.writers = {c: PartWriter(tables / part_path(c, self.scenario, self.run_id, tag), c)
                         for c in ALL_CHANNELS}
         self._add = {c.topic: self.columns[c].add for c in ALL_CHANNELS}
         self._metrics: list[dict[str, np.ndarray]] = []

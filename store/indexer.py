@@ -17,8 +17,10 @@ import hashlib
 import os
 import time
 from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
@@ -59,6 +61,8 @@ class IndexConfig:
     """How long to wait for another index of the same data home to finish (s)."""
     batch_ticks: int = 2048
     """Ticks decoded per Arrow batch (memory per channel ~ batch × actors per tick)."""
+    jobs: int = 1
+    """Worker processes reading files in parallel (1: read in this process)."""
     commit_interval_s: float = 5.0
     """Publish a new generation at most this often while indexing many files (s); always at the end. A
     commit costs ~0.2 s (open catalog.duckdb, one transaction, three snapshots, the manifest)."""
@@ -137,25 +141,45 @@ def find_files(home: Home, paths: Sequence[Path] | None) -> list[Path]:
 
 def index_runs(home: Home, paths: Sequence[Path] | None = None, config: IndexConfig = IndexConfig(), *,
                on_file: FileCallback | None = None) -> IndexReport:
-    """Index ``paths`` (default: every ``*.mcap`` under the home's ``runs/``) into the home's store."""
+    """Index ``paths`` (default: every ``*.mcap`` under the home's ``runs/``) into the home's store.
+
+    Files are read by ``config.jobs`` worker processes (or in this one); results are committed here, in
+    the order of the files, and ``on_file`` is called for each.
+    """
     started = time.perf_counter()
     home.tables.mkdir(parents=True, exist_ok=True)
     report = IndexReport()
     with index_lock(home, config.lock_timeout_s):
         state = _State.load(home)
-        last_publish = time.monotonic()
-        for path in find_files(home, paths):
-            result = _index_file(home, path, state, config)
-            report.results.append(result)
-            if on_file:
-                on_file(result)
-            if state.pending and time.monotonic() - last_publish >= config.commit_interval_s:
-                state.commit(home)
-                last_publish = time.monotonic()
+        files = find_files(home, paths)
+        looks = [_examine(path, state, config) for path in files]
+        todo = [(home, path, look.known_sha, config)
+                for path, look in zip(files, looks) if look.result is None]
+        with _reader(config.jobs, len(todo)) as read:
+            reads = read(todo)
+            last_publish = time.monotonic()
+            for path, look in zip(files, looks):
+                result = look.result or _settle(home, path, look, next(reads), state)
+                report.results.append(result)
+                if on_file:
+                    on_file(result)
+                if state.pending and time.monotonic() - last_publish >= config.commit_interval_s:
+                    state.commit(home)
+                    last_publish = time.monotonic()
         state.commit(home)
         report.generation = state.generation
     report.wall_s = time.perf_counter() - started
     return report
+
+
+@contextmanager
+def _reader(jobs: int, files: int) -> Iterator[Callable[[list[tuple[Any, ...]]], Iterator[_Read]]]:
+    """A function mapping :func:`_read` over argument tuples, in order: in this process or in workers."""
+    if jobs <= 1 or files <= 1:
+        yield lambda todo: (_read(*args) for args in todo)
+        return
+    with ProcessPoolExecutor(max_workers=min(jobs, files), mp_context=get_context("spawn")) as pool:
+        yield lambda todo: pool.map(_read, *zip(*todo))
 
 
 @dataclass
@@ -230,42 +254,79 @@ def _sha256(path: Path) -> str:
         return hashlib.file_digest(f, "sha256").hexdigest()
 
 
-def _index_file(home: Home, path: Path, state: _State, config: IndexConfig) -> FileResult:
-    started = time.perf_counter()
+@dataclass(frozen=True, slots=True)
+class _Look:
+    """What the catalog says about a file before reading it: a final result, or the facts to read it."""
+
+    result: FileResult | None
+    key: str = ""
+    stat: os.stat_result | None = None
+    known: dict[str, Any] | None = None
+    known_sha: str | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class _Read:
+    """What reading a file gave (in a worker process or this one)."""
+
+    sha: str
+    built: BuiltRun | None
+    error: str
+    wall_s: float
+
+
+def _examine(path: Path, state: _State, config: IndexConfig) -> _Look:
     key = str(path.resolve())
     try:
         stat = path.stat()
-        if not path.is_file():
-            raise FormatError(f"{path} is not a file")
     except FileNotFoundError:
-        return FileResult(path=path, status="failed", message=f"no such file: {path}")
+        return _Look(FileResult(path=path, status="failed", message=f"no such file: {path}"))
+    if not path.is_file():
+        return _Look(FileResult(path=path, status="failed", message=f"{path} is not a file"))
     known = state.files.get(key)
     same_stat = known and (known["size_bytes"], known["mtime_ns"]) == (stat.st_size, stat.st_mtime_ns)
     if known and same_stat and not config.force:
-        return _unchanged(path, known, stat)
+        return _Look(_unchanged(path, known, stat))
+    return _Look(None, key, stat, known, known["sha256"] if known and not config.force else None)
+
+
+def _read(home: Home, path: Path, known_sha: str | None, config: IndexConfig) -> _Read:
+    """Hash the file and, unless it is the content already indexed, build its parts and rows."""
+    started = time.perf_counter()
     try:
         sha = _sha256(path)
-        if known and not config.force and known["sha256"] == sha:  # touched, not changed
-            state.pending.append((None, {**known, "mtime_ns": stat.st_mtime_ns}, None))
-            return _unchanged(path, known, stat)
-        built = _build(home, path, sha, config)
+        built = None if sha == known_sha else _build(home, path, sha, config)
     except DrivelogError as exc:
-        return FileResult(path=path, status="failed", size_bytes=stat.st_size, message=str(exc))
+        return _Read("", None, str(exc), time.perf_counter() - started)
+    except OSError as exc:
+        return _Read("", None, f"cannot read {path}: {exc.strerror}", time.perf_counter() - started)
+    return _Read(sha, built, "", time.perf_counter() - started)
+
+
+def _settle(home: Home, path: Path, look: _Look, read: _Read, state: _State) -> FileResult:
+    """Queue what a read produced for the next commit (or report why not)."""
+    assert look.stat is not None
+    stat, known, key, built = look.stat, look.known, look.key, read.built
+    if read.error:
+        return FileResult(path=path, status="failed", size_bytes=stat.st_size, message=read.error)
+    if built is None:  # touched, not changed
+        assert known is not None
+        state.pending.append((None, {**known, "mtime_ns": stat.st_mtime_ns}, None))
+        return _unchanged(path, known, stat)
     owner = state.run_paths.get(built.run_id)
     if owner and owner != key and Path(owner).exists():
         for part in built.parts:
             (home.tables / part["path"]).unlink(missing_ok=True)
         return FileResult(path=path, status="duplicate", run_id=built.run_id, size_bytes=stat.st_size,
                           message=f"run {built.run_id} is already indexed from {owner}; skipped")
-    wall = time.perf_counter() - started
     status = "indexed" if built.complete else "incomplete"
     message = "" if built.complete else _incomplete_message(built)
-    row = _file_row(key, stat, sha, built.run_id, status, message, wall)
+    row = _file_row(key, stat, read.sha, built.run_id, status, message, read.wall_s)
     state.pending.append((built, row, known["run_id"] if known else None))
     state.files[key], state.run_paths[built.run_id] = row, key
-    episodes = built.episodes.num_rows
-    return FileResult(path=path, status=status, run_id=built.run_id, episodes=episodes, ticks=built.ticks,
-                      actor_states=built.actor_states, size_bytes=stat.st_size, wall_s=wall, message=message)
+    return FileResult(path=path, status=status, run_id=built.run_id, episodes=built.episodes.num_rows,
+                      ticks=built.ticks, actor_states=built.actor_states, size_bytes=stat.st_size,
+                      wall_s=read.wall_s, message=message)
 
 
 def _unchanged(path: Path, known: dict[str, Any], stat: os.stat_result) -> FileResult:
@@ -298,7 +359,9 @@ def _build(home: Home, path: Path, sha: str, config: IndexConfig) -> BuiltRun:
         raise
     if "run_id" not in info:
         raise FormatError(f"{path}: {RUN_METADATA} metadata has no run_id")
-    builder = RunBuilder(home.tables, info, source=path.resolve(), sha256=sha, batch_ticks=config.batch_ticks)
+    source = path.resolve()
+    tag = hashlib.sha256(f"{source}\0{sha}".encode()).hexdigest()  # place and content: copies get own parts
+    builder = RunBuilder(home.tables, info, source=source, tag=tag, batch_ticks=config.batch_ticks)
     try:
         builder.feed(messages)
         return builder.finish(complete_file=complete_file, recovered=RECOVERED_METADATA in metadata)

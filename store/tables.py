@@ -2,7 +2,7 @@
 
 Layout (``STORE_VERSION``; see ``docs/store.md``)::
 
-    tables/<channel>/scenario=<scenario>/<run_id>-<sha12>.parquet   one part per run and channel, rows in
+    tables/<channel>/scenario=<scenario>/<run_id>-<tag12>.parquet   one part per run and channel, rows in
                                                                       (episode, step) order, zstd
     tables/_catalog/{runs,episodes,files,parts}-<generation>.parquet  snapshots of the catalog tables
     tables/_catalog/manifest.json                                     what readers see: the generation, its
@@ -105,9 +105,12 @@ def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.:-]", "_", name) or "_"
 
 
-def part_path(channel: Channel, scenario: str, run_id: str, sha256: str) -> str:
-    """A part's path relative to ``tables/``: ``<channel>/scenario=<scenario>/<run_id>-<sha12>.parquet``."""
-    return f"{channel.table}/scenario={_safe(scenario)}/{_safe(run_id)}-{sha256[:12]}.parquet"
+def part_path(channel: Channel, scenario: str, run_id: str, tag: str) -> str:
+    """A part's path relative to ``tables/``: ``<channel>/scenario=<scenario>/<run_id>-<tag12>.parquet``.
+
+    ``tag`` is a hash of the run file's path and content: a changed file gets new names (its new parts are
+    written beside the old ones), and a copy of a file never writes over the parts of the original."""
+    return f"{channel.table}/scenario={_safe(scenario)}/{_safe(run_id)}-{tag[:12]}.parquet"
 
 
 def _options(schema: pa.Schema) -> dict[str, Any]:

@@ -115,6 +115,24 @@ def test_changed_file_replaces_its_run(tmp_path: Path, recordings) -> None:
     assert not any(p.exists() for p in old)  # then collected
 
 
+def test_a_copy_is_a_duplicate_and_parallel_reads_give_the_same_store(tmp_path: Path, recordings) -> None:
+    home = _home(tmp_path, recordings, "a", "b", "c")
+    shutil.copy2(home.run_file("run-a"), home.runs / "zz-copy-of-a.mcap")
+    report = index_runs(home, config=IndexConfig(jobs=2))
+    assert [r.status for r in report.results] == ["indexed", "indexed", "indexed", "duplicate"]
+    assert report.exit_code == 1 and "already indexed from" in report.results[-1].message
+    serial = _home(tmp_path / "serial", recordings, "a", "b", "c")
+    index_runs(serial)
+    got, want = _contents(home), _contents(serial)
+    assert all(got[view] == want[view] for view in VIEWS if view not in ("runs", "files"))  # paths differ
+    query = "SELECT * EXCLUDE (path) FROM runs ORDER BY run_id"
+    with open_store(home) as a, open_store(serial) as b:
+        assert a.sql(query) == b.sql(query)
+        # the original's parts survived the copy's
+        ticks = a.sql("SELECT count(*) FROM ego WHERE run_id = 'run-a'").column(0)[0].as_py()
+    assert ticks == recordings["a"].ticks
+
+
 def test_episode_table_equals_the_recorders_metrics(tmp_path: Path, recordings) -> None:
     home = _home(tmp_path, recordings, "a", "b", "c")
     index_runs(home)

@@ -20,6 +20,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("paths", nargs="*", type=Path,
                    help="run files or folders of them (default: every recording in the data home's runs/)")
     p.add_argument("--force", action="store_true", help="re-read every file, even unchanged ones")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="worker processes reading files in parallel (default 1)")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no per-file lines")
     add_home(p)
     p.set_defaults(func=run)
@@ -35,13 +37,16 @@ def run(args: argparse.Namespace) -> int:
       drivelog index
       drivelog index drivelog-data/runs/urban-idm-s7-....mcap
       drivelog index --force --home /tmp/dl
+      drivelog index --jobs 2
     Exit code 0 when every file was indexed or unchanged, 1 when one was incomplete (its complete episodes
     are indexed) or a duplicate of an indexed run, 2 when one is not a drivelog recording.
     """
-    from drivelog.errors import NotFoundError
+    from drivelog.errors import ConfigError, NotFoundError
     from drivelog.store.home import Home
     from drivelog.store.indexer import IndexConfig, find_files, index_runs
 
+    if args.jobs < 1:
+        raise ConfigError("jobs must be at least 1", flag="--jobs")
     home = Home(resolve_home(args.home))
     if not args.paths and not home.root.is_dir():
         raise NotFoundError(f"no data home at {home.root} (record a run first, or pass files)", flag="--home")
@@ -51,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"nothing to index: no recordings in {where}")
         return 0
     with _Progress(files, args.quiet) as bar:
-        report = index_runs(home, files, IndexConfig(force=args.force), on_file=bar.on_file)
+        report = index_runs(home, files, IndexConfig(force=args.force, jobs=args.jobs), on_file=bar.on_file)
     rate = report.actor_states / report.wall_s if report.wall_s else 0.0
     counts = ", ".join(f"{report.count(s)} {s}" for s in ("indexed", "unchanged", "incomplete", "duplicate",
                                                           "failed") if report.count(s))
