@@ -184,10 +184,14 @@ def main() -> None:
     if args.record_only:
         return
     best = {"bare": 1e9, "index": 1e9, "decode": 1e9, "jobs2": 1e9}
+    cpu = {"bare": 1e9, "index": 1e9}  # this process's CPU seconds: what a free core would give
     roots: list[Path] = []
     for r in range(rounds):
+        c0 = time.process_time()
         ta, na = bare_read_decode(files)
+        c1 = time.process_time()
         tb, nb, root = index_once(files)
+        cpu = {"bare": min(cpu["bare"], c1 - c0), "index": min(cpu["index"], time.process_time() - c1)}
         tc, nc = drivelog_decode(files)
         td, nd, root2 = index_once(files, jobs=2)
         assert na == nb == nc == nd, (na, nb, nc, nd)
@@ -201,6 +205,8 @@ def main() -> None:
     print(f"index {rates['index']:,.0f} actor-states/s vs bare read+decode {rates['bare']:,.0f}: "
           f"ratio (time per actor state, index/bare) {ratio:.3f} "
           f"(target <= 1.5, and >= 1,000,000 actor-states/s)")
+    print(f"per CPU second of this process: bare {na / cpu['bare']:,.0f}, index {na / cpu['index']:,.0f} "
+          f"actor-states/s (ratio {cpu['index'] / cpu['bare']:.3f}; the machine's other load does not count)")
     figures = {**queries(roots[0]), **layout(roots[0], files)}
     for root in roots:
         shutil.rmtree(root, ignore_errors=True)
@@ -209,6 +215,9 @@ def main() -> None:
         "bare_actor_states_per_s": round(rates["bare"]), "index_actor_states_per_s": round(rates["index"]),
         "decode_actor_states_per_s": round(rates["decode"]),
         "index_jobs2_actor_states_per_s": round(rates["jobs2"]), "index_vs_bare_ratio": round(ratio, 4),
+        "bare_actor_states_per_cpu_s": round(na / cpu["bare"]),
+        "index_actor_states_per_cpu_s": round(na / cpu["index"]),
+        "index_vs_bare_cpu_ratio": round(cpu["index"] / cpu["bare"], 4),
         "index_vs_decode_ratio": round(best["index"] / best["decode"], 4), "target_ratio": 1.5,
         **{k: (round(v, 4) if isinstance(v, float) else v) for k, v in figures.items()}}))
 

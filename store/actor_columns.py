@@ -27,6 +27,26 @@ class _Layout:
         self.expected = tuple(bytes([tag]) + length for tag in tags)
 
 
+class StringDictionary:
+    """A per-run dictionary of strings (vehicle ids, light ids and states): columns of indices into it are
+    cheap to build, and Parquet writes them without hashing every value again."""
+
+    def __init__(self) -> None:
+        self._index: dict[str, int] = {}
+        self.values: list[str] = []
+
+    def indices(self, texts: list[str]) -> np.ndarray:
+        """Indices of ``texts`` (new ones appended in sorted order, so the output is deterministic)."""
+        for new in sorted(set(texts).difference(self._index)):
+            self._index[new] = len(self.values)
+            self.values.append(new)
+        return np.fromiter(map(self._index.__getitem__, texts), dtype=np.int32, count=len(texts))
+
+    def column(self, indices: np.ndarray) -> pa.Array:
+        values = pa.array(self.values, pa.string())
+        return pa.DictionaryArray.from_arrays(pa.array(indices, pa.int32()), values)
+
+
 class ActorColumns:
     """Accumulates ``actors`` payloads; :meth:`take` returns them as one record batch.
 
@@ -49,17 +69,16 @@ class ActorColumns:
         self._tags = [numbers[n] << 3 | 2 for n in self._floats]
         self._ids_class = message_class(Channel.ACTORS)
         self._layouts: dict[int, _Layout] = {}
-        self._index: dict[str, int] = {}
-        self._names: list[str] = []
+        self._ids = StringDictionary()
         self._last_tail: bytes | None = None
         self._last_ids = np.zeros(0, dtype=np.int32)
         self._reset()
 
     def _reset(self) -> None:
-        self.header: list[tuple[int, int, int]] = []
+        self._ticks: list[tuple[int, int, int]] = []
         self._counts: list[int] = []
         self._sections: list[Any] = []
-        self._ids: list[np.ndarray] = []
+        self._id_indices: list[np.ndarray] = []
 
     def __len__(self) -> int:
         return len(self._counts)
@@ -91,17 +110,10 @@ class ActorColumns:
             return self._add_slow(data)
         if len(self._last_ids) != count:
             return self._add_slow(data)
-        self.header.append((episode, step, time_ns))
+        self._ticks.append((episode, step, time_ns))
         self._counts.append(count)
         self._sections.append(memoryview(data)[pos:end])
-        self._ids.append(self._last_ids)
-
-    def _indices(self, ids: list[str]) -> np.ndarray:
-        """Indices of ``ids`` in the run's id dictionary (new ids appended in sorted order: stable output)."""
-        for new in sorted(set(ids).difference(self._index)):
-            self._index[new] = len(self._names)
-            self._names.append(new)
-        return np.fromiter(map(self._index.__getitem__, ids), dtype=np.int32, count=len(ids))
+        self._id_indices.append(self._last_ids)
 
     def _parse_ids(self, tail: bytes, count: int) -> bool:
         """Cache the id list of ``tail`` if it holds nothing but ``count`` ids (our encoder's layout)."""
@@ -112,7 +124,7 @@ class ActorColumns:
         fields = msg.ListFields()
         if (fields and (len(fields) != 1 or fields[0][0].name != "id")) or len(msg.id) != count:
             return False
-        self._last_tail, self._last_ids = tail, self._indices(list(msg.id))
+        self._last_tail, self._last_ids = tail, self._ids.indices(list(msg.id))
         return True
 
     def _add_slow(self, data: bytes) -> None:
@@ -122,22 +134,22 @@ class ActorColumns:
         if any(len(c) != count for c in columns):
             raise FormatError(f"actors: columns of unequal length at episode {rec.episode} step {rec.step}")
         expected = self._layout(count).expected if count else ()
-        self.header.append((rec.episode, rec.step, rec.sim_time_ns))
+        self._ticks.append((rec.episode, rec.step, rec.sim_time_ns))
         self._counts.append(count)
         self._sections.append(b"".join(p for e, c in zip(expected, columns) for p in (e, c.tobytes())))
-        self._ids.append(self._indices(list(rec.id)))
+        self._id_indices.append(self._ids.indices(list(rec.id)))
 
     def take(self) -> pa.RecordBatch:
         counts = np.array(self._counts, dtype=np.int64)
-        header = np.array(self.header, dtype=np.int64).reshape(-1, 3)
+        header = np.array(self._ticks, dtype=np.int64).reshape(-1, 3)
         total = int(counts.sum())
-        indices = np.concatenate(self._ids) if self._ids else np.zeros(0, dtype=np.int32)
+        indices = np.concatenate(self._id_indices) if self._id_indices else np.zeros(0, dtype=np.int32)
         arrays: dict[str, pa.Array] = {
             "run_id": constant_strings(self.run_id, total),
             "episode": pa.array(np.repeat(header[:, 0].astype(np.int32), counts)),
             "step": pa.array(np.repeat(header[:, 1].astype(np.int32), counts)),
             "sim_time_ns": pa.array(np.repeat(header[:, 2], counts)),
-            "id": pa.DictionaryArray.from_arrays(pa.array(indices), pa.array(self._names, pa.string())),
+            "id": self._ids.column(indices),
         }
         for name, column in zip(self._floats, self._float_columns(counts, total)):
             arrays[name] = pa.array(column, pa.float32())

@@ -149,9 +149,13 @@ _DUCK_TYPES = {"string": "VARCHAR", "large_string": "VARCHAR", "int32": "INTEGER
                "list<item: float>": "FLOAT[]"}
 
 
+def _duck_type(kind: pa.DataType) -> str:
+    return "VARCHAR" if pa.types.is_dictionary(kind) else _DUCK_TYPES.get(str(kind), "VARCHAR")
+
+
 def _view_sql(name: str, spec: ViewSpec) -> str:
     if not spec.files:
-        columns = [(f.name, _DUCK_TYPES.get(str(f.type), "VARCHAR")) for f in spec.schema]
+        columns = [(f.name, _duck_type(f.type)) for f in spec.schema]
         if spec.hive:
             columns.insert(1, ("scenario", "VARCHAR"))
         select = ", ".join(f"CAST(NULL AS {kind}) AS {col}" for col, kind in columns)

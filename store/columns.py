@@ -26,7 +26,7 @@ import pyarrow as pa
 
 from drivelog.errors import FormatError
 from drivelog.store import codec
-from drivelog.store.actor_columns import ActorColumns
+from drivelog.store.actor_columns import ActorColumns, StringDictionary
 from drivelog.store.channels import Channel
 from drivelog.store.tables import CHANNEL_SCHEMAS, constant_strings
 from drivelog.store.wire import FLOAT, HeaderCache, message_class, varint_bytes
@@ -110,16 +110,17 @@ class TlsColumns:
         self._floats = codec.column_fields(Channel.TLS)
         self._strings = [f.name for f in self.schema
                          if f.name not in {"run_id", "episode", "step", "sim_time_ns", *self._floats}]
+        self._dictionaries = {n: StringDictionary() for n in self._strings}
         self._last_body: bytes | None = None
         self._last: list[Any] = []
         self._reset()
 
     def _reset(self) -> None:
-        self.header: list[tuple[int, int, int]] = []
+        self._ticks: list[tuple[int, int, int]] = []
         self._segments: list[list[Any]] = []  # [count, strings, floats, ticks]
 
     def __len__(self) -> int:
-        return len(self.header)
+        return len(self._ticks)
 
     def add(self, data: bytes) -> None:
         episode, step, time_ns, pos = self._headers.parse(data)
@@ -130,7 +131,7 @@ class TlsColumns:
             self._segments.append([*self._last, 1])
         else:
             rec = codec.decode(Channel.TLS, data)
-            strings = {n: pa.array(getattr(rec, n), pa.string()) for n in self._strings}
+            strings = {n: self._dictionaries[n].indices(list(getattr(rec, n))) for n in self._strings}
             floats = {n: np.ascontiguousarray(getattr(rec, n), dtype="<f4") for n in self._floats}
             count = len(rec.id)
             if any(len(v) != count for v in [*floats.values(), *strings.values()]):
@@ -140,11 +141,11 @@ class TlsColumns:
             episode, step, time_ns = rec.episode, rec.step, rec.sim_time_ns
             self._last = [count, strings, floats]
             self._segments.append([*self._last, 1])
-        self.header.append((episode, step, time_ns))
+        self._ticks.append((episode, step, time_ns))
 
     def take(self) -> pa.RecordBatch:
         counts = np.repeat([s[0] for s in self._segments], [s[3] for s in self._segments]).astype(np.int64)
-        header = np.array(self.header, dtype=np.int64).reshape(-1, 3)
+        header = np.array(self._ticks, dtype=np.int64).reshape(-1, 3)
         arrays: dict[str, pa.Array] = {
             "run_id": constant_strings(self.run_id, int(counts.sum())),
             "episode": pa.array(np.repeat(header[:, 0].astype(np.int32), counts)),
@@ -152,8 +153,9 @@ class TlsColumns:
             "sim_time_ns": pa.array(np.repeat(header[:, 2], counts)),
         }
         for name in self._strings:
-            pieces = [s[1][name] for s in self._segments for _ in range(s[3])]
-            arrays[name] = pa.concat_arrays(pieces) if pieces else pa.array([], pa.string())
+            tiles = [np.tile(s[1][name], s[3]) for s in self._segments]
+            indices = np.concatenate(tiles) if tiles else np.zeros(0, np.int32)
+            arrays[name] = self._dictionaries[name].column(indices)
         for name in self._floats:
             tiles = [np.tile(s[2][name], s[3]) for s in self._segments]
             arrays[name] = pa.array(np.concatenate(tiles) if tiles else np.zeros(0, np.float32), pa.float32())

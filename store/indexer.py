@@ -42,6 +42,7 @@ from drivelog.store.tables import (
     Manifest,
     garbage_collect,
     read_manifest,
+    remove_stale_temps,
     rows_table,
     snapshot_path,
     write_json,
@@ -150,6 +151,7 @@ def index_runs(home: Home, paths: Sequence[Path] | None = None, config: IndexCon
     home.tables.mkdir(parents=True, exist_ok=True)
     report = IndexReport()
     with index_lock(home, config.lock_timeout_s):
+        remove_stale_temps(home.tables)  # the lock is ours: no other index writes here
         state = _State.load(home)
         files = find_files(home, paths)
         looks = [_examine(path, state, config) for path in files]
@@ -167,6 +169,7 @@ def index_runs(home: Home, paths: Sequence[Path] | None = None, config: IndexCon
                     state.commit(home)
                     last_publish = time.monotonic()
         state.commit(home)
+        state.collect(home)
         report.generation = state.generation
     report.wall_s = time.perf_counter() - started
     return report
@@ -192,6 +195,8 @@ class _State:
     manifest: Manifest | None
     pending: list[tuple[BuiltRun | None, dict[str, Any], str | None]] = field(default_factory=list)
     """(built run or None for a files-row-only change, files row, run id the path held before)."""
+    previous: Manifest | None = None
+    published: bool = False
 
     @classmethod
     def load(cls, home: Home) -> _State:
@@ -233,9 +238,15 @@ class _State:
             parts.setdefault(row["channel"], []).append(row["path"])
         manifest = Manifest(generation=generation, catalog=snapshots, parts=parts)
         write_json(manifest.to_json(), home.tables / CATALOG_DIR / MANIFEST)
-        keep = manifest.referenced() | (self.manifest.referenced() if self.manifest else set())
-        garbage_collect(home.tables, keep)
-        self.manifest, self.generation = manifest, generation
+        self.previous, self.manifest, self.generation = self.manifest, manifest, generation
+        self.published = True
+
+    def collect(self, home: Home) -> None:
+        """Delete our files that neither the newest nor the previous manifest names (at the end of an index,
+        when no worker is writing parts that are not committed yet)."""
+        if self.published and self.manifest is not None:
+            keep = self.manifest.referenced() | (self.previous.referenced() if self.previous else set())
+            garbage_collect(home.tables, keep)
 
 
 def _concat(tables: list[pa.Table], name: str) -> pa.Table:

@@ -44,12 +44,13 @@ EXTERNAL_VIEWS = ("train_iterations", "evaluations")
 
 _F64, _F32, _I32, _I64 = pa.float64(), pa.float32(), pa.int32(), pa.int64()
 _STR, _BOOL = pa.string(), pa.bool_()
+_DICT = pa.dictionary(pa.int32(), pa.string())
 _TS = pa.timestamp("us")
 _HEADER = [("episode", _I32), ("step", _I32), ("sim_time_ns", _I64)]
 
 # Column order follows the telemetry schema (docs/telemetry.md); ``run_id`` comes from the container.
 CHANNEL_SCHEMAS: dict[Channel, pa.Schema] = {
-    Channel.EGO: pa.schema([("run_id", _STR), *_HEADER] + [
+    Channel.EGO: pa.schema([("run_id", _DICT), *_HEADER] + [
         ("x_m", _F64), ("y_m", _F64), ("z_m", _F64), ("heading_deg", _F64), ("speed_mps", _F64),
         ("accel_mps2", _F64), ("jerk_mps3", _F64), ("lane_id", _STR), ("lane_index", _I32),
         ("route_progress", _F64), ("distance_m", _F64), ("route_remaining_m", _F64), ("leader_id", _STR),
@@ -58,12 +59,12 @@ CHANNEL_SCHEMAS: dict[Channel, pa.Schema] = {
         ("reward", _F64), ("terminated", _BOOL), ("truncated", _BOOL), ("behaviour_logprob", _F64),
         ("value", _F64), ("policy_version", _I64), ("collision", _BOOL), ("emergency_brake", _BOOL),
         ("red_light", _BOOL)]),
-    Channel.ACTORS: pa.schema([("run_id", _STR), *_HEADER, ("id", _STR)] + [
+    Channel.ACTORS: pa.schema([("run_id", _DICT), *_HEADER, ("id", _DICT)] + [
         (name, _F32)
         for name in ("x_m", "y_m", "z_m", "speed_mps", "accel_mps2", "angle_deg", "distance_m")]),
-    Channel.TLS: pa.schema([("run_id", _STR), *_HEADER, ("id", _STR), ("state", _STR), ("x_m", _F32),
+    Channel.TLS: pa.schema([("run_id", _DICT), *_HEADER, ("id", _DICT), ("state", _DICT), ("x_m", _F32),
                             ("y_m", _F32)]),
-    Channel.EVENTS: pa.schema([("run_id", _STR), *_HEADER, ("kind", _STR), ("outcome", _STR),
+    Channel.EVENTS: pa.schema([("run_id", _DICT), *_HEADER, ("kind", _STR), ("outcome", _STR),
                                ("other_id", _STR), ("detail_json", _STR)]),
 }
 
@@ -286,22 +287,27 @@ def snapshot_path(table: str, generation: int) -> str:
     return f"{CATALOG_DIR}/{table}-{generation:08d}.parquet"
 
 
-def garbage_collect(tables: Path, keep: set[str]) -> int:
-    """Delete our Parquet files (parts, snapshots, stale temps) not named in ``keep``; returns the count.
-
-    Only the channel folders and ``_catalog`` are touched; trainers' and evaluators' folders are theirs.
-    """
-    removed = 0
+def _our_files(tables: Path) -> Iterable[Path]:
+    """Files in the channel folders and ``_catalog`` (trainers' and evaluators' folders are theirs)."""
     for folder in [*(c.table for c in CHANNEL_SCHEMAS), CATALOG_DIR]:
-        root = tables / folder
-        if not root.is_dir():
-            continue
-        for dirpath, _dirs, files in os.walk(root):
+        for dirpath, _dirs, files in os.walk(tables / folder):
             for name in files:
-                path = Path(dirpath) / name
-                rel = path.relative_to(tables).as_posix()
-                stale_tmp = name.endswith(TMP_SUFFIX) and f".{os.getpid()}{TMP_SUFFIX}" not in name
-                if (name.endswith(".parquet") and rel not in keep) or stale_tmp:
-                    path.unlink(missing_ok=True)
-                    removed += 1
+                yield Path(dirpath) / name
+
+
+def garbage_collect(tables: Path, keep: set[str]) -> int:
+    """Delete our Parquet files not named in ``keep`` (paths relative to ``tables``); returns the count."""
+    removed = 0
+    for path in _our_files(tables):
+        if path.name.endswith(".parquet") and path.relative_to(tables).as_posix() not in keep:
+            path.unlink(missing_ok=True)
+            removed += 1
     return removed
+
+
+def remove_stale_temps(tables: Path) -> int:
+    """Delete the temp files a crashed index left (call only while holding the index lock)."""
+    stale = [p for p in _our_files(tables) if p.name.endswith(TMP_SUFFIX)]
+    for path in stale:
+        path.unlink(missing_ok=True)
+    return len(stale)

@@ -118,7 +118,7 @@ def test_changed_file_replaces_its_run(tmp_path: Path, recordings) -> None:
 def test_a_copy_is_a_duplicate_and_parallel_reads_give_the_same_store(tmp_path: Path, recordings) -> None:
     home = _home(tmp_path, recordings, "a", "b", "c")
     shutil.copy2(home.run_file("run-a"), home.runs / "zz-copy-of-a.mcap")
-    report = index_runs(home, config=IndexConfig(jobs=2))
+    report = index_runs(home, config=IndexConfig(jobs=2, commit_interval_s=0))  # commits while workers write
     assert [r.status for r in report.results] == ["indexed", "indexed", "indexed", "duplicate"]
     assert report.exit_code == 1 and "already indexed from" in report.results[-1].message
     serial = _home(tmp_path / "serial", recordings, "a", "b", "c")
