@@ -1,0 +1,100 @@
+"""``drivelog eval``: drive a checkpoint on held-out seeds (or through a recorded run's episodes) and report."""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+from pathlib import Path
+from typing import Any
+
+from drivelog.cli import add_home, resolve_home
+from drivelog.commands._flags import add_fields, build
+from drivelog.errors import UsageError
+from drivelog.train.evaluate import EvalConfig
+
+_OVERRIDES: dict[str, dict[str, Any]] = {
+    "checkpoint": {"type": Path, "metavar": "CKPT", "required": True},
+    "scenario": {"metavar": "NAME"},
+    "actor_radius_m": {"flags": ("--actor-radius",), "metavar": "M"},
+    "eval_id": {"metavar": "ID"},
+    "group": {"metavar": "LABEL"},
+    "sample": {"action": "store_true"},
+}
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("eval", help="evaluate a checkpoint on held-out seeds, or against a recorded run",
+                       description=inspect.cleandoc(run.__doc__ or ""),
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_fields(p.add_argument_group("evaluation"), EvalConfig, overrides=_OVERRIDES)
+    replay = p.add_argument_group("re-simulate a recorded run (--replay)")
+    replay.add_argument("--replay", metavar="RUN", default=None,
+                        help="re-simulate this run's episodes (run id or .mcap) with the checkpoint, side by side")
+    replay.add_argument("--episodes-of-run", dest="replay_episodes", default=None, metavar="K,K|A-B",
+                        help="with --replay: which recorded episodes (default the first)")
+    replay.add_argument("--out", type=Path, default=None, metavar="FILE.rrd",
+                        help="with --replay: the side-by-side rerun view (default <home>/rerun/<run>+<resim>.rrd)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_home(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Evaluate a policy: success, collisions, TTC classes, |jerk|, emergency brakes, reward, with 95% intervals.
+
+    Held-out episodes use run seeds from 1,000,000 + --seed-base (training never goes there); the runs are
+    recorded, indexed, and their per-episode results land in the store's evaluations view.
+
+    examples:
+      drivelog eval --checkpoint drivelog-data/checkpoints/<run>/iter-0050.pt --scenario urban --episodes 100
+      drivelog eval --checkpoint ckpt.pt --episodes 20 --seed-base 500 --sample
+      drivelog eval --checkpoint ckpt.pt --replay urban-idm-s7-20261213T003000-ab12     # side by side
+      drivelog eval --checkpoint ckpt.pt --replay run.mcap --episodes-of-run 0-2 --out /tmp/vs.rrd
+      drivelog sql "SELECT algo, avg(success::INT) FROM evaluations GROUP BY algo"
+    """
+    from drivelog.commands._wiring import progress
+    from drivelog.commands.train import run_indexer
+    from drivelog.store.home import Home
+
+    home = Home(resolve_home(args.home)).ensure_writable()
+    if args.replay is not None:
+        return _replay(home, args)
+    if args.replay_episodes is not None or args.out is not None:
+        raise UsageError("--episodes-of-run and --out go with --replay", flag="--replay")
+    config = build(EvalConfig, args)
+    from drivelog.train.evaluate import evaluate, summary_lines
+
+    with progress(config.episodes, f"eval {config.checkpoint.name}", args.quiet) as bar:
+        result = evaluate(home, config, indexer=run_indexer(), on_episode=bar.on_episode)
+    print(f"evaluation {result.eval_id}: {config.mode} policy on {config.episodes} held-out episodes "
+          f"(run seeds {', '.join(str(s) for s in config.run_seeds)}), {result.wall_s:.0f} s")
+    for line in summary_lines(result.summary):
+        print(line)
+    print(f"runs: {', '.join(str(p) for p in result.run_paths)}")
+    print(f"rows: {result.table} (view evaluations, eval_id = '{result.eval_id}')")
+    return 0
+
+
+def _replay(home: object, args: argparse.Namespace) -> int:
+    from drivelog.commands.train import run_indexer
+    from drivelog.replay import parse_episodes
+    from drivelog.replay.rerun_view import check_out
+    from drivelog.store.home import Home
+    from drivelog.train.resim import resimulate, side_by_side, write_side_by_side_view
+
+    assert isinstance(home, Home)
+    if args.out is not None:
+        check_out(args.out)
+    episodes = parse_episodes(args.replay_episodes)
+    resim = resimulate(home, args.checkpoint, args.replay, episodes=episodes, sample=args.sample,
+                       indexer=run_indexer())
+    print(f"re-simulated {resim.original.run_id} episode(s) {', '.join(map(str, resim.episodes))} "
+          f"as run {resim.new_run_id}")
+    print("same seeds, routes and background traffic: " + ("yes (route files and network identical)"
+                                                           if resim.same_traffic else "NO (files differ)"))
+    for line in side_by_side(resim):
+        print(line)
+    out, prefixes = write_side_by_side_view(home, resim, args.out)
+    print(f"wrote {out} (runs under {', '.join('/' + p for p in prefixes)})")
+    print(f"open it with: rerun {out}")
+    return 0

@@ -1,0 +1,107 @@
+"""Evaluation: held-out seeds only, recorded and indexed runs, the evaluations view, eval --replay, demo hook."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from drivelog.errors import UsageError
+from drivelog.store.home import Home
+from drivelog.store.indexer import index_runs
+from drivelog.store.query import open_store
+from drivelog.train.config import PPOConfig
+from drivelog.train.evaluate import EvalConfig, evaluate, held_out_run_seeds, read_rows, summarize
+from drivelog.train.seeds import EVAL_RUN_SEED_BASE, TRAIN_RUN_SEEDS, is_training_run_seed
+from drivelog.train.trainer import TrainConfig, Trainer
+from tests.conftest import record_run, run_cli
+
+TICKS = 40
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Home, Path]:
+    """A data home with one tiny indexed training run (1 iteration x 2 episodes x 40 ticks) and its checkpoint."""
+    home = Home(tmp_path_factory.mktemp("eval") / "home")
+    config = TrainConfig(algo="lfppo", iterations=1, episodes_per_iteration=2, max_steps=TICKS, seed=3,
+                         run_name="tiny-lfppo", ppo=PPOConfig(lr=1e-3))
+    result = Trainer(home, config, indexer=index_runs).run()
+    return home, result.checkpoint
+
+
+def test_held_out_range_refuses_training_seeds() -> None:
+    seeds = held_out_run_seeds(0, 2500)
+    assert seeds == (EVAL_RUN_SEED_BASE, EVAL_RUN_SEED_BASE + 1, EVAL_RUN_SEED_BASE + 2)
+    assert not any(is_training_run_seed(s) for s in seeds)
+    for bad in (-1, -EVAL_RUN_SEED_BASE, 2_000_000):
+        with pytest.raises(UsageError) as err:
+            held_out_run_seeds(bad, 10)
+        assert err.value.flag == "--seed-base"
+    with pytest.raises(UsageError, match="seed-base"):
+        EvalConfig(checkpoint=Path("x.pt"), seed_base=-5)
+
+
+def test_evaluation_never_uses_a_training_seed(trained: tuple[Home, Path]) -> None:
+    home, ckpt = trained
+    result = evaluate(home, EvalConfig(checkpoint=ckpt, episodes=2, max_steps=TICKS, seed_base=7),
+                      indexer=index_runs)
+    assert len(result.rows) == 2 and read_rows(home, result.eval_id) == result.rows
+    with open_store(home) as store:
+        train_seeds = set(store.sql("SELECT seed FROM episodes WHERE run_id LIKE 'tiny-lfppo-%'").column(0).to_pylist())
+        eval_seeds = store.sql("SELECT seed FROM episodes WHERE run_id LIKE 'eval-%'").column(0).to_pylist()
+        view = store.sql("SELECT eval_id, algo, train_seed, seed, outcome, steps FROM evaluations "
+                         "ORDER BY episode").to_pylist()
+    assert len(train_seeds) == 2 and all(s < TRAIN_RUN_SEEDS * 1000 for s in train_seeds)
+    assert sorted(eval_seeds) == [(EVAL_RUN_SEED_BASE + 7) * 1000, (EVAL_RUN_SEED_BASE + 7) * 1000 + 1]
+    assert not train_seeds & set(eval_seeds)
+    assert [r["seed"] for r in view] == sorted(eval_seeds)
+    assert {r["algo"] for r in view} == {"lfppo"} and {r["train_seed"] for r in view} == {3}
+    assert all(r["steps"] <= TICKS + 1 for r in view)
+    summary = summarize(result.rows)
+    assert summary.episodes == 2 and 0.0 <= summary.success.low <= summary.success.high <= 1.0
+    assert sum(count for count, _, _ in summary.ttc_classes.values()) == 2
+    again = evaluate(home, EvalConfig(checkpoint=ckpt, episodes=2, max_steps=TICKS, seed_base=7))
+    strip = [{k: v for k, v in r.items() if k != "created_at"} for r in again.rows]
+    assert strip == [{k: v for k, v in r.items() if k != "created_at"} for r in result.rows]  # deterministic
+
+
+def test_eval_cli_prints_intervals(trained: tuple[Home, Path]) -> None:
+    home, ckpt = trained
+    done = run_cli("eval", "--home", str(home.root), "--checkpoint", str(ckpt), "--episodes", "2",
+                   "--max-steps", str(TICKS), "--seed-base", "9", "--quiet")
+    assert done.returncode == 0, done.stderr
+    for text in ("success", "Wilson 95%", "collisions", "near_miss", "mean |jerk|", "emergency brakes per episode",
+                 "reward per episode", "evaluations"):
+        assert text in done.stdout
+    bad = run_cli("eval", "--home", str(home.root), "--checkpoint", str(ckpt), "--seed-base", "-1")
+    assert bad.returncode == 2 and "--seed-base" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_replay_resimulates_the_same_traffic(trained: tuple[Home, Path], monkeypatch: pytest.MonkeyPatch) -> None:
+    from drivelog.train.resim import read_recorded, resimulate, side_by_side, write_side_by_side_view
+
+    home, ckpt = trained
+    recorded = record_run(home.root, driver="idm", seed=11, episodes=2, max_steps=TICKS, run_id="idm-run")
+    resim = resimulate(home, ckpt, "idm-run", episodes=[1], indexer=index_runs)
+    assert resim.same_traffic and resim.episodes == [1]
+    new = read_recorded(resim.new_path)
+    assert new.starts[1]["seed"] == recorded.episodes[1].seed == 11_001
+    assert new.starts[1]["ego_from"] == resim.original.starts[1]["ego_from"]
+    assert new.routes[1] == resim.original.routes[1]
+    lines = side_by_side(resim)
+    assert len(lines) == 4 and "idm" in lines[2] and "policy" in lines[3]
+    monkeypatch.setenv("RERUN", "on")
+    out, prefixes = write_side_by_side_view(home, resim)
+    assert out.is_file() and out.stat().st_size > 0 and prefixes[0] == "idm-run"
+    with pytest.raises(UsageError, match="episodes"):
+        resimulate(home, ckpt, "idm-run", episodes=[5])
+
+
+def test_demo_eval_hook(trained: tuple[Home, Path]) -> None:
+    from drivelog.train.evaluate import demo_eval
+
+    home, ckpt = trained
+    lines = demo_eval(home, ckpt, "urban")
+    assert any("success" in line for line in lines)
+    report = home.reports / "demo" / "eval.md"
+    assert report.is_file() and any(str(report) in line for line in lines)

@@ -1,0 +1,321 @@
+"""Evaluation: drive a checkpoint on held-out seeds, record the runs, and summarise them with 95% intervals.
+
+Reading order: :class:`EvalConfig` (each field is a ``drivelog eval`` flag), :func:`held_out_run_seeds` (the
+guard that keeps evaluation off the training seeds), :func:`evaluate` (record -> rows -> Parquet -> index),
+:func:`summarize` (the paper's Table 2 and 4 quantities with confidence intervals).
+
+Seeds: evaluation run ``j`` uses run seed ``EVAL_RUN_SEED_BASE + seed_base + j`` and its episode ``k`` the SUMO
+seed ``run_seed * 1000 + k`` (the recorder's rule). Training rollouts use run seeds below
+``EVAL_RUN_SEED_BASE`` (:mod:`drivelog.train.seeds`), so no evaluated episode was ever trained on; a range
+that would reach into the training seeds, or past SUMO's 32-bit seed, is refused naming ``--seed-base``.
+Every arm evaluated with the same ``seed_base`` and ``episodes`` drives exactly the same episodes.
+
+Results: one row per evaluated episode in ``<home>/tables/evaluations/<eval_id>.parquet`` (the store's
+``evaluations`` view, :data:`SCHEMA`), and the recorded runs ``<eval_id>-r<j>`` indexed like any other.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any, Literal
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from drivelog.errors import ConfigError, StoreError, UsageError
+from drivelog.ingest.recorder import EpisodeSummary, Recorder, RunConfig
+from drivelog.ingest.session import SessionConfig
+from drivelog.store.home import Home
+from drivelog.store.metrics import MAX_EPISODE_TICKS, TTC_CLASSES
+
+from .seeds import EVAL_RUN_SEED_BASE, MAX_RUN_SEED, is_training_run_seed
+from .stats import Interval, mean_ci, wilson
+
+TABLE = "evaluations"
+EPISODES_PER_RUN = 999
+"""Most episodes one evaluation run records (the recorder's limit); more use consecutive run seeds."""
+RunIndexer = Callable[[Home, Sequence[Path]], object]
+EpisodeCallback = Callable[[EpisodeSummary], None]
+
+SCHEMA = pa.schema([
+    ("eval_id", pa.string()), ("group", pa.string()),   # evaluation id; free label (compare name, setting)
+    ("run_id", pa.string()), ("checkpoint", pa.string()), ("checkpoint_hash", pa.string()),
+    ("train_run", pa.string()), ("algo", pa.string()), ("train_seed", pa.int64()), ("iteration", pa.int64()),
+    ("lr", pa.float64()), ("scenario", pa.string()), ("mode", pa.string()), ("max_steps", pa.int64()),
+    ("run_seed", pa.int64()), ("episode", pa.int64()), ("seed", pa.int64()),  # seed: the SUMO episode seed
+    ("outcome", pa.string()), ("success", pa.bool_()), ("steps", pa.int64()), ("collisions", pa.int64()),
+    ("red_light_violations", pa.int64()), ("emergency_brakes", pa.int64()),
+    ("min_ttc_s", pa.float64()), ("ttc_class", pa.string()),  # min TTC: 0 at a collision, inf never closing
+    ("mean_abs_jerk_mps3", pa.float64()), ("p95_abs_jerk_mps3", pa.float64()),
+    ("min_abs_jerk_mps3", pa.float64()), ("max_abs_jerk_mps3", pa.float64()),
+    ("mean_speed_mps", pa.float64()), ("distance_m", pa.float64()), ("route_completion", pa.float64()),
+    ("reward_sum", pa.float64()), ("created_at", pa.timestamp("us")),
+])
+"""Columns of the ``evaluations`` view (one row per evaluated episode)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class EvalConfig:
+    """One evaluation of one checkpoint on held-out episodes."""
+
+    checkpoint: Path
+    """The checkpoint (.pt) to drive."""
+    scenario: str | None = None
+    """Scenario to evaluate in (default: the one the checkpoint was trained in)."""
+    episodes: int = 100
+    """Held-out episodes to drive."""
+    seed_base: int = 0
+    """Offset of the held-out run seeds above EVAL_RUN_SEED_BASE (1,000,000); never reaches training seeds."""
+    sample: bool = False
+    """Sample actions from the policy instead of taking the most probable one (greedy)."""
+    max_steps: int = MAX_EPISODE_TICKS
+    """Ticks (0.05 s) before an episode times out; 2,000 (100 s) is the success deadline."""
+    actor_radius_m: float | None = None
+    """Record only actors within this many metres of the ego (default: all)."""
+    eval_id: str | None = None
+    """Evaluation id (default eval-<train run>-i<iteration>-<scenario>-b<seed base>-<mode>-n<episodes>)."""
+    group: str = ""
+    """Free label stored on every row (compare uses <name>/<setting>)."""
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1:
+            raise ConfigError(f"episodes must be >= 1, got {self.episodes}", flag="--episodes")
+        if self.max_steps < 1:
+            raise ConfigError(f"max steps must be >= 1, got {self.max_steps}", flag="--max-steps")
+        held_out_run_seeds(self.seed_base, self.episodes)
+
+    @property
+    def mode(self) -> Literal["greedy", "sample"]:
+        return "sample" if self.sample else "greedy"
+
+    @property
+    def run_seeds(self) -> tuple[int, ...]:
+        """The held-out run seeds this evaluation records (one run per up to 999 episodes)."""
+        return held_out_run_seeds(self.seed_base, self.episodes)
+
+
+def held_out_run_seeds(seed_base: int, episodes: int) -> tuple[int, ...]:
+    """Run seeds of ``episodes`` held-out episodes from ``seed_base``; UsageError naming ``--seed-base`` for
+    any range that overlaps the training seeds or passes SUMO's largest seed."""
+    runs = -(-episodes // EPISODES_PER_RUN)
+    seeds = tuple(EVAL_RUN_SEED_BASE + seed_base + j for j in range(runs))
+    bad = [s for s in seeds if is_training_run_seed(s) or s < 0]
+    if bad:
+        raise UsageError(f"seed base {seed_base} puts evaluation run seed {bad[0]} among the training seeds "
+                         f"[0, {EVAL_RUN_SEED_BASE:,}); use a seed base >= 0", flag="--seed-base")
+    if seeds[-1] > MAX_RUN_SEED:
+        raise UsageError(f"seed base {seed_base} needs run seed {seeds[-1]}, past the largest SUMO allows "
+                         f"({MAX_RUN_SEED:,}); use a seed base <= {MAX_RUN_SEED - EVAL_RUN_SEED_BASE - runs + 1}",
+                         flag="--seed-base")
+    return seeds
+
+
+def episode_plan(config: EvalConfig) -> list[tuple[int, int]]:
+    """(run seed, episodes in that run) for each run of the evaluation."""
+    left, out = config.episodes, []
+    for seed in config.run_seeds:
+        out.append((seed, min(left, EPISODES_PER_RUN)))
+        left -= out[-1][1]
+    return out
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    """A finished evaluation: its id, the per-episode rows, the table file and the recorded runs."""
+
+    eval_id: str
+    rows: list[dict[str, Any]]
+    table: Path
+    run_paths: list[Path]
+    wall_s: float
+
+    @property
+    def summary(self) -> EvalSummary:
+        return summarize(self.rows)
+
+
+def checkpoint_identity(path: Path) -> dict[str, Any]:
+    """train_run, algo, scenario, train seed, iteration, lr and state hash of a checkpoint (NotFound/Format)."""
+    from .policy import load_checkpoint
+
+    payload = load_checkpoint(path)
+    cfg = payload.get("config", {})
+    return {"train_run": str(payload.get("train_run", path.parent.name)), "algo": str(payload.get("algo", "")),
+            "scenario": str(payload.get("scenario", cfg.get("scenario", ""))),
+            "train_seed": int(cfg.get("seed", -1)), "iteration": int(payload.get("iteration", 0)),
+            "lr": float(cfg.get("ppo", {}).get("lr", math.nan)), "checkpoint_hash": str(payload["state_hash"])}
+
+
+def default_eval_id(ident: dict[str, Any], config: EvalConfig, scenario: str) -> str:
+    return (f"eval-{ident['train_run']}-i{ident['iteration']:04d}-{scenario}-b{config.seed_base}-"
+            f"{config.mode}-n{config.episodes}")
+
+
+def evaluate(home: Home, config: EvalConfig, *, indexer: RunIndexer | None = None,
+             on_episode: EpisodeCallback | None = None) -> EvalResult:
+    """Drive ``config.checkpoint`` on the held-out episodes; record, tabulate and (with ``indexer``) index them.
+
+    Deterministic: the same checkpoint, seeds and mode give the same rows (greedy needs no random draws;
+    ``sample`` reseeds per episode from the seed base and the episode seed). Re-running an evaluation with the
+    same id replaces its runs and rows.
+    """
+    from .policy_driver import load_policy_driver
+
+    started = time.perf_counter()
+    home.ensure_writable()
+    ident = checkpoint_identity(config.checkpoint)
+    scenario = config.scenario or ident["scenario"]
+    eval_id = config.eval_id or default_eval_id(ident, config, scenario)
+    driver = load_policy_driver(config.checkpoint, mode=config.mode, sample_seed=config.seed_base)
+    session = SessionConfig(max_steps=config.max_steps, actor_radius_m=config.actor_radius_m)
+    base = {"eval_id": eval_id, "group": config.group, "checkpoint": str(config.checkpoint),
+            "scenario": scenario, "mode": config.mode, "max_steps": config.max_steps,
+            **{k: ident[k] for k in ("checkpoint_hash", "train_run", "algo", "train_seed", "iteration", "lr")}}
+    rows: list[dict[str, Any]] = []
+    paths: list[Path] = []
+    for j, (run_seed, episodes) in enumerate(episode_plan(config)):
+        run = RunConfig(scenario=scenario, driver=f"policy:{config.checkpoint}", seed=run_seed,
+                        episodes=episodes, session=session, run_id=f"{eval_id}-r{j}")
+        summary = Recorder(home, run, driver, on_episode=on_episode).record()
+        if summary.path is not None:
+            paths.append(summary.path)
+        rows += [episode_row(base, summary.run_id, run_seed, ep) for ep in summary.episodes]
+    table = write_rows(home, eval_id, rows)
+    if indexer is not None:
+        indexer(home, paths)
+    return EvalResult(eval_id, rows, table, paths, time.perf_counter() - started)
+
+
+def episode_row(base: dict[str, Any], run_id: str, run_seed: int, ep: EpisodeSummary) -> dict[str, Any]:
+    """One ``evaluations`` row: the evaluation's identity plus the episode's metrics (store definitions)."""
+    m = ep.metrics
+    return {**base, "run_id": run_id, "run_seed": run_seed, "episode": ep.episode, "seed": ep.seed,
+            "outcome": m.outcome, "success": m.success, "steps": m.steps, "collisions": m.collisions,
+            "red_light_violations": m.red_light_violations, "emergency_brakes": m.emergency_brakes,
+            "min_ttc_s": m.min_ttc_s, "ttc_class": m.ttc_class, "mean_abs_jerk_mps3": m.mean_abs_jerk_mps3,
+            "p95_abs_jerk_mps3": m.p95_abs_jerk_mps3, "min_abs_jerk_mps3": m.min_abs_jerk_mps3,
+            "max_abs_jerk_mps3": m.max_abs_jerk_mps3, "mean_speed_mps": m.mean_speed_mps,
+            "distance_m": m.distance_m, "route_completion": m.route_completion, "reward_sum": m.reward_sum,
+            "created_at": datetime.now(UTC).replace(tzinfo=None)}
+
+
+def table_path(home: Home, eval_id: str) -> Path:
+    return home.tables / TABLE / f"{eval_id}.parquet"
+
+
+def write_rows(home: Home, eval_id: str, rows: Sequence[dict[str, Any]]) -> Path:
+    """Write an evaluation's rows to its Parquet file atomically (temp name, then rename)."""
+    path = table_path(home, eval_id)
+    partial = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    table = pa.Table.from_pylist([{k: r.get(k) for k in SCHEMA.names} for r in rows], schema=SCHEMA)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(table, partial, compression="zstd")
+        os.replace(partial, path)
+    except OSError as exc:
+        raise StoreError(f"cannot write {path}: {exc.strerror or exc}") from exc
+    return path
+
+
+def read_rows(home: Home, eval_id: str) -> list[dict[str, Any]]:
+    """An evaluation's rows (empty when it has not been written)."""
+    path = table_path(home, eval_id)
+    return pq.read_table(path).to_pylist() if path.is_file() else []
+
+
+@dataclass(frozen=True)
+class EvalSummary:
+    """The paper's Table 2 and 4 quantities over evaluated episodes, each with a 95% interval.
+
+    Rates use Wilson intervals over episodes; means use Student t over episodes. ``ttc_classes`` maps each
+    class to (count, share, mean min-TTC in s over the class's episodes with a finite minimum).
+    """
+
+    episodes: int
+    success: Interval
+    collision: Interval
+    outcomes: dict[str, int]
+    ttc_classes: dict[str, tuple[int, Interval, Interval]]
+    min_ttc_s: Interval
+    mean_abs_jerk_mps3: Interval
+    jerk_range_mps3: tuple[float, float]
+    emergency_brakes: Interval
+    reward: Interval
+    steps: Interval
+
+
+def summarize(rows: Sequence[dict[str, Any]]) -> EvalSummary:
+    """Summarise ``evaluations`` rows (any set: one evaluation, or an arm's evaluations pooled)."""
+    n = len(rows)
+
+    def col(name: str) -> list[float]:
+        return [float(r[name]) for r in rows]
+
+    outcomes: dict[str, int] = {}
+    for r in rows:
+        outcomes[r["outcome"]] = outcomes.get(r["outcome"], 0) + 1
+    classes = {}
+    for cls in TTC_CLASSES:
+        members = [r for r in rows if r["ttc_class"] == cls]
+        classes[cls] = (len(members), wilson(len(members), n), mean_ci([float(r["min_ttc_s"]) for r in members]))
+    return EvalSummary(
+        episodes=n, success=wilson(sum(bool(r["success"]) for r in rows), n),
+        collision=wilson(sum(int(r["collisions"]) > 0 for r in rows), n), outcomes=outcomes,
+        ttc_classes=classes, min_ttc_s=mean_ci(col("min_ttc_s")),
+        mean_abs_jerk_mps3=mean_ci(col("mean_abs_jerk_mps3")),
+        jerk_range_mps3=(min(col("min_abs_jerk_mps3"), default=math.nan),
+                         max(col("max_abs_jerk_mps3"), default=math.nan)),
+        emergency_brakes=mean_ci(col("emergency_brakes")), reward=mean_ci(col("reward_sum")),
+        steps=mean_ci(col("steps")))
+
+
+def _fmt(i: Interval, digits: int = 2) -> str:
+    """``value [low, high]``; just the value for one sample, "-" for none."""
+    if i.n == 0:
+        return "-"
+    return i.fmt(digits) if i.n > 1 else f"{i.value:.{digits}f}"
+
+
+def summary_lines(summary: EvalSummary) -> list[str]:
+    """Human lines of a summary (what ``drivelog eval`` prints); intervals are 95%."""
+    s = summary
+    lines = [(f"episodes {s.episodes}: success {s.success.fmt(pct=True)} (Wilson 95%), "
+             f"collisions {s.collision.fmt(pct=True)}"),
+             "outcomes " + ", ".join(f"{k} {v}" for k, v in sorted(s.outcomes.items())),
+             "TTC classes (count, share [95%], mean min-TTC s [95%]):"]
+    for cls, (count, share, mean) in s.ttc_classes.items():
+        lines.append(f"   {cls:<10} {count:>4}  {share.fmt(pct=True):<22} {_fmt(mean)}")
+    lines += [f"mean min-TTC (finite) {_fmt(s.min_ttc_s)} s",
+              (f"mean |jerk| {s.mean_abs_jerk_mps3.fmt()} m/s³, range [{s.jerk_range_mps3[0]:.2f}, "
+              f"{s.jerk_range_mps3[1]:.2f}] m/s³"),
+              f"emergency brakes per episode {s.emergency_brakes.fmt()}",
+              f"reward per episode {s.reward.fmt(1)}, steps {s.steps.fmt(0)}"]
+    return lines
+
+
+DEMO_EPISODES = 3
+DEMO_MAX_STEPS = 300
+
+
+def demo_eval(home: Home, checkpoint: Path, scenario: str, *, indexer: RunIndexer | None = None) -> list[str]:
+    """For ``drivelog demo``: a small held-out evaluation (3 episodes of up to 300 ticks) of ``checkpoint``,
+    its summary written to ``<home>/reports/demo/eval.md``; returns lines for the user (takes ~5-15 s)."""
+    config = EvalConfig(checkpoint=checkpoint, scenario=scenario, episodes=DEMO_EPISODES,
+                        max_steps=DEMO_MAX_STEPS, group="demo")
+    result = evaluate(home, config, indexer=indexer)
+    body = summary_lines(result.summary)
+    report = home.reports / "demo" / "eval.md"
+    report.parent.mkdir(parents=True, exist_ok=True)
+    report.write_text(f"# Demo evaluation: {result.eval_id}\n\n{DEMO_EPISODES} held-out episodes of up to "
+                      f"{DEMO_MAX_STEPS} ticks, greedy policy {checkpoint}\n\n```\n" + "\n".join(body) + "\n```\n")
+    return [(f"evaluated {checkpoint.name} on {DEMO_EPISODES} held-out {scenario} episodes (up to "
+            f"{DEMO_MAX_STEPS} ticks, greedy):"), *[f"   {line}" for line in body],
+            f"   report {report}",
+            f"   rows:  drivelog sql \"SELECT * FROM evaluations WHERE eval_id = '{result.eval_id}'\"",
+            f"   full evaluation:  drivelog eval --checkpoint {checkpoint} --episodes 100"]
