@@ -69,16 +69,18 @@ class RunBuilder:
     def feed(self, messages: Iterable[tuple[str, int, bytes]]) -> None:
         """Consume (topic, log time ns, payload) tuples; unknown topics are skipped."""
         add, batch, ego = self._add, self.batch_ticks, Channel.EGO.topic
+        count = 0
         for topic, _log_time, data in messages:
             adder = add.get(topic)
             if adder is None:
                 continue
             adder(data)
-            self.messages += 1
+            count += 1
             if topic == ego:
                 self._ego_pending += 1
                 if self._ego_pending >= batch:
                     self._flush()
+        self.messages += count
 
     def _flush(self) -> None:
         for channel, cols in self.columns.items():

@@ -202,9 +202,9 @@ class _State:
     def load(cls, home: Home) -> _State:
         manifest = read_manifest(home.tables)
         with CatalogWriter(home.catalog) as cat:
-            if cat.meta("store_version") not in (None, STORE_VERSION) and \
-                    str(cat.meta("store_version")).split(".")[0] != STORE_VERSION.split(".")[0]:
-                cat.reset()
+            version = cat.meta("store_version")
+            if version and version.split(".")[0] != STORE_VERSION.split(".")[0]:
+                cat.reset()  # another major version: rebuild from the run files
             files = {row["path"]: row for row in cat.rows("files")}
             run_paths = {row["run_id"]: row["path"] for row in cat.rows("runs")}
             state = cls(files, run_paths, cat.generation(), manifest)
@@ -292,6 +292,8 @@ def _examine(path: Path, state: _State, config: IndexConfig) -> _Look:
         stat = path.stat()
     except FileNotFoundError:
         return _Look(FileResult(path=path, status="failed", message=f"no such file: {path}"))
+    except OSError as exc:
+        return _Look(FileResult(path=path, status="failed", message=f"cannot read {path}: {exc.strerror}"))
     if not path.is_file():
         return _Look(FileResult(path=path, status="failed", message=f"{path} is not a file"))
     known = state.files.get(key)

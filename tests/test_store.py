@@ -330,6 +330,20 @@ def test_queries_work_while_another_process_indexes(tmp_path: Path, recordings) 
     assert len(seen) >= 3 and all(s == expected for s in seen)  # every generation whole, never half
 
 
+def test_a_reader_on_a_collected_generation_reopens_on_the_newest(tmp_path: Path, recordings) -> None:
+    home = _home(tmp_path, recordings, "b")
+    index_runs(home)
+    with open_store(home) as store:
+        first = store.generation
+        shutil.copy2(recordings["a"].path, home.runs)
+        index_runs(home)
+        index_runs(home, config=IndexConfig(force=True))
+        index_runs(home, config=IndexConfig(force=True))  # the first generation's files are gone now
+        assert not (home.tables / f"_catalog/runs-{first:08d}.parquet").exists()
+        runs = store.sql("SELECT list(run_id ORDER BY run_id) FROM runs").column(0)[0].as_py()
+        assert runs == ["run-a", "run-b"] and store.generation > first
+
+
 def test_sql_works_while_the_catalog_file_is_locked(indexed_home: Home) -> None:
     from drivelog.store.catalog import CatalogWriter
 
