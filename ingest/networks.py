@@ -17,7 +17,7 @@ from pathlib import Path
 from drivelog.errors import SimulationError
 from drivelog.ingest.sumo import sumo_tool, sumo_version
 
-_HEADER_COMMENT = re.compile(rb"<!--.*?-->", re.S)
+_HEADER_COMMENT = re.compile(rb"<!--.*?-->", re.DOTALL)
 
 
 @dataclass(frozen=True, slots=True)

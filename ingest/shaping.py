@@ -85,7 +85,7 @@ def observe(ego: Ego, lane_count: int, bounds: tuple[float, float, float, float]
 
 
 def _clip1(value: float) -> float:
-    return -1.0 if value < -1.0 else (1.0 if value > 1.0 else value)
+    return -1.0 if value < -1.0 else (min(value, 1.0))
 
 
 @dataclass(frozen=True, kw_only=True)

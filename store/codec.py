@@ -86,6 +86,11 @@ _CLASSES = {
 }
 
 
+def message_class(channel: Channel) -> type:
+    """The protobuf message class of a channel (for decoders that read many messages in bulk)."""
+    return _CLASSES[channel]  # type: ignore[no-any-return]
+
+
 def schema_name(channel: Channel) -> str:
     """Fully qualified protobuf message name of a channel, e.g. ``drivelog.v1.Ego``."""
     return f"{PACKAGE}.{_MESSAGE_NAMES[channel]}"

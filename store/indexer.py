@@ -30,7 +30,7 @@ from drivelog.errors import DrivelogError, FormatError, NotFoundError, StoreErro
 from drivelog.store.builder import BuiltRun, RunBuilder, now_us
 from drivelog.store.catalog import CatalogWriter
 from drivelog.store.home import Home
-from drivelog.store.mcap_io import RECOVERED_METADATA, RUN_METADATA, RunFile, salvage
+from drivelog.store.mcap_io import RECOVERED_METADATA, RUN_METADATA, RunFile, decode_metadata, salvage
 from drivelog.store.mcap_scan import scan_messages
 from drivelog.store.tables import (
     CATALOG_DIR,
@@ -364,7 +364,7 @@ def _build(home: Home, path: Path, sha: str, config: IndexConfig) -> BuiltRun:
         metadata = {m.name: dict(m.metadata) for m in found.metadata}
         if RUN_METADATA not in metadata:
             raise FormatError(f"{path} is truncated before its run metadata: nothing to index") from None
-        info = {k: _maybe_json(v) for k, v in metadata[RUN_METADATA].items()}
+        info = decode_metadata(metadata[RUN_METADATA])
         topics = {cid: ch.topic for cid, ch in found.channels.items()}
         messages = ((topics[m.channel_id], m.log_time, m.data) for m in found.messages)
         complete_file = False
@@ -382,11 +382,3 @@ def _build(home: Home, path: Path, sha: str, config: IndexConfig) -> BuiltRun:
         builder.abort()
         raise
 
-
-def _maybe_json(value: str) -> Any:
-    import json
-
-    try:
-        return json.loads(value)
-    except ValueError:
-        return value

@@ -19,7 +19,8 @@ from typing import Any, BinaryIO
 
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
-from mcap.records import Attachment, Channel as McapChannel, Message, Metadata, Schema
+from mcap.records import Attachment, Message, Metadata, Schema
+from mcap.records import Channel as McapChannel
 from mcap.stream_reader import StreamReader
 
 from drivelog.errors import FormatError, NotFoundError, TruncatedError, UsageError
@@ -133,10 +134,10 @@ class RunWriter:
         return payload
 
     def add_metadata(self, name: str, values: dict[str, Any]) -> None:
-        """A metadata record; non-string values are stored as JSON."""
+        """A metadata record; non-string values are stored as JSON and their keys listed under ``_json``,
+        so a reader decodes exactly those (a string such as "1.10" stays a string)."""
         assert self._writer is not None
-        self._writer.add_metadata(name, {k: v if isinstance(v, str) else json.dumps(v, sort_keys=True)
-                                         for k, v in values.items()})
+        self._writer.add_metadata(name, encode_metadata(values))
 
     def add_attachment(self, name: str, data: bytes, media_type: str = "application/octet-stream",
                        log_time_ns: int = 0) -> None:
@@ -216,14 +217,14 @@ class RunFile:
         raw = self.metadata().get(RUN_METADATA)
         if raw is None:
             raise FormatError(f"{self.path} has no {RUN_METADATA} metadata: not a drivelog recording")
-        return {k: _maybe_json(v) for k, v in raw.items()}
+        return decode_metadata(raw)
 
     def attachments(self) -> dict[str, bytes]:
         return {a.name: a.data for a in self._reader.iter_attachments()}
 
     def message_counts(self) -> dict[Channel, int]:
         stats = self.summary.statistics if self.summary else None
-        if stats is None:
+        if stats is None or self.summary is None:
             return {}
         topics = {cid: ch.topic for cid, ch in self.summary.channels.items()}
         return {Channel.parse(topics[cid]): n for cid, n in stats.channel_message_counts.items()}
@@ -247,11 +248,24 @@ class RunFile:
             yield msg.channel, codec.decode(msg.channel, msg.data)
 
 
-def _maybe_json(value: str) -> Any:
-    try:
-        return json.loads(value)
-    except ValueError:
-        return value
+JSON_KEYS = "_json"
+"""Metadata key listing (comma-separated) the keys whose values are JSON."""
+
+
+def encode_metadata(values: dict[str, Any]) -> dict[str, str]:
+    """MCAP metadata (string to string) from a dict; non-strings become JSON, listed under ``_json``."""
+    out = {k: v if isinstance(v, str) else json.dumps(v, sort_keys=True) for k, v in values.items()
+           if k != JSON_KEYS}
+    encoded = sorted(k for k, v in values.items() if k != JSON_KEYS and not isinstance(v, str))
+    if encoded:
+        out[JSON_KEYS] = ",".join(encoded)
+    return out
+
+
+def decode_metadata(raw: dict[str, str]) -> dict[str, Any]:
+    """Inverse of :func:`encode_metadata`; metadata without ``_json`` is returned as strings."""
+    encoded = set(filter(None, raw.get(JSON_KEYS, "").split(",")))
+    return {k: json.loads(v) if k in encoded else v for k, v in raw.items() if k != JSON_KEYS}
 
 
 # ----------------------------------------------------------------------------------------------- recovery

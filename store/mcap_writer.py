@@ -20,8 +20,20 @@ import zstandard
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
 from mcap.records import (
-    Attachment, AttachmentIndex, Channel, Chunk, ChunkIndex, DataEnd, Footer, Header, MessageIndex, Metadata,
-    MetadataIndex, Schema, Statistics, SummaryOffset,
+    Attachment,
+    AttachmentIndex,
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    MessageIndex,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
 )
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -97,8 +109,7 @@ class FastWriter:
         chunk += data
         if self._chunk_start < 0 or log_time < self._chunk_start:
             self._chunk_start = log_time
-        if log_time > self._chunk_end:
-            self._chunk_end = log_time
+        self._chunk_end = max(self._chunk_end, log_time)
         self._stats.channel_message_counts[channel_id] += 1
         if len(chunk) >= self._chunk_size:
             self.flush()

@@ -88,7 +88,7 @@ def message_class(channel: Channel) -> Any:
     codec keeps protobuf to itself and offers one record per call; a batch decoder needs the C parser without
     the per-field Python wrapping, so we borrow its class here (the one place outside codec that touches it).
     """
-    return codec._CLASSES[channel]
+    return codec.message_class(channel)
 
 
 def varint_bytes(value: int) -> bytes:

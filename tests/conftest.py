@@ -13,10 +13,10 @@ import pytest
 os.environ.setdefault("RERUN", "off")
 os.environ.setdefault("RERUN_ANALYTICS", "false")
 
-from drivelog.ingest.drivers import make_driver  # noqa: E402
-from drivelog.ingest.recorder import Recorder, RunConfig, RunSummary  # noqa: E402
-from drivelog.ingest.session import SessionConfig  # noqa: E402
-from drivelog.store.home import Home  # noqa: E402
+from drivelog.ingest.drivers import make_driver
+from drivelog.ingest.recorder import Recorder, RunConfig, RunSummary
+from drivelog.ingest.session import SessionConfig
+from drivelog.store.home import Home
 
 SHARED_NETWORKS = Path(os.environ.get("DRIVELOG_TEST_CACHE", "/tmp/drivelog-test-networks"))
 

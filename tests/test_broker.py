@@ -17,10 +17,10 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from drivelog.ingest import broker
-from drivelog.ingest.broker import BrokerConfig
 
 from drivelog.errors import ConfigError, KafkaError
+from drivelog.ingest import broker
+from drivelog.ingest.broker import BrokerConfig
 
 
 def _free_port_pair(first: int = 29092) -> tuple[int, int]:

@@ -72,7 +72,7 @@ def test_episode_events_carry_outcome_and_metrics(make_run) -> None:
     ego: list[codec.Ego] = []
     ends, starts = [], []
     with RunFile(run.path) as rf:
-        for channel, rec in rf.records([Channel.EGO, Channel.EVENTS]):
+        for _channel, rec in rf.records([Channel.EGO, Channel.EVENTS]):
             if isinstance(rec, codec.Ego):
                 ego.append(rec)
             elif rec.kind == "episode_end":

@@ -150,7 +150,7 @@ def test_pacer_deadlines_are_absolute_so_a_slow_consumer_does_not_drift() -> Non
     times = [k * TICK_NS for k in range(21)]
     released: list[int] = []
     t0 = None
-    for k, rec in enumerate(pacer.pace(_recs(times))):
+    for k, _rec in enumerate(pacer.pace(_recs(times))):
         released.append(fake.now)
         t0 = fake.now if t0 is None else t0
         if k == 3:

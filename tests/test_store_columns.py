@@ -25,7 +25,7 @@ def _actors(step: int, ids: list[str], seed: int) -> codec.Actors:
 def _generic(record: codec.Record) -> bytes:
     """The same record serialized by protobuf itself (fields in number order: ids before the floats)."""
     channel = codec.channel_of(record)
-    cls = codec._CLASSES[channel]
+    cls = codec.message_class(channel)
     values = {n: getattr(record, n) for n in codec.field_names(channel)}
     values = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in values.items()}
     return cls(**values).SerializeToString()

@@ -31,14 +31,13 @@ def run(args: argparse.Namespace) -> int:
       drivelog demo
       drivelog demo --home /tmp/dl-demo --scenario suburban
     """
+    from drivelog.commands._wiring import episode_line, progress
+    from drivelog.commands.index import demo_index_and_query
+    from drivelog.commands.view import demo_view
     from drivelog.ingest.drivers import make_driver
     from drivelog.ingest.recorder import Recorder, RunConfig
     from drivelog.store.home import Home
     from drivelog.store.indexer import index_runs
-
-    from drivelog.commands._wiring import episode_line, progress
-    from drivelog.commands.index import demo_index_and_query
-    from drivelog.commands.view import demo_view
 
     started = time.perf_counter()
     home = Home(resolve_home(args.home)).ensure_writable()
