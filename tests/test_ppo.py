@@ -9,6 +9,8 @@ from pathlib import Path
 import pytest
 import torch
 import torch.nn.functional as F
+
+from drivelog.errors import ConfigError, FormatError, NotFoundError, TrainError
 from drivelog.train.config import LevyConfig, PPOConfig
 from drivelog.train.levy import mantegna_steps
 from drivelog.train.policy import ActorCritic, load_checkpoint, save_checkpoint, state_hash
@@ -23,8 +25,6 @@ from drivelog.train.ppo import (
     make_learner,
     next_values_from,
 )
-
-from drivelog.errors import ConfigError, FormatError, NotFoundError, TrainError
 
 torch.set_num_threads(1)
 
