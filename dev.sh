@@ -35,6 +35,10 @@ need_java() {  # Kafka runs from Maven Central jars on Java 17
 
 run_tests() {
   export RERUN=off RERUN_ANALYTICS=false MPLBACKEND=Agg
+  "$VENV/bin/rerun" analytics disable >/dev/null 2>&1 || true  # no analytics notice or upload from tests
+  echo "== lint and types"
+  "$VENV/bin/ruff" check .
+  "$VENV/bin/mypy" drivelog store ingest replay train
   need_java
   local kdir
   kdir=$(mktemp -d "${TMPDIR:-/tmp}/drivelog-ci-kafka.XXXXXX")
