@@ -8,11 +8,18 @@
 (c) PPO and LFPPO trained with the same config, one iteration of each in turn: wall time per iteration and
     lfppo_over_ppo_ratio (target <= 1.05; the paper's LFPPO took 4.46x PPO's time), plus the update alone on one
     identical batch (lfppo_over_ppo_update_ratio).
-Kafka actor-learner throughput (one and two actors) is not measured yet: its keys are absent and listed under
-``not_measured``. The last line is JSON.
+(d) kafka: ``train --source kafka`` fed by ``drivelog actor`` processes (one SUMO each, every tick recorded to
+    MCAP and published), first one actor, then two: transitions the learner trained on / wall time of its
+    iterations (publish weights, consume, update, checkpoint), after a warm-up iteration per phase (the second
+    phase starts once the new actor's ticks reach the learner). kafka_2_over_1_actors = the ratio; on a
+    2-core machine the actors and the learner share the cores, so expect little gain there. Then the consumed
+    stream is replayed at max rate into a fresh learner: replay_steps_per_s, and replay_bit_identical (its final
+    weights equal the live learner's). Uses --bootstrap, else $DRIVELOG_KAFKA, else a broker of its own; when
+    none can run, the keys are absent and ``kafka_not_measured`` says why.
+The last line is JSON.
 
     python bench/train.py            # 6 iterations of each x 8 episodes x 300 ticks (a few minutes)
-    python bench/train.py --quick    # CI: 1 iteration of each x 2 episodes x 100 ticks
+    python bench/train.py --quick    # CI: 1 iteration of each x 2 episodes x 100 ticks (< 60 s)
 """
 
 from __future__ import annotations
@@ -20,20 +27,32 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import os
+import socket
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
+import uuid
+from contextlib import ExitStack
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from drivelog.errors import DrivelogError
+from drivelog.ingest import broker
+from drivelog.ingest.kafka_client import KafkaConfig, delete_topics
+from drivelog.ingest.kafka_sink import topics
 from drivelog.ingest.session import SessionConfig
 from drivelog.store.home import Home
 from drivelog.train.config import PPOConfig
 from drivelog.train.env import DriveEnv, EnvConfig
 from drivelog.train.policy import ActorCritic, state_hash
+from drivelog.train.policy_bus import policy_topic
 from drivelog.train.ppo import Batch, make_learner
 from drivelog.train.rollout import PolicySnapshot
 from drivelog.train.run_config import SimConfig, TrainConfig
@@ -42,10 +61,6 @@ from drivelog.train.sources import SimSource
 from drivelog.train.trainer import Trainer
 
 PAPER_RATIO = 3242.54 / 726.76
-NOT_MEASURED = {
-    "kafka_steps_per_s_1_actor": "Kafka actor-learner not built yet",
-    "kafka_steps_per_s_2_actors": "Kafka actor-learner not built yet",
-}
 
 
 def bare_env(home: Home, scenario: str, seed: int, episodes: int, max_steps: int) -> tuple[float, int]:
@@ -100,20 +115,126 @@ def update_ratio(home: Home, scenario: str, seed: int, episodes: int, max_steps:
     return statistics.median(times["lfppo"]) / statistics.median(times["ppo"])
 
 
+def start_actor(kafka: KafkaConfig, home: Path, scenario: str, seed: int, max_steps: int) -> subprocess.Popen[bytes]:
+    """A ``drivelog actor`` process (MCAP and Kafka, like a real deployment), quiet."""
+    return subprocess.Popen([sys.executable, "-m", "drivelog", "actor", "--kafka", kafka.bootstrap, "--topic-prefix",
+                             kafka.topic_prefix, "--scenario", scenario, "--seed", str(seed), "--actor-id",
+                             f"a{seed}", "--max-steps", str(max_steps), "--episodes-per-run", "2", "--quiet",
+                             "--home", str(home)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def rate(rows: list[dict[str, Any]]) -> float:
+    """Transitions per second of wall time over ``rows``."""
+    return sum(int(r["env_steps"]) for r in rows) / sum(float(r["wall_s"]) for r in rows)
+
+
+def kafka_phases(kafka: KafkaConfig, root: Path, actors_home: Path, scenario: str, seed: int, episodes: int,
+                 max_steps: int, measured: int, overlap: bool) -> dict[str, Any]:
+    """One learner, first fed by one actor, then by two; then a max-rate replay of what it consumed.
+
+    ``overlap`` (quick mode) starts the second actor right after the first measured iteration, so its start-up
+    (Python, torch, SUMO: seconds) overlaps the one-actor phase, which then ends when its ticks arrive.
+    """
+    config = TrainConfig(source="kafka", scenario=scenario, seed=seed, iterations=1000, run_name="bench-kafka",
+                         episodes_per_iteration=episodes, idle_timeout_s=120, ppo=PPOConfig(lr=3e-4))
+    trainer = Trainer(Home(root / "learner"), config, kafka=kafka)
+    procs = [start_actor(kafka, actors_home, scenario, seed + 1, max_steps)]
+    one: list[dict[str, Any]] = []
+    second = f"+a{seed + 2}-"
+    try:
+        row = trainer.iterate()  # warm-up: the first actor's start-up
+        while len(one) < measured:
+            row = trainer.iterate()
+            if any(second in run for run in row["rollout_run_ids"]):
+                break
+            one.append(row)
+            if len(procs) == 1 and (overlap or len(one) == measured):
+                procs.append(start_actor(kafka, actors_home, scenario, seed + 2, max_steps))
+        for _ in range(20):  # warm-up of the second phase: until the second actor's ticks are in a batch
+            if any(second in run for run in row["rollout_run_ids"]):
+                break
+            row = trainer.iterate()
+        two = [trainer.iterate() for _ in range(measured)]
+    finally:
+        trainer.source.close()  # the learner's final mark: the actors stop after their current run
+        for proc in procs:
+            try:
+                proc.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+    stats = trainer.source.stats  # type: ignore[attr-defined]
+    consumed = root / "learner" / "consumed" / "bench-kafka.mcap"
+    replay_iterations = min(trainer.iteration, 2 * measured + 2)
+    started = time.perf_counter()
+    replayed = Trainer(Home(root / "replay"), replace(config, source=f"replay:{consumed}", run_name="bench-replay",
+                                                      iterations=replay_iterations)).run()
+    replay_s = time.perf_counter() - started
+    return {
+        "kafka_1_actor_steps_per_s": round(rate(one), 1),
+        "kafka_2_actors_steps_per_s": round(rate(two), 1),
+        "kafka_2_over_1_actors": round(rate(two) / rate(one), 4),
+        "kafka_iterations": trainer.iteration, "kafka_measured_iterations": [len(one), len(two)],
+        "kafka_second_actor_overlaps_phase_1": overlap,
+        "kafka_episodes_used": stats.used, "kafka_episodes_stale": stats.stale,
+        "kafka_policy_lags": {str(k): v for k, v in sorted(stats.lags.items())},
+        "replay_steps_per_s": round(sum(int(r["env_steps"]) for r in replayed.rows) / replay_s, 1),
+        "replay_bit_identical": replayed.state_hash == trainer.rows[replay_iterations - 1]["state_hash"],
+    }
+
+
+def kafka_bench(stack: ExitStack, bootstrap: str | None, home: Home, scenario: str, seed: int, episodes: int,
+                max_steps: int, quick: bool) -> dict[str, Any]:
+    """The Kafka rows, on ``bootstrap`` or a broker of our own; ``kafka_not_measured`` when none can run."""
+    root = home.root / "kafka-bench"
+    if bootstrap is None:
+        try:
+            port, controller = free_port_pair()
+            own = broker.start(broker.BrokerConfig(data_dir=root / "kafka", port=port, controller_port=controller))
+        except DrivelogError as exc:  # no java or mvn, no jars, no port: say so instead of a number
+            return {"kafka_not_measured": f"no broker given and none could be started: {exc}"}
+        stack.callback(broker.stop, own.config)
+        bootstrap = own.bootstrap
+        print(f"started a broker at {bootstrap} (ready in {own.ready_s:.1f} s)")
+    kafka = KafkaConfig(bootstrap=bootstrap, topic_prefix=f"drivelog.bench{uuid.uuid4().hex[:8]}.")
+    stack.callback(delete_topics, kafka, [*topics(kafka), policy_topic(kafka)])
+    return kafka_phases(kafka, root, home.root, scenario, seed, episodes, max_steps, 2 if quick else 4, quick)
+
+
+def free_port_pair(first: int = 36092) -> tuple[int, int]:
+    for port in range(first, first + 400, 2):
+        try:
+            for candidate in (port, port + 1):
+                with socket.socket() as sock:
+                    sock.bind((broker.HOST, candidate))
+        except OSError:
+            continue
+        return port, port + 1
+    raise DrivelogError("no free port pair for a broker")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--scenario", default="urban")
     parser.add_argument("--seed", type=int, default=7)
+    parser.add_argument("--bootstrap", default=None, help="Kafka broker (default $DRIVELOG_KAFKA, else our own)")
+    parser.add_argument("--no-kafka", action="store_true", help="skip the Kafka actor-learner rows")
     args = parser.parse_args()
     torch.set_num_threads(1)
     iterations, episodes, max_steps = (1, 2, 100) if args.quick else (6, 8, 300)
-    with tempfile.TemporaryDirectory() as root:
+    with ExitStack() as stack:
+        root = stack.enter_context(tempfile.TemporaryDirectory())
         home = Home(Path(root)).ensure_writable()
         bare_env(home, args.scenario, args.seed, 1, 20)  # build the network, warm caches
         bare_s, bare_steps = bare_env(home, args.scenario, args.seed, episodes, max_steps)
         rows = interleaved(home, args.scenario, args.seed, iterations, episodes, max_steps)
         update = update_ratio(home, args.scenario, args.seed, episodes, max_steps, 1 if args.quick else 5)
+        if args.no_kafka:
+            kafka: dict[str, Any] = {"kafka_not_measured": "--no-kafka"}
+        else:
+            kafka = kafka_bench(stack, args.bootstrap or os.environ.get("DRIVELOG_KAFKA"), home, args.scenario,
+                                args.seed, episodes, max_steps, args.quick)
     for algo, algo_rows in rows.items():
         print(f"{algo}: " + ", ".join(f"{r['wall_s']:.2f} s ({r['env_steps']} steps)" for r in algo_rows))
     ppo_rows = rows["ppo"]
@@ -127,6 +248,14 @@ def main() -> None:
           f"(rollout alone {rollout_rate:,.0f}); learner overhead ratio {bare_rate / train_rate:.2f}")
     print(f"wall per iteration: ppo {ppo_it:.2f} s, lfppo {lfppo_it:.2f} s, ratio {lfppo_it / ppo_it:.3f} "
           f"(target <= 1.05; paper {PAPER_RATIO:.2f}); update alone {update:.3f}")
+    if "kafka_not_measured" in kafka:
+        print(f"kafka: not measured ({kafka['kafka_not_measured']})")
+    else:
+        print(f"train --source kafka: 1 actor {kafka['kafka_1_actor_steps_per_s']:,.0f} steps/s, 2 actors "
+              f"{kafka['kafka_2_actors_steps_per_s']:,.0f} steps/s (x{kafka['kafka_2_over_1_actors']:.2f}); "
+              f"episodes used {kafka['kafka_episodes_used']}, stale {kafka['kafka_episodes_stale']}, lags "
+              f"{kafka['kafka_policy_lags']}; replay at max {kafka['replay_steps_per_s']:,.0f} steps/s, "
+              f"bit-identical {kafka['replay_bit_identical']}")
     print(json.dumps({
         "bench": "train", "scenario": args.scenario, "quick": args.quick, "iterations": iterations,
         "episodes_per_iteration": episodes, "max_steps": max_steps,
@@ -136,7 +265,7 @@ def main() -> None:
         "ppo_wall_s_per_iteration": round(ppo_it, 4), "lfppo_wall_s_per_iteration": round(lfppo_it, 4),
         "lfppo_over_ppo_ratio": round(lfppo_it / ppo_it, 4), "target_lfppo_over_ppo_ratio": 1.05,
         "lfppo_over_ppo_update_ratio": round(update, 4), "paper_lfppo_over_ppo_ratio": round(PAPER_RATIO, 2),
-        "not_measured": NOT_MEASURED,
+        **kafka,
     }))
 
 

@@ -8,23 +8,27 @@ and :class:`~drivelog.train.config.LevyConfig`, whose defaults are the paper's T
 
 from __future__ import annotations
 
+import math
+import os
 import re
 import secrets
+import socket
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from drivelog.errors import ConfigError, UsageError
+from drivelog.errors import ConfigError
 from drivelog.ingest.scenarios import get_scenario
 from drivelog.ingest.session import SessionConfig
 from drivelog.store.metrics import MAX_EPISODE_TICKS
 
 from .config import ALGOS, LevyConfig, PPOConfig
-from .seeds import MAX_ENVS
+from .seeds import MAX_ENVS, TRAIN_RUN_SEEDS
 
 SOURCE_KINDS = ("sim", "kafka", "replay:<run>")
 _RUN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
+_ACTOR_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
 
 
 def check_source_spec(spec: str) -> str:
@@ -35,10 +39,9 @@ def check_source_spec(spec: str) -> str:
 
 
 def require_available(spec: str) -> str:
-    """``spec`` when this build has that source; UsageError naming ``--source`` otherwise."""
-    if check_source_spec(spec) != "sim":
-        raise UsageError(f"source {spec!r} is not available in this build yet (sim is)", flag="--source")
-    return spec
+    """``spec`` when this build has that source (every kind is built now); ConfigError naming ``--source``
+    for an unknown one."""
+    return check_source_spec(spec)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -82,6 +85,25 @@ class SimConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
+class StreamConfig:
+    """The ``kafka`` and ``replay:<run>`` sources: batches of ``episodes`` whole episodes from a stream of ticks."""
+
+    home: Path
+    """Data home (the Kafka learner writes its consumed stream under ``consumed/``; replay ids resolve here)."""
+    train_run: str
+    """Training run name: the learner's consumer group, its actors' run-id prefix (``<train_run>+``), the
+    consumed file's name."""
+    episodes: int = 8
+    """Episodes per batch (``--episodes-per-iteration``)."""
+    max_policy_lag: int = 2
+    """Drop an episode whose policy is more than this many updates behind the learner's."""
+    replay_rate: float | None = None
+    """Replay pace: 1.0 = 20 Hz ticks, None = as fast as possible."""
+    idle_timeout_s: float = 300.0
+    """The Kafka source fails when no tick of this run's actors arrives for this long (seconds)."""
+
+
+@dataclass(frozen=True, kw_only=True)
 class TrainConfig:
     """One training run. Field ``foo_bar`` is the flag ``--foo-bar``; ``ppo`` and ``levy`` have their own."""
 
@@ -109,6 +131,13 @@ class TrainConfig:
     """Training run name (default <scenario>-<algo>-s<seed>-<UTC time>-<random>)."""
     index_after: bool = True
     """Index each iteration's rollout runs into the store's catalog when an indexer is wired."""
+    max_policy_lag: int = 2
+    """kafka and replay sources: use an episode only if its policy is at most this many updates behind the
+    learner's (the logged log-probs correct the rest); older ones are dropped."""
+    replay_rate: float | None = None
+    """replay source: pace as 20 Hz x rate (1.0 = real time); max (the default) = as fast as possible."""
+    idle_timeout_s: float = 300.0
+    """kafka source: fail when no tick from this run's actors arrives for this many seconds."""
     ppo: PPOConfig = field(default_factory=PPOConfig)
     levy: LevyConfig = field(default_factory=LevyConfig)
 
@@ -127,6 +156,13 @@ class TrainConfig:
             raise ConfigError(f"run name {self.run_name!r} must be letters, digits, '.', '_' or '-'",
                               flag="--run-name")
         self.sim_config(Path("."), "check")  # validates --max-steps, --actor-radius, --envs, --episodes-...
+        if self.max_policy_lag < 0:
+            raise ConfigError(f"max policy lag must be >= 0, got {self.max_policy_lag}", flag="--max-policy-lag")
+        if self.replay_rate is not None and not (math.isfinite(self.replay_rate) and self.replay_rate > 0):
+            raise ConfigError(f"replay rate must be a number > 0 or 'max', got {self.replay_rate}",
+                              flag="--replay-rate")
+        if not self.idle_timeout_s > 0:
+            raise ConfigError(f"idle timeout must be > 0 s, got {self.idle_timeout_s}", flag="--idle-timeout")
 
     @property
     def session(self) -> SessionConfig:
@@ -138,6 +174,12 @@ class TrainConfig:
         return SimConfig(home=home_root, scenario=self.scenario, train_run=train_run, seed=self.seed,
                          session=self.session, envs=self.envs, episodes=self.episodes_per_iteration,
                          threads=self.threads)
+
+    def stream_config(self, home_root: Path, train_run: str) -> StreamConfig:
+        """Config of the kafka and replay sources for this run."""
+        return StreamConfig(home=home_root, train_run=train_run, episodes=self.episodes_per_iteration,
+                            max_policy_lag=self.max_policy_lag, replay_rate=self.replay_rate,
+                            idle_timeout_s=self.idle_timeout_s)
 
     def make_run_name(self) -> str:
         """``run_name``, or a fresh ``<scenario>-<algo>-s<seed>-<UTC time>-<random>``."""
@@ -157,3 +199,60 @@ class TrainConfig:
         values["ppo"] = PPOConfig(**values.get("ppo", {}))
         values["levy"] = LevyConfig(**values.get("levy", {}))
         return cls(**values)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ActorConfig:
+    """One actor process. Field ``foo_bar`` is the flag ``--foo-bar``."""
+
+    scenario: str = "urban"
+    """Scenario to drive (see drivelog scenarios)."""
+    seed: int | None = None
+    """Actor seed: run k plays run seed f(seed, k) and samples actions from derived seeds (default: random)."""
+    actor_id: str | None = None
+    """Name in this actor's run ids, <train_run>+<actor_id>-r<k> (default: <host>-<pid>)."""
+    episodes: int | None = None
+    """Stop after this many episodes in total (default: until the learner finishes)."""
+    episodes_per_run: int = 4
+    """Episodes per recorded run; weights are refreshed before every episode, the learner only between runs."""
+    max_steps: int = MAX_EPISODE_TICKS
+    """Ticks (0.05 s) before an episode is truncated."""
+    actor_radius_m: float | None = None
+    """Record only actors within this many metres of the ego (default: all)."""
+    train_run: str | None = None
+    """Follow only this learner (default: the newest one publishing weights)."""
+    until_idle_s: float | None = None
+    """Stop when no new weights arrived for this many seconds (default: wait as long as it takes)."""
+    write_mcap: bool = True
+    """Also write each run's MCAP file into the home (--no-mcap: Kafka only)."""
+    threads: int = 1
+    """torch threads for the policy's forward passes."""
+
+    def __post_init__(self) -> None:
+        get_scenario(self.scenario)
+        if self.seed is not None and not 0 <= self.seed < TRAIN_RUN_SEEDS:
+            raise ConfigError(f"seed must be in [0, {TRAIN_RUN_SEEDS}), got {self.seed}", flag="--seed")
+        if self.actor_id is not None and not _ACTOR_ID.fullmatch(self.actor_id):
+            raise ConfigError(f"actor id {self.actor_id!r} must be 1-64 letters, digits, '.', '_' or '-'",
+                              flag="--actor-id")
+        if self.episodes is not None and self.episodes < 1:
+            raise ConfigError(f"episodes must be >= 1, got {self.episodes}", flag="--episodes")
+        if not 1 <= self.episodes_per_run <= 999:
+            raise ConfigError("episodes per run must be in [1, 999]", flag="--episodes-per-run")
+        if self.until_idle_s is not None and not self.until_idle_s > 0:
+            raise ConfigError("--until-idle must be > 0 s", flag="--until-idle")
+        if self.threads < 1:
+            raise ConfigError(f"threads must be >= 1, got {self.threads}", flag="--threads")
+        SessionConfig(max_steps=self.max_steps, actor_radius_m=self.actor_radius_m)  # validates both
+
+    @property
+    def name(self) -> str:
+        """``actor_id``, or ``<host>-<pid>`` made safe for run ids."""
+        if self.actor_id:
+            return self.actor_id
+        host = re.sub(r"[^A-Za-z0-9._-]", "-", socket.gethostname().split(".")[0]) or "actor"
+        return f"{host}-{os.getpid()}".lstrip("._-")[:64]
+
+    @property
+    def session(self) -> SessionConfig:
+        return SessionConfig(max_steps=self.max_steps, actor_radius_m=self.actor_radius_m)

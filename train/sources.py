@@ -8,8 +8,10 @@ its place in the recording), so a resumed trainer builds its source at the posit
 
 ``sim`` (:class:`SimSource`) records rollouts in the learner's process (``envs=1``) or in ``envs`` worker
 processes (libsumo allows one simulation per process; workers are spawned, not forked, because torch and
-fork do not mix). ``kafka`` and ``replay:<run>`` are specified in DESIGN.md and slot in here through
-:func:`make_source`; this build refuses them with a clear message.
+fork do not mix). ``kafka`` (:class:`~drivelog.train.kafka_source.KafkaSource`: actor processes over Kafka)
+and ``replay:<run>`` (:class:`~drivelog.train.replay_source.ReplaySource`: a recording, such as the stream a
+Kafka learner consumed) batch whole episodes from a stream of ticks (``drivelog.train.assembler``); all three
+come from :func:`make_source`.
 """
 
 from __future__ import annotations
@@ -22,16 +24,19 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import Protocol, Self
+from typing import TYPE_CHECKING, Protocol, Self
 
 import torch
 
-from drivelog.errors import TrainError
+from drivelog.errors import TrainError, UsageError
 
 from .ppo import Batch, derive_seed
 from .rollout import EpisodeStats, PolicySnapshot, RolloutPart, RolloutTask, run_rollout, to_batch
-from .run_config import SimConfig, require_available
+from .run_config import SimConfig, StreamConfig, require_available
 from .seeds import rollout_run_seed
+
+if TYPE_CHECKING:
+    from drivelog.ingest.kafka_client import KafkaConfig
 
 _SAMPLE_STREAM = 2
 """``derive_seed`` stream of the rollouts' action sampling (0 and 1 are the learner's shuffle and noise)."""
@@ -130,7 +135,24 @@ def _assemble(parts: Sequence[RolloutPart], wall_s: float) -> Rollout:
                    ticks=sum(p.ticks for p in parts), wall_s=wall_s)
 
 
-def make_source(spec: str, sim: SimConfig, *, start_iteration: int = 0) -> Source:
-    """The source a ``--source`` value names, positioned at ``start_iteration``."""
+def make_source(spec: str, sim: SimConfig, *, start_iteration: int = 0, stream: StreamConfig | None = None,
+                kafka: KafkaConfig | None = None) -> Source:
+    """The source a ``--source`` value names, positioned at ``start_iteration``.
+
+    ``kafka`` and ``replay:<run>`` take ``stream`` (default: built from ``sim`` with the default lag limit and
+    no pacing); ``kafka`` needs the cluster (``kafka``), else a UsageError naming ``--kafka``.
+    """
     require_available(spec)
-    return SimSource(sim, start_iteration=start_iteration)
+    if spec == "sim":
+        return SimSource(sim, start_iteration=start_iteration)
+    stream = stream or StreamConfig(home=sim.home, train_run=sim.train_run, episodes=sim.episodes)
+    if spec == "kafka":
+        if kafka is None:
+            raise UsageError("--source kafka needs the cluster the actors publish to: give --kafka HOST:PORT",
+                             flag="--kafka")
+        from .kafka_source import KafkaSource
+
+        return KafkaSource(stream, kafka, start_iteration=start_iteration)
+    from .replay_source import ReplaySource
+
+    return ReplaySource(spec, stream, start_iteration=start_iteration)

@@ -21,7 +21,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -37,6 +37,9 @@ from .ppo import PPO, derive_seed, make_learner
 from .rollout import PolicySnapshot
 from .run_config import TrainConfig, require_available
 from .sources import Rollout, Source, make_source
+
+if TYPE_CHECKING:
+    from drivelog.ingest.kafka_client import KafkaConfig
 
 _INIT_STREAM = 3
 """``derive_seed`` stream of the weights' initialisation (0-2: shuffles, jumps, rollout sampling)."""
@@ -64,7 +67,8 @@ class Trainer:
     """
 
     def __init__(self, home: Home, config: TrainConfig, *, resume: Path | None = None,
-                 indexer: RunIndexer | None = None, source: Source | None = None) -> None:
+                 indexer: RunIndexer | None = None, source: Source | None = None,
+                 kafka: KafkaConfig | None = None) -> None:
         if source is None:
             require_available(config.source)  # before anything is written
         self.home = home.ensure_writable()
@@ -87,7 +91,8 @@ class Trainer:
         else:
             self._save(0)
         self.source = source or make_source(config.source, config.sim_config(self.home.root, self.train_run),
-                                            start_iteration=self.iteration)
+                                            start_iteration=self.iteration, kafka=kafka,
+                                            stream=config.stream_config(self.home.root, self.train_run))
 
     def checkpoint_path(self, iteration: int) -> Path:
         """``<home>/checkpoints/<train_run>/iter-<iteration>.pt``."""
@@ -121,7 +126,7 @@ class Trainer:
         self.rows.append(row)
         self._save(self.iteration)
         iterations.write_rows(self.home, self.train_run, self.rows)
-        if self.config.index_after and self.indexer is not None:
+        if self.config.index_after and self.indexer is not None and rollout.run_paths:
             self.indexer(self.home, rollout.run_paths)
         return row
 

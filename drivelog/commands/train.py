@@ -1,4 +1,4 @@
-"""``drivelog train``: PPO or LFPPO on rollouts from the simulator (later: Kafka actors, a replay)."""
+"""``drivelog train``: PPO or LFPPO on rollouts from the simulator, from Kafka actors or from a replay."""
 
 from __future__ import annotations
 
@@ -11,8 +11,20 @@ from typing import Any
 
 from drivelog.cli import add_home, resolve_home
 from drivelog.commands._flags import add_fields, build
+from drivelog.commands._kafka_args import add_kafka_args, kafka_config
 from drivelog.train.config import ALGOS, LevyConfig, PPOConfig, levy_flag, ppo_flag
 from drivelog.train.run_config import TrainConfig, require_available
+
+
+def _rate(text: str) -> float | None:
+    """``--replay-rate``: a number > 0, or ``max`` (None)."""
+    if text.strip().lower() == "max":
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number or 'max': {text!r}") from None
+
 
 _TRAIN_OVERRIDES: dict[str, dict[str, Any]] = {
     "algo": {"choices": list(ALGOS)},
@@ -20,6 +32,8 @@ _TRAIN_OVERRIDES: dict[str, dict[str, Any]] = {
     "source": {"metavar": "sim|kafka|replay:RUN"},
     "scenario": {"metavar": "NAME"},
     "run_name": {"metavar": "NAME"},
+    "replay_rate": {"type": _rate, "metavar": "RATE|max"},
+    "idle_timeout_s": {"flags": ("--idle-timeout",), "metavar": "S"},
 }
 
 
@@ -32,6 +46,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help="continue a training run: its name, one of its .pt checkpoints, or nothing for the "
                         "latest run of this scenario, algo and seed (its config comes from the checkpoint)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_kafka_args(p.add_argument_group("--source kafka"),  # type: ignore[arg-type]
+                   bootstrap_help="the cluster the actors publish to (needed by --source kafka)")
     add_home(p)
     add_fields(p.add_argument_group("PPO (defaults: the paper's Table 1)"), PPOConfig, prefix="ppo.",
                flag_of=ppo_flag)
@@ -48,6 +64,15 @@ def run(args: argparse.Namespace) -> int:
       drivelog train --algo ppo --iterations 5 --episodes-per-iteration 4 --max-steps 300 --lr 3e-4 --envs 2
       drivelog train --algo ppo --iterations 10 --seed 1 --resume          # continue the latest run
       drivelog record --driver policy:drivelog-data/checkpoints/<run>/iter-0050.pt   # drive a checkpoint
+      drivelog actor --kafka 127.0.0.1:19092 --max-steps 300 &               # actors (one SUMO each), then
+      drivelog train --source kafka --kafka 127.0.0.1:19092 --run-name k1 --iterations 10 --lr 3e-4
+      drivelog train --source replay:k1 --run-name k1-again --iterations 10 --lr 3e-4   # same weights
+      drivelog train --source replay:drivelog-data/runs/<run>.mcap --replay-rate 1 --iterations 1  # 20 Hz
+
+    --source kafka learns from `drivelog actor` processes (weights go out on <prefix>policy, ticks come
+    back on <prefix>ego) and records what it consumed to <home>/consumed/<run>.mcap; --source replay:<run>
+    feeds such a file (or any recorded run) to the learner, and with the same seed and flags a replay of a
+    consumed stream ends with bit-identical weights.
     """
     from drivelog.store.home import Home
     from drivelog.train.checkpoints import resolve_resume
@@ -55,11 +80,16 @@ def run(args: argparse.Namespace) -> int:
     config = build(TrainConfig, args, skip=("ppo", "levy"), ppo=build(PPOConfig, args, prefix="ppo."),
                    levy=build(LevyConfig, args, prefix="levy."))
     require_available(config.source)
+    kafka = _check_source(config.source, args)
     home = Home(resolve_home(args.home)).ensure_writable()
     resume = resolve_resume(home, args.resume, config) if args.resume else None
+    if config.source.startswith("replay:") and resume is None:
+        from drivelog.train.replay_source import resolve_replay
+
+        resolve_replay(home, config.source)  # before anything is written
     from drivelog.train.trainer import Trainer  # torch loads here, after the flags were checked
 
-    trainer = Trainer(home, config, resume=resume, indexer=run_indexer())
+    trainer = Trainer(home, config, resume=resume, indexer=run_indexer(), kafka=kafka)
     cfg = trainer.config
     if resume is not None:
         print(f"resuming {trainer.train_run} from {resume} at iteration {trainer.iteration} of {cfg.iterations}",
@@ -73,9 +103,41 @@ def run(args: argparse.Namespace) -> int:
         print(f"last iteration: return {last['return_mean']:.2f}, success {last['success_rate']:.0%}, "
               f"collisions {last['collision_rate']:.0%}, entropy {last['entropy']:.3f}, "
               f"{last['steps_per_s']:.0f} env steps/s")
+    _print_stream(trainer.source)
     print(f"checkpoint {result.checkpoint}")
     print(f"weights {result.state_hash}")
     return 0
+
+
+def _check_source(spec: str, args: argparse.Namespace) -> Any:
+    """The KafkaConfig ``--source kafka`` needs (checked reachable now), else None. ``--kafka`` is never taken
+    from ``$DRIVELOG_KAFKA`` here: a learner waits for actors, so it must be asked for explicitly."""
+    if spec != "kafka":
+        return None
+    from drivelog.errors import UsageError
+
+    kafka = kafka_config(args, use_env=False)
+    if kafka is None:
+        raise UsageError("--source kafka needs the cluster the actors publish to: give --kafka HOST:PORT",
+                         flag="--kafka")
+    from drivelog.ingest.kafka_client import check_reachable
+
+    check_reachable(kafka)
+    return kafka
+
+
+def _print_stream(source: Any) -> None:
+    """What a kafka or replay source used and dropped (one line), and the consumed stream's file."""
+    stats = getattr(source, "stats", None)
+    if stats is None:
+        return
+    skipped = sum(getattr(source, "skipped", {}).values())
+    print(f"episodes used {stats.used} (by policy lag {dict(sorted(stats.lags.items()))}), dropped stale "
+          f"{stats.stale}, partial {stats.partial}, invalid {stats.invalid}; duplicate ticks {stats.duplicates}"
+          + (f"; messages skipped {skipped}" if skipped else ""))
+    consumed = getattr(source, "consumed_file", None)
+    if consumed:
+        print(f"consumed stream {consumed}")
 
 
 def run_indexer() -> Any:
