@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import statistics
 import tempfile
 import threading
@@ -215,16 +214,6 @@ def latency(kafka: KafkaConfig, ticks: list[list[Message]], info: dict[str, obje
             "ticks": float(n_ticks)}
 
 
-def free_port_pair(first: int = 35092) -> tuple[int, int]:
-    for port in range(first, first + 400, 2):
-        try:
-            for candidate in (port, port + 1):
-                with socket.socket() as sock:
-                    sock.bind((broker.HOST, candidate))
-        except OSError:
-            continue
-        return port, port + 1
-    raise RuntimeError("no free port pair")
 
 
 def main() -> None:
@@ -238,7 +227,7 @@ def main() -> None:
         tmp = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="drivelog-bench-kafka-")))
         bootstrap = args.bootstrap or os.environ.get("DRIVELOG_KAFKA")
         if not bootstrap:
-            port, controller = free_port_pair()
+            port, controller = broker.free_port_pair(35092)
             own = broker.start(broker.BrokerConfig(data_dir=tmp / "kafka", port=port, controller_port=controller))
             stack.callback(broker.stop, own.config)
             bootstrap = own.bootstrap

@@ -28,7 +28,6 @@ import argparse
 import copy
 import json
 import os
-import socket
 import statistics
 import subprocess
 import sys
@@ -189,7 +188,7 @@ def kafka_bench(stack: ExitStack, bootstrap: str | None, home: Home, scenario: s
     root = home.root / "kafka-bench"
     if bootstrap is None:
         try:
-            port, controller = free_port_pair()
+            port, controller = broker.free_port_pair(36092)
             own = broker.start(broker.BrokerConfig(data_dir=root / "kafka", port=port, controller_port=controller))
         except DrivelogError as exc:  # no java or mvn, no jars, no port: say so instead of a number
             return {"kafka_not_measured": f"no broker given and none could be started: {exc}"}
@@ -201,16 +200,6 @@ def kafka_bench(stack: ExitStack, bootstrap: str | None, home: Home, scenario: s
     return kafka_phases(kafka, root, home.root, scenario, seed, episodes, max_steps, 2 if quick else 4, quick)
 
 
-def free_port_pair(first: int = 36092) -> tuple[int, int]:
-    for port in range(first, first + 400, 2):
-        try:
-            for candidate in (port, port + 1):
-                with socket.socket() as sock:
-                    sock.bind((broker.HOST, candidate))
-        except OSError:
-            continue
-        return port, port + 1
-    raise DrivelogError("no free port pair for a broker")
 
 
 def main() -> None:

@@ -39,6 +39,7 @@ from drivelog.ingest.broker_setup import (  # noqa: F401 - re-exported: the brok
     _first_error,
     fetch_jars,
     find_java,
+    free_port_pair,
     jars_ready,
     random_cluster_id,
     render_log4j2_properties,

@@ -209,3 +209,19 @@ def find_java() -> str:
     if java is None:
         raise KafkaError("java not found on PATH: install Java 17+ (apt-get install openjdk-17-jre-headless)")
     return java
+
+
+def free_port_pair(first: int = 29092, tries: int = 200) -> tuple[int, int]:
+    """Two consecutive free ports on 127.0.0.1 from ``first`` upwards (client, controller), for a broker of
+    one's own beside another (tests, benchmarks)."""
+    import socket
+
+    for port in range(first, first + 2 * tries, 2):
+        try:
+            for candidate in (port, port + 1):
+                with socket.socket() as sock:
+                    sock.bind((HOST, candidate))
+        except OSError:
+            continue
+        return port, port + 1
+    raise KafkaError(f"no two free consecutive ports on {HOST} from {first}")

@@ -316,7 +316,8 @@ def _encode_columnar(channel: Channel, record: Record) -> bytes:
     return b"".join(parts)
 
 
-def _read_varint(data: bytes, pos: int) -> tuple[int, int]:
+def read_varint(data: bytes, pos: int) -> tuple[int, int]:
+    """The varint at ``pos`` of ``data`` and the position after it."""
     result = shift = 0
     while True:
         byte = data[pos]
@@ -334,15 +335,15 @@ def _scan_float_columns(channel: Channel, data: bytes) -> dict[str, np.ndarray]:
     view = memoryview(data)
     pos, end = 0, len(data)
     while pos < end and len(found) < len(wanted):
-        key, pos = _read_varint(data, pos)
+        key, pos = read_varint(data, pos)
         wire, name = key & 7, by_number.get(key >> 3)
         if wire == _WIRE_LEN:
-            length, pos = _read_varint(data, pos)
+            length, pos = read_varint(data, pos)
             if name in wanted:
                 found.setdefault(name, []).append(np.frombuffer(view[pos:pos + length], dtype="<f4"))
             pos += length
         elif wire == _WIRE_VARINT:
-            _, pos = _read_varint(data, pos)
+            _, pos = read_varint(data, pos)
         elif wire in (_WIRE_I64, _WIRE_I32):
             pos += 8 if wire == _WIRE_I64 else 4
         else:

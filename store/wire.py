@@ -18,16 +18,8 @@ _HEADER_FIELDS = 3  # episode, step, sim_time_ns are field numbers 1..3 of every
 _HEADER_TAGS = frozenset((0x08, 0x10, 0x18))
 
 
-def varint(data: bytes, pos: int) -> tuple[int, int]:
-    """The varint at ``pos`` and the position after it."""
-    result = shift = 0
-    while True:
-        byte = data[pos]
-        pos += 1
-        result |= (byte & 0x7F) << shift
-        if byte < 0x80:
-            return result, pos
-        shift += 7
+varint = codec.read_varint
+"""The varint at ``pos`` and the position after it (the codec's reader)."""
 
 
 def header(data: bytes) -> tuple[int, int, int, int]:

@@ -23,21 +23,8 @@ from drivelog.ingest import broker
 from drivelog.ingest.broker import BrokerConfig
 
 
-def _free_port_pair(first: int = 29092) -> tuple[int, int]:
-    """Two consecutive ports on 127.0.0.1 that nothing listens on, from ``first`` upwards."""
-    for port in range(first, first + 200, 2):
-        try:
-            for candidate in (port, port + 1):
-                with socket.socket() as sock:
-                    sock.bind((broker.HOST, candidate))
-        except OSError:
-            continue
-        return port, port + 1
-    raise RuntimeError("no free port pair")
-
-
 def _config(tmp_path: Path, cache_dir: Path | None = None) -> BrokerConfig:
-    port, controller_port = _free_port_pair()
+    port, controller_port = broker.free_port_pair(29092)
     extra = {"cache_dir": cache_dir} if cache_dir is not None else {}
     return BrokerConfig(data_dir=tmp_path / "kafka", port=port, controller_port=controller_port, **extra)
 

@@ -6,7 +6,6 @@ Runs its own broker (other ports, in ``tmp_path``), never CI's; needs java and t
 from __future__ import annotations
 
 import shutil
-import socket
 import threading
 import time
 from collections import Counter
@@ -30,23 +29,11 @@ from drivelog.store.mcap_io import RunFile
 from .kafka_support import ArchiverThread, assert_same_run, unique, wait_for
 
 
-def _free_port_pair(first: int = 33092) -> tuple[int, int]:
-    for port in range(first, first + 400, 2):
-        try:
-            for candidate in (port, port + 1):
-                with socket.socket() as sock:
-                    sock.bind((broker.HOST, candidate))
-        except OSError:
-            continue
-        return port, port + 1
-    raise RuntimeError("no free port pair")
-
-
 @pytest.fixture
 def own_broker(tmp_path: Path) -> Iterator[BrokerConfig]:
     if shutil.which("java") is None:
         pytest.skip("java is not installed")
-    port, controller_port = _free_port_pair()
+    port, controller_port = broker.free_port_pair(33092)
     config = BrokerConfig(data_dir=tmp_path / "kafka", port=port, controller_port=controller_port)
     if shutil.which("mvn") is None and not broker.jars_ready(config):
         pytest.skip("mvn is not installed and the Kafka jar cache is empty")
