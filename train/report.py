@@ -105,7 +105,7 @@ def _header(config: CompareConfig, tuned_lr: float, wall_s: float | None) -> lis
                                                           " (the sweep kept Table 1's lr)" if c.sweep_lr else ""),
              f"- Command: `{shlex.join(cmd)}`"]
     if wall_s is not None:
-        lines.append(f"- Wall time of the last `compare` invocation: {wall_s:.0f} s")
+        lines.append(f"- Wall time of this `compare` invocation: {wall_s:.0f} s (a resumed comparison counts only its own part)")
     return [*lines, ""]
 
 
