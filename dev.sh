@@ -34,7 +34,7 @@ need_java() {  # Kafka runs from Maven Central jars on Java 17
 }
 
 run_tests() {
-  export RERUN=off RERUN_ANALYTICS=false MPLBACKEND=Agg
+  export RERUN_ANALYTICS=false MPLBACKEND=Agg  # tests switch rerun logging off themselves (conftest)
   "$VENV/bin/rerun" analytics disable >/dev/null 2>&1 || true  # no analytics notice or upload from tests
   echo "== lint and types"
   "$VENV/bin/ruff" check .

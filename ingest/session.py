@@ -218,10 +218,11 @@ class Session:
         ep = self._ep
         assert ep is not None
         ids = self._sim.vehicle_ids()
-        if EGO_ID not in ids:
+        try:
+            k = ids.index(EGO_ID)
+        except ValueError:
             return self._vanished(events, arrived)
         states = self._sim.vehicle_states(ids)
-        k = ids.index(EGO_ID)
         ego, lane_count = self._ego_record(states, k)
         actors = self._actors_record(states, k, ego)
         tls = Tls(ep.index, ep.step, self.sim_time_ns, self._tls_ids, self._sim.tls_states(self._tls_ids),
@@ -235,7 +236,7 @@ class Session:
         ep = self._ep
         assert ep is not None
         v = self._sim.t.vehicle
-        speed, accel = float(states.speed_mps[k]), float(states.accel_mps2[k])
+        x, y, z, speed, accel, angle = states.block[:, k].tolist()
         leader = v.getLeader(EGO_ID, self.config.leader_lookahead_m)
         leader_id, gap, leader_speed = "", math.inf, 0.0
         if leader and leader[0]:
@@ -249,8 +250,7 @@ class Session:
         total = ep.route_total_m if math.isfinite(ep.route_total_m) and ep.route_total_m > 0 else 1.0
         ego = Ego(
             episode=ep.index, step=ep.step, sim_time_ns=self.sim_time_ns,
-            x_m=float(states.xyz_m[k, 0]), y_m=float(states.xyz_m[k, 1]), z_m=float(states.xyz_m[k, 2]),
-            heading_deg=float(states.angle_deg[k]), speed_mps=speed, accel_mps2=accel,
+            x_m=x, y_m=y, z_m=z, heading_deg=angle, speed_mps=speed, accel_mps2=accel,
             jerk_mps3=metrics.jerk_mps3(accel, ep.prev_accel), lane_id=lane_id, lane_index=lane_index,
             route_progress=min(1.0, max(0.0, 1.0 - remaining / total)) if math.isfinite(remaining) else 0.0,
             distance_m=float(v.getDistance(EGO_ID)), route_remaining_m=remaining,

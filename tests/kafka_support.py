@@ -83,3 +83,14 @@ def assert_same_run(recorded: Path, archived: Path, *, run_id: str | None = None
             expected = {**expected, "run_id": run_id}
         assert b.metadata()[RUN_METADATA] == expected
         assert b.attachments() == a.attachments()
+
+
+def archive(home: Path, kafka: KafkaConfig, run_ids: list[str], timeout_s: float = 60.0) -> ArchiveStats:
+    """Archive ``kafka``'s topics into ``home`` with a fresh group until every run in ``run_ids`` is a file."""
+    worker = ArchiverThread(home, ArchiverConfig(kafka=kafka, group=unique("g-")))
+    try:
+        wait_for(lambda: all((home / "runs" / f"{r}.mcap").exists() for r in run_ids), timeout_s,
+                 f"archived runs {run_ids}")
+    finally:
+        stats = worker.stop()
+    return stats

@@ -285,12 +285,10 @@ def test_kafka_sink_numbers_partial_and_looped_replays_as_complete_runs(run_path
 @pytest.mark.skipif(not os.environ.get("DRIVELOG_KAFKA"), reason="DRIVELOG_KAFKA is not set (drivelog kafka up)")
 def test_replay_to_kafka_then_archive_gives_back_the_recording(run_path: Path, tmp_path: Path) -> None:
     """Integration with the broker: replay --to kafka, archive the topics, compare with the original file."""
-    try:
-        from .kafka_support import archive, assert_same_run, prefixed
-    except ImportError:
-        pytest.skip("the archiver's test helpers (tests/kafka_support.py) are not there yet")
     from drivelog.ingest.kafka_client import delete_topics
     from drivelog.ingest.kafka_sink import topics
+
+    from .kafka_support import archive, assert_same_run, prefixed
 
     kafka = prefixed(os.environ["DRIVELOG_KAFKA"])
     try:

@@ -71,25 +71,15 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _add_kafka_args(p: argparse.ArgumentParser) -> None:
-    help_text = f"with --to kafka: bootstrap servers (default ${KAFKA_ENV})"
-    try:  # the Kafka commands' shared flags (--kafka, --kafka-config, -X, --topic-prefix)
-        from drivelog.commands._kafka_args import add_kafka_args
-    except ImportError:  # older checkouts without them: the bootstrap alone
-        p.add_argument("--kafka", default=None, metavar="HOST:PORT", help=help_text)
-        return
-    add_kafka_args(p, bootstrap_help=help_text)
+    """The Kafka commands' shared flags (--kafka, --kafka-config, -X, --topic-prefix)."""
+    from drivelog.commands._kafka_args import add_kafka_args
+
+    add_kafka_args(p, bootstrap_help=f"with --to kafka: bootstrap servers (default ${KAFKA_ENV})")
 
 
 def _kafka_config(args: argparse.Namespace) -> Any:
-    import os
+    from drivelog.commands._kafka_args import kafka_config
 
-    try:
-        from drivelog.commands._kafka_args import kafka_config
-    except ImportError:
-        from drivelog.ingest.kafka_client import KafkaConfig
-
-        bootstrap = args.kafka or os.environ.get(KAFKA_ENV)
-        return KafkaConfig(bootstrap=bootstrap) if bootstrap else None
     return kafka_config(args, use_env=True)
 
 
