@@ -263,9 +263,19 @@ def encode_metadata(values: dict[str, Any]) -> dict[str, str]:
 
 
 def decode_metadata(raw: dict[str, str]) -> dict[str, Any]:
-    """Inverse of :func:`encode_metadata`; metadata without ``_json`` is returned as strings."""
-    encoded = set(filter(None, raw.get(JSON_KEYS, "").split(",")))
+    """Inverse of :func:`encode_metadata`. Files written before ``_json`` existed: every value that parses as
+    JSON is decoded (their writer stored non-strings as JSON and strings as they were)."""
+    if JSON_KEYS not in raw:
+        return {k: _legacy_json(v) for k, v in raw.items()}
+    encoded = set(filter(None, raw[JSON_KEYS].split(",")))
     return {k: json.loads(v) if k in encoded else v for k, v in raw.items() if k != JSON_KEYS}
+
+
+def _legacy_json(value: str) -> Any:
+    try:
+        return json.loads(value)
+    except ValueError:
+        return value
 
 
 # ----------------------------------------------------------------------------------------------- recovery

@@ -128,3 +128,12 @@ def test_run_metadata_has_provenance(make_run) -> None:
     for key in ("run_id", "scenario", "seed", "driver", "sumo_version", "drivelog_version", "network", "host"):
         assert key in info
     assert json.loads(info["network"])["build_command"][0] == "netgenerate"
+
+
+def test_metadata_strings_stay_strings_and_old_files_still_decode() -> None:
+    from drivelog.store.mcap_io import decode_metadata, encode_metadata
+
+    values = {"run_id": "r1", "format_version": "1.10", "seed": 7, "network": {"sha256": "ab"}}
+    assert decode_metadata(encode_metadata(values)) == values
+    legacy = {"run_id": "r1", "seed": "7", "network": '{"sha256": "ab"}'}  # written before "_json" existed
+    assert decode_metadata(legacy) == {"run_id": "r1", "seed": 7, "network": {"sha256": "ab"}}
