@@ -257,7 +257,8 @@ _BY_NUMBER = {ch: {n: name for name, n in nums.items()} for ch, nums in _NUMBERS
 _STRING_CACHE: dict[int, dict[str, bytes]] = {}
 
 
-def _varint(value: int) -> bytes:
+def encode_varint(value: int) -> bytes:
+    """A non-negative integer as protobuf varint bytes."""
     out = bytearray()
     while value > 0x7F:
         out.append((value & 0x7F) | 0x80)
@@ -271,7 +272,7 @@ _LAST_STRINGS: dict[tuple[Channel, int], tuple[list[str], bytes]] = {}
 
 
 def _vi(value: int) -> bytes:
-    return _VARINTS[value] if value < 16384 else _varint(value)
+    return _VARINTS[value] if value < 16384 else encode_varint(value)
 
 
 def _strings_blob(channel: Channel, number: int, texts: list[str]) -> bytes:
@@ -292,11 +293,11 @@ def _encoded_string(number: int, text: str) -> bytes:
     if len(cache) > 100_000:
         cache.clear()
     raw = text.encode()
-    hit = cache[text] = _varint(number << 3 | _WIRE_LEN) + _varint(len(raw)) + raw
+    hit = cache[text] = encode_varint(number << 3 | _WIRE_LEN) + encode_varint(len(raw)) + raw
     return hit
 
 
-_TAGS = {ch: {name: _varint(n << 3 | (_WIRE_LEN if kind.startswith("repeated") else _WIRE_VARINT))
+_TAGS = {ch: {name: encode_varint(n << 3 | (_WIRE_LEN if kind.startswith("repeated") else _WIRE_VARINT))
               for n, (name, kind) in enumerate(fields, start=1)} for ch, fields in _FIELDS.items()}
 
 
@@ -306,7 +307,7 @@ def _encode_columnar(channel: Channel, record: Record) -> bytes:
     for name, _ in _HEADER:
         value = int(getattr(record, name))
         if value:
-            parts += (tags[name], _vi(value) if value < 16384 else _varint(value))
+            parts += (tags[name], _vi(value) if value < 16384 else encode_varint(value))
     for name in _COLUMN_FIELDS[channel]:
         raw = np.ascontiguousarray(getattr(record, name), dtype="<f4").tobytes()
         if raw:

@@ -83,11 +83,5 @@ def message_class(channel: Channel) -> Any:
     return codec.message_class(channel)
 
 
-def varint_bytes(value: int) -> bytes:
-    """``value`` as a varint."""
-    out = bytearray()
-    while value > 0x7F:
-        out.append((value & 0x7F) | 0x80)
-        value >>= 7
-    out.append(value)
-    return bytes(out)
+varint_bytes = codec.encode_varint
+"""``value`` as a varint (the codec's writer)."""

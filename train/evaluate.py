@@ -17,7 +17,6 @@ Results: one row per evaluated episode in ``<home>/tables/evaluations/<eval_id>.
 from __future__ import annotations
 
 import math
-import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -28,11 +27,12 @@ from typing import Any, Literal
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from drivelog.errors import ConfigError, StoreError, UsageError
+from drivelog.errors import ConfigError, UsageError
 from drivelog.ingest.recorder import EpisodeSummary, Recorder, RunConfig
 from drivelog.ingest.session import SessionConfig
 from drivelog.store.home import Home
 from drivelog.store.metrics import MAX_EPISODE_TICKS, TTC_CLASSES
+from drivelog.store.tables import write_table
 
 from .seeds import EVAL_RUN_SEED_BASE, MAX_RUN_SEED, is_training_run_seed
 from .stats import Interval, mean_ci, wilson
@@ -212,14 +212,7 @@ def table_path(home: Home, eval_id: str) -> Path:
 def write_rows(home: Home, eval_id: str, rows: Sequence[dict[str, Any]]) -> Path:
     """Write an evaluation's rows to its Parquet file atomically (temp name, then rename)."""
     path = table_path(home, eval_id)
-    partial = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    table = pa.Table.from_pylist([{k: r.get(k) for k in SCHEMA.names} for r in rows], schema=SCHEMA)
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        pq.write_table(table, partial, compression="zstd")
-        os.replace(partial, path)
-    except OSError as exc:
-        raise StoreError(f"cannot write {path}: {exc.strerror or exc}") from exc
+    write_table(pa.Table.from_pylist([{k: r.get(k) for k in SCHEMA.names} for r in rows], schema=SCHEMA), path)
     return path
 
 

@@ -8,7 +8,6 @@ next to it and renamed over it, so a reader never sees half a file). The store's
 
 from __future__ import annotations
 
-import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -18,6 +17,7 @@ import pyarrow.parquet as pq
 
 from drivelog.errors import StoreError
 from drivelog.store.home import Home
+from drivelog.store.tables import write_table
 
 TABLE = "train_iterations"
 
@@ -68,13 +68,7 @@ def write_rows(home: Home, train_run: str, rows: Sequence[Mapping[str, Any]]) ->
         raise StoreError(f"train_iterations rows miss columns {missing}")
     table = pa.Table.from_pylist([{k: row.get(k) for k in COLUMNS} for row in rows], schema=SCHEMA)
     path = table_path(home, train_run)
-    partial = path.with_name(path.name + ".partial")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        pq.write_table(table, partial, compression="zstd")
-        os.replace(partial, path)
-    except OSError as exc:
-        raise StoreError(f"cannot write {path}: {exc.strerror or exc}") from exc
+    write_table(table, path)
     return path
 
 
