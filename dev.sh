@@ -16,8 +16,18 @@ need_python() {
     echo "dev.sh: Python 3.11+ is required (set PYTHON=/path/to/python3.11)" >&2; exit 2; }
 }
 
+need_cxx() {  # builds ingest/_sumostep.cpp (libsumo's step with the GIL released); optional: recording ~20% faster with it
+  command -v c++ >/dev/null && return
+  if command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
+    apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q g++
+  else
+    echo "dev.sh: no C++ compiler: recording runs without its writer thread (install g++ for full speed)" >&2
+  fi
+}
+
 install() {
   need_python
+  need_cxx
   [ -x "$VENV/bin/python" ] || "$PYTHON" -m venv "$VENV"
   "$VENV/bin/python" -m pip install -q --upgrade pip
   "$VENV/bin/python" -m pip install -q -e ".[dev]"

@@ -20,7 +20,7 @@ from drivelog.ingest.networks import NetworkFiles
 from drivelog.ingest.roadnet import RoadNet
 from drivelog.ingest.scenarios import EGO_ID, EpisodePlan, Scenario, plan_episode
 from drivelog.ingest.shaping import ACTIONS, RewardConfig, observe
-from drivelog.ingest.sumo import SumoSim, VehicleStates
+from drivelog.ingest.sumo import Collision, SumoSim
 from drivelog.store import metrics
 from drivelog.store.channels import TICK_NS, TICK_S
 from drivelog.store.codec import Actors, Ego, Event, Tls
@@ -69,19 +69,62 @@ class Tick:
 
 @dataclass
 class _Episode:
+    """One episode's state. The simulation side (``step`` and below, written by :meth:`Session.step_raw`) decides
+    the outcome; the record side (``prev_accel`` and below, written by :meth:`Session.assemble`) builds records.
+    The two sides may run on different threads, so neither writes the other's fields."""
+
     index: int
     seed: int
     plan: EpisodePlan
     controlled: bool
     route_total_m: float = 0.0
+    # simulation side
     step: int = 0
-    prev_accel: float | None = None
-    prev_distance_m: float = 0.0
+    over: bool = False
+    stopped_ticks: int = 0
     prev_tls: tuple[str, int, float, str] | None = None
     prev_lane: str = ""
-    stopped_ticks: int = 0
+    last_speed: float = 0.0
+    last_remaining_m: float = math.inf
+    tls_ids: list[str] = field(default_factory=list)
+    tls_x: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.float32))
+    tls_y: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.float32))
+    # record side
+    prev_accel: float | None = None
+    prev_distance_m: float = 0.0
+    last: Tick | None = None
     series: dict[str, list[float]] = field(default_factory=lambda: {k: [] for k in (
         "accel", "ttc", "speed", "distance", "progress", "reward", "collision", "red_light")})
+
+
+@dataclass(slots=True)
+class RawTick:
+    """What SUMO said at one tick, gathered on the simulation's thread by :meth:`Session.step_raw` (only libsumo
+    calls and the outcome rule); :meth:`Session.assemble` turns it into a :class:`Tick` (arrays, records,
+    observation, reward, metrics) without calling libsumo, so it can run on another thread."""
+
+    ep: _Episode
+    step: int
+    sim_time_ns: int
+    events: list[Event]
+    ids: list[str]
+    k: int
+    """Index of the ego in ``ids``; -1 when the ego left the network."""
+    columns: tuple[list[tuple[float, float, float]], list[float], list[float], list[float]]
+    leader: tuple[str, float, float]
+    """Leader id ("" for none), bumper gap incl. min gap (m), leader speed (m/s)."""
+    next_tls: tuple[str, float]
+    """State of the ego's next signal link ("" for none) and its distance (m)."""
+    lane: tuple[str, int, int]
+    """Lane id, lane index, lane count of the edge."""
+    remaining_m: float
+    distance_m: float
+    speed_limit_mps: float
+    tls_states: list[str]
+    hits: list[Collision]
+    red_light: bool
+    arrived: bool
+    outcome: str | None
 
 
 def sumo_args(net: str, routes: str, seed: int) -> list[str]:
@@ -104,9 +147,7 @@ class Session:
         self._tmp = tempfile.TemporaryDirectory(prefix="drivelog-session-")
         self._tick = 0  # run-wide tick counter: sim_time_ns = tick * TICK_NS, never goes back
         self._ep: _Episode | None = None
-        self._tls_ids: list[str] = []
-        self._tls_x = self._tls_y = np.zeros(0, dtype=np.float32)
-        self._last: Tick | None = None
+        self._tls_index: dict[str, int] = {}
         self._route_cache: dict[tuple[str, str], float] = {}
 
     def _route_lengths(self, a: str, b: str) -> float:
@@ -141,6 +182,11 @@ class Session:
         self._tmp.cleanup()
 
     @property
+    def releases_gil(self) -> bool:
+        """Whether stepping lets other Python threads run while SUMO computes (see ``SumoSim.releases_gil``)."""
+        return self._sim.releases_gil
+
+    @property
     def sim_time_ns(self) -> int:
         return self._tick * TICK_NS
 
@@ -156,14 +202,23 @@ class Session:
 
     def begin_episode(self, episode: int, seed: int, *, controlled: bool) -> Tick:
         """Load the episode's traffic, run the warm-up until the ego is in the network, return tick 0."""
+        return self.assemble(self.begin_episode_raw(episode, seed, controlled=controlled))
+
+    def step(self, action: int | None) -> Tick:
+        """Apply ``action`` (an index into :data:`ACTIONS`, or None to let SUMO drive), advance one tick."""
+        return self.assemble(self.step_raw(action))
+
+    # The simulation side: libsumo calls and the outcome rule, on the thread that owns the session.
+
+    def begin_episode_raw(self, episode: int, seed: int, *, controlled: bool) -> RawTick:
+        """:meth:`begin_episode` without :meth:`assemble`."""
         plan = plan_episode(self.scenario, self.roadnet, seed, self._route_lengths)
         routes = Path(self._tmp.name) / f"episode-{episode:04d}.rou.xml"
         routes.write_text(plan.routes_xml)
         self._sim.load(sumo_args(str(self.network.path), str(routes), seed))
         if self._ep is not None:
             self._tick += 1  # the next episode's first tick follows the last one's: time never repeats
-        self._ep = _Episode(episode, seed, plan, controlled)
-        self._last = None
+        ep = self._ep = _Episode(episode, seed, plan, controlled)
         t = self._sim.t
         deadline = self.scenario.warmup_s + self.config.insert_timeout_s
         while EGO_ID not in t.vehicle.getIDList():
@@ -173,28 +228,30 @@ class Session:
         if controlled:
             t.vehicle.setSpeedMode(EGO_ID, SPEED_MODE_CONTROLLED)
             t.vehicle.setLaneChangeMode(EGO_ID, LANE_CHANGE_MODE_CONTROLLED)
-        self._tls_ids = self._sim.tls_ids()
-        xy = np.array([self.roadnet.tls_position(i) for i in self._tls_ids], dtype=np.float32).reshape(-1, 2)
-        self._tls_x, self._tls_y = xy[:, 0].copy(), xy[:, 1].copy()  # contiguous: encoded every tick
-        self._ep.route_total_m = self._remaining_m()
-        self._ep.prev_distance_m = float(t.vehicle.getDistance(EGO_ID))
+        ep.tls_ids = self._sim.tls_ids()
+        self._tls_index = {tls: i for i, tls in enumerate(ep.tls_ids)}
+        xy = np.array([self.roadnet.tls_position(i) for i in ep.tls_ids], dtype=np.float32).reshape(-1, 2)
+        ep.tls_x, ep.tls_y = xy[:, 0].copy(), xy[:, 1].copy()  # contiguous: encoded every tick
+        ep.route_total_m = self._remaining_m()
+        ep.prev_distance_m = float(t.vehicle.getDistance(EGO_ID))
         start = Event(episode, 0, self.sim_time_ns, "episode_start", detail_json=json.dumps({
             "seed": seed, "ego_from": plan.ego_from, "ego_to": plan.ego_to, "controlled": controlled,
-            "route_length_m": round(self._ep.route_total_m, 3), "sumo_args": self.episode_args(episode),
+            "route_length_m": round(ep.route_total_m, 3), "sumo_args": self.episode_args(episode),
         }, sort_keys=True))
-        return self._observe([start], arrived=False)
+        return self._collect([start], arrived=False)
 
-    def step(self, action: int | None) -> Tick:
-        """Apply ``action`` (an index into :data:`ACTIONS`, or None to let SUMO drive), advance one tick."""
+    def step_raw(self, action: int | None) -> RawTick:
+        """:meth:`step` without :meth:`assemble`: the raw tick is complete, and whether it ends the episode
+        (``outcome``) is known, before any record is built."""
         ep = self._ep
-        if ep is None or (self._last is not None and self._last.done):
+        if ep is None or ep.over:
             raise SimulationError("step() called without a running episode; call begin_episode() first")
         if action is not None:
             self._apply(action)
         self._sim.step()
         self._tick += 1
         ep.step += 1
-        return self._observe([], arrived=EGO_ID in self._sim.arrived_ids())
+        return self._collect([], arrived=EGO_ID in self._sim.arrived_ids())
 
     def _apply(self, action: int) -> None:
         if not 0 <= action < len(ACTIONS):
@@ -214,54 +271,46 @@ class Session:
         d = float(self._sim.t.vehicle.getDrivingDistance(EGO_ID, to.id, to.length_m))
         return d if d >= 0 else math.inf
 
-    def _observe(self, events: list[Event], *, arrived: bool) -> Tick:
+    def _collect(self, events: list[Event], *, arrived: bool) -> RawTick:
         ep = self._ep
         assert ep is not None
-        ids = self._sim.vehicle_ids()
+        sim = self._sim
+        ids = sim.vehicle_ids()
         try:
             k = ids.index(EGO_ID)
         except ValueError:
-            return self._vanished(events, arrived)
-        states = self._sim.vehicle_states(ids)
-        ego, lane_count = self._ego_record(states, k)
-        actors = self._actors_record(states, k, ego)
-        tls = Tls(ep.index, ep.step, self.sim_time_ns, self._tls_ids, self._sim.tls_states(self._tls_ids),
-                  self._tls_x, self._tls_y)
-        ego.obs = observe(ego, lane_count, self.roadnet.bounds, actors.x_m, actors.y_m, actors.speed_mps,
-                          actors.distance_m)
-        return self._finish_tick(ego, actors, tls, events, arrived)
+            k = -1
+        columns = sim.vehicle_columns(ids)
+        tls_states = sim.tls_states(ep.tls_ids)
+        hits = [c for c in sim.collisions() if EGO_ID in (c.collider, c.victim)]
+        leader, next_tls, lane = ("", math.inf, 0.0), ("", math.inf), ("", 0, 1)
+        distance = speed_limit = 0.0
+        red = False
+        if k < 0:  # the ego left between ticks: its last state stands (see _vanished)
+            speed, remaining = ep.last_speed, 0.0 if arrived else ep.last_remaining_m
+        else:
+            v = sim.t.vehicle
+            found = v.getLeader(EGO_ID, self.config.leader_lookahead_m)
+            if found and found[0]:
+                leader = (found[0], float(found[1]) + float(v.getMinGap(EGO_ID)), float(v.getSpeed(found[0])))
+            tls_ahead = v.getNextTLS(EGO_ID)
+            if tls_ahead:
+                next_tls = (tls_ahead[0][3], float(tls_ahead[0][2]))
+            lane_id = v.getLaneID(EGO_ID)
+            edge = self.roadnet.edges.get(v.getRoadID(EGO_ID))
+            lane = (lane_id, int(v.getLaneIndex(EGO_ID)), len(edge.lanes) if edge else 1)
+            remaining = self._remaining_m()
+            distance, speed_limit = float(v.getDistance(EGO_ID)), float(v.getAllowedSpeed(EGO_ID))
+            speed = float(columns[1][k])
+            red = self._crossed_red(lane_id, tls_ahead, tls_states)
+        ep.stopped_ticks = ep.stopped_ticks + 1 if speed < 0.1 else 0
+        ep.last_speed, ep.last_remaining_m = speed, remaining
+        outcome = self._outcome(bool(hits), red, arrived or remaining <= max(3.0, 2 * speed * TICK_S), k < 0)
+        ep.over = outcome is not None
+        return RawTick(ep, ep.step, self.sim_time_ns, events, ids, k, columns, leader, next_tls, lane, remaining,
+                       distance, speed_limit, tls_states, hits, red, arrived, outcome)
 
-    def _ego_record(self, states: VehicleStates, k: int) -> tuple[Ego, int]:
-        """The ego's record (without obs/action) and the lane count of its edge."""
-        ep = self._ep
-        assert ep is not None
-        v = self._sim.t.vehicle
-        x, y, z, speed, accel, angle = states.block[:, k].tolist()
-        leader = v.getLeader(EGO_ID, self.config.leader_lookahead_m)
-        leader_id, gap, leader_speed = "", math.inf, 0.0
-        if leader and leader[0]:
-            leader_id, gap = leader[0], float(leader[1]) + float(v.getMinGap(EGO_ID))
-            leader_speed = float(v.getSpeed(leader_id))
-        next_tls = v.getNextTLS(EGO_ID)
-        tls_state, tls_dist = (next_tls[0][3], float(next_tls[0][2])) if next_tls else ("", math.inf)
-        lane_id, lane_index = v.getLaneID(EGO_ID), int(v.getLaneIndex(EGO_ID))
-        edge = self.roadnet.edges.get(v.getRoadID(EGO_ID))
-        remaining = self._remaining_m()
-        total = ep.route_total_m if math.isfinite(ep.route_total_m) and ep.route_total_m > 0 else 1.0
-        ego = Ego(
-            episode=ep.index, step=ep.step, sim_time_ns=self.sim_time_ns,
-            x_m=x, y_m=y, z_m=z, heading_deg=angle, speed_mps=speed, accel_mps2=accel,
-            jerk_mps3=metrics.jerk_mps3(accel, ep.prev_accel), lane_id=lane_id, lane_index=lane_index,
-            route_progress=min(1.0, max(0.0, 1.0 - remaining / total)) if math.isfinite(remaining) else 0.0,
-            distance_m=float(v.getDistance(EGO_ID)), route_remaining_m=remaining,
-            leader_id=leader_id, leader_gap_m=gap, leader_speed_mps=leader_speed,
-            ttc_s=metrics.ttc_s(gap, speed, leader_speed), tls_state=tls_state, tls_distance_m=tls_dist,
-            speed_limit_mps=float(v.getAllowedSpeed(EGO_ID)),
-        )
-        ego.red_light = self._crossed_red(lane_id, next_tls)
-        return ego, len(edge.lanes) if edge else 1
-
-    def _crossed_red(self, lane_id: str, next_tls: list) -> bool:  # type: ignore[type-arg]
+    def _crossed_red(self, lane_id: str, next_tls: list, tls_states: list[str]) -> bool:  # type: ignore[type-arg]
         """True on the tick the ego enters a junction (normal lane -> internal lane) through a link whose light
         was red on the tick before and is red now."""
         ep = self._ep
@@ -270,44 +319,87 @@ class Session:
         ep.prev_tls, ep.prev_lane = (tuple(next_tls[0]) if next_tls else None), lane_id  # type: ignore[assignment]
         if prev is None or prev_lane.startswith(":") or not lane_id.startswith(":") or prev[2] > 20.0:
             return False
-        state = self._sim.t.trafficlight.getRedYellowGreenState(prev[0])
+        i = self._tls_index.get(prev[0])
+        state = tls_states[i] if i is not None else self._sim.t.trafficlight.getRedYellowGreenState(prev[0])
         return prev[3] in "rR" and prev[1] < len(state) and state[prev[1]] in "rR"
 
-    def _actors_record(self, states: VehicleStates, k: int, ego: Ego) -> Actors:
+    def _outcome(self, collision: bool, red_light: bool, reached: bool, vanished: bool) -> str | None:
         ep = self._ep
         assert ep is not None
-        src = states.block
+        if collision:
+            return "collision"
+        if red_light:
+            return "red_light"
+        if reached:
+            return "success"
+        if vanished or ep.stopped_ticks >= self.config.stall_ticks or EGO_ID in self._sim.teleporting_ids():
+            return "stalled"
+        if ep.step >= self.config.max_steps - 1:
+            return "timeout"
+        return None
+
+    # The record side: no libsumo calls, so it may run on another thread (one at a time, in tick order).
+
+    def assemble(self, raw: RawTick) -> Tick:
+        """The tick's records from ``raw``: ego (with observation, reward, flags), actors, lights, events, and on
+        the episode's last tick its metrics and ``episode_end`` event. Call once per raw tick, in order."""
+        if raw.k < 0:
+            return self._vanished(raw)
+        ep, ids, k = raw.ep, raw.ids, raw.k
+        pos, speed, accel, angle = raw.columns
+        block = np.empty((6, len(ids)))  # zip(*) then row assignment: twice as fast as np.array() on tuples
+        block[0], block[1], block[2] = zip(*pos)
+        block[3], block[4], block[5] = speed, accel, angle
+        (x, y, z), ego_speed, ego_accel, ego_angle = pos[k], speed[k], accel[k], angle[k]
+        leader_id, gap, leader_speed = raw.leader
+        lane_id, lane_index, lane_count = raw.lane
+        remaining = raw.remaining_m
+        total = ep.route_total_m if math.isfinite(ep.route_total_m) and ep.route_total_m > 0 else 1.0
+        ego = Ego(
+            episode=ep.index, step=raw.step, sim_time_ns=raw.sim_time_ns,
+            x_m=x, y_m=y, z_m=z, heading_deg=ego_angle, speed_mps=ego_speed, accel_mps2=ego_accel,
+            jerk_mps3=metrics.jerk_mps3(ego_accel, ep.prev_accel), lane_id=lane_id, lane_index=lane_index,
+            route_progress=min(1.0, max(0.0, 1.0 - remaining / total)) if math.isfinite(remaining) else 0.0,
+            distance_m=raw.distance_m, route_remaining_m=remaining,
+            leader_id=leader_id, leader_gap_m=gap, leader_speed_mps=leader_speed,
+            ttc_s=metrics.ttc_s(gap, ego_speed, leader_speed), tls_state=raw.next_tls[0],
+            tls_distance_m=raw.next_tls[1], speed_limit_mps=raw.speed_limit_mps,
+        )
+        ego.red_light = raw.red_light
+        actors = self._actors_record(raw, block, ego)
+        tls = Tls(ep.index, raw.step, raw.sim_time_ns, ep.tls_ids, raw.tls_states, ep.tls_x, ep.tls_y)
+        ego.obs = observe(ego, lane_count, self.roadnet.bounds, actors.x_m, actors.y_m, actors.speed_mps,
+                          actors.distance_m)
+        return self._finish_tick(raw, ego, actors, tls)
+
+    def _actors_record(self, raw: RawTick, src: np.ndarray, ego: Ego) -> Actors:
+        k = raw.k
         block = np.empty((7, src.shape[1]), dtype=np.float32)  # x y z speed accel angle distance
         block[:6] = src
         block[6] = np.hypot(src[0] - ego.x_m, src[1] - ego.y_m)
-        ids = states.ids[:k] + states.ids[k + 1:]
+        ids = raw.ids[:k] + raw.ids[k + 1:]
         block = np.concatenate((block[:, :k], block[:, k + 1:]), axis=1)  # all but the ego, rows contiguous
         if self.config.actor_radius_m is not None:
             keep = np.flatnonzero(block[6] <= self.config.actor_radius_m)
             block, ids = block[:, keep], [ids[i] for i in keep.tolist()]
-        return Actors(ep.index, ep.step, self.sim_time_ns, ids, *block)
+        return Actors(raw.ep.index, raw.step, raw.sim_time_ns, ids, *block)
 
-    def _finish_tick(self, ego: Ego, actors: Actors, tls: Tls, events: list[Event], arrived: bool,
-                     vanished: bool = False) -> Tick:
-        ep = self._ep
-        assert ep is not None
-        hits = [c for c in self._sim.collisions() if EGO_ID in (c.collider, c.victim)]
+    def _finish_tick(self, raw: RawTick, ego: Ego, actors: Actors, tls: Tls) -> Tick:
+        ep, events, hits, outcome = raw.ep, raw.events, raw.hits, raw.outcome
         ego.collision = bool(hits)
         if hits:
             ego.ttc_s = 0.0
             other = hits[0].victim if hits[0].collider == EGO_ID else hits[0].collider
-            events.append(Event(ep.index, ep.step, ego.sim_time_ns, "collision", other_id=other,
+            events.append(Event(ep.index, raw.step, ego.sim_time_ns, "collision", other_id=other,
                                 detail_json=json.dumps({"type": hits[0].kind}, sort_keys=True)))
         ego.emergency_brake = metrics.emergency_brake_edge(ego.accel_mps2, ep.prev_accel)
         if ego.emergency_brake:
-            events.append(Event(ep.index, ep.step, ego.sim_time_ns, "emergency_brake",
+            events.append(Event(ep.index, raw.step, ego.sim_time_ns, "emergency_brake",
                                 detail_json=json.dumps({"accel_mps2": round(ego.accel_mps2, 3)})))
         if ego.red_light:
-            events.append(Event(ep.index, ep.step, ego.sim_time_ns, "red_light"))
-        ep.stopped_ticks = ep.stopped_ticks + 1 if ego.speed_mps < 0.1 else 0
-        outcome = self._outcome(ego, arrived, vanished)
-        progress_m = max(0.0, ego.distance_m - ep.prev_distance_m) if ep.step else 0.0
-        ego.reward = 0.0 if ep.step == 0 and outcome is None else self.config.reward.tick_reward(
+            events.append(Event(ep.index, raw.step, ego.sim_time_ns, "red_light"))
+        progress_m = max(0.0, ego.distance_m - ep.prev_distance_m) if raw.step else 0.0
+        ego.reward = 0.0 if raw.step == 0 and outcome is None else self.config.reward.tick_reward(
             progress_m=progress_m, jerk_mps3=ego.jerk_mps3, ttc_s=ego.ttc_s, speed_mps=ego.speed_mps,
             speed_limit_mps=ego.speed_limit_mps, emergency_brake=ego.emergency_brake, outcome=outcome)
         ego.terminated = outcome not in (None, "timeout")
@@ -320,48 +412,29 @@ class Session:
             s[key].append(float(val))
         tick = Tick(ego, actors, tls, events)
         if outcome is not None:
-            self._end(tick, outcome)
-        self._last = tick
+            self._end(ep, tick, outcome)
+        ep.last = tick
         return tick
 
-    def _outcome(self, ego: Ego, arrived: bool, vanished: bool) -> str | None:
-        ep = self._ep
-        assert ep is not None
-        if ego.collision:
-            return "collision"
-        if ego.red_light:
-            return "red_light"
-        if arrived or ego.route_remaining_m <= max(3.0, 2 * ego.speed_mps * TICK_S):
-            return "success"
-        if vanished or ep.stopped_ticks >= self.config.stall_ticks or EGO_ID in self._sim.teleporting_ids():
-            return "stalled"
-        if ep.step >= self.config.max_steps - 1:
-            return "timeout"
-        return None
-
-    def _end(self, tick: Tick, outcome: str) -> None:
-        ep = self._ep
-        assert ep is not None
+    def _end(self, ep: _Episode, tick: Tick, outcome: str) -> None:
         s = {k: np.array(v) for k, v in ep.series.items()}
         summary = metrics.summarize_episode(
             outcome=outcome, accel_mps2=s["accel"], ttc=s["ttc"], speed_mps=s["speed"], distance_m=s["distance"],
             route_progress=s["progress"], reward=s["reward"], collision=s["collision"].astype(bool),
             red_light=s["red_light"].astype(bool))
         tick.done, tick.outcome, tick.metrics = True, outcome, summary
-        tick.events.append(Event(ep.index, ep.step, tick.ego.sim_time_ns, "episode_end", outcome=outcome,
+        tick.events.append(Event(ep.index, tick.ego.step, tick.ego.sim_time_ns, "episode_end", outcome=outcome,
                                  detail_json=json.dumps(summary.to_dict(), sort_keys=True)))
 
-    def _vanished(self, events: list[Event], arrived: bool) -> Tick:
+    def _vanished(self, raw: RawTick) -> Tick:
         """The ego left the network between ticks: arrived (success) or removed/teleported (stalled). Its last
         state is repeated as the episode's final tick."""
-        ep, last = self._ep, self._last
-        assert ep is not None
+        ep, last = raw.ep, raw.ep.last
         if last is None:
             raise SimulationError("the ego left the network before its first tick")
         ego = Ego(**{name: getattr(last.ego, name) for name in last.ego.__slots__})  # type: ignore[attr-defined]
-        ego.step, ego.sim_time_ns, ego.action = ep.step, self.sim_time_ns, -1
-        ego.route_remaining_m = 0.0 if arrived else ego.route_remaining_m
-        actors = Actors(ep.index, ep.step, self.sim_time_ns, [], *([np.zeros(0, np.float32)] * 7))
-        tls = Tls(ep.index, ep.step, self.sim_time_ns, self._tls_ids, self._sim.tls_states(self._tls_ids),
-                  self._tls_x, self._tls_y)
-        return self._finish_tick(ego, actors, tls, events, arrived, vanished=True)
+        ego.step, ego.sim_time_ns, ego.action = raw.step, raw.sim_time_ns, -1
+        ego.route_remaining_m = raw.remaining_m
+        actors = Actors(ep.index, raw.step, raw.sim_time_ns, [], *([np.zeros(0, np.float32)] * 7))
+        tls = Tls(ep.index, raw.step, raw.sim_time_ns, ep.tls_ids, raw.tls_states, ep.tls_x, ep.tls_y)
+        return self._finish_tick(raw, ego, actors, tls)

@@ -6,14 +6,12 @@ Speaks SUMO's units at the edge (seconds, metres, m/s, degrees) and returns plai
 from __future__ import annotations
 
 import shutil
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
 from typing import Any
-
-import numpy as np
 
 from drivelog.errors import SimulationError
 
@@ -46,30 +44,6 @@ def sumo_version() -> str:
 
 
 @dataclass(frozen=True, slots=True)
-class VehicleStates:
-    """All vehicles at one tick. ``block`` rows: x, y, z (m), speed (m/s), accel (m/s²), angle (deg)."""
-
-    ids: list[str]
-    block: np.ndarray  # shape (6, n), float64
-
-    @property
-    def xyz_m(self) -> np.ndarray:
-        return self.block[:3].T
-
-    @property
-    def speed_mps(self) -> np.ndarray:
-        return self.block[3]
-
-    @property
-    def accel_mps2(self) -> np.ndarray:
-        return self.block[4]
-
-    @property
-    def angle_deg(self) -> np.ndarray:
-        return self.block[5]
-
-
-@dataclass(frozen=True, slots=True)
 class Collision:
     collider: str
     victim: str
@@ -84,6 +58,7 @@ class SumoSim:
 
         self._t = libsumo
         self._open = False
+        self._step_nogil = _nogil_step(libsumo)
 
     def __enter__(self) -> SumoSim:
         global _ACTIVE
@@ -122,8 +97,21 @@ class SumoSim:
         return self._t
 
     def step(self) -> None:
+        """One tick. Releases the GIL while SUMO computes when the ``_sumostep`` extension is built, so another
+        thread (the recorder's writer) runs meanwhile; libsumo must not be called from that thread."""
+        if self._step_nogil is not None:
+            try:
+                self._step_nogil(0.0)
+            except RuntimeError as exc:
+                raise SimulationError(f"SUMO simulationStep failed: {exc}") from exc
+            return
         with _translated("simulationStep"):
             self._t.simulationStep()
+
+    @property
+    def releases_gil(self) -> bool:
+        """Whether :meth:`step` lets other Python threads run while SUMO computes."""
+        return self._step_nogil is not None
 
     def time_s(self) -> float:
         return float(self._t.simulation.getTime())
@@ -131,18 +119,13 @@ class SumoSim:
     def vehicle_ids(self) -> list[str]:
         return list(self._t.vehicle.getIDList())
 
-    def vehicle_states(self, ids: list[str]) -> VehicleStates:
-        """Position, speed, acceleration and angle of ``ids``: four getters per vehicle."""
+    def vehicle_columns(self, ids: list[str]) -> tuple[list[tuple[float, float, float]], list[float], list[float],
+                                                        list[float]]:
+        """Position (x, y, z m), speed (m/s), acceleration (m/s²) and angle (deg) of ``ids``: four getters per
+        vehicle, as libsumo returns them (the session turns them into arrays, possibly on another thread)."""
         v = self._t.vehicle
-        pos = [v.getPosition3D(i) for i in ids]
-        speed = [v.getSpeed(i) for i in ids]
-        accel = [v.getAcceleration(i) for i in ids]
-        angle = [v.getAngle(i) for i in ids]
-        block = np.empty((6, len(ids)))
-        if ids:  # zip(*) then row assignment: twice as fast as np.array() on a list of tuples
-            block[0], block[1], block[2] = zip(*pos)
-        block[3], block[4], block[5] = speed, accel, angle
-        return VehicleStates(ids, block)
+        return ([v.getPosition3D(i) for i in ids], [v.getSpeed(i) for i in ids],
+                [v.getAcceleration(i) for i in ids], [v.getAngle(i) for i in ids])
 
     def collisions(self) -> list[Collision]:
         return [Collision(c.collider, c.victim, c.type) for c in self._t.simulation.getCollisions()]
@@ -159,6 +142,19 @@ class SumoSim:
     def tls_states(self, ids: list[str]) -> list[str]:
         get = self._t.trafficlight.getRedYellowGreenState
         return [get(i) for i in ids]
+
+
+def _nogil_step(libsumo: Any) -> Callable[[float], None] | None:
+    """``_sumostep.step`` bound to the loaded libsumo, or None when the extension is missing or does not fit."""
+    try:
+        from drivelog.ingest import _sumostep  # type: ignore[attr-defined]
+    except ImportError:
+        return None
+    try:
+        found = _sumostep.bind(libsumo._libsumo.__file__)
+    except (AttributeError, OSError):
+        return None
+    return _sumostep.step if found else None
 
 
 @contextmanager
