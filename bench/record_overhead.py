@@ -3,7 +3,9 @@
 (a) bare: load the same episode files, warm up, then per tick the same libsumo calls the recorder makes
     (simulationStep, getIDList, 4 getters per vehicle, the ego's leader/TLS/lane/route getters, all TLS states,
     collisions, arrivals, teleports), for exactly the ticks the recorder recorded;
-(b) drivelog: Recorder -> MCAP (encode, metrics, observation, reward, write), every vehicle captured.
+(b) drivelog: Recorder -> MCAP (encode, metrics, observation, reward, write), every vehicle captured. With the
+    compiled step (ingest/_sumostep.cpp) and two CPUs, the recorder builds, encodes and writes each tick on a
+    writer thread while SUMO computes the next one; the JSON says which path ran (writer_thread).
 Rounds alternate a and b. Prints vehicle-states/s of both and overhead_ratio = time(b) / time(a) per
 vehicle-state (target <= 1.25). The last line is JSON.
 
@@ -15,13 +17,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import tempfile
 import time
 from pathlib import Path
 
 from drivelog.ingest.drivers import make_driver
-from drivelog.ingest.recorder import Recorder, RunConfig
+from drivelog.ingest.recorder import Recorder, RunConfig, uses_writer_thread
 from drivelog.ingest.roadnet import RoadNet
 from drivelog.ingest.scenarios import EGO_ID, episode_seed, get_scenario, plan_episode
 from drivelog.ingest.session import SessionConfig, sumo_args
@@ -117,7 +120,8 @@ def main() -> None:
           f"overhead ratio (time per state, b/a) {ratio:.3f} (target <= 1.25)")
     print(json.dumps({"bench": "record_overhead", "scenario": args.scenario, "quick": args.quick,
                       "bare_vehicle_states_per_s": round(a), "recorder_vehicle_states_per_s": round(b),
-                      "overhead_ratio": round(ratio, 4), "target_ratio": 1.25}))
+                      "overhead_ratio": round(ratio, 4), "target_ratio": 1.25,
+                      "writer_thread": uses_writer_thread(SumoSim().releases_gil), "cpus": os.cpu_count()}))
 
 
 if __name__ == "__main__":

@@ -8,21 +8,25 @@ Within a tick, messages are written in a fixed order: ``episode_start``/``run_st
 from __future__ import annotations
 
 import json
+import os
 import platform
+import queue
 import secrets
 import socket
 import sys
+import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from types import TracebackType
 from typing import Any, Protocol
 
 from drivelog.errors import ConfigError
 from drivelog.ingest.drivers import Driver
 from drivelog.ingest.scenarios import episode_seed, get_scenario
-from drivelog.ingest.session import Session, SessionConfig, Tick
+from drivelog.ingest.session import RawTick, Session, SessionConfig, Tick
 from drivelog.ingest.sumo import sumo_version
 from drivelog.store import codec
 from drivelog.store.channels import Channel
@@ -147,20 +151,11 @@ class Recorder:
     def _episode(self, session: Session, k: int) -> EpisodeSummary:
         seed = episode_seed(self.config.seed, k)
         self.driver.reset(seed)
-        tick = session.begin_episode(k, seed, controlled=self.driver.controls)
-        self._attach(f"episode-{k:04d}.rou.xml", session.plan.routes_xml.encode(), "application/xml",
-                     tick.ego.sim_time_ns)
-        while True:
-            action: int | None = None
-            if self.driver.controls and not tick.done:
-                decision = self.driver.act(tick.ego)
-                action = decision.action
-                tick.ego.action, tick.ego.behaviour_logprob = decision.action, decision.logprob
-                tick.ego.value, tick.ego.policy_version = decision.value, decision.policy_version
-            self._write_tick(tick)
-            if tick.done:
-                break
-            tick = session.step(action)
+        with _WriterThread(threaded=uses_writer_thread(session.releases_gil)) as writer:
+            if self.driver.controls:
+                tick = self._driven_episode(session, k, seed, writer)
+            else:
+                tick = self._sumo_episode(session, k, seed, writer)
         if self._writer:
             self._writer.flush()  # a finished episode is on disk even if the process dies later
         assert tick.metrics is not None
@@ -169,7 +164,49 @@ class Recorder:
             self.on_episode(summary)
         return summary
 
+    def _driven_episode(self, session: Session, k: int, seed: int, writer: _WriterThread) -> Tick:
+        """The driver chooses every action from the tick's records, so they are built here; the writer thread
+        encodes and writes them while SUMO computes the next tick."""
+        tick = session.begin_episode(k, seed, controlled=True)
+        self._attach_routes(session, k, tick.ego.sim_time_ns)
+        while True:
+            action: int | None = None
+            if not tick.done:
+                decision = self.driver.act(tick.ego)
+                action = decision.action
+                tick.ego.action, tick.ego.behaviour_logprob = decision.action, decision.logprob
+                tick.ego.value, tick.ego.policy_version = decision.value, decision.policy_version
+            writer.submit(self._write_tick, tick)
+            if tick.done:
+                return tick
+            tick = session.step(action)
+
+    def _sumo_episode(self, session: Session, k: int, seed: int, writer: _WriterThread) -> Tick:
+        """SUMO drives the ego, so nothing here needs the tick's records: this thread only steps SUMO and reads
+        its state (:meth:`Session.step_raw`); the writer thread builds, encodes and writes the records."""
+        raw = session.begin_episode_raw(k, seed, controlled=False)
+        self._attach_routes(session, k, raw.sim_time_ns)
+        final: list[Tick] = []
+
+        def assemble_and_write(raw: RawTick) -> None:
+            tick = session.assemble(raw)
+            self._write_tick(tick)
+            if tick.done:
+                final.append(tick)
+
+        while True:
+            writer.submit(assemble_and_write, raw)
+            if raw.outcome is not None:
+                break
+            raw = session.step_raw(None)
+        writer.drain()
+        return final[0]
+
+    def _attach_routes(self, session: Session, k: int, log_time_ns: int) -> None:
+        self._attach(f"episode-{k:04d}.rou.xml", session.plan.routes_xml.encode(), "application/xml", log_time_ns)
+
     def _write_tick(self, tick: Tick) -> None:
+        """Every record of ``tick`` to the file and the sinks; runs on the writer thread."""
         for event in tick.events:
             if event.kind in START_KINDS:
                 self._emit(event)
@@ -220,3 +257,90 @@ class Recorder:
         """Run id plus what differs between identical runs (wall clock, host): MCAP metadata, Kafka headers."""
         return {"run_id": run_id, **run_start, "created_at_ns": time.time_ns(), "host": socket.gethostname(),
                 "python": sys.version.split()[0], "platform": platform.platform()}
+
+
+def uses_writer_thread(step_releases_gil: bool) -> bool:
+    """Whether the recorder encodes and writes on a second thread: only when SUMO's step lets it run meanwhile
+    and a second CPU is there to run it."""
+    return step_releases_gil and _cpus() > 1
+
+
+def _cpus() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+class _WriterThread:
+    """Runs submitted calls on one thread, in order: the recorder's encode-and-write half of each tick.
+
+    The simulation thread releases the GIL while SUMO steps (``SumoSim.releases_gil``), so the writer works on
+    the previous tick meanwhile instead of after it. At most ``depth`` calls wait; ``submit`` blocks beyond
+    that. An exception on the writer thread stops it (later calls are skipped) and is raised by the next
+    ``submit``, ``drain`` or the exit of the ``with`` block. Leaving the block drains the queue first, so every
+    tick submitted before an error or interrupt on the simulation thread still reaches the file.
+
+    With ``threaded=False`` (libsumo's own step, which holds the GIL, or a single CPU) calls run inline on the
+    caller's thread: a second thread would only add switching there (measured: ratio 1.47 against 1.37 inline).
+    """
+
+    _SWITCH_S = 0.0002
+    """GIL switch interval while the writer runs (default 5 ms): a thread wanting the GIL waits at most this long
+    for the other to let go, so neither the simulation nor the writer stalls for milliseconds at a time."""
+
+    def __init__(self, *, threaded: bool, depth: int = 64) -> None:
+        self.threaded = threaded
+        self._queue: queue.Queue[tuple[Callable[..., None], tuple[Any, ...]] | None] = queue.Queue(depth)
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="drivelog-writer", daemon=True)
+        self._switch = sys.getswitchinterval()
+
+    def __enter__(self) -> _WriterThread:
+        if not self.threaded:
+            return self
+        sys.setswitchinterval(min(self._switch, self._SWITCH_S))
+        self._thread.start()
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        if not self.threaded:
+            return
+        self._queue.put(None)
+        self._thread.join()
+        sys.setswitchinterval(self._switch)
+        if exc is None:
+            self._raise()
+
+    def submit(self, fn: Callable[..., None], *args: Any) -> None:
+        if not self.threaded:
+            fn(*args)
+            return
+        self._raise()
+        self._queue.put((fn, args))
+
+    def drain(self) -> None:
+        """Wait until every submitted call has run; raise the writer's error if one failed."""
+        if not self.threaded:
+            return
+        self._queue.join()
+        self._raise()
+
+    def _raise(self) -> None:
+        if self._error is not None:
+            raise self._error
+
+    def _run(self) -> None:
+        while True:
+            item = self._queue.get()
+            try:
+                if item is None:
+                    return
+                if self._error is None:
+                    fn, args = item
+                    fn(*args)
+            except BaseException as exc:  # noqa: BLE001 - handed to the simulation thread
+                self._error = exc
+            finally:
+                self._queue.task_done()

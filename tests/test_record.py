@@ -6,6 +6,7 @@ import json
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -137,3 +138,81 @@ def test_metadata_strings_stay_strings_and_old_files_still_decode() -> None:
     assert decode_metadata(encode_metadata(values)) == values
     legacy = {"run_id": "r1", "seed": "7", "network": '{"sha256": "ab"}'}  # written before "_json" existed
     assert decode_metadata(legacy) == {"run_id": "r1", "seed": 7, "network": {"sha256": "ab"}}
+
+
+def test_step_releases_the_gil() -> None:
+    """The install builds ingest/_sumostep.cpp; with it another thread runs while SUMO computes a tick."""
+    import threading
+
+    from drivelog.ingest.scenarios import get_scenario
+    from drivelog.ingest.session import Session
+    from drivelog.store.home import Home
+
+    home = Home(Path(tempfile.mkdtemp(prefix="drivelog-gil-"))).ensure_writable()
+    scenario = get_scenario("urban")
+    spins, stop = [0], threading.Event()
+
+    def spin() -> None:
+        while not stop.is_set():
+            spins[0] += 1
+
+    with Session(scenario, scenario.network(home.networks)) as session:
+        assert session.releases_gil, "drivelog.ingest._sumostep was not built (needs a C++ compiler at install)"
+        session.begin_episode(0, 7, controlled=False)
+        during = 0
+        switch = sys.getswitchinterval()
+        sys.setswitchinterval(0.05)  # between steps this thread keeps the GIL: the spinner runs only inside them
+        thread = threading.Thread(target=spin)
+        try:
+            thread.start()
+            for _ in range(40):
+                before = spins[0]
+                session.step(None)
+                during += spins[0] > before
+        finally:
+            stop.set()
+            thread.join()
+            sys.setswitchinterval(switch)
+    assert during >= 20  # the other thread ran during most steps
+
+
+def test_writer_thread_and_inline_paths_record_the_same_bytes(make_run, monkeypatch) -> None:
+    from drivelog.ingest import recorder
+
+    threaded = [make_run(driver=d, episodes=2, max_steps=120) for d in ("idm", "random")]
+    monkeypatch.setattr(recorder, "_cpus", lambda: 1)  # one CPU: everything on the simulation thread
+    inline = [make_run(driver=d, episodes=2, max_steps=120) for d in ("idm", "random")]
+    for a, b in zip(threaded, inline):
+        assert _payloads(a.path) == _payloads(b.path)
+
+
+def test_an_error_on_the_writer_thread_ends_the_recording(tmp_path: Path) -> None:
+    from drivelog.ingest.drivers import make_driver
+    from drivelog.ingest.recorder import Recorder, RunConfig
+    from drivelog.ingest.session import SessionConfig
+    from drivelog.store.home import Home
+
+    class Failing:
+        sent = 0
+
+        def start_run(self, run_id: str, info: dict) -> None: ...
+
+        def end_run(self, run_id: str) -> None: ...
+
+        def send(self, channel: Channel, record: codec.Record, payload: bytes) -> None:
+            self.sent += 1
+            if self.sent == 200:
+                raise OSError("disk on fire")
+
+    config = RunConfig(scenario="urban", driver="idm", seed=7, episodes=2, run_id="fails",
+                       session=SessionConfig(max_steps=400))
+    sink = Failing()
+    try:
+        Recorder(Home(tmp_path), config, make_driver("idm"), sinks=[sink]).record()
+    except OSError as exc:
+        assert str(exc) == "disk on fire"
+    else:
+        raise AssertionError("the writer's error was not raised")
+    assert sink.sent == 200  # nothing sent after the failure
+    written = _payloads(tmp_path / "runs" / "fails.mcap")  # closed properly: summary, CRCs
+    assert 199 <= len(written) < 4 * 400
