@@ -123,7 +123,6 @@ class RawTick:
     tls_states: list[str]
     hits: list[Collision]
     red_light: bool
-    arrived: bool
     outcome: str | None
 
 
@@ -308,7 +307,7 @@ class Session:
         outcome = self._outcome(bool(hits), red, arrived or remaining <= max(3.0, 2 * speed * TICK_S), k < 0)
         ep.over = outcome is not None
         return RawTick(ep, ep.step, self.sim_time_ns, events, ids, k, columns, leader, next_tls, lane, remaining,
-                       distance, speed_limit, tls_states, hits, red, arrived, outcome)
+                       distance, speed_limit, tls_states, hits, red, outcome)
 
     def _crossed_red(self, lane_id: str, next_tls: list, tls_states: list[str]) -> bool:  # type: ignore[type-arg]
         """True on the tick the ego enters a junction (normal lane -> internal lane) through a link whose light
