@@ -145,7 +145,10 @@ class SumoSim:
 
 
 def _nogil_step(libsumo: Any) -> Callable[[float], None] | None:
-    """``_sumostep.step`` bound to the loaded libsumo, or None when the extension is missing or does not fit."""
+    """``_sumostep.step`` bound to the loaded libsumo, or None when the extension is missing or does not fit.
+
+    It calls ``libsumo::Simulation::step`` as libsumo's ``simulationStep`` does, without the Python-side step
+    listeners and tracing that drivelog never installs."""
     try:
         from drivelog.ingest import _sumostep  # type: ignore[attr-defined]
     except ImportError:

@@ -177,13 +177,17 @@ def test_step_releases_the_gil() -> None:
 
 
 def test_writer_thread_and_inline_paths_record_the_same_bytes(make_run, monkeypatch) -> None:
-    from drivelog.ingest import recorder
+    from drivelog.ingest import recorder, sumo
 
-    threaded = [make_run(driver=d, episodes=2, max_steps=120) for d in ("idm", "random")]
+    def runs() -> list[list[tuple[str, int, bytes]]]:
+        return [_payloads(make_run(driver=d, episodes=2, max_steps=120).path) for d in ("idm", "random")]
+
+    threaded = runs()
     monkeypatch.setattr(recorder, "_cpus", lambda: 1)  # one CPU: everything on the simulation thread
-    inline = [make_run(driver=d, episodes=2, max_steps=120) for d in ("idm", "random")]
-    for a, b in zip(threaded, inline):
-        assert _payloads(a.path) == _payloads(b.path)
+    inline = runs()
+    monkeypatch.setattr(sumo, "_nogil_step", lambda libsumo: None)  # no extension: libsumo's own step
+    plain = runs()
+    assert threaded == inline == plain
 
 
 def test_an_error_on_the_writer_thread_ends_the_recording(tmp_path: Path) -> None:
