@@ -97,6 +97,8 @@ class RunSummary:
     messages: int
     actor_states: int
     wall_s: float
+    writer_thread_off: str | None = None
+    """Why the run was recorded without the writer thread; None when it used it."""
 
 
 TickCallback = Callable[[Tick], None]
@@ -146,7 +148,8 @@ class Recorder:
                 if self._writer:
                     self._writer.close()
         return RunSummary(run_id, path, episodes, self._counts["ticks"], self._counts["messages"],
-                          self._counts["actor_states"], time.perf_counter() - started)
+                          self._counts["actor_states"], time.perf_counter() - started,
+                          writer_thread_off(session.releases_gil))
 
     def _episode(self, session: Session, k: int) -> EpisodeSummary:
         seed = episode_seed(self.config.seed, k)
@@ -262,7 +265,16 @@ class Recorder:
 def uses_writer_thread(step_releases_gil: bool) -> bool:
     """Whether the recorder encodes and writes on a second thread: only when SUMO's step lets it run meanwhile
     and a second CPU is there to run it."""
-    return step_releases_gil and _cpus() > 1
+    return writer_thread_off(step_releases_gil) is None
+
+
+def writer_thread_off(step_releases_gil: bool) -> str | None:
+    """Why the recorder runs without its writer thread (about 20% slower), or None when it uses it."""
+    if not step_releases_gil:
+        return "drivelog.ingest._sumostep is not built: install a C++ compiler (g++) and reinstall drivelog"
+    if _cpus() < 2:
+        return "only one CPU is available to this process"
+    return None
 
 
 def _cpus() -> int:

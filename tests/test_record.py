@@ -179,14 +179,17 @@ def test_step_releases_the_gil() -> None:
 def test_writer_thread_and_inline_paths_record_the_same_bytes(make_run, monkeypatch) -> None:
     from drivelog.ingest import recorder, sumo
 
-    def runs() -> list[list[tuple[str, int, bytes]]]:
-        return [_payloads(make_run(driver=d, episodes=2, max_steps=120).path) for d in ("idm", "random")]
+    def runs(off: str | None) -> list[list[tuple[str, int, bytes]]]:
+        summaries = [make_run(driver=d, episodes=2, max_steps=120) for d in ("idm", "random")]
+        for summary in summaries:  # the summary says whether the writer thread ran, and if not, why
+            assert summary.writer_thread_off is None if off is None else off in (summary.writer_thread_off or "")
+        return [_payloads(summary.path) for summary in summaries]
 
-    threaded = runs()
+    threaded = runs(None)
     monkeypatch.setattr(recorder, "_cpus", lambda: 1)  # one CPU: everything on the simulation thread
-    inline = runs()
+    inline = runs("one CPU")
     monkeypatch.setattr(sumo, "_nogil_step", lambda libsumo: None)  # no extension: libsumo's own step
-    plain = runs()
+    plain = runs("_sumostep is not built")
     assert threaded == inline == plain
 
 

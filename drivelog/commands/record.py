@@ -86,4 +86,6 @@ def run(args: argparse.Namespace) -> int:
     rate = summary.ticks / summary.wall_s if summary.wall_s else 0.0
     print(f"{summary.ticks} ticks, {summary.actor_states} actor states in {summary.wall_s:.1f} s "
           f"({rate:.0f} ticks/s, {rate / 20:.1f}x real time)", file=sys.stderr)
+    if summary.writer_thread_off:
+        print(f"note: recorded without the writer thread ({summary.writer_thread_off})", file=sys.stderr)
     return 0
