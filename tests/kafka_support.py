@@ -2,14 +2,19 @@
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 import uuid
 from collections import defaultdict
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
+import pytest
+
 from drivelog.ingest.archiver import Archiver, ArchiverConfig, ArchiveStats
-from drivelog.ingest.kafka_client import KafkaConfig
+from drivelog.ingest.kafka_client import KafkaConfig, delete_topics
+from drivelog.ingest.kafka_sink import topics
 from drivelog.store.channels import Channel
 from drivelog.store.home import Home
 from drivelog.store.mcap_io import RUN_METADATA, RunFile
@@ -22,6 +27,22 @@ def unique(prefix: str) -> str:
 def prefixed(bootstrap: str) -> KafkaConfig:
     """A config whose topics (``drivelog.t<random>.<channel>``) no other test uses."""
     return KafkaConfig(bootstrap=bootstrap, topic_prefix=f"{unique('drivelog.t')}.")
+
+
+def ci_bootstrap() -> str:
+    """The broker CI started (``$DRIVELOG_KAFKA``); skips the test when it is not set."""
+    value = os.environ.get("DRIVELOG_KAFKA")
+    if not value:
+        pytest.skip("DRIVELOG_KAFKA is not set (start a broker with `drivelog kafka up`)")
+    return value
+
+
+def ci_kafka(extra_topics: Callable[[KafkaConfig], Sequence[str]] | None = None) -> Iterator[KafkaConfig]:
+    """For a fixture: a :func:`prefixed` config on the CI broker; afterwards its channel topics (and
+    ``extra_topics(config)``) are deleted."""
+    config = prefixed(ci_bootstrap())
+    yield config
+    delete_topics(config, [*topics(config), *(extra_topics(config) if extra_topics else ())])
 
 
 class ArchiverThread:

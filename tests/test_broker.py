@@ -22,6 +22,8 @@ from drivelog.errors import ConfigError, KafkaError
 from drivelog.ingest import broker
 from drivelog.ingest.broker import BrokerConfig
 
+from .kafka_support import ci_bootstrap
+
 
 def _config(tmp_path: Path, cache_dir: Path | None = None) -> BrokerConfig:
     port, controller_port = broker.free_port_pair(29092)
@@ -118,10 +120,7 @@ def test_wait_ready_times_out_on_a_closed_port(tmp_path: Path) -> None:
 
 @pytest.fixture
 def bootstrap() -> str:
-    value = os.environ.get("DRIVELOG_KAFKA")
-    if not value:
-        pytest.skip("DRIVELOG_KAFKA is not set (start a broker with `drivelog kafka up`)")
-    return value
+    return ci_bootstrap()
 
 
 def _produce(bootstrap: str, topic: str, values: list[bytes]) -> None:

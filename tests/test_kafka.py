@@ -7,7 +7,6 @@ deleted afterwards. Tests that kill a broker live in ``test_kafka_crash.py`` and
 from __future__ import annotations
 
 import io
-import os
 import re
 import signal
 import subprocess
@@ -22,7 +21,7 @@ import pytest
 from drivelog.errors import ConfigError
 from drivelog.ingest.archiver import ArchiverConfig, Skip, parse_channel_message
 from drivelog.ingest.drivers import make_driver
-from drivelog.ingest.kafka_client import KafkaConfig, Producer, Received, delete_topics, ensure_topics
+from drivelog.ingest.kafka_client import KafkaConfig, Producer, Received, ensure_topics
 from drivelog.ingest.kafka_sink import CHANNEL_HEADERS, KafkaPublisher, KafkaSink, publish_run_file, topics
 from drivelog.ingest.recorder import Recorder, RunConfig
 from drivelog.ingest.session import SessionConfig, Tick
@@ -35,8 +34,8 @@ from .conftest import record_run, run_cli
 from .kafka_support import (
     ArchiverThread,
     assert_same_run,
+    ci_kafka,
     per_channel,
-    prefixed,
     unique,
     wait_for,
     write_order,
@@ -46,12 +45,7 @@ from .kafka_support import (
 @pytest.fixture
 def kafka() -> Iterator[KafkaConfig]:
     """The CI broker (``$DRIVELOG_KAFKA``) with this test's own topics, deleted afterwards."""
-    bootstrap = os.environ.get("DRIVELOG_KAFKA")
-    if not bootstrap:
-        pytest.skip("DRIVELOG_KAFKA is not set (start a broker with `drivelog kafka up`)")
-    config = prefixed(bootstrap)
-    yield config
-    delete_topics(config, topics(config))
+    yield from ci_kafka()
 
 
 def _closed_port() -> int:

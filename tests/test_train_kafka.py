@@ -20,8 +20,7 @@ import pytest
 import torch
 
 from drivelog.errors import ConfigError, FormatError, TrainError
-from drivelog.ingest.kafka_client import KafkaConfig, delete_topics
-from drivelog.ingest.kafka_sink import topics
+from drivelog.ingest.kafka_client import KafkaConfig
 from drivelog.ingest.session import SessionConfig
 from drivelog.replay import open_replay
 from drivelog.store import codec
@@ -46,7 +45,7 @@ from drivelog.train.sources import SimSource, make_source
 from drivelog.train.trainer import Trainer
 
 from .conftest import run_cli
-from .kafka_support import prefixed
+from .kafka_support import ci_kafka
 
 torch.set_num_threads(1)
 BATCH_FIELDS = ("obs", "actions", "behaviour_logprobs", "rewards", "terminated", "truncated", "values",
@@ -222,12 +221,7 @@ def test_configs_and_cli_name_the_flag_to_change(tmp_path: Path) -> None:
 
 @pytest.fixture
 def kafka() -> Iterator[KafkaConfig]:
-    bootstrap = os.environ.get("DRIVELOG_KAFKA")
-    if not bootstrap:
-        pytest.skip("DRIVELOG_KAFKA is not set (start a broker with `drivelog kafka up`)")
-    config = prefixed(bootstrap)
-    yield config
-    delete_topics(config, [*topics(config), policy_topic(config)])
+    yield from ci_kafka(lambda config: [policy_topic(config)])
 
 
 def start_actor(kafka: KafkaConfig, home: Path, seed: int, *extra: str) -> subprocess.Popen[str]:
