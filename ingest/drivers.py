@@ -36,6 +36,9 @@ class Driver(Protocol):
     name: str
     version: str
     controls: bool
+    session_hints: dict[str, object]
+    """Session settings the driver's actions assume (a policy's decision interval and action set); a
+    recorder applies them unless told otherwise. Empty for drivers that work under any."""
 
     def reset(self, episode_seed: int) -> None: ...
 
@@ -46,6 +49,7 @@ class IdmDriver:
     """SUMO drives the ego with its own models (Krauss car following, LC2013 lane changes)."""
 
     name, version, controls = "idm", "sumo", False
+    session_hints: dict[str, object] = {}  # noqa: RUF012 - read-only
 
     def reset(self, episode_seed: int) -> None:
         pass
@@ -58,6 +62,7 @@ class RandomDriver:
     """Uniform random actions, seeded per episode so a run is repeatable."""
 
     name, version, controls = "random", "1", True
+    session_hints: dict[str, object] = {}  # noqa: RUF012 - read-only
 
     def __init__(self) -> None:
         self._rng = np.random.default_rng(0)

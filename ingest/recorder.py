@@ -168,17 +168,23 @@ class Recorder:
         return summary
 
     def _driven_episode(self, session: Session, k: int, seed: int, writer: _WriterThread) -> Tick:
-        """The driver chooses every action from the tick's records, so they are built here; the writer thread
-        encodes and writes them while SUMO computes the next tick."""
+        """The driver chooses an action from the tick's records every ``decision_ticks`` ticks (held between), so
+        they are built here; the writer thread encodes and writes them while SUMO computes the next tick."""
         tick = session.begin_episode(k, seed, controlled=True)
         self._attach_routes(session, k, tick.ego.sim_time_ns)
+        held = -1
         while True:
             action: int | None = None
             if not tick.done:
-                decision = self.driver.act(tick.ego)
-                action = decision.action
-                tick.ego.action, tick.ego.behaviour_logprob = decision.action, decision.logprob
-                tick.ego.value, tick.ego.policy_version = decision.value, decision.policy_version
+                if session.decision_due:  # a new decision; on the ticks between, the action is held
+                    decision = self.driver.act(tick.ego)
+                    held = action = decision.action
+                    tick.ego.action, tick.ego.behaviour_logprob = decision.action, decision.logprob
+                    tick.ego.value, tick.ego.policy_version = decision.value, decision.policy_version
+                else:
+                    action = held
+                    tick.ego.action, tick.ego.action_held = held, True
+                    tick.ego.policy_version = decision.policy_version
             writer.submit(self._write_tick, tick)
             if tick.done:
                 return tick

@@ -19,7 +19,7 @@ from drivelog.errors import ConfigError, SimulationError
 from drivelog.ingest.networks import NetworkFiles
 from drivelog.ingest.roadnet import RoadNet
 from drivelog.ingest.scenarios import EGO_ID, EpisodePlan, Scenario, plan_episode
-from drivelog.ingest.shaping import ACTIONS, RewardConfig, observe
+from drivelog.ingest.shaping import ACTION_SETS, MAX_BRAKE, RewardConfig, observe, skill_accel, speed_control
 from drivelog.ingest.sumo import Collision, SumoSim
 from drivelog.store import metrics
 from drivelog.store.channels import TICK_NS, TICK_S
@@ -27,6 +27,13 @@ from drivelog.store.codec import Actors, Ego, Event, Tls
 
 SPEED_MODE_CONTROLLED = 32
 """Only bit 5 set: no safe-speed, accel/decel-limit, right-of-way or red-light checks (collisions possible)."""
+SPEED_MODE_ASSISTED = 31
+"""SUMO's default: safe speed behind leaders, accel/decel limits, right of way, braking for red lights. The
+training curriculum's assisted episodes give the ego this mode; evaluation never does."""
+IDLE_CLEAR_TLS_M = 40.0
+"""A red or yellow light closer than this (m) means the ego is waiting, not idling."""
+IDLE_CLEAR_LEADER_M = 15.0
+"""A leader closer than this (bumper gap, m) means the ego is queuing, not idling."""
 LANE_CHANGE_MODE_CONTROLLED = 257
 """Strategic changes to stay on the route (bits 0–1 = 1) and collision-free TraCI lane requests (bits 8–9 = 1)."""
 
@@ -38,7 +45,20 @@ class SessionConfig:
     max_steps: int = metrics.MAX_EPISODE_TICKS
     """Ticks before an episode times out (truncated)."""
     stall_ticks: int = 1200
-    """Consecutive ticks below 0.1 m/s after which the episode ends as stalled (60 s)."""
+    """Consecutive ticks below 0.1 m/s after which the episode ends as stalled (60 s): gridlock."""
+    idle_ticks: int = 300
+    """Ticks below 0.1 m/s with the way free (no red/yellow light within 40 m, no leader within 15 m), counted
+    since the ego last moved, after which the episode ends as stalled (15 s): standing in a free road."""
+    decision_ticks: int = 10
+    """A controlling driver decides every this many ticks (10 = 0.5 s) and its action is held in between;
+    every tick is still recorded, and ``ego.action_held`` marks the ticks that were not decisions."""
+    action_set: str = "skills"
+    """What action indices mean: ``skills`` (stop, stop at the line, follow, target speeds), ``speed`` (target
+    speeds) or ``accel`` (the original accelerations and lane changes)."""
+    assist: float = 0.0
+    """Probability that an episode of a controlled ego is *assisted*: SUMO keeps the ego at a safe speed
+    behind leaders and stops it for red lights (speed mode 31). The training curriculum's knob; evaluation
+    and recording always run 0 (the real task)."""
     actor_radius_m: float | None = None
     """Record only actors within this distance of the ego; None records every vehicle."""
     leader_lookahead_m: float = 100.0
@@ -52,6 +72,20 @@ class SessionConfig:
             raise ConfigError("max steps must be at least 1", flag="--max-steps")
         if self.actor_radius_m is not None and self.actor_radius_m <= 0:
             raise ConfigError("actor radius must be positive", flag="--actor-radius")
+        if not 1 <= self.decision_ticks <= 200:
+            raise ConfigError(f"decision ticks must be in [1, 200], got {self.decision_ticks}",
+                              flag="--decision-ticks")
+        if self.action_set not in ACTION_SETS:
+            raise ConfigError(f"unknown action set {self.action_set!r}; choose one of: {', '.join(ACTION_SETS)}",
+                              flag="--action-set")
+        if not 0.0 <= self.assist <= 1.0:
+            raise ConfigError(f"assist must be in [0, 1], got {self.assist}", flag="--assist")
+        if self.stall_ticks < 1 or self.idle_ticks < 1:
+            raise ConfigError("stall and idle limits must be at least 1 tick", flag="--idle-ticks")
+
+    def is_decision(self, step: int) -> bool:
+        """Whether a controlling driver chooses a new action at episode tick ``step``."""
+        return step % self.decision_ticks == 0
 
 
 @dataclass(slots=True)
@@ -65,6 +99,8 @@ class Tick:
     done: bool = False
     outcome: str | None = None
     metrics: metrics.EpisodeMetrics | None = None
+    reward_terms: dict[str, float] | None = None
+    """On the episode's last tick: each reward term summed over the episode (``RewardConfig.terms``)."""
 
 
 @dataclass
@@ -77,11 +113,16 @@ class _Episode:
     seed: int
     plan: EpisodePlan
     controlled: bool
+    assisted: bool = False
     route_total_m: float = 0.0
     # simulation side
     step: int = 0
     over: bool = False
     stopped_ticks: int = 0
+    idle_ticks: int = 0
+    last_limit: float = 0.0
+    last_leader: tuple[float, float] = (math.inf, 0.0)
+    last_tls_m: float = math.inf
     prev_tls: tuple[str, int, float, str] | None = None
     prev_lane: str = ""
     last_speed: float = 0.0
@@ -93,6 +134,7 @@ class _Episode:
     prev_accel: float | None = None
     prev_distance_m: float = 0.0
     last: Tick | None = None
+    reward_terms: dict[str, float] = field(default_factory=dict)
     series: dict[str, list[float]] = field(default_factory=lambda: {k: [] for k in (
         "accel", "ttc", "speed", "distance", "progress", "reward", "collision", "red_light")})
 
@@ -124,13 +166,15 @@ class RawTick:
     hits: list[Collision]
     red_light: bool
     outcome: str | None
+    idle_free: bool = False
+    """Stopped with the way free (see ``SessionConfig.idle_ticks``)."""
 
 
 def sumo_args(net: str, routes: str, seed: int) -> list[str]:
     """The SUMO options of an episode (file names as given)."""
     return ["-n", net, "-r", routes, "--step-length", str(TICK_S), "--seed", str(seed),
             "--collision.action", "warn", "--collision.check-junctions", "true", "--collision.mingap-factor", "0",
-            "--time-to-teleport", "120", "--no-step-log", "true", "--no-warnings", "true",
+            "--time-to-teleport", "30", "--no-step-log", "true", "--no-warnings", "true",
             "--ignore-route-errors", "true", "--begin", "0"]
 
 
@@ -217,7 +261,8 @@ class Session:
         self._sim.load(sumo_args(str(self.network.path), str(routes), seed))
         if self._ep is not None:
             self._tick += 1  # the next episode's first tick follows the last one's: time never repeats
-        ep = self._ep = _Episode(episode, seed, plan, controlled)
+        ep = self._ep = _Episode(episode, seed, plan, controlled, assisted=controlled and assisted(
+            self.config.assist, seed))
         t = self._sim.t
         deadline = self.scenario.warmup_s + self.config.insert_timeout_s
         while EGO_ID not in t.vehicle.getIDList():
@@ -225,7 +270,7 @@ class Session:
                 raise SimulationError(f"ego could not be inserted within {deadline:.0f} s (seed {seed})")
             self._sim.step()
         if controlled:
-            t.vehicle.setSpeedMode(EGO_ID, SPEED_MODE_CONTROLLED)
+            t.vehicle.setSpeedMode(EGO_ID, SPEED_MODE_ASSISTED if ep.assisted else SPEED_MODE_CONTROLLED)
             t.vehicle.setLaneChangeMode(EGO_ID, LANE_CHANGE_MODE_CONTROLLED)
         ep.tls_ids = self._sim.tls_ids()
         self._tls_index = {tls: i for i, tls in enumerate(ep.tls_ids)}
@@ -235,6 +280,7 @@ class Session:
         ep.prev_distance_m = float(t.vehicle.getDistance(EGO_ID))
         start = Event(episode, 0, self.sim_time_ns, "episode_start", detail_json=json.dumps({
             "seed": seed, "ego_from": plan.ego_from, "ego_to": plan.ego_to, "controlled": controlled,
+            "assisted": ep.assisted,
             "route_length_m": round(ep.route_total_m, 3), "sumo_args": self.episode_args(episode),
         }, sort_keys=True))
         return self._collect([start], arrived=False)
@@ -252,12 +298,31 @@ class Session:
         ep.step += 1
         return self._collect([], arrived=EGO_ID in self._sim.arrived_ids())
 
+    @property
+    def decision_due(self) -> bool:
+        """Whether the next :meth:`step` is a decision tick (a controlling driver chooses a new action)."""
+        assert self._ep is not None
+        return self.config.is_decision(self._ep.step)
+
     def _apply(self, action: int) -> None:
-        if not 0 <= action < len(ACTIONS):
-            raise ConfigError(f"action {action} out of range 0..{len(ACTIONS) - 1}")
-        spec, v = ACTIONS[action], self._sim.t.vehicle
-        v.setAcceleration(EGO_ID, spec.accel_mps2, TICK_S)
-        if spec.lane_change:
+        """Apply ``action`` for one tick. On a decision tick it sets the episode's target (speed set) and asks
+        for its lane change; on the ticks between, the same action is held: the controller keeps steering
+        towards the target, and no lane change is asked again."""
+        actions = ACTION_SETS[self.config.action_set]
+        if not 0 <= action < len(actions):
+            raise ConfigError(f"action {action} out of range 0..{len(actions) - 1}")
+        ep = self._ep
+        assert ep is not None
+        spec, v = actions[action], self._sim.t.vehicle
+        decision = self.config.is_decision(ep.step)
+        if spec.skill:
+            accel = skill_accel(spec.skill, ep.last_speed, ep.last_limit, *ep.last_leader, ep.last_tls_m)
+        elif spec.target_speed is None:
+            accel = spec.accel_mps2
+        else:
+            accel = speed_control(spec.target_speed * ep.last_limit, ep.last_speed, TICK_S)
+        v.setAcceleration(EGO_ID, max(accel, -MAX_BRAKE), TICK_S)
+        if spec.lane_change and decision:
             lane_id = v.getLaneID(EGO_ID)
             edge = self.roadnet.edges.get(v.getRoadID(EGO_ID))
             target = v.getLaneIndex(EGO_ID) + spec.lane_change
@@ -302,12 +367,20 @@ class Session:
             distance, speed_limit = float(v.getDistance(EGO_ID)), float(v.getAllowedSpeed(EGO_ID))
             speed = float(columns[1][k])
             red = self._crossed_red(lane_id, tls_ahead, tls_states)
-        ep.stopped_ticks = ep.stopped_ticks + 1 if speed < 0.1 else 0
+        stopped = speed < 0.1
+        waiting = (next_tls[0] in ("r", "R", "y", "Y") and next_tls[1] < IDLE_CLEAR_TLS_M) or \
+            leader[1] < IDLE_CLEAR_LEADER_M
+        idle_free = stopped and not waiting and k >= 0
+        ep.stopped_ticks = ep.stopped_ticks + 1 if stopped else 0
+        ep.idle_ticks = 0 if not stopped else ep.idle_ticks + int(idle_free)
         ep.last_speed, ep.last_remaining_m = speed, remaining
+        if speed_limit > 0:
+            ep.last_limit = speed_limit
+        ep.last_leader, ep.last_tls_m = (leader[1], leader[2]), next_tls[1]
         outcome = self._outcome(bool(hits), red, arrived or remaining <= max(3.0, 2 * speed * TICK_S), k < 0)
         ep.over = outcome is not None
         return RawTick(ep, ep.step, self.sim_time_ns, events, ids, k, columns, leader, next_tls, lane, remaining,
-                       distance, speed_limit, tls_states, hits, red, outcome)
+                       distance, speed_limit, tls_states, hits, red, outcome, idle_free)
 
     def _crossed_red(self, lane_id: str, next_tls: list, tls_states: list[str]) -> bool:  # type: ignore[type-arg]
         """True on the tick the ego enters a junction (normal lane -> internal lane) through a link whose light
@@ -331,7 +404,8 @@ class Session:
             return "red_light"
         if reached:
             return "success"
-        if vanished or ep.stopped_ticks >= self.config.stall_ticks or EGO_ID in self._sim.teleporting_ids():
+        if vanished or ep.stopped_ticks >= self.config.stall_ticks or ep.idle_ticks >= self.config.idle_ticks \
+                or EGO_ID in self._sim.teleporting_ids():
             return "stalled"
         if ep.step >= self.config.max_steps - 1:
             return "timeout"
@@ -398,9 +472,17 @@ class Session:
         if ego.red_light:
             events.append(Event(ep.index, raw.step, ego.sim_time_ns, "red_light"))
         progress_m = max(0.0, ego.distance_m - ep.prev_distance_m) if raw.step else 0.0
-        ego.reward = 0.0 if raw.step == 0 and outcome is None else self.config.reward.tick_reward(
-            progress_m=progress_m, jerk_mps3=ego.jerk_mps3, ttc_s=ego.ttc_s, speed_mps=ego.speed_mps,
-            speed_limit_mps=ego.speed_limit_mps, emergency_brake=ego.emergency_brake, outcome=outcome)
+        if raw.step == 0 and outcome is None:
+            ego.reward = 0.0
+        else:
+            terms = self.config.reward.terms(
+                progress_m=progress_m, jerk_mps3=ego.jerk_mps3, ttc_s=ego.ttc_s, speed_mps=ego.speed_mps,
+                speed_limit_mps=ego.speed_limit_mps, emergency_brake=ego.emergency_brake, outcome=outcome,
+                idle_free=raw.idle_free,
+                red_ahead_m=ego.tls_distance_m if ego.tls_state in ("r", "R") else math.inf)
+            ego.reward = sum(terms.values())
+            for name, value in terms.items():
+                ep.reward_terms[name] = ep.reward_terms.get(name, 0.0) + value
         ego.terminated = outcome not in (None, "timeout")
         ego.truncated = outcome == "timeout"
         ep.prev_accel, ep.prev_distance_m = ego.accel_mps2, ego.distance_m
@@ -422,6 +504,7 @@ class Session:
             route_progress=s["progress"], reward=s["reward"], collision=s["collision"].astype(bool),
             red_light=s["red_light"].astype(bool))
         tick.done, tick.outcome, tick.metrics = True, outcome, summary
+        tick.reward_terms = dict(ep.reward_terms)
         tick.events.append(Event(ep.index, tick.ego.step, tick.ego.sim_time_ns, "episode_end", outcome=outcome,
                                  detail_json=json.dumps(summary.to_dict(), sort_keys=True)))
 
@@ -437,3 +520,14 @@ class Session:
         actors = Actors(ep.index, raw.step, raw.sim_time_ns, [], *([np.zeros(0, np.float32)] * 7))
         tls = Tls(ep.index, raw.step, raw.sim_time_ns, ep.tls_ids, raw.tls_states, ep.tls_x, ep.tls_y)
         return self._finish_tick(raw, ego, actors, tls)
+
+
+def assisted(probability: float, seed: int) -> bool:
+    """Whether the episode with SUMO seed ``seed`` is assisted at assist ``probability`` (a pure function of
+    both, so a recording's episodes can be replayed with the same assistance)."""
+    if probability <= 0.0:
+        return False
+    if probability >= 1.0:
+        return True
+    draw = np.random.SeedSequence([seed, 0xA5515]).generate_state(1, dtype=np.uint32)[0]
+    return float(draw) / 2**32 < probability

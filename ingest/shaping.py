@@ -3,7 +3,25 @@
 Defined here, below ``train``, because the recorder logs observations, actions and rewards in every tick, and
 the training environment must see exactly what was recorded.
 
-Reward per tick, for arriving at a state (see docs/telemetry.md):
+Actions (:data:`ACTION_SETS`). ``skills`` (the default): "stop", "line" (come to a stop at the next signal's
+stop line, behind the leader), "follow" (drive at the limit behind the leader) — both the Intelligent Driver
+Model over the ego's own leader and stop line, :func:`skill_accel` — and five target speeds (20 ... 100% of the
+limit). Nothing in a skill looks at a light's colour or at crossing traffic: choosing when to stop, and not
+hitting anyone at a junction, is the policy's job. ``speed``: eight target speeds, 0, 15, 30, ... 90, 100% of the
+lane's speed limit, reached by a proportional controller (:func:`speed_control`) within the ego's limits (3 m/s²
+up, 6 m/s² down); lane changes are left to SUMO's strategic lane-change model. A uniform-random policy's mean
+target is 52% of the limit, so exploration moves; "v000" brakes at up to 6 m/s², enough to stop for a light
+from the limit (about 20 m from 50 km/h). ``accel``: the original eight accelerations and lane changes (mean
+−0.81 m/s²), kept so old checkpoints and runs mean what they meant.
+
+Rewards (:data:`REWARD_PRESETS`, per tick, for arriving at a state; a decision's reward is the sum over the
+ticks it was held). ``progress`` (the default, CaRL-style: progress dominates, infractions end the episode):
+  +0.01 per metre of route progress (a whole route is worth ~3-6), −0.002 per tick stopped while the way
+  is free (no red/yellow light within 40 m, no leader within 15 m), −0.0001·|jerk|, −0.01·(3 − TTC) when
+  TTC < 3 s, −0.01·(a_stop − 2.5) (at most −0.05) when the next light is red and stopping before it would need
+  a_stop = v²/2d above 2.5 m/s², −0.01·(v − limit) over the limit, −0.1 on an emergency-brake edge;
+  terminal: +5 success, −5 collision, −5 red light, −2 stalled.
+``legacy`` (the weights every run before decision intervals used):
   +0.1 per metre of route progress, −0.01 per tick (time cost),
   −0.002·|jerk| (comfort), −0.05·(3 − TTC) when TTC < 3 s (safety margin),
   −0.05·(v − limit) when over the speed limit (m/s), −1 on an emergency-brake edge;
@@ -25,9 +43,14 @@ class Action:
     name: str
     accel_mps2: float
     lane_change: int  # +1 left, -1 right, 0 stay
+    target_speed: float | None = None
+    """``speed``/``skills`` sets: target as a fraction of the speed limit (None: not a target-speed action)."""
+    skill: str = ""
+    """``skills`` set: "follow" (IDM behind the ego's leader at the lane's limit) or "line" (IDM towards a stop
+    at the next signal's stop line, and behind the leader); "" for the other actions."""
 
 
-ACTIONS: tuple[Action, ...] = (
+ACCEL_ACTIONS: tuple[Action, ...] = (
     Action("brake_hard", -6.0, 0),
     Action("brake", -3.0, 0),
     Action("ease", -1.0, 0),
@@ -37,8 +60,72 @@ ACTIONS: tuple[Action, ...] = (
     Action("lane_left", 0.0, +1),
     Action("lane_right", 0.0, -1),
 )
-"""Discrete action space: brake levels, keep speed, accelerate levels, lane left/right."""
+"""The ``accel`` set: brake levels, keep speed, accelerate levels, lane left/right (held accelerations)."""
+SPEED_ACTIONS: tuple[Action, ...] = tuple(
+    Action(f"v{round(100 * f):03d}", 0.0, 0, f) for f in (0.0, 0.15, 0.3, 0.45, 0.6, 0.75, 0.9, 1.0))
+"""The ``speed`` set: eight target speeds, 0 to 100% of the lane's limit (v000 ... v100); lanes are SUMO's
+(its strategic lane changes keep the ego on its route)."""
+SKILL_ACTIONS: tuple[Action, ...] = (
+    Action("stop", 0.0, 0, 0.0),
+    Action("line", 0.0, 0, skill="line"),
+    Action("follow", 0.0, 0, skill="follow"),
+    *(Action(f"v{round(100 * f):03d}", 0.0, 0, f) for f in (0.2, 0.4, 0.6, 0.8, 1.0)),
+)
+"""The ``skills`` set: stop; stop at the next signal's line; follow the leader; five target speeds."""
+ACTION_SETS: dict[str, tuple[Action, ...]] = {"skills": SKILL_ACTIONS, "speed": SPEED_ACTIONS,
+                                              "accel": ACCEL_ACTIONS}
+ACTIONS = SKILL_ACTIONS
+"""The default action set (names for docs and views; a session uses its config's set)."""
 N_ACTIONS = len(ACTIONS)
+assert all(len(s) == N_ACTIONS for s in ACTION_SETS.values())  # one policy shape for every set
+SPEED_GAIN = 3.0
+"""Proportional gain of the target-speed controller (1/s): 1 m/s of error asks for 3 m/s²."""
+MAX_ACCEL = 3.0
+"""The ego's acceleration limit (m/s², its vType's ``accel``)."""
+MAX_BRAKE = 6.0
+"""The ego's braking limit (m/s², its vType's ``decel``)."""
+
+
+IDM_GAP_M = 2.0
+"""IDM's standstill gap s0 (m) of the follow and line skills."""
+IDM_HEADWAY_S = 1.5
+"""IDM's time headway T (s)."""
+IDM_COMFORT_DECEL = 2.5
+"""IDM's comfortable deceleration b (m/s²)."""
+
+
+def idm_accel(speed_mps: float, limit_mps: float, gap_m: float, obstacle_speed_mps: float) -> float:
+    """The Intelligent Driver Model (Treiber et al. 2000): acceleration towards ``limit_mps`` behind an obstacle
+    ``gap_m`` ahead moving at ``obstacle_speed_mps`` (``gap_m`` inf: a free road), within the ego's limits."""
+    v0 = max(limit_mps, 0.1)
+    free = 1.0 - (speed_mps / v0) ** 4
+    if not math.isfinite(gap_m):
+        return min(max(MAX_ACCEL * free, -MAX_BRAKE), MAX_ACCEL)
+    dv = speed_mps - obstacle_speed_mps
+    wanted = IDM_GAP_M + max(0.0, speed_mps * IDM_HEADWAY_S
+                             + speed_mps * dv / (2 * math.sqrt(MAX_ACCEL * IDM_COMFORT_DECEL)))
+    accel = MAX_ACCEL * (free - (wanted / max(gap_m, 0.1)) ** 2)
+    return min(max(accel, -MAX_BRAKE), MAX_ACCEL)
+
+
+def skill_accel(skill: str, speed_mps: float, limit_mps: float, leader_gap_m: float, leader_speed_mps: float,
+                tls_distance_m: float) -> float:
+    """The acceleration of a ``skills`` action: IDM behind the leader ("follow"), and also towards a standstill
+    1 m before the next signal's stop line ("line"). Nothing here looks at the light's colour: the policy
+    decides when to stop for it."""
+    accel = idm_accel(speed_mps, limit_mps, leader_gap_m, leader_speed_mps)
+    if skill == "line" and math.isfinite(tls_distance_m):
+        accel = min(accel, idm_accel(speed_mps, limit_mps, max(tls_distance_m - 1.0, 0.1), 0.0))
+    return accel
+
+
+def speed_control(target_mps: float, speed_mps: float, dt_s: float) -> float:
+    """Acceleration (m/s²) towards ``target_mps``: ``SPEED_GAIN`` × error within [−MAX_BRAKE, MAX_ACCEL], and
+    exactly the error's rate when that reaches the target within one tick (no endless creep towards 0)."""
+    error = target_mps - speed_mps
+    if abs(error) <= MAX_ACCEL * dt_s:
+        return error / dt_s if error > 0 else max(error / dt_s, -MAX_BRAKE)
+    return min(max(SPEED_GAIN * error, -MAX_BRAKE), MAX_ACCEL)
 NEAREST_ACTORS = 6
 OBS_FIELDS: tuple[str, ...] = (
     "speed", "accel", "speed_limit", "route_progress", "route_remaining", "lane_index", "can_left", "can_right",
@@ -90,29 +177,77 @@ def _clip1(value: float) -> float:
 
 @dataclass(frozen=True, kw_only=True)
 class RewardConfig:
-    """Reward weights (see the module docstring)."""
+    """Reward weights (see the module docstring); the defaults are the ``progress`` preset."""
 
-    progress_per_m: float = 0.1
-    time_per_tick: float = -0.01
-    jerk: float = -0.002
+    progress_per_m: float = 0.01
+    time_per_tick: float = 0.0
+    idle_per_tick: float = -0.002
+    """Per tick stopped (< 0.1 m/s) while the way is free (no red/yellow light within 40 m, no leader within
+    15 m): waiting for a light or a queue costs nothing, standing in a free road does."""
+    jerk: float = -0.0001
     ttc_margin_s: float = 3.0
-    ttc: float = -0.05
-    overspeed: float = -0.05
-    emergency_brake: float = -1.0
-    success: float = 20.0
-    collision: float = -30.0
-    red_light: float = -20.0
-    stalled: float = -10.0
+    ttc: float = -0.01
+    red_margin_mps2: float = 2.5
+    """Deceleration a red light may demand (v²/2d, to its stop line) before ``red_approach`` applies."""
+    red_approach: float = -0.01
+    """Per tick per m/s² of stopping deceleration over ``red_margin_mps2`` (capped at 5 m/s² over), while the
+    ego's next light is red: a dense warning before a red-light violation ends the episode."""
+    overspeed: float = -0.01
+    emergency_brake: float = -0.1
+    success: float = 5.0
+    collision: float = -5.0
+    red_light: float = -5.0
+    stalled: float = -2.0
 
     def tick_reward(self, *, progress_m: float, jerk_mps3: float, ttc_s: float, speed_mps: float,
-                    speed_limit_mps: float, emergency_brake: bool, outcome: str | None) -> float:
-        r = self.progress_per_m * progress_m + self.time_per_tick + self.jerk * abs(jerk_mps3)
-        if ttc_s < self.ttc_margin_s:
-            r += self.ttc * (self.ttc_margin_s - ttc_s)
-        if speed_mps > speed_limit_mps > 0:
-            r += self.overspeed * (speed_mps - speed_limit_mps)
-        if emergency_brake:
-            r += self.emergency_brake
+                    speed_limit_mps: float, emergency_brake: bool, outcome: str | None,
+                    idle_free: bool = False, red_ahead_m: float = math.inf) -> float:
+        """The reward for arriving at a tick's state: the sum of :meth:`terms`."""
+        return sum(self.terms(progress_m=progress_m, jerk_mps3=jerk_mps3, ttc_s=ttc_s, speed_mps=speed_mps,
+                              speed_limit_mps=speed_limit_mps, emergency_brake=emergency_brake, outcome=outcome,
+                              idle_free=idle_free, red_ahead_m=red_ahead_m).values())
+
+    def terms(self, *, progress_m: float, jerk_mps3: float, ttc_s: float, speed_mps: float,
+              speed_limit_mps: float, emergency_brake: bool, outcome: str | None,
+              idle_free: bool = False, red_ahead_m: float = math.inf) -> dict[str, float]:
+        """Each term of a tick's reward (:data:`REWARD_TERMS`), so its share of a return can be measured.
+        ``red_ahead_m``: distance to the next light when it is red (inf otherwise)."""
+        need = speed_mps * speed_mps / (2.0 * max(red_ahead_m, 0.5)) if math.isfinite(red_ahead_m) else 0.0
+        over = min(max(need - self.red_margin_mps2, 0.0), 5.0)
         terminal = {"success": self.success, "collision": self.collision, "red_light": self.red_light,
                     "stalled": self.stalled}
-        return r + terminal.get(outcome or "", 0.0)
+        return {
+            "progress": self.progress_per_m * progress_m,
+            "time": self.time_per_tick,
+            "idle": self.idle_per_tick if idle_free else 0.0,
+            "jerk": self.jerk * abs(jerk_mps3),
+            "ttc": self.ttc * (self.ttc_margin_s - ttc_s) if ttc_s < self.ttc_margin_s else 0.0,
+            "red_approach": self.red_approach * over if over > 0 else 0.0,
+            "overspeed": self.overspeed * (speed_mps - speed_limit_mps) if speed_mps > speed_limit_mps > 0 else 0.0,
+            "emergency_brake": self.emergency_brake if emergency_brake else 0.0,
+            "terminal": terminal.get(outcome or "", 0.0),
+        }
+
+
+REWARD_TERMS = ("progress", "time", "idle", "jerk", "ttc", "red_approach", "overspeed", "emergency_brake",
+                "terminal")
+"""The terms of :meth:`RewardConfig.terms`, in order."""
+
+REWARD_PRESETS: dict[str, RewardConfig] = {
+    "progress": RewardConfig(),
+    "legacy": RewardConfig(progress_per_m=0.1, time_per_tick=-0.01, idle_per_tick=0.0, jerk=-0.002, ttc=-0.05,
+                           red_approach=0.0,
+                           overspeed=-0.05, emergency_brake=-1.0, success=20.0, collision=-30.0,
+                           red_light=-20.0, stalled=-10.0),
+}
+"""Named reward weights: ``progress`` (default) and ``legacy`` (every run recorded before it)."""
+
+
+def reward_preset(name: str) -> RewardConfig:
+    from drivelog.errors import ConfigError
+
+    try:
+        return REWARD_PRESETS[name]
+    except KeyError:
+        raise ConfigError(f"unknown reward preset {name!r}; choose one of: {', '.join(REWARD_PRESETS)}",
+                          flag="--reward") from None

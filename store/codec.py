@@ -21,7 +21,7 @@ from google.protobuf.message import DecodeError
 from drivelog.errors import FormatError
 from drivelog.store.channels import Channel
 
-FORMAT_VERSION = "1.0"
+FORMAT_VERSION = "1.1"
 """Telemetry format version; bump the minor for added fields, the major for anything else."""
 PACKAGE = "drivelog.v1"
 ENCODING = "protobuf"
@@ -47,6 +47,7 @@ _FIELDS: dict[Channel, list[tuple[str, str]]] = {
         ("terminated", "bool"), ("truncated", "bool"),
         ("behaviour_logprob", "double"), ("value", "double"), ("policy_version", "int64"),
         ("collision", "bool"), ("emergency_brake", "bool"), ("red_light", "bool"),
+        ("action_held", "bool"),
     ],
     Channel.ACTORS: _HEADER + [
         ("id", "repeated string"), ("x_m", "repeated float"), ("y_m", "repeated float"),
@@ -154,6 +155,9 @@ class Ego:
     collision: bool = False
     emergency_brake: bool = False
     red_light: bool = False
+    action_held: bool = False
+    """True on ticks where a controlling driver made no decision and its last action was held (format 1.1);
+    ``behaviour_logprob`` and ``value`` are NaN there. False on decision ticks and wherever SUMO drove."""
 
 
 @dataclass(slots=True)

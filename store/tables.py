@@ -31,7 +31,7 @@ import pyarrow.parquet as pq
 from drivelog.errors import StoreError
 from drivelog.store.channels import Channel
 
-STORE_VERSION = "1.0"
+STORE_VERSION = "1.1"
 """Store schema and layout version; bump the minor for added columns, the major for anything else."""
 CATALOG_DIR = "_catalog"
 MANIFEST = "manifest.json"
@@ -58,7 +58,7 @@ CHANNEL_SCHEMAS: dict[Channel, pa.Schema] = {
         ("tls_distance_m", _F64), ("speed_limit_mps", _F64), ("obs", pa.list_(_F32)), ("action", _I32),
         ("reward", _F64), ("terminated", _BOOL), ("truncated", _BOOL), ("behaviour_logprob", _F64),
         ("value", _F64), ("policy_version", _I64), ("collision", _BOOL), ("emergency_brake", _BOOL),
-        ("red_light", _BOOL)]),
+        ("red_light", _BOOL), ("action_held", _BOOL)]),
     Channel.ACTORS: pa.schema([("run_id", _DICT), *_HEADER, ("id", _DICT)] + [
         (name, _F32)
         for name in ("x_m", "y_m", "z_m", "speed_mps", "accel_mps2", "angle_deg", "distance_m")]),

@@ -19,7 +19,7 @@ from drivelog.train.env import DriveEnv, EnvConfig, obs_bounds
 
 from .conftest import SHARED_NETWORKS
 
-ACCEL_HARD, KEEP = 5, 3
+FULL_SPEED, STOP = 7, 0  # the speed set's v100 and v000
 
 
 @pytest.fixture
@@ -47,23 +47,23 @@ def test_truncated_at_the_time_limit_terminated_at_a_real_end(env: DriveEnv) -> 
     obs, info = env.reset(seed=7002)
     assert obs.dtype == np.float32 and env.observation_space.contains(obs) and info["step"] == 0
     flags = []
-    while True:
-        obs, reward, terminated, truncated, info = env.step(KEEP)
+    while True:  # standing at the start: 120 ticks are 12 decisions of 10 ticks (the last one 9)
+        obs, reward, terminated, truncated, info = env.step(STOP)
         flags.append((terminated, truncated))
         assert env.observation_space.contains(obs) and np.isfinite(reward)
         if terminated or truncated:
             break
-    assert flags[-1] == (False, True) and info["outcome"] == "timeout" and len(flags) == 119
+    assert flags[-1] == (False, True) and info["outcome"] == "timeout" and len(flags) == 12
     assert not any(a or b for a, b in flags[:-1]) and info["metrics"]["steps"] == 120
     with pytest.raises(SimulationError):
-        env.step(KEEP)
-    env.reset(seed=7006)  # full throttle through the grid runs a red light at step 113
-    for _ in range(119):
-        _obs, reward, terminated, truncated, info = env.step(ACCEL_HARD)
+        env.step(STOP)
+    env.reset(seed=7006)  # full speed through the grid ends in a red light or a collision
+    for _ in range(12):
+        _obs, reward, terminated, truncated, info = env.step(FULL_SPEED)
         if terminated or truncated:
             break
     assert (terminated, truncated) == (True, False) and info["outcome"] in ("red_light", "collision")
-    assert reward < -15.0  # the terminal penalty is in the last step's reward
+    assert reward < -4.0  # the terminal penalty is in the last step's reward
 
 
 def test_env_sees_exactly_what_a_recording_holds(make_run, env: DriveEnv) -> None:
@@ -74,11 +74,15 @@ def test_env_sees_exactly_what_a_recording_holds(make_run, env: DriveEnv) -> Non
     with DriveEnv(EnvConfig(max_steps=80), networks_dir=Path(run.path).parents[1] / "networks") as again:
         obs, _ = again.reset(seed=7000)  # run seed 7, episode 0
         assert np.array_equal(obs, np.asarray(ego[0].obs, dtype=np.float32))
-        for k in range(len(ego) - 1):  # step k's action, then message k + 1's state and reward
+        ticks = again.config.decision_ticks
+        for k in range(0, len(ego) - 1, ticks):  # decision k's action held, then the state `ticks` later
+            assert not ego[k].action_held and all(e.action_held for e in ego[k + 1:k + ticks][:len(ego) - k - 2])
             obs, reward, terminated, truncated, _ = again.step(ego[k].action)
-            nxt = ego[k + 1]
+            held = ego[k + 1:k + ticks + 1]
+            nxt = held[-1]
             assert np.array_equal(obs, np.asarray(nxt.obs, dtype=np.float32)), k
-            assert (reward, terminated, truncated) == (nxt.reward, nxt.terminated, nxt.truncated), k
+            assert reward == pytest.approx(sum(e.reward for e in held), abs=1e-12), k
+            assert (terminated, truncated) == (nxt.terminated, nxt.truncated), k
     assert ego[-1].terminated or ego[-1].truncated
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ast
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -11,7 +12,7 @@ import torch
 import torch.nn.functional as F
 
 from drivelog.errors import ConfigError, FormatError, NotFoundError, TrainError
-from drivelog.train.config import LevyConfig, PPOConfig
+from drivelog.train.config import LevyConfig, PPOConfig, ppo_preset
 from drivelog.train.levy import mantegna_steps
 from drivelog.train.policy import ActorCritic, load_checkpoint, save_checkpoint, state_hash
 from drivelog.train.ppo import (
@@ -30,7 +31,8 @@ torch.set_num_threads(1)
 
 N_CONTEXTS = 4
 HIDDEN = 32
-FAST = PPOConfig(hidden=HIDDEN, lr=1e-3)  # the paper's 3e-5 is for the driving task; the bandit needs seconds
+FAST = PPOConfig(**{**ppo_preset("table1"), "hidden": HIDDEN, "lr": 1e-3})  # type: ignore[arg-type]
+"""Table 1's split (4 minibatches per epoch) at lr 1e-3: the paper's 3e-5 is for the driving task."""
 
 
 def bandit_batch(model: ActorCritic, n_envs: int, generator: torch.Generator) -> Batch:
@@ -151,7 +153,7 @@ def test_lfppo_jump_is_beta_times_clipped_levy_steps() -> None:
     ppo_model, lf_model = ActorCritic(4, 4, HIDDEN, seed=seed), ActorCritic(4, 4, HIDDEN, seed=seed)
     batch = bandit_batch(ppo_model, 64, torch.Generator().manual_seed(0))
     # Same seed, same batch, same weight decay: the only difference left is the jump.
-    PPO(ppo_model, PPOConfig(hidden=HIDDEN, lr=1e-3, weight_decay=levy.weight_decay), seed).update(batch)
+    PPO(ppo_model, replace(FAST, weight_decay=levy.weight_decay), seed).update(batch)
     metrics = LFPPO(lf_model, FAST, levy, seed).update(batch)
     noise = torch.Generator().manual_seed(derive_seed(seed, 1))
     deltas, expected = [], []
@@ -312,8 +314,8 @@ def test_bad_config_names_the_flag(build: object, flag: str) -> None:
     assert caught.value.flag == flag
 
 
-def test_defaults_are_the_papers_table_1() -> None:
-    ppo, levy = PPOConfig(), LevyConfig()
+def test_the_table1_preset_is_the_papers_table_1() -> None:
+    ppo, levy = PPOConfig(**ppo_preset("table1")), LevyConfig()  # type: ignore[arg-type]
     assert (ppo.hidden, ppo.lr, ppo.gamma, ppo.eps_clip, ppo.k_epochs, ppo.max_norm) == (
         128,
         3e-5,
@@ -322,7 +324,24 @@ def test_defaults_are_the_papers_table_1() -> None:
         10,
         1.0,
     )
+    assert (ppo.minibatch_size, ppo.minibatches) == (0, 4)
     assert (levy.levy_lambda, levy.decay_rate, levy.weight_decay) == (1.5, 0.95, 1e-4)
+    with pytest.raises(ConfigError) as err:
+        ppo_preset("table2")
+    assert err.value.flag == "--preset"
+
+
+def test_minibatches_by_size() -> None:
+    """A 300-transition batch in minibatches of 128 takes ceil(300 / 128) = 3 Adam steps per epoch."""
+    model = ActorCritic(N_CONTEXTS, N_CONTEXTS, HIDDEN, seed=0)
+    learner = make_learner("ppo", model, PPOConfig(hidden=HIDDEN, minibatch_size=128, k_epochs=2), None, 0)
+    steps = []
+    original = learner._step
+    learner._step = lambda mb: (steps.append(len(mb["obs"])), original(mb))[1]  # type: ignore[method-assign]
+    learner.update(bandit_batch(model, 300, torch.Generator().manual_seed(0)))
+    assert steps == [100, 100, 100, 100, 100, 100]
+    learner.set_lr_fraction(0.25)
+    assert learner.optimizer.param_groups[0]["lr"] == pytest.approx(PPOConfig().lr * 0.25)
 
 
 def test_learning_core_imports_no_simulator_or_broker() -> None:

@@ -33,10 +33,10 @@ from .conftest import run_cli
 
 torch.set_num_threads(1)
 
-TINY = TrainConfig(algo="lfppo", iterations=2, episodes_per_iteration=2, max_steps=60, seed=5,
+TINY = TrainConfig(algo="lfppo", iterations=2, episodes_per_iteration=2, max_steps=60, seed=5, envs=1,
                    ppo=PPOConfig(lr=3e-4))
 TINY_FLAGS = ("--algo", "lfppo", "--episodes-per-iteration", "2", "--max-steps", "60", "--seed", "5",
-              "--lr", "3e-4", "--quiet")
+              "--lr", "3e-4", "--envs", "1", "--quiet")
 BATCH_FIELDS = ("obs", "actions", "behaviour_logprobs", "rewards", "terminated", "truncated", "values",
                 "next_values")
 
@@ -181,26 +181,37 @@ def test_training_seeds_stay_out_of_the_evaluation_range() -> None:
     assert len(seeds) == 3 * 2000 * 4 and max(seeds) < TRAIN_RUN_SEEDS <= EVAL_RUN_SEED_BASE
 
 
-def _eval_returns(home: Home, driver_spec: str, driver: object, max_steps: int) -> list[float]:
+def _route_completion(home: Home, driver_spec: str, driver: object, max_steps: int) -> list[float]:
     config = RunConfig(scenario="urban", driver=driver_spec, seed=EVAL_RUN_SEED_BASE + 1, episodes=4,
-                       session=SessionConfig(max_steps=max_steps))
+                       session=SessionConfig(max_steps=max_steps, decision_ticks=LEARN.decision_ticks))
     summary = Recorder(home, config, driver, write_mcap=False).record()  # type: ignore[arg-type]
-    return [e.metrics.reward_sum for e in summary.episodes]
+    return [e.metrics.route_completion for e in summary.episodes]
+
+
+LEARN = TrainConfig(algo="ppo", iterations=10, episodes_per_iteration=4, max_steps=200, seed=1, envs=1,
+                    decision_ticks=5, assist=0.0, index_after=False, ppo=PPOConfig(lr=1e-3))
+"""CI budget: 10 iterations x 4 episodes of 200 ticks (10 s of driving) at a decision every 5 ticks (~1,600
+decisions), no curriculum."""
 
 
 @pytest.mark.slow
-def test_ppo_learns_to_drive_better_than_random(tmp_path: Path) -> None:
-    # CI budget: 8 iterations x 4 episodes x 150 ticks (~4,800 transitions). Table 1's lr 3e-5 barely moves in
-    # that budget, so this run uses 1e-3. Measured (seeds 1, 2): random -11.7 / -12.1, this PPO -3.2 / -3.3;
-    # a no-op learner (lr 1e-12, same budget) -12.1, i.e. random: the margin below is out of its reach.
+@pytest.mark.parametrize("lr", [1e-3, 1e-12])
+def test_ppo_learns_to_cover_more_route_than_random(tmp_path: Path, lr: float) -> None:
+    """Route completion in 10 s of held-out urban driving: the trained policy covers more of its route than a
+    uniform-random one by a margin; the same run with a no-op learner (lr 1e-12) stays at the random level."""
     home = Home(tmp_path)
-    config = TrainConfig(algo="ppo", iterations=8, episodes_per_iteration=4, max_steps=150, seed=1,
-                         ppo=PPOConfig(lr=1e-3))
-    result = Trainer(home, config).run()
+    result = Trainer(home, replace(LEARN, ppo=PPOConfig(lr=lr))).run()
     policy = load_policy_driver(result.checkpoint, mode="sample", sample_seed=1)
-    learned = _eval_returns(home, "policy", policy, 150)
-    random = _eval_returns(home, "random", make_driver("random"), 150)
-    assert statistics.mean(learned) > statistics.mean(random) + 5.0, (learned, random)
+    learned = statistics.mean(_route_completion(home, "policy", policy, 200))
+    random = statistics.mean(_route_completion(home, "random", make_driver("random"), 200))
+    if lr > 1e-6:
+        assert learned > random + MARGIN, (learned, random)
+    else:
+        assert learned < random + MARGIN / 2, (learned, random)
+
+
+MARGIN = 0.04
+"""Route completion (share of the route) the learner must gain over random in the CI budget."""
 
 
 def test_demo_hook_trains_a_few_lfppo_iterations(tmp_path: Path) -> None:

@@ -4,6 +4,9 @@ Public names are imported lazily (PEP 562), so ``import drivelog.train.config`` 
 needs) does not load torch or libsumo::
 
     from drivelog.train import DriveEnv, TrainConfig, Trainer
+
+Importing it registers the gymnasium ids ``drivelog/Urban-v0`` and ``drivelog/Suburban-v0``
+(:mod:`drivelog.train.registration`).
 """
 
 from __future__ import annotations
@@ -25,6 +28,15 @@ _EXPORTS = {
     "demo_train": "demo",
 }
 __all__ = list(_EXPORTS)
+
+
+def _register_gym_ids() -> None:
+    from .registration import register
+
+    register()
+
+
+_register_gym_ids()
 
 
 def __getattr__(name: str) -> Any:

@@ -48,6 +48,7 @@ class FollowingDriver:
 
     name = "policy"
     controls = True
+    session_hints: dict[str, object] = {}  # noqa: RUF012 - the actor's own session config decides
 
     def __init__(self, follower: PolicyFollower, policy: PublishedPolicy, sample_seed: int) -> None:
         self.follower, self.train_run, self.sample_seed = follower, policy.train_run, sample_seed

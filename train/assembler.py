@@ -176,7 +176,8 @@ class EpisodeBatcher:
             self.stats.empty += 1
             return False
         stats = EpisodeStats(run_id=run_id, episode=final.episode, seed=-1, outcome=outcome_of(final),
-                             steps=final.step + 1, reward_sum=state.reward_sum)
+                             steps=final.step + 1, reward_sum=state.reward_sum,
+                             route_completion=float(final.route_progress))
         self._parts.append(RolloutPart(run_id=run_id, path=None, **arrays, episodes=[stats],
                                        ticks=final.step + 1, wall_s=0.0))
         self.stats.used += 1

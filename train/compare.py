@@ -34,8 +34,8 @@ from .config import ALGOS, PPOConfig
 from .evaluate import EvalConfig, evaluate, held_out_run_seeds, read_rows
 from .run_config import TrainConfig
 
-TABLE1_LR = PPOConfig().lr
-"""The paper's Table 1 learning rate (3e-5)."""
+TABLE1_LR = 3e-5
+"""The paper's Table 1 learning rate: every comparison's first setting (the sweep adds others)."""
 Progress = Callable[[str], None]
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
 

@@ -2,7 +2,9 @@
 
 Each field's docstring is its ``--help`` text; a field ``foo_bar`` of :class:`PPOConfig` is the flag
 ``--foo-bar``, a field of :class:`LevyConfig` is ``--levy-foo-bar`` (``levy_lambda`` stays ``--levy-lambda``), and
-validation errors name that flag. Defaults are the paper's Table 1 (Sensors 2025, 25(6):1941) where it gives one.
+validation errors name that flag. Defaults are CleanRL-style PPO settings measured to learn drivelog's task
+(docs/training.md); the paper's Table 1 (Sensors 2025, 25(6):1941) is the ``table1`` preset
+(:data:`PPO_PRESETS`, ``--preset table1``).
 """
 
 from __future__ import annotations
@@ -54,18 +56,23 @@ class PPOConfig:
 
     hidden: int = 128
     """Width of each of the two tanh hidden layers of the actor and of the critic (paper: 128)."""
-    lr: float = 3e-5
-    """Adam learning rate, constant (paper: 3e-5)."""
+    lr: float = 3e-4
+    """Adam learning rate (paper: 3e-5)."""
+    anneal_lr: bool = False
+    """Anneal the learning rate linearly from lr to 0 over the run's iterations."""
     gamma: float = 0.99
-    """Discount factor per tick (0.05 s of simulation)."""
+    """Discount factor per decision (one held action: ``--decision-ticks`` ticks)."""
     gae_lambda: float = 0.95
     """GAE lambda: 0 is one-step TD, 1 is Monte-Carlo returns."""
-    eps_clip: float = 0.15
+    eps_clip: float = 0.2
     """PPO clip range: the ratio pi_new / pi_old is clipped to [1 - eps_clip, 1 + eps_clip] (paper: 0.15)."""
     k_epochs: int = 10
     """Passes over each batch per update (paper: 10)."""
+    minibatch_size: int = 128
+    """Transitions per minibatch: each epoch shuffles the batch and steps Adam once per this many; 0 uses
+    ``minibatches`` instead (the paper's Table 1 split)."""
     minibatches: int = 4
-    """Minibatches per epoch; the batch is shuffled and split into this many near-equal parts."""
+    """Minibatches per epoch when ``minibatch_size`` is 0: the batch is split into this many near-equal parts."""
     max_norm: float = 1.0
     """Global L2 norm the gradient is clipped to before each Adam step (paper: 1.0)."""
     entropy_coef: float = 0.01
@@ -96,6 +103,8 @@ class PPOConfig:
             ppo_flag("eps_clip"),
         )
         _check(self.k_epochs >= 1, f"k_epochs must be >= 1, got {self.k_epochs}", ppo_flag("k_epochs"))
+        _check(self.minibatch_size >= 0, f"minibatch_size must be >= 0, got {self.minibatch_size}",
+               ppo_flag("minibatch_size"))
         _check(
             self.minibatches >= 1,
             f"minibatches must be >= 1, got {self.minibatches}",
@@ -171,3 +180,20 @@ class LevyConfig:
             f"weight_decay must be finite and >= 0, got {self.weight_decay}",
             levy_flag("weight_decay"),
         )
+
+
+PPO_PRESETS: dict[str, dict[str, object]] = {
+    "default": {},
+    "table1": {"lr": 3e-5, "eps_clip": 0.15, "k_epochs": 10, "minibatch_size": 0, "minibatches": 4,
+               "anneal_lr": False},
+}
+"""Named PPO settings applied under the flags: ``default`` (the field defaults) and ``table1`` (the paper's
+Table 1 values: lr 3e-5, clip 0.15, 10 epochs, 4 minibatches per epoch)."""
+
+
+def ppo_preset(name: str) -> dict[str, object]:
+    try:
+        return dict(PPO_PRESETS[name])
+    except KeyError:
+        raise ConfigError(f"unknown PPO preset {name!r}; choose one of: {', '.join(PPO_PRESETS)}",
+                          flag="--preset") from None

@@ -19,7 +19,8 @@ DEMO_LR = 3e-4
 def demo_config(scenario: str, seed: int) -> TrainConfig:
     """The demo's training config: LFPPO, 3 iterations x 2 episodes x 150 ticks (7.5 s of driving each)."""
     return TrainConfig(algo="lfppo", scenario=scenario, seed=seed, iterations=DEMO_ITERATIONS,
-                       episodes_per_iteration=DEMO_EPISODES, max_steps=DEMO_MAX_STEPS, ppo=PPOConfig(lr=DEMO_LR))
+                       episodes_per_iteration=DEMO_EPISODES, max_steps=DEMO_MAX_STEPS, envs=1,
+                       ppo=PPOConfig(lr=DEMO_LR))
 
 
 def demo_train(home: Home, scenario: str, seed: int, *, indexer: RunIndexer | None = None

@@ -1,12 +1,13 @@
 """``DriveEnv``: the gymnasium API over one scenario session (one SUMO simulation, so one env per process).
 
 Observation: ``Box(float32, [39])``, the normalised vector of ``drivelog.ingest.shaping.OBS_FIELDS`` (the
-recorder logs exactly this vector as ``ego.obs``). Actions: ``Discrete(8)``, indices into
-``shaping.ACTIONS`` (brake_hard, brake, ease, keep, accel, accel_hard, lane_left, lane_right). Reward: the
-session's shaped per-tick reward for arriving at the new state (``shaping.RewardConfig``, docs/training.md).
+recorder logs exactly this vector as ``ego.obs``). Actions: ``Discrete(8)``, indices into the session's action
+set (``speed``: stop, crawl, slow, medium, fast, limit, lane_left, lane_right; ``shaping.ACTION_SETS``). One
+:meth:`DriveEnv.step` is one decision: the action is held for ``decision_ticks`` ticks (10 = 0.5 s) and the
+reward is the sum of the session's per-tick rewards over them (``shaping.RewardConfig``, docs/training.md).
 ``terminated`` is a real end (success, collision, red light, stalled); ``truncated`` is the time limit
-(``max_steps`` ticks). The values :meth:`DriveEnv.step` returns for step k are the ones a recording holds on
-ego message k + 1 (docs/telemetry.md, "ego: one transition step").
+(``max_steps`` ticks). With ``decision_ticks=1`` the values :meth:`DriveEnv.step` returns for step k are the ones a
+recording holds on ego message k + 1 (docs/telemetry.md, "ego: one transition step").
 
 Seeds: ``reset(seed=s)`` plays SUMO episode seed ``s`` (the recorder's run seed r, episode k is
 ``s = r * 1000 + k``), so an env episode and a recorded episode with the same seed are the same traffic.
@@ -29,7 +30,7 @@ from gymnasium import spaces
 from drivelog.errors import ConfigError, SimulationError
 from drivelog.ingest.scenarios import get_scenario
 from drivelog.ingest.session import Session, SessionConfig, Tick
-from drivelog.ingest.shaping import N_ACTIONS, OBS_DIM, OBS_FIELDS, RewardConfig
+from drivelog.ingest.shaping import N_ACTIONS, OBS_DIM, OBS_FIELDS, RewardConfig, reward_preset
 from drivelog.store.metrics import MAX_EPISODE_TICKS
 
 from .seeds import MAX_EPISODE_SEED, TRAIN_RUN_SEEDS
@@ -69,18 +70,28 @@ class EnvConfig:
     """Ticks (0.05 s each) before an episode is truncated; 2,000 (100 s) is the success time limit."""
     actor_radius_m: float | None = None
     """Consider (and, when recording, record) only actors within this distance of the ego (m); None: all."""
-    reward: RewardConfig = field(default_factory=RewardConfig)
-    """Reward weights (``drivelog.ingest.shaping.RewardConfig``)."""
+    reward: RewardConfig | str = field(default_factory=RewardConfig)
+    """Reward weights (``drivelog.ingest.shaping.RewardConfig``) or a preset name (progress, legacy)."""
+    decision_ticks: int = SessionConfig.decision_ticks
+    """Ticks each action is held: one env step is this many 0.05 s ticks."""
+    action_set: str = SessionConfig.action_set
+    """``speed`` (target speeds, the default) or ``accel`` (the original accelerations)."""
+    assist: float = 0.0
+    """Probability that an episode is assisted (SUMO stops the ego for red lights and keeps it behind leaders);
+    0 is the real task."""
 
     def __post_init__(self) -> None:
         get_scenario(self.scenario)  # NotFoundError naming --scenario
         if self.max_steps < 2:
             raise ConfigError(f"max_steps must be >= 2, got {self.max_steps}", flag="--max-steps")
+        self.session  # noqa: B018 - validates the session's fields
 
     @property
     def session(self) -> SessionConfig:
         """The session config this env runs."""
-        return SessionConfig(max_steps=self.max_steps, actor_radius_m=self.actor_radius_m, reward=self.reward)
+        reward = reward_preset(self.reward) if isinstance(self.reward, str) else self.reward
+        return SessionConfig(max_steps=self.max_steps, actor_radius_m=self.actor_radius_m, reward=reward,
+                             decision_ticks=self.decision_ticks, action_set=self.action_set, assist=self.assist)
 
 
 class DriveEnv(gym.Env[np.ndarray, np.int64]):
@@ -120,16 +131,23 @@ class DriveEnv(gym.Env[np.ndarray, np.int64]):
         return self._obs(tick), self._info(tick)
 
     def step(self, action: int | np.integer) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:  # type: ignore[override]
-        """Apply ``action`` for one tick (0.05 s); returns (obs, reward, terminated, truncated, info)."""
+        """Hold ``action`` for ``decision_ticks`` ticks (or until the episode ends); returns (obs, summed
+        reward, terminated, truncated, info) of the last tick."""
         if self.last_tick is None or self.last_tick.done:
             raise SimulationError("step() called without a running episode; call reset() first")
         if not self.action_space.contains(action):
             raise ConfigError(f"action must be an int in [0, {N_ACTIONS}), got {action!r}")
-        self.last_tick.ego.action = int(action)
-        tick = self._require_session().step(int(action))
+        session, reward = self._require_session(), 0.0
+        tick = self.last_tick
+        for k in range(self.config.decision_ticks):
+            tick.ego.action, tick.ego.action_held = int(action), k > 0
+            tick = session.step(int(action))
+            reward += float(tick.ego.reward)
+            if tick.done:
+                break
         self.last_tick = tick
         ego = tick.ego
-        return self._obs(tick), float(ego.reward), bool(ego.terminated), bool(ego.truncated), self._info(tick)
+        return self._obs(tick), reward, bool(ego.terminated), bool(ego.truncated), self._info(tick)
 
     def close(self) -> None:
         """End the simulation; safe to call twice."""

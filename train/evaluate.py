@@ -38,6 +38,8 @@ from .seeds import EVAL_RUN_SEED_BASE, MAX_RUN_SEED, is_training_run_seed
 from .stats import Interval, mean_ci, wilson
 
 TABLE = "evaluations"
+BUILTIN_DRIVERS = ("idm", "random")
+"""Drivers ``eval --driver`` evaluates like a checkpoint (the expert's figure beside every policy's)."""
 EPISODES_PER_RUN = 999
 """Most episodes one evaluation run records (the recorder's limit); more use consecutive run seeds."""
 RunIndexer = Callable[[Home, Sequence[Path]], object]
@@ -64,10 +66,12 @@ SCHEMA = pa.schema([
 class EvalConfig:
     """One evaluation of one checkpoint on held-out episodes."""
 
-    checkpoint: Path
-    """The checkpoint (.pt) to drive."""
+    checkpoint: Path | None = None
+    """The checkpoint (.pt, or a bundled policy's name such as urban-ppo) to drive."""
+    driver: str | None = None
+    """Instead of a checkpoint, a built-in driver: idm (SUMO's driver) or random; same seeds and rows."""
     scenario: str | None = None
-    """Scenario to evaluate in (default: the one the checkpoint was trained in)."""
+    """Scenario to evaluate in (default: the one the checkpoint was trained in; urban for a driver)."""
     episodes: int = 100
     """Held-out episodes to drive."""
     seed_base: int = 0
@@ -84,6 +88,11 @@ class EvalConfig:
     """Free label stored on every row (compare uses <name>/<setting>)."""
 
     def __post_init__(self) -> None:
+        if (self.checkpoint is None) == (self.driver is None):
+            raise UsageError("give one of --checkpoint CKPT or --driver idm|random", flag="--checkpoint")
+        if self.driver is not None and self.driver not in BUILTIN_DRIVERS:
+            raise UsageError(f"--driver must be one of {', '.join(BUILTIN_DRIVERS)}, got {self.driver!r}",
+                             flag="--driver")
         if self.episodes < 1:
             raise ConfigError(f"episodes must be >= 1, got {self.episodes}", flag="--episodes")
         if self.max_steps < 1:
@@ -141,7 +150,8 @@ class EvalResult:
 
 
 def checkpoint_identity(path: Path) -> dict[str, Any]:
-    """train_run, algo, scenario, train seed, iteration, lr and state hash of a checkpoint (NotFound/Format)."""
+    """train_run, algo, scenario, train seed, iteration, lr and state hash of a checkpoint (NotFound/Format),
+    and the session it acts in (``session``: decision ticks and action set, from its training config)."""
     from .policy import load_checkpoint
 
     payload = load_checkpoint(path)
@@ -149,10 +159,26 @@ def checkpoint_identity(path: Path) -> dict[str, Any]:
     return {"train_run": str(payload.get("train_run", path.parent.name)), "algo": str(payload.get("algo", "")),
             "scenario": str(payload.get("scenario", cfg.get("scenario", ""))),
             "train_seed": int(cfg.get("seed", -1)), "iteration": int(payload.get("iteration", 0)),
-            "lr": float(cfg.get("ppo", {}).get("lr", math.nan)), "checkpoint_hash": str(payload["state_hash"])}
+            "lr": float(cfg.get("ppo", {}).get("lr", math.nan)), "checkpoint_hash": str(payload["state_hash"]),
+            "session": policy_session(cfg)}
+
+
+def policy_session(train_config: dict[str, Any]) -> dict[str, Any]:
+    """What a checkpoint's actions mean: its training run's decision interval and action set. Checkpoints
+    from before decision intervals (no such keys) decided every tick with the ``accel`` set."""
+    return {"decision_ticks": int(train_config.get("decision_ticks", 1)),
+            "action_set": str(train_config.get("action_set", "accel"))}
+
+
+def driver_identity(driver: str) -> dict[str, Any]:
+    """The identity columns of a built-in driver's evaluation (no training run, no weights)."""
+    return {"train_run": "", "algo": driver, "scenario": "urban", "train_seed": -1, "iteration": 0,
+            "lr": math.nan, "checkpoint_hash": "", "session": {}}
 
 
 def default_eval_id(ident: dict[str, Any], config: EvalConfig, scenario: str) -> str:
+    if config.driver is not None:
+        return f"eval-{config.driver}-{scenario}-b{config.seed_base}-n{config.episodes}"
     return (f"eval-{ident['train_run']}-i{ident['iteration']:04d}-{scenario}-b{config.seed_base}-"
             f"{config.mode}-n{config.episodes}")
 
@@ -165,22 +191,33 @@ def evaluate(home: Home, config: EvalConfig, *, indexer: RunIndexer | None = Non
     ``sample`` reseeds per episode from the seed base and the episode seed). Re-running an evaluation with the
     same id replaces its runs and rows.
     """
-    from .policy_driver import load_policy_driver
+    from drivelog.ingest.drivers import Driver, make_driver
+
+    from .policy_driver import load_policy_driver, resolve_policy
 
     started = time.perf_counter()
     home.ensure_writable()
-    ident = checkpoint_identity(config.checkpoint)
+    driver: Driver
+    if config.driver is not None:
+        ident, spec = driver_identity(config.driver), config.driver
+        driver = make_driver(config.driver)
+    else:
+        assert config.checkpoint is not None
+        checkpoint = resolve_policy(config.checkpoint)
+        ident, spec = checkpoint_identity(checkpoint), f"policy:{config.checkpoint}"
+        driver = load_policy_driver(checkpoint, mode=config.mode, sample_seed=config.seed_base)
     scenario = config.scenario or ident["scenario"]
     eval_id = config.eval_id or default_eval_id(ident, config, scenario)
-    driver = load_policy_driver(config.checkpoint, mode=config.mode, sample_seed=config.seed_base)
-    session = SessionConfig(max_steps=config.max_steps, actor_radius_m=config.actor_radius_m)
-    base = {"eval_id": eval_id, "group": config.group, "checkpoint": str(config.checkpoint),
-            "scenario": scenario, "mode": config.mode, "max_steps": config.max_steps,
+    # the real task: no curriculum assistance (SessionConfig.assist is 0), the checkpoint's own action meaning
+    session = SessionConfig(max_steps=config.max_steps, actor_radius_m=config.actor_radius_m, **ident["session"])
+    base = {"eval_id": eval_id, "group": config.group, "checkpoint": str(config.checkpoint or ""),
+            "scenario": scenario, "mode": config.mode if config.driver is None else config.driver,
+            "max_steps": config.max_steps,
             **{k: ident[k] for k in ("checkpoint_hash", "train_run", "algo", "train_seed", "iteration", "lr")}}
     rows: list[dict[str, Any]] = []
     paths: list[Path] = []
     for j, (run_seed, episodes) in enumerate(episode_plan(config)):
-        run = RunConfig(scenario=scenario, driver=f"policy:{config.checkpoint}", seed=run_seed,
+        run = RunConfig(scenario=scenario, driver=spec, seed=run_seed,
                         episodes=episodes, session=session, run_id=f"{eval_id}-r{j}")
         summary = Recorder(home, run, driver, on_episode=on_episode).record()
         if summary.path is not None:

@@ -28,8 +28,12 @@ SCHEMA = pa.schema([
     ("source", pa.string()),          # sim, kafka, replay:<run>
     ("seed", pa.int64()),             # training seed
     ("iteration", pa.int64()),        # 1-based: updates done after this row
-    ("env_steps", pa.int64()),        # transitions (ticks with an action) in this iteration's batch
+    ("env_steps", pa.int64()),        # transitions (decisions) in this iteration's batch
     ("total_env_steps", pa.int64()),  # transitions since the run started
+    ("ticks", pa.int64()),            # simulation ticks (0.05 s) recorded in this iteration's rollout
+    ("total_ticks", pa.int64()),      # ticks since the run started
+    ("route_completion", pa.float64()),  # mean route progress at the end of the rollout's episodes
+    ("assist", pa.float64()),         # curriculum: probability a rollout episode was assisted
     ("episodes", pa.int64()),         # episodes in this iteration's rollout
     ("reward_mean", pa.float64()),    # mean per-tick reward over the batch
     ("return_mean", pa.float64()),    # mean undiscounted episode return (reward_sum)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Mapping
+from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
@@ -47,13 +48,16 @@ class PolicyDriver:
     controls = True
 
     def __init__(self, model: ActorCritic, *, policy_version: int, mode: Mode = "greedy",
-                 sample_seed: int = 0, version: str | None = None) -> None:
+                 sample_seed: int = 0, version: str | None = None,
+                 session_hints: dict[str, object] | None = None) -> None:
         if mode not in ("greedy", "sample"):
             raise ValueError(f"mode must be 'greedy' or 'sample', got {mode!r}")
         if model.obs_dim != OBS_DIM or model.n_actions != N_ACTIONS:
             raise FormatError(f"policy has obs_dim {model.obs_dim} and {model.n_actions} actions; "
                               f"drivelog's ego needs {OBS_DIM} and {N_ACTIONS}")
         self.model = model.eval()
+        self.session_hints = dict(session_hints or {})
+        """The decision interval and action set the weights were trained with (from a checkpoint)."""
         self.mode: Mode = mode
         self.policy_version = int(policy_version)
         self.sample_seed = int(sample_seed)
@@ -120,6 +124,18 @@ def hidden_of(state: Mapping[str, torch.Tensor]) -> int:
         raise FormatError("checkpoint weights are not an ActorCritic (no actor.0.weight)") from exc
 
 
+BUNDLED_POLICIES = {"urban-ppo": "urban-ppo.pt"}
+"""Policies shipped inside the package (``drivelog/train/policies/``): ``policy:urban-ppo`` drives one."""
+
+
+def resolve_policy(path: str | os.PathLike[str]) -> Path:
+    """``path`` itself when it exists; a bundled policy's file for its name (``urban-ppo``); else ``path``."""
+    given = Path(path)
+    if given.exists() or str(path) not in BUNDLED_POLICIES:
+        return given
+    return Path(__file__).parent / "policies" / BUNDLED_POLICIES[str(path)]
+
+
 def load_policy_driver(path: str | os.PathLike[str], *, mode: Mode = "greedy",
                        sample_seed: int = 0) -> PolicyDriver:
     """A policy driver from a checkpoint file (``policy:<checkpoint.pt>``); greedy unless told otherwise.
@@ -127,6 +143,7 @@ def load_policy_driver(path: str | os.PathLike[str], *, mode: Mode = "greedy",
     Raises NotFoundError for a missing file and FormatError for one that is not a drivelog checkpoint of an
     ego policy. ``policy_version`` is the checkpoint's ``iteration`` (0 when it has none).
     """
+    path = resolve_policy(path)
     try:
         payload: dict[str, Any] = load_checkpoint(path)
     except NotFoundError as exc:
@@ -137,5 +154,8 @@ def load_policy_driver(path: str | os.PathLike[str], *, mode: Mode = "greedy",
     except RuntimeError as exc:  # shape mismatch: a policy for another observation or action space
         first = (str(exc).strip().splitlines() or [""])[0]
         raise FormatError(f"{path}: not a drivelog ego policy ({first})") from exc
+    from .evaluate import policy_session
+
     return PolicyDriver(model, policy_version=int(payload.get("iteration", 0)), mode=mode,
-                        sample_seed=sample_seed, version=str(payload["state_hash"])[:VERSION_DIGITS])
+                        sample_seed=sample_seed, version=str(payload["state_hash"])[:VERSION_DIGITS],
+                        session_hints=policy_session(payload.get("config", {})))

@@ -177,6 +177,11 @@ class PPO:
             weight_decay=config.weight_decay if weight_decay is None else weight_decay,
         )
 
+    def set_lr_fraction(self, fraction: float) -> None:
+        """Set Adam's learning rate to ``fraction`` × ``config.lr`` (linear annealing)."""
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.config.lr * fraction
+
     def update(self, batch: Batch) -> dict[str, float]:
         """One PPO update on ``batch``; returns means over minibatch steps of policy_loss, value_loss,
         entropy (nats), approx_kl (k3 estimator of KL(pi_old || pi_new)), clip_fraction, grad_norm (before
@@ -185,9 +190,11 @@ class PPO:
         size = batch.size
         sums: dict[str, float] = defaultdict(float)
         steps = 0
+        parts = (-(-size // self.config.minibatch_size) if self.config.minibatch_size else
+                 min(self.config.minibatches, size))
         for _ in range(self.config.k_epochs):
             order = torch.randperm(size, generator=self.generator).to(data["obs"].device)
-            for index in torch.tensor_split(order, min(self.config.minibatches, size)):
+            for index in torch.tensor_split(order, parts):
                 for key, value in self._step({key: tensor[index] for key, tensor in data.items()}).items():
                     sums[key] += value
                 steps += 1

@@ -79,6 +79,8 @@ class EpisodeStats:
     outcome: str
     steps: int
     reward_sum: float
+    route_completion: float = float("nan")
+    """Route progress at the episode's end (0-1)."""
 
     @property
     def success(self) -> bool:
@@ -129,17 +131,21 @@ class _Pending:
 
 
 class TransitionCollector:
-    """Builds transitions from ego records in recording order (live ticks or a recording read back).
+    """Builds decision transitions from ego records in recording order (live ticks or a recording read back).
 
-    ``bootstrap`` gives V(obs) of a truncated episode's final observation [OBS_DIM] float32 (the recorder asks
-    the driver for no action there, so no value is logged on that tick). An ego record ends its episode when
-    it is ``terminated`` or ``truncated`` (the session sets one of them exactly on the episode's last tick).
+    A transition starts at a decision tick (obs, action, log-prob, value) and spans the ticks its action was
+    held (``ego.action_held``): its reward is the sum of their rewards, and it ends at the next decision tick
+    (whose value is its next value) or at the episode's last tick. So discounting and GAE run per decision;
+    with one decision per tick this is the per-tick transition. ``bootstrap`` gives V(obs) of a truncated
+    episode's final observation [OBS_DIM] float32 (no value is logged on that tick). An ego record ends its
+    episode when it is ``terminated`` or ``truncated`` (the session sets one of them on the last tick).
     """
 
     def __init__(self, bootstrap: Callable[[np.ndarray], float]) -> None:
         self._bootstrap = bootstrap
         self._data = _Pending()
-        self._open = 0  # transitions of the running episode still waiting for their next_value
+        self._open = 0  # 1 while a decision's transition waits for its reward sum and next value
+        self._reward = 0.0
 
     def on_tick(self, tick: Tick) -> None:
         """The recorder's ``on_tick`` callback."""
@@ -149,21 +155,32 @@ class TransitionCollector:
         """Take the next ego record of the run (episodes in order, steps 0, 1, ... within each)."""
         data, done = self._data, ego.terminated or ego.truncated
         if ego.step > 0 and self._open:
-            data.rewards.append(float(ego.reward))
-            data.terminated.append(bool(ego.terminated))
-            data.truncated.append(bool(ego.truncated))
+            self._reward += float(ego.reward)
         if done:
+            if self._open:
+                self._end_transition(bool(ego.terminated), bool(ego.truncated))
             self._close_episode(ego)
+            return
+        if ego.action_held:
+            if not self._open:
+                raise TrainError(f"tick {ego.step} of episode {ego.episode} holds an action no decision chose")
             return
         if ego.action < 0 or math.isnan(ego.behaviour_logprob):
             raise TrainError(f"tick {ego.step} of episode {ego.episode} has no policy action to learn from")
         if self._open:
+            self._end_transition(False, False)
             data.next_values.append(float(ego.value))
         data.obs.append(np.asarray(ego.obs, dtype=np.float32))
         data.actions.append(int(ego.action))
         data.logprobs.append(float(ego.behaviour_logprob))
         data.values.append(float(ego.value))
-        self._open += 1
+        self._open, self._reward = 1, 0.0
+
+    def _end_transition(self, terminated: bool, truncated: bool) -> None:
+        data = self._data
+        data.rewards.append(self._reward)
+        data.terminated.append(terminated)
+        data.truncated.append(truncated)
 
     def _close_episode(self, ego: Ego) -> None:
         if not self._open:  # an episode that ended on its first tick has no transition
@@ -204,7 +221,7 @@ def run_rollout(task: RolloutTask) -> RolloutPart:
 def _stats(run_id: str, ep: EpisodeSummary) -> EpisodeStats:
     m = ep.metrics
     return EpisodeStats(run_id=run_id, episode=ep.episode, seed=ep.seed, outcome=m.outcome, steps=m.steps,
-                        reward_sum=float(m.reward_sum))
+                        reward_sum=float(m.reward_sum), route_completion=float(m.route_completion))
 
 
 def to_batch(parts: Sequence[RolloutPart]) -> Batch:

@@ -14,13 +14,14 @@ import re
 import secrets
 import socket
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 from drivelog.errors import ConfigError
 from drivelog.ingest.scenarios import get_scenario
 from drivelog.ingest.session import SessionConfig
+from drivelog.ingest.shaping import REWARD_PRESETS, reward_preset
 from drivelog.store.metrics import MAX_EPISODE_TICKS
 
 from .config import ALGOS, LevyConfig, PPOConfig
@@ -36,6 +37,14 @@ def check_source_spec(spec: str) -> str:
     if spec in ("sim", "kafka") or (spec.startswith("replay:") and len(spec) > len("replay:")):
         return spec
     raise ConfigError(f"unknown source {spec!r}; choose one of: {', '.join(SOURCE_KINDS)}", flag="--source")
+
+
+def assist_at(start: float, iterations: int, iteration: int) -> float:
+    """The curriculum's assist probability at ``iteration``: ``start`` falling linearly to 0 at
+    ``iterations`` (and 0 from there on)."""
+    if iterations <= 0 or iteration >= iterations:
+        return 0.0
+    return start * (1.0 - iteration / iterations)
 
 
 def require_available(spec: str) -> str:
@@ -56,6 +65,11 @@ class SimConfig:
     seed: int
     """Training seed: run seeds and sampling seeds derive from it (``drivelog.train.seeds``)."""
     session: SessionConfig
+    """Session of every rollout episode; its ``assist`` is replaced per iteration by the curriculum."""
+    assist: float = 0.0
+    """Curriculum: assist probability at iteration 0 ..."""
+    assist_iterations: int = 0
+    """... falling linearly to 0 at this iteration (0: no curriculum)."""
     envs: int = 1
     episodes: int = 8
     threads: int = 1
@@ -78,6 +92,10 @@ class SimConfig:
         """Episodes each env records per iteration: near-equal, the first ones get the remainder."""
         base, extra = divmod(self.episodes, self.envs)
         return tuple(base + (1 if e < extra else 0) for e in range(self.envs))
+
+    def session_at(self, iteration: int) -> SessionConfig:
+        """The rollout session of ``iteration``: ``session`` with the curriculum's assist probability."""
+        return replace(self.session, assist=assist_at(self.assist, self.assist_iterations, iteration))
 
     @property
     def use_processes(self) -> bool:
@@ -117,12 +135,25 @@ class TrainConfig:
     """Iterations (rollout + update) in total; a resumed run continues up to this many."""
     seed: int = 1
     """Training seed: weights, shuffles, jumps, rollout traffic and action sampling derive from it."""
-    envs: int = 1
+    envs: int = 2
     """Rollout envs: 1 runs in this process, K > 1 in K worker processes (one SUMO each)."""
-    episodes_per_iteration: int = 8
-    """Episodes recorded per iteration (split over the envs); the batch is all their transitions."""
+    episodes_per_iteration: int = 16
+    """Episodes recorded per iteration (split over the envs); the batch is all their decisions."""
     max_steps: int = MAX_EPISODE_TICKS
     """Ticks (0.05 s) before a rollout episode is truncated; 2,000 is the success time limit (100 s)."""
+    decision_ticks: int = SessionConfig.decision_ticks
+    """Ticks each decision's action is held (10 = 0.5 s); telemetry stays 20 Hz."""
+    idle_ticks: int = SessionConfig.idle_ticks
+    """Ticks stopped on a free road after which a rollout episode ends as stalled (300 = 15 s)."""
+    reward: str = "progress"
+    """Reward preset: progress (route progress dominates, infractions end the episode) or legacy."""
+    action_set: str = SessionConfig.action_set
+    """Action set: speed (target speeds + lane changes) or accel (the original accelerations)."""
+    assist: float = 0.5
+    """Curriculum: probability that a rollout episode is assisted (SUMO stops the ego for red lights and keeps
+    it behind leaders) at iteration 0, falling linearly to 0 at --assist-iterations. Evaluation never assists."""
+    assist_iterations: int = 10
+    """Iteration at which the curriculum's assistance reaches 0 (0: no curriculum)."""
     actor_radius_m: float | None = None
     """Record only actors within this many metres of the ego in rollout runs (default: all)."""
     threads: int = 1
@@ -152,6 +183,10 @@ class TrainConfig:
             raise ConfigError(f"seed must be >= 0, got {self.seed}", flag="--seed")
         if self.threads < 1:
             raise ConfigError(f"threads must be >= 1, got {self.threads}", flag="--threads")
+        if self.reward not in REWARD_PRESETS:
+            reward_preset(self.reward)  # ConfigError naming --reward
+        if not 0.0 <= self.assist <= 1.0 or self.assist_iterations < 0:
+            raise ConfigError("assist must be in [0, 1] and assist iterations >= 0", flag="--assist")
         if self.run_name is not None and not _RUN_NAME.fullmatch(self.run_name):
             raise ConfigError(f"run name {self.run_name!r} must be letters, digits, '.', '_' or '-'",
                               flag="--run-name")
@@ -166,14 +201,16 @@ class TrainConfig:
 
     @property
     def session(self) -> SessionConfig:
-        """Session config of the rollout episodes."""
-        return SessionConfig(max_steps=self.max_steps, actor_radius_m=self.actor_radius_m)
+        """Session config of the rollout episodes (without the curriculum's assistance)."""
+        return SessionConfig(max_steps=self.max_steps, actor_radius_m=self.actor_radius_m,
+                             decision_ticks=self.decision_ticks, idle_ticks=self.idle_ticks,
+                             reward=reward_preset(self.reward), action_set=self.action_set)
 
     def sim_config(self, home_root: Path, train_run: str) -> SimConfig:
         """Config of the sim source for this run."""
         return SimConfig(home=home_root, scenario=self.scenario, train_run=train_run, seed=self.seed,
-                         session=self.session, envs=self.envs, episodes=self.episodes_per_iteration,
-                         threads=self.threads)
+                         session=self.session, assist=self.assist, assist_iterations=self.assist_iterations,
+                         envs=self.envs, episodes=self.episodes_per_iteration, threads=self.threads)
 
     def stream_config(self, home_root: Path, train_run: str) -> StreamConfig:
         """Config of the kafka and replay sources for this run."""

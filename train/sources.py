@@ -92,7 +92,7 @@ class SimSource:
         cfg = self.config
         return [RolloutTask(home=cfg.home, scenario=cfg.scenario, run_id=f"{cfg.train_run}-i{iteration:04d}-e{e:02d}",
                             run_seed=rollout_run_seed(cfg.seed, iteration, e), episodes=n,
-                            session=cfg.session, policy=policy, sample_seed=self.sample_seed,
+                            session=cfg.session_at(iteration), policy=policy, sample_seed=self.sample_seed,
                             threads=cfg.threads)
                 for e, n in enumerate(cfg.env_episodes)]
 

@@ -118,6 +118,8 @@ class Trainer:
         snapshot = PolicySnapshot(state=acting, policy_version=i, version=state_hash(acting)[:VERSION_DIGITS],
                                   checkpoint=self.checkpoint_path(i))
         rollout = self.source.next_batch(snapshot)
+        if self.config.ppo.anneal_lr:
+            self.learner.set_lr_fraction(1.0 - i / self.config.iterations)
         update_started = time.perf_counter()
         metrics = self.learner.update(rollout.batch)
         update_s = time.perf_counter() - update_started
@@ -135,11 +137,16 @@ class Trainer:
         cfg, episodes = self.config, rollout.episodes
         n = max(len(episodes), 1)
         total = (self.rows[-1]["total_env_steps"] if self.rows else 0) + rollout.env_steps
+        total_ticks = (self.rows[-1].get("total_ticks") or 0 if self.rows else 0) + rollout.ticks
+        sim = self.config.sim_config(self.home.root, self.train_run)
         levy = cfg.algo != "ppo"
         return {
             "train_run": self.train_run, "algo": cfg.algo, "scenario": cfg.scenario, "source": cfg.source,
             "seed": cfg.seed, "iteration": self.iteration, "env_steps": rollout.env_steps,
-            "total_env_steps": total, "episodes": len(episodes),
+            "total_env_steps": total, "episodes": len(episodes), "ticks": rollout.ticks,
+            "total_ticks": total_ticks,
+            "route_completion": float(np.mean([e.route_completion for e in episodes])) if episodes else None,
+            "assist": sim.session_at(self.iteration - 1).assist if cfg.source == "sim" else None,
             "reward_mean": float(rollout.batch.rewards.double().mean()),
             "return_mean": float(np.mean([e.reward_sum for e in episodes])) if episodes else float("nan"),
             "success_rate": sum(e.success for e in episodes) / n,

@@ -13,7 +13,8 @@ from drivelog.errors import UsageError
 from drivelog.train.evaluate import EvalConfig
 
 _OVERRIDES: dict[str, dict[str, Any]] = {
-    "checkpoint": {"type": Path, "metavar": "CKPT", "required": True},
+    "checkpoint": {"type": Path, "metavar": "CKPT"},
+    "driver": {"choices": ["idm", "random"]},
     "scenario": {"metavar": "NAME"},
     "actor_radius_m": {"flags": ("--actor-radius",), "metavar": "M"},
     "eval_id": {"metavar": "ID"},
@@ -48,6 +49,8 @@ def run(args: argparse.Namespace) -> int:
     examples:
       drivelog eval --checkpoint drivelog-data/checkpoints/<run>/iter-0050.pt --scenario urban --episodes 100
       drivelog eval --checkpoint ckpt.pt --episodes 20 --seed-base 500 --sample
+      drivelog eval --driver idm --scenario urban --episodes 100     # SUMO's driver on the same seeds
+      drivelog eval --checkpoint urban-ppo --episodes 20            # the policy shipped with drivelog
       drivelog eval --checkpoint ckpt.pt --replay urban-idm-s7-20261213T003000-ab12     # side by side
       drivelog eval --checkpoint ckpt.pt --replay run.mcap --episodes-of-run 0-2 --out /tmp/vs.rrd
       drivelog sql "SELECT algo, avg(success::INT) FROM evaluations GROUP BY algo"
@@ -58,15 +61,19 @@ def run(args: argparse.Namespace) -> int:
 
     home = Home(resolve_home(args.home)).ensure_writable()
     if args.replay is not None:
+        if args.checkpoint is None:
+            raise UsageError("--replay needs --checkpoint", flag="--checkpoint")
         return _replay(home, args)
     if args.replay_episodes is not None or args.out is not None:
         raise UsageError("--episodes-of-run and --out go with --replay", flag="--replay")
     config = build(EvalConfig, args)
     from drivelog.train.evaluate import evaluate, summary_lines
 
-    with progress(config.episodes, f"eval {config.checkpoint.name}", args.quiet) as bar:
+    what = config.checkpoint.name if config.checkpoint is not None else config.driver
+    with progress(config.episodes, f"eval {what}", args.quiet) as bar:
         result = evaluate(home, config, indexer=run_indexer(), on_episode=bar.on_episode)
-    print(f"evaluation {result.eval_id}: {config.mode} policy on {config.episodes} held-out episodes "
+    mode = f"{config.mode} policy" if config.driver is None else f"driver {config.driver}"
+    print(f"evaluation {result.eval_id}: {mode} on {config.episodes} held-out episodes "
           f"(run seeds {', '.join(str(s) for s in config.run_seeds)}), {result.wall_s:.0f} s")
     for line in summary_lines(result.summary):
         print(line)

@@ -5,7 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 from contextlib import ExitStack
-from typing import TYPE_CHECKING
+from dataclasses import replace
+from typing import TYPE_CHECKING, Any
 
 from drivelog.cli import add_home, resolve_home
 from drivelog.commands._kafka_args import add_kafka_args, kafka_config
@@ -23,6 +24,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--episodes", type=int, default=1, help="episodes to record (default 1)")
     p.add_argument("--seed", type=int, default=0, help="run seed; episode k uses seed*1000+k (default 0)")
     p.add_argument("--max-steps", type=int, default=2000, help="ticks before an episode times out (default 2000)")
+    p.add_argument("--decision-ticks", type=int, default=None, metavar="N",
+                   help="ticks each action of a random or policy driver is held (default: the policy's own "
+                        "interval, 10 for random)")
     p.add_argument("--actor-radius", type=float, default=None,
                    help="record only actors within this many metres of the ego (default: all)")
     p.add_argument("--run-id", default=None, help="run id (default: scenario-driver-seed-time-random)")
@@ -59,10 +63,9 @@ def run(args: argparse.Namespace) -> int:
     kafka = kafka_config(args, use_env=False)
     if args.no_mcap and kafka is None:
         raise UsageError("--no-mcap records to Kafka only: give --kafka HOST:PORT too", flag="--kafka")
-    config = RunConfig(
-        scenario=args.scenario, driver=args.driver, seed=args.seed, episodes=args.episodes,
-        session=SessionConfig(max_steps=args.max_steps, actor_radius_m=args.actor_radius),
-        writer=WriterConfig(compression=args.compression), run_id=args.run_id)
+    session = SessionConfig(max_steps=args.max_steps, actor_radius_m=args.actor_radius)
+    config = RunConfig(scenario=args.scenario, driver=args.driver, seed=args.seed, episodes=args.episodes,
+                       session=session, writer=WriterConfig(compression=args.compression), run_id=args.run_id)
     home = Home(resolve_home(args.home)).ensure_writable()
     with ExitStack() as stack:
         sinks: list[KafkaSink] = []
@@ -73,6 +76,10 @@ def run(args: argparse.Namespace) -> int:
                 check_run_id(args.run_id)
             sinks.append(KafkaSink(stack.enter_context(KafkaPublisher(kafka))))
         driver = make_driver(args.driver, policy_loader())
+        hints: dict[str, Any] = dict(driver.session_hints)
+        if args.decision_ticks is not None:
+            hints["decision_ticks"] = args.decision_ticks
+        config = replace(config, session=replace(session, **hints))
         with progress(config.episodes, f"record {config.scenario}/{driver.name}", args.quiet) as bar:
             summary = Recorder(home, config, driver, sinks=sinks, write_mcap=not args.no_mcap,
                                on_tick=bar.on_tick, on_episode=bar.on_episode).record()

@@ -12,7 +12,7 @@ from typing import Any
 from drivelog.cli import add_home, resolve_home
 from drivelog.commands._flags import add_fields, build
 from drivelog.commands._kafka_args import add_kafka_args, kafka_config
-from drivelog.train.config import ALGOS, LevyConfig, PPOConfig, levy_flag, ppo_flag
+from drivelog.train.config import ALGOS, PPO_PRESETS, LevyConfig, PPOConfig, levy_flag, ppo_flag
 from drivelog.train.run_config import TrainConfig, require_available
 
 
@@ -49,8 +49,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     add_kafka_args(p.add_argument_group("--source kafka"),  # type: ignore[arg-type]
                    bootstrap_help="the cluster the actors publish to (needed by --source kafka)")
     add_home(p)
-    add_fields(p.add_argument_group("PPO (defaults: the paper's Table 1)"), PPOConfig, prefix="ppo.",
-               flag_of=ppo_flag)
+    ppo = p.add_argument_group("PPO (--preset table1: the paper's Table 1)")
+    ppo.add_argument("--preset", choices=list(PPO_PRESETS), default="default",
+                     help="named PPO settings under any flag given: default, or table1 (lr 3e-5, clip 0.15, "
+                          "4 minibatches per epoch)")
+    add_fields(ppo, PPOConfig, prefix="ppo.", flag_of=ppo_flag)
     add_fields(p.add_argument_group("LFPPO Lévy-flight jumps (lfppo, ppo_gauss)"), LevyConfig, prefix="levy.",
                flag_of=levy_flag)
     p.set_defaults(func=run)
@@ -77,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
     from drivelog.store.home import Home
     from drivelog.train.checkpoints import resolve_resume
 
-    config = build(TrainConfig, args, skip=("ppo", "levy"), ppo=build(PPOConfig, args, prefix="ppo."),
+    config = build(TrainConfig, args, skip=("ppo", "levy"), ppo=ppo_config(args),
                    levy=build(LevyConfig, args, prefix="levy."))
     require_available(config.source)
     kafka = _check_source(config.source, args)
@@ -107,6 +110,19 @@ def run(args: argparse.Namespace) -> int:
     print(f"checkpoint {result.checkpoint}")
     print(f"weights {result.state_hash}")
     return 0
+
+
+def ppo_config(args: argparse.Namespace) -> PPOConfig:
+    """PPOConfig from the flags, with ``--preset``'s values wherever a flag was left at its default."""
+    import dataclasses
+
+    from drivelog.train.config import ppo_preset
+
+    values = {f.name: getattr(args, "ppo." + f.name) for f in dataclasses.fields(PPOConfig)}
+    for name, value in ppo_preset(getattr(args, "preset", "default")).items():
+        if values[name] == getattr(PPOConfig, name):
+            values[name] = value
+    return PPOConfig(**values)  # type: ignore[arg-type]
 
 
 def _check_source(spec: str, args: argparse.Namespace) -> Any:

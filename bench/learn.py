@@ -1,0 +1,151 @@
+"""Learning: PPO trained from scratch with ``drivelog train``'s defaults for a fixed wall budget, then evaluated.
+
+1. trains one run (``Trainer`` with the default ``TrainConfig``: decision every 10 ticks, target-speed actions,
+   the ``progress`` reward, the assist curriculum, 2 envs) until its iterations' wall time reaches the budget
+   (default 90 minutes; an interrupted run resumes from its last checkpoint with ``--run-name``);
+2. evaluates the final checkpoint greedily on held-out urban episodes (default 100), and SUMO's own driver on
+   the same episodes beside it (``drivelog eval --checkpoint`` and ``drivelog eval --driver idm``, run as two
+   processes at once);
+3. prints the learning curve (rollout success, route completion, return against wall time and env ticks),
+   writes it as a PNG (``--png``), and a JSON last line with ``success``, ``success_low`` (Wilson 95%),
+   ``expert_success``, ``wall_s``, ``ticks``.
+
+    python bench/learn.py                      # 90 min of training, 100 held-out episodes (~2 h in all)
+    python bench/learn.py --minutes 30 --eval-episodes 50
+    python bench/learn.py --quick              # CI: 1 iteration of 2 short episodes, 2 eval episodes
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import pyarrow.parquet as pq
+
+from drivelog.store.home import Home
+from drivelog.train.run_config import TrainConfig
+from drivelog.train.stats import wilson
+from drivelog.train.trainer import Trainer
+
+
+def train(home: Home, config: TrainConfig, minutes: float) -> tuple[Path, list[dict[str, Any]]]:
+    """Train until the iterations' summed wall time passes ``minutes``; resumes ``config.run_name`` if present."""
+    from drivelog.train.checkpoints import latest_checkpoint
+
+    resume = None
+    if config.run_name and (home.root / "checkpoints" / config.run_name).is_dir():
+        resume = latest_checkpoint(home.root / "checkpoints" / config.run_name)
+    trainer = Trainer(home, config, resume=resume)
+    try:
+        while sum(r["wall_s"] for r in trainer.rows) < minutes * 60 and trainer.iteration < config.iterations:
+            row = trainer.iterate()
+            print(curve_line(row), flush=True)
+    finally:
+        trainer.source.close()
+    return trainer.checkpoint_path(trainer.iteration), trainer.rows
+
+
+def curve_line(row: dict[str, Any], wall: float | None = None) -> str:
+    return (f"it {row['iteration']:4d}  ticks {row['total_ticks']:9d}  wall {wall or 0:7.0f} s  "
+            f"assist {row['assist'] or 0:.2f}  success {row['success_rate']:.2f}  "
+            f"route {row['route_completion']:.2f}  return {row['return_mean']:7.2f}  "
+            f"collisions {row['collision_rate']:.2f}  entropy {row['entropy']:.2f}")
+
+
+def evaluate_both(home: Path, checkpoint: Path, scenario: str, episodes: int, max_steps: int
+                  ) -> dict[str, list[dict[str, Any]]]:
+    """The checkpoint (greedy) and SUMO's driver on the same held-out episodes, as two ``drivelog eval``s."""
+    common = ["--home", str(home), "--scenario", scenario, "--episodes", str(episodes), "--max-steps",
+              str(max_steps), "--quiet"]
+    ids = {"policy": f"learn-policy-{checkpoint.parent.name}-{scenario}-n{episodes}",
+           "idm": f"learn-idm-{scenario}-n{episodes}"}
+    procs = {
+        "policy": subprocess.Popen([sys.executable, "-m", "drivelog", "eval", "--checkpoint", str(checkpoint),
+                                    "--eval-id", ids["policy"], *common], stdout=subprocess.PIPE, text=True),
+        "idm": subprocess.Popen([sys.executable, "-m", "drivelog", "eval", "--driver", "idm",
+                                 "--eval-id", ids["idm"], *common], stdout=subprocess.PIPE, text=True),
+    }
+    rows = {}
+    for name, proc in procs.items():
+        out, _ = proc.communicate()
+        if proc.returncode != 0:
+            raise SystemExit(f"learn: drivelog eval ({name}) failed with exit {proc.returncode}")
+        print(f"--- {name}\n{out.strip()}")
+        rows[name] = pq.read_table(home / "tables" / "evaluations" / f"{ids[name]}.parquet").to_pylist()
+    return rows
+
+
+def plot(rows: list[dict[str, Any]], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    wall = [sum(r["wall_s"] for r in rows[: i + 1]) / 60 for i in range(len(rows))]
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    for ax, key, label in zip(axes, ("success_rate", "route_completion", "return_mean"),
+                              ("rollout success", "route completion", "episode return")):
+        ax.plot(wall, [r[key] for r in rows], lw=1.4)
+        ax.set_xlabel("training wall time (min)")
+        ax.set_title(label)
+        ax.grid(alpha=0.3)
+    twin = axes[0].twinx()
+    twin.plot(wall, [r["assist"] or 0 for r in rows], color="grey", ls="--", lw=1)
+    twin.set_ylabel("assist probability (dashed)")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--minutes", type=float, default=90.0, help="training wall budget (default 90)")
+    parser.add_argument("--eval-episodes", type=int, default=100)
+    parser.add_argument("--scenario", default="urban")
+    parser.add_argument("--algo", default="ppo")
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--home", type=Path, default=None, help="data home (default: a temporary one)")
+    parser.add_argument("--run-name", default=None, help="training run name (resumed when it exists)")
+    parser.add_argument("--png", type=Path, default=None, help="write the learning curve here")
+    parser.add_argument("--quick", action="store_true", help="CI: a tiny budget; asserts nothing on success")
+    args = parser.parse_args()
+    config = TrainConfig(algo=args.algo, scenario=args.scenario, seed=args.seed, iterations=100_000,
+                         run_name=args.run_name, index_after=False)
+    episodes, max_steps = args.eval_episodes, config.max_steps
+    if args.quick:
+        config = replace(config, iterations=1, episodes_per_iteration=2, max_steps=120)
+        episodes, max_steps = 2, 120
+    with tempfile.TemporaryDirectory(prefix="drivelog-learn-") as tmp:
+        root = args.home or Path(tmp)
+        checkpoint, rows = train(Home(root).ensure_writable(), config, args.minutes)
+        results = evaluate_both(root, checkpoint, args.scenario, episodes, max_steps)
+        if args.png:
+            plot(rows, args.png, f"{args.algo.upper()} on {args.scenario} (seed {args.seed}), drivelog train defaults")
+    wall = sum(r["wall_s"] for r in rows)
+    print("learning curve:")
+    total = 0.0
+    for row in rows:
+        total += row["wall_s"]
+        print("  " + curve_line(row, total))
+    won = sum(bool(r["success"]) for r in results["policy"])
+    interval = wilson(won, len(results["policy"]))
+    expert = wilson(sum(bool(r["success"]) for r in results["idm"]), len(results["idm"]))
+    print(f"held-out greedy success {interval.fmt(pct=True)} on {len(results['policy'])} {args.scenario} "
+          f"episodes; SUMO's driver {expert.fmt(pct=True)} on the same episodes")
+    print(json.dumps({"bench": "learn", "quick": args.quick, "algo": args.algo, "scenario": args.scenario,
+                      "seed": args.seed, "iterations": len(rows), "wall_s": round(wall, 1),
+                      "ticks": rows[-1]["total_ticks"] if rows else 0, "eval_episodes": len(results["policy"]),
+                      "success": interval.value, "success_low": interval.low, "success_high": interval.high,
+                      "expert_success": expert.value, "expert_success_low": expert.low,
+                      "checkpoint": str(checkpoint) if args.home else None}))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,174 @@
+"""The learnable task: decisions apart from ticks, an action set random exploration moves in, per-decision
+discounting, the assist curriculum (never in evaluation), the gymnasium ids, and learning itself."""
+
+from __future__ import annotations
+
+import math
+import warnings
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium.utils.env_checker import check_env
+
+from drivelog.ingest.drivers import make_driver
+from drivelog.ingest.recorder import Recorder, RunConfig
+from drivelog.ingest.scenarios import EGO_ID
+from drivelog.ingest.session import SPEED_MODE_ASSISTED, SPEED_MODE_CONTROLLED, Session, SessionConfig
+from drivelog.ingest.shaping import ACCEL_ACTIONS, SPEED_ACTIONS, speed_control
+from drivelog.store import codec
+from drivelog.store.channels import Channel
+from drivelog.store.home import Home
+from drivelog.store.mcap_io import RunFile
+from drivelog.train import registration
+from drivelog.train.env import DriveEnv, EnvConfig
+from drivelog.train.ppo import compute_gae
+from drivelog.train.rollout import TransitionCollector
+from drivelog.train.run_config import assist_at
+
+from .conftest import SHARED_NETWORKS
+
+RANDOM_SPEED_FLOOR_MPS = 2.0
+"""A uniform-random policy on urban must move at least this fast on average (the old action set: 0.09 m/s)."""
+
+
+def test_random_exploration_moves_on_urban() -> None:
+    speeds: list[float] = []
+    rng = np.random.default_rng(3)
+    with DriveEnv(EnvConfig(max_steps=600), networks_dir=SHARED_NETWORKS) as env:
+        for seed in (11, 12):
+            env.reset(seed=seed)
+            while True:
+                *_, terminated, truncated, _ = env.step(int(rng.integers(env.action_space.n)))
+                speeds.append(env.last_tick.ego.speed_mps)  # type: ignore[union-attr]
+                if terminated or truncated:
+                    break
+    assert np.mean(speeds) > RANDOM_SPEED_FLOOR_MPS
+    # the old set's mean acceleration is negative, the new set's mean target is a real speed
+    assert np.mean([a.accel_mps2 for a in ACCEL_ACTIONS]) < -0.5
+    assert np.mean([a.target_speed or 0.0 for a in SPEED_ACTIONS]) > 0.3
+
+
+def test_stop_brakes_hard_enough_for_a_light_from_the_limit() -> None:
+    speed, travelled = 13.89, 0.0
+    while speed > 0:
+        accel = speed_control(0.0, speed, 0.05)
+        travelled += speed * 0.05
+        speed = max(0.0, speed + accel * 0.05)
+    assert travelled < 25.0  # a stop line seen at 25 m is always reachable from 50 km/h
+
+
+def test_the_held_action_is_recorded_on_every_tick_of_its_interval(tmp_path: Path) -> None:
+    config = RunConfig(scenario="urban", driver="random", seed=5, episodes=1,
+                       session=SessionConfig(max_steps=57, decision_ticks=10))
+    summary = Recorder(Home(tmp_path), config, make_driver("random")).record()
+    assert summary.path is not None
+    with RunFile(summary.path) as run:
+        egos = [codec.decode(Channel.EGO, m.data) for m in run.messages([Channel.EGO])]
+    assert [e.step for e in egos] == list(range(len(egos)))  # every tick recorded at 20 Hz
+    for ego in egos[:-1]:
+        assert isinstance(ego, codec.Ego)
+        decision = egos[ego.step - ego.step % 10]
+        assert ego.action_held == (ego.step % 10 != 0)
+        assert ego.action == decision.action and ego.action >= 0  # type: ignore[union-attr]
+        assert math.isnan(ego.behaviour_logprob) == ego.action_held
+    assert egos[-1].action == -1  # type: ignore[union-attr]
+    with RunFile(summary.path) as run:
+        assert '"decision_ticks": 10' in str(run.metadata())
+
+
+def _ego(step: int, *, reward: float = 0.0, held: bool = False, value: float = 0.0, done: bool = False,
+         truncated: bool = False) -> codec.Ego:
+    return codec.Ego(episode=0, step=step, sim_time_ns=step * 50_000_000, obs=[0.0] * 39, reward=reward,
+                     action=-1 if (done or truncated) else 1, action_held=held, value=value,
+                     behaviour_logprob=math.nan if held or done or truncated else -1.0,
+                     terminated=done, truncated=truncated)
+
+
+def test_discounting_is_per_decision() -> None:
+    """Decisions at ticks 0, 2 and 4 (two ticks each, the last cut short by the end at tick 5): three
+    transitions whose rewards are the tick sums, discounted once per decision."""
+    ticks = [_ego(0, value=0.5), _ego(1, reward=1.0, held=True), _ego(2, reward=2.0, value=0.25),
+             _ego(3, reward=4.0, held=True), _ego(4, reward=8.0, value=0.125), _ego(5, reward=16.0, done=True)]
+    collector = TransitionCollector(lambda obs: 99.0)
+    for ego in ticks:
+        collector.add(ego)
+    arrays = collector.arrays()
+    assert arrays["rewards"].tolist() == [3.0, 12.0, 16.0]
+    assert arrays["terminated"].tolist() == [False, False, True]
+    assert arrays["next_values"].tolist() == [0.25, 0.125, 0.0]
+    gamma = 0.5
+    _, returns = compute_gae(torch.tensor(arrays["rewards"]), torch.tensor(arrays["values"]),
+                             torch.tensor(arrays["next_values"]), torch.tensor(arrays["terminated"]),
+                             torch.tensor(arrays["truncated"]), gamma, 1.0)
+    assert returns.tolist() == pytest.approx([3 + gamma * 12 + gamma**2 * 16, 12 + gamma * 16, 16])
+
+
+def test_a_truncated_last_decision_bootstraps_from_the_final_observation() -> None:
+    ticks = [_ego(0, value=1.0), _ego(1, reward=1.0, held=True), _ego(2, reward=1.0, truncated=True)]
+    collector = TransitionCollector(lambda obs: 7.0)
+    for ego in ticks:
+        collector.add(ego)
+    arrays = collector.arrays()
+    assert arrays["rewards"].tolist() == [2.0] and arrays["truncated"].tolist() == [True]
+    assert arrays["next_values"].tolist() == [7.0]
+
+
+def test_curriculum_schedule_falls_to_zero() -> None:
+    assert [assist_at(1.0, 4, i) for i in range(6)] == [1.0, 0.75, 0.5, 0.25, 0.0, 0.0]
+    assert assist_at(1.0, 0, 0) == 0.0
+
+
+def _speed_modes(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """Record the ego's SUMO speed mode at the start of every episode any session begins."""
+    modes: list[int] = []
+    original = Session.begin_episode_raw
+
+    def spy(self: Session, episode: int, seed: int, *, controlled: bool):  # type: ignore[no-untyped-def]
+        raw = original(self, episode, seed, controlled=controlled)
+        modes.append(int(self._sim.t.vehicle.getSpeedMode(EGO_ID)))
+        return raw
+
+    monkeypatch.setattr(Session, "begin_episode_raw", spy)
+    return modes
+
+
+def test_assisted_training_episodes_let_sumo_enforce_lights(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    modes = _speed_modes(monkeypatch)
+    config = RunConfig(scenario="urban", driver="random", seed=5, episodes=2,
+                       session=SessionConfig(max_steps=20, assist=1.0))
+    Recorder(Home(tmp_path), config, make_driver("random")).record()
+    assert modes == [SPEED_MODE_ASSISTED, SPEED_MODE_ASSISTED]
+
+
+def test_the_curriculum_never_applies_during_evaluation(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    from drivelog.train.evaluate import EvalConfig, evaluate
+    from drivelog.train.run_config import TrainConfig
+    from drivelog.train.trainer import Trainer
+
+    home = Home(tmp_path)
+    config = TrainConfig(iterations=1, episodes_per_iteration=1, envs=1, max_steps=30, assist=1.0,
+                         assist_iterations=100, index_after=False, run_name="assisted")
+    modes = _speed_modes(monkeypatch)
+    result = Trainer(home, config).run()
+    assert modes == [SPEED_MODE_ASSISTED]  # the training rollout was assisted
+    modes.clear()
+    evaluate(home, EvalConfig(checkpoint=result.checkpoint, episodes=2, max_steps=30))
+    assert modes == [SPEED_MODE_CONTROLLED, SPEED_MODE_CONTROLLED]  # evaluation: the real task
+
+
+def test_envs_by_id_pass_the_checker() -> None:
+    for env_id in registration.ENV_IDS:
+        env = gym.make(env_id, decision_ticks=5, max_steps=60, reward="progress",
+                       networks_dir=SHARED_NETWORKS)
+        try:
+            assert env.unwrapped.config.decision_ticks == 5  # type: ignore[attr-defined]
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                # skip_close_check: it makes a second env, and libsumo runs one simulation per process
+                check_env(env.unwrapped, skip_render_check=True, skip_close_check=True)
+        finally:
+            env.close()
+            env.close()  # closing twice is safe
