@@ -45,14 +45,14 @@ def train(home: Home, config: TrainConfig, minutes: float) -> tuple[Path, list[d
     try:
         while sum(r["wall_s"] for r in trainer.rows) < minutes * 60 and trainer.iteration < config.iterations:
             row = trainer.iterate()
-            print(curve_line(row), flush=True)
+            print(curve_line(row, sum(r["wall_s"] for r in trainer.rows)), flush=True)
     finally:
         trainer.source.close()
     return trainer.checkpoint_path(trainer.iteration), trainer.rows
 
 
-def curve_line(row: dict[str, Any], wall: float | None = None) -> str:
-    return (f"it {row['iteration']:4d}  ticks {row['total_ticks']:9d}  wall {wall or 0:7.0f} s  "
+def curve_line(row: dict[str, Any], wall: float) -> str:
+    return (f"it {row['iteration']:4d}  ticks {row['total_ticks']:9d}  wall {wall:7.0f} s  "
             f"assist {row['assist'] or 0:.2f}  success {row['success_rate']:.2f}  "
             f"route {row['route_completion']:.2f}  return {row['return_mean']:7.2f}  "
             f"collisions {row['collision_rate']:.2f}  entropy {row['entropy']:.2f}")

@@ -43,3 +43,31 @@ def demo_train(home: Home, scenario: str, seed: int, *, indexer: RunIndexer | No
     lines.append(f"   checkpoint {result.checkpoint} (weights {result.state_hash[:12]})")
     lines.append(f"   drive it:  drivelog record --scenario {scenario} --driver policy:{result.checkpoint}")
     return result.checkpoint, lines
+
+
+BUNDLED_POLICY = "urban-ppo"
+BUNDLED_EPISODES = 2
+"""Held-out urban episodes the demo drives with the shipped policy and with SUMO's driver."""
+
+
+def demo_bundled(home: Home, *, indexer: RunIndexer | None = None) -> tuple[list[str], list[str]]:
+    """For ``drivelog demo``: the policy shipped with drivelog (``policy:urban-ppo``) and SUMO's own driver on
+    the same held-out urban episodes (full length, the real task); returns the two runs' ids and lines."""
+    from .evaluate import EvalConfig, evaluate
+    from .policy_driver import resolve_policy
+
+    if not resolve_policy(BUNDLED_POLICY).is_file():
+        return [], [f"the bundled policy {BUNDLED_POLICY} is not in this build"]
+    runs, lines = [], []
+    for label, config in (
+            ("trained policy urban-ppo", EvalConfig(checkpoint=Path(BUNDLED_POLICY), scenario="urban",
+                                                    episodes=BUNDLED_EPISODES, group="demo",
+                                                    eval_id="demo-urban-ppo")),
+            ("SUMO's driver", EvalConfig(driver="idm", scenario="urban", episodes=BUNDLED_EPISODES, group="demo",
+                                         eval_id="demo-idm"))):
+        result = evaluate(home, config, indexer=indexer)
+        runs += [p.stem for p in result.run_paths]
+        outcomes = ", ".join(f"{r['outcome']} in {r['steps'] * 0.05:.0f} s" for r in result.rows)
+        lines.append(f"   {label:<26} {outcomes}")
+    return runs, [f"drove the policy shipped with drivelog and SUMO's driver on the same {BUNDLED_EPISODES} "
+                  "held-out urban episodes (no assistance):", *lines]

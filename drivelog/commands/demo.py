@@ -25,7 +25,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 def run(args: argparse.Namespace) -> int:
     """Run drivelog's main job end to end on embedded defaults (no Kafka):
-    record -> index -> train (LFPPO) -> eval -> view (rerun .rrd) -> sql.
+    record -> index -> train (LFPPO) -> eval -> view (rerun .rrd) -> sql, then the policy shipped with
+    drivelog (policy:urban-ppo) beside SUMO's driver on the same held-out episodes, both in one rerun view.
 
     examples:
       drivelog demo
@@ -55,6 +56,7 @@ def run(args: argparse.Namespace) -> int:
     _evaluate(home, checkpoint, args.scenario)
     _show([f"5. {line}" if i == 0 else f"   {line}" for i, line in enumerate(demo_view(home, summary.run_id))])
     _final_sql(home)
+    _bundled(home, index_runs)
     print(f"done in {time.perf_counter() - started:.0f} s. Explore: drivelog runs --home {home.root}")
     return 0
 
@@ -80,6 +82,18 @@ def _evaluate(home: object, checkpoint: object, scenario: str) -> None:
         return
     lines = demo_eval(home, checkpoint, scenario)  # type: ignore[arg-type]
     _show([f"4. {line}" if i == 0 else f"   {line}" for i, line in enumerate(lines)])
+
+
+def _bundled(home: object, indexer: object) -> None:
+    """7. The shipped policy beside SUMO's driver on the same held-out episodes, both in one rerun view."""
+    from drivelog.commands.view import write_rrd
+    from drivelog.train.demo import demo_bundled
+
+    runs, lines = demo_bundled(home, indexer=indexer)  # type: ignore[arg-type]
+    _show([f"7. {line}" if i == 0 else line for i, line in enumerate(lines)])
+    if runs:
+        out, _ = write_rrd(home, runs)  # type: ignore[arg-type]
+        _show([f"   side by side in rerun: rerun {out}"])
 
 
 def _final_sql(home: object) -> None:
