@@ -24,7 +24,7 @@ from typing import Any, Self
 from drivelog.errors import ConfigError, NotFoundError, UsageError
 from drivelog.store import codec
 from drivelog.store.channels import ALL_CHANNELS, TICK_NS, Channel
-from drivelog.store.home import Home
+from drivelog.store.home import resolve_run as resolve_run  # re-exported: replay resolves runs like doctor
 from drivelog.store.mcap_io import RunFile
 
 Interval = tuple[int | None, int | None]
@@ -119,22 +119,6 @@ def parse_episodes(text: str | None) -> tuple[int, ...] | None:
     if not found:
         raise UsageError(f"no episodes in {text!r}", flag="--episodes")
     return tuple(sorted(set(found)))
-
-
-def resolve_run(source: str | Path, home: Home | None = None) -> Path:
-    """The MCAP file of ``source``: a path to a file, or a run id in ``home``; raises :class:`NotFoundError`."""
-    path = Path(source)
-    if path.suffix == ".mcap" or path.exists() or "/" in str(source):
-        if not path.exists():
-            raise NotFoundError(f"no such file: {path}")
-        return path
-    if home is None:
-        raise NotFoundError(f"unknown run {str(source)!r}: give an .mcap path or a data home")
-    candidate = home.run_file(str(source))
-    if not candidate.exists():
-        raise NotFoundError(f"unknown run {str(source)!r} in {home.runs} (list runs with: drivelog runs, "
-                            f"or give the path of an .mcap file)")
-    return candidate
 
 
 def episode_spans(run: RunFile) -> dict[int, Interval]:

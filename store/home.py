@@ -3,12 +3,26 @@
 from __future__ import annotations
 
 import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
-from drivelog.errors import UsageError
+from drivelog.errors import ConfigError, NotFoundError, UsageError
 
 LAYOUT_VERSION = "1"
+NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
+"""What a user-supplied name that becomes a file or folder name may be: a run id, a run name, an eval id."""
+NAME_MAX_CHARS = 128
+
+
+def check_name(value: str, *, flag: str, what: str = "name") -> str:
+    """``value`` when it is a name and not a path (:data:`NAME_PATTERN`, at most :data:`NAME_MAX_CHARS`);
+    raises :class:`ConfigError` naming ``flag``. Keeps ``../x`` and ``/abs/x`` from leaving the data home."""
+    if len(value) > NAME_MAX_CHARS or not NAME_PATTERN.fullmatch(value):
+        shown = repr(value) if len(value) <= 60 else repr(value[:57] + "...")
+        raise ConfigError(f"{what} {shown} must be 1-{NAME_MAX_CHARS} letters, digits, '.', '_' or '-', "
+                          "starting with a letter or digit", flag=flag)
+    return value
 
 
 @dataclass(frozen=True)
@@ -58,3 +72,19 @@ class Home:
         if not os.access(self.runs, os.W_OK):
             raise UsageError(f"data home {self.root} is not writable", flag="--home")
         return self
+
+
+def resolve_run(source: str | Path, home: Home | None = None) -> Path:
+    """The MCAP file of ``source``: a path to a file, or a run id in ``home``; raises :class:`NotFoundError`."""
+    path = Path(source)
+    if path.suffix == ".mcap" or path.exists() or "/" in str(source):
+        if not path.exists():
+            raise NotFoundError(f"no such file: {path}")
+        return path
+    if home is None:
+        raise NotFoundError(f"unknown run {str(source)!r}: give an .mcap path or a data home")
+    candidate = home.run_file(str(source))
+    if not candidate.exists():
+        raise NotFoundError(f"unknown run {str(source)!r} in {home.runs} (list runs with: drivelog runs, "
+                            f"or give the path of an .mcap file)")
+    return candidate

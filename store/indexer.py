@@ -26,7 +26,7 @@ from typing import Any
 
 import pyarrow as pa
 
-from drivelog.errors import DrivelogError, FormatError, NotFoundError, StoreError, TruncatedError
+from drivelog.errors import DrivelogError, FormatError, NotFoundError, StoreError, TruncatedError, UsageError
 from drivelog.store.builder import BuiltRun, RunBuilder, now_us
 from drivelog.store.catalog import CatalogWriter
 from drivelog.store.home import Home
@@ -113,8 +113,12 @@ FileCallback = Callable[[FileResult], None]
 @contextmanager
 def index_lock(home: Home, timeout_s: float) -> Iterator[None]:
     """Hold ``<home>/.index.lock`` (one index per data home); :class:`StoreError` after ``timeout_s``."""
-    home.root.mkdir(parents=True, exist_ok=True)
-    with open(home.root / ".index.lock", "a+") as f:
+    try:
+        home.root.mkdir(parents=True, exist_ok=True)
+        lock = open(home.root / ".index.lock", "a+")  # closed by the with below
+    except OSError as exc:
+        raise _unwritable(home, exc) from exc
+    with lock as f:
         deadline = time.monotonic() + timeout_s
         while True:
             try:
@@ -128,6 +132,10 @@ def index_lock(home: Home, timeout_s: float) -> Iterator[None]:
             yield
         finally:
             fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
+
+def _unwritable(home: Home, exc: OSError) -> UsageError:
+    return UsageError(f"cannot write the data home {home.root}: {exc.strerror or exc}", flag="--home")
 
 
 def find_files(home: Home, paths: Sequence[Path] | None) -> list[Path]:
@@ -148,7 +156,10 @@ def index_runs(home: Home, paths: Sequence[Path] | None = None, config: IndexCon
     the order of the files, and ``on_file`` is called for each.
     """
     started = time.perf_counter()
-    home.tables.mkdir(parents=True, exist_ok=True)
+    try:
+        home.tables.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise _unwritable(home, exc) from exc
     report = IndexReport()
     with index_lock(home, config.lock_timeout_s):
         remove_stale_temps(home.tables)  # the lock is ours: no other index writes here

@@ -10,6 +10,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import struct
 import time
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
@@ -17,6 +18,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any, BinaryIO
 
+import zstandard
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Attachment, Message, Metadata, Schema
@@ -34,6 +36,11 @@ RUN_METADATA = "drivelog.run"
 """Metadata record holding the run id and provenance (JSON values as strings)."""
 RECOVERED_METADATA = "drivelog.recovered"
 _COMPRESSION = ("zstd", "lz4", "none")
+_UNREADABLE = (McapError, ValueError, EOFError, OSError, struct.error, zstandard.ZstdError, OverflowError, KeyError,
+               MemoryError)
+"""What the ``mcap`` reader raises for a damaged or torn file (seeks past the start, short records, bad
+chunks, and, for a damaged length field, sizes it cannot allocate); translated to :class:`FormatError` /
+:class:`TruncatedError` here."""
 
 
 class _DurableFile:
@@ -171,14 +178,28 @@ class RawMessage:
     data: bytes
 
 
+MIN_FILE_BYTES = 2 * len(MAGIC) + 29
+"""The smallest file a reader can look into: the leading magic, a footer record (29 bytes) and the trailing
+magic. Shorter files that start with the magic are cut off before anything readable."""
+
+
 def _check_magic(path: Path) -> None:
+    """Raise our error for a missing, unreadable, short or foreign file, before the ``mcap`` reader sees it
+    (it seeks from the end and fails with a bare ``OSError`` on files under :data:`MIN_FILE_BYTES`)."""
     if not path.exists():
         raise NotFoundError(f"no such file: {path}")
     if path.is_dir():
         raise UsageError(f"{path} is a directory, not an MCAP file")
-    with open(path, "rb") as f:
-        if f.read(len(MAGIC)) != MAGIC:
-            raise FormatError(f"{path} is not an MCAP file")
+    try:
+        with open(path, "rb") as f:
+            head = f.read(MIN_FILE_BYTES)
+    except OSError as exc:
+        raise UsageError(f"cannot read {path}: {exc.strerror or exc}") from exc
+    if head[:len(MAGIC)] != MAGIC:
+        raise FormatError(f"{path} is not an MCAP file" + ("" if head else " (it is empty)"))
+    if len(head) < MIN_FILE_BYTES:
+        raise FormatError(f"{path} is a truncated MCAP file: {len(head)} bytes, too short to hold a header "
+                          f"and footer (at least {MIN_FILE_BYTES}); nothing to read or recover")
 
 
 class RunFile:
@@ -191,7 +212,7 @@ class RunFile:
         try:
             self._reader = make_reader(self._f, validate_crcs=True)
             self.summary = self._reader.get_summary()
-        except (McapError, ValueError, EOFError) as exc:
+        except _UNREADABLE as exc:
             self._f.close()
             raise TruncatedError(f"{self.path} has no valid summary (crashed recorder?); "
                                  f"run: drivelog doctor --recover {self.path}") from exc
@@ -210,7 +231,10 @@ class RunFile:
         self._f.close()
 
     def metadata(self) -> dict[str, dict[str, str]]:
-        return {m.name: dict(m.metadata) for m in self._reader.iter_metadata()}
+        try:
+            return {m.name: dict(m.metadata) for m in self._reader.iter_metadata()}
+        except _UNREADABLE as exc:
+            raise FormatError(f"{self.path} is corrupt: its metadata cannot be read ({exc})") from exc
 
     def run_info(self) -> dict[str, Any]:
         """The run's id and provenance from the ``drivelog.run`` metadata, JSON values decoded."""
@@ -220,7 +244,10 @@ class RunFile:
         return decode_metadata(raw)
 
     def attachments(self) -> dict[str, bytes]:
-        return {a.name: a.data for a in self._reader.iter_attachments()}
+        try:
+            return {a.name: a.data for a in self._reader.iter_attachments()}
+        except _UNREADABLE as exc:
+            raise FormatError(f"{self.path} is corrupt: its attachments cannot be read ({exc})") from exc
 
     def message_counts(self) -> dict[Channel, int]:
         stats = self.summary.statistics if self.summary else None
@@ -240,7 +267,7 @@ class RunFile:
                     topics=topics, starting_at=start_ns, ending_before=end_ns, log_time_order=True):
                 yield RawMessage(by_id[channel.id], message.log_time, message.publish_time, message.sequence,
                                  message.data)
-        except (McapError, ValueError, EOFError) as exc:
+        except _UNREADABLE as exc:
             raise FormatError(f"{self.path} is corrupt: {exc}") from exc
 
     def records(self, channels: Iterable[Channel] | None = None) -> Iterator[tuple[Channel, codec.Record]]:
@@ -313,7 +340,7 @@ def salvage(path: Path) -> Salvage:
                     found.attachments.append(rec)
                 elif isinstance(rec, Footer):
                     found.complete = True
-        except (McapError, ValueError, EOFError, OSError) as exc:  # the torn tail of a crashed recording
+        except _UNREADABLE as exc:  # the torn tail of a crashed recording
             found.error = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
     return found
 

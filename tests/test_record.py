@@ -141,7 +141,16 @@ def test_metadata_strings_stay_strings_and_old_files_still_decode() -> None:
 
 
 def test_step_releases_the_gil() -> None:
-    """The install builds ingest/_sumostep.cpp; with it another thread runs while SUMO computes a tick."""
+    """The install builds ingest/_sumostep.cpp; with it another Python thread runs while SUMO computes a tick.
+
+    Checked by mechanism, not by a share of time: with a switch interval of minutes, a thread that wants the
+    GIL gets it only when the holder lets go. The helper wakes from a short sleep and then needs the GIL to
+    set ``ran``; the main thread clears ``ran``, steps, and looks. Pure Python of the same length never lets
+    the helper in (the control); a GIL-free step does, and on a loaded machine it may take more steps to see
+    it, so the loop runs until it has, with a generous cap. It steps the simulation itself (``SumoSim.step``,
+    what the extension replaces): the libsumo getters a whole ``Session.step`` also calls let go of the GIL
+    even without the extension, so stepping the session would pass either way.
+    """
     import threading
 
     from drivelog.ingest.scenarios import get_scenario
@@ -150,30 +159,39 @@ def test_step_releases_the_gil() -> None:
 
     home = Home(Path(tempfile.mkdtemp(prefix="drivelog-gil-"))).ensure_writable()
     scenario = get_scenario("urban")
-    spins, stop = [0], threading.Event()
+    ran, stop = threading.Event(), threading.Event()
 
-    def spin() -> None:
+    def helper() -> None:
         while not stop.is_set():
-            spins[0] += 1
+            time.sleep(0.0001)  # lets go of the GIL; waking up needs it back
+            ran.set()
 
     with Session(scenario, scenario.network(home.networks)) as session:
         assert session.releases_gil, "drivelog.ingest._sumostep was not built (needs a C++ compiler at install)"
         session.begin_episode(0, 7, controlled=False)
-        during = 0
+        thread = threading.Thread(target=helper, daemon=True)
         switch = sys.getswitchinterval()
-        sys.setswitchinterval(0.05)  # between steps this thread keeps the GIL: the spinner runs only inside them
-        thread = threading.Thread(target=spin)
+        sys.setswitchinterval(300.0)  # the main thread keeps the GIL unless it releases it itself
+        inside = control = steps = 0
         try:
             thread.start()
-            for _ in range(40):
-                before = spins[0]
-                session.step(None)
-                during += spins[0] > before
+            deadline = time.monotonic() + 120
+            while inside < 3 and steps < 5000 and time.monotonic() < deadline:
+                ran.clear()
+                spin_until = time.perf_counter() + 0.0005
+                while time.perf_counter() < spin_until:  # Python only: the helper must not get in here
+                    pass
+                control += ran.is_set()
+                ran.clear()
+                session._sim.step()  # one SUMO tick of the loaded episode (its traffic keeps it busy)
+                inside += ran.is_set()
+                steps += 1
         finally:
+            sys.setswitchinterval(switch)
             stop.set()
             thread.join()
-            sys.setswitchinterval(switch)
-    assert during >= 20  # the other thread ran during most steps
+    assert control == 0, "the helper ran while the main thread held the GIL: the check itself is broken"
+    assert inside >= 3, f"the helper never ran inside a step ({inside} of {steps} steps)"
 
 
 def test_writer_thread_and_inline_paths_record_the_same_bytes(make_run, monkeypatch) -> None:
@@ -185,6 +203,7 @@ def test_writer_thread_and_inline_paths_record_the_same_bytes(make_run, monkeypa
             assert summary.writer_thread_off is None if off is None else off in (summary.writer_thread_off or "")
         return [_payloads(summary.path) for summary in summaries]
 
+    monkeypatch.setattr(recorder, "_cpus", lambda: 2)  # the threaded path even where only one CPU is given
     threaded = runs(None)
     monkeypatch.setattr(recorder, "_cpus", lambda: 1)  # one CPU: everything on the simulation thread
     inline = runs("one CPU")

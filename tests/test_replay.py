@@ -173,15 +173,22 @@ def test_records_sharing_a_tick_share_one_deadline() -> None:
 
 
 def test_a_paced_replay_takes_its_sim_time() -> None:
-    """A functional check with the real clock (loose tolerance): 3 s of ticks at rate 1.5 take ~2 s."""
-    times = [k * TICK_NS for k in range(61)]
-    pacer = Pacer(PacerConfig(rate=1.5))
-    started = time.perf_counter()
-    assert len(list(pacer.pace(_recs(times)))) == 61
-    elapsed = time.perf_counter() - started
-    assert 1.95 <= elapsed < 2.6, elapsed
-    assert 0.9 < pacer.stats.achieved_rate / 1.5 < 1.05
-    assert pacer.stats.jitter_ms(50) is not None
+    """With the real clock: 3 s of ticks at rate 1.5 are never released early (tick k not before k × 50 ms /
+    1.5 after the start, so the whole takes at least 2 s) and in order; a loaded machine may make them late,
+    so the upper bound is generous (a quarter of the rate asked), not a window."""
+    rate, times = 1.5, [k * TICK_NS for k in range(61)]
+    pacer = Pacer(PacerConfig(rate=rate))
+    started = time.perf_counter_ns()  # the pacer's clock; its first deadline is at or after this
+    released = [time.perf_counter_ns() - started for _rec in pacer.pace(_recs(times))]
+    assert len(released) == 61 and released == sorted(released)
+    early = [(k, got) for k, (got, t) in enumerate(zip(released, times)) if got < t / rate]
+    assert not early, early[:3]
+    assert released[-1] >= 2_000_000_000
+    assert released[-1] < 4 * 2_000_000_000, released[-1]
+    stats = pacer.stats
+    assert stats.deadlines == 61 and len(stats.lateness_ns) == 60 and stats.lateness_ns.min() >= 0
+    assert rate / 4 < stats.achieved_rate <= rate * (1 + 1e-6)
+    assert stats.jitter_ms(50) is not None
 
 
 @pytest.mark.parametrize(("text", "rate"), [("1.0", 1.0), ("max", None), ("MAX", None), ("0.5", 0.5)])

@@ -56,8 +56,11 @@ def run(args: argparse.Namespace) -> int:
           --eval-max-steps 60 --name ci                  # CI-sized
       drivelog compare --name urban-small --seeds 3 --iterations 8 --report-only   # rebuild the report
     """
+    from drivelog.store.home import Home, check_name
+
+    if args.name is not None:  # it names reports/<name>/ and every run of the comparison
+        check_name(args.name, flag="--name", what="comparison name")
     config = build(CompareConfig, args, algos=_algos(args.algos), sweep_lr=_lrs(args.sweep_lr))
-    from drivelog.store.home import Home
     from drivelog.train.compare import run_compare
 
     home = Home(resolve_home(args.home)).ensure_writable()

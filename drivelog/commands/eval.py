@@ -57,8 +57,10 @@ def run(args: argparse.Namespace) -> int:
     """
     from drivelog.commands._wiring import progress
     from drivelog.commands.train import run_indexer
-    from drivelog.store.home import Home
+    from drivelog.store.home import Home, check_name
 
+    if args.eval_id is not None:  # it names files: tables/evaluations/<id>.parquet, runs/<id>-r<j>.mcap
+        check_name(args.eval_id, flag="--eval-id", what="eval id")
     home = Home(resolve_home(args.home)).ensure_writable()
     if args.replay is not None:
         if args.checkpoint is None:

@@ -29,7 +29,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                         "interval, 10 for random)")
     p.add_argument("--actor-radius", type=float, default=None,
                    help="record only actors within this many metres of the ego (default: all)")
-    p.add_argument("--run-id", default=None, help="run id (default: scenario-driver-seed-time-random)")
+    p.add_argument("--run-id", default=None,
+                   help="run id: up to 128 letters, digits, '.', '_' or '-', starting with a letter or digit "
+                        "(default: scenario-driver-seed-time-random)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace runs/<run id>.mcap when it exists (default: refuse)")
     p.add_argument("--compression", default="zstd", help="MCAP chunk compression: zstd, lz4, none")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_kafka_args(p, bootstrap_help="also publish every channel to Kafka at these bootstrap servers")
@@ -52,14 +56,16 @@ def run(args: argparse.Namespace) -> int:
     step, schema, encoding and write order; see docs/kafka.md); the run only counts as recorded when the
     cluster acknowledged every message, else it fails with "N messages not delivered".
     """
-    from drivelog.commands._wiring import episode_line, policy_loader, progress
+    from drivelog.commands._wiring import policy_loader, progress
     from drivelog.errors import UsageError
     from drivelog.ingest.drivers import make_driver
     from drivelog.ingest.recorder import Recorder, RunConfig
     from drivelog.ingest.session import SessionConfig
-    from drivelog.store.home import Home
+    from drivelog.store.home import Home, check_name
     from drivelog.store.mcap_io import WriterConfig
 
+    if args.run_id is not None:
+        check_name(args.run_id, flag="--run-id", what="run id")
     kafka = kafka_config(args, use_env=False)
     if args.no_mcap and kafka is None:
         raise UsageError("--no-mcap records to Kafka only: give --kafka HOST:PORT too", flag="--kafka")
@@ -67,6 +73,8 @@ def run(args: argparse.Namespace) -> int:
     config = RunConfig(scenario=args.scenario, driver=args.driver, seed=args.seed, episodes=args.episodes,
                        session=session, writer=WriterConfig(compression=args.compression), run_id=args.run_id)
     home = Home(resolve_home(args.home)).ensure_writable()
+    if args.run_id is not None:  # before Kafka and SUMO: a re-used id fails at once
+        _check_new(home, args.run_id, args)
     with ExitStack() as stack:
         sinks: list[KafkaSink] = []
         if kafka is not None:  # before the driver and SUMO load: an unreachable cluster fails in seconds
@@ -79,13 +87,35 @@ def run(args: argparse.Namespace) -> int:
         hints: dict[str, Any] = dict(driver.session_hints)
         if args.decision_ticks is not None:
             hints["decision_ticks"] = args.decision_ticks
-        config = replace(config, session=replace(session, **hints))
+        config = replace(config, session=replace(session, **hints), run_id=config.make_run_id(driver.name))
+        assert config.run_id is not None
+        _check_new(home, config.run_id, args)
+        # Said now, not only at the end: a killed or interrupted recording still tells where it went.
+        print(f"run {config.run_id}", flush=True)
+        if not args.no_mcap:
+            print(f"file {home.run_file(config.run_id)}", flush=True)
         with progress(config.episodes, f"record {config.scenario}/{driver.name}", args.quiet) as bar:
             summary = Recorder(home, config, driver, sinks=sinks, write_mcap=not args.no_mcap,
                                on_tick=bar.on_tick, on_episode=bar.on_episode).record()
-    print(f"run {summary.run_id}")
-    if summary.path is not None:
-        print(f"file {summary.path}")
+    _print_summary(summary, kafka, sinks)
+    return 0
+
+
+def _check_new(home: Any, run_id: str, args: argparse.Namespace) -> None:
+    """Refuse to replace an existing recording unless ``--overwrite`` (no file is written with --no-mcap)."""
+    from drivelog.errors import UsageError
+
+    path = home.run_file(run_id)
+    if not args.no_mcap and not args.overwrite and path.exists():
+        raise UsageError(f"run {run_id} is already recorded at {path}: choose another --run-id, "
+                         "or pass --overwrite to replace it", flag="--run-id")
+
+
+def _print_summary(summary: Any, kafka: Any, sinks: list[Any]) -> None:
+    """The end of a recording: Kafka delivery, one line per episode, throughput (the run and file lines
+    were printed at the start)."""
+    from drivelog.commands._wiring import episode_line
+
     if kafka is not None:
         print(f"kafka {sinks[0].messages} messages to {kafka.topic_prefix}<channel> at {kafka.bootstrap}")
     for ep in summary.episodes:
@@ -95,4 +125,3 @@ def run(args: argparse.Namespace) -> int:
           f"({rate:.0f} ticks/s, {rate / 20:.1f}x real time)", file=sys.stderr)
     if summary.writer_thread_off:
         print(f"note: recorded without the writer thread ({summary.writer_thread_off})", file=sys.stderr)
-    return 0

@@ -6,15 +6,17 @@ Also the output helpers that ``drivelog runs`` and ``drivelog episodes`` share.
 from __future__ import annotations
 
 import argparse
-import datetime as dt
-import json
-import math
+import os
 import sys
 from pathlib import Path
 from typing import Any, TextIO
 
 from drivelog.cli import add_home, resolve_home
+from drivelog.commands._values import cell, json_line, text
+from drivelog.commands._values import rows as values_of
 from drivelog.errors import UsageError
+
+__all__ = ["add_output", "cell", "emit", "output_format", "register", "render_table", "run"]
 
 FORMATS = ("table", "csv", "json", "parquet")
 _SUFFIXES = {".csv": "csv", ".json": "json", ".jsonl": "json", ".ndjson": "json", ".parquet": "parquet",
@@ -74,22 +76,27 @@ def output_format(args: argparse.Namespace) -> str:
 
 
 def emit(table: Any, fmt: str, out: Path | None, max_rows: int = 100) -> None:
-    """Write an Arrow table in ``fmt`` to ``out`` (or stdout)."""
+    """Write an Arrow table in ``fmt`` to ``out`` (or stdout). A file is written under a temporary name in
+    its folder and renamed into place: an interrupted or failed write never leaves half a file at ``out``."""
+    from drivelog.store.tables import tmp_name, write_table
+
     if fmt == "parquet":
         assert out is not None
-        from drivelog.store.tables import write_table
-
-        write_table(table, out)
+        write_table(table, out)  # itself temp name, then rename
         print(f"{table.num_rows} rows -> {out}", file=sys.stderr)
         return
     if out is None:
         _write(table, fmt, sys.stdout, max_rows)
         return
+    tmp = tmp_name(out)
     try:
-        with open(out, "w", newline="") as stream:
+        with open(tmp, "w", newline="", encoding="utf-8") as stream:
             _write(table, fmt, stream, 0)
+        os.replace(tmp, out)
     except OSError as exc:
-        raise UsageError(f"cannot write {out}: {exc.strerror}", flag="--out") from exc
+        raise UsageError(f"cannot write {out}: {exc.strerror or exc}", flag="--out") from exc
+    finally:
+        tmp.unlink(missing_ok=True)
     print(f"{table.num_rows} rows -> {out}", file=sys.stderr)
 
 
@@ -97,62 +104,25 @@ def _write(table: Any, fmt: str, stream: TextIO, max_rows: int) -> None:
     if fmt == "csv":
         _csv(table, stream)
     elif fmt == "json":
-        stream.writelines(json.dumps({k: _json_value(v) for k, v in row.items()}) + "\n"
-                          for row in table.to_pylist())
+        names = table.column_names
+        stream.writelines(json_line(names, row) + "\n" for row in values_of(table))
     else:
         stream.writelines(line + "\n" for line in render_table(table, max_rows=max_rows))
 
 
 def _csv(table: Any, stream: TextIO) -> None:
+    """RFC 4180 fields, lines ending in ``\\n``; NULL is an empty field, nested values JSON."""
     import csv
 
-    writer = csv.writer(stream)
+    writer = csv.writer(stream, lineterminator="\n")
     writer.writerow(table.column_names)
-    for row in table.to_pylist():
-        writer.writerow(["" if v is None else json.dumps(v) if isinstance(v, list | dict) else v
-                         for v in row.values()])
-
-
-def _json_value(value: Any) -> Any:
-    """JSON-safe: non-finite floats become null, times ISO strings."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dt.datetime | dt.date | dt.timedelta):
-        return str(value)
-    if isinstance(value, list):
-        return [_json_value(v) for v in value]
-    if isinstance(value, dict):
-        return {k: _json_value(v) for k, v in value.items()}
-    if isinstance(value, bytes):
-        return value.hex()
-    return value
-
-
-def cell(value: Any) -> str:
-    """One value as table text: floats to 4 decimals (trailing zeros dropped), times to the second."""
-    if value is None:
-        return "NULL"
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, float):
-        if not math.isfinite(value):
-            return "inf" if value > 0 else "-inf" if value < 0 else "nan"
-        if value != 0 and (abs(value) >= 1e9 or abs(value) < 1e-4):
-            return f"{value:.4g}"
-        text = f"{value:.4f}".rstrip("0").rstrip(".")
-        return "0" if text == "-0" else text
-    if isinstance(value, dt.datetime):
-        return value.replace(microsecond=0).isoformat(sep=" ")
-    if isinstance(value, list):
-        return "[" + ", ".join(cell(v) for v in value) + "]"
-    return str(value)
+    writer.writerows([text(v) for v in row] for row in values_of(table))
 
 
 def render_table(table: Any, *, max_rows: int = 100, max_width: int = 40) -> list[str]:
     """An aligned text table: numbers right-aligned, wide cells cut with an ellipsis, a row count footer."""
     names = table.column_names
-    shown = table.slice(0, max_rows) if max_rows else table
-    rows = [[cell(v) for v in row.values()] for row in shown.to_pylist()]
+    rows = [[cell(v) for v in row] for row in values_of(table, max_rows)]
     numeric = [_is_numeric(f.type) for f in table.schema]
     rows = [[c if len(c) <= max_width else c[:max_width - 1] + "…" for c in row] for row in rows]
     widths = [max([len(n)] + [len(r[i]) for r in rows]) for i, n in enumerate(names)]

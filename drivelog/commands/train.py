@@ -77,9 +77,11 @@ def run(args: argparse.Namespace) -> int:
     feeds such a file (or any recorded run) to the learner, and with the same seed and flags a replay of a
     consumed stream ends with bit-identical weights.
     """
-    from drivelog.store.home import Home
+    from drivelog.store.home import Home, check_name
     from drivelog.train.checkpoints import resolve_resume
 
+    if args.run_name is not None:  # it names checkpoints/<run>/ and the recorded run ids
+        check_name(args.run_name, flag="--run-name", what="run name")
     config = build(TrainConfig, args, skip=("ppo", "levy"), ppo=ppo_config(args),
                    levy=build(LevyConfig, args, prefix="levy."))
     require_available(config.source)

@@ -43,9 +43,21 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+MAX_NAME_CHARS = 200
+"""Longest default file name (most file systems allow 255 bytes): longer joins end in a hash instead."""
+
+
 def default_out(home: Home, run_ids: list[str]) -> Path:
-    """``<home>/rerun/<run>.rrd``, or ``<run1>+<run2>...rrd`` for several runs."""
-    return home.rerun / ("+".join(Path(r).stem if r.endswith(".mcap") else r for r in run_ids) + ".rrd")
+    """``<home>/rerun/<run>.rrd``, or ``<run1>+<run2>...rrd`` for several runs. Each part is a file's stem
+    (a run id, or the name of a given .mcap without its folders), so the file lands in ``<home>/rerun/``
+    whatever the arguments were."""
+    import hashlib
+
+    stems = [Path(r).stem if r.endswith(".mcap") else Path(r).name for r in run_ids]
+    name = "+".join(s.lstrip(".") or "run" for s in stems)
+    if len(name) > MAX_NAME_CHARS:
+        name = name[:MAX_NAME_CHARS - 17] + "-" + hashlib.sha256(name.encode()).hexdigest()[:16]
+    return home.rerun / f"{name}.rrd"
 
 
 def write_rrd(home: Home, runs: list[str], *, episodes: str | None = None, out: Path | None = None,
