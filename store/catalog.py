@@ -5,15 +5,17 @@ Two roles:
 - :class:`CatalogWriter`: ``catalog.duckdb`` with the tables ``runs``, ``episodes``, ``files``, ``parts`` and
   ``meta``. Only the indexer opens it, for one short transaction per commit (DuckDB allows one writing
   process, and a read-only open fails while it is held); a busy file is retried until ``lock_timeout_s``.
+  It is written in DuckDB's storage format :data:`CATALOG_STORAGE_VERSION`, which the 1.x DuckDB CLI reads.
 - :class:`QueryConnection`: an in-memory DuckDB whose views read the Parquet parts and catalog snapshots
   named by the published manifest. It never opens ``catalog.duckdb``, so queries run while an index runs. It
-  is sandboxed after the views are made: file access only below ``tables/``, configuration locked.
+  is sandboxed by DuckDB itself before the views are made (:func:`_sandbox`).
 
 DuckDB's errors become drivelog's here (:class:`StoreError`, or :class:`UsageError` for bad SQL).
 """
 
 from __future__ import annotations
 
+import os
 import re
 import time
 from dataclasses import dataclass, field
@@ -24,8 +26,12 @@ import duckdb
 import pyarrow as pa
 
 from drivelog.errors import NotFoundError, StoreError, UsageError
-from drivelog.store.tables import CATALOG_SCHEMAS, STORE_VERSION
+from drivelog.store.tables import CATALOG_SCHEMAS, STORE_VERSION, tmp_name
 
+CATALOG_STORAGE_VERSION = "v1.4.0"
+"""DuckDB storage format of ``catalog.duckdb``: what the DuckDB CLI users install (``duckdb-cli`` 1.4 and
+later, on PyPI) and every library version this project allows (``duckdb>=1.4``) read. The 2.x library's
+default (``latest``) writes a format that 1.x refuses ("version number 69 ... can only read 64 to 68")."""
 _KEYS = {"runs": "run_id", "episodes": "run_id", "parts": "run_id", "files": "path"}
 
 
@@ -50,7 +56,7 @@ class CatalogWriter:
         deadline = time.monotonic() + self.lock_timeout_s
         while True:
             try:
-                self._con = duckdb.connect(str(self.path))
+                self._con = _connect_catalog(self.path)
                 break
             except duckdb.IOException as exc:  # another process holds the file
                 if time.monotonic() > deadline:
@@ -128,6 +134,45 @@ class CatalogWriter:
         self._ensure_tables()
 
 
+def _connect_catalog(path: Path) -> duckdb.DuckDBPyConnection:
+    """Open ``catalog.duckdb`` for writing in :data:`CATALOG_STORAGE_VERSION`; a file an older drivelog wrote
+    in a newer format is rewritten (same tables and rows) first, so the 1.x CLI reads it from now on."""
+    config: dict[str, Any] = {"storage_compatibility_version": CATALOG_STORAGE_VERSION}
+    con = duckdb.connect(str(path), config=config)
+    if _version_tuple(_storage_version(con)) <= _version_tuple(CATALOG_STORAGE_VERSION):
+        return con
+    _exec(con, "CHECKPOINT")  # no WAL may outlive the file it belongs to
+    con.close()
+    tmp = tmp_name(path)
+    tmp.unlink(missing_ok=True)
+    copier = duckdb.connect(":memory:")
+    try:
+        _exec(copier, f"ATTACH {_sql_string(str(path))} AS old (READ_ONLY)")
+        _exec(copier, f"ATTACH {_sql_string(str(tmp))} AS new "
+                      f"(STORAGE_VERSION {_sql_string(CATALOG_STORAGE_VERSION)})")
+        _exec(copier, "COPY FROM DATABASE old TO new")
+        copier.close()  # checkpoints ``new``: the renamed file is whole, with no WAL beside it
+        os.replace(tmp, path)
+    finally:
+        copier.close()
+        tmp.unlink(missing_ok=True)
+    return duckdb.connect(str(path), config=config)
+
+
+def _storage_version(con: duckdb.DuckDBPyConnection) -> str:
+    """The storage format the open file is in, e.g. ``v1.4.0+`` (``v0.0.0`` when DuckDB does not say)."""
+    result = con.execute("SELECT * FROM duckdb_databases() WHERE database_name = current_database()")
+    names = [d[0] for d in result.description or []]
+    row = dict(zip(names, result.fetchone() or ()))
+    tags = row.get("tags")
+    version = tags.get("storage_version") if isinstance(tags, dict) else None
+    return str(version or "v0.0.0")
+
+
+def _version_tuple(version: str) -> tuple[int, ...]:
+    return tuple(int(n) for n in re.findall(r"\d+", version)[:3])
+
+
 def _first_line(exc: BaseException) -> str:
     return str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
 
@@ -169,20 +214,22 @@ def _view_sql(name: str, spec: ViewSpec) -> str:
 
 
 class QueryConnection:
-    """An in-memory, sandboxed DuckDB with one view per :class:`ViewSpec`; it cannot write the catalog."""
+    """An in-memory DuckDB with one view per :class:`ViewSpec`, sandboxed by DuckDB (:func:`_sandbox`): it
+    reads files only below ``tables``, spills only to ``temp_dir``, and cannot write the catalog."""
 
-    def __init__(self, views: dict[str, ViewSpec], sandbox: Path) -> None:
+    def __init__(self, views: dict[str, ViewSpec], *, tables: Path, temp_dir: Path) -> None:
         self.views = dict(views)
         self._con = duckdb.connect(":memory:")
         try:
+            _sandbox(self._con, tables=tables, temp_dir=temp_dir)
             for name, spec in views.items():
                 _exec(self._con, _view_sql(name, spec))
-            _exec(self._con, f"SET allowed_directories = [{_sql_string(str(sandbox.resolve()) + '/')}]")
-            _exec(self._con, "SET enable_external_access = false")
-            _exec(self._con, "SET lock_configuration = true")
         except duckdb.IOException as exc:  # a part vanished under us (a newer generation): caller retries
             self._con.close()
             raise StaleError(_first_line(exc)) from exc
+        except duckdb.PermissionException as exc:  # e.g. a part replaced by a link to a file elsewhere
+            self._con.close()
+            raise StoreError(f"a file of the store lies outside {tables}: {_detail(exc)}") from exc
         except duckdb.Error as exc:
             self._con.close()
             raise StoreError(f"cannot open the store's views: {_first_line(exc)}") from exc
@@ -206,7 +253,7 @@ class QueryConnection:
         except duckdb.IOException as exc:
             raise StaleError(_first_line(exc)) from exc
         except duckdb.PermissionException as exc:
-            raise UsageError(f"not allowed: {_first_line(exc).split(': ', 1)[-1]}") from exc
+            raise SandboxError(f"not allowed: {_detail(exc)} (SQL reads only the store's views)") from exc
         except duckdb.Error as exc:
             raise UsageError(_first_line(exc)) from exc
 
@@ -222,6 +269,38 @@ class QueryConnection:
         if match:
             return NotFoundError(f"no view named {match.group(1)}; views are: {', '.join(self.views)}")
         return UsageError(message)
+
+
+def _sandbox(con: duckdb.DuckDBPyConnection, *, tables: Path, temp_dir: Path) -> None:
+    """DuckDB's own file sandbox ("Securing DuckDB" in its docs), set before any view exists.
+
+    ``enable_external_access = false`` refuses every file, URL, ATTACH, COPY, INSTALL and external LOAD
+    except below ``allowed_directories`` (checked on the resolved path, so a link below ``tables/`` to a
+    file elsewhere is refused) and the ``temp_directory``, which DuckDB keeps readable for its own spill
+    files: by default ``.tmp`` under the working directory, so it is moved into the data home. No extension
+    is installed or loaded on demand, and ``lock_configuration`` refuses any later ``SET`` or ``RESET``.
+    """
+    allowed = str(tables.resolve()) + os.sep
+    for statement in (f"SET temp_directory = {_sql_string(str(temp_dir.resolve()))}",
+                      f"SET allowed_directories = [{_sql_string(allowed)}]",
+                      "SET allowed_paths = []",
+                      "SET autoinstall_known_extensions = false",
+                      "SET autoload_known_extensions = false",
+                      "SET allow_community_extensions = false",
+                      "SET enable_external_access = false",
+                      "SET lock_configuration = true"):
+        _exec(con, statement)
+
+
+def _detail(exc: duckdb.Error) -> str:
+    """DuckDB's message without its ``Permission Error:`` prefix."""
+    return _first_line(exc).split(": ", 1)[-1]
+
+
+class SandboxError(UsageError, StoreError):
+    """SQL the store refuses: a statement that is not read-only, or a file outside the store's tables.
+
+    A :class:`UsageError` (exit code 2, the user can change the query) and a :class:`StoreError`."""
 
 
 class StaleError(StoreError):

@@ -28,7 +28,7 @@ def check_name(value: str, *, flag: str, what: str = "name") -> str:
 @dataclass(frozen=True)
 class Home:
     """``root/runs/*.mcap``, ``catalog.duckdb``, ``tables/<channel>/``, ``rerun/``, ``checkpoints/``,
-    ``reports/``, ``networks/`` (built SUMO networks, a cache)."""
+    ``reports/``, ``networks/`` (built SUMO networks, a cache), ``.sql-tmp/`` (DuckDB's spill files)."""
 
     root: Path
 
@@ -43,6 +43,11 @@ class Home:
     @property
     def tables(self) -> Path:
         return self.root / "tables"
+
+    @property
+    def sql_tmp(self) -> Path:
+        """DuckDB's ``temp_directory`` for queries (spills of big sorts and joins; created when needed)."""
+        return self.root / ".sql-tmp"
 
     @property
     def rerun(self) -> Path:

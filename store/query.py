@@ -26,7 +26,7 @@ from typing import Any, Self
 import pyarrow as pa
 
 from drivelog.errors import NotFoundError, StoreError, UsageError
-from drivelog.store.catalog import QueryConnection, StaleError, ViewSpec
+from drivelog.store.catalog import QueryConnection, SandboxError, StaleError, ViewSpec
 from drivelog.store.channels import ALL_CHANNELS
 from drivelog.store.home import Home
 from drivelog.store.tables import (
@@ -47,7 +47,11 @@ _RETRIES = 3
 
 
 def check_read_only(con: QueryConnection, sql: str) -> str:
-    """Return ``sql`` if it is one read-only statement (DuckDB's parser decides); else raise UsageError."""
+    """Return ``sql`` if it is one read-only statement (DuckDB's parser decides); else raise UsageError
+    (:class:`SandboxError` for a statement that is not read-only).
+
+    Kept under DuckDB's file sandbox because that one guards files, not the in-memory database: without
+    this check ``DROP VIEW``, ``CREATE``, ``ATTACH ':memory:'`` or ``LOAD json`` would still run."""
     statements = con.statement_types(sql)
     if not statements:
         raise UsageError("no SQL statement given")
@@ -58,10 +62,10 @@ def check_read_only(con: QueryConnection, sql: str) -> str:
         inner = re.sub(r"^\s*EXPLAIN\s+(ANALY[SZ]E\s+)?", "", text, flags=re.IGNORECASE)
         inner_kinds = [k for k, _ in con.statement_types(inner)] if inner.strip() else []
         if inner_kinds != ["SELECT"]:
-            raise UsageError("the store is read-only: EXPLAIN only a SELECT")
+            raise SandboxError("the store is read-only: EXPLAIN only a SELECT")
     elif kind != "SELECT":
-        raise UsageError(f"the store is read-only: {kind} statements are not allowed "
-                         f"(only {', '.join(ALLOWED_STATEMENTS)})")
+        raise SandboxError(f"the store is read-only: {kind} statements are not allowed "
+                           f"(only {', '.join(ALLOWED_STATEMENTS)})")
     return sql
 
 
@@ -102,7 +106,7 @@ class Store:
         for attempt in range(_RETRIES):
             try:
                 specs = self._specs()
-                con = QueryConnection(specs, self.home.tables)
+                con = QueryConnection(specs, tables=self.home.tables, temp_dir=self.home.sql_tmp)
                 break
             except StaleError:
                 if attempt == _RETRIES - 1:
@@ -137,8 +141,10 @@ class Store:
     def sql(self, query: str, params: list[Any] | None = None) -> pa.Table:
         """Run one read-only statement (SELECT, WITH, EXPLAIN, DESCRIBE, SHOW, SUMMARIZE) into Arrow.
 
-        ``params`` fill ``?`` placeholders. Raises :class:`UsageError` for writing or malformed SQL and
-        :class:`NotFoundError` for an unknown view (the message lists the views).
+        ``params`` fill ``?`` placeholders. Raises :class:`SandboxError` (a :class:`UsageError` and a
+        :class:`StoreError`) for a statement that writes or reads a file outside the store's tables,
+        :class:`UsageError` for malformed SQL and :class:`NotFoundError` for an unknown view (the message
+        lists the views).
         """
         check_read_only(self.con, query)
         for attempt in range(_RETRIES):
@@ -166,10 +172,14 @@ class Store:
 
 
 def _external_files(folder: Path) -> list[str]:
+    """The Parquet files below ``folder``; links to files outside it are left out (the sandbox refuses them,
+    and one would make the whole store fail to open)."""
     if not folder.is_dir():
         return []
+    inside = folder.resolve()
     return sorted(str(p) for p in folder.rglob("*.parquet")
-                  if not p.name.startswith(".") and not p.name.endswith(TMP_SUFFIX))
+                  if not p.name.startswith(".") and not p.name.endswith(TMP_SUFFIX)
+                  and p.resolve().is_relative_to(inside))
 
 
 def open_store(home: Home | Path | str) -> Store:
