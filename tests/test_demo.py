@@ -16,9 +16,12 @@ def test_demo_runs_every_stage(tmp_path: Path) -> None:
                      env={"RERUN": "on", "RERUN_ANALYTICS": "false"}, timeout=600)
     assert result.returncode == 0, result.stderr[-2000:]
     out = result.stdout
-    for stage in ("1. recorded run", "2. indexed 1 recording", "3. trained", "5. wrote rerun recording",
-                  "6. SQL over the training run"):
+    for stage in ("1. recorded run", "2. indexed 1 recording", "3. trained", "4. evaluated",
+                  "5. wrote rerun recording", "6. SQL over the training run", "7. drove the policy shipped"):
         assert stage in out, out
+    shipped = out.split("7. drove the policy shipped")[1]
+    assert "trained policy urban-ppo" in shipped and "SUMO's driver" in shipped
+    assert "side by side in rerun:" in shipped and list((home / "rerun").glob("demo-urban-ppo-r0+demo-idm-r0*"))
     assert len(list((home / "runs").glob("*.mcap"))) >= 2  # the idm run plus the training rollouts
     assert list((home / "rerun").glob("*.rrd"))
     assert list((home / "checkpoints").rglob("iter-0003.pt"))
