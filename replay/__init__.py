@@ -9,8 +9,9 @@ What a trainer consumes::
 
 ``open_replay`` returns a :class:`Replay`; iterating it yields :class:`ReplayRecord` (run id, channel, times,
 recorded payload bytes, lazily decoded ``record``). :class:`Pacer` releases records at absolute deadlines.
-The rerun view lives in :mod:`drivelog.replay.rerun_view` (the only module importing rerun), fed by
-:mod:`drivelog.replay.view_data`; neither is imported here, so replay stays light.
+The rerun view lives in :mod:`drivelog.replay.rerun_view` (with ``rerun_world`` and ``rerun_plots``, the only
+modules importing rerun; ``view_style`` holds its look without rerun), fed by :mod:`drivelog.replay.view_data`;
+none is imported here, so replay stays light. What a viewer sees: ``docs/view.md``.
 """
 
 from drivelog.replay.pacer import Pacer, PacerConfig, PaceStats, parse_rate

@@ -1,50 +1,71 @@
-"""The rerun view of runs: the only module of drivelog that imports rerun.
+"""The rerun view of runs. With :mod:`.rerun_world` and :mod:`.rerun_plots` (split by role to stay small), the
+only modules of drivelog that import rerun.
 
 Layout of one recording (application ``drivelog``), every run under its own prefix ``<p>`` (the run id, made
-path-safe), on one ``sim_time`` timeline (duration since the run start):
+path-safe), on two timelines: ``sim_time`` (duration since the run start) and ``episode_time`` (since the
+start of the tick's episode, so episodes of several runs line up):
 
-- ``<p>/world/map`` static line strips, one per lane of the attached SUMO network (drawn once);
-- ``<p>/world/ego`` one point per tick; ``<p>/world/ego_trail`` static, the path of each episode;
-- ``<p>/world/actors`` every other vehicle, one batch of points per tick;
-- ``<p>/world/tls`` one point per traffic light per tick, coloured by its state (green, yellow, red);
+- ``<p>/world`` the key (``AnnotationContext``: ego in the run's colour, vehicle, signal green/yellow/red/off,
+  collision, red-light violation); ``world/north_up`` and ``world/follow`` the frames the two map views look
+  from (the whole network, and a 100 m window that follows the ego);
+- ``<p>/world/map`` static lane strips; ``world/ego`` the ego's outline per tick, labelled with its run and
+  next signal (``idm s7 · red in 23 m``), ``world/ego/heading`` an arrow; ``world/ego_trail`` one point per
+  tick, shown up to the cursor; ``world/ego_route`` each episode's whole path, faint;
+- ``<p>/world/actors`` every other vehicle's outline per tick; ``world/tls`` one point per light per tick,
+  classed by its own state; ``world/events`` collisions and red-light violations where they happened;
 - ``<p>/plots/speed_mps``, ``accel_mps2``, ``jerk_mps3``, ``ttc_s`` one scalar per tick (TTC clipped to
-  :data:`TTC_PLOT_MAX_S`, so "no conflict" shows as the ceiling instead of a gap);
-- ``<p>/events`` episode and run events as text log lines.
+  0–:data:`TTC_PLOT_MAX_S`, a gap with no leader); ``<p>/plots/events/<plot>`` event markers;
+  ``reference/<plot>/<k>`` threshold lines shared by all runs;
+- ``<p>/events`` episode and run events as text log lines, message first, naming the run.
 
-Bulk series go through ``send_columns`` (one call per entity); the blueprint (maps beside plots) is declared
-in :func:`blueprint`, apart from logging. Functions take a caller-owned ``rr.RecordingStream``; nothing here
-touches rerun's global recording. Analytics: the caller's environment decides (``RERUN_ANALYTICS=false``).
+Bulk series go through ``send_columns`` (one call per entity); the blueprint is declared in :func:`blueprint`,
+apart from logging. Functions take a caller-owned ``rr.RecordingStream``; nothing here touches rerun's global
+recording. Analytics: the caller's environment decides (``RERUN_ANALYTICS=false``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import re
 import uuid
 from collections.abc import Sequence
 from pathlib import Path
 
-import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
+from rerun.blueprint.api import VisualizerLike
+from rerun.encodings import EntityPathLike
 
 from drivelog.errors import UsageError
+from drivelog.replay.rerun_plots import event_level, log_events, log_plots, log_references
+from drivelog.replay.rerun_world import log_world
 from drivelog.replay.view_data import EGO_SERIES, RunSeries
+from drivelog.replay.view_style import (
+    EPISODE_TIMELINE,
+    FOLLOW_HALF_WINDOW_M,
+    FOLLOW_PATH,
+    MARKS_PATH,
+    NORTH_UP_PATH,
+    PLOT_MARKS_PATH,
+    PLOT_TITLES,
+    PLOTS_PATH,
+    REFERENCE_PATH,
+    RUN_COLORS,
+    TIMELINE,
+    TLS_COLORS,
+    TRAIL_PATH,
+    TTC_PLOT_MAX_S,
+    tls_class,
+)
 from drivelog.store.channels import Channel
 
+__all__ = ["APP_ID", "EPISODE_TIMELINE", "RUN_COLORS", "TIMELINE", "TLS_COLORS", "TTC_PLOT_MAX_S", "blueprint",
+           "check_out", "entity_prefixes", "event_level", "new_stream", "tls_class", "write_view"]
+
 APP_ID = "drivelog"
-TIMELINE = "sim_time"
-TTC_PLOT_MAX_S = 20.0
-"""TTC above this (or +inf, not closing) is plotted at this value (s)."""
-MAP_PATH, EGO_TRAIL_PATH, PLOTS_PATH = "world/map", "world/ego_trail", "plots"
-LANE_COLOR, ACTOR_COLOR = (110, 110, 110, 255), (90, 150, 230, 255)
-RUN_COLORS = ((235, 80, 60), (60, 190, 120), (240, 170, 40), (170, 90, 220), (40, 190, 220))
-"""Ego and plot colour of the 1st, 2nd... run."""
-LANE_RADIUS_M, EGO_RADIUS_M, ACTOR_RADIUS_M, TLS_RADIUS_M = 1.6, 3.0, 1.8, 3.5
-TLS_COLORS = {"green": (40, 200, 70, 255), "yellow": (250, 200, 30, 255), "red": (230, 40, 40, 255),
-              "off": (150, 150, 150, 255)}
-_PLOT_TITLES = {"speed_mps": "speed (m/s)", "accel_mps2": "acceleration (m/s²)", "jerk_mps3": "jerk (m/s³)",
-                "ttc_s": f"TTC (s, clipped at {TTC_PLOT_MAX_S:g})"}
+MAP_SHARE = 0.65
+"""Share of the window the maps take (width for one run, height for several)."""
 _UNSAFE = re.compile(r"[^A-Za-z0-9_.\-]")
 
 
@@ -70,116 +91,74 @@ def new_stream(run_ids: Sequence[str]) -> rr.RecordingStream:
     return rec
 
 
-def _time(times_ns: np.ndarray) -> rr.TimeColumn:
-    return rr.TimeColumn(TIMELINE, duration=np.asarray(times_ns, dtype=np.int64).astype("timedelta64[ns]"))
+def _map_views(prefix: str) -> tuple[rrb.Spatial2DView, rrb.Spatial2DView]:
+    """The whole network (north up) and a 100 m window following the ego; trail and marks up to the cursor."""
+    up_to_cursor = rrb.VisibleTimeRanges([
+        rrb.VisibleTimeRange(timeline, start=rrb.TimeRangeBoundary.infinite(),
+                             end=rrb.TimeRangeBoundary.cursor_relative())
+        for timeline in (TIMELINE, EPISODE_TIMELINE)])
+    overrides: dict[EntityPathLike, VisualizerLike] = {f"/{prefix}/{path}": up_to_cursor
+                                                       for path in (TRAIL_PATH, MARKS_PATH)}
+    contents = f"/{prefix}/world/**"
+    half = FOLLOW_HALF_WINDOW_M
+    whole = rrb.Spatial2DView(name=f"{prefix} map", origin=f"/{prefix}/{NORTH_UP_PATH}", contents=contents,
+                              overrides=overrides)
+    follow = rrb.Spatial2DView(name=f"{prefix} ego ±{half:g} m", origin=f"/{prefix}/{FOLLOW_PATH}",
+                               contents=contents, overrides=overrides,
+                               visual_bounds=rrb.VisualBounds2D(x_range=[-half, half], y_range=[-half, half]))
+    return whole, follow
 
 
-def log_map(rec: rr.RecordingStream, prefix: str, lanes: Sequence[np.ndarray]) -> None:
-    """The road network, once, static."""
-    if lanes:
-        rec.log(f"{prefix}/{MAP_PATH}", rr.LineStrips2D(list(lanes), colors=LANE_COLOR, radii=LANE_RADIUS_M,
-                                                        draw_order=0.0), static=True)
-
-
-def log_ego(rec: rr.RecordingStream, prefix: str, run: RunSeries, color: tuple[int, int, int]) -> None:
-    """The ego's position per tick, and each episode's path as a static trail."""
-    if not run.ticks:
-        return
-    rec.log(f"{prefix}/{Channel.EGO.entity_path}", rr.Points2D.from_fields(radii=EGO_RADIUS_M, colors=color,
-                                                                        draw_order=30.0), static=True)
-    rec.send_columns(f"{prefix}/{Channel.EGO.entity_path}", indexes=[_time(run.ego_time_ns)],
-                     columns=rr.Points2D.columns(positions=run.ego_xy))
-    cuts = np.flatnonzero(np.diff(run.ego_episode)) + 1
-    trails = [t for t in np.split(run.ego_xy, cuts) if len(t) >= 2]
-    if trails:
-        rec.log(f"{prefix}/{EGO_TRAIL_PATH}", rr.LineStrips2D(trails, colors=(*color, 160), radii=0.6,
-                                                             draw_order=5.0), static=True)
-
-
-def log_actors(rec: rr.RecordingStream, prefix: str, run: RunSeries) -> None:
-    """Every other vehicle: one batch of points per tick (``partition`` by the per-tick counts)."""
-    if not len(run.actor_time_ns):
-        return
-    path = f"{prefix}/{Channel.ACTORS.entity_path}"
-    rec.log(path, rr.Points2D.from_fields(radii=ACTOR_RADIUS_M, colors=ACTOR_COLOR, draw_order=10.0), static=True)
-    rec.send_columns(path, indexes=[_time(run.actor_time_ns)],
-                     columns=rr.Points2D.columns(positions=run.actor_xy).partition(run.actor_counts))
-
-
-def tls_class(state: str) -> str:
-    """green if any link may go, else yellow if any is amber, else red if any is red, else off."""
-    if "G" in state or "g" in state:
-        return "green"
-    if "y" in state or "Y" in state:
-        return "yellow"
-    return "red" if ("r" in state or "R" in state or "s" in state) else "off"
-
-
-def log_tls(rec: rr.RecordingStream, prefix: str, run: RunSeries) -> None:
-    """Traffic lights: one point per light per tick, coloured by state, labelled with the state string."""
-    if not len(run.tls_time_ns):
-        return
-    cache: dict[str, tuple[int, int, int, int]] = {}
-    colors = np.array([cache.get(s) or cache.setdefault(s, TLS_COLORS[tls_class(s)]) for s in run.tls_state],
-                      dtype=np.uint8).reshape(-1, 4)
-    path = f"{prefix}/{Channel.TLS.entity_path}"
-    rec.log(path, rr.Points2D.from_fields(radii=TLS_RADIUS_M, draw_order=20.0), static=True)
-    rec.send_columns(path, indexes=[_time(run.tls_time_ns)],
-                     columns=rr.Points2D.columns(positions=run.tls_xy, colors=colors).partition(run.tls_counts))
-
-
-def log_plots(rec: rr.RecordingStream, prefix: str, run: RunSeries, color: tuple[int, int, int]) -> None:
-    """Speed, acceleration, jerk and TTC: one scalar per tick each."""
-    if not run.ticks:
-        return
-    times = _time(run.ego_time_ns)
+def _plot_views(prefixes: Sequence[str]) -> list[rrb.TimeSeriesView]:
+    """One plot per quantity, every run overlaid, over the whole timeline; a legend only for several runs."""
+    whole = rr.TimeRange(start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite())
+    views = []
     for name in EGO_SERIES:
-        values = run.ego_series[name]
-        if name == "ttc_s":
-            values = np.minimum(np.nan_to_num(values, nan=TTC_PLOT_MAX_S, posinf=TTC_PLOT_MAX_S), TTC_PLOT_MAX_S)
-        path = f"{prefix}/{PLOTS_PATH}/{name}"
-        rec.log(path, rr.SeriesLines(colors=color, names=f"{run.run_id} {name}", widths=1.5), static=True)
-        rec.send_columns(path, indexes=[times], columns=rr.Scalars.columns(scalars=values))
+        contents = [f"/{p}/{path}/{name}" for p in prefixes for path in (PLOTS_PATH, PLOT_MARKS_PATH)]
+        axis_y = rrb.ScalarAxis(range=(0.0, TTC_PLOT_MAX_S)) if name == "ttc_s" else None
+        views.append(rrb.TimeSeriesView(
+            name=PLOT_TITLES[name], contents=[*contents, f"/{REFERENCE_PATH}/{name}/**"],
+            axis_x=rrb.TimeAxis(view_range=whole), axis_y=axis_y,
+            plot_legend=rrb.PlotLegend(visible=len(prefixes) > 1)))
+    return views
 
 
-def event_level(kind: str) -> str:
-    """rerun's text-log level of an event kind: collisions are errors, braking and red lights warnings."""
-    if kind == "collision":
-        return "ERROR"
-    return "WARN" if kind in ("red_light", "emergency_brake") else "INFO"
-
-
-def log_events(rec: rr.RecordingStream, prefix: str, run: RunSeries) -> None:
-    """Run and episode events as text lines at their sim time."""
-    if not len(run.event_time_ns):
-        return
-    rec.send_columns(f"{prefix}/{Channel.EVENTS.entity_path}", indexes=[_time(run.event_time_ns)],
-                     columns=rr.TextLog.columns(text=run.event_text,
-                                                level=[event_level(k) for k in run.event_kind]))
-
-
-def log_run(rec: rr.RecordingStream, prefix: str, run: RunSeries, color: tuple[int, int, int]) -> None:
-    """Everything of one run under ``prefix``."""
-    log_map(rec, prefix, run.lanes)
-    log_ego(rec, prefix, run, color)
-    log_actors(rec, prefix, run)
-    log_tls(rec, prefix, run)
-    log_plots(rec, prefix, run, color)
-    log_events(rec, prefix, run)
+def _events_view(prefixes: Sequence[str]) -> rrb.TextLogView:
+    """Message first, then the level; the entity path column hidden (each message names its run)."""
+    columns = rrb.TextLogColumns(timeline_columns=[TIMELINE], text_log_columns=[
+        rrb.encodings.TextLogColumn("body"), rrb.encodings.TextLogColumn("loglevel"),
+        rrb.encodings.TextLogColumn("entitypath", visible=False)])
+    return rrb.TextLogView(name="events", contents=[f"/{p}/{Channel.EVENTS.entity_path}" for p in prefixes],
+                           columns=columns)
 
 
 def blueprint(prefixes: Sequence[str]) -> rrb.Blueprint:
-    """Maps (one per run, side by side) beside the plots (all runs overlaid) and the event log."""
-    maps = [rrb.Spatial2DView(name=f"{p} map", origin=f"/{p}/world") for p in prefixes]
-    plots = [rrb.TimeSeriesView(name=_PLOT_TITLES[n], contents=[f"/{p}/{PLOTS_PATH}/{n}" for p in prefixes])
-             for n in EGO_SERIES]
-    events = rrb.TextLogView(name="events", contents=[f"/{p}/{Channel.EVENTS.entity_path}" for p in prefixes])
+    """One run: both maps (:data:`MAP_SHARE` of the width) beside the plots and the event log. Several runs:
+    each run's maps side by side on top (:data:`MAP_SHARE` of the height), the overlaid plots and the log
+    below. Side panels collapsed."""
+    maps = [_map_views(p) for p in prefixes]
+    plots, events = _plot_views(prefixes), _events_view(prefixes)
+    map_parts, rest = round(MAP_SHARE * 20), 20 - round(MAP_SHARE * 20)
     if len(maps) == 1:
-        layout: rrb.Container = rrb.Horizontal(maps[0], rrb.Vertical(*plots, events), column_shares=[3, 2])
+        whole, follow = maps[0]
+        layout: rrb.Container = rrb.Horizontal(
+            whole, follow, rrb.Vertical(*plots, events),
+            column_shares=[map_parts * 3 / 5, map_parts * 2 / 5, rest])
     else:
-        layout = rrb.Vertical(rrb.Horizontal(*maps), rrb.Horizontal(rrb.Grid(*plots), events,
-                                                                    column_shares=[3, 1]), row_shares=[3, 2])
-    return rrb.Blueprint(layout, collapse_panels=False)
+        columns = [rrb.Vertical(whole, follow, row_shares=[3, 2]) for whole, follow in maps]
+        layout = rrb.Vertical(rrb.Horizontal(*columns), rrb.Horizontal(rrb.Grid(*plots), events,
+                                                                       column_shares=[3, 1]),
+                              row_shares=[map_parts, rest])
+    return rrb.Blueprint(layout, rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
+                         rrb.TimePanel(state="collapsed", timeline=TIMELINE), collapse_panels=True)
+
+
+def _distinct_labels(runs: Sequence[RunSeries]) -> list[RunSeries]:
+    """The runs, with their run ids as labels where two would share one (legends must tell them apart)."""
+    labels = [r.label for r in runs]
+    if len(set(labels)) == len(labels):
+        return list(runs)
+    return [dataclasses.replace(r, label=r.run_id) for r in runs]
 
 
 def write_view(runs: Sequence[RunSeries], *, out: Path | None = None, spawn: bool = False) -> list[str]:
@@ -198,8 +177,13 @@ def write_view(runs: Sequence[RunSeries], *, out: Path | None = None, spawn: boo
     else:
         rec.spawn(default_blueprint=layout)
     rec.send_recording_name(" vs ".join(r.run_id for r in runs))
+    runs = _distinct_labels(runs)
     for k, (prefix, run) in enumerate(zip(prefixes, runs, strict=True)):
-        log_run(rec, prefix, run, RUN_COLORS[k % len(RUN_COLORS)])
+        color = RUN_COLORS[k % len(RUN_COLORS)]
+        log_world(rec, prefix, run, color)
+        log_plots(rec, prefix, run, color)
+        log_events(rec, prefix, run)
+    log_references(rec, runs)
     rec.flush()
     rec.disconnect()
     if out is not None and not out.is_file():

@@ -22,6 +22,7 @@ from drivelog.store import codec
 
 EGO_SERIES = ("speed_mps", "accel_mps2", "jerk_mps3", "ttc_s")
 """Ego fields plotted as time series, one sample per tick."""
+_EGO_NUMBERS = ("x_m", "y_m", "heading_deg", "tls_distance_m", *EGO_SERIES)
 
 
 @dataclass(frozen=True)
@@ -29,6 +30,8 @@ class RunSeries:
     """Columns of one run (or its selected episodes), in recorded order."""
 
     run_id: str
+    label: str
+    """Short name for legends and log lines: ``<driver> s<seed>`` from the run_start event, else the run id."""
     network_name: str | None
     """The SUMO network file attached to the recording; None when the file has none."""
     lanes: list[np.ndarray]
@@ -39,13 +42,21 @@ class RunSeries:
     """(ticks, 2) float64 metres."""
     ego_episode: np.ndarray
     """(ticks,) int64 episode of each tick."""
+    ego_heading_deg: np.ndarray
+    """(ticks,) float64 SUMO heading (0 = north, clockwise)."""
+    ego_tls_state: list[str]
+    """Per tick, the SUMO link state char of the next light on the ego's route ("" none)."""
+    ego_tls_distance_m: np.ndarray
+    """(ticks,) float64 metres to that light (+inf none)."""
     ego_series: dict[str, np.ndarray]
     """:data:`EGO_SERIES` name → (ticks,) float64 (TTC +inf when not closing)."""
     actor_time_ns: np.ndarray
     actor_counts: np.ndarray
     """(actor ticks,) int64 vehicles per tick; ``actor_xy`` holds them tick after tick."""
     actor_xy: np.ndarray
-    """(actor states, 2) float32 metres."""
+    """(actor states, 2) float32 metres (SUMO's position: the front bumper's centre)."""
+    actor_angle_deg: np.ndarray
+    """(actor states,) float32 SUMO heading of each vehicle (0 = north, clockwise)."""
     tls_time_ns: np.ndarray
     tls_counts: np.ndarray
     tls_xy: np.ndarray
@@ -55,6 +66,9 @@ class RunSeries:
     event_time_ns: np.ndarray
     event_kind: list[str]
     event_text: list[str]
+    """Message first: ``collision with veh7 (episode 0, step 41)``."""
+    event_episode: np.ndarray
+    """(events,) int64."""
 
     @property
     def ticks(self) -> int:
@@ -66,28 +80,41 @@ class RunSeries:
 
 
 def event_text(event: codec.Event) -> str:
-    """One human line for an event: ``episode 1 end: success (412 steps, min TTC 3.20 s)``."""
+    """One human line for an event, message first: ``episode end: success, 412 steps, min TTC 3.20 s (episode 1,
+    step 411)``."""
     detail: dict[str, object] = {}
     if event.detail_json:
         try:
             detail = json.loads(event.detail_json)
         except ValueError:
             detail = {}
-    head = f"episode {event.episode} step {event.step}: "
+    where = f" (episode {event.episode}, step {event.step})"
     if event.kind == "episode_end":
         ttc = detail.get("min_ttc_s")
         ttc_text = f"{ttc:.2f} s" if isinstance(ttc, (int, float)) and math.isfinite(ttc) else "inf"
-        return f"{head}end: {event.outcome} ({detail.get('steps', '?')} steps, min TTC {ttc_text})"
+        return f"episode end: {event.outcome}, {detail.get('steps', '?')} steps, min TTC {ttc_text}{where}"
     if event.kind == "episode_start":
-        return f"{head}start (seed {detail.get('seed', '?')}, {detail.get('ego_from', '?')} → " \
-               f"{detail.get('ego_to', '?')})"
+        return f"episode start: seed {detail.get('seed', '?')}, {detail.get('ego_from', '?')} → " \
+               f"{detail.get('ego_to', '?')}{where}"
     if event.kind == "collision":
-        return f"{head}collision with {event.other_id or '?'}"
+        return f"collision with {event.other_id or '?'}{where}"
     if event.kind == "run_start":
         return f"run start: {detail.get('scenario', '?')} / {detail.get('driver', '?')} seed {detail.get('seed', '?')}"
     if event.kind == "run_end":
         return f"run end: {detail.get('episodes', '?')} episodes, outcomes {detail.get('outcomes', {})}"
-    return f"{head}{event.kind.replace('_', ' ')}"
+    return f"{event.kind.replace('_', ' ')}{where}"
+
+
+def run_label(event: codec.Event) -> str | None:
+    """``<driver> s<seed>`` of a run_start event (None for other events or when the detail lacks them)."""
+    if event.kind != "run_start" or not event.detail_json:
+        return None
+    try:
+        detail = json.loads(event.detail_json)
+    except ValueError:
+        return None
+    driver, seed = detail.get("driver"), detail.get("seed")
+    return f"{driver} s{seed}" if driver is not None and seed is not None else None
 
 
 def load_lanes(attachments: dict[str, bytes]) -> tuple[str | None, list[np.ndarray]]:
@@ -106,12 +133,15 @@ class _Columns:
 
     def __init__(self) -> None:
         self.ego_t: list[int] = []
-        self.ego: dict[str, list[float]] = {n: [] for n in ("x_m", "y_m", *EGO_SERIES)}
+        self.ego: dict[str, list[float]] = {n: [] for n in _EGO_NUMBERS}
         self.ego_ep: list[int] = []
+        self.ego_tls: list[str] = []
+        self.label: str | None = None
         self.act_t: list[int] = []
         self.act_n: list[int] = []
         self.act_x: list[np.ndarray] = []
         self.act_y: list[np.ndarray] = []
+        self.act_a: list[np.ndarray] = []
         self.tls_t: list[int] = []
         self.tls_n: list[int] = []
         self.tls_x: list[np.ndarray] = []
@@ -120,12 +150,14 @@ class _Columns:
         self.ev_t: list[int] = []
         self.ev_kind: list[str] = []
         self.ev_text: list[str] = []
+        self.ev_ep: list[int] = []
 
     def add(self, rec: ReplayRecord) -> None:
         r = rec.record
         if isinstance(r, codec.Ego):
             self.ego_t.append(rec.log_time_ns)
             self.ego_ep.append(r.episode)
+            self.ego_tls.append(r.tls_state)
             for name, values in self.ego.items():
                 values.append(getattr(r, name))
         elif isinstance(r, codec.Actors):
@@ -133,6 +165,7 @@ class _Columns:
             self.act_n.append(len(r.x_m))
             self.act_x.append(r.x_m)
             self.act_y.append(r.y_m)
+            self.act_a.append(r.angle_deg)
         elif isinstance(r, codec.Tls):
             self.tls_t.append(rec.log_time_ns)
             self.tls_n.append(len(r.state))
@@ -143,6 +176,8 @@ class _Columns:
             self.ev_t.append(rec.log_time_ns)
             self.ev_kind.append(r.kind)
             self.ev_text.append(event_text(r))
+            self.ev_ep.append(r.episode)
+            self.label = self.label or run_label(r)
 
     def finish(self, run_id: str, network_name: str | None, lanes: list[np.ndarray]) -> RunSeries:
         def xy(xs: list[np.ndarray], ys: list[np.ndarray]) -> np.ndarray:
@@ -153,14 +188,19 @@ class _Columns:
         def ns(values: list[int]) -> np.ndarray:
             return np.asarray(values, dtype=np.int64)
 
+        def f64(name: str) -> np.ndarray:
+            return np.asarray(self.ego[name], dtype=float)
+
         return RunSeries(
-            run_id=run_id, network_name=network_name, lanes=lanes, ego_time_ns=ns(self.ego_t),
-            ego_xy=np.column_stack([np.asarray(self.ego["x_m"], float), np.asarray(self.ego["y_m"], float)])
-            if self.ego_t else np.zeros((0, 2)),
-            ego_episode=ns(self.ego_ep), ego_series={n: np.asarray(self.ego[n], float) for n in EGO_SERIES},
+            run_id=run_id, label=self.label or run_id, network_name=network_name, lanes=lanes,
+            ego_time_ns=ns(self.ego_t), ego_xy=np.column_stack([f64("x_m"), f64("y_m")]).reshape(-1, 2),
+            ego_episode=ns(self.ego_ep), ego_heading_deg=f64("heading_deg"), ego_tls_state=self.ego_tls,
+            ego_tls_distance_m=f64("tls_distance_m"), ego_series={n: f64(n) for n in EGO_SERIES},
             actor_time_ns=ns(self.act_t), actor_counts=ns(self.act_n), actor_xy=xy(self.act_x, self.act_y),
+            actor_angle_deg=np.concatenate(self.act_a).astype(np.float32) if self.act_a else np.zeros(0, np.float32),
             tls_time_ns=ns(self.tls_t), tls_counts=ns(self.tls_n), tls_xy=xy(self.tls_x, self.tls_y),
-            tls_state=self.tls_s, event_time_ns=ns(self.ev_t), event_kind=self.ev_kind, event_text=self.ev_text)
+            tls_state=self.tls_s, event_time_ns=ns(self.ev_t), event_kind=self.ev_kind, event_text=self.ev_text,
+            event_episode=ns(self.ev_ep))
 
 
 def collect(run_id: str, records: Iterable[ReplayRecord], attachments: dict[str, bytes]) -> RunSeries:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import shutil
 import subprocess
@@ -67,11 +68,13 @@ def _read_back(path: Path) -> dict[str, dict[str, int]]:
 
 
 def _expected(path: Path) -> dict[str, int]:
-    counts = {"ticks": 0, "actor_states": 0, "actor_ticks": 0, "tls_points": 0, "events": 0}
+    counts = {"ticks": 0, "ttc_finite": 0, "actor_states": 0, "actor_ticks": 0, "tls_points": 0, "events": 0}
     with RunFile(path) as run:
         for channel, record in run.records():
             if channel is Channel.EGO:
+                assert isinstance(record, codec.Ego)
                 counts["ticks"] += 1
+                counts["ttc_finite"] += math.isfinite(record.ttc_s)
             elif channel is Channel.ACTORS:
                 assert isinstance(record, codec.Actors)
                 counts["actor_states"] += len(record)
@@ -86,12 +89,15 @@ def _expected(path: Path) -> dict[str, int]:
 
 def _check_run(found: dict[str, dict[str, int]], prefix: str, want: dict[str, int]) -> None:
     ego, actors, tls = (found[f"/{prefix}/{c.entity_path}"] for c in (Channel.EGO, Channel.ACTORS, Channel.TLS))
-    assert ego["rows"] == ego["Points2D:positions"] == want["ticks"]
-    assert actors["rows"] == want["actor_ticks"] and actors["Points2D:positions"] == want["actor_states"]
-    assert tls["Points2D:positions"] == tls["Points2D:colors"] == want["tls_points"]
-    for series in ("speed_mps", "accel_mps2", "jerk_mps3", "ttc_s"):
+    assert ego["rows"] == ego["LineStrips2D:strips"] == ego["LineStrips2D:labels"] == want["ticks"]
+    assert actors["rows"] == want["actor_ticks"] and actors["LineStrips2D:strips"] == want["actor_states"]
+    assert tls["Points2D:positions"] == tls["Points2D:class_ids"] == want["tls_points"]
+    for series in ("speed_mps", "accel_mps2", "jerk_mps3"):
         plot = found[f"/{prefix}/plots/{series}"]
         assert plot["rows"] == plot["Scalars:scalars"] == want["ticks"], series
+    ttc = found[f"/{prefix}/plots/ttc_s"]  # a value per tick with a leader closing in, a gap otherwise
+    assert ttc["Scalars:scalars"] == want["ttc_finite"] and ttc["rows"] <= want["ticks"]
+    assert (ttc["Clear:is_recursive"] > 0) == (want["ttc_finite"] < want["ticks"])
     assert found[f"/{prefix}/{Channel.EVENTS.entity_path}"]["TextLog:text"] == want["events"]
     lanes = found[f"/{prefix}/world/map"]
     assert lanes["static_rows"] == 1 and lanes["rows"] == 0 and lanes["LineStrips2D:strips"] > 50
@@ -121,7 +127,7 @@ def test_two_runs_side_by_side_in_one_recording(home: Path) -> None:
     assert len(reader.recordings()) == 1 and len(reader.blueprints()) == 1  # one timeline, one layout
     views = {c.entity_path.split("/")[2] for c in reader.stream(store=reader.blueprints()[0])
              if c.entity_path.startswith("/view/")}
-    assert len(views) == 2 + 4 + 1  # a map per run, four plots, the event log
+    assert len(views) == 2 * 2 + 4 + 1  # two maps per run (network, following the ego), four plots, the log
 
 
 def test_view_of_selected_episodes(home: Path, tmp_path: Path) -> None:

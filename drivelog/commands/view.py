@@ -1,4 +1,5 @@
-"""``drivelog view``: a rerun recording of one or more runs (map, ego, actors, lights, plots, events)."""
+"""``drivelog view``: a rerun recording of one or more runs (map, ego, actors, lights, plots, events);
+what the viewer shows is described in ``docs/view.md``."""
 
 from __future__ import annotations
 
