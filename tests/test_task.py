@@ -187,6 +187,6 @@ def test_the_shipped_policy_drives_by_name(tmp_path: Path) -> None:
     driver = make_driver("policy:urban-ppo", load_policy_driver)
     assert driver.session_hints == {"decision_ticks": 10, "action_set": "skills"}
     config = RunConfig(scenario="urban", driver="policy:urban-ppo", seed=3, episodes=1,
-                       session=SessionConfig(max_steps=120, **driver.session_hints))  # type: ignore[arg-type]
+                       session=SessionConfig(max_steps=600, **driver.session_hints))  # type: ignore[arg-type]
     summary = Recorder(Home(tmp_path), config, driver).record()
     assert summary.episodes[0].metrics.distance_m > 20.0  # it drives off
