@@ -305,9 +305,9 @@ class Session:
         return self.config.is_decision(self._ep.step)
 
     def _apply(self, action: int) -> None:
-        """Apply ``action`` for one tick. On a decision tick it sets the episode's target (speed set) and asks
-        for its lane change; on the ticks between, the same action is held: the controller keeps steering
-        towards the target, and no lane change is asked again."""
+        """Apply ``action`` for one tick: its acceleration (fixed, a skill's IDM, or the controller towards a
+        target speed) from this tick's state. The same action is applied on every tick of its interval; a lane
+        change (``accel`` set) is asked for only on the decision tick."""
         actions = ACTION_SETS[self.config.action_set]
         if not 0 <= action < len(actions):
             raise ConfigError(f"action {action} out of range 0..{len(actions) - 1}")
