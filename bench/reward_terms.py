@@ -57,7 +57,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--seed-base", type=int, default=0)
-    parser.add_argument("--reward", default="progress", help="reward preset (progress, legacy)")
+    parser.add_argument("--reward", default="signal", help="reward preset (signal, progress, legacy)")
     parser.add_argument("--checkpoint", default="urban-ppo", help="policy to measure (default: bundled urban-ppo)")
     parser.add_argument("--quick", action="store_true")
     args = parser.parse_args()

@@ -259,6 +259,10 @@ class RewardConfig:
     red_approach: float = -0.01
     """Per tick per m/s² of stopping deceleration over ``red_margin_mps2`` (capped at 5 m/s² over), while the
     ego's next light is red: a dense warning before a red-light violation ends the episode."""
+    red_approach_yellow: bool = False
+    """Also apply ``red_approach`` while the next light is yellow and the ego, at its current speed, reaches
+    the stop line after the light turns red (the dilemma zone: running on is a violation to come, and the
+    warning starts while a comfortable stop is still possible, not when the light is already red)."""
     overspeed: float = -0.01
     emergency_brake: float = -0.1
     success: float = 5.0
@@ -302,12 +306,14 @@ REWARD_TERMS = ("progress", "time", "idle", "jerk", "ttc", "red_approach", "over
 
 REWARD_PRESETS: dict[str, RewardConfig] = {
     "progress": RewardConfig(),
+    "signal": RewardConfig(red_approach_yellow=True),
     "legacy": RewardConfig(progress_per_m=0.1, time_per_tick=-0.01, idle_per_tick=0.0, jerk=-0.002, ttc=-0.05,
                            red_approach=0.0,
                            overspeed=-0.05, emergency_brake=-1.0, success=20.0, collision=-30.0,
                            red_light=-20.0, stalled=-10.0),
 }
-"""Named reward weights: ``progress`` (default) and ``legacy`` (every run recorded before it)."""
+"""Named reward weights: ``signal`` (the default of ``train`` since format 1.4's runs: ``progress`` with the
+yellow-light warning), ``progress`` (runs up to policy:urban-ppo e5) and ``legacy`` (every run before that)."""
 
 
 def reward_preset(name: str) -> RewardConfig:

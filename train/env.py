@@ -71,8 +71,8 @@ class EnvConfig:
     """Ticks (0.05 s each) before an episode is truncated; 2,000 (100 s) is the success time limit."""
     actor_radius_m: float | None = None
     """Consider (and, when recording, record) only actors within this distance of the ego (m); None: all."""
-    reward: RewardConfig | str = field(default_factory=RewardConfig)
-    """Reward weights (``drivelog.ingest.shaping.RewardConfig``) or a preset name (progress, legacy)."""
+    reward: RewardConfig | str = "signal"
+    """Reward weights (``drivelog.ingest.shaping.RewardConfig``) or a preset name (signal, progress, legacy)."""
     decision_ticks: int = SessionConfig.decision_ticks
     """Ticks each action is held: one env step is this many 0.05 s ticks."""
     action_set: str = SessionConfig.action_set

@@ -143,8 +143,9 @@ class TrainConfig:
     """Ticks each decision's action is held (10 = 0.5 s); telemetry stays 20 Hz."""
     idle_ticks: int = SessionConfig.idle_ticks
     """Ticks stopped on a free road after which a rollout episode ends as stalled (300 = 15 s)."""
-    reward: str = "progress"
-    """Reward preset: progress (route progress dominates, infractions end the episode) or legacy."""
+    reward: str = "signal"
+    """Reward preset: signal (route progress dominates, infractions end the episode, a warning from a yellow
+    light the ego would reach under red), progress (the same without that warning) or legacy."""
     action_set: str = SessionConfig.action_set
     """Action set: speed (target speeds + lane changes) or accel (the original accelerations)."""
     assist: float = 0.5
