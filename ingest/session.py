@@ -26,6 +26,7 @@ from drivelog.ingest.shaping import (
     RewardConfig,
     idm_accel,
     observe,
+    red_ahead_m,
     skill_accel,
     speed_control,
 )
@@ -430,17 +431,6 @@ class Session:
                        state.near, leader, next_tls, lane, remaining, distance, speed_limit, state.tls_states,
                        state.hits, red, outcome, idle_free, signal_change, foe)
 
-    def _red_ahead_m(self, ego: Ego, signal_change_s: float) -> float:
-        """The distance to the next light when ``red_approach`` applies to it: it is red, or (with
-        ``red_approach_yellow``) yellow and the ego reaches its line after the change at its current speed."""
-        state = ego.tls_state[:1]
-        if state in ("r", "R"):
-            return ego.tls_distance_m
-        if state in ("y", "Y") and self.config.reward.red_approach_yellow and math.isfinite(ego.tls_distance_m):
-            if ego.speed_mps * signal_change_s < ego.tls_distance_m:
-                return ego.tls_distance_m
-        return math.inf
-
     def _signal_change_s(self, tls_id: str, link: int, state: str, next_switch_s: float, phase: int,
                          now_s: float) -> float:
         """Seconds until link ``link`` of ``tls_id`` (now showing ``state``, in phase ``phase`` until
@@ -547,7 +537,8 @@ class Session:
                 progress_m=progress_m, jerk_mps3=ego.jerk_mps3, ttc_s=ego.ttc_s, speed_mps=ego.speed_mps,
                 speed_limit_mps=ego.speed_limit_mps, emergency_brake=ego.emergency_brake, outcome=outcome,
                 idle_free=raw.idle_free,
-                red_ahead_m=self._red_ahead_m(ego, raw.signal_change_s))
+                red_ahead_m=red_ahead_m(ego.tls_state, ego.tls_distance_m, ego.speed_mps, raw.signal_change_s,
+                                        yellow=self.config.reward.red_approach_yellow))
             ego.reward = sum(terms.values())
             if not ep.term_names:
                 ep.term_names = tuple(terms)

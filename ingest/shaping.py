@@ -300,6 +300,19 @@ class RewardConfig:
         }
 
 
+def red_ahead_m(tls_state: str, tls_distance_m: float, speed_mps: float, signal_change_s: float, *,
+                yellow: bool) -> float:
+    """The distance to the next light for ``red_approach`` (inf where it does not apply): the light is red,
+    or (``yellow``: :attr:`RewardConfig.red_approach_yellow`) it is yellow and the ego, at its current speed,
+    reaches the stop line after the change (``speed · signal_change_s < tls_distance_m``)."""
+    state = tls_state[:1]
+    if state in ("r", "R"):
+        return tls_distance_m
+    if yellow and state in ("y", "Y") and speed_mps * signal_change_s < tls_distance_m:
+        return tls_distance_m
+    return math.inf
+
+
 REWARD_TERMS = ("progress", "time", "idle", "jerk", "ttc", "red_approach", "overspeed", "emergency_brake",
                 "terminal")
 """The terms of :meth:`RewardConfig.terms`, in order."""

@@ -24,6 +24,8 @@ from drivelog.ingest.shaping import (
     OBS_FIELDS,
     REWARD_PRESETS,
     SPEED_ACTIONS,
+    red_ahead_m,
+    reward_preset,
     signal_reach,
     speed_control,
 )
@@ -220,6 +222,26 @@ def test_signal_reach_puts_the_red_light_decision_in_one_linear_test() -> None:
     assert signal_reach(5.0, math.inf) == (1.0, 0.0)
     i = OBS_FIELDS.index("tls_eta")
     assert OBS_FIELDS[i - 1] == "foe_time" and OBS_FIELDS[i + 1] == "stop_decel" and OBS_DIM == 45
+
+
+def test_the_signal_reward_warns_in_the_dilemma_zone_of_a_yellow_light() -> None:
+    """A yellow light that the ego reaches after it turns red counts as red for red_approach under `signal`
+    (14 m/s, 50 m ahead, 3 s of yellow left: 42 m before the change), not one it clears, and never under
+    `progress`; a red light always counts. The warning grows as a comfortable stop slips away."""
+    signal, progress = reward_preset("signal"), reward_preset("progress")
+    assert signal.red_approach_yellow and not progress.red_approach_yellow
+    assert red_ahead_m("y", 50.0, 14.0, 3.0, yellow=True) == 50.0
+    assert red_ahead_m("y", 40.0, 14.0, 3.0, yellow=True) == math.inf  # 42 m before the change: clears it
+    assert red_ahead_m("y", 50.0, 14.0, 3.0, yellow=False) == math.inf
+    assert red_ahead_m("r", 50.0, 0.0, 20.0, yellow=False) == 50.0
+    assert red_ahead_m("G", 50.0, 14.0, 3.0, yellow=True) == math.inf
+
+    def approach(d: float) -> float:
+        return signal.terms(progress_m=0.0, jerk_mps3=0.0, ttc_s=math.inf, speed_mps=14.0, speed_limit_mps=14.0,
+                            emergency_brake=False, outcome=None, red_ahead_m=d)["red_approach"]
+
+    assert approach(50.0) == 0.0  # 1.96 m/s² stops it: no warning yet
+    assert approach(30.0) < 0.0 and approach(15.0) < approach(30.0)
 
 
 def test_a_wall_budget_stops_training_and_anneals_the_learning_rate(tmp_path: Path) -> None:
