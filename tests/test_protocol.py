@@ -91,7 +91,7 @@ def _small_store(home: Home, protocol: ProtocolConfig) -> None:
                 write_rows(home, eid, [_eval_row(eid, algo, seed, k, o, 0.0 if o == "collision" else 3.0 + k * 20)
                                        for k, o in enumerate(OUTCOMES[algo])])
         ref = reference_eval_id(config)
-        write_rows(home, ref, [{**_eval_row(ref, "idm", -1, k, "success", 30.0), "reward_sum": 12.0}
+        write_rows(home, ref, [{**_eval_row(ref, "sumo", -1, k, "success", 30.0), "reward_sum": 12.0}
                                for k in range(2)])
 
 
@@ -104,12 +104,12 @@ def test_paper_report_from_a_small_store(tmp_path: Path) -> None:
     text = write_paper_report(home, protocol, config, tuned_lr=TABLE1_LR).read_text()
     out = home.reports / config.label
     t2, t3, t4, stats = (_table(out / f"table1-{n}.csv") for n in ("table2", "table3", "table4", "stats"))
-    assert (_value(t2, "success", "lfppo"), _value(t2, "success", "ppo"), _value(t2, "success", "idm")) == (1, .5, 1)
-    assert _value(t2, "collision", "ppo_gauss") == 1.0 and _value(t2, "reward", "idm") == 12.0
+    assert (_value(t2, "success", "lfppo"), _value(t2, "success", "ppo"), _value(t2, "success", "sumo")) == (1, .5, 1)
+    assert _value(t2, "collision", "ppo_gauss") == 1.0 and _value(t2, "reward", "sumo") == 12.0
     assert _value(t2, "entropy", "ppo") == pytest.approx(1.8)  # the last iteration's (2.0 - 0.1 * 2)
     assert _value(t3, "train_s", "lfppo") == 4.0 and _value(t3, "train_ratio", "lfppo") == 1.0  # 2 x 2.0 s
-    assert _value(t4, "share_near_miss", "lfppo") == 0.5 and _value(t4, "share_safe", "idm") == 1.0
-    assert _value(t4, "emergency_brakes", "ppo") == 0.5 and _value(t4, "jerk_max", "idm") == 40.0
+    assert _value(t4, "share_near_miss", "lfppo") == 0.5 and _value(t4, "share_safe", "sumo") == 1.0
+    assert _value(t4, "emergency_brakes", "ppo") == 0.5 and _value(t4, "jerk_max", "sumo") == 40.0
     row = next(r for r in stats if r["metric"] == "success_difference" and r["arm"] == "lfppo-ppo")
     assert float(row["value"]) == 0.5 and float(row["p_value"]) == pytest.approx(30 / 70)  # Fisher, [[4,0],[2,2]]
     assert _value(stats, "probability_of_improvement", "lfppo-ppo") == 1.0  # every lfppo run beats every ppo run
@@ -144,7 +144,7 @@ def test_ci_sized_protocol_writes_every_table_and_figure(tmp_path: Path) -> None
             assert math.isfinite(_value(t2, metric, arm))
         for metric in ("train_s", "iteration_s", "update_s", "train_ratio"):
             assert math.isfinite(_value(t3, metric, arm))
-    for arm in (*ARMS, "idm"):  # SUMO's driver stands in the held-out tables
+    for arm in (*ARMS, "sumo"):  # SUMO's driver stands in the held-out tables
         assert math.isfinite(_value(t2, "success", arm)) and math.isfinite(_value(t2, "reward", arm))
         shares = [_value(t4, f"share_{c}", arm) for c in TTC_CLASSES]
         assert sum(shares) == pytest.approx(1.0)

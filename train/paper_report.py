@@ -5,7 +5,7 @@
 the five PNG figures of :func:`drivelog.train.report.figures`. Every number is SQL over the store (views
 ``train_iterations``, ``evaluations``, ``episodes``, ``ego``), as in :mod:`drivelog.train.report`.
 
-Reading order: :func:`write_paper_report`, :func:`gather` (rows by arm, SUMO's driver as the arm ``idm``), one
+Reading order: :func:`write_paper_report`, :func:`gather` (rows by arm, SUMO's driver as the arm ``sumo``), one
 ``table*_rows`` per table, :func:`comparisons` and :func:`conclusion` (the statistics and the sentences they
 yield; :mod:`drivelog.train.stats`), :func:`markdown`.
 """
@@ -60,7 +60,7 @@ Row = dict[str, Any]
 
 @dataclass
 class Data:
-    """One setting's rows: evaluation rows by arm (``idm``: SUMO's driver), iteration rows by arm."""
+    """One setting's rows: evaluation rows by arm (``sumo``: SUMO's driver), iteration rows by arm."""
 
     scenario: str
     arms: tuple[str, ...]
@@ -290,10 +290,10 @@ def _cell(r: Row | None) -> str:
 
 
 def markdown(rows: Sequence[Row], arms: Sequence[str]) -> list[str]:
-    """One line per metric, a column per arm (``idm`` = SUMO's driver), then the paper's PPO and LFPPO."""
+    """One line per metric, a column per arm (``sumo`` = SUMO's driver), then the paper's PPO and LFPPO."""
     by = {(r["metric"], r["arm"]): r for r in rows}
     metrics = list(dict.fromkeys(r["metric"] for r in rows))
-    head = ["metric", *[("SUMO (idm)" if a == REFERENCE else a) for a in arms], "paper: PPO", "paper: LFPPO"]
+    head = ["metric", *[(f"SUMO ({REFERENCE})" if a == REFERENCE else a) for a in arms], "paper: PPO", "paper: LFPPO"]
     lines = ["| " + " | ".join(head) + " |", "| " + " | ".join("---" for _ in head) + " |"]
     for m in metrics:
         label = LABELS.get(m) or m.replace("share_", "share ").replace("ttc_s_", "mean min-TTC (s) ")
@@ -329,7 +329,8 @@ def write_paper_report(home: Home, protocol: ProtocolConfig, config: CompareConf
     out.mkdir(parents=True, exist_ok=True)
     lines = [f"# The paper's protocol on {config.scenario}: {config.label}", "", *protocol.budget_lines(),
              f"- Arms: {', '.join(config.algos)} (`ppo_gauss`: PPO with Gaussian jumps on LFPPO's schedule, the "
-             "noise ablation); SUMO's own driver (`eval --driver idm`) on the same held-out episodes in every table.",
+             f"noise ablation); SUMO's own driver (`eval --driver {REFERENCE}`) on the same held-out episodes in every "
+             "table.",
              f"- Command: `{command(protocol, config.scenario)}`",
              f"- Machine: {os.cpu_count()} CPUs; wall time of this invocation: "
              + (f"{compare_wall_s:.0f} s (a resumed comparison counts only its own part)" if compare_wall_s is not None

@@ -7,7 +7,7 @@ turns it into one :class:`~drivelog.train.compare.CompareConfig` per scenario, s
 training seeds 1..runs, the held-out episodes and the resumption are compare's own. A run's 100 episodes are
 ``iterations x episodes_per_iteration`` (:func:`split_episodes`: 10 x 10), so the budget is exact and only
 TrainConfig fields change. Every run's final policy is evaluated greedily on the same ``eval_episodes`` held-out
-episodes, and SUMO's own driver (``eval --driver idm``) drives them too (:func:`run_reference`): its figures
+episodes, and SUMO's own driver (``eval --driver sumo``, Krauss) drives them too (:func:`run_reference`): its figures
 stand in every table of the report (:mod:`drivelog.train.paper_report`).
 
 Resumable at run granularity: a run whose final checkpoint exists is not trained again (a cut-short one resumes
@@ -38,8 +38,9 @@ PAPER_EVAL_EPISODES = 20
 PAPER_SCENARIOS = ("urban", "suburban")
 """The paper's Town 10 (urban) and Town 5 (suburban)."""
 MAX_EPISODES_PER_ITERATION = 10
-REFERENCE = "idm"
-"""The reference driver of every table: SUMO's own (``drivelog eval --driver idm``)."""
+REFERENCE = "sumo"
+"""The reference driver of every table: SUMO's own, its default Krauss model (``drivelog eval --driver sumo``;
+98% on 100 held-out urban episodes, where its IDM scores 82%: docs/results.md)."""
 Progress = Callable[[str], None]
 
 
