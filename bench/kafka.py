@@ -9,13 +9,15 @@
     throughput_ratio = b/a msg/s, median over rounds (target >= 0.8); bare_throughput_ratio = b/a0.
 (c) latency: the same sink paced at 20 Hz (ego + actors + tls [+ events] per tick) into an Archiver running
     in this process; latency = the archiver consumer's receipt time - the ``wall_time_ns`` header
-    (p50/p99, target p99 < 20 ms). The archived run must come out complete.
+    (p50/p99/max and the stalls, receipts over STALL_MS; targets p99 < 10 ms, max < 50 ms), for ``--minutes``
+    of 20 Hz ticks (default 0.5; issue 14's check is ``--minutes 10``). The archived run must come out complete.
 
 Payloads are real: a short urban recording, its actor columns widened to --actors vehicles per tick (copies
 of the recorded vehicles, offset a few metres) to match a dense Town-10-like tick.
 
     python bench/kafka.py                          # uses $DRIVELOG_KAFKA, else starts its own broker
     python bench/kafka.py --bootstrap 127.0.0.1:19092
+    python bench/kafka.py --minutes 10             # the 10-minute latency run (12,000 ticks)
     python bench/kafka.py --quick                  # CI: < 60 s
 """
 
@@ -50,6 +52,9 @@ from drivelog.store.mcap_io import RunFile
 
 WARM_UP_TICKS = 20
 """Warm-up ticks (1 s) after the archiver's first receipt, before latency counts."""
+STALL_MS = 50.0
+"""A receipt later than this after its send is a stall (issue 14: none may be)."""
+EPISODE_TICKS = 2000
 
 
 @dataclass(frozen=True)
@@ -73,8 +78,11 @@ def widen(actors: codec.Actors, n: int) -> codec.Actors:
 
 
 def urban_ticks(root: Path, steps: int, n_actors: int) -> tuple[list[list[Message]], dict[str, object]]:
-    """A real urban recording as ticks of messages in write order, plus the run's metadata."""
-    config = RunConfig(scenario="urban", driver="idm", seed=7, episodes=1, session=SessionConfig(max_steps=steps))
+    """A real urban recording of at least ``steps`` ticks (episodes of up to EPISODE_TICKS, as many as it
+    takes) as ticks of messages in write order, plus the run's metadata."""
+    episodes = 1 if steps <= EPISODE_TICKS else -(-steps // 800)  # an idm episode is rarely under 800 ticks
+    config = RunConfig(scenario="urban", driver="idm", seed=7, episodes=episodes,
+                       session=SessionConfig(max_steps=min(steps, EPISODE_TICKS)))
     summary = Recorder(Home(root), config, make_driver("idm")).record()
     assert summary.path is not None
     ticks: list[list[Message]] = []
@@ -89,6 +97,8 @@ def urban_ticks(root: Path, steps: int, n_actors: int) -> tuple[list[list[Messag
             if msg.channel is Channel.EGO or not ticks:
                 ticks.append([])
             ticks[-1].append(Message(msg.channel, record, payload))
+    if len(ticks) < steps:
+        raise SystemExit(f"the urban recording has {len(ticks)} ticks, fewer than the {steps} asked for")
     return ticks, info
 
 
@@ -211,7 +221,7 @@ def latency(kafka: KafkaConfig, ticks: list[list[Message]], info: dict[str, obje
     assert archived == sink.messages, f"archive holds {archived} of {sink.messages} messages"
     q = np.percentile(np.array(samples), [50, 99])
     return {"n": float(len(samples)), "p50_ms": float(q[0]), "p99_ms": float(q[1]), "max_ms": max(samples),
-            "ticks": float(n_ticks)}
+            "ticks": float(n_ticks), "stalls": float(sum(x > STALL_MS for x in samples))}
 
 
 
@@ -221,8 +231,15 @@ def main() -> None:
     parser.add_argument("--bootstrap", default=None, help="broker to use (default $DRIVELOG_KAFKA, else own)")
     parser.add_argument("--quick", action="store_true", help="CI mode: fewer messages and a 4 s latency run")
     parser.add_argument("--actors", type=int, default=150, help="actors per tick (default 150)")
+    parser.add_argument("--minutes", type=float, default=None,
+                        help="minutes of the 20 Hz latency run (default 0.5; --quick 4 s)")
     args = parser.parse_args()
     rounds, messages, steps, lat_s = (2, 8_000, 100, 4.0) if args.quick else (5, 40_000, 600, 30.0)
+    if args.minutes is not None:
+        if not 0 < args.minutes <= 120:
+            parser.error("--minutes must be in (0, 120]")
+        lat_s = 60.0 * args.minutes
+        steps = max(steps, int(lat_s * 20) + 10 * WARM_UP_TICKS)
     with ExitStack() as stack:
         tmp = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="drivelog-bench-kafka-")))
         bootstrap = args.bootstrap or os.environ.get("DRIVELOG_KAFKA")
@@ -262,8 +279,8 @@ def main() -> None:
     print(f"(a0) raw, payload and key only (no headers) {bare:,.0f} msg/s: b/a0 {bare_ratio:.3f} "
           f"(the nine contract headers' own cost)")
     print(f"produce -> archiver receipt at 20 Hz over {lat['ticks']:.0f} ticks ({lat['n']:.0f} messages, after "
-          f"a warm-up run): p50 {lat['p50_ms']:.2f} ms, p99 {lat['p99_ms']:.2f} ms, max {lat['max_ms']:.2f} ms "
-          f"(target p99 < 20 ms)")
+          f"a warm-up run): p50 {lat['p50_ms']:.2f} ms, p99 {lat['p99_ms']:.2f} ms, max {lat['max_ms']:.2f} ms, "
+          f"{lat['stalls']:.0f} stalls over {STALL_MS:.0f} ms (targets p99 < 10 ms, max < 50 ms)")
     print(json.dumps({"bench": "kafka", "quick": args.quick, "messages_per_round": len(stream), "rounds": rounds,
                       "mean_payload_bytes": round(mean_bytes), "actors_per_tick": round(actors),
                       "raw_msgs_per_s": round(a), "drivelog_msgs_per_s": round(b), "bare_msgs_per_s": round(bare),
@@ -271,7 +288,8 @@ def main() -> None:
                       "bare_throughput_ratio": round(bare_ratio, 4),
                       "latency_p50_ms": round(lat["p50_ms"], 3), "latency_p99_ms": round(lat["p99_ms"], 3),
                       "latency_max_ms": round(lat["max_ms"], 3), "latency_messages": int(lat["n"]),
-                      "target_latency_p99_ms": 20.0}))
+                      "latency_stalls": int(lat["stalls"]), "latency_seconds": lat["ticks"] / 20,
+                      "target_latency_p99_ms": 10.0, "target_latency_max_ms": STALL_MS}))
 
 
 if __name__ == "__main__":
