@@ -12,9 +12,11 @@ import pytest
 from drivelog.errors import UsageError
 from drivelog.store.home import Home
 from drivelog.train import iterations
-from drivelog.train.compare import TABLE1_LR, CompareConfig, choose_lr, run_compare
+from drivelog.train.compare import run_compare
+from drivelog.train.compare_config import TABLE1_LR, CompareConfig
 from drivelog.train.evaluate import write_rows
 from drivelog.train.report import write_report
+from drivelog.train.sweep import choose_lr
 from tests.support import run_cli
 
 FIGURES = ("training", "ttc-distribution", "ttc-episode", "jerk-training", "success-vs-ttc")

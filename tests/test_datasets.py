@@ -23,7 +23,7 @@ from drivelog.replay import open_replay
 from drivelog.store import codec
 from drivelog.store.home import Home
 from drivelog.store.query import open_store
-from drivelog.train.compare import CompareConfig
+from drivelog.train.compare_config import CompareConfig
 from drivelog.train.env import obs_bounds
 from drivelog.train.offline import inference, read_dataset
 from drivelog.train.offline.bc import BCConfig, train_bc

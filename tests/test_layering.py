@@ -1,5 +1,6 @@
 """Imports point one way: store <- ingest <- replay <- train; the CLI (drivelog/) may import everything, and
-nothing in the four packages imports the CLI. Relative imports count as what they resolve to."""
+nothing in the four packages imports the CLI; and no module imports itself back through others (no import
+cycles). Relative and function-level imports count as what they resolve to."""
 
 from __future__ import annotations
 
@@ -19,10 +20,14 @@ CLI = {"cli", "commands", "__main__"}
 """Modules of the thin ``drivelog`` package that belong to the command line."""
 
 
+FOLDERS = ("drivelog", *ALLOWED)
+"""Every folder of the installed package (``drivelog/`` imports as itself, the others as ``drivelog.<x>``)."""
+
+
 def _module_name(path: Path) -> list[str]:
     """``train/offline/bc.py`` -> ["drivelog", "train", "offline", "bc"] (the folders import as drivelog.<x>)."""
     parts = list(path.relative_to(ROOT).with_suffix("").parts)
-    return ["drivelog", *parts]
+    return parts if parts[0] == "drivelog" else ["drivelog", *parts]
 
 
 def _resolve(path: Path, node: ast.ImportFrom) -> list[str]:
@@ -76,3 +81,72 @@ def test_relative_and_cli_imports_are_seen(tmp_path: Path) -> None:
     probe = tmp_path / "probe.py"
     probe.write_text("from drivelog.cli import main\n")
     assert _our_imports(probe) == {"cli:cli"}
+
+
+def _modules() -> dict[str, Path]:
+    """Every module of the package by dotted name (a package by its own name, not ``<name>.__init__``)."""
+    found = {}
+    for folder in FOLDERS:
+        for path in sorted((ROOT / folder).rglob("*.py")):
+            parts = _module_name(path)
+            found[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+    return found
+
+
+def _module_edges(path: Path, modules: dict[str, Path]) -> set[str]:
+    """The modules of ours that ``path`` imports anywhere in its body (function-level imports included):
+    ``from a.b import c`` reaches ``a.b.c`` when that is a module, else ``a.b``. Importing a module also runs
+    its packages' ``__init__``; that edge is Python's, not the module's, and is left out."""
+    edges: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            edges |= {a.name for a in node.names if a.name in modules}
+        elif isinstance(node, ast.ImportFrom):
+            (base,) = _resolve(path, node) if node.module else [_resolve(path, node)[0].rsplit(".", 1)[0]]
+            for alias in node.names:
+                target = f"{base}.{alias.name}"
+                edges.add(target if target in modules else base)
+    return edges & set(modules)
+
+
+def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    """One import cycle of ``graph`` as the path that closes it (``[a, b, a]``), or None when it is acyclic."""
+    state: dict[str, int] = {}  # 1: on the current path, 2: done
+    path: list[str] = []
+
+    def visit(node: str) -> list[str] | None:
+        state[node] = 1
+        path.append(node)
+        for nxt in sorted(graph.get(node, ())):
+            if state.get(nxt) == 1:
+                return [*path[path.index(nxt):], nxt]
+            if nxt not in state and (found := visit(nxt)):
+                return found
+        path.pop()
+        state[node] = 2
+        return None
+
+    for start in sorted(graph):
+        if start not in state and (found := visit(start)):
+            return found
+    return None
+
+
+def test_no_import_cycles() -> None:
+    """No module reaches itself through the modules it imports, lazily or not: shared types live below both
+    sides (a cycle is broken by moving them down, not by hiding an import in a function)."""
+    modules = _modules()
+    graph = {name: _module_edges(path, modules) - {name} for name, path in modules.items()}
+    assert sum(len(e) for e in graph.values()) > 100  # the graph was really built
+    cycle = _cycle(graph)
+    assert cycle is None, "import cycle: " + " -> ".join(cycle or [])
+
+
+def test_cycles_are_seen() -> None:
+    """The checker itself: a cycle is found and printed as the path that closes it; a diamond is no cycle."""
+    assert _cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == ["a", "b", "c", "a"]
+    assert _cycle({"a": {"b", "c"}, "b": {"d"}, "c": {"d"}, "d": set()}) is None
+    modules = _modules()
+    edges = _module_edges(ROOT / "train" / "offline" / "lineage.py", modules)
+    assert "drivelog.train.iterations" in edges  # ``from .. import iterations``: the module, not the package
+    assert "drivelog.train" not in edges

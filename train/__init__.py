@@ -20,7 +20,7 @@ _EXPORTS = {
     "TrainConfig": "run_config", "SimConfig": "run_config",
     "Trainer": "trainer", "TrainResult": "trainer",
     "resolve_resume": "checkpoints", "latest_checkpoint": "checkpoints", "checkpoint_path": "checkpoints",
-    "Source": "sources", "SimSource": "sources", "Rollout": "sources", "make_source": "sources",
+    "Source": "sources", "SimSource": "sources", "Rollout": "rollout", "make_source": "sources",
     "PolicySnapshot": "rollout", "EpisodeStats": "rollout",
     "PolicyDriver": "policy_driver", "load_policy_driver": "policy_driver",
     "ActorCritic": "policy", "save_checkpoint": "policy", "load_checkpoint": "policy", "state_hash": "policy",

@@ -37,8 +37,7 @@ from drivelog.errors import TrainError
 from drivelog.store.codec import Ego
 
 from .policy_driver import PolicyDriver, hidden_of, model_from_state
-from .rollout import EpisodeStats, PolicySnapshot, RolloutPart, TransitionCollector, to_batch
-from .sources import Rollout
+from .rollout import EpisodeStats, PolicySnapshot, Rollout, RolloutPart, TransitionCollector, to_batch
 
 _SUCCESS_MARGIN_M = 3.0
 """The session's arrival rule: within max(3 m, two ticks of travel) of the route's end is success."""

@@ -1,6 +1,6 @@
 """Compare learners: train every arm over the same training seeds, evaluate on the same held-out seeds, report.
 
-Reading order: :class:`CompareConfig` (each field is a ``drivelog compare`` flag), :func:`plan_jobs`,
+Reading order: :class:`~drivelog.train.compare_config.CompareConfig` (each field is a ``drivelog compare`` flag), :func:`plan_jobs`,
 :func:`run_compare` (sweep -> choose the tuned setting -> train and evaluate -> report).
 
 Arms are algorithms (``ppo``, ``lfppo``, ``ppo_gauss``: PPO with Gaussian jumps on LFPPO's schedule and
@@ -20,142 +20,19 @@ with fewer checkpoints resumes from its latest, and an evaluation whose table ex
 
 from __future__ import annotations
 
-import math
-import re
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from drivelog.errors import ConfigError
-from drivelog.ingest.scenarios import get_scenario
 from drivelog.store.home import Home
-from drivelog.store.metrics import MAX_EPISODE_TICKS
 
-from .config import ALGOS, PPOConfig
-from .evaluate import EvalConfig, evaluate, held_out_run_seeds, read_rows
-from .offline.config import BCConfig
-from .run_config import TrainConfig
+from .compare_config import TABLE1_LR, CompareConfig
+from .evaluate import EvalConfig, evaluate, read_rows
+from .sweep import choose_lr
 
-TABLE1_LR = 3e-5
-"""The paper's Table 1 learning rate: every comparison's first setting (the sweep adds others)."""
 Progress = Callable[[str], None]
-OFFLINE_ARMS = ("bc", "bc+ppo")
-"""Arms that learn from ``--dataset``: behaviour cloning, and behaviour cloning then PPO."""
-ARMS = (*ALGOS, *OFFLINE_ARMS)
-_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
-
-
-@dataclass(frozen=True, kw_only=True)
-class CompareConfig:
-    """One comparison: arms x training seeds x settings, evaluated on shared held-out episodes."""
-
-    algos: tuple[str, ...] = ("ppo", "lfppo", "ppo_gauss")
-    """Arms, comma-separated: ppo, lfppo, ppo_gauss (the Gaussian-noise ablation), bc and bc+ppo (need
-    --dataset)."""
-    scenario: str = "urban"
-    """Scenario to train and evaluate in (default urban; --protocol paper runs urban and suburban unless one is
-    given)."""
-    seeds: int = 10
-    """Training seeds per arm and setting: 1..SEEDS."""
-    iterations: int = 50
-    """Training iterations per run."""
-    episodes: int = 100
-    """Held-out evaluation episodes per final checkpoint (the same episodes for every run)."""
-    episodes_per_iteration: int = 8
-    """Rollout episodes per training iteration."""
-    max_steps: int = MAX_EPISODE_TICKS
-    """Ticks before a training episode is truncated."""
-    eval_max_steps: int = MAX_EPISODE_TICKS
-    """Ticks before an evaluation episode times out (default 2,000 = 100 s, the success deadline; --protocol
-    paper uses --max-steps for both)."""
-    sweep_lr: tuple[float, ...] = ()
-    """Learning rates of the one sweep (comma-separated), run on every arm equally; empty: Table 1 only."""
-    sweep_seeds: int = 1
-    """Training seeds (1..N) the sweep trains before it chooses the tuned lr."""
-    seed_base: int = 0
-    """Held-out evaluation seed base (see drivelog eval --seed-base)."""
-    sample: bool = False
-    """Evaluate the sampling policy (seeded per episode) instead of the greedy one; report in <name>-sample/."""
-    envs: int = 1
-    """Rollout envs per training run (1 runs in this process)."""
-    threads: int = 1
-    """torch threads."""
-    name: str | None = None
-    """Comparison name: run-name prefix and reports/<name>/ (default <scenario>-<algos>-s<seeds>-i<iterations>)."""
-    dataset: str | None = None
-    """Dataset of the bc and bc+ppo arms (drivelog dataset build)."""
-    bc_epochs: int = 50
-    """Behaviour-cloning epochs of the bc arm (and of the start of bc+ppo)."""
-
-    def __post_init__(self) -> None:
-        bad = [a for a in self.algos if a not in ARMS]
-        if not self.algos or bad:
-            raise ConfigError(f"unknown algorithm {bad[0] if bad else '(none)'}; choose from {', '.join(ARMS)}",
-                              flag="--algos")
-        if any(a in OFFLINE_ARMS for a in self.algos):
-            if self.dataset is None:
-                raise ConfigError("the bc and bc+ppo arms learn from a dataset: give --dataset NAME",
-                                  flag="--dataset")
-            self.bc_config(1)  # validates --dataset, --bc-epochs
-        if len(set(self.algos)) != len(self.algos):
-            raise ConfigError("an algorithm is listed twice", flag="--algos")
-        get_scenario(self.scenario)
-        for flag, value in (("--seeds", self.seeds), ("--iterations", self.iterations),
-                            ("--episodes", self.episodes), ("--sweep-seeds", self.sweep_seeds)):
-            if value < 1:
-                raise ConfigError(f"must be >= 1, got {value}", flag=flag)
-        if self.sweep_seeds > self.seeds:
-            raise ConfigError(f"sweep seeds ({self.sweep_seeds}) must be <= seeds ({self.seeds})",
-                              flag="--sweep-seeds")
-        if any(not lr > 0 for lr in self.sweep_lr):
-            raise ConfigError("learning rates must be > 0", flag="--sweep-lr")
-        if self.name is not None and not _NAME.fullmatch(self.name):
-            raise ConfigError(f"name {self.name!r} must be letters, digits, '.', '_' or '-'", flag="--name")
-        held_out_run_seeds(self.seed_base, self.episodes)
-        self.train_config("ppo", 1, TABLE1_LR)  # validates --max-steps, --envs, --episodes-per-iteration
-
-    @property
-    def label(self) -> str:
-        return self.name or f"{self.scenario}-{'-'.join(self.algos)}-s{self.seeds}-i{self.iterations}"
-
-    @property
-    def lrs(self) -> tuple[float, ...]:
-        """Table 1's lr first, then the sweep's others."""
-        return (TABLE1_LR, *[lr for lr in self.sweep_lr if lr != TABLE1_LR])
-
-    def run_name(self, algo: str, seed: int, lr: float) -> str:
-        if algo == "bc":  # no lr of the settings applies: one BC run per seed
-            return f"{self.label}-bc-s{seed}"
-        return f"{self.label}-lr{lr:g}-{algo.replace('+', '-')}-s{seed}"
-
-    @property
-    def online_algos(self) -> tuple[str, ...]:
-        """The arms with training rollouts (all but bc)."""
-        return tuple(a for a in self.algos if a != "bc")
-
-    def bc_config(self, seed: int) -> BCConfig:
-        """The behaviour cloning of the bc arm (and of bc+ppo's start) for ``seed``."""
-        assert self.dataset is not None
-        return BCConfig(dataset=self.dataset, epochs=self.bc_epochs, seed=seed, threads=self.threads,
-                        run_name=self.run_name("bc", seed, TABLE1_LR))
-
-    def eval_id(self, algo: str, seed: int, lr: float) -> str:
-        mode = "-sample" if self.sample else ""
-        return f"eval-{self.run_name(algo, seed, lr)}-b{self.seed_base}-n{self.episodes}{mode}"
-
-    @property
-    def report_name(self) -> str:
-        """Folder of the report under reports/: the name, plus -sample for a sampling-policy evaluation."""
-        return self.label + ("-sample" if self.sample else "")
-
-    def train_config(self, algo: str, seed: int, lr: float) -> TrainConfig:
-        """Table 1 with ``lr``: the one thing a setting changes (bc+ppo trains with ppo)."""
-        return TrainConfig(algo="ppo" if algo == "bc+ppo" else algo, scenario=self.scenario, iterations=self.iterations, seed=seed,
-                           envs=self.envs, episodes_per_iteration=self.episodes_per_iteration,
-                           max_steps=self.max_steps, threads=self.threads,
-                           run_name=self.run_name(algo, seed, lr), ppo=PPOConfig(lr=lr))
 
 
 @dataclass(frozen=True)
@@ -235,39 +112,6 @@ def run_job(home: Home, config: CompareConfig, job: Job, *, indexer: Any, progre
     return trained
 
 
-def sweep_scores(home: Home, config: CompareConfig) -> dict[float, tuple[float, float]]:
-    """lr -> (mean rollout success, mean rollout return) over the last quarter of the iterations, pooled over
-    every arm and the sweep seeds (SQL over ``train_iterations``); NaN for runs not trained yet."""
-    from drivelog.store.query import open_store
-
-    names = [config.run_name(a, s, lr) for lr in config.lrs for a in config.online_algos
-             for s in range(1, config.sweep_seeds + 1)]
-    first = config.iterations - max(1, config.iterations // 4) + 1
-    with open_store(home) as store:
-        table = store.sql(
-            "SELECT train_run, avg(success_rate) AS success, avg(return_mean) AS ret FROM train_iterations "
-            "WHERE train_run IN (SELECT unnest(?)) AND iteration >= ? GROUP BY train_run", [names, first])
-    per_run = {r["train_run"]: (r["success"], r["ret"]) for r in table.to_pylist()}
-    scores = {}
-    for lr in config.lrs:
-        runs = [per_run.get(config.run_name(a, s, lr), (math.nan, math.nan)) for a in config.online_algos
-                for s in range(1, config.sweep_seeds + 1)]
-        n = max(len(runs), 1)
-        scores[lr] = (sum(r[0] for r in runs) / n if runs else math.nan, sum(r[1] for r in runs) / n
-                      if runs else math.nan)
-    return scores
-
-
-def choose_lr(home: Home, config: CompareConfig) -> float:
-    """The sweep's choice: the lr with the best training success, then return (:func:`sweep_scores`); Table 1's
-    lr when there is no sweep. Chosen on training rollouts only, never on held-out episodes."""
-    if len(config.lrs) == 1:
-        return config.lrs[0]
-    scores = sweep_scores(home, config)
-    ranked = {lr: tuple(-math.inf if math.isnan(v) else v for v in score) for lr, score in scores.items()}
-    return max(config.lrs, key=lambda lr: ranked[lr])
-
-
 def run_compare(home: Home, config: CompareConfig, *, indexer: Any = None,
                 progress: Progress = lambda line: None, report: bool = True) -> CompareResult:
     """Sweep (every arm, sweep seeds), choose the tuned lr, train and evaluate the rest, write the report."""
@@ -286,7 +130,7 @@ def run_compare(home: Home, config: CompareConfig, *, indexer: Any = None,
          else result.skipped).append(config.run_name(job.algo, job.seed, job.lr))
     result.wall_s = time.perf_counter() - started
     if report:
-        from .report import write_report
+        from .report import write_report  # matplotlib loads only when a report is written
 
         result.report = write_report(home, config, tuned_lr=result.tuned_lr, compare_wall_s=result.wall_s)
     return result

@@ -36,6 +36,7 @@ from drivelog.store.metrics import MAX_EPISODE_TICKS, TTC_CLASSES
 from drivelog.store.tables import write_table
 
 from .seeds import EVAL_RUN_SEED_BASE, MAX_RUN_SEED, is_training_run_seed
+from .session_hints import policy_session
 from .stats import Interval, mean_ci, wilson
 
 TABLE = "evaluations"
@@ -166,22 +167,6 @@ def checkpoint_identity(path: Path) -> dict[str, Any]:
             "train_seed": int(cfg.get("seed", -1)), "iteration": int(payload.get("iteration", 0)),
             "lr": float(cfg.get("ppo", {}).get("lr", math.nan)), "checkpoint_hash": str(payload["state_hash"]),
             "session": policy_session(cfg)}
-
-
-def policy_session(train_config: dict[str, Any]) -> dict[str, Any]:
-    """The episode settings a checkpoint was trained in: its decision interval and action set (what its
-    actions mean), its stall rule and its reward weights (what its recorded rewards mean). Checkpoints from
-    before decision intervals (no such keys) decided every tick with the ``accel`` set and ``legacy`` rewards."""
-    from drivelog.ingest.shaping import reward_preset
-
-    old = "decision_ticks" not in train_config
-    session: dict[str, Any] = {"decision_ticks": int(train_config.get("decision_ticks", 1)),
-                               "action_set": str(train_config.get("action_set", "accel")),
-                               "reward": reward_preset(str(train_config.get("reward", "legacy" if old else
-                                                                            "progress")))}
-    if "idle_ticks" in train_config:
-        session["idle_ticks"] = int(train_config["idle_ticks"])
-    return session
 
 
 def driver_identity(driver: str) -> dict[str, Any]:

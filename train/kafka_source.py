@@ -35,9 +35,8 @@ from .actor import RUN_SEPARATOR
 from .assembler import EpisodeBatcher, StreamStats
 from .consumed_stream import BatchMark, ConsumedWriter, consumed_path
 from .policy_bus import PolicyPublisher
-from .rollout import PolicySnapshot
+from .rollout import PolicySnapshot, Rollout
 from .run_config import StreamConfig
-from .sources import Rollout
 
 log = logging.getLogger("drivelog.train")
 

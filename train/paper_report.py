@@ -28,8 +28,8 @@ from drivelog.store.home import Home
 from drivelog.store.metrics import TTC_CLASSES
 from drivelog.store.query import Store, open_store
 
-from .compare import CompareConfig
-from .protocol import REFERENCE, ProtocolConfig, reference_eval_id
+from .compare_config import CompareConfig
+from .protocol_config import REFERENCE, ProtocolConfig, reference_eval_id
 from .report import arms_of, eval_ids, figures, query, run_names, settings
 from .stats import (
     Difference,

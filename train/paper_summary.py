@@ -13,9 +13,9 @@ from pathlib import Path
 from drivelog.store.home import Home
 from drivelog.store.query import open_store
 
-from .compare import TABLE1_LR
+from .compare_config import TABLE1_LR
 from .paper_report import PAIRS, Row, gather, table_row, write_csv
-from .protocol import ProtocolConfig
+from .protocol_config import ProtocolConfig
 from .stats import improvement_ci, iqm_ci
 
 

@@ -30,6 +30,7 @@ from drivelog.ingest.shaping import N_ACTIONS, OBS_DIM
 from drivelog.store.codec import Ego
 
 from .policy import ActorCritic, load_checkpoint, state_hash
+from .session_hints import policy_session
 
 Mode = Literal["greedy", "sample"]
 VERSION_DIGITS = 12
@@ -154,8 +155,6 @@ def load_policy_driver(path: str | os.PathLike[str], *, mode: Mode = "greedy",
     except RuntimeError as exc:  # shape mismatch: a policy for another observation or action space
         first = (str(exc).strip().splitlines() or [""])[0]
         raise FormatError(f"{path}: not a drivelog ego policy ({first})") from exc
-    from .evaluate import policy_session
-
     return PolicyDriver(model, policy_version=int(payload.get("iteration", 0)), mode=mode,
                         sample_seed=sample_seed, version=str(payload["state_hash"])[:VERSION_DIGITS],
                         session_hints=policy_session(payload.get("config", {})))

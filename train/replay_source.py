@@ -34,9 +34,8 @@ from drivelog.store.home import Home
 
 from .assembler import EpisodeBatcher, StreamStats
 from .consumed_stream import CONSUMED_DIR, FORMAT_VERSION, BatchMark, StreamTick, is_consumed, read_stream
-from .rollout import PolicySnapshot
+from .rollout import PolicySnapshot, Rollout
 from .run_config import StreamConfig
-from .sources import Rollout
 
 PREFIX = "replay:"
 

@@ -25,9 +25,10 @@ from drivelog.store.metrics import TTC_CLASSES
 from drivelog.store.query import Store, open_store
 
 from . import report_figures as figs
-from .compare import TABLE1_LR, CompareConfig, sweep_scores
+from .compare_config import TABLE1_LR, CompareConfig
 from .evaluate import summarize
 from .stats import Interval, bootstrap_ci, mean_ci
+from .sweep import sweep_scores
 
 PAPER = {"success": {"ppo": 0.81, "lfppo": 0.99}, "train_s": {"ppo": 726.76, "lfppo": 3242.54}}
 """The paper's CARLA Town 10 figures (Sensors 2025, 25(6):1941): success rate and training time (s)."""

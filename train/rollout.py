@@ -9,6 +9,7 @@ type), the actions, log-probs and values as logged.
 
 :func:`run_rollout` is a plain function of a picklable :class:`RolloutTask`, so the sim source runs it in the
 learner's process or in a worker process alike; :func:`to_batch` concatenates parts in the order given.
+:class:`Rollout` is what every source (:mod:`drivelog.train.sources`) hands the learner for one iteration.
 """
 
 from __future__ import annotations
@@ -116,6 +117,29 @@ class RolloutPart:
     @property
     def size(self) -> int:
         return len(self.actions)
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """What a source hands the learner for one iteration."""
+
+    batch: Batch
+    """Transitions [T] in a fixed order (env 0's episodes, then env 1's, ...)."""
+    episodes: list[EpisodeStats]
+    """Every episode the batch came from, in the same order."""
+    run_ids: list[str]
+    """The recorded runs holding these transitions (one per env)."""
+    run_paths: list[Path]
+    """Their MCAP files."""
+    ticks: int
+    """Ticks recorded (transitions plus one terminal tick per episode)."""
+    wall_s: float
+    """Wall time of :meth:`Source.next_batch`, seconds."""
+
+    @property
+    def env_steps(self) -> int:
+        """Transitions in the batch (environment steps with an action)."""
+        return self.batch.size
 
 
 @dataclass

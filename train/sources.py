@@ -1,7 +1,7 @@
 """Sources: where the learner's batches come from, behind one interface.
 
 The learner calls ``source.next_batch(policy)`` once per iteration with the weights that should act (a
-:class:`~drivelog.train.rollout.PolicySnapshot`) and gets a :class:`Rollout`: a PPO
+:class:`~drivelog.train.rollout.PolicySnapshot`) and gets a :class:`~drivelog.train.rollout.Rollout`: a PPO
 :class:`~drivelog.train.ppo.Batch` plus the episodes it came from and the runs that recorded them. A source
 owns its position (the sim source its iteration counter, a Kafka source its consumer offsets, a replay source
 its place in the recording), so a resumed trainer builds its source at the position it stopped.
@@ -21,8 +21,6 @@ import time
 from collections.abc import Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass
-from pathlib import Path
 from types import TracebackType
 from typing import TYPE_CHECKING, Protocol, Self
 
@@ -30,8 +28,8 @@ import torch
 
 from drivelog.errors import TrainError, UsageError
 
-from .ppo import Batch, derive_seed
-from .rollout import EpisodeStats, PolicySnapshot, RolloutPart, RolloutTask, run_rollout, to_batch
+from .ppo import derive_seed
+from .rollout import PolicySnapshot, Rollout, RolloutPart, RolloutTask, run_rollout, to_batch
 from .run_config import SimConfig, StreamConfig, check_source_spec
 from .seeds import rollout_run_seed
 
@@ -40,29 +38,6 @@ if TYPE_CHECKING:
 
 _SAMPLE_STREAM = 2
 """``derive_seed`` stream of the rollouts' action sampling (0 and 1 are the learner's shuffle and noise)."""
-
-
-@dataclass(frozen=True)
-class Rollout:
-    """What a source hands the learner for one iteration."""
-
-    batch: Batch
-    """Transitions [T] in a fixed order (env 0's episodes, then env 1's, ...)."""
-    episodes: list[EpisodeStats]
-    """Every episode the batch came from, in the same order."""
-    run_ids: list[str]
-    """The recorded runs holding these transitions (one per env)."""
-    run_paths: list[Path]
-    """Their MCAP files."""
-    ticks: int
-    """Ticks recorded (transitions plus one terminal tick per episode)."""
-    wall_s: float
-    """Wall time of :meth:`Source.next_batch`, seconds."""
-
-    @property
-    def env_steps(self) -> int:
-        """Transitions in the batch (environment steps with an action)."""
-        return self.batch.size
 
 
 class Source(Protocol):

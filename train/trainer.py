@@ -35,9 +35,9 @@ from .offline import lineage as offline_lineage
 from .policy import ActorCritic, load_checkpoint, save_checkpoint, state_hash
 from .policy_driver import VERSION_DIGITS
 from .ppo import PPO, derive_seed, make_learner
-from .rollout import PolicySnapshot
+from .rollout import PolicySnapshot, Rollout
 from .run_config import TrainConfig, check_source_spec
-from .sources import Rollout, Source, make_source
+from .sources import Source, make_source
 
 if TYPE_CHECKING:
     from drivelog.ingest.kafka_client import KafkaConfig

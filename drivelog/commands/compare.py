@@ -13,8 +13,8 @@ from drivelog.cli import add_home, resolve_home
 from drivelog.commands._flags import add_fields, build
 from drivelog.errors import ConfigError, UsageError
 from drivelog.store.metrics import MAX_EPISODE_TICKS
-from drivelog.train.compare import CompareConfig
-from drivelog.train.protocol import PAPER_SCENARIOS, PROTOCOLS, ProtocolConfig
+from drivelog.train.compare_config import CompareConfig
+from drivelog.train.protocol_config import PAPER_SCENARIOS, PROTOCOLS, ProtocolConfig
 
 
 def _algos(text: str) -> tuple[str, ...]:
@@ -91,8 +91,8 @@ def run(args: argparse.Namespace) -> int:
 
     home = Home(resolve_home(args.home)).ensure_writable()
     if args.report_only:
-        from drivelog.train.compare import choose_lr
         from drivelog.train.report import write_report
+        from drivelog.train.sweep import choose_lr
 
         out = write_report(home, config, tuned_lr=choose_lr(home, config))
         print(f"report {out}")
@@ -134,8 +134,8 @@ def _run_protocol(args: argparse.Namespace, protocol: ProtocolConfig) -> int:
 
     home = Home(resolve_home(args.home)).ensure_writable()
     if args.report_only:
-        from drivelog.train.compare import choose_lr
         from drivelog.train.paper_report import write_paper_report
+        from drivelog.train.sweep import choose_lr
 
         for scenario in protocol.scenarios:
             config = protocol.compare_config(scenario)
