@@ -30,10 +30,10 @@ from pathlib import Path
 
 import numpy as np
 
-from drivelog.ingest.roadnet import RoadNet
-from drivelog.ingest.scenarios import EGO_ID, get_scenario, plan_episode
-from drivelog.ingest.session import sumo_args
-from drivelog.ingest.sumo import SumoSim
+from drivelog.ingest.sim.roadnet import RoadNet
+from drivelog.ingest.sim.scenarios import EGO_ID, get_scenario, plan_episode
+from drivelog.ingest.sim.session import sumo_args
+from drivelog.ingest.sim.sumo import SumoSim
 from drivelog.store.home import Home
 from drivelog.train.env import DriveEnv, EnvConfig
 from drivelog.train.run_config import TrainConfig

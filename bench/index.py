@@ -64,9 +64,9 @@ FROM jerk
 
 def record_one(cache: str, seed: int, episodes: int, max_steps: int) -> str:
     """One recorder process: a run of ``episodes`` short urban episodes (idm) into ``cache``."""
-    from drivelog.ingest.drivers import make_driver
     from drivelog.ingest.recorder import Recorder, RunConfig
-    from drivelog.ingest.session import SessionConfig
+    from drivelog.ingest.sim.drivers import make_driver
+    from drivelog.ingest.sim.session import SessionConfig
 
     config = RunConfig(scenario="urban", driver="idm", seed=seed, episodes=episodes,
                        session=SessionConfig(max_steps=max_steps),

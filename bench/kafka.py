@@ -4,7 +4,7 @@
     linger 5 ms, zstd, poll(0) per message, a counting delivery callback) producing the same messages drivelog
     sends: same payload bytes, same key, the nine contract headers built inline per message;
 (a0) bare: the same producer with payload and key only, no headers (what the headers themselves cost);
-(b) drivelog: ``KafkaRunSink.send`` -> ``KafkaPublisher`` -> ``kafka_client.Producer`` (the recorder's path).
+(b) drivelog: ``KafkaRunSink.send`` -> ``KafkaPublisher`` -> ``drivelog.ingest.kafka.client.Producer`` (the recorder's path).
     Rounds run a0, a, b in turn; each produces N messages and flushes (drained = delivered).
     throughput_ratio = b/a msg/s, median over rounds (target >= 0.8); bare_throughput_ratio = b/a0.
 (c) latency: the same sink paced at 20 Hz (ego + actors + tls [+ events] per tick) into an Archiver running
@@ -38,13 +38,13 @@ from pathlib import Path
 
 import numpy as np
 
-from drivelog.ingest import broker
-from drivelog.ingest.archiver import Archiver, ArchiverConfig
-from drivelog.ingest.drivers import make_driver
-from drivelog.ingest.kafka_client import KafkaConfig, Received, delete_topics, ensure_topics
-from drivelog.ingest.kafka_sink import KafkaPublisher, KafkaRunSink, topics
+from drivelog.ingest.kafka import broker
+from drivelog.ingest.kafka.archiver import Archiver, ArchiverConfig
+from drivelog.ingest.kafka.client import KafkaConfig, Received, delete_topics, ensure_topics
+from drivelog.ingest.kafka.sink import KafkaPublisher, KafkaRunSink, topics
 from drivelog.ingest.recorder import Recorder, RunConfig
-from drivelog.ingest.session import SessionConfig
+from drivelog.ingest.sim.drivers import make_driver
+from drivelog.ingest.sim.session import SessionConfig
 from drivelog.store import codec
 from drivelog.store.channels import Channel
 from drivelog.store.home import Home

@@ -31,12 +31,12 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from drivelog.ingest.drivers import make_driver
 from drivelog.ingest.recorder import Recorder, RunConfig, uses_writer_thread
-from drivelog.ingest.roadnet import RoadNet
-from drivelog.ingest.scenarios import EGO_ID, episode_seed, get_scenario, plan_episode
-from drivelog.ingest.session import FOE_LOOKAHEAD_M, SessionConfig, sumo_args
-from drivelog.ingest.sumo import CaptureSpec, SumoSim
+from drivelog.ingest.sim.drivers import make_driver
+from drivelog.ingest.sim.roadnet import RoadNet
+from drivelog.ingest.sim.scenarios import EGO_ID, episode_seed, get_scenario, plan_episode
+from drivelog.ingest.sim.session import FOE_LOOKAHEAD_M, SessionConfig, sumo_args
+from drivelog.ingest.sim.sumo import CaptureSpec, SumoSim
 from drivelog.store.home import Home
 from drivelog.store.metrics import LEADER_LOOKAHEAD_M
 

@@ -29,9 +29,9 @@ os.environ.setdefault("RERUN_ANALYTICS", "false")
 
 import numpy as np
 
-from drivelog.ingest.drivers import make_driver
 from drivelog.ingest.recorder import Recorder, RunConfig
-from drivelog.ingest.session import SessionConfig
+from drivelog.ingest.sim.drivers import make_driver
+from drivelog.ingest.sim.session import SessionConfig
 from drivelog.replay import NullSink, Pacer, PacerConfig, RunSource, Selection
 from drivelog.store import codec
 from drivelog.store.channels import TICK_NS, TICK_S, Channel

@@ -19,10 +19,10 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from drivelog.ingest.drivers import Driver, make_driver
 from drivelog.ingest.recorder import Recorder, RunConfig
-from drivelog.ingest.session import SessionConfig, Tick
-from drivelog.ingest.shaping import REWARD_TERMS, reward_preset
+from drivelog.ingest.sim.drivers import Driver, make_driver
+from drivelog.ingest.sim.session import SessionConfig, Tick
+from drivelog.ingest.sim.shaping import REWARD_TERMS, reward_preset
 from drivelog.store.home import Home
 from drivelog.train.policy_driver import load_policy_driver, resolve_policy
 from drivelog.train.seeds import EVAL_RUN_SEED_BASE

@@ -43,11 +43,11 @@ import numpy as np
 import torch
 
 from drivelog.errors import DrivelogError
-from drivelog.ingest import broker
-from drivelog.ingest.kafka_client import KafkaConfig, delete_topics
-from drivelog.ingest.kafka_sink import topics
-from drivelog.ingest.session import SessionConfig
-from drivelog.ingest.shaping import N_ACTIONS, OBS_DIM
+from drivelog.ingest.kafka import broker
+from drivelog.ingest.kafka.client import KafkaConfig, delete_topics
+from drivelog.ingest.kafka.sink import topics
+from drivelog.ingest.sim.session import SessionConfig
+from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM
 from drivelog.store.home import Home
 from drivelog.train.config import PPOConfig
 from drivelog.train.env import DriveEnv, EnvConfig

@@ -23,10 +23,10 @@ from types import TracebackType
 from typing import Any, Protocol
 
 from drivelog.errors import ConfigError, KafkaError
-from drivelog.ingest.drivers import Driver, car_follow_model
-from drivelog.ingest.scenarios import episode_seed, get_scenario
-from drivelog.ingest.session import RawTick, Session, SessionConfig, Tick
-from drivelog.ingest.sumo import sumo_version
+from drivelog.ingest.sim.drivers import Driver, car_follow_model
+from drivelog.ingest.sim.scenarios import episode_seed, get_scenario
+from drivelog.ingest.sim.session import RawTick, Session, SessionConfig, Tick
+from drivelog.ingest.sim.sumo import sumo_version
 from drivelog.store import codec
 from drivelog.store.channels import Channel
 from drivelog.store.home import Home, fresh_name

@@ -3,7 +3,7 @@
 - :class:`NullSink` counts records and bytes (benchmarks, dry runs).
 - :class:`StdoutSink` writes one JSON object per line: ``run_id``, ``channel``, ``log_time_ns`` (replayed time),
   then the record's fields by name; numpy columns become lists; NaN and ±inf become ``null`` (strict JSON).
-- :class:`KafkaReplaySink` republishes through a :class:`Publisher` (``drivelog.ingest.kafka_sink.KafkaPublisher``)
+- :class:`KafkaReplaySink` republishes through a :class:`Publisher` (``drivelog.ingest.kafka.sink.KafkaPublisher``)
   the recorded payload bytes with the live contract's key and headers, the recorded ``seq`` and wall clock,
   the run's metadata and its attachments at their recorded positions, so archiving the topics gives back the
   recording's messages.
@@ -98,7 +98,7 @@ class StdoutSink(_Closing):
 
 # -------------------------------------------------------------------------------------------------- kafka
 class Publisher(Protocol):
-    """The publishing API the Kafka sink needs: ``drivelog.ingest.kafka_sink.KafkaPublisher`` provides it."""
+    """The publishing API the Kafka sink needs: ``drivelog.ingest.kafka.sink.KafkaPublisher`` provides it."""
 
     def publish(self, run_id: str, channel: Channel, payload: bytes, *, episode: int, step: int,
                 sim_time_ns: int, sequence: int, wall_time_ns: int | None = None, event: str = "") -> None: ...

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from drivelog.ingest.roadnet import RoadNet
+from drivelog.ingest.sim.roadnet import RoadNet
 from drivelog.replay.source import ReplayRecord
 from drivelog.replay.stop_lines import link_positions, stop_lines
 from drivelog.store import codec

@@ -19,8 +19,8 @@ from pathlib import Path
 import pytest
 
 from drivelog.errors import ConfigError, KafkaError
-from drivelog.ingest import broker
-from drivelog.ingest.broker import BrokerConfig
+from drivelog.ingest.kafka import broker
+from drivelog.ingest.kafka.broker import BrokerConfig
 
 from .support.kafka import ci_bootstrap
 

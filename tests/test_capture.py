@@ -18,13 +18,13 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from drivelog.ingest import capture
-from drivelog.ingest.drivers import make_driver
 from drivelog.ingest.recorder import Recorder, RunConfig
-from drivelog.ingest.scenarios import EGO_ID, get_scenario
-from drivelog.ingest.session import FOE_LOOKAHEAD_M, Session, SessionConfig
-from drivelog.ingest.shaping import NEAREST_ACTORS, OBS_FIELDS, nearest_indices
-from drivelog.ingest.sumo import SumoSim
+from drivelog.ingest.sim import capture
+from drivelog.ingest.sim.drivers import make_driver
+from drivelog.ingest.sim.scenarios import EGO_ID, get_scenario
+from drivelog.ingest.sim.session import FOE_LOOKAHEAD_M, Session, SessionConfig
+from drivelog.ingest.sim.shaping import NEAREST_ACTORS, OBS_FIELDS, nearest_indices
+from drivelog.ingest.sim.sumo import SumoSim
 from drivelog.store.home import Home
 from drivelog.store.metrics import LEADER_LOOKAHEAD_M
 
@@ -179,8 +179,7 @@ def _payloads(path: Path) -> list[tuple[str, int, bytes]]:
 
 def test_compiled_and_python_capture_record_the_same_bytes(make_run, monkeypatch) -> None:
     """Whole recordings (SUMO's driver, random actions, an actor radius) are byte-identical either way."""
-    from drivelog.ingest import sumo
-
+    from drivelog.ingest.sim import sumo
     def runs() -> list[list[tuple[str, int, bytes]]]:
         return [_payloads(make_run(driver=d, episodes=2, max_steps=150, run_id=f"r-{d}").path)
                 for d in ("idm", "random")]
@@ -202,7 +201,7 @@ def test_compiled_and_python_capture_record_the_same_bytes(make_run, monkeypatch
 
 
 def test_compiled_and_python_capture_give_the_env_the_same_transitions(monkeypatch) -> None:
-    from drivelog.ingest import sumo
+    from drivelog.ingest.sim import sumo
     from drivelog.train.env import DriveEnv, EnvConfig
 
     def transitions() -> list[tuple[bytes, float, bool, bool, str]]:

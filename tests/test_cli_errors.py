@@ -51,7 +51,7 @@ def test_every_named_verb_is_registered_and_a_misspelt_one_fails_at_start_up(
 
 
 FOREIGN_FLAGS = {
-    # SUMO's and netgenerate's options (ingest/session.py, ingest/networks.py), kafka-storage's (ingest/broker.py)
+    # SUMO's and netgenerate's options (ingest/sim/session.py, ingest/sim/networks.py), kafka-storage's (ingest/kafka/broker.py)
     "--begin", "--collision", "--ignore-route-errors", "--no-step-log", "--no-warnings", "--step-length",
     "--time-to-teleport", "--default", "--edge-files", "--grid", "--no-turnarounds", "--node-files",
     "--output-file", "--roundabouts", "--tls", "--standalone",

@@ -18,7 +18,7 @@ import pytest
 import torch
 
 from drivelog.errors import ConfigError
-from drivelog.ingest.shaping import N_ACTIONS, OBS_DIM, OBS_FIELDS
+from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM, OBS_FIELDS
 from drivelog.replay import open_replay
 from drivelog.store import codec
 from drivelog.store.home import Home
@@ -172,7 +172,7 @@ def test_parquet_export_is_a_flat_table(home: Home) -> None:
 
 
 def test_inference_rule_on_known_states() -> None:
-    from drivelog.ingest.shaping import SKILL_ACTIONS
+    from drivelog.ingest.sim.shaping import SKILL_ACTIONS
 
     names = [a.name for a in SKILL_ACTIONS]
     free = inference.State(speed_mps=13.9, limit_mps=13.9, leader_gap_m=math.inf, leader_speed_mps=0.0,

@@ -7,9 +7,9 @@ import json
 import pytest
 
 from drivelog.errors import UsageError
-from drivelog.ingest.drivers import car_follow_model, make_driver
-from drivelog.ingest.scenarios import EGO_ID, get_scenario
-from drivelog.ingest.session import Session, SessionConfig
+from drivelog.ingest.sim.drivers import car_follow_model, make_driver
+from drivelog.ingest.sim.scenarios import EGO_ID, get_scenario
+from drivelog.ingest.sim.session import Session, SessionConfig
 from drivelog.store import codec
 from drivelog.store.channels import Channel
 from drivelog.store.mcap_io import RunFile

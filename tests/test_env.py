@@ -11,7 +11,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from drivelog.errors import ConfigError, SimulationError
-from drivelog.ingest.shaping import N_ACTIONS, OBS_DIM, OBS_FIELDS
+from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM, OBS_FIELDS
 from drivelog.store import codec
 from drivelog.store.channels import Channel
 from drivelog.store.mcap_io import RunFile
@@ -46,8 +46,8 @@ def test_bounds_cover_every_field() -> None:
 def test_observations_of_real_ticks_lie_inside_the_bounds() -> None:
     """Every observation SUMO's driver produces on an urban episode (lights, queues, junctions) lies inside the
     declared space, and the signal and junction-foe features are live (not stuck at their "none" value)."""
-    from drivelog.ingest.scenarios import get_scenario
-    from drivelog.ingest.session import Session
+    from drivelog.ingest.sim.scenarios import get_scenario
+    from drivelog.ingest.sim.session import Session
 
     scenario = get_scenario("urban")
     low, high = obs_bounds()

@@ -19,13 +19,13 @@ from pathlib import Path
 import pytest
 
 from drivelog.errors import ConfigError
-from drivelog.ingest.archiver import ArchiverConfig, Skip, parse_channel_message
-from drivelog.ingest.drivers import make_driver
-from drivelog.ingest.kafka_client import KafkaConfig, Producer, Received, ensure_topics
-from drivelog.ingest.kafka_sink import CHANNEL_HEADERS, KafkaPublisher, KafkaRunSink, publish_run_file, topics
+from drivelog.ingest.kafka.archiver import ArchiverConfig, Skip, parse_channel_message
+from drivelog.ingest.kafka.client import KafkaConfig, Producer, Received, ensure_topics
+from drivelog.ingest.kafka.sink import CHANNEL_HEADERS, KafkaPublisher, KafkaRunSink, publish_run_file, topics
+from drivelog.ingest.kafka.spool import MESSAGE, Entry, read_entries
 from drivelog.ingest.recorder import Recorder, RunConfig
-from drivelog.ingest.session import SessionConfig, Tick
-from drivelog.ingest.spool import MESSAGE, Entry, read_entries
+from drivelog.ingest.sim.drivers import make_driver
+from drivelog.ingest.sim.session import SessionConfig, Tick
 from drivelog.store import codec
 from drivelog.store.channels import Channel
 from drivelog.store.home import Home

@@ -14,14 +14,14 @@ from pathlib import Path
 
 import pytest
 
-from drivelog.ingest import broker
-from drivelog.ingest.archiver import ArchiverConfig
-from drivelog.ingest.broker import BrokerConfig
-from drivelog.ingest.drivers import make_driver
-from drivelog.ingest.kafka_client import KafkaConfig
-from drivelog.ingest.kafka_sink import KafkaPublisher, KafkaRunSink
+from drivelog.ingest.kafka import broker
+from drivelog.ingest.kafka.archiver import ArchiverConfig
+from drivelog.ingest.kafka.broker import BrokerConfig
+from drivelog.ingest.kafka.client import KafkaConfig
+from drivelog.ingest.kafka.sink import KafkaPublisher, KafkaRunSink
 from drivelog.ingest.recorder import Recorder, RunConfig
-from drivelog.ingest.session import SessionConfig, Tick
+from drivelog.ingest.sim.drivers import make_driver
+from drivelog.ingest.sim.session import SessionConfig, Tick
 from drivelog.store.channels import Channel
 from drivelog.store.home import Home
 from drivelog.store.mcap_io import RunFile

@@ -24,15 +24,15 @@ from pathlib import Path
 
 import pytest
 
-from drivelog.ingest import broker
-from drivelog.ingest.broker import BrokerConfig
-from drivelog.ingest.drivers import make_driver
-from drivelog.ingest.kafka_client import KafkaConfig, KafkaDeliveryError, Producer, ensure_topics
-from drivelog.ingest.kafka_sink import KafkaPublisher, KafkaRunSink, publish_run_file, topics
+from drivelog.ingest.kafka import broker
+from drivelog.ingest.kafka.broker import BrokerConfig
+from drivelog.ingest.kafka.client import KafkaConfig, KafkaDeliveryError, Producer, ensure_topics
+from drivelog.ingest.kafka.retention import enforce_spool_bound
+from drivelog.ingest.kafka.sink import KafkaPublisher, KafkaRunSink, publish_run_file, topics
+from drivelog.ingest.kafka.spool import ATTACHMENT, INFO, MESSAGE, Entry, Spool, read_entries
 from drivelog.ingest.recorder import KAFKA_METADATA, Recorder, RunConfig, RunSummary
-from drivelog.ingest.retention import enforce_spool_bound
-from drivelog.ingest.session import SessionConfig, Tick
-from drivelog.ingest.spool import ATTACHMENT, INFO, MESSAGE, Entry, Spool, read_entries
+from drivelog.ingest.sim.drivers import make_driver
+from drivelog.ingest.sim.session import SessionConfig, Tick
 from drivelog.store import codec
 from drivelog.store.checks import check_run
 from drivelog.store.home import Home

@@ -16,6 +16,12 @@ ALLOWED = {
     "replay": {"store", "ingest"},
     "train": {"store", "ingest", "replay"},
 }
+SEPARATE = {
+    "drivelog.ingest.sim": ("drivelog.ingest.kafka", "drivelog.ingest.recorder"),
+    "drivelog.ingest.kafka": ("drivelog.ingest.sim", "drivelog.ingest.recorder"),
+}
+"""Sub-packages and what they must not import: SUMO and Kafka meet only in the recorder's callers (the recorder
+imports ``sim``; a Kafka sink reaches it as a parameter), and neither imports the recorder."""
 CLI = {"cli", "commands", "__main__"}
 """Modules of the thin ``drivelog`` package that belong to the command line."""
 
@@ -69,6 +75,17 @@ def test_imports_point_one_way(package: str) -> None:
     for path in files:
         bad = {p for p in _our_imports(path) - ALLOWED[package] - {package}}
         assert not bad, f"{path.relative_to(ROOT)} imports {sorted(bad)}"
+
+
+@pytest.mark.parametrize("package", sorted(SEPARATE))
+def test_sub_packages_stay_apart(package: str) -> None:
+    modules = _modules()
+    inside = [name for name in modules if name == package or name.startswith(package + ".")]
+    assert len(inside) > 3
+    for name in inside:
+        bad = sorted(e for e in _module_edges(modules[name], modules)
+                     if any(e == f or e.startswith(f + ".") for f in SEPARATE[package]))
+        assert not bad, f"{modules[name].relative_to(ROOT)} imports {bad}"
 
 
 def test_relative_and_cli_imports_are_seen(tmp_path: Path) -> None:

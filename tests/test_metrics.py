@@ -29,7 +29,7 @@ def test_no_ttc_beyond_the_leader_lookahead() -> None:
 
 
 def test_the_observation_sees_no_leader_beyond_the_lookahead() -> None:
-    from drivelog.ingest.shaping import OBS_DIM, OBS_FIELDS, observe
+    from drivelog.ingest.sim.shaping import OBS_DIM, OBS_FIELDS, observe
     from drivelog.store.codec import Ego
 
     def leader_fields(gap_m: float) -> list[float]:

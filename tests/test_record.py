@@ -153,8 +153,8 @@ def test_step_releases_the_gil() -> None:
     """
     import threading
 
-    from drivelog.ingest.scenarios import get_scenario
-    from drivelog.ingest.session import Session
+    from drivelog.ingest.sim.scenarios import get_scenario
+    from drivelog.ingest.sim.session import Session
     from drivelog.store.home import Home
 
     home = Home(Path(tempfile.mkdtemp(prefix="drivelog-gil-"))).ensure_writable()
@@ -195,7 +195,8 @@ def test_step_releases_the_gil() -> None:
 
 
 def test_writer_thread_and_inline_paths_record_the_same_bytes(make_run, monkeypatch) -> None:
-    from drivelog.ingest import recorder, sumo
+    from drivelog.ingest import recorder
+    from drivelog.ingest.sim import sumo
 
     def runs(off: str | None) -> list[list[tuple[str, int, bytes]]]:
         summaries = [make_run(driver=d, episodes=2, max_steps=120) for d in ("idm", "random")]
@@ -213,9 +214,9 @@ def test_writer_thread_and_inline_paths_record_the_same_bytes(make_run, monkeypa
 
 
 def test_an_error_on_the_writer_thread_ends_the_recording(tmp_path: Path) -> None:
-    from drivelog.ingest.drivers import make_driver
     from drivelog.ingest.recorder import Recorder, RunConfig
-    from drivelog.ingest.session import SessionConfig
+    from drivelog.ingest.sim.drivers import make_driver
+    from drivelog.ingest.sim.session import SessionConfig
     from drivelog.store.home import Home
 
     class Failing:

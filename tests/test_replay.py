@@ -292,8 +292,8 @@ def test_kafka_sink_numbers_partial_and_looped_replays_as_complete_runs(run_path
 @pytest.mark.skipif(not os.environ.get("DRIVELOG_KAFKA"), reason="DRIVELOG_KAFKA is not set (drivelog kafka up)")
 def test_replay_to_kafka_then_archive_gives_back_the_recording(run_path: Path, tmp_path: Path) -> None:
     """Integration with the broker: replay --to kafka, archive the topics, compare with the original file."""
-    from drivelog.ingest.kafka_client import delete_topics
-    from drivelog.ingest.kafka_sink import topics
+    from drivelog.ingest.kafka.client import delete_topics
+    from drivelog.ingest.kafka.sink import topics
 
     from .support.kafka import archive, assert_same_run, prefixed
 

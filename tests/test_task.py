@@ -14,11 +14,11 @@ import torch
 from gymnasium.utils.env_checker import check_env
 
 from drivelog.errors import ConfigError, FormatError
-from drivelog.ingest.drivers import make_driver
 from drivelog.ingest.recorder import Recorder, RunConfig
-from drivelog.ingest.scenarios import EGO_ID
-from drivelog.ingest.session import SPEED_MODE_ASSISTED, SPEED_MODE_CONTROLLED, Session, SessionConfig
-from drivelog.ingest.shaping import (
+from drivelog.ingest.sim.drivers import make_driver
+from drivelog.ingest.sim.scenarios import EGO_ID
+from drivelog.ingest.sim.session import SPEED_MODE_ASSISTED, SPEED_MODE_CONTROLLED, Session, SessionConfig
+from drivelog.ingest.sim.shaping import (
     ACCEL_ACTIONS,
     OBS_DIM,
     OBS_FIELDS,

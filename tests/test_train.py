@@ -10,10 +10,10 @@ import duckdb
 import pytest
 import torch
 
-from drivelog.ingest.drivers import make_driver
 from drivelog.ingest.recorder import Recorder, RunConfig
-from drivelog.ingest.session import SessionConfig
-from drivelog.ingest.shaping import OBS_DIM
+from drivelog.ingest.sim.drivers import make_driver
+from drivelog.ingest.sim.session import SessionConfig
+from drivelog.ingest.sim.shaping import OBS_DIM
 from drivelog.store import codec
 from drivelog.store.channels import Channel
 from drivelog.store.home import Home

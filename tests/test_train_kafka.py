@@ -20,9 +20,9 @@ import pytest
 import torch
 
 from drivelog.errors import ConfigError, FormatError, TrainError
-from drivelog.ingest.kafka_client import KafkaConfig
-from drivelog.ingest.session import SessionConfig
-from drivelog.ingest.shaping import OBS_DIM, REWARD_PRESETS
+from drivelog.ingest.kafka.client import KafkaConfig
+from drivelog.ingest.sim.session import SessionConfig
+from drivelog.ingest.sim.shaping import OBS_DIM, REWARD_PRESETS
 from drivelog.replay import open_replay
 from drivelog.store import codec
 from drivelog.store.channels import Channel

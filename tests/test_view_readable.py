@@ -17,7 +17,7 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
-from drivelog.ingest.roadnet import RoadNet
+from drivelog.ingest.sim.roadnet import RoadNet
 from drivelog.replay.rerun_view import RUN_COLORS, write_view
 from drivelog.replay.view_data import EGO_SERIES, RunSeries
 from drivelog.replay.view_style import ViewClass

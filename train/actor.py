@@ -2,7 +2,7 @@
 
 Loop: wait for weights on ``<prefix>policy`` (:class:`~drivelog.train.policy_bus.PolicyFollower`), then record
 a run of ``episodes_per_run`` episodes through the :class:`~drivelog.ingest.recorder.Recorder` with a
-:class:`~drivelog.ingest.kafka_sink.KafkaRunSink` (and, unless told otherwise, the run's MCAP file), driven by a
+:class:`~drivelog.ingest.kafka.sink.KafkaRunSink` (and, unless told otherwise, the run's MCAP file), driven by a
 sampling policy driver; repeat. Before every episode the driver takes the newest version of the same learner
 (:class:`FollowingDriver`), so each ego tick's ``policy_version`` and ``behaviour_logprob`` are those of the
 weights that chose its action. A run belongs to one learner: its id is ``<train_run>+<actor_id>-r<k>`` (``+``
@@ -24,10 +24,10 @@ from dataclasses import dataclass, field
 import torch
 
 from drivelog.errors import TrainError
-from drivelog.ingest.drivers import Decision
-from drivelog.ingest.kafka_client import KafkaConfig
-from drivelog.ingest.kafka_sink import KafkaPublisher, KafkaRunSink, check_run_id
+from drivelog.ingest.kafka.client import KafkaConfig
+from drivelog.ingest.kafka.sink import KafkaPublisher, KafkaRunSink, check_run_id
 from drivelog.ingest.recorder import Recorder, RunConfig, RunSummary
+from drivelog.ingest.sim.drivers import Decision
 from drivelog.store.codec import Ego
 from drivelog.store.home import Home
 

@@ -44,7 +44,7 @@ _SUCCESS_MARGIN_M = 3.0
 
 
 def outcome_of(final: Ego) -> str:
-    """An episode's outcome from its terminal tick, by the session's own rule (``ingest/session.py``)."""
+    """An episode's outcome from its terminal tick, by the session's own rule (``ingest/sim/session.py``)."""
     if final.truncated:
         return "timeout"
     if final.collision:

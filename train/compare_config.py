@@ -11,7 +11,7 @@ import re
 from dataclasses import dataclass
 
 from drivelog.errors import ConfigError
-from drivelog.ingest.scenarios import get_scenario
+from drivelog.ingest.sim.scenarios import get_scenario
 from drivelog.store.metrics import MAX_EPISODE_TICKS
 
 from .config import ALGOS, PPOConfig

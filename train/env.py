@@ -1,6 +1,6 @@
 """``DriveEnv``: the gymnasium API over one scenario session (one SUMO simulation, so one env per process).
 
-Observation: ``Box(float32, [45])``, the normalised vector of ``drivelog.ingest.shaping.OBS_FIELDS`` (the
+Observation: ``Box(float32, [45])``, the normalised vector of ``drivelog.ingest.sim.shaping.OBS_FIELDS`` (the
 recorder logs exactly this vector as ``ego.obs``). Actions: ``Discrete(8)``, indices into the session's action
 set (``speed``: stop, crawl, slow, medium, fast, limit, lane_left, lane_right; ``shaping.ACTION_SETS``). One
 :meth:`DriveEnv.step` is one decision: the action is held for ``decision_ticks`` ticks (10 = 0.5 s) and the
@@ -28,9 +28,9 @@ import numpy as np
 from gymnasium import spaces
 
 from drivelog.errors import ConfigError, SimulationError
-from drivelog.ingest.scenarios import get_scenario
-from drivelog.ingest.session import Session, SessionConfig, Tick
-from drivelog.ingest.shaping import N_ACTIONS, OBS_DIM, OBS_FIELDS, RewardConfig, reward_preset
+from drivelog.ingest.sim.scenarios import get_scenario
+from drivelog.ingest.sim.session import Session, SessionConfig, Tick
+from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM, OBS_FIELDS, RewardConfig, reward_preset
 from drivelog.store.metrics import MAX_EPISODE_TICKS
 
 from .seeds import MAX_EPISODE_SEED, TRAIN_RUN_SEEDS
@@ -72,7 +72,7 @@ class EnvConfig:
     actor_radius_m: float | None = None
     """Consider (and, when recording, record) only actors within this distance of the ego (m); None: all."""
     reward: RewardConfig | str = "signal"
-    """Reward weights (``drivelog.ingest.shaping.RewardConfig``) or a preset name (signal, progress, legacy)."""
+    """Reward weights (``drivelog.ingest.sim.shaping.RewardConfig``) or a preset name (signal, progress, legacy)."""
     decision_ticks: int = SessionConfig.decision_ticks
     """Ticks each action is held: one env step is this many 0.05 s ticks."""
     action_set: str = SessionConfig.action_set
@@ -101,7 +101,7 @@ class DriveEnv(gym.Env[np.ndarray, np.int64]):
     ``info`` holds ``episode_seed``, ``step`` (ticks since reset),
     ``outcome`` ("" while running; success, collision, timeout, red_light or stalled at the end) and, at the
     end, ``metrics`` (the episode's ``EpisodeMetrics`` as a dict). ``last_tick`` is the session's full
-    :class:`~drivelog.ingest.session.Tick` (actors, lights, events) for callers that want more.
+    :class:`~drivelog.ingest.sim.session.Tick` (actors, lights, events) for callers that want more.
     """
 
     metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 - declared so by gymnasium.Env

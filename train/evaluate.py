@@ -28,9 +28,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from drivelog.errors import ConfigError, UsageError
-from drivelog.ingest import drivers
 from drivelog.ingest.recorder import EpisodeSummary, Recorder, RunConfig
-from drivelog.ingest.session import SessionConfig
+from drivelog.ingest.sim import drivers
+from drivelog.ingest.sim.session import SessionConfig
 from drivelog.store.home import Home
 from drivelog.store.metrics import MAX_EPISODE_TICKS, TTC_CLASSES
 from drivelog.store.tables import write_table
@@ -190,7 +190,7 @@ def evaluate(home: Home, config: EvalConfig, *, indexer: RunIndexer | None = Non
     ``sample`` reseeds per episode from the seed base and the episode seed). Re-running an evaluation with the
     same id replaces its runs and rows.
     """
-    from drivelog.ingest.drivers import Driver, make_driver
+    from drivelog.ingest.sim.drivers import Driver, make_driver
 
     from .policy_driver import load_policy_driver, resolve_policy
 

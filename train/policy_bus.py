@@ -29,9 +29,9 @@ from typing import Self
 import torch
 
 from drivelog.errors import FormatError
-from drivelog.ingest.kafka_client import Consumer, KafkaConfig, Producer, ensure_topics
-from drivelog.ingest.session import SessionConfig
-from drivelog.ingest.shaping import RewardConfig
+from drivelog.ingest.kafka.client import Consumer, KafkaConfig, Producer, ensure_topics
+from drivelog.ingest.sim.session import SessionConfig
+from drivelog.ingest.sim.shaping import RewardConfig
 
 from .policy import state_hash
 from .rollout import PolicySnapshot

@@ -25,8 +25,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from drivelog.errors import FormatError, NotFoundError
-from drivelog.ingest.drivers import Decision
-from drivelog.ingest.shaping import N_ACTIONS, OBS_DIM
+from drivelog.ingest.sim.drivers import Decision
+from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM
 from drivelog.store.codec import Ego
 
 from .policy import ActorCritic, load_checkpoint, state_hash

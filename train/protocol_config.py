@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from drivelog.errors import ConfigError
-from drivelog.ingest.scenarios import get_scenario
+from drivelog.ingest.sim.scenarios import get_scenario
 
 from .compare_config import CompareConfig
 

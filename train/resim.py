@@ -1,7 +1,7 @@
 """``drivelog eval --replay RUN``: re-simulate recorded episodes with a new policy and set both drives side by side.
 
 An episode is a pure function of (scenario, episode seed, session config, driver): the session loads SUMO afresh
-for every episode with the routes :func:`~drivelog.ingest.scenarios.plan_episode` derives from the seed. So the
+for every episode with the routes :func:`~drivelog.ingest.sim.scenarios.plan_episode` derives from the seed. So the
 recorded run's ``run_start`` event (scenario, run seed, session config, network hash) and its ``episode_start``
 events (episode seeds, ego route) are all a re-simulation needs. The new run keeps the recorded episode
 numbers and seeds; afterwards the two files' route attachments (``episode-NNNN.rou.xml``: background traffic
@@ -25,9 +25,9 @@ import numpy as np
 
 from drivelog.errors import FormatError, UsageError
 from drivelog.ingest.recorder import Recorder, RunConfig
-from drivelog.ingest.scenarios import episode_seed
-from drivelog.ingest.session import SessionConfig
-from drivelog.ingest.shaping import RewardConfig
+from drivelog.ingest.sim.scenarios import episode_seed
+from drivelog.ingest.sim.session import SessionConfig
+from drivelog.ingest.sim.shaping import RewardConfig
 from drivelog.replay.source import RunSource, Selection, resolve_run
 from drivelog.store.channels import Channel
 from drivelog.store.home import Home

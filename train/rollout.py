@@ -24,8 +24,8 @@ import torch
 
 from drivelog.errors import FormatError, TrainError
 from drivelog.ingest.recorder import EpisodeSummary, Recorder, RunConfig
-from drivelog.ingest.session import SessionConfig, Tick
-from drivelog.ingest.shaping import OBS_DIM
+from drivelog.ingest.sim.session import SessionConfig, Tick
+from drivelog.ingest.sim.shaping import OBS_DIM
 from drivelog.store.codec import Ego
 from drivelog.store.home import Home
 

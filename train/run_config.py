@@ -17,9 +17,9 @@ from pathlib import Path
 from typing import Any
 
 from drivelog.errors import ConfigError
-from drivelog.ingest.scenarios import get_scenario
-from drivelog.ingest.session import SessionConfig
-from drivelog.ingest.shaping import REWARD_PRESETS, reward_preset
+from drivelog.ingest.sim.scenarios import get_scenario
+from drivelog.ingest.sim.session import SessionConfig
+from drivelog.ingest.sim.shaping import REWARD_PRESETS, reward_preset
 from drivelog.store.home import fresh_name
 from drivelog.store.metrics import MAX_EPISODE_TICKS
 

@@ -1,7 +1,7 @@
 """Seed ranges: which SUMO episodes training may draw, and which stay held out for evaluation.
 
 A recorded run with run seed ``r`` plays episodes ``episode_seed(r, k) = r * 1000 + k`` (k < 1000,
-``drivelog.ingest.scenarios.episode_seed``), and SUMO takes seeds up to 2**31 - 1, so run seeds live in
+``drivelog.ingest.sim.scenarios.episode_seed``), and SUMO takes seeds up to 2**31 - 1, so run seeds live in
 [0, 2,147,483]. drivelog splits that range once:
 
 ================================  =========================  ==================================

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from drivelog.ingest.shaping import reward_preset
+from drivelog.ingest.sim.shaping import reward_preset
 
 
 def policy_session(train_config: dict[str, Any]) -> dict[str, Any]:

@@ -34,7 +34,7 @@ from .run_config import SimConfig, StreamConfig, check_source_spec
 from .seeds import rollout_run_seed
 
 if TYPE_CHECKING:
-    from drivelog.ingest.kafka_client import KafkaConfig
+    from drivelog.ingest.kafka.client import KafkaConfig
 
 _SAMPLE_STREAM = 2
 """``derive_seed`` stream of the rollouts' action sampling (0 and 1 are the learner's shuffle and noise)."""

@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
-from drivelog.ingest.shaping import N_ACTIONS, OBS_DIM
+from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM
 from drivelog.store.home import Home
 
 from . import iterations
@@ -40,7 +40,7 @@ from .run_config import TrainConfig, check_source_spec
 from .sources import Source, make_source
 
 if TYPE_CHECKING:
-    from drivelog.ingest.kafka_client import KafkaConfig
+    from drivelog.ingest.kafka.client import KafkaConfig
 
 _INIT_STREAM = 3
 """``derive_seed`` stream of the weights' initialisation (0-2: shuffles, jumps, rollout sampling)."""

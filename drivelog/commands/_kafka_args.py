@@ -16,7 +16,7 @@ from drivelog.errors import ConfigError, UsageError
 from drivelog.store.channels import KAFKA_PREFIX
 
 if TYPE_CHECKING:  # confluent_kafka loads only when a command runs, so `drivelog --help` stays instant
-    from drivelog.ingest.kafka_client import KafkaConfig
+    from drivelog.ingest.kafka.client import KafkaConfig
 
 KAFKA_ENV = "DRIVELOG_KAFKA"
 """Bootstrap servers used by ``drivelog archive`` when ``--kafka`` is not given."""
@@ -54,7 +54,7 @@ def _read_properties(path: Path) -> dict[str, str]:
 def kafka_config(args: argparse.Namespace, *, use_env: bool) -> KafkaConfig | None:
     """The ``KafkaConfig`` the flags describe; None when no bootstrap is given (nor, with ``use_env``, set
     in ``$DRIVELOG_KAFKA``)."""
-    from drivelog.ingest.kafka_client import KafkaConfig
+    from drivelog.ingest.kafka.client import KafkaConfig
 
     bootstrap = args.kafka or (os.environ.get(KAFKA_ENV) if use_env else None)
     if not bootstrap:

@@ -8,7 +8,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
 
-from drivelog.ingest.drivers import PolicyLoader
+from drivelog.ingest.sim.drivers import PolicyLoader
 
 
 def policy_loader() -> PolicyLoader:

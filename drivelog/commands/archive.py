@@ -1,4 +1,4 @@
-"""``drivelog archive``: consume drivelog's Kafka topics into one MCAP file per run (ingest/archiver.py)."""
+"""``drivelog archive``: consume drivelog's Kafka topics into one MCAP file per run (ingest/kafka/archiver.py)."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ from drivelog.cli import add_home, resolve_home
 from drivelog.commands._kafka_args import KAFKA_ENV, add_kafka_args, kafka_config
 
 if TYPE_CHECKING:
-    from drivelog.ingest.archiver import ArchivedRun, ArchiveStats
+    from drivelog.ingest.kafka.archiver import ArchivedRun, ArchiveStats
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -65,8 +65,8 @@ def run(args: argparse.Namespace) -> int:
     first, then those idle longest, each pass reported in one warning line.
     """
     from drivelog.errors import UsageError
-    from drivelog.ingest.archiver import DEFAULT_GROUP, Archiver, ArchiverConfig
-    from drivelog.ingest.retention import DEFAULT_SPOOL_MAX_BYTES
+    from drivelog.ingest.kafka.archiver import DEFAULT_GROUP, Archiver, ArchiverConfig
+    from drivelog.ingest.kafka.retention import DEFAULT_SPOOL_MAX_BYTES
     from drivelog.store.home import Home
 
     logging.basicConfig(level=logging.WARNING, format="drivelog archive: %(message)s", stream=sys.stderr)
@@ -132,8 +132,8 @@ def _size(text: str) -> int:
 
 def _list_incomplete(home: Any, expire_s: float | None) -> int:
     """``--list-incomplete``: expire (when asked), then one line per run left in the spool; no Kafka."""
-    from drivelog.ingest.retention import describe_expired, expire_incomplete, format_age, format_size
-    from drivelog.ingest.spool import Spool
+    from drivelog.ingest.kafka.retention import describe_expired, expire_incomplete, format_age, format_size
+    from drivelog.ingest.kafka.spool import Spool
     from drivelog.store.mcap_io import WriterConfig
 
     spool = Spool(home.ensure_writable().root / "archive", "list")

@@ -35,8 +35,8 @@ def run(args: argparse.Namespace) -> int:
     from drivelog.commands._wiring import episode_line, progress
     from drivelog.commands.index import demo_index_and_query
     from drivelog.commands.view import demo_view
-    from drivelog.ingest.drivers import make_driver
     from drivelog.ingest.recorder import Recorder, RunConfig
+    from drivelog.ingest.sim.drivers import make_driver
     from drivelog.store.home import Home
     from drivelog.store.indexer import index_runs
 

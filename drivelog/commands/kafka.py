@@ -1,4 +1,4 @@
-"""``drivelog kafka up|down|status``: the local single-node Kafka broker (see ``drivelog.ingest.broker``)."""
+"""``drivelog kafka up|down|status``: the local single-node Kafka broker (see ``drivelog.ingest.kafka.broker``)."""
 
 from __future__ import annotations
 
@@ -49,8 +49,7 @@ def run(args: argparse.Namespace) -> int:
     ~/.cache/drivelog/kafka). It listens on 127.0.0.1 only and runs detached until `down`; records survive
     restarts. `up` prints the bootstrap and the log path; `status` exits 1 when no broker runs.
     """
-    from drivelog.ingest import broker
-
+    from drivelog.ingest.kafka import broker
     data_dir = args.data_dir if args.data_dir is not None else resolve_home(args.home) / "kafka"
     if args.action == "up":
         return _up(args, data_dir)
@@ -80,8 +79,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _up(args: argparse.Namespace, data_dir: Path) -> int:
-    from drivelog.ingest import broker
-
+    from drivelog.ingest.kafka import broker
     options: dict[str, object] = {}
     if args.cache_dir is not None:
         options["cache_dir"] = args.cache_dir

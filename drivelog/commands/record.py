@@ -15,7 +15,7 @@ from drivelog.commands._kafka_args import add_kafka_args, kafka_config
 from drivelog.store.metrics import MAX_EPISODE_TICKS
 
 if TYPE_CHECKING:
-    from drivelog.ingest.kafka_sink import KafkaRunSink
+    from drivelog.ingest.kafka.sink import KafkaRunSink
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -66,9 +66,9 @@ def run(args: argparse.Namespace) -> int:
     """
     from drivelog.commands._wiring import policy_loader, progress
     from drivelog.errors import UsageError
-    from drivelog.ingest.drivers import make_driver
     from drivelog.ingest.recorder import Recorder, RunConfig
-    from drivelog.ingest.session import SessionConfig
+    from drivelog.ingest.sim.drivers import make_driver
+    from drivelog.ingest.sim.session import SessionConfig
     from drivelog.store.home import Home, check_name
     from drivelog.store.mcap_io import WriterConfig
 
@@ -86,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
     with ExitStack() as stack:
         sinks: list[KafkaRunSink] = []
         if kafka is not None:  # before the driver and SUMO load: an unreachable cluster fails in seconds
-            from drivelog.ingest.kafka_sink import KafkaPublisher, KafkaRunSink, check_run_id
+            from drivelog.ingest.kafka.sink import KafkaPublisher, KafkaRunSink, check_run_id
 
             if args.run_id:
                 check_run_id(args.run_id)
@@ -136,7 +136,7 @@ def _note_file(path: Any) -> Iterator[None]:
     try:
         yield
     except KafkaError as exc:
-        from drivelog.ingest.kafka_client import KafkaDeliveryError
+        from drivelog.ingest.kafka.client import KafkaDeliveryError
 
         if not isinstance(exc, KafkaDeliveryError) or path is None or not path.exists():
             raise

@@ -94,7 +94,7 @@ def _make_sink(args: argparse.Namespace, source: Any) -> Any:
     config = _kafka_config(args)
     if config is None:
         raise UsageError(f"--to kafka needs --kafka HOST:PORT (or ${KAFKA_ENV})", flag="--kafka")
-    from drivelog.ingest.kafka_sink import KafkaPublisher
+    from drivelog.ingest.kafka.sink import KafkaPublisher
 
     return KafkaReplaySink(KafkaPublisher(config), info=source.info, attachments=source.attachments())
 

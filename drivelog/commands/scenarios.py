@@ -14,7 +14,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 def run(args: argparse.Namespace) -> int:
     """drivelog scenarios"""
-    from drivelog.ingest.scenarios import SCENARIOS
+    from drivelog.ingest.sim.scenarios import SCENARIOS
 
     for s in SCENARIOS.values():
         lo, hi = s.ego_route_m

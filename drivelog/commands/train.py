@@ -207,7 +207,7 @@ def _check_source(spec: str, args: argparse.Namespace) -> Any:
     if kafka is None:
         raise UsageError("--source kafka needs the cluster the actors publish to: give --kafka HOST:PORT",
                          flag="--kafka")
-    from drivelog.ingest.kafka_client import check_reachable
+    from drivelog.ingest.kafka.client import check_reachable
 
     check_reachable(kafka)
     return kafka

@@ -9,9 +9,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-from drivelog.ingest.drivers import make_driver
 from drivelog.ingest.recorder import Recorder, RunConfig, RunSummary
-from drivelog.ingest.session import SessionConfig
+from drivelog.ingest.sim.drivers import make_driver
+from drivelog.ingest.sim.session import SessionConfig
 from drivelog.store.home import Home
 
 SHARED_NETWORKS = Path(os.environ.get("DRIVELOG_TEST_CACHE", "/tmp/drivelog-test-networks"))

@@ -12,9 +12,9 @@ from pathlib import Path
 
 import pytest
 
-from drivelog.ingest.archiver import Archiver, ArchiverConfig, ArchiveStats
-from drivelog.ingest.kafka_client import KafkaConfig, delete_topics
-from drivelog.ingest.kafka_sink import topics
+from drivelog.ingest.kafka.archiver import Archiver, ArchiverConfig, ArchiveStats
+from drivelog.ingest.kafka.client import KafkaConfig, delete_topics
+from drivelog.ingest.kafka.sink import topics
 from drivelog.store.channels import Channel
 from drivelog.store.home import Home
 from drivelog.store.mcap_io import RUN_METADATA, RunFile

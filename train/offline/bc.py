@@ -27,7 +27,7 @@ import torch
 import torch.nn.functional as F
 
 from drivelog.errors import FormatError
-from drivelog.ingest.shaping import N_ACTIONS, OBS_DIM
+from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM
 from drivelog.store.home import Home
 
 from ..checkpoints import checkpoint_path

@@ -23,8 +23,8 @@ import numpy as np
 import pyarrow as pa
 
 from drivelog.errors import ConfigError, FormatError, NotFoundError, UsageError
-from drivelog.ingest.session import SessionConfig
-from drivelog.ingest.shaping import ACTION_SETS, N_ACTIONS, OBS_DIM, OBS_FIELDS
+from drivelog.ingest.sim.session import SessionConfig
+from drivelog.ingest.sim.shaping import ACTION_SETS, N_ACTIONS, OBS_DIM, OBS_FIELDS
 from drivelog.store.codec import FORMAT_VERSION as TELEMETRY_VERSION
 from drivelog.store.codec import Ego
 from drivelog.store.home import Home, check_name

@@ -20,7 +20,7 @@ import numpy as np
 import pyarrow as pa
 
 from drivelog.errors import FormatError, UsageError
-from drivelog.ingest.shaping import OBS_FIELDS
+from drivelog.ingest.sim.shaping import OBS_FIELDS
 from drivelog.store.home import Home
 from drivelog.store.tables import write_table
 

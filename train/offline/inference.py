@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivelog.ingest.shaping import ACTION_SETS, MAX_BRAKE, Action, idm_accel, skill_accel, speed_control
+from drivelog.ingest.sim.shaping import ACTION_SETS, MAX_BRAKE, Action, idm_accel, skill_accel, speed_control
 from drivelog.store.channels import TICK_S
 
 RULE = "nearest-rollout"

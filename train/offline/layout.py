@@ -23,7 +23,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from drivelog.errors import FormatError, NotFoundError
-from drivelog.ingest.shaping import OBS_DIM
+from drivelog.ingest.sim.shaping import OBS_DIM
 from drivelog.store.home import Home, check_name
 
 FORMAT = "drivelog.dataset"

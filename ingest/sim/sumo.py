@@ -13,7 +13,7 @@ from types import TracebackType
 from typing import Any
 
 from drivelog.errors import SimulationError
-from drivelog.ingest.capture import (
+from drivelog.ingest.sim.capture import (
     CaptureSpec,
     Collision,
     CompiledCapture,

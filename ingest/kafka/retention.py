@@ -15,7 +15,7 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-from drivelog.ingest.spool import RunIndex, Spool, SpooledRun, assemble
+from drivelog.ingest.kafka.spool import RunIndex, Spool, SpooledRun, assemble
 from drivelog.store.home import Home
 from drivelog.store.mcap_io import WriterConfig
 

@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any, Self
 
 from drivelog.errors import ConfigError, KafkaError
-from drivelog.ingest.kafka_client import (
+from drivelog.ingest.kafka.client import (
     KafkaConfig,
     KafkaDeliveryError,
     Producer,

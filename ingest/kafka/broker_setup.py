@@ -1,6 +1,6 @@
 """Kafka broker set-up: its config, the files it is started with, its jars (fetched once with mvn), java.
 
-Split from :mod:`drivelog.ingest.broker`, which runs and stops the process.
+Split from :mod:`drivelog.ingest.kafka.broker`, which runs and stops the process.
 """
 
 from __future__ import annotations
@@ -16,11 +16,11 @@ from pathlib import Path
 
 from drivelog.errors import ConfigError, KafkaError
 
-log = logging.getLogger("drivelog.ingest.broker")
+log = logging.getLogger("drivelog.ingest.kafka.broker")
 
 KAFKA_VERSION = "4.4.0"
 """Default Kafka release; overrides the pom's ``kafka.version`` through ``BrokerConfig.kafka_version``."""
-POM_PATH = Path(__file__).parent / "kafka" / "pom.xml"
+POM_PATH = Path(__file__).parent / "pom.xml"
 DEFAULT_CACHE_DIR = Path.home() / ".cache" / "drivelog" / "kafka"
 HOST = "127.0.0.1"
 PROPERTIES_FILE, LOG4J_FILE, PID_FILE, STATE_FILE, STDOUT_FILE = (
@@ -116,11 +116,11 @@ def render_server_properties(config: BrokerConfig) -> str:
         "broker.session.timeout.ms": "4000",
         "broker.heartbeat.interval.ms": "1000",
     }
-    lines = ["# Written by drivelog.ingest.broker on every start; edits are overwritten."]
+    lines = ["# Written by drivelog.ingest.kafka.broker on every start; edits are overwritten."]
     return "\n".join(lines + [f"{key}={value}" for key, value in entries.items()]) + "\n"
 
 
-_LOG4J2_TEMPLATE = """# Written by drivelog.ingest.broker on every start.
+_LOG4J2_TEMPLATE = """# Written by drivelog.ingest.kafka.broker on every start.
 status = warn
 # Kafka logs its own shutdown from a JVM shutdown hook: log4j must not stop before it.
 shutdownHook = disable

@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Self
 
 from drivelog.errors import ConfigError, KafkaError
-from drivelog.ingest.broker_setup import (  # noqa: F401 - re-exported: the broker API is one module
+from drivelog.ingest.kafka.broker_setup import (  # noqa: F401 - re-exported: the broker API is one module
     DEFAULT_CACHE_DIR,
     HOST,
     KAFKA_VERSION,

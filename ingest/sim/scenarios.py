@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from drivelog.errors import NotFoundError, SimulationError
-from drivelog.ingest.networks import NetworkFiles, build_network
-from drivelog.ingest.roadnet import RoadNet
+from drivelog.ingest.sim.networks import NetworkFiles, build_network
+from drivelog.ingest.sim.roadnet import RoadNet
 
 EGO_ID = "ego"
 

@@ -1,11 +1,11 @@
 """One tick of SUMO state in one call: every vehicle as float32 columns, and what the session asks about the ego.
 
-Part of the libsumo adapter (:mod:`drivelog.ingest.sumo` hands it the libsumo module; nothing else calls it).
+Part of the libsumo adapter (:mod:`drivelog.ingest.sim.sumo` hands it the libsumo module; nothing else calls it).
 Two interchangeable paths produce the same :class:`TickState`, bit for bit:
 
 * :class:`CompiledCapture`: ``drivelog.ingest._capture`` (ingest/_capture.cpp) calls libsumo's C++ getters in
   one call per tick with the GIL released and writes the columns (and the observation's nearest-actor
-  features, :func:`drivelog.ingest.shaping.near_features`) itself;
+  features, :func:`drivelog.ingest.sim.shaping.near_features`) itself;
 * :func:`capture_python`: the same getters through libsumo's Python wrapper, the columns built with numpy; the
   fallback when the extension is not built or does not fit the installed libsumo.
 """
@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from drivelog.ingest.shaping import NEAR_SCALE_M, NEAREST_ACTORS, REL_SPEED_SCALE_MPS, near_features
+from drivelog.ingest.sim.shaping import NEAR_SCALE_M, NEAREST_ACTORS, REL_SPEED_SCALE_MPS, near_features
 
 ACTOR_ROWS = ("x_m", "y_m", "z_m", "speed_mps", "accel_mps2", "angle_deg", "distance_m")
 """The rows of :attr:`TickState.actors`, in order (``distance_m``: to the ego, m)."""

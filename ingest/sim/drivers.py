@@ -17,7 +17,7 @@ from typing import Protocol
 import numpy as np
 
 from drivelog.errors import UsageError
-from drivelog.ingest.shaping import N_ACTIONS
+from drivelog.ingest.sim.shaping import N_ACTIONS
 from drivelog.store.codec import Ego
 
 

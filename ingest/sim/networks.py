@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from drivelog.errors import SimulationError
-from drivelog.ingest.sumo import sumo_tool, sumo_version
+from drivelog.ingest.sim.sumo import sumo_tool, sumo_version
 
 _HEADER_COMMENT = re.compile(rb"<!--.*?-->", re.DOTALL)
 _GENERATED_ON = re.compile(rb"<!-- generated on \S+ by")

@@ -1,14 +1,14 @@
 """The archiver: consume drivelog's Kafka topics and write one MCAP file per run, exactly once.
 
 At-least-once consumption, exactly-once files: each batch is validated, appended to the run's spool part
-file (:mod:`drivelog.ingest.spool`) and fsynced, and only then are its offsets committed. A killed archiver
+file (:mod:`drivelog.ingest.kafka.spool`) and fsynced, and only then are its offsets committed. A killed archiver
 resumes at the last commit and re-spools at most one batch, which assembly drops again (dedup on run,
 channel, episode, step; events add the run's seq). A run's file is assembled when its ``end`` record, its
 metadata, every message seq 1..N and every attachment part are spooled — by whichever archiver of the group
 (sharing the data home) sees the last piece, under a file lock — sorted into the recorder's write order, and
 renamed into ``<home>/runs/<run_id>.mcap``. Messages that break the contract are skipped, counted and logged
 once per reason. Runs that stay incomplete can be expired, and the spool has a size bound
-(:mod:`drivelog.ingest.retention`).
+(:mod:`drivelog.ingest.kafka.retention`).
 """
 
 from __future__ import annotations
@@ -27,8 +27,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from drivelog.errors import ConfigError, FormatError, KafkaError
-from drivelog.ingest import kafka_sink as contract
-from drivelog.ingest.kafka_client import (
+from drivelog.ingest.kafka import sink as contract
+from drivelog.ingest.kafka.client import (
     SESSION_TIMEOUT_S,
     Consumer,
     KafkaConfig,
@@ -37,7 +37,7 @@ from drivelog.ingest.kafka_client import (
     check_reachable,
     ensure_topics,
 )
-from drivelog.ingest.retention import (
+from drivelog.ingest.kafka.retention import (
     DEFAULT_SPOOL_MAX_BYTES,
     ExpiredRun,
     describe_expired,
@@ -46,7 +46,17 @@ from drivelog.ingest.retention import (
     format_age,
     format_size,
 )
-from drivelog.ingest.spool import ATTACHMENT, END, INFO, MESSAGE, Entry, PartWriter, RunIndex, Spool, assemble
+from drivelog.ingest.kafka.spool import (
+    ATTACHMENT,
+    END,
+    INFO,
+    MESSAGE,
+    Entry,
+    PartWriter,
+    RunIndex,
+    Spool,
+    assemble,
+)
 from drivelog.store import codec
 from drivelog.store.channels import ALL_CHANNELS, Channel
 from drivelog.store.home import Home

@@ -17,10 +17,10 @@ from types import TracebackType
 import numpy as np
 
 from drivelog.errors import ConfigError, SimulationError
-from drivelog.ingest.networks import NetworkFiles
-from drivelog.ingest.roadnet import RoadNet
-from drivelog.ingest.scenarios import EGO_ID, EpisodePlan, Scenario, plan_episode
-from drivelog.ingest.shaping import (
+from drivelog.ingest.sim.networks import NetworkFiles
+from drivelog.ingest.sim.roadnet import RoadNet
+from drivelog.ingest.sim.scenarios import EGO_ID, EpisodePlan, Scenario, plan_episode
+from drivelog.ingest.sim.shaping import (
     ACTION_SETS,
     MAX_BRAKE,
     RewardConfig,
@@ -30,7 +30,7 @@ from drivelog.ingest.shaping import (
     skill_accel,
     speed_control,
 )
-from drivelog.ingest.sumo import CaptureSpec, Collision, SumoSim, TickState
+from drivelog.ingest.sim.sumo import CaptureSpec, Collision, SumoSim, TickState
 from drivelog.store import metrics
 from drivelog.store.channels import TICK_NS, TICK_S
 from drivelog.store.codec import Actors, Ego, Event, Tls
