@@ -31,8 +31,8 @@ from typing import Any
 import pyarrow.parquet as pq
 
 from drivelog.store.home import Home
+from drivelog.train.evaluation.stats import wilson
 from drivelog.train.run_config import TrainConfig
-from drivelog.train.stats import wilson
 from drivelog.train.trainer import Trainer
 
 

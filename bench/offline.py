@@ -28,7 +28,7 @@ from typing import Any
 
 from drivelog.store.home import Home
 from drivelog.store.query import open_store
-from drivelog.train.stats import wilson
+from drivelog.train.evaluation.stats import wilson
 
 
 def drivelog(*args: str) -> str:

@@ -24,7 +24,7 @@ from drivelog.ingest.sim.drivers import Driver, make_driver
 from drivelog.ingest.sim.session import SessionConfig, Tick
 from drivelog.ingest.sim.shaping import REWARD_TERMS, reward_preset
 from drivelog.store.home import Home
-from drivelog.train.policy_driver import load_policy_driver, resolve_policy
+from drivelog.train.core.policy_driver import load_policy_driver, resolve_policy
 from drivelog.train.seeds import EVAL_RUN_SEED_BASE
 
 

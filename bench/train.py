@@ -49,15 +49,15 @@ from drivelog.ingest.kafka.sink import topics
 from drivelog.ingest.sim.session import SessionConfig
 from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM
 from drivelog.store.home import Home
-from drivelog.train.config import PPOConfig
+from drivelog.train.core.config import PPOConfig
+from drivelog.train.core.policy import ActorCritic, state_hash
+from drivelog.train.core.ppo import Batch, make_learner
 from drivelog.train.env import DriveEnv, EnvConfig
-from drivelog.train.policy import ActorCritic, state_hash
-from drivelog.train.policy_bus import policy_topic
-from drivelog.train.ppo import Batch, make_learner
-from drivelog.train.rollout import PolicySnapshot
 from drivelog.train.run_config import SimConfig, TrainConfig
 from drivelog.train.seeds import rollout_run_seed
-from drivelog.train.sources import SimSource
+from drivelog.train.sources.policy_bus import policy_topic
+from drivelog.train.sources.rollout import PolicySnapshot
+from drivelog.train.sources.sim import SimSource
 from drivelog.train.trainer import Trainer
 
 PAPER_RATIO = 3242.54 / 726.76

@@ -23,11 +23,11 @@ from drivelog.replay import open_replay
 from drivelog.store import codec
 from drivelog.store.home import Home
 from drivelog.store.query import open_store
-from drivelog.train.compare_config import CompareConfig
+from drivelog.train.core.policy import load_checkpoint
 from drivelog.train.env import obs_bounds
+from drivelog.train.evaluation.compare_config import CompareConfig
 from drivelog.train.offline import inference, read_dataset
 from drivelog.train.offline.bc import BCConfig, train_bc
-from drivelog.train.policy import load_checkpoint
 from tests.support import run_cli
 
 TICKS = 120

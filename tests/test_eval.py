@@ -12,8 +12,8 @@ from drivelog.store.channels import Channel
 from drivelog.store.home import Home
 from drivelog.store.indexer import index_runs
 from drivelog.store.query import open_store
-from drivelog.train.config import PPOConfig
-from drivelog.train.evaluate import EvalConfig, evaluate, held_out_run_seeds, read_rows, summarize
+from drivelog.train.core.config import PPOConfig
+from drivelog.train.evaluation.evaluate import EvalConfig, evaluate, held_out_run_seeds, read_rows, summarize
 from drivelog.train.seeds import EVAL_RUN_SEED_BASE, TRAIN_RUN_SEEDS, is_training_run_seed
 from drivelog.train.trainer import TrainConfig, Trainer
 from tests.support import record_run, run_cli
@@ -80,7 +80,12 @@ def test_eval_cli_prints_intervals(trained: tuple[Home, Path]) -> None:
 
 
 def test_replay_resimulates_the_same_traffic(trained: tuple[Home, Path], monkeypatch: pytest.MonkeyPatch) -> None:
-    from drivelog.train.resim import read_recorded, resimulate, side_by_side, write_side_by_side_view
+    from drivelog.train.evaluation.resim import (
+        read_recorded,
+        resimulate,
+        side_by_side,
+        write_side_by_side_view,
+    )
 
     home, ckpt = trained
     recorded = record_run(home.root, driver="idm", seed=11, episodes=2, max_steps=TICKS, run_id="idm-run")
@@ -104,7 +109,7 @@ def test_replay_resimulates_the_same_traffic(trained: tuple[Home, Path], monkeyp
 
 
 def test_demo_eval_hook(trained: tuple[Home, Path]) -> None:
-    from drivelog.train.evaluate import demo_eval
+    from drivelog.train.evaluation.evaluate import demo_eval
 
     home, ckpt = trained
     lines = demo_eval(home, ckpt, "urban")

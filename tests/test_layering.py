@@ -19,9 +19,14 @@ ALLOWED = {
 SEPARATE = {
     "drivelog.ingest.sim": ("drivelog.ingest.kafka", "drivelog.ingest.recorder"),
     "drivelog.ingest.kafka": ("drivelog.ingest.sim", "drivelog.ingest.recorder"),
+    "drivelog.train.sources": ("drivelog.train.evaluation",),
+    "drivelog.train.evaluation": ("drivelog.train.sources",),
 }
-"""Sub-packages and what they must not import: SUMO and Kafka meet only in the recorder's callers (the recorder
-imports ``sim``; a Kafka sink reaches it as a parameter), and neither imports the recorder."""
+"""Sub-packages and what they must not import: SUMO and Kafka meet only in the recorder's callers (the
+recorder imports ``sim``; a Kafka sink reaches it as a parameter), and neither imports the recorder;
+experience and evaluation share the core below them, never each other."""
+CORE = "drivelog.train.core"
+"""The learning core imports nothing of ``drivelog.train`` but itself."""
 CLI = {"cli", "commands", "__main__"}
 """Modules of the thin ``drivelog`` package that belong to the command line."""
 
@@ -88,13 +93,23 @@ def test_sub_packages_stay_apart(package: str) -> None:
         assert not bad, f"{modules[name].relative_to(ROOT)} imports {bad}"
 
 
+def test_train_core_stands_alone() -> None:
+    modules = _modules()
+    inside = [name for name in modules if name.startswith(CORE + ".")]
+    assert len(inside) > 3
+    for name in inside:
+        bad = sorted(e for e in _module_edges(modules[name], modules)
+                     if e.startswith("drivelog.train") and not e.startswith(CORE))
+        assert not bad, f"{modules[name].relative_to(ROOT)} imports {bad}"
+
+
 def test_relative_and_cli_imports_are_seen(tmp_path: Path) -> None:
     """The checker itself: a relative import that climbs out of ``train`` into ``drivelog.commands``, and one
     that stays inside, resolve to what Python would import."""
     fake = ROOT / "train" / "offline" / "_probe.py"
-    tree = ast.parse("from ...commands import _flags\nfrom ..ppo import PPO\nfrom . import bc\n")
+    tree = ast.parse("from ...commands import _flags\nfrom ..core.ppo import PPO\nfrom . import bc\n")
     resolved = [n for node in tree.body if isinstance(node, ast.ImportFrom) for n in _resolve(fake, node)]
-    assert resolved == ["drivelog.commands", "drivelog.train.ppo", "drivelog.train.offline.bc"]
+    assert resolved == ["drivelog.commands", "drivelog.train.core.ppo", "drivelog.train.offline.bc"]
     probe = tmp_path / "probe.py"
     probe.write_text("from drivelog.cli import main\n")
     assert _our_imports(probe) == {"cli:cli"}
@@ -127,7 +142,8 @@ def _module_edges(path: Path, modules: dict[str, Path]) -> set[str]:
 
 
 def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
-    """One import cycle of ``graph`` as the path that closes it (``[a, b, a]``), or None when it is acyclic."""
+    """One import cycle of ``graph`` as the path that closes it (``[a, b, a]``), or None when it is
+    acyclic."""
     state: dict[str, int] = {}  # 1: on the current path, 2: done
     path: list[str] = []
 
@@ -164,6 +180,6 @@ def test_cycles_are_seen() -> None:
     assert _cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == ["a", "b", "c", "a"]
     assert _cycle({"a": {"b", "c"}, "b": {"d"}, "c": {"d"}, "d": set()}) is None
     modules = _modules()
-    edges = _module_edges(ROOT / "train" / "offline" / "lineage.py", modules)
-    assert "drivelog.train.iterations" in edges  # ``from .. import iterations``: the module, not the package
-    assert "drivelog.train" not in edges
+    edges = _module_edges(ROOT / "train" / "offline" / "bc.py", modules)
+    assert "drivelog.train.offline.lineage" in edges  # ``from . import lineage``: the module, not the package
+    assert "drivelog.train.offline" not in edges

@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from drivelog.train.levy import gaussian_steps, hill_tail_index, mantegna_sigma_u, mantegna_steps
+from drivelog.train.core.levy import gaussian_steps, hill_tail_index, mantegna_sigma_u, mantegna_steps
 
 torch.set_num_threads(1)
 

@@ -12,10 +12,10 @@ import torch
 import torch.nn.functional as F
 
 from drivelog.errors import ConfigError, FormatError, NotFoundError, TrainError
-from drivelog.train.config import LevyConfig, PPOConfig, ppo_preset
-from drivelog.train.levy import mantegna_steps
-from drivelog.train.policy import ActorCritic, load_checkpoint, save_checkpoint, state_hash
-from drivelog.train.ppo import (
+from drivelog.train.core.config import LevyConfig, PPOConfig, ppo_preset
+from drivelog.train.core.levy import mantegna_steps
+from drivelog.train.core.policy import ActorCritic, load_checkpoint, save_checkpoint, state_hash
+from drivelog.train.core.ppo import (
     LFPPO,
     PPO,
     Batch,
@@ -357,7 +357,7 @@ def test_learning_core_imports_no_simulator_or_broker() -> None:
         "typing",
     }
     allowed |= {"numpy", "torch", "drivelog"}
-    root = Path(__file__).resolve().parents[1] / "train"
+    root = Path(__file__).resolve().parents[1] / "train" / "core"
     for name in ("config", "levy", "policy", "ppo"):
         tree = ast.parse((root / f"{name}.py").read_text())
         for node in ast.walk(tree):
@@ -368,5 +368,5 @@ def test_learning_core_imports_no_simulator_or_broker() -> None:
             else:
                 continue
             for module in modules:
-                assert module.split(".")[0] in allowed, f"train/{name}.py imports {module}"
+                assert module.split(".")[0] in allowed, f"train/core/{name}.py imports {module}"
                 assert not module.startswith(("drivelog.ingest", "drivelog.replay")), module

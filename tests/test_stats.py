@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy import stats as sps
 
-from drivelog.train.stats import (
+from drivelog.train.evaluation.stats import (
     bootstrap_ci,
     improvement,
     improvement_ci,

@@ -34,10 +34,10 @@ from drivelog.store.channels import Channel
 from drivelog.store.home import Home
 from drivelog.store.mcap_io import RunFile
 from drivelog.train import registration
+from drivelog.train.core.ppo import compute_gae
 from drivelog.train.env import DriveEnv, EnvConfig
-from drivelog.train.ppo import compute_gae
-from drivelog.train.rollout import TransitionCollector
 from drivelog.train.run_config import TrainConfig, assist_at
+from drivelog.train.sources.rollout import TransitionCollector
 from drivelog.train.trainer import Trainer
 
 from .support import SHARED_NETWORKS
@@ -156,7 +156,7 @@ def test_assisted_training_episodes_let_sumo_enforce_lights(monkeypatch: pytest.
 
 
 def test_the_curriculum_never_applies_during_evaluation(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
-    from drivelog.train.evaluate import EvalConfig, evaluate
+    from drivelog.train.evaluation.evaluate import EvalConfig, evaluate
     from drivelog.train.run_config import TrainConfig
     from drivelog.train.trainer import Trainer
 
@@ -189,7 +189,7 @@ def test_envs_by_id_pass_the_checker() -> None:
 def test_the_shipped_policy_drives_by_name(tmp_path: Path) -> None:
     import json
 
-    from drivelog.train.policy_driver import load_policy_driver, resolve_policy
+    from drivelog.train.core.policy_driver import load_policy_driver, resolve_policy
 
     path = resolve_policy("urban-ppo")
     assert path.is_file() and path.parent.name == "policies"

@@ -19,15 +19,15 @@ from drivelog.store.channels import Channel
 from drivelog.store.home import Home
 from drivelog.store.mcap_io import RunFile
 from drivelog.train.checkpoints import resolve_resume
-from drivelog.train.config import PPOConfig
+from drivelog.train.core.config import PPOConfig
+from drivelog.train.core.policy import ActorCritic, load_checkpoint, state_hash
+from drivelog.train.core.policy_driver import PolicyDriver, load_policy_driver
 from drivelog.train.demo import demo_train
 from drivelog.train.iterations import COLUMNS, TABLE
-from drivelog.train.policy import ActorCritic, load_checkpoint, state_hash
-from drivelog.train.policy_driver import PolicyDriver, load_policy_driver
-from drivelog.train.rollout import PolicySnapshot, RolloutPart, TransitionCollector, to_batch
 from drivelog.train.run_config import SimConfig, TrainConfig
 from drivelog.train.seeds import EVAL_RUN_SEED_BASE, TRAIN_RUN_SEEDS, rollout_run_seed
-from drivelog.train.sources import SimSource
+from drivelog.train.sources.rollout import PolicySnapshot, RolloutPart, TransitionCollector, to_batch
+from drivelog.train.sources.sim import SimSource
 from drivelog.train.trainer import Trainer, TrainResult
 
 from .support import run_cli

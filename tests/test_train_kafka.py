@@ -28,11 +28,18 @@ from drivelog.store import codec
 from drivelog.store.channels import Channel
 from drivelog.store.home import Home
 from drivelog.store.mcap_io import RunFile
-from drivelog.train.assembler import EpisodeBatcher, outcome_of
-from drivelog.train.config import PPOConfig
-from drivelog.train.consumed_stream import BatchMark, ConsumedWriter, StreamTick, is_consumed, read_stream
-from drivelog.train.policy import ActorCritic, state_hash
-from drivelog.train.policy_bus import (
+from drivelog.train.core.config import PPOConfig
+from drivelog.train.core.policy import ActorCritic, state_hash
+from drivelog.train.run_config import ActorConfig, SimConfig, StreamConfig, TrainConfig
+from drivelog.train.sources.assembler import EpisodeBatcher, outcome_of
+from drivelog.train.sources.consumed_stream import (
+    BatchMark,
+    ConsumedWriter,
+    StreamTick,
+    is_consumed,
+    read_stream,
+)
+from drivelog.train.sources.policy_bus import (
     PolicyBoard,
     adopt_session,
     decode_weights,
@@ -42,9 +49,9 @@ from drivelog.train.policy_bus import (
     session_header,
     weights_messages,
 )
-from drivelog.train.rollout import PolicySnapshot
-from drivelog.train.run_config import ActorConfig, SimConfig, StreamConfig, TrainConfig
-from drivelog.train.sources import SimSource, make_source
+from drivelog.train.sources.rollout import PolicySnapshot
+from drivelog.train.sources.sim import SimSource
+from drivelog.train.sources.source import make_source
 from drivelog.train.trainer import Trainer
 
 from .support import run_cli

@@ -1,6 +1,18 @@
-"""drivelog.train: the driving env, PPO/LFPPO, sources, the training loop and the policy driver.
+"""drivelog.train: reinforcement learning on recorded driving: the env, the learners, their experience, and
+their evaluation.
 
-Public names are imported lazily (PEP 562), so ``import drivelog.train.config`` (what ``drivelog --help``
+- :mod:`drivelog.train.core`: the learning core (PPO, LFPPO and its Lévy flights, their config, the
+  actor-critic and its checkpoints, the policy as an ego driver);
+- :mod:`drivelog.train.sources`: experience (sim rollouts, the Kafka actor-learner and its policy bus, replay
+  of a recording, the episode batcher, the consumed-stream format);
+- :mod:`drivelog.train.evaluation`: held-out evaluation, re-simulation, statistics, comparisons and reports;
+- :mod:`drivelog.train.offline`: datasets from the store and learning from them;
+- here: the gymnasium env (:mod:`.env`, :mod:`.registration`), a training run's config and loop
+  (:mod:`.run_config`, :mod:`.trainer`, :mod:`.checkpoints`, :mod:`.iterations`, :mod:`.seeds`), the demo and
+  the bundled policy (:mod:`.demo`, :mod:`.bundle`).
+
+``core`` imports nothing else of ``train``; ``sources`` and ``evaluation`` do not import each other.
+Public names are imported lazily (PEP 562), so ``import drivelog.train.core.config`` (what ``drivelog --help``
 needs) does not load torch or libsumo::
 
     from drivelog.train import DriveEnv, TrainConfig, Trainer
@@ -16,22 +28,23 @@ from typing import Any
 
 _EXPORTS = {
     "DriveEnv": "env", "EnvConfig": "env",
-    "PPOConfig": "config", "LevyConfig": "config", "ALGOS": "config",
+    "PPOConfig": "core.config", "LevyConfig": "core.config", "ALGOS": "core.config",
     "TrainConfig": "run_config", "SimConfig": "run_config",
     "Trainer": "trainer", "TrainResult": "trainer",
     "resolve_resume": "checkpoints", "latest_checkpoint": "checkpoints", "checkpoint_path": "checkpoints",
-    "Source": "sources", "SimSource": "sources", "Rollout": "rollout", "make_source": "sources",
-    "PolicySnapshot": "rollout", "EpisodeStats": "rollout",
-    "PolicyDriver": "policy_driver", "load_policy_driver": "policy_driver",
-    "ActorCritic": "policy", "save_checkpoint": "policy", "load_checkpoint": "policy", "state_hash": "policy",
-    "PPO": "ppo", "LFPPO": "ppo", "Batch": "ppo", "make_learner": "ppo",
+    "Source": "sources.source", "make_source": "sources.source", "SimSource": "sources.sim",
+    "Rollout": "sources.rollout", "PolicySnapshot": "sources.rollout", "EpisodeStats": "sources.rollout",
+    "PolicyDriver": "core.policy_driver", "load_policy_driver": "core.policy_driver",
+    "ActorCritic": "core.policy", "save_checkpoint": "core.policy", "load_checkpoint": "core.policy",
+    "state_hash": "core.policy",
+    "PPO": "core.ppo", "LFPPO": "core.ppo", "Batch": "core.ppo", "make_learner": "core.ppo",
     "demo_train": "demo",
 }
 __all__ = list(_EXPORTS)
 
 
 def _register_gym_ids() -> None:
-    from .registration import register
+    from drivelog.train.registration import register
 
     register()
 

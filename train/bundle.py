@@ -16,9 +16,9 @@ from typing import Any
 
 import pyarrow.parquet as pq
 
-from .policy import load_checkpoint, save_checkpoint
-from .policy_driver import hidden_of, model_from_state
-from .stats import wilson
+from drivelog.train.core.policy import load_checkpoint, save_checkpoint
+from drivelog.train.core.policy_driver import hidden_of, model_from_state
+from drivelog.train.evaluation.stats import wilson
 
 POLICIES = Path(__file__).parent / "policies"
 

@@ -1,7 +1,7 @@
 """Where a training run's checkpoints live, and which one ``--resume`` means (paths only: no torch here).
 
 Layout: ``<home>/checkpoints/<train_run>/iter-<k>.pt``, k = PPO updates done (``iter-0000.pt`` is the initial
-policy). The file format is :mod:`drivelog.train.policy` (``save_checkpoint``/``load_checkpoint``).
+policy). The file format is :mod:`drivelog.train.core.policy` (``save_checkpoint``/``load_checkpoint``).
 """
 
 from __future__ import annotations
@@ -11,8 +11,7 @@ from pathlib import Path
 
 from drivelog.errors import NotFoundError
 from drivelog.store.home import Home
-
-from .run_config import TrainConfig
+from drivelog.train.run_config import TrainConfig
 
 _CHECKPOINT = re.compile(r"iter-(\d{4,})\.pt$")
 

@@ -5,9 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from drivelog.store.home import Home
-
-from .config import PPOConfig
-from .trainer import RunIndexer, TrainConfig, Trainer
+from drivelog.train.core.config import PPOConfig
+from drivelog.train.trainer import RunIndexer, TrainConfig, Trainer
 
 DEMO_ITERATIONS = 3
 DEMO_EPISODES = 2
@@ -53,8 +52,8 @@ BUNDLED_EPISODES = 2
 def demo_bundled(home: Home, *, indexer: RunIndexer | None = None) -> tuple[list[str], list[str]]:
     """For ``drivelog demo``: the policy shipped with drivelog (``policy:urban-ppo``) and SUMO's own driver on
     the same held-out urban episodes (full length, the real task); returns the two runs' ids and lines."""
-    from .evaluate import EvalConfig, evaluate
-    from .policy_driver import resolve_policy
+    from drivelog.train.core.policy_driver import resolve_policy
+    from drivelog.train.evaluation.evaluate import EvalConfig, evaluate
 
     if not resolve_policy(BUNDLED_POLICY).is_file():
         return [], [f"the bundled policy {BUNDLED_POLICY} is not in this build"]

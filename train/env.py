@@ -32,8 +32,7 @@ from drivelog.ingest.sim.scenarios import get_scenario
 from drivelog.ingest.sim.session import Session, SessionConfig, Tick
 from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM, OBS_FIELDS, RewardConfig, reward_preset
 from drivelog.store.metrics import MAX_EPISODE_TICKS
-
-from .seeds import MAX_EPISODE_SEED, TRAIN_RUN_SEEDS
+from drivelog.train.seeds import MAX_EPISODE_SEED, TRAIN_RUN_SEEDS
 
 _OBS_BOUNDS: dict[str, tuple[float, float]] = {
     "speed": (0.0, 2.5), "accel": (-10.0, 10.0), "speed_limit": (0.0, 2.5), "route_progress": (0.0, 1.0),

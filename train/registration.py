@@ -17,7 +17,7 @@ ENV_IDS = {"drivelog/Urban-v0": "urban", "drivelog/Suburban-v0": "suburban"}
 
 def make_env(scenario: str, networks_dir: Any = None, **config: Any) -> Any:
     """The entry point behind the ids: a :class:`DriveEnv` on ``scenario`` with ``config``'s fields."""
-    from .env import DriveEnv, EnvConfig
+    from drivelog.train.env import DriveEnv, EnvConfig
 
     return DriveEnv(EnvConfig(scenario=scenario, **config), networks_dir=networks_dir)
 

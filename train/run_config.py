@@ -2,8 +2,9 @@
 
 Each :class:`TrainConfig` field is a ``drivelog train`` flag named after it (``episodes_per_iteration`` is
 ``--episodes-per-iteration``; ``actor_radius_m`` is ``--actor-radius`` as in ``drivelog record``); the field's
-docstring is its ``--help``. The learner's own hyper-parameters are :class:`~drivelog.train.config.PPOConfig`
-and :class:`~drivelog.train.config.LevyConfig`, whose defaults are the paper's Table 1.
+docstring is its ``--help``. The learner's own hyper-parameters are
+:class:`~drivelog.train.core.config.PPOConfig` and :class:`~drivelog.train.core.config.LevyConfig`, whose
+defaults are the paper's Table 1.
 """
 
 from __future__ import annotations
@@ -22,9 +23,8 @@ from drivelog.ingest.sim.session import SessionConfig
 from drivelog.ingest.sim.shaping import REWARD_PRESETS, reward_preset
 from drivelog.store.home import fresh_name
 from drivelog.store.metrics import MAX_EPISODE_TICKS
-
-from .config import ALGOS, LevyConfig, PPOConfig
-from .seeds import MAX_ENVS, TRAIN_RUN_SEEDS
+from drivelog.train.core.config import ALGOS, LevyConfig, PPOConfig
+from drivelog.train.seeds import MAX_ENVS, TRAIN_RUN_SEEDS
 
 SOURCE_KINDS = ("sim", "kafka", "replay:<run>")
 _RUN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")

@@ -28,16 +28,15 @@ import torch
 
 from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM
 from drivelog.store.home import Home
-
-from . import iterations
-from .checkpoints import checkpoint_path
-from .offline import lineage as offline_lineage
-from .policy import ActorCritic, load_checkpoint, save_checkpoint, state_hash
-from .policy_driver import VERSION_DIGITS
-from .ppo import PPO, derive_seed, make_learner
-from .rollout import PolicySnapshot, Rollout
-from .run_config import TrainConfig, check_source_spec
-from .sources import Source, make_source
+from drivelog.train import iterations
+from drivelog.train.checkpoints import checkpoint_path
+from drivelog.train.core.policy import ActorCritic, load_checkpoint, save_checkpoint, state_hash
+from drivelog.train.core.policy_driver import VERSION_DIGITS
+from drivelog.train.core.ppo import PPO, derive_seed, make_learner
+from drivelog.train.offline import lineage as offline_lineage
+from drivelog.train.run_config import TrainConfig, check_source_spec
+from drivelog.train.sources.rollout import PolicySnapshot, Rollout
+from drivelog.train.sources.source import Source, make_source
 
 if TYPE_CHECKING:
     from drivelog.ingest.kafka.client import KafkaConfig

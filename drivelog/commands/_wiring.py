@@ -13,7 +13,7 @@ from drivelog.ingest.sim.drivers import PolicyLoader
 
 def policy_loader() -> PolicyLoader:
     """The ``policy:<checkpoint>`` loader from ``drivelog.train``."""
-    from drivelog.train.policy_driver import load_policy_driver
+    from drivelog.train.core.policy_driver import load_policy_driver
 
     return load_policy_driver
 

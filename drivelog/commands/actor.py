@@ -52,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
     """
     from drivelog.errors import UsageError
     from drivelog.store.home import Home
-    from drivelog.train.actor import run_actor
+    from drivelog.train.sources.actor import run_actor
 
     config = build(ActorConfig, args)
     kafka = kafka_config(args, use_env=True)
@@ -75,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
         stop.set()
 
     if not args.quiet:  # an actor started before its learner would otherwise sit silent
-        from drivelog.train.policy_bus import policy_topic
+        from drivelog.train.sources.policy_bus import policy_topic
 
         patience = (f"gives up after {config.until_idle_s:g} s without weights" if config.until_idle_s is not None
                     else "waits until one publishes; --until-idle S gives up")

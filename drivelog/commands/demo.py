@@ -75,7 +75,7 @@ def _train(home: object, args: argparse.Namespace, indexer: object) -> object:
 
 
 def _evaluate(home: object, checkpoint: object, scenario: str) -> None:
-    from drivelog.train.evaluate import demo_eval
+    from drivelog.train.evaluation.evaluate import demo_eval
 
     lines = demo_eval(home, checkpoint, scenario)  # type: ignore[arg-type]
     _show([f"4. {line}" if i == 0 else f"   {line}" for i, line in enumerate(lines)])

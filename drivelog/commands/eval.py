@@ -10,7 +10,7 @@ from typing import Any
 from drivelog.cli import add_home, resolve_home
 from drivelog.commands._flags import add_fields, build
 from drivelog.errors import UsageError
-from drivelog.train.evaluate import BUILTIN_DRIVERS, EvalConfig
+from drivelog.train.evaluation.evaluate import BUILTIN_DRIVERS, EvalConfig
 
 _OVERRIDES: dict[str, dict[str, Any]] = {
     "checkpoint": {"type": Path, "metavar": "CKPT"},
@@ -70,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
     if args.replay_episodes is not None or args.out is not None:
         raise UsageError("--episodes-of-run and --out go with --replay", flag="--replay")
     config = build(EvalConfig, args)
-    from drivelog.train.evaluate import evaluate, summary_lines
+    from drivelog.train.evaluation.evaluate import evaluate, summary_lines
 
     what = config.checkpoint.name if config.checkpoint is not None else config.driver
     with progress(config.episodes, f"eval {what}", args.quiet) as bar:
@@ -90,7 +90,7 @@ def _replay(home: object, args: argparse.Namespace) -> int:
     from drivelog.replay import parse_episodes
     from drivelog.replay.rerun_view import check_out
     from drivelog.store.home import Home
-    from drivelog.train.resim import resimulate, side_by_side, write_side_by_side_view
+    from drivelog.train.evaluation.resim import resimulate, side_by_side, write_side_by_side_view
 
     assert isinstance(home, Home)
     if args.out is not None:

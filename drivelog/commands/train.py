@@ -13,7 +13,7 @@ from typing import Any
 from drivelog.cli import add_home, resolve_home
 from drivelog.commands._flags import add_fields, build
 from drivelog.commands._kafka_args import add_kafka_args, kafka_config
-from drivelog.train.config import ALGOS, PPO_PRESETS, LevyConfig, PPOConfig, levy_flag, ppo_flag
+from drivelog.train.core.config import ALGOS, PPO_PRESETS, LevyConfig, PPOConfig, levy_flag, ppo_flag
 from drivelog.train.offline.config import BCConfig
 from drivelog.train.run_config import TrainConfig, check_source_spec
 
@@ -110,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
         _refuse_bc_resume(resume)
     if config.source.startswith("replay:") and resume is None:
         from drivelog.replay.replayer import open_replay
-        from drivelog.train.replay_source import resolve_replay
+        from drivelog.train.sources.replay import resolve_replay
 
         with open_replay(resolve_replay(home, config.source), channels=["ego"]):
             pass  # a finished drivelog recording (FormatError/TruncatedError otherwise), before anything is written
@@ -176,7 +176,7 @@ def _run_bc(args: argparse.Namespace) -> int:
 
 def _refuse_bc_resume(checkpoint: Path) -> None:
     from drivelog.errors import UsageError
-    from drivelog.train.policy import load_checkpoint
+    from drivelog.train.core.policy import load_checkpoint
 
     if load_checkpoint(checkpoint).get("algo") == "bc":
         raise UsageError(f"{checkpoint} is a behaviour-cloning run: train it again with --algo bc, or "
@@ -187,7 +187,7 @@ def ppo_config(args: argparse.Namespace) -> PPOConfig:
     """PPOConfig from the flags, with ``--preset``'s values wherever a flag was left at its default."""
     import dataclasses
 
-    from drivelog.train.config import ppo_preset
+    from drivelog.train.core.config import ppo_preset
 
     values = {f.name: getattr(args, "ppo." + f.name) for f in dataclasses.fields(PPOConfig)}
     for name, value in ppo_preset(getattr(args, "preset", "default")).items():

@@ -2,9 +2,9 @@
 
 :mod:`.client` (the one module that imports confluent-kafka: config, producer, consumer, topics),
 :mod:`.sink` (a recorder's run published as it is recorded, and a recorded file published after the fact),
-:mod:`.archiver` (consumes the topics back into MCAP files through the on-disk :mod:`.spool`; :mod:`.retention`
-expires what never completes), :mod:`.broker` and :mod:`.broker_setup` (a single-node broker run from
-Maven Central jars; ``pom.xml`` here lists them). Public names are imported lazily (PEP 562)::
+:mod:`.archiver` (consumes the topics back into MCAP files through the on-disk :mod:`.spool`;
+:mod:`.retention` expires what never completes), :mod:`.broker` and :mod:`.broker_setup` (a single-node
+broker run from Maven Central jars; ``pom.xml`` here lists them). Public names are imported lazily (PEP 562)::
 
     from drivelog.ingest.kafka import KafkaConfig, KafkaRunSink
 """
@@ -18,7 +18,8 @@ _EXPORTS = {
     "KafkaConfig": "client", "Producer": "client", "Consumer": "client", "KafkaDeliveryError": "client",
     "ensure_topics": "client", "check_reachable": "client",
     "KafkaPublisher": "sink", "KafkaRunSink": "sink", "publish_run_file": "sink", "topics": "sink",
-    "Archiver": "archiver", "ArchiverConfig": "archiver", "ArchivedRun": "archiver", "ArchiveStats": "archiver",
+    "Archiver": "archiver", "ArchiverConfig": "archiver", "ArchivedRun": "archiver",
+    "ArchiveStats": "archiver",
     "Spool": "spool", "expire_incomplete": "retention", "enforce_spool_bound": "retention",
     "BrokerConfig": "broker_setup", "BrokerHandle": "broker",
 }

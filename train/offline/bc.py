@@ -1,13 +1,14 @@
 """Behaviour cloning: a dataset's (obs, action) pairs -> the PPO network, saved as a PPO-format checkpoint.
 
-The network is :class:`~drivelog.train.policy.ActorCritic` with PPO's initialisation for the same seed; the
-actor is trained by cross-entropy on the dataset's actions, and (``fit_value``, the default) the critic by
+The network is :class:`~drivelog.train.core.policy.ActorCritic` with PPO's initialisation for the same seed;
+the actor is trained by cross-entropy on the dataset's actions, and (``fit_value``, the default) the critic by
 mean squared error on the discounted returns of the dataset's episodes (``gamma`` per decision, nothing
 bootstrapped at a truncation), so PPO can fine-tune it without a value warm-up. Checkpoints are
-``<home>/checkpoints/<run>/iter-<epoch>.pt`` in :mod:`drivelog.train.policy`'s format, with the dataset's decision
-interval and action set in their config: ``eval``, ``record --driver policy:``, ``view`` and ``compare`` take
-them as they take PPO's. One ``train_iterations`` row per epoch (algo ``bc``, source ``dataset:<name>``, policy
-loss = cross-entropy, train and validation accuracy, the lineage columns of :mod:`.lineage`).
+``<home>/checkpoints/<run>/iter-<epoch>.pt`` in :mod:`drivelog.train.core.policy`'s format, with the dataset's
+decision interval and action set in their config: ``eval``, ``record --driver policy:``, ``view`` and
+``compare`` take them as they take PPO's. One ``train_iterations`` row per epoch (algo ``bc``, source
+``dataset:<name>``, policy loss = cross-entropy, train and validation accuracy, the lineage columns of
+:mod:`.lineage`).
 
 Validation: ``val_fraction`` of the dataset's episodes (whole episodes, drawn from the seed) are held out of
 training and only measured. Deterministic: same dataset, config, seed and threads -> bit-identical weights.
@@ -29,10 +30,10 @@ import torch.nn.functional as F
 from drivelog.errors import FormatError
 from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM
 from drivelog.store.home import Home
+from drivelog.train.checkpoints import checkpoint_path
+from drivelog.train.core.policy import ActorCritic, save_checkpoint, state_hash
+from drivelog.train.core.ppo import derive_seed
 
-from ..checkpoints import checkpoint_path
-from ..policy import ActorCritic, save_checkpoint, state_hash
-from ..ppo import derive_seed
 from . import lineage as lin
 from .config import BCConfig
 from .layout import Dataset, read_dataset

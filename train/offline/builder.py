@@ -3,9 +3,9 @@
 Reading order: :class:`BuildConfig`, :func:`build_dataset` (select episodes -> check their runs -> one run's
 ego rows at a time -> transitions -> files), :func:`run_transitions` (one run's ego rows -> transitions).
 
-Transitions come from :class:`~drivelog.train.rollout.TransitionCollector`, the learner's own pairing of ego
-ticks into decisions (obs and action at a decision tick, the held ticks' summed reward, the end flags), fed
-with the store's ego rows. Episodes whose driver chose no action (SUMO's ``idm``: action -1 on every tick)
+Transitions come from :class:`~drivelog.train.sources.rollout.TransitionCollector`, the learner's own pairing
+of ego ticks into decisions (obs and action at a decision tick, the held ticks' summed reward, the end flags),
+fed with the store's ego rows. Episodes whose driver chose no action (SUMO's ``idm``: action -1 on every tick)
 are cut into decisions every ``decision_ticks`` ticks and labelled by :mod:`.inference`; their rows say
 ``decided = false``. Everything written is a function of the selected rows: same query, same runs, same bytes.
 """
@@ -30,9 +30,9 @@ from drivelog.store.codec import Ego
 from drivelog.store.home import Home, check_name
 from drivelog.store.query import Store, open_store
 from drivelog.store.tables import STORE_VERSION, write_json, write_table
+from drivelog.train.sources.rollout import TransitionCollector
 from drivelog.version import __version__
 
-from ..rollout import TransitionCollector
 from . import inference
 from .layout import FORMAT, FORMAT_VERSION, MANIFEST, SCHEMA, TRANSITIONS, dataset_dir
 
@@ -254,7 +254,7 @@ def _manifest(config: BuildConfig, table: pa.Table, episodes: Sequence[dict[str,
               runs: list[dict[str, Any]], reward: dict[str, Any], size: int, path: Path) -> dict[str, Any]:
     import hashlib
 
-    from ..env import obs_bounds
+    from drivelog.train.env import obs_bounds
 
     low, high = obs_bounds()
     names = inference.action_names(config.action_set)

@@ -6,8 +6,7 @@ from dataclasses import dataclass, field
 
 from drivelog.errors import ConfigError
 from drivelog.store.home import check_name, fresh_name
-
-from ..config import PPOConfig
+from drivelog.train.core.config import PPOConfig
 
 
 @dataclass(frozen=True, kw_only=True)

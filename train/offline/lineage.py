@@ -27,9 +27,8 @@ import torch
 
 from drivelog.store.home import Home
 from drivelog.store.tables import write_table
-
-from .. import iterations
-from ..policy import ActorCritic, load_checkpoint
+from drivelog.train import iterations
+from drivelog.train.core.policy import ActorCritic, load_checkpoint
 
 LINEAGE_FIELDS: tuple[tuple[str, pa.DataType], ...] = (
     ("dataset", pa.string()), ("dataset_sha256", pa.string()), ("dataset_query", pa.string()),
@@ -56,8 +55,7 @@ def load_init(path: Path) -> InitPoint:
     """The checkpoint ``--init CKPT`` names (NotFoundError / FormatError naming --init), with its lineage
     extended by itself: the run started from it records the dataset it came from and the checkpoint."""
     from drivelog.errors import FormatError, NotFoundError
-
-    from ..policy_driver import hidden_of, resolve_policy
+    from drivelog.train.core.policy_driver import hidden_of, resolve_policy
 
     resolved = resolve_policy(path)
     try:

@@ -3,7 +3,7 @@ possible.
 
 ``<run>`` is a consumed stream (``<home>/consumed/<name>.mcap``, what a Kafka learner recorded), a run id in
 the home's ``runs/``, or the path of an MCAP file of either kind. The ticks go through the same
-:class:`~drivelog.train.assembler.EpisodeBatcher` as the Kafka source's, in file order, so:
+:class:`~drivelog.train.sources.assembler.EpisodeBatcher` as the Kafka source's, in file order, so:
 
 - a **consumed stream** yields exactly the batches the live learner trained on (same episodes, same order, same
   lag decisions with the same ``max_policy_lag``, same truncation bootstraps given the same weights): a fresh
@@ -31,11 +31,17 @@ from drivelog.errors import FormatError, NotFoundError, TrainError
 from drivelog.replay import open_replay, resolve_run
 from drivelog.store.channels import Channel
 from drivelog.store.home import Home
-
-from .assembler import EpisodeBatcher, StreamStats
-from .consumed_stream import CONSUMED_DIR, FORMAT_VERSION, BatchMark, StreamTick, is_consumed, read_stream
-from .rollout import PolicySnapshot, Rollout
-from .run_config import StreamConfig
+from drivelog.train.run_config import StreamConfig
+from drivelog.train.sources.assembler import EpisodeBatcher, StreamStats
+from drivelog.train.sources.consumed_stream import (
+    CONSUMED_DIR,
+    FORMAT_VERSION,
+    BatchMark,
+    StreamTick,
+    is_consumed,
+    read_stream,
+)
+from drivelog.train.sources.rollout import PolicySnapshot, Rollout
 
 PREFIX = "replay:"
 

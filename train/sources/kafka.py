@@ -1,19 +1,19 @@
 """The ``kafka`` source: the learner's side of the actor-learner loop over Kafka.
 
 Per iteration (:meth:`KafkaSource.next_batch`): publish the weights that should act on ``<prefix>policy``
-(:class:`~drivelog.train.policy_bus.PolicyPublisher`), then consume ``<prefix>ego`` as consumer group
-``drivelog-learner-<train_run>`` until the :class:`~drivelog.train.assembler.EpisodeBatcher` has a batch, then
-commit. Only ticks of this learner's actors count (run ids ``<train_run>+...``, see ``drivelog.train.actor``);
-other runs on the topic are skipped by their ``run_id`` header without decoding, messages that break the
-contract (``docs/kafka.md``) are skipped and counted.
+(:class:`~drivelog.train.sources.policy_bus.PolicyPublisher`), then consume ``<prefix>ego`` as consumer group
+``drivelog-learner-<train_run>`` until the :class:`~drivelog.train.sources.assembler.EpisodeBatcher` has a
+batch, then commit. Only ticks of this learner's actors count (run ids ``<train_run>+...``, see
+``drivelog.train.sources.actor``); other runs on the topic are skipped by their ``run_id`` header without
+decoding, messages that break the contract (``docs/kafka.md``) are skipped and counted.
 
 Order and offsets. Messages are processed one at a time in the order the consumer returns them; the tick that
 completes a batch ends it, and the rest of that poll waits, unprocessed, for the next batch. Every processed
-tick of this run is appended to the consumed stream (``drivelog.train.consumed_stream``) *before* it is
-assembled, so the file holds exactly the processing order, and a ``batch`` mark after each batch. After a
+tick of this run is appended to the consumed stream (``drivelog.train.sources.consumed_stream``) *before* it
+is assembled, so the file holds exactly the processing order, and a ``batch`` mark after each batch. After a
 batch the file is flushed and the offsets of the processed messages are committed (synchronously), so a
-restarted learner goes on after the last batch; ticks of episodes still open at that point are not read
-again, and those episodes are dropped as partial. Nothing is ever used twice.
+restarted learner goes on after the last batch; ticks of episodes still open at that point are not read again,
+and those episodes are dropped as partial. Nothing is ever used twice.
 """
 
 from __future__ import annotations
@@ -30,13 +30,12 @@ from drivelog.ingest.kafka.sink import H_RUN
 from drivelog.store import codec
 from drivelog.store.channels import Channel
 from drivelog.store.home import Home
-
-from .actor import RUN_SEPARATOR
-from .assembler import EpisodeBatcher, StreamStats
-from .consumed_stream import BatchMark, ConsumedWriter, consumed_path
-from .policy_bus import PolicyPublisher
-from .rollout import PolicySnapshot, Rollout
-from .run_config import StreamConfig
+from drivelog.train.run_config import StreamConfig
+from drivelog.train.sources.actor import RUN_SEPARATOR
+from drivelog.train.sources.assembler import EpisodeBatcher, StreamStats
+from drivelog.train.sources.consumed_stream import BatchMark, ConsumedWriter, consumed_path
+from drivelog.train.sources.policy_bus import PolicyPublisher
+from drivelog.train.sources.rollout import PolicySnapshot, Rollout
 
 log = logging.getLogger("drivelog.train")
 

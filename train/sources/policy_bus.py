@@ -3,8 +3,8 @@
 Topic ``<prefix>policy`` (``drivelog.policy``), **one partition** (created so when missing: the latest
 version is simply the last message), key = the train run. A version is one or more messages, each with
 headers (UTF-8 text) ``kind`` (``weights``), ``train_run``, ``policy_version`` (updates behind the weights),
-``hash`` (the full :func:`~drivelog.train.policy.state_hash`), ``checkpoint`` (the learner's file of those
-weights), ``part`` (0-based) and ``parts``; the values, joined in part order, are ``torch.save`` of the
+``hash`` (the full :func:`~drivelog.train.core.policy.state_hash`), ``checkpoint`` (the learner's file of
+those weights), ``part`` (0-based) and ``parts``; the values, joined in part order, are ``torch.save`` of the
 state_dict (tensors only, so it loads with ``weights_only=True``), split at :data:`PART_BYTES` so no message
 nears Kafka's 1 MB default limit. When the learner stops it sends ``kind`` = ``final`` (empty value) for its
 train run: its actors stop after their current run.
@@ -32,9 +32,8 @@ from drivelog.errors import FormatError
 from drivelog.ingest.kafka.client import Consumer, KafkaConfig, Producer, ensure_topics
 from drivelog.ingest.sim.session import SessionConfig
 from drivelog.ingest.sim.shaping import RewardConfig
-
-from .policy import state_hash
-from .rollout import PolicySnapshot
+from drivelog.train.core.policy import state_hash
+from drivelog.train.sources.rollout import PolicySnapshot
 
 log = logging.getLogger("drivelog.train")
 

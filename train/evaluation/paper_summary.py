@@ -2,7 +2,8 @@
 
 The scenarios are the tasks of Agarwal et al. (NeurIPS 2021): each arm's interquartile mean of the runs' held-out
 success over both, with a bootstrap stratified by scenario, and P(A > B) averaged over the scenarios with its
-stratified interval (:mod:`drivelog.train.stats`). Table 1's setting only (the one every scenario has).
+stratified interval (:mod:`drivelog.train.evaluation.stats`). Table 1's setting only (the one every scenario
+has).
 """
 
 from __future__ import annotations
@@ -12,11 +13,10 @@ from pathlib import Path
 
 from drivelog.store.home import Home
 from drivelog.store.query import open_store
-
-from .compare_config import TABLE1_LR
-from .paper_report import PAIRS, Row, gather, table_row, write_csv
-from .protocol_config import ProtocolConfig
-from .stats import improvement_ci, iqm_ci
+from drivelog.train.evaluation.compare_config import TABLE1_LR
+from drivelog.train.evaluation.paper_report import PAIRS, Row, gather, table_row, write_csv
+from drivelog.train.evaluation.protocol_config import ProtocolConfig
+from drivelog.train.evaluation.stats import improvement_ci, iqm_ci
 
 
 def summary_rows(home: Home, protocol: ProtocolConfig) -> list[Row]:

@@ -32,8 +32,7 @@ from drivelog.replay.source import RunSource, Selection, resolve_run
 from drivelog.store.channels import Channel
 from drivelog.store.home import Home
 from drivelog.store.metrics import EpisodeMetrics
-
-from .evaluate import RunIndexer
+from drivelog.train.evaluation.evaluate import RunIndexer
 
 
 @dataclass(frozen=True)
@@ -97,7 +96,7 @@ class Resim:
 def resimulate(home: Home, checkpoint: Path, run: str, *, episodes: Sequence[int] | None = None,
                sample: bool = False, indexer: RunIndexer | None = None) -> Resim:
     """Drive ``checkpoint`` through episodes of the recorded ``run`` (default: its first episode)."""
-    from .policy_driver import load_policy_driver
+    from drivelog.train.core.policy_driver import load_policy_driver
 
     original = read_recorded(resolve_run(run, home))
     chosen = sorted(set(episodes)) if episodes else [min(original.starts)]

@@ -1,8 +1,8 @@
 """What a comparison is: :class:`CompareConfig` (arms x training seeds x settings; each field a ``drivelog
 compare`` flag), its arms, and the names of its training runs and evaluations.
 
-:mod:`drivelog.train.compare` runs a comparison, :mod:`drivelog.train.report` writes its report; both read the
-comparison from here.
+:mod:`drivelog.train.evaluation.compare` runs a comparison, :mod:`drivelog.train.evaluation.report` writes its
+report; both read the comparison from here.
 """
 
 from __future__ import annotations
@@ -13,11 +13,10 @@ from dataclasses import dataclass
 from drivelog.errors import ConfigError
 from drivelog.ingest.sim.scenarios import get_scenario
 from drivelog.store.metrics import MAX_EPISODE_TICKS
-
-from .config import ALGOS, PPOConfig
-from .evaluate import held_out_run_seeds
-from .offline.config import BCConfig
-from .run_config import TrainConfig
+from drivelog.train.core.config import ALGOS, PPOConfig
+from drivelog.train.evaluation.evaluate import held_out_run_seeds
+from drivelog.train.offline.config import BCConfig
+from drivelog.train.run_config import TrainConfig
 
 TABLE1_LR = 3e-5
 """The paper's Table 1 learning rate: every comparison's first setting (the sweep adds others)."""

@@ -1,7 +1,8 @@
 """Compare learners: train every arm over the same training seeds, evaluate on the same held-out seeds, report.
 
-Reading order: :class:`~drivelog.train.compare_config.CompareConfig` (each field is a ``drivelog compare`` flag), :func:`plan_jobs`,
-:func:`run_compare` (sweep -> choose the tuned setting -> train and evaluate -> report).
+Reading order: :class:`~drivelog.train.evaluation.compare_config.CompareConfig` (each field is a ``drivelog
+compare`` flag), :func:`plan_jobs`, :func:`run_compare` (sweep -> choose the tuned setting -> train and
+evaluate -> report).
 
 Arms are algorithms (``ppo``, ``lfppo``, ``ppo_gauss``: PPO with Gaussian jumps on LFPPO's schedule and
 scale, which separates "heavy tails" from "any noise"), and the offline arms over ``--dataset``: ``bc``
@@ -27,10 +28,9 @@ from pathlib import Path
 from typing import Any
 
 from drivelog.store.home import Home
-
-from .compare_config import TABLE1_LR, CompareConfig
-from .evaluate import EvalConfig, evaluate, read_rows
-from .sweep import choose_lr
+from drivelog.train.evaluation.compare_config import TABLE1_LR, CompareConfig
+from drivelog.train.evaluation.evaluate import EvalConfig, evaluate, read_rows
+from drivelog.train.evaluation.sweep import choose_lr
 
 Progress = Callable[[str], None]
 
@@ -62,7 +62,7 @@ def plan_jobs(config: CompareConfig, lrs: Sequence[float], seeds: Sequence[int])
 
 
 def final_checkpoint(home: Home, config: CompareConfig, job: Job) -> Path:
-    from .checkpoints import checkpoint_path
+    from drivelog.train.checkpoints import checkpoint_path
 
     done = config.bc_epochs if job.algo == "bc" else config.iterations
     return checkpoint_path(home, config.run_name(job.algo, job.seed, job.lr), done)
@@ -70,7 +70,7 @@ def final_checkpoint(home: Home, config: CompareConfig, job: Job) -> Path:
 
 def _clone(home: Home, config: CompareConfig, seed: int, progress: Progress) -> Path:
     """The bc arm's checkpoint of ``seed``, trained unless it exists."""
-    from .offline.bc import train_bc
+    from drivelog.train.offline.bc import train_bc
 
     final = final_checkpoint(home, config, Job("bc", seed, TABLE1_LR))
     if not final.is_file():
@@ -83,8 +83,8 @@ def _clone(home: Home, config: CompareConfig, seed: int, progress: Progress) -> 
 
 def run_job(home: Home, config: CompareConfig, job: Job, *, indexer: Any, progress: Progress) -> bool:
     """Train (or resume, or skip) one run, then evaluate it unless its evaluation exists; True when trained."""
-    from .checkpoints import latest_checkpoint
-    from .trainer import Trainer
+    from drivelog.train.checkpoints import latest_checkpoint
+    from drivelog.train.trainer import Trainer
 
     name = config.run_name(job.algo, job.seed, job.lr)
     final = final_checkpoint(home, config, job)
@@ -130,7 +130,9 @@ def run_compare(home: Home, config: CompareConfig, *, indexer: Any = None,
          else result.skipped).append(config.run_name(job.algo, job.seed, job.lr))
     result.wall_s = time.perf_counter() - started
     if report:
-        from .report import write_report  # matplotlib loads only when a report is written
+        from drivelog.train.evaluation.report import (
+            write_report,  # matplotlib loads only when a report is written
+        )
 
         result.report = write_report(home, config, tuned_lr=result.tuned_lr, compare_wall_s=result.wall_s)
     return result

@@ -28,9 +28,8 @@ from drivelog.ingest.sim.session import SessionConfig, Tick
 from drivelog.ingest.sim.shaping import OBS_DIM
 from drivelog.store.codec import Ego
 from drivelog.store.home import Home
-
-from .policy_driver import PolicyDriver, hidden_of, model_from_state
-from .ppo import Batch
+from drivelog.train.core.policy_driver import PolicyDriver, hidden_of, model_from_state
+from drivelog.train.core.ppo import Batch
 
 
 @dataclass(frozen=True, kw_only=True)

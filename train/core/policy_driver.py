@@ -1,4 +1,4 @@
-"""The ``policy`` driver: an :class:`~drivelog.train.policy.ActorCritic` choosing the ego's actions.
+"""The ``policy`` driver: an :class:`~drivelog.train.core.policy.ActorCritic` choosing the ego's actions.
 
 Two modes. ``greedy`` (the default of ``policy:<checkpoint>`` in ``drivelog record`` and for evaluation): the
 most probable action, deterministic; its behaviour log-prob is logged as 0.0 because a deterministic policy
@@ -9,7 +9,7 @@ behaviour log-prob is log pi(a|s). Training rollouts sample. Both log the critic
 ``policy_version`` (the number of PPO updates behind the weights).
 
 The driver's ``name`` is "policy" and its ``version`` the first 12 hex digits of the weights'
-:func:`~drivelog.train.policy.state_hash`, so a recorded run names the exact weights that drove it.
+:func:`~drivelog.train.core.policy.state_hash`, so a recorded run names the exact weights that drove it.
 """
 
 from __future__ import annotations
@@ -28,9 +28,8 @@ from drivelog.errors import FormatError, NotFoundError
 from drivelog.ingest.sim.drivers import Decision
 from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM
 from drivelog.store.codec import Ego
-
-from .policy import ActorCritic, load_checkpoint, state_hash
-from .session_hints import policy_session
+from drivelog.train.core.policy import ActorCritic, load_checkpoint, state_hash
+from drivelog.train.core.session_hints import policy_session
 
 Mode = Literal["greedy", "sample"]
 VERSION_DIGITS = 12
@@ -134,7 +133,7 @@ def resolve_policy(path: str | os.PathLike[str]) -> Path:
     given = Path(path)
     if given.exists() or str(path) not in BUNDLED_POLICIES:
         return given
-    return Path(__file__).parent / "policies" / BUNDLED_POLICIES[str(path)]
+    return Path(__file__).parents[1] / "policies" / BUNDLED_POLICIES[str(path)]
 
 
 def load_policy_driver(path: str | os.PathLike[str], *, mode: Mode = "greedy",

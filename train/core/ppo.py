@@ -31,10 +31,9 @@ import numpy as np
 import torch
 
 from drivelog.errors import ConfigError, FormatError, TrainError
-
-from .config import ALGOS, LevyConfig, PPOConfig
-from .levy import gaussian_steps, mantegna_steps
-from .policy import ActorCritic
+from drivelog.train.core.config import ALGOS, LevyConfig, PPOConfig
+from drivelog.train.core.levy import gaussian_steps, mantegna_steps
+from drivelog.train.core.policy import ActorCritic
 
 _SHUFFLE_STREAM = 0
 _NOISE_STREAM = 1

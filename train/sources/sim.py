@@ -1,17 +1,8 @@
-"""Sources: where the learner's batches come from, behind one interface.
+"""The ``sim`` source: rollouts recorded from SUMO with the current weights, in the learner's process or in
+worker processes (the :class:`~drivelog.train.sources.source.Source` interface).
 
-The learner calls ``source.next_batch(policy)`` once per iteration with the weights that should act (a
-:class:`~drivelog.train.rollout.PolicySnapshot`) and gets a :class:`~drivelog.train.rollout.Rollout`: a PPO
-:class:`~drivelog.train.ppo.Batch` plus the episodes it came from and the runs that recorded them. A source
-owns its position (the sim source its iteration counter, a Kafka source its consumer offsets, a replay source
-its place in the recording), so a resumed trainer builds its source at the position it stopped.
-
-``sim`` (:class:`SimSource`) records rollouts in the learner's process (``envs=1``) or in ``envs`` worker
-processes (libsumo allows one simulation per process; workers are spawned, not forked, because torch and
-fork do not mix). ``kafka`` (:class:`~drivelog.train.kafka_source.KafkaSource`: actor processes over Kafka)
-and ``replay:<run>`` (:class:`~drivelog.train.replay_source.ReplaySource`: a recording, such as the stream a
-Kafka learner consumed) batch whole episodes from a stream of ticks (``drivelog.train.assembler``); all three
-come from :func:`make_source`.
+libsumo allows one simulation per process, so ``envs`` > 1 runs each env's rollout in its own worker process;
+workers are spawned, not forked, because torch and fork do not mix.
 """
 
 from __future__ import annotations
@@ -22,32 +13,25 @@ from collections.abc import Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from types import TracebackType
-from typing import TYPE_CHECKING, Protocol, Self
+from typing import Self
 
 import torch
 
-from drivelog.errors import TrainError, UsageError
-
-from .ppo import derive_seed
-from .rollout import PolicySnapshot, Rollout, RolloutPart, RolloutTask, run_rollout, to_batch
-from .run_config import SimConfig, StreamConfig, check_source_spec
-from .seeds import rollout_run_seed
-
-if TYPE_CHECKING:
-    from drivelog.ingest.kafka.client import KafkaConfig
+from drivelog.errors import TrainError
+from drivelog.train.core.ppo import derive_seed
+from drivelog.train.run_config import SimConfig
+from drivelog.train.seeds import rollout_run_seed
+from drivelog.train.sources.rollout import (
+    PolicySnapshot,
+    Rollout,
+    RolloutPart,
+    RolloutTask,
+    run_rollout,
+    to_batch,
+)
 
 _SAMPLE_STREAM = 2
 """``derive_seed`` stream of the rollouts' action sampling (0 and 1 are the learner's shuffle and noise)."""
-
-
-class Source(Protocol):
-    """Batches for the learner. ``next_batch`` blocks until one is ready; ``close`` releases workers."""
-
-    name: str
-
-    def next_batch(self, policy: PolicySnapshot) -> Rollout: ...
-
-    def close(self) -> None: ...
 
 
 class SimSource:
@@ -108,26 +92,3 @@ def _assemble(parts: Sequence[RolloutPart], wall_s: float) -> Rollout:
     return Rollout(batch=to_batch(parts), episodes=[e for p in parts for e in p.episodes],
                    run_ids=[p.run_id for p in parts], run_paths=[p.path for p in parts if p.path is not None],
                    ticks=sum(p.ticks for p in parts), wall_s=wall_s)
-
-
-def make_source(spec: str, sim: SimConfig, *, start_iteration: int = 0, stream: StreamConfig | None = None,
-                kafka: KafkaConfig | None = None) -> Source:
-    """The source a ``--source`` value names, positioned at ``start_iteration``.
-
-    ``kafka`` and ``replay:<run>`` take ``stream`` (default: built from ``sim`` with the default lag limit and
-    no pacing); ``kafka`` needs the cluster (``kafka``), else a UsageError naming ``--kafka``.
-    """
-    check_source_spec(spec)
-    if spec == "sim":
-        return SimSource(sim, start_iteration=start_iteration)
-    stream = stream or StreamConfig(home=sim.home, train_run=sim.train_run, episodes=sim.episodes)
-    if spec == "kafka":
-        if kafka is None:
-            raise UsageError("--source kafka needs the cluster the actors publish to: give --kafka HOST:PORT",
-                             flag="--kafka")
-        from .kafka_source import KafkaSource
-
-        return KafkaSource(stream, kafka, start_iteration=start_iteration)
-    from .replay_source import ReplaySource
-
-    return ReplaySource(spec, stream, start_iteration=start_iteration)

@@ -34,10 +34,9 @@ from drivelog.ingest.sim.session import SessionConfig
 from drivelog.store.home import Home
 from drivelog.store.metrics import MAX_EPISODE_TICKS, TTC_CLASSES
 from drivelog.store.tables import write_table
-
-from .seeds import EVAL_RUN_SEED_BASE, MAX_RUN_SEED, is_training_run_seed
-from .session_hints import policy_session
-from .stats import Interval, mean_ci, wilson
+from drivelog.train.core.session_hints import policy_session
+from drivelog.train.evaluation.stats import Interval, mean_ci, wilson
+from drivelog.train.seeds import EVAL_RUN_SEED_BASE, MAX_RUN_SEED, is_training_run_seed
 
 TABLE = "evaluations"
 BUILTIN_DRIVERS = drivers.BUILTIN_DRIVERS
@@ -158,7 +157,7 @@ class EvalResult:
 def checkpoint_identity(path: Path) -> dict[str, Any]:
     """train_run, algo, scenario, train seed, iteration, lr and state hash of a checkpoint (NotFound/Format),
     and the session it acts in (``session``: decision ticks and action set, from its training config)."""
-    from .policy import load_checkpoint
+    from drivelog.train.core.policy import load_checkpoint
 
     payload = load_checkpoint(path)
     cfg = payload.get("config", {})
@@ -191,8 +190,7 @@ def evaluate(home: Home, config: EvalConfig, *, indexer: RunIndexer | None = Non
     same id replaces its runs and rows.
     """
     from drivelog.ingest.sim.drivers import Driver, make_driver
-
-    from .policy_driver import load_policy_driver, resolve_policy
+    from drivelog.train.core.policy_driver import load_policy_driver, resolve_policy
 
     started = time.perf_counter()
     home.ensure_writable()

@@ -1,7 +1,7 @@
 """The comparison report's PNG figures (matplotlib, Agg backend): plain data in, one small PNG per figure out.
 
-Every function takes series already queried from the store (see :mod:`drivelog.train.report`) and writes one
-file; none queries anything itself. Figures are 80 dpi so the committed report stays small.
+Every function takes series already queried from the store (see :mod:`drivelog.train.evaluation.report`) and
+writes one file; none queries anything itself. Figures are 80 dpi so the committed report stays small.
 """
 
 from __future__ import annotations

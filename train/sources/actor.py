@@ -1,13 +1,14 @@
 """The Kafka actor: drive with the learner's latest weights and publish every tick for it to learn from.
 
-Loop: wait for weights on ``<prefix>policy`` (:class:`~drivelog.train.policy_bus.PolicyFollower`), then record
-a run of ``episodes_per_run`` episodes through the :class:`~drivelog.ingest.recorder.Recorder` with a
-:class:`~drivelog.ingest.kafka.sink.KafkaRunSink` (and, unless told otherwise, the run's MCAP file), driven by a
-sampling policy driver; repeat. Before every episode the driver takes the newest version of the same learner
-(:class:`FollowingDriver`), so each ego tick's ``policy_version`` and ``behaviour_logprob`` are those of the
-weights that chose its action. A run belongs to one learner: its id is ``<train_run>+<actor_id>-r<k>`` (``+``
-cannot occur in a train run's name, so no learner mistakes another's actors for its own), which is how that
-learner recognises its actors' ticks on the shared ``drivelog.ego`` topic.
+Loop: wait for weights on ``<prefix>policy`` (:class:`~drivelog.train.sources.policy_bus.PolicyFollower`),
+then record a run of ``episodes_per_run`` episodes through the :class:`~drivelog.ingest.recorder.Recorder`
+with a :class:`~drivelog.ingest.kafka.sink.KafkaRunSink` (and, unless told otherwise, the run's MCAP file),
+driven by a sampling policy driver; repeat. Before every episode the driver takes the newest version of the
+same learner (:class:`FollowingDriver`), so each ego tick's ``policy_version`` and ``behaviour_logprob`` are
+those of the weights that chose its action. A run belongs to one learner: its id is
+``<train_run>+<actor_id>-r<k>`` (``+`` cannot occur in a train run's name, so no learner mistakes another's
+actors for its own), which is how that learner recognises its actors' ticks on the shared ``drivelog.ego``
+topic.
 
 Stops (always between runs) when ``episodes`` episodes are done, when the learner it follows publishes its
 ``final`` mark, or after ``until_idle_s`` seconds without a new version; ``stop`` (an Event) ends it too.
@@ -30,12 +31,11 @@ from drivelog.ingest.recorder import Recorder, RunConfig, RunSummary
 from drivelog.ingest.sim.drivers import Decision
 from drivelog.store.codec import Ego
 from drivelog.store.home import Home
-
-from .policy_bus import PolicyFollower, PublishedPolicy, adopt_session
-from .policy_driver import PolicyDriver, hidden_of, model_from_state
-from .ppo import derive_seed
-from .run_config import ActorConfig
-from .seeds import TRAIN_RUN_SEEDS, rollout_run_seed
+from drivelog.train.core.policy_driver import PolicyDriver, hidden_of, model_from_state
+from drivelog.train.core.ppo import derive_seed
+from drivelog.train.run_config import ActorConfig
+from drivelog.train.seeds import TRAIN_RUN_SEEDS, rollout_run_seed
+from drivelog.train.sources.policy_bus import PolicyFollower, PublishedPolicy, adopt_session
 
 _SAMPLE_STREAM = 2
 """``derive_seed`` stream of the actor's action sampling (as for the sim source)."""

@@ -2,7 +2,8 @@
 
 A checkpoint's actions and rewards mean what they meant in training: its decision interval, action set, stall
 rule and reward weights. :func:`policy_session` reads them back, for the policy driver's ``session_hints``
-(:mod:`drivelog.train.policy_driver`) and for evaluation's identity columns (:mod:`drivelog.train.evaluate`).
+(:mod:`drivelog.train.core.policy_driver`) and for evaluation's identity columns
+(:mod:`drivelog.train.evaluation.evaluate`).
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 Input is ``(run id, ego record)`` in consumption order: the ticks of several actor runs interleaved, each
 episode's ticks in step order (Kafka keys keep an episode on one partition; a recording is in order anyway).
-:class:`EpisodeBatcher` keeps one :class:`~drivelog.train.rollout.TransitionCollector` per open
+:class:`EpisodeBatcher` keeps one :class:`~drivelog.train.sources.rollout.TransitionCollector` per open
 ``(run, episode)``, so step k's obs/action/log-prob/value pairs with step k + 1's reward/terminated/truncated
 exactly as for the sim source. An episode is finished by its terminal tick (``terminated`` or ``truncated``);
 a batch is the **first** ``episodes`` finished episodes that pass the checks below, in the order they
@@ -35,9 +35,15 @@ import numpy as np
 
 from drivelog.errors import TrainError
 from drivelog.store.codec import Ego
-
-from .policy_driver import PolicyDriver, hidden_of, model_from_state
-from .rollout import EpisodeStats, PolicySnapshot, Rollout, RolloutPart, TransitionCollector, to_batch
+from drivelog.train.core.policy_driver import PolicyDriver, hidden_of, model_from_state
+from drivelog.train.sources.rollout import (
+    EpisodeStats,
+    PolicySnapshot,
+    Rollout,
+    RolloutPart,
+    TransitionCollector,
+    to_batch,
+)
 
 _SUCCESS_MARGIN_M = 3.0
 """The session's arrival rule: within max(3 m, two ticks of travel) of the route's end is success."""

@@ -1,8 +1,8 @@
 """The paper's protocol as a budget: :class:`ProtocolConfig` (each field a ``drivelog compare`` flag), the
 paper's figures, and the reference driver every table compares against.
 
-:mod:`drivelog.train.protocol` runs it, :mod:`drivelog.train.paper_report` and
-:mod:`drivelog.train.paper_summary` report it; all three read the protocol from here.
+:mod:`drivelog.train.evaluation.protocol` runs it, :mod:`drivelog.train.evaluation.paper_report` and
+:mod:`drivelog.train.evaluation.paper_summary` report it; all three read the protocol from here.
 """
 
 from __future__ import annotations
@@ -11,8 +11,7 @@ from dataclasses import dataclass
 
 from drivelog.errors import ConfigError
 from drivelog.ingest.sim.scenarios import get_scenario
-
-from .compare_config import CompareConfig
+from drivelog.train.evaluation.compare_config import CompareConfig
 
 PROTOCOLS = ("paper",)
 """Named protocols of ``drivelog compare --protocol``."""

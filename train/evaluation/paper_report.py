@@ -2,12 +2,13 @@
 
 ``<home>/reports/<label>/report.md`` per scenario, with per setting ``<tag>-table2.csv``, ``<tag>-table3.csv``,
 ``<tag>-table4.csv``, ``<tag>-stats.csv`` (long format: one row per table, metric and arm; :data:`FIELDS`) and
-the five PNG figures of :func:`drivelog.train.report.figures`. Every number is SQL over the store (views
-``train_iterations``, ``evaluations``, ``episodes``, ``ego``), as in :mod:`drivelog.train.report`.
+the five PNG figures of :func:`drivelog.train.evaluation.report.figures`. Every number is SQL over the store
+(views ``train_iterations``, ``evaluations``, ``episodes``, ``ego``), as in
+:mod:`drivelog.train.evaluation.report`.
 
 Reading order: :func:`write_paper_report`, :func:`gather` (rows by arm, SUMO's driver as the arm ``sumo``), one
 ``table*_rows`` per table, :func:`comparisons` and :func:`conclusion` (the statistics and the sentences they
-yield; :mod:`drivelog.train.stats`), :func:`markdown`.
+yield; :mod:`drivelog.train.evaluation.stats`), :func:`markdown`.
 """
 
 from __future__ import annotations
@@ -27,11 +28,10 @@ import numpy as np
 from drivelog.store.home import Home
 from drivelog.store.metrics import TTC_CLASSES
 from drivelog.store.query import Store, open_store
-
-from .compare_config import CompareConfig
-from .protocol_config import REFERENCE, ProtocolConfig, reference_eval_id
-from .report import arms_of, eval_ids, figures, query, run_names, settings
-from .stats import (
+from drivelog.train.evaluation.compare_config import CompareConfig
+from drivelog.train.evaluation.protocol_config import REFERENCE, ProtocolConfig, reference_eval_id
+from drivelog.train.evaluation.report import arms_of, eval_ids, figures, query, run_names, settings
+from drivelog.train.evaluation.stats import (
     Difference,
     Interval,
     bootstrap_ci,
