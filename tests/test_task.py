@@ -14,11 +14,11 @@ import torch
 from gymnasium.utils.env_checker import check_env
 
 from drivelog.errors import ConfigError, FormatError
-from drivelog.ingest.drivers import make_driver
 from drivelog.ingest.recorder import Recorder, RunConfig
-from drivelog.ingest.scenarios import EGO_ID
-from drivelog.ingest.session import SPEED_MODE_ASSISTED, SPEED_MODE_CONTROLLED, Session, SessionConfig
-from drivelog.ingest.shaping import (
+from drivelog.ingest.sim.drivers import make_driver
+from drivelog.ingest.sim.scenarios import EGO_ID
+from drivelog.ingest.sim.session import SPEED_MODE_ASSISTED, SPEED_MODE_CONTROLLED, Session, SessionConfig
+from drivelog.ingest.sim.shaping import (
     ACCEL_ACTIONS,
     OBS_DIM,
     OBS_FIELDS,
@@ -34,10 +34,10 @@ from drivelog.store.channels import Channel
 from drivelog.store.home import Home
 from drivelog.store.mcap_io import RunFile
 from drivelog.train import registration
+from drivelog.train.core.ppo import compute_gae
 from drivelog.train.env import DriveEnv, EnvConfig
-from drivelog.train.ppo import compute_gae
-from drivelog.train.rollout import TransitionCollector
 from drivelog.train.run_config import TrainConfig, assist_at
+from drivelog.train.sources.rollout import TransitionCollector
 from drivelog.train.trainer import Trainer
 
 from .support import SHARED_NETWORKS
@@ -156,7 +156,7 @@ def test_assisted_training_episodes_let_sumo_enforce_lights(monkeypatch: pytest.
 
 
 def test_the_curriculum_never_applies_during_evaluation(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
-    from drivelog.train.evaluate import EvalConfig, evaluate
+    from drivelog.train.evaluation.evaluate import EvalConfig, evaluate
     from drivelog.train.run_config import TrainConfig
     from drivelog.train.trainer import Trainer
 
@@ -189,7 +189,7 @@ def test_envs_by_id_pass_the_checker() -> None:
 def test_the_shipped_policy_drives_by_name(tmp_path: Path) -> None:
     import json
 
-    from drivelog.train.policy_driver import load_policy_driver, resolve_policy
+    from drivelog.train.core.policy_driver import load_policy_driver, resolve_policy
 
     path = resolve_policy("urban-ppo")
     assert path.is_file() and path.parent.name == "policies"

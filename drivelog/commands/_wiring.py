@@ -8,12 +8,12 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
 
-from drivelog.ingest.drivers import PolicyLoader
+from drivelog.ingest.sim.drivers import PolicyLoader
 
 
 def policy_loader() -> PolicyLoader:
     """The ``policy:<checkpoint>`` loader from ``drivelog.train``."""
-    from drivelog.train.policy_driver import load_policy_driver
+    from drivelog.train.core.policy_driver import load_policy_driver
 
     return load_policy_driver
 

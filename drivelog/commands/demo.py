@@ -35,8 +35,8 @@ def run(args: argparse.Namespace) -> int:
     from drivelog.commands._wiring import episode_line, progress
     from drivelog.commands.index import demo_index_and_query
     from drivelog.commands.view import demo_view
-    from drivelog.ingest.drivers import make_driver
     from drivelog.ingest.recorder import Recorder, RunConfig
+    from drivelog.ingest.sim.drivers import make_driver
     from drivelog.store.home import Home
     from drivelog.store.indexer import index_runs
 
@@ -75,7 +75,7 @@ def _train(home: object, args: argparse.Namespace, indexer: object) -> object:
 
 
 def _evaluate(home: object, checkpoint: object, scenario: str) -> None:
-    from drivelog.train.evaluate import demo_eval
+    from drivelog.train.evaluation.evaluate import demo_eval
 
     lines = demo_eval(home, checkpoint, scenario)  # type: ignore[arg-type]
     _show([f"4. {line}" if i == 0 else f"   {line}" for i, line in enumerate(lines)])

@@ -1,0 +1,117 @@
+"""Ego drivers: who chooses the ego's action each tick.
+
+``idm`` and ``sumo``: SUMO drives the ego itself (no actions), with the Intelligent Driver Model (``idm``) or
+Krauss, SUMO's default and the background traffic's model (``sumo``), for car following and LC2013 for lane
+changes. ``random``: uniform random actions through the same interface a policy uses. ``policy:<checkpoint>``: a trained policy; the loader is provided by a
+higher layer (``drivelog.train``) through :class:`PolicyLoader`, since ``ingest`` must not import ``train``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from drivelog.errors import UsageError
+from drivelog.ingest.sim.shaping import N_ACTIONS
+from drivelog.store.codec import Ego
+
+
+@dataclass(frozen=True, slots=True)
+class Decision:
+    """A driver's choice at one tick: the action index and, for policies, its log-prob, value and version."""
+
+    action: int
+    logprob: float = math.nan
+    value: float = math.nan
+    policy_version: int = -1
+
+
+class Driver(Protocol):
+    """Chooses actions for the ego. ``controls`` False means SUMO drives and :meth:`act` is never called."""
+
+    name: str
+    version: str
+    controls: bool
+    session_hints: dict[str, object]
+    """Session settings the driver's actions assume (a policy's decision interval and action set); a
+    recorder applies them unless told otherwise. Empty for drivers that work under any."""
+
+    def reset(self, episode_seed: int) -> None: ...
+
+    def act(self, ego: Ego) -> Decision: ...
+
+
+class SumoDriver:
+    """SUMO drives the ego with its own models: Krauss car following (SUMO's default), LC2013 lane changes.
+    The session gives the ego :attr:`car_follow_model` (``Session.begin_episode``)."""
+
+    name, version, controls = "sumo", "Krauss", False
+    car_follow_model = "Krauss"
+    """SUMO's name of the ego's car-following model (a vType's ``carFollowModel``)."""
+    session_hints: dict[str, object] = {}  # noqa: RUF012 - read-only
+
+    def reset(self, episode_seed: int) -> None:
+        pass
+
+    def act(self, ego: Ego) -> Decision:
+        raise AssertionError(f"{type(self).__name__} does not choose actions")
+
+
+class IdmDriver(SumoDriver):
+    """SUMO drives the ego with the Intelligent Driver Model (``carFollowModel="IDM"``), LC2013 lane changes."""
+
+    name, version = "idm", "IDM"
+    car_follow_model = "IDM"
+
+
+def car_follow_model(driver: Driver) -> str | None:
+    """The car-following model SUMO drives ``driver``'s ego with; None for a driver that chooses actions (the
+    ego keeps SUMO's default, used only where SUMO's safe speed applies: assisted episodes)."""
+    return driver.car_follow_model if isinstance(driver, SumoDriver) else None
+
+
+class RandomDriver:
+    """Uniform random actions, seeded per episode so a run is repeatable."""
+
+    name, version, controls = "random", "1", True
+    session_hints: dict[str, object] = {}  # noqa: RUF012 - read-only
+
+    def __init__(self) -> None:
+        self._rng = np.random.default_rng(0)
+
+    def reset(self, episode_seed: int) -> None:
+        self._rng = np.random.default_rng(episode_seed)
+
+    def act(self, ego: Ego) -> Decision:
+        return Decision(int(self._rng.integers(N_ACTIONS)), logprob=-math.log(N_ACTIONS))
+
+
+PolicyLoader = Callable[[Path], Driver]
+"""Builds a driver from a checkpoint path (filled by ``drivelog.train``)."""
+
+BUILTIN_DRIVERS = ("idm", "sumo", "random")
+"""Drivers that need no checkpoint."""
+DRIVER_SPECS = (*BUILTIN_DRIVERS, "policy:<checkpoint.pt>")
+
+
+def make_driver(spec: str, policy_loader: PolicyLoader | None = None) -> Driver:
+    """A driver from its command-line spec: ``idm``, ``sumo``, ``random`` or ``policy:<path>``."""
+    if spec == "idm":
+        return IdmDriver()
+    if spec == "sumo":
+        return SumoDriver()
+    if spec == "random":
+        return RandomDriver()
+    if spec.startswith("policy:"):
+        path = Path(spec.removeprefix("policy:"))
+        if not str(path):
+            raise UsageError("policy driver needs a checkpoint: policy:<path.pt>", flag="--driver")
+        if policy_loader is None:
+            raise UsageError("policy drivers need drivelog.train, which is not wired here", flag="--driver")
+        return policy_loader(path)
+    raise UsageError(f"unknown driver {spec!r}; choose one of: {', '.join(DRIVER_SPECS)}", flag="--driver")

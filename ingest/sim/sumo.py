@@ -1,0 +1,185 @@
+"""The libsumo adapter: the only module that imports libsumo. One simulation per process (libsumo's rule).
+
+Speaks SUMO's units at the edge (seconds, metres, m/s, degrees) and returns plain Python/numpy values.
+"""
+
+from __future__ import annotations
+
+import shutil
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+from drivelog.errors import SimulationError
+from drivelog.ingest.sim.capture import (
+    CaptureSpec,
+    Collision,
+    CompiledCapture,
+    TickState,
+    capture_python,
+    compiled_module,
+)
+
+__all__ = ["CaptureSpec", "Collision", "SumoSim", "TickState", "sumo_binary", "sumo_tool", "sumo_version"]
+
+_ACTIVE: SumoSim | None = None
+
+
+def sumo_binary() -> str:
+    """Path of the ``sumo`` binary shipped by the ``eclipse-sumo`` wheel (for command lines and provenance)."""
+    import sumo
+
+    candidate = Path(sumo.SUMO_HOME) / "bin" / "sumo"
+    return str(candidate) if candidate.exists() else (shutil.which("sumo") or "sumo")
+
+
+def sumo_tool(name: str) -> str:
+    """Path of a SUMO command-line tool (``netgenerate``, ``netconvert``) from the ``eclipse-sumo`` wheel."""
+    import sumo
+
+    candidate = Path(sumo.SUMO_HOME) / "bin" / name
+    found = str(candidate) if candidate.exists() else shutil.which(name)
+    if not found:
+        raise SimulationError(f"SUMO tool {name!r} not found; install eclipse-sumo (pip install eclipse-sumo)")
+    return found
+
+
+def sumo_version() -> str:
+    from importlib import metadata
+
+    return metadata.version("libsumo")
+
+
+class SumoSim:
+    """A libsumo simulation. Context manager; only one may be open per process."""
+
+    def __init__(self) -> None:
+        import libsumo
+
+        self._t = libsumo
+        self._open = False
+        self._step_nogil = _nogil_step(libsumo)
+
+    def __enter__(self) -> SumoSim:
+        global _ACTIVE
+        if _ACTIVE is not None:
+            raise SimulationError("libsumo allows one simulation per process; close the other session first")
+        _ACTIVE = self
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+    def close(self) -> None:
+        global _ACTIVE
+        if self._open:
+            try:
+                self._t.close()
+            except Exception:  # noqa: BLE001 - closing a broken simulation must not mask the original error
+                pass
+            self._open = False
+        if _ACTIVE is self:
+            _ACTIVE = None
+
+    def load(self, args: Sequence[str]) -> None:
+        """(Re)start the simulation with SUMO options ``args`` (no binary name)."""
+        with _translated("start"):
+            if self._open:
+                self._t.load(list(args))
+            else:
+                self._t.start([sumo_binary(), *args])
+                self._open = True
+
+    @property
+    def t(self) -> Any:
+        """The raw libsumo module, for :mod:`drivelog.ingest` modules that need a call not wrapped here."""
+        return self._t
+
+    def step(self) -> None:
+        """One tick. Releases the GIL while SUMO computes when the ``_sumostep`` extension is built, so another
+        thread (the recorder's writer) runs meanwhile; libsumo must not be called from that thread."""
+        if self._step_nogil is not None:
+            try:
+                self._step_nogil(0.0)
+            except RuntimeError as exc:
+                raise SimulationError(f"SUMO simulationStep failed: {exc}") from exc
+            return
+        with _translated("simulationStep"):
+            self._t.simulationStep()
+
+    @property
+    def releases_gil(self) -> bool:
+        """Whether :meth:`step` lets other Python threads run while SUMO computes."""
+        return self._step_nogil is not None
+
+    def time_s(self) -> float:
+        return float(self._t.simulation.getTime())
+
+    def vehicle_ids(self) -> list[str]:
+        return list(self._t.vehicle.getIDList())
+
+    def capture(self, spec: CaptureSpec) -> Callable[[], TickState]:
+        """A function that returns the current tick's :class:`TickState` for ``spec`` (one episode's): the
+        compiled capture (one C++ call, the GIL released) when :attr:`captures_compiled`, else libsumo's
+        Python getters; both give the same values bit for bit (tests/test_capture.py)."""
+        module = _capture_module(self._t)
+        if module is not None:
+            fast = CompiledCapture(module, spec)
+
+            def run() -> TickState:
+                try:
+                    return fast()
+                except RuntimeError as exc:
+                    raise SimulationError(f"SUMO state capture failed: {exc}") from exc
+            return run
+        t = self._t
+
+        def run_python() -> TickState:
+            with _translated("state capture"):
+                return capture_python(t, spec)
+        return run_python
+
+    @property
+    def captures_compiled(self) -> bool:
+        """Whether :meth:`capture` runs the compiled ``_capture`` extension."""
+        return _capture_module(self._t) is not None
+
+    def tls_ids(self) -> list[str]:
+        return list(self._t.trafficlight.getIDList())
+
+
+def _nogil_step(libsumo: Any) -> Callable[[float], None] | None:
+    """``_sumostep.step`` bound to the loaded libsumo, or None when the extension is missing or does not fit.
+
+    It calls ``libsumo::Simulation::step`` as libsumo's ``simulationStep`` does, without the Python-side step
+    listeners and tracing that drivelog never installs."""
+    try:
+        from drivelog.ingest import _sumostep  # type: ignore[attr-defined]
+    except ImportError:
+        return None
+    try:
+        found = _sumostep.bind(libsumo._libsumo.__file__)
+    except (AttributeError, OSError):
+        return None
+    return _sumostep.step if found else None
+
+
+def _capture_module(libsumo: Any) -> Any | None:
+    """The bound ``_capture`` extension, or None for libsumo's Python getters (tests replace this function to
+    run the fallback)."""
+    return compiled_module(libsumo)
+
+
+@contextmanager
+def _translated(what: str) -> Iterator[None]:
+    import libsumo
+
+    try:
+        yield
+    except libsumo.TraCIException as exc:
+        raise SimulationError(f"SUMO {what} failed: {exc}") from exc
+    except libsumo.FatalTraCIError as exc:  # type: ignore[attr-defined]
+        raise SimulationError(f"SUMO {what} failed: {exc}") from exc

@@ -1,0 +1,91 @@
+"""The paper's protocol as a comparison: ``drivelog compare --protocol paper``.
+
+Sensors 2025, 25(6):1941 trains each arm in **10 independent runs x 100 episodes of at most 2,000 steps**, in an
+urban and a suburban town. :class:`~drivelog.train.evaluation.protocol_config.ProtocolConfig` is that budget
+(each field a ``drivelog compare`` flag: ``--runs``, ``--episodes-per-run``, ``--eval-episodes``,
+``--max-steps``); :meth:`~drivelog.train.evaluation.protocol_config.ProtocolConfig.compare_config` turns it
+into one :class:`~drivelog.train.evaluation.compare_config.CompareConfig` per scenario, so the training, the
+shared training seeds 1..runs, the held-out episodes and the resumption are compare's own. A run's 100
+episodes are ``iterations x episodes_per_iteration``
+(:func:`~drivelog.train.evaluation.protocol_config.split_episodes`: 10 x 10), so the budget is exact and only
+TrainConfig fields change. Every run's final policy is evaluated greedily on the same ``eval_episodes``
+held-out episodes, and SUMO's own driver (``eval --driver sumo``, Krauss) drives them too
+(:func:`run_reference`): its figures stand in every table of the report
+(:mod:`drivelog.train.evaluation.paper_report`).
+
+Resumable at run granularity: a run whose final checkpoint exists is not trained again (a cut-short one resumes
+from its latest checkpoint), an evaluation or reference whose rows exist is not driven again.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from drivelog.store.home import Home
+from drivelog.train.evaluation.compare import CompareResult, run_compare
+from drivelog.train.evaluation.compare_config import CompareConfig
+from drivelog.train.evaluation.evaluate import EvalConfig, evaluate, read_rows
+from drivelog.train.evaluation.protocol_config import REFERENCE, ProtocolConfig, reference_eval_id
+
+Progress = Callable[[str], None]
+
+
+def run_reference(home: Home, config: CompareConfig, *, indexer: Any = None,
+                  progress: Progress = lambda line: None) -> bool:
+    """Drive the held-out episodes with SUMO's driver unless its rows exist; True when it drove them."""
+    eval_id = reference_eval_id(config)
+    if read_rows(home, eval_id):
+        return False
+    result = evaluate(home, EvalConfig(driver=REFERENCE, scenario=config.scenario, episodes=config.episodes,
+                                       seed_base=config.seed_base, max_steps=config.eval_max_steps,
+                                       eval_id=eval_id, group=f"{config.label}/{REFERENCE}"), indexer=indexer)
+    progress(f"evaluated SUMO's driver: success {result.summary.success.fmt(pct=True)} on {config.episodes} "
+             f"held-out {config.scenario} episodes in {result.wall_s:.0f} s")
+    return True
+
+
+@dataclass
+class ProtocolResult:
+    """One scenario of the protocol: compare's result, whether the reference was driven, the report."""
+
+    scenario: str
+    compare: CompareResult
+    reference_driven: bool
+    report: Path | None = None
+
+
+@dataclass
+class ProtocolRun:
+    """Every scenario's result, the cross-scenario summary (two or more scenarios) and the wall time (s)."""
+
+    results: list[ProtocolResult] = field(default_factory=list)
+    summary: Path | None = None
+    wall_s: float = 0.0
+
+
+def run_protocol(home: Home, protocol: ProtocolConfig, *, indexer: Any = None,
+                 progress: Progress = lambda line: None, report: bool = True) -> ProtocolRun:
+    """Every scenario in turn: SUMO's driver on the held-out episodes, then compare's runs, then the report."""
+    from drivelog.train.evaluation.paper_report import write_paper_report
+
+    started = time.perf_counter()
+    home.ensure_writable()
+    out = ProtocolRun()
+    for scenario in protocol.scenarios:
+        config = protocol.compare_config(scenario)
+        progress(f"protocol paper, {scenario}: {config.label}")
+        driven = run_reference(home, config, indexer=indexer, progress=progress)
+        result = run_compare(home, config, indexer=indexer, progress=progress, report=False)
+        path = (write_paper_report(home, protocol, config, tuned_lr=result.tuned_lr, compare_wall_s=result.wall_s)
+                if report else None)
+        out.results.append(ProtocolResult(scenario, result, driven, path))
+    if report:
+        from drivelog.train.evaluation.paper_summary import write_summary
+
+        out.summary = write_summary(home, protocol)
+    out.wall_s = time.perf_counter() - started
+    return out
