@@ -7,7 +7,7 @@ drivelog falls back to libsumo's Python API (same bytes, slower).
 * ``drivelog.ingest._sumostep`` (ingest/_sumostep.cpp): libsumo's simulation step with the GIL released, so the
   recorder's writer thread runs while SUMO computes (recording about 20% slower without it).
 * ``drivelog.ingest._capture`` (ingest/_capture.cpp): one tick's state (every vehicle's columns, the ego's
-  leader, lights, lane and route values) in one call with the GIL released (``drivelog.ingest.capture``).
+  leader, lights, lane and route values) in one call with the GIL released (``drivelog.ingest.sim.capture``).
 """
 
 from setuptools import Extension, setup

@@ -16,6 +16,7 @@ names; ticks are :data:`~drivelog.store.channels.TICK_S` = 0.05 s apart.
 
 from __future__ import annotations
 
+import enum
 import math
 from dataclasses import asdict, dataclass
 
@@ -32,8 +33,30 @@ MAX_EPISODE_TICKS = 2000
 """Ticks an episode may last before it times out (100 s at 20 Hz)."""
 NEAR_MISS_S = (0.5, 5.0)
 SAFE_S = 10.0
-OUTCOMES = ("success", "collision", "timeout", "red_light", "stalled")
-TTC_CLASSES = ("collision", "critical", "near_miss", "moderate", "safe")
+
+
+class Outcome(enum.StrEnum):
+    """How an episode ended (the ``outcome`` column; a str, so it compares, encodes and stores as its value)."""
+
+    SUCCESS = "success"
+    COLLISION = "collision"
+    TIMEOUT = "timeout"
+    RED_LIGHT = "red_light"
+    STALLED = "stalled"
+
+
+class TtcClass(enum.StrEnum):
+    """An episode's TTC class from its minimum TTC (the paper's Table 4 rows)."""
+
+    COLLISION = "collision"
+    CRITICAL = "critical"
+    NEAR_MISS = "near_miss"
+    MODERATE = "moderate"
+    SAFE = "safe"
+
+
+OUTCOMES: tuple[str, ...] = tuple(Outcome)
+TTC_CLASSES: tuple[str, ...] = tuple(TtcClass)
 
 
 def ttc_s(gap_m: float, speed_mps: float, leader_speed_mps: float) -> float:
@@ -85,18 +108,18 @@ def emergency_brake_count(accel_mps2: np.ndarray) -> int:
 def ttc_class(min_ttc_s: float, collided: bool) -> str:
     """The episode's TTC class from its minimum TTC (0 at a collision)."""
     if collided or min_ttc_s <= 0.0:
-        return "collision"
+        return TtcClass.COLLISION
     if min_ttc_s < NEAR_MISS_S[0]:
-        return "critical"
+        return TtcClass.CRITICAL
     if min_ttc_s <= NEAR_MISS_S[1]:
-        return "near_miss"
+        return TtcClass.NEAR_MISS
     if min_ttc_s <= SAFE_S:
-        return "moderate"
-    return "safe"
+        return TtcClass.MODERATE
+    return TtcClass.SAFE
 
 
 def is_success(outcome: str) -> bool:
-    return outcome == "success"
+    return outcome == Outcome.SUCCESS
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -139,7 +162,7 @@ def summarize_episode(*, outcome: str, accel_mps2: np.ndarray, ttc: np.ndarray, 
     if outcome not in OUTCOMES:
         raise ValueError(f"unknown outcome {outcome!r}")
     steps = len(accel_mps2)
-    collided = bool(np.any(collision)) or outcome == "collision"
+    collided = bool(np.any(collision)) or outcome == Outcome.COLLISION
     ttc = np.where(np.asarray(collision, dtype=bool), 0.0, np.asarray(ttc, dtype=float))
     min_ttc = 0.0 if collided else (float(np.min(ttc)) if steps else math.inf)
     abs_jerk = np.abs(jerk_array(accel_mps2))

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
+import pyarrow as pa
 import pytest
 
 from drivelog.store import metrics
@@ -93,3 +95,13 @@ def test_success_requires_success_outcome() -> None:
         distance_m=np.arange(3.0), route_progress=np.array([0, 0.5, 1.0]), reward=np.zeros(3),
         collision=np.zeros(3, bool), red_light=np.zeros(3, bool))
     assert m.success and m.ttc_class == "safe" and m.to_dict()["min_ttc_s"] is None
+
+
+def test_outcomes_and_ttc_classes_are_enums_that_store_as_their_names() -> None:
+    """Producers return the enum members; the columns, JSON and Parquet hold the plain names, as before."""
+    assert metrics.OUTCOMES == ("success", "collision", "timeout", "red_light", "stalled")
+    assert metrics.TTC_CLASSES == ("collision", "critical", "near_miss", "moderate", "safe")
+    assert metrics.ttc_class(0.3, False) is metrics.TtcClass.CRITICAL and metrics.ttc_class(7.0, False) == "moderate"
+    assert metrics.is_success(metrics.Outcome.SUCCESS) and metrics.is_success("success")
+    assert json.dumps([metrics.Outcome.RED_LIGHT]) == '["red_light"]'
+    assert pa.array([metrics.Outcome.TIMEOUT]).to_pylist() == ["timeout"]

@@ -30,6 +30,7 @@ from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM
 from drivelog.store.home import Home
 from drivelog.train import iterations
 from drivelog.train.checkpoints import checkpoint_path
+from drivelog.train.core.config import Algo
 from drivelog.train.core.policy import ActorCritic, load_checkpoint, save_checkpoint, state_hash
 from drivelog.train.core.policy_driver import VERSION_DIGITS
 from drivelog.train.core.ppo import PPO, derive_seed, make_learner
@@ -180,7 +181,7 @@ class Trainer:
             **{k: float(metrics[k]) for k in ("entropy", "policy_loss", "value_loss", "approx_kl",
                                                "clip_fraction", "grad_norm")},
             "levy_beta": float(metrics["levy_beta"]) if levy else None,
-            "levy_lambda": float(metrics["levy_lambda"]) if cfg.algo == "lfppo" else None,
+            "levy_lambda": float(metrics["levy_lambda"]) if cfg.algo == Algo.LFPPO else None,
             "steps_per_s": rollout.env_steps / wall_s if wall_s > 0 else 0.0,
             "rollout_s": rollout.wall_s, "update_s": update_s, "wall_s": wall_s,
             "rollout_run_ids": list(rollout.run_ids),

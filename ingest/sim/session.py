@@ -34,6 +34,7 @@ from drivelog.ingest.sim.sumo import CaptureSpec, Collision, SumoSim, TickState
 from drivelog.store import metrics
 from drivelog.store.channels import TICK_NS, TICK_S
 from drivelog.store.codec import Actors, Ego, Event, Tls
+from drivelog.store.metrics import Outcome
 
 SPEED_MODE_CONTROLLED = 32
 """Only bit 5 set: no safe-speed, accel/decel-limit, right-of-way or red-light checks (collisions possible)."""
@@ -472,16 +473,16 @@ class Session:
         ep = self._ep
         assert ep is not None
         if collision:
-            return "collision"
+            return Outcome.COLLISION
         if red_light:
-            return "red_light"
+            return Outcome.RED_LIGHT
         if reached:
-            return "success"
+            return Outcome.SUCCESS
         if vanished or ep.stopped_ticks >= self.config.stall_ticks or ep.idle_ticks >= self.config.idle_ticks \
                 or teleporting:
-            return "stalled"
+            return Outcome.STALLED
         if ep.step >= self.config.max_steps - 1:
-            return "timeout"
+            return Outcome.TIMEOUT
         return None
 
     # The record side: no libsumo calls, so it may run on another thread (one at a time, in tick order).
@@ -543,8 +544,8 @@ class Session:
             if not ep.term_names:
                 ep.term_names = tuple(terms)
             ep.term_rows.append(tuple(terms.values()))
-        ego.terminated = outcome not in (None, "timeout")
-        ego.truncated = outcome == "timeout"
+        ego.terminated = outcome not in (None, Outcome.TIMEOUT)
+        ego.truncated = outcome == Outcome.TIMEOUT
         ep.prev_accel, ep.prev_distance_m = ego.accel_mps2, ego.distance_m
         ep.series.append((ego.accel_mps2, ego.ttc_s, ego.speed_mps, ego.distance_m, ego.route_progress, ego.reward,
                           ego.collision, ego.red_light))

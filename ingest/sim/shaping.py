@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivelog.store.codec import Ego
-from drivelog.store.metrics import LEADER_LOOKAHEAD_M
+from drivelog.store.metrics import LEADER_LOOKAHEAD_M, Outcome
 
 
 @dataclass(frozen=True, slots=True)
@@ -285,8 +285,8 @@ class RewardConfig:
         ``red_ahead_m``: distance to the next light when it is red (inf otherwise)."""
         need = speed_mps * speed_mps / (2.0 * max(red_ahead_m, 0.5)) if math.isfinite(red_ahead_m) else 0.0
         over = min(max(need - self.red_margin_mps2, 0.0), 5.0)
-        terminal = {"success": self.success, "collision": self.collision, "red_light": self.red_light,
-                    "stalled": self.stalled}
+        terminal = {Outcome.SUCCESS: self.success, Outcome.COLLISION: self.collision,
+                    Outcome.RED_LIGHT: self.red_light, Outcome.STALLED: self.stalled}
         return {
             "progress": self.progress_per_m * progress_m,
             "time": self.time_per_tick,

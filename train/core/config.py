@@ -9,6 +9,7 @@ validation errors name that flag. Defaults are CleanRL-style PPO settings measur
 
 from __future__ import annotations
 
+import enum
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, fields
@@ -17,8 +18,18 @@ from typing import Literal
 from drivelog.errors import ConfigError
 
 DecayTarget = Literal["scale", "lambda"]
-ALGOS: tuple[str, ...] = ("ppo", "lfppo", "ppo_gauss")
-"""Learners: PPO, LFPPO (Lévy-flight jumps after each update) and ppo_gauss (Gaussian jumps, the ablation)."""
+
+
+class Algo(enum.StrEnum):
+    """Learners: PPO, LFPPO (Lévy-flight jumps after each update) and ppo_gauss (Gaussian jumps, the ablation).
+    A str, so a config's ``algo`` may be given as the plain name."""
+
+    PPO = "ppo"
+    LFPPO = "lfppo"
+    PPO_GAUSS = "ppo_gauss"
+
+
+ALGOS: tuple[str, ...] = tuple(Algo)
 
 MANTEGNA_LAMBDA_MIN = 0.3
 """Smallest Lévy index for which Mantegna (1994) validated his algorithm (0.3 <= lambda <= 1.99)."""

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from drivelog.errors import ConfigError, FormatError, TrainError
-from drivelog.train.core.config import ALGOS, LevyConfig, PPOConfig
+from drivelog.train.core.config import ALGOS, Algo, LevyConfig, PPOConfig
 from drivelog.train.core.levy import gaussian_steps, mantegna_steps
 from drivelog.train.core.policy import ActorCritic
 
@@ -364,9 +364,9 @@ def make_learner(
     algo: str, model: ActorCritic, ppo_cfg: PPOConfig, levy_cfg: LevyConfig | None, seed: int
 ) -> PPO:
     """The learner for ``algo``: "ppo", "lfppo" (Lévy jumps) or "ppo_gauss" (Gaussian jumps, same schedule)."""
-    if algo == "ppo":
+    if algo == Algo.PPO:
         return PPO(model, ppo_cfg, seed)
-    if algo in ("lfppo", "ppo_gauss"):
+    if algo in (Algo.LFPPO, Algo.PPO_GAUSS):
         levy = levy_cfg if levy_cfg is not None else LevyConfig()
-        return LFPPO(model, ppo_cfg, levy, seed, noise="levy" if algo == "lfppo" else "gauss")
+        return LFPPO(model, ppo_cfg, levy, seed, noise="levy" if algo == Algo.LFPPO else "gauss")
     raise ConfigError(f"unknown algorithm {algo!r}; choose one of {', '.join(ALGOS)}", flag="--algo")

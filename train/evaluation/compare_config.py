@@ -30,7 +30,7 @@ _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
 class CompareConfig:
     """One comparison: arms x training seeds x settings, evaluated on shared held-out episodes."""
 
-    algos: tuple[str, ...] = ("ppo", "lfppo", "ppo_gauss")
+    algos: tuple[str, ...] = ALGOS
     """Arms, comma-separated: ppo, lfppo, ppo_gauss (the Gaussian-noise ablation), bc and bc+ppo (need
     --dataset)."""
     scenario: str = "urban"

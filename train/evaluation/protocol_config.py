@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 from drivelog.errors import ConfigError
 from drivelog.ingest.sim.scenarios import get_scenario
+from drivelog.train.core.config import ALGOS
 from drivelog.train.evaluation.compare_config import CompareConfig
 
 PROTOCOLS = ("paper",)
@@ -48,7 +49,7 @@ class ProtocolConfig:
     """Ticks (0.05 s) before a training or evaluation episode ends (2,000 = 100 s, the success deadline)."""
     scenarios: tuple[str, ...] = PAPER_SCENARIOS
     """Scenarios, one comparison each."""
-    algos: tuple[str, ...] = ("ppo", "lfppo", "ppo_gauss")
+    algos: tuple[str, ...] = ALGOS
     name: str = "paper"
     """Name prefix: reports/<name>-<scenario>/ (plus the budget when it is not the paper's)."""
     sweep_lr: tuple[float, ...] = ()

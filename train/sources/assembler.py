@@ -35,6 +35,7 @@ import numpy as np
 
 from drivelog.errors import TrainError
 from drivelog.store.codec import Ego
+from drivelog.store.metrics import Outcome
 from drivelog.train.core.policy_driver import PolicyDriver, hidden_of, model_from_state
 from drivelog.train.sources.rollout import (
     EpisodeStats,
@@ -52,14 +53,14 @@ _SUCCESS_MARGIN_M = 3.0
 def outcome_of(final: Ego) -> str:
     """An episode's outcome from its terminal tick, by the session's own rule (``ingest/sim/session.py``)."""
     if final.truncated:
-        return "timeout"
+        return Outcome.TIMEOUT
     if final.collision:
-        return "collision"
+        return Outcome.COLLISION
     if final.red_light:
-        return "red_light"
+        return Outcome.RED_LIGHT
     if final.route_remaining_m <= max(_SUCCESS_MARGIN_M, 2 * final.speed_mps * 0.05):
-        return "success"
-    return "stalled"
+        return Outcome.SUCCESS
+    return Outcome.STALLED
 
 
 @dataclass

@@ -28,6 +28,7 @@ from drivelog.ingest.sim.session import SessionConfig, Tick
 from drivelog.ingest.sim.shaping import OBS_DIM
 from drivelog.store.codec import Ego
 from drivelog.store.home import Home
+from drivelog.store.metrics import Outcome
 from drivelog.train.core.policy_driver import PolicyDriver, hidden_of, model_from_state
 from drivelog.train.core.ppo import Batch
 
@@ -84,11 +85,11 @@ class EpisodeStats:
 
     @property
     def success(self) -> bool:
-        return self.outcome == "success"
+        return self.outcome == Outcome.SUCCESS
 
     @property
     def collision(self) -> bool:
-        return self.outcome == "collision"
+        return self.outcome == Outcome.COLLISION
 
 
 @dataclass
