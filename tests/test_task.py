@@ -198,7 +198,7 @@ def test_the_shipped_policy_drives_by_name(tmp_path: Path) -> None:
     assert info["held_out"]["episodes"] >= 100
     driver = make_driver("policy:urban-ppo", load_policy_driver)
     assert driver.session_hints == {"decision_ticks": 10, "action_set": "skills", "idle_ticks": 300,
-                                    "reward": REWARD_PRESETS["progress"]}
+                                    "reward": REWARD_PRESETS["signal"]}
     config = RunConfig(scenario="urban", driver="policy:urban-ppo", seed=3, episodes=1,
                        session=SessionConfig(max_steps=600, **driver.session_hints))  # type: ignore[arg-type]
     summary = Recorder(Home(tmp_path), config, driver).record()

@@ -1,0 +1,247 @@
+"""A session's data: its settings, one episode's state, and one tick as SUMO gave it and as records.
+
+:class:`SessionConfig` is how a session runs its episodes; :class:`EpisodeState` is one episode's state, split
+into the simulation side and the record side; :class:`RawTick` is what one state capture said, and
+:class:`Tick` the records :meth:`~drivelog.ingest.sim.session.Session.assemble` built from it. Also the SUMO
+options of an episode (:func:`sumo_args`) and the curriculum's draw (:func:`assisted`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from drivelog.errors import ConfigError
+from drivelog.ingest.sim.scenarios import EpisodePlan
+from drivelog.ingest.sim.shaping import ACTION_SETS, RewardConfig
+from drivelog.ingest.sim.sumo import Collision, TickState
+from drivelog.store import metrics
+from drivelog.store.channels import TICK_S
+from drivelog.store.codec import Actors, Ego, Event, Tls
+
+SPEED_MODE_CONTROLLED = 32
+"""Only bit 5 set: no safe-speed, accel/decel-limit, right-of-way or red-light checks (collisions possible)."""
+SPEED_MODE_ASSISTED = 31
+"""SUMO's default: safe speed behind leaders, accel/decel limits, right of way, braking for red lights. The
+training curriculum's assisted episodes give the ego this mode; evaluation never does."""
+IDLE_CLEAR_TLS_M = 40.0
+"""A red or yellow light closer than this (m) means the ego is waiting, not idling."""
+IDLE_CLEAR_LEADER_M = 15.0
+"""A leader closer than this (bumper gap, m) means the ego is queuing, not idling."""
+FOE_LOOKAHEAD_M = 60.0
+"""How far ahead (m of the ego's route) SUMO's junction foes are looked for (:attr:`RawTick.foe`)."""
+LANE_CHANGE_MODE_CONTROLLED = 257
+"""Strategic changes to stay on the route (bits 0–1 = 1) and collision-free TraCI lane requests (bits 8–9 = 1)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class SessionConfig:
+    """How a session runs its episodes."""
+
+    max_steps: int = metrics.MAX_EPISODE_TICKS
+    """Ticks before an episode times out (truncated)."""
+    stall_ticks: int = 1200
+    """Consecutive ticks below 0.1 m/s after which the episode ends as stalled (60 s): gridlock."""
+    idle_ticks: int = 300
+    """Ticks below 0.1 m/s with the way free (no red/yellow light within 40 m, no leader within 15 m), counted
+    since the ego last moved, after which the episode ends as stalled (15 s): standing in a free road."""
+    decision_ticks: int = 10
+    """A controlling driver decides every this many ticks (10 = 0.5 s) and its action is held in between;
+    every tick is still recorded, and ``ego.action_held`` marks the ticks that were not decisions."""
+    action_set: str = "skills"
+    """What action indices mean: ``skills`` (stop, stop at the line, follow, target speeds), ``speed`` (target
+    speeds) or ``accel`` (the original accelerations and lane changes)."""
+    assist: float = 0.0
+    """Probability that an episode of a controlled ego is *assisted*: SUMO keeps the ego at a safe speed
+    behind leaders and stops it for red lights (speed mode 31). The training curriculum's knob; evaluation
+    and recording always run 0 (the real task)."""
+    actor_radius_m: float | None = None
+    """Record only actors within this distance of the ego; None records every vehicle."""
+    insert_timeout_s: float = 60.0
+    """How long after its departure time the ego may wait for insertion (s)."""
+    reward: RewardConfig = field(default_factory=RewardConfig)
+
+    def __post_init__(self) -> None:
+        if self.max_steps < 1:
+            raise ConfigError("max steps must be at least 1", flag="--max-steps")
+        if self.actor_radius_m is not None and self.actor_radius_m <= 0:
+            raise ConfigError("actor radius must be positive", flag="--actor-radius")
+        if not 1 <= self.decision_ticks <= 200:
+            raise ConfigError(f"decision ticks must be in [1, 200], got {self.decision_ticks}",
+                              flag="--decision-ticks")
+        if self.action_set not in ACTION_SETS:
+            raise ConfigError(f"unknown action set {self.action_set!r}; choose one of: {', '.join(ACTION_SETS)}",
+                              flag="--action-set")
+        if not 0.0 <= self.assist <= 1.0:
+            raise ConfigError(f"assist must be in [0, 1], got {self.assist}", flag="--assist")
+        if self.stall_ticks < 1 or self.idle_ticks < 1:
+            raise ConfigError("stall and idle limits must be at least 1 tick", flag="--idle-ticks")
+
+    def is_decision(self, step: int) -> bool:
+        """Whether a controlling driver chooses a new action at episode tick ``step``."""
+        return step % self.decision_ticks == 0
+
+
+@dataclass(slots=True)
+class Tick:
+    """One tick's records. ``ego.action`` is filled by whoever chooses the action (the recorder or env)."""
+
+    ego: Ego
+    actors: Actors
+    tls: Tls
+    events: list[Event]
+    done: bool = False
+    outcome: str | None = None
+    metrics: metrics.EpisodeMetrics | None = None
+    reward_terms: dict[str, float] | None = None
+    """On the episode's last tick: each reward term summed over the episode (``RewardConfig.terms``)."""
+
+
+@dataclass
+class EpisodeState:
+    """One episode's state. The simulation side (``step`` and below, written by :meth:`Session.step_raw`) decides
+    the outcome; the record side (``prev_accel`` and below, written by :meth:`Session.assemble`) builds records.
+    The two sides may run on different threads, so neither writes the other's fields."""
+
+    index: int
+    seed: int
+    plan: EpisodePlan
+    controlled: bool
+    assisted: bool = False
+    car_follow_model: str | None = None
+    """The ego's car-following model when SUMO drives it (``sumo_args``); None: SUMO's default."""
+    route_total_m: float = 0.0
+    # simulation side
+    step: int = 0
+    over: bool = False
+    stopped_ticks: int = 0
+    idle_ticks: int = 0
+    last_limit: float = 0.0
+    last_leader: tuple[float, float] = (math.inf, 0.0)
+    last_tls_m: float = math.inf
+    prev_tls: tuple[str, int, float, str] | None = None
+    prev_lane: str = ""
+    last_speed: float = 0.0
+    last_remaining_m: float = math.inf
+    tls_ids: list[str] = field(default_factory=list)
+    tls_x: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.float32))
+    tls_y: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.float32))
+    capture: Callable[[], TickState] | None = None
+    """This episode's state capture (``SumoSim.capture``)."""
+    # record side
+    prev_accel: float | None = None
+    prev_distance_m: float = 0.0
+    last: Tick | None = None
+    term_names: tuple[str, ...] = ()
+    term_rows: list[tuple[float, ...]] = field(default_factory=list)
+    """Each rewarded tick's reward terms (``RewardConfig.terms``, in ``term_names`` order); summed at the end."""
+    series: list[tuple[float, ...]] = field(default_factory=list)
+    """Per tick: the :data:`SERIES` values, for the episode's metrics."""
+
+    def end(self, tick: Tick, outcome: str) -> None:
+        """Close the episode on its last tick: ``tick`` gets the outcome, the episode's metrics (from
+        :data:`SERIES`), each reward term's sum and the ``episode_end`` event."""
+        s = {k: np.array(v, dtype=float) for k, v in zip(SERIES, zip(*self.series))}  # one contiguous array each
+        summary = metrics.summarize_episode(
+            outcome=outcome, accel_mps2=s["accel"], ttc=s["ttc"], speed_mps=s["speed"], distance_m=s["distance"],
+            route_progress=s["progress"], reward=s["reward"], collision=s["collision"].astype(bool),
+            red_light=s["red_light"].astype(bool))
+        tick.done, tick.outcome, tick.metrics = True, outcome, summary
+        tick.reward_terms = {}
+        for name, values in zip(self.term_names, zip(*self.term_rows)):
+            total = 0.0
+            for value in values:  # in tick order, as a running sum: the same float as adding tick by tick
+                total += value
+            tick.reward_terms[name] = total
+        tick.events.append(Event(self.index, tick.ego.step, tick.ego.sim_time_ns, "episode_end", outcome=outcome,
+                                 detail_json=json.dumps(summary.to_dict(), sort_keys=True)))
+
+
+@dataclass(slots=True)
+class RawTick:
+    """What SUMO said at one tick, gathered on the simulation's thread by :meth:`Session.step_raw` (one state
+    capture, ``SumoSim.capture``, which also builds the actor columns and the observation's nearest-actor
+    features, and the outcome rule); :meth:`Session.assemble` turns it into a :class:`Tick` (records,
+    observation, reward, metrics) without calling libsumo, so it can run on another thread."""
+
+    ep: EpisodeState
+    step: int
+    sim_time_ns: int
+    events: list[Event]
+    ego_state: tuple[float, float, float, float, float, float] | None
+    """The ego's x, y, z (m), speed (m/s), acceleration (m/s²), angle (deg); None when it left the network."""
+    actor_ids: list[str]
+    actors: np.ndarray
+    """float32 [7, len(actor_ids)]: the actors record's columns (``capture.ACTOR_ROWS``), this tick's own."""
+    near: list[float] | None
+    """The observation's nearest-actor features (``shaping.near_features``), from the capture."""
+    leader: tuple[str, float, float]
+    """Leader id ("" for none), bumper gap incl. min gap (m), leader speed (m/s); none beyond
+    ``metrics.LEADER_LOOKAHEAD_M``."""
+    next_tls: tuple[str, float]
+    """State of the ego's next signal link ("" for none) and its distance (m)."""
+    lane: tuple[str, int, int]
+    """Lane id, lane index, lane count of the edge."""
+    remaining_m: float
+    distance_m: float
+    speed_limit_mps: float
+    tls_states: list[str]
+    hits: list[Collision]
+    red_light: bool
+    outcome: str | None
+    idle_free: bool = False
+    """Stopped with the way free (see ``SessionConfig.idle_ticks``)."""
+    signal_change_s: float = math.inf
+    """Seconds until the ego's next signal link changes colour (its SPaT countdown); inf with no light ahead."""
+    foe: tuple[float, float, bool] = (math.inf, math.inf, False)
+    """The most urgent crossing/merging vehicle at the ego's next junction (SUMO's junction foes within
+    :data:`FOE_LOOKAHEAD_M`): the ego's distance to the conflict (m), the foe's time to it (s), whether the ego
+    must yield to it. (inf, inf, False) when there is none."""
+
+
+SERIES = ("accel", "ttc", "speed", "distance", "progress", "reward", "collision", "red_light")
+"""The per-tick values an episode's metrics are computed from (``EpisodeState.series``)."""
+
+
+def sumo_args(net: str, routes: str, seed: int, car_follow_model: str | None = None) -> list[str]:
+    """The SUMO options of an episode (file names as given). ``car_follow_model`` (SUMO's name, e.g. ``IDM``)
+    becomes the default car-following model, which only the ego's vType takes: the background's names its own
+    (``scenarios.plan_episode``), so the route file, and with it the traffic, is the same for every driver."""
+    model = [] if car_follow_model is None else ["--default.carfollowmodel", car_follow_model]
+    return ["-n", net, "-r", routes, "--step-length", str(TICK_S), "--seed", str(seed), *model,
+            "--collision.action", "warn", "--collision.check-junctions", "true", "--collision.mingap-factor", "0",
+            "--time-to-teleport", "30", "--no-step-log", "true", "--no-warnings", "true",
+            "--ignore-route-errors", "true", "--begin", "0"]
+
+
+def signal_change_s(phases: list[tuple[float, str]], link: int, state: str, phase_left_s: float,
+                    phase: int) -> float:
+    """Seconds until link ``link`` of a fixed signal program (``phases``: duration, state string), now showing
+    ``state`` in phase ``phase`` with ``phase_left_s`` of it left, changes colour: the rest of the current phase
+    and the following phases' durations in which it keeps its colour (at most 60 s)."""
+    left = max(phase_left_s, 0.0)
+    if not phases:
+        return left
+    colour, j = state.lower(), phase
+    for _ in range(len(phases)):
+        j = (j + 1) % len(phases)
+        duration, states = phases[j]
+        if left >= 60.0 or link >= len(states) or states[link].lower() != colour:
+            break
+        left += duration
+    return min(left, 60.0)
+
+
+def assisted(probability: float, seed: int) -> bool:
+    """Whether the episode with SUMO seed ``seed`` is assisted at assist ``probability`` (a pure function of
+    both, so a recording's episodes can be replayed with the same assistance)."""
+    if probability <= 0.0:
+        return False
+    if probability >= 1.0:
+        return True
+    draw = np.random.SeedSequence([seed, 0xA5515]).generate_state(1, dtype=np.uint32)[0]
+    return float(draw) / 2**32 < probability
