@@ -40,7 +40,8 @@ import numpy as np
 
 from drivelog.ingest.kafka import broker
 from drivelog.ingest.kafka.archiver import Archiver, ArchiverConfig
-from drivelog.ingest.kafka.client import KafkaConfig, Received, delete_topics, ensure_topics
+from drivelog.ingest.kafka.client import KafkaConfig, delete_topics, ensure_topics
+from drivelog.ingest.kafka.consumer import Received
 from drivelog.ingest.kafka.sink import KafkaPublisher, KafkaRunSink, topics
 from drivelog.ingest.recorder import Recorder, RunConfig
 from drivelog.ingest.sim.drivers import make_driver

@@ -1,15 +1,18 @@
-"""The data home's layout: one place for every path under it (versioned like the formats)."""
+"""The data home's layout: one place for every path under it (versioned like the formats); its index lock."""
 
 from __future__ import annotations
 
+import fcntl
 import os
 import re
 import secrets
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
-from drivelog.errors import ConfigError, NotFoundError, UsageError
+from drivelog.errors import ConfigError, NotFoundError, StoreError, UsageError
 
 LAYOUT_VERSION = "1"
 NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
@@ -102,3 +105,32 @@ def resolve_run(source: str | Path, home: Home | None = None) -> Path:
         raise NotFoundError(f"unknown run {str(source)!r} in {home.runs} (list runs with: drivelog runs, "
                             f"or give the path of an .mcap file)")
     return candidate
+
+
+@contextmanager
+def index_lock(home: Home, timeout_s: float) -> Iterator[None]:
+    """Hold ``<home>/.index.lock`` (one index per data home); :class:`StoreError` after ``timeout_s``."""
+    try:
+        home.root.mkdir(parents=True, exist_ok=True)
+        lock = open(home.root / ".index.lock", "a+")  # closed by the with below
+    except OSError as exc:
+        raise unwritable(home, exc) from exc
+    with lock as f:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() > deadline:
+                    raise StoreError(f"another drivelog index is running on {home.root}") from None
+                time.sleep(0.1)
+        try:
+            yield
+        finally:
+            fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
+
+def unwritable(home: Home, exc: OSError) -> UsageError:
+    """The one-line error of a data home that cannot be written (``--home``)."""
+    return UsageError(f"cannot write the data home {home.root}: {exc.strerror or exc}", flag="--home")

@@ -13,7 +13,6 @@ One index runs per data home at a time (``<home>/.index.lock``); readers never w
 from __future__ import annotations
 
 import enum
-import fcntl
 import hashlib
 import os
 import time
@@ -27,10 +26,10 @@ from typing import Any
 
 import pyarrow as pa
 
-from drivelog.errors import DrivelogError, FormatError, StoreError, TruncatedError, UsageError
+from drivelog.errors import DrivelogError, FormatError, TruncatedError
 from drivelog.store.builder import BuiltRun, RunBuilder, now_us
 from drivelog.store.catalog import CatalogWriter
-from drivelog.store.home import Home
+from drivelog.store.home import Home, index_lock, unwritable
 from drivelog.store.mcap_io import RECOVERED_METADATA, RUN_METADATA, RunFile, decode_metadata, salvage
 from drivelog.store.mcap_scan import scan_messages
 from drivelog.store.tables import (
@@ -122,34 +121,6 @@ class IndexReport:
 FileCallback = Callable[[FileResult], None]
 
 
-@contextmanager
-def index_lock(home: Home, timeout_s: float) -> Iterator[None]:
-    """Hold ``<home>/.index.lock`` (one index per data home); :class:`StoreError` after ``timeout_s``."""
-    try:
-        home.root.mkdir(parents=True, exist_ok=True)
-        lock = open(home.root / ".index.lock", "a+")  # closed by the with below
-    except OSError as exc:
-        raise _unwritable(home, exc) from exc
-    with lock as f:
-        deadline = time.monotonic() + timeout_s
-        while True:
-            try:
-                fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-                break
-            except BlockingIOError:
-                if time.monotonic() > deadline:
-                    raise StoreError(f"another drivelog index is running on {home.root}") from None
-                time.sleep(0.1)
-        try:
-            yield
-        finally:
-            fcntl.flock(f.fileno(), fcntl.LOCK_UN)
-
-
-def _unwritable(home: Home, exc: OSError) -> UsageError:
-    return UsageError(f"cannot write the data home {home.root}: {exc.strerror or exc}", flag="--home")
-
-
 def find_files(home: Home, paths: Sequence[Path] | None) -> list[Path]:
     """The run files to index: ``paths`` (files, or folders searched for ``*.mcap``), else the home's runs."""
     if not paths:
@@ -171,7 +142,7 @@ def index_runs(home: Home, paths: Sequence[Path] | None = None, config: IndexCon
     try:
         home.tables.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise _unwritable(home, exc) from exc
+        raise unwritable(home, exc) from exc
     report = IndexReport()
     with index_lock(home, config.lock_timeout_s):
         remove_stale_temps(home.tables)  # the lock is ours: no other index writes here

@@ -19,8 +19,10 @@ from pathlib import Path
 import pytest
 
 from drivelog.errors import ConfigError
-from drivelog.ingest.kafka.archiver import ArchiverConfig, Skip, parse_channel_message
-from drivelog.ingest.kafka.client import KafkaConfig, Producer, Received, ensure_topics
+from drivelog.ingest.kafka.archiver import ArchiverConfig
+from drivelog.ingest.kafka.client import KafkaConfig, Producer, ensure_topics
+from drivelog.ingest.kafka.consumer import Received
+from drivelog.ingest.kafka.messages import Skip, parse_channel_message
 from drivelog.ingest.kafka.sink import CHANNEL_HEADERS, KafkaPublisher, KafkaRunSink, publish_run_file, topics
 from drivelog.ingest.kafka.spool import MESSAGE, Entry, read_entries
 from drivelog.ingest.recorder import Recorder, RunConfig

@@ -183,3 +183,24 @@ def test_cycles_are_seen() -> None:
     edges = _module_edges(ROOT / "train" / "offline" / "bc.py", modules)
     assert "drivelog.train.offline.lineage" in edges  # ``from . import lineage``: the module, not the package
     assert "drivelog.train.offline" not in edges
+
+
+MAX_MODULE_LINES = 400
+MAX_FUNCTION_LINES = 60
+"""The house limits (issue 13): a module a reader can hold, a function that fits a screen (docstring included)."""
+
+
+def test_modules_and_functions_stay_short() -> None:
+    too_long = []
+    for folder in ("drivelog", "store", "ingest", "replay", "train"):
+        for path in sorted((ROOT / folder).rglob("*.py")):
+            source = path.read_text()
+            name = path.relative_to(ROOT)
+            if source.count("\n") > MAX_MODULE_LINES:
+                too_long.append(f"{name}: {source.count(chr(10))} lines")
+            for node in ast.walk(ast.parse(source)):
+                if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                    lines = (node.end_lineno or node.lineno) - node.lineno + 1
+                    if lines > MAX_FUNCTION_LINES:
+                        too_long.append(f"{name}:{node.lineno} {node.name}: {lines} lines")
+    assert not too_long, "over the limits: " + "; ".join(too_long)

@@ -385,7 +385,7 @@ def test_another_index_of_the_same_home_waits(tmp_path: Path) -> None:
     home = Home(tmp_path / "h")
     home.runs.mkdir(parents=True)
     script = ("import sys, time\nfrom pathlib import Path\nfrom drivelog.store.home import Home\n"
-              "from drivelog.store.indexer import index_lock\n"
+              "from drivelog.store.home import index_lock\n"
               "with index_lock(Home(Path(sys.argv[1])), 5):\n"
               "    print('held', flush=True)\n    sys.stdin.readline()\n")  # holds it until told to go
     proc = subprocess.Popen([sys.executable, "-c", script, str(home.root)], stdin=subprocess.PIPE,

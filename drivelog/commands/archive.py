@@ -15,7 +15,8 @@ from drivelog.cli import add_home, resolve_home
 from drivelog.commands._kafka_args import KAFKA_ENV, add_kafka_args, kafka_config
 
 if TYPE_CHECKING:
-    from drivelog.ingest.kafka.archiver import ArchivedRun, ArchiveStats
+    from drivelog.ingest.kafka.archiver import ArchivedRun, ArchiverConfig, ArchiveStats
+    from drivelog.store.home import Home
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -65,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
     first, then those idle longest, each pass reported in one warning line.
     """
     from drivelog.errors import UsageError
-    from drivelog.ingest.kafka.archiver import DEFAULT_GROUP, Archiver, ArchiverConfig
+    from drivelog.ingest.kafka.archiver import DEFAULT_GROUP, ArchiverConfig
     from drivelog.ingest.kafka.retention import DEFAULT_SPOOL_MAX_BYTES
     from drivelog.store.home import Home
 
@@ -81,7 +82,15 @@ def run(args: argparse.Namespace) -> int:
     config = ArchiverConfig(kafka=kafka, group=args.group or DEFAULT_GROUP, until_idle_s=args.until_idle,
                             expire_incomplete_s=args.expire_incomplete,
                             spool_max_bytes=args.spool_max or DEFAULT_SPOOL_MAX_BYTES)
-    bar = _counter(args.quiet)
+    _report(_archive(home, config, args.quiet))
+    return 0
+
+
+def _archive(home: Home, config: ArchiverConfig, quiet: bool) -> ArchiveStats:
+    """Run the archiver until it stops (idle, Ctrl-C or SIGTERM), a line per archived run, a counter on stderr."""
+    from drivelog.ingest.kafka.archiver import Archiver
+
+    bar = _counter(quiet)
 
     def on_run(done: ArchivedRun) -> None:
         line = f"run {done.run_id}: {done.messages} messages, {done.attachments} attachments -> {done.path}"
@@ -98,14 +107,12 @@ def run(args: argparse.Namespace) -> int:
     stop = threading.Event()  # Ctrl-C / SIGTERM: finish the batch in hand, commit, report, exit 0
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        stats = Archiver(home, config, on_run=on_run, on_batch=on_batch).run(stop)
+        return Archiver(home, config, on_run=on_run, on_batch=on_batch).run(stop)
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         if bar is not None:
             bar.close()
-    _report(stats)
-    return 0
 
 
 _UNITS_S = {"": 1, "s": 1, "m": 60, "min": 60, "h": 3600, "d": 86400}

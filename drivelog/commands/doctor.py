@@ -33,11 +33,9 @@ def run(args: argparse.Namespace) -> int:
     A run recorded with --kafka whose Kafka copy is incomplete (delivery failed) gets a "kafka copy
     incomplete" line, with how many messages did not arrive; the file itself is still judged on its own.
     """
-    from drivelog.errors import ConfigError
     from drivelog.store.channels import KAFKA_PREFIX
     from drivelog.store.checks import check_run, report_json
     from drivelog.store.home import Home, resolve_run
-    from drivelog.store.mcap_io import recover
 
     path = resolve_run(args.file, Home(resolve_home(args.home)))
     report = check_run(path)
@@ -61,8 +59,17 @@ def run(args: argparse.Namespace) -> int:
         if args.recover:
             print("nothing to recover: the file is complete")
         return 0 if report.ok else 1
+    return _recover(path, args.out)
+
+
+def _recover(path: Path, out: Path | None) -> int:
+    """Recover a torn recording: into ``out``, or in place with the original kept as ``<file>.crashed``
+    (never replacing a file; on a write failure the original goes back where it was)."""
+    from drivelog.errors import ConfigError
+    from drivelog.store.mcap_io import recover
+
     src = path
-    if args.out is None:
+    if out is None:
         crashed = src.with_name(src.name + ".crashed")
         if crashed.exists():  # an earlier recovery's original: never replaced
             raise ConfigError(f"{crashed} exists (an earlier recovery's original); move it away or pass --out",
@@ -74,18 +81,18 @@ def run(args: argparse.Namespace) -> int:
                               "pass --out FILE", flag="--recover") from exc
         src, dst = crashed, path
     else:
-        dst = args.out
+        dst = out
         if dst.exists():
             raise ConfigError(f"{dst} exists; recovery never replaces a file: choose another --out", flag="--out")
     try:
         found = recover(src, dst)
     except OSError as exc:
-        if args.out is None and not dst.exists():
+        if out is None and not dst.exists():
             src.replace(dst)  # the crashed file goes back where it was: nothing recorded is lost
         raise ConfigError(f"cannot write {dst}: {exc.strerror.lower() if exc.strerror else exc}",
-                          flag="--out" if args.out is not None else "--recover") from exc
+                          flag="--out" if out is not None else "--recover") from exc
     print(f"recovered {len(found.messages)} messages into {dst}" + (f" (original kept as {src})"
-                                                                     if args.out is None else ""))
+                                                                     if out is None else ""))
     return 0
 
 

@@ -15,6 +15,7 @@ from drivelog.commands._kafka_args import add_kafka_args, kafka_config
 from drivelog.store.metrics import MAX_EPISODE_TICKS
 
 if TYPE_CHECKING:
+    from drivelog.ingest.kafka.client import KafkaConfig
     from drivelog.ingest.kafka.sink import KafkaRunSink
 
 
@@ -84,14 +85,7 @@ def run(args: argparse.Namespace) -> int:
     if args.run_id is not None:  # before Kafka and SUMO: a re-used id fails at once
         _check_new(home, args.run_id, args)
     with ExitStack() as stack:
-        sinks: list[KafkaRunSink] = []
-        if kafka is not None:  # before the driver and SUMO load: an unreachable cluster fails in seconds
-            from drivelog.ingest.kafka.sink import KafkaPublisher, KafkaRunSink, check_run_id
-
-            if args.run_id:
-                check_run_id(args.run_id)
-            stack.enter_context(_kafka_warnings())
-            sinks.append(KafkaRunSink(stack.enter_context(KafkaPublisher(kafka))))
+        sinks = _kafka_sinks(stack, kafka, args.run_id)  # before the driver and SUMO load: fails in seconds
         driver = make_driver(args.driver, policy_loader())
         hints: dict[str, Any] = dict(driver.session_hints)
         if args.decision_ticks is not None:
@@ -109,6 +103,19 @@ def run(args: argparse.Namespace) -> int:
                                on_tick=bar.on_tick, on_episode=bar.on_episode).record()
     _print_summary(summary, kafka, sinks)
     return 0
+
+
+def _kafka_sinks(stack: ExitStack, kafka: KafkaConfig | None, run_id: str | None) -> list[KafkaRunSink]:
+    """The run's Kafka sink (none without --kafka), its publisher and warnings held open by ``stack``; an
+    unreachable cluster or a run id Kafka cannot carry fails here."""
+    if kafka is None:
+        return []
+    from drivelog.ingest.kafka.sink import KafkaPublisher, KafkaRunSink, check_run_id
+
+    if run_id:
+        check_run_id(run_id)
+    stack.enter_context(_kafka_warnings())
+    return [KafkaRunSink(stack.enter_context(KafkaPublisher(kafka)))]
 
 
 @contextmanager

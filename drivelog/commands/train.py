@@ -8,7 +8,7 @@ import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from drivelog.cli import add_home, resolve_home
 from drivelog.commands._flags import add_fields, build
@@ -16,6 +16,9 @@ from drivelog.commands._kafka_args import add_kafka_args, kafka_config
 from drivelog.train.core.config import ALGOS, PPO_PRESETS, LevyConfig, PPOConfig, levy_flag, ppo_flag
 from drivelog.train.offline.config import BCConfig
 from drivelog.train.run_config import TrainConfig, check_source_spec
+
+if TYPE_CHECKING:
+    from drivelog.train.trainer import Trainer, TrainResult  # torch: imported in run, after the flags
 
 
 def _rate(text: str) -> float | None:
@@ -119,17 +122,28 @@ def run(args: argparse.Namespace) -> int:
 
     trainer = Trainer(home, config, resume=resume, indexer=run_indexer(), kafka=kafka,
                       init=Path(args.init) if args.init is not None else None)
+    _announce(trainer, resume)
     cfg = trainer.config
+    with _progress(cfg.iterations, trainer.iteration, f"train {cfg.scenario}/{cfg.algo}", args.quiet) as bar:
+        result = trainer.run(bar)
+    _summarize(trainer, result)
+    return 0
+
+
+def _announce(trainer: Trainer, resume: Path | None) -> None:
+    """On stderr: the run resumed, or the checkpoint a new run starts from."""
     if resume is not None:
-        print(f"resuming {trainer.train_run} from {resume} at iteration {trainer.iteration} of {cfg.iterations}",
-              file=sys.stderr)
+        print(f"resuming {trainer.train_run} from {resume} at iteration {trainer.iteration} of "
+              f"{trainer.config.iterations}", file=sys.stderr)
     if trainer.lineage is not None and resume is None:
         print(f"starting from {trainer.lineage['init_checkpoint']} (run {trainer.lineage['init_train_run']}"
               + (f", dataset {trainer.lineage['dataset']}" if trainer.lineage.get("dataset") else "")
               + ("; its value head is fitted first" if trainer.value_head == "none" else "") + ")", file=sys.stderr)
-    with _progress(cfg.iterations, trainer.iteration, f"train {cfg.scenario}/{cfg.algo}", args.quiet) as bar:
-        result = trainer.run(bar)
-    last = result.rows[-1] if result.rows else None
+
+
+def _summarize(trainer: Trainer, result: TrainResult) -> None:
+    """The finished run: its iterations, the last one's figures, the stream it consumed, checkpoint, weights."""
+    cfg, last = trainer.config, result.rows[-1] if result.rows else None
     print(f"train run {result.train_run}: {result.iterations} iterations ({cfg.algo}, {cfg.scenario}, "
           f"seed {cfg.seed}, source {cfg.source})")
     if last is not None:
@@ -139,7 +153,6 @@ def run(args: argparse.Namespace) -> int:
     _print_stream(trainer.source)
     print(f"checkpoint {result.checkpoint}")
     print(f"weights {result.state_hash}")
-    return 0
 
 
 def _run_bc(args: argparse.Namespace) -> int:

@@ -1,7 +1,8 @@
-"""The Kafka client adapter: the one module of drivelog that talks to ``confluent_kafka`` (librdkafka).
+"""The Kafka client adapter: with :mod:`.consumer`, the only modules of drivelog that talk to ``confluent_kafka``.
 
-Everything above it sees our types: :class:`KafkaConfig`, :class:`Producer`, :class:`Consumer`,
-:class:`Received` and :class:`~drivelog.errors.KafkaError`. (The broker launcher keeps its own small
+Everything above it sees our types: :class:`KafkaConfig`, :class:`Producer`, the consumer side in
+:mod:`.consumer` (:class:`~drivelog.ingest.kafka.consumer.Consumer`,
+:class:`~drivelog.ingest.kafka.consumer.Received`) and :class:`~drivelog.errors.KafkaError`. (The broker launcher keeps its own small
 AdminClient readiness probe.) librdkafka's log lines go to the ``drivelog.kafka`` logger instead of stderr.
 
 Delivery guarantees set here: the producer is idempotent with ``acks=all`` (a broker restart within
@@ -16,14 +17,13 @@ from __future__ import annotations
 import logging
 import re
 import time
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Any, Self
 
-from confluent_kafka import Consumer as _Consumer
 from confluent_kafka import KafkaError as _RdKafkaError
-from confluent_kafka import KafkaException, TopicPartition
+from confluent_kafka import KafkaException
 from confluent_kafka import Producer as _Producer
 from confluent_kafka.admin import AdminClient, NewTopic
 
@@ -134,7 +134,7 @@ def _log_client_error(err: _RdKafkaError) -> None:
     log.debug("kafka client: %s", err)
 
 
-def _translate(exc: KafkaException, what: str) -> KafkaError:
+def translate_error(exc: KafkaException, what: str) -> KafkaError:
     err = exc.args[0] if exc.args else None
     detail = err.str() if isinstance(err, _RdKafkaError) else str(exc)
     return KafkaError(f"{what}: {detail}")
@@ -174,7 +174,7 @@ def ensure_topics(config: KafkaConfig, topics: Iterable[str]) -> list[str]:
         except KafkaException as exc:
             err = exc.args[0] if exc.args else None
             if not (isinstance(err, _RdKafkaError) and err.code() == _RdKafkaError.TOPIC_ALREADY_EXISTS):
-                raise _translate(exc, f"cannot create topic {topic}") from exc
+                raise translate_error(exc, f"cannot create topic {topic}") from exc
     return missing
 
 
@@ -284,7 +284,7 @@ class Producer:
         except BufferError:
             self._produce_when_room(topic, value, key, headers, timestamp_ms)
         except KafkaException as exc:
-            raise _translate(exc, f"cannot produce to {topic}") from exc
+            raise translate_error(exc, f"cannot produce to {topic}") from exc
         self._poll(0)
 
     def _produce_when_room(self, topic: str, value: bytes, key: bytes, headers: list[tuple[str, bytes]],
@@ -298,7 +298,7 @@ class Producer:
             except BufferError:
                 continue
             except KafkaException as exc:
-                raise _translate(exc, f"cannot produce to {topic}") from exc
+                raise translate_error(exc, f"cannot produce to {topic}") from exc
 
     def queued(self) -> int:
         """Messages not yet acknowledged or failed."""
@@ -314,125 +314,3 @@ class Producer:
             reason = self.first_error or f"still queued after {timeout:.0f} s"
             raise KafkaDeliveryError(bootstrap=self.config.bootstrap, undelivered=lost,
                                      sent=self.delivered + lost, reason=reason)
-
-
-@dataclass(frozen=True, slots=True)
-class Received:
-    """One consumed message. ``receipt_ns``: wall clock (integer ns) when the poll returned it."""
-
-    topic: str
-    partition: int
-    offset: int
-    key: bytes | None
-    value: bytes
-    headers: dict[str, bytes]
-    timestamp_ms: int
-    receipt_ns: int
-
-
-Rebalance = Callable[[list[tuple[str, int]]], None]
-
-
-def _log_commit(err: _RdKafkaError | None, _partitions: list[TopicPartition]) -> None:
-    if err is not None:  # an asynchronous commit: the next one, or a re-read after a restart, covers it
-        log.info("offset commit failed: %s", err.str())
-
-
-def _header_dict(headers: Mapping[str, str | bytes | None] | list[tuple[str, str | bytes | None]] | None,
-                 ) -> dict[str, bytes]:
-    """A message's headers by name (the last wins), values as bytes (a missing value is b"")."""
-    pairs = headers.items() if isinstance(headers, Mapping) else headers or ()
-    return {k: v.encode() if isinstance(v, str) else v or b"" for k, v in pairs}
-
-
-class Consumer:
-    """A consumer-group member that never auto-commits. A context manager (closing leaves the group)."""
-
-    def __init__(self, config: KafkaConfig, group: str, topics: list[str], *,
-                 on_assign: Rebalance | None = None, on_revoke: Rebalance | None = None) -> None:
-        self.config = config
-        settings = {**config.client_settings(), "group.id": group, "enable.auto.commit": False,
-                    "auto.offset.reset": "earliest", "enable.partition.eof": False,
-                    "session.timeout.ms": int(SESSION_TIMEOUT_S * 1000), "heartbeat.interval.ms": 1_000,
-                    "fetch.wait.max.ms": 100, "on_commit": _log_commit}
-        self._consumer = _Consumer(settings)
-        self._on_assign, self._on_revoke = on_assign, on_revoke
-        self._assigned: set[tuple[str, int]] = set()
-        self._consumer.subscribe(topics, on_assign=self._assign, on_revoke=self._revoke, on_lost=self._revoke)
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    def _assign(self, _consumer: object, partitions: list[TopicPartition]) -> None:
-        parts = [(p.topic, p.partition) for p in partitions]
-        self._assigned.update(parts)
-        if self._on_assign:
-            self._on_assign(parts)
-
-    def _revoke(self, _consumer: object, partitions: list[TopicPartition]) -> None:
-        parts = [(p.topic, p.partition) for p in partitions]
-        if self._on_revoke:
-            self._on_revoke(parts)
-        self._assigned.difference_update(parts)
-
-    @property
-    def assignment(self) -> frozenset[tuple[str, int]]:
-        """The (topic, partition) pairs this member owns now."""
-        return frozenset(self._assigned)
-
-    def poll(self, max_messages: int = 500, timeout_s: float = 0.1) -> list[Received]:
-        """Up to ``max_messages`` messages, waiting at most ``timeout_s`` for the first; errors are logged.
-
-        Returns as soon as one message is there (``consume(n, timeout)`` alone would wait for all ``n`` or the
-        whole timeout, adding up to ``timeout_s`` of latency), plus whatever else is already fetched.
-        """
-        try:
-            first = self._consumer.poll(timeout_s)
-            batch = [] if first is None else [first]
-            if first is not None and max_messages > 1:
-                batch += self._consumer.consume(max_messages - 1, 0)
-        except KafkaException as exc:
-            raise _translate(exc, "cannot consume") from exc
-        now = time.time_ns()
-        out: list[Received] = []
-        for msg in batch:
-            err = msg.error()
-            if err is not None:
-                if err.fatal():
-                    raise KafkaError(f"consumer failed: {err.str()}")
-                log.debug("consumer: %s", err.str())
-                continue
-            _kind, ts = msg.timestamp()
-            key, value = msg.key(), msg.value()
-            out.append(Received(msg.topic() or "", msg.partition() or 0, msg.offset() or 0,
-                                key.encode() if isinstance(key, str) else key,
-                                value.encode() if isinstance(value, str) else value or b"",
-                                _header_dict(msg.headers()), ts, now))
-        return out
-
-    def commit(self, offsets: TopicOffsets, *, asynchronous: bool = False) -> None:
-        """Commit ``offsets`` (each the next offset to read). Synchronous: waits and raises ``KafkaError``;
-        asynchronous: returns at once, a failure is only logged (``drivelog.kafka``)."""
-        if not offsets:
-            return
-        parts = [TopicPartition(t, p, o) for (t, p), o in offsets.items()]
-        try:
-            if asynchronous:
-                self._consumer.commit(offsets=parts, asynchronous=True)
-                return
-            done = self._consumer.commit(offsets=parts, asynchronous=False) or []
-        except KafkaException as exc:
-            raise _translate(exc, "cannot commit offsets") from exc
-        failed = [p for p in done if p.error is not None]
-        if failed:
-            raise KafkaError(f"cannot commit offsets of {failed[0].topic}[{failed[0].partition}]: "
-                             f"{failed[0].error}")
-
-    def close(self) -> None:
-        try:
-            self._consumer.close()
-        except (KafkaException, RuntimeError) as exc:
-            log.debug("consumer close: %s", exc)

@@ -24,8 +24,9 @@ import time
 from collections import Counter
 
 from drivelog.errors import TrainError
-from drivelog.ingest.kafka.archiver import Skip, parse_channel_message
-from drivelog.ingest.kafka.client import Consumer, KafkaConfig, Received, TopicOffsets, ensure_topics
+from drivelog.ingest.kafka.client import KafkaConfig, TopicOffsets, ensure_topics
+from drivelog.ingest.kafka.consumer import Consumer, Received
+from drivelog.ingest.kafka.messages import Skip, parse_channel_message
 from drivelog.ingest.kafka.sink import H_RUN
 from drivelog.store import codec
 from drivelog.store.channels import Channel

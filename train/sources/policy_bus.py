@@ -29,7 +29,8 @@ from typing import Self
 import torch
 
 from drivelog.errors import FormatError
-from drivelog.ingest.kafka.client import Consumer, KafkaConfig, Producer, ensure_topics
+from drivelog.ingest.kafka.client import KafkaConfig, Producer, ensure_topics
+from drivelog.ingest.kafka.consumer import Consumer
 from drivelog.ingest.sim.session import SessionConfig
 from drivelog.ingest.sim.shaping import RewardConfig
 from drivelog.train.core.policy import state_hash
