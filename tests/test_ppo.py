@@ -350,6 +350,7 @@ def test_learning_core_imports_no_simulator_or_broker() -> None:
         "collections",
         "copy",
         "dataclasses",
+        "enum",
         "hashlib",
         "math",
         "os",
