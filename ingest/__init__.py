@@ -14,16 +14,9 @@
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from drivelog.lazy import exports
 
 _EXPORTS = {"Recorder": "recorder", "RunConfig": "recorder", "RunSummary": "recorder",
             "EpisodeSummary": "recorder", "RunSink": "recorder"}
-__all__ = sorted(_EXPORTS)
 
-
-def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'drivelog.ingest' has no attribute {name!r}")
-    return getattr(importlib.import_module(f"{__name__}.{module}"), name)
+__getattr__, __all__ = exports(__name__, _EXPORTS)

@@ -15,7 +15,7 @@ See ``docs/store.md`` for the views, their columns and the layout on disk.
 
 from __future__ import annotations
 
-from typing import Any
+from drivelog.lazy import exports
 
 _LAZY = {
     "open_store": "drivelog.store.query",
@@ -31,25 +31,4 @@ _LAZY = {
     "Home": "drivelog.store.home",
 }
 
-__all__ = [
-    "STORE_VERSION",
-    "VIEWS",
-    "FileResult",
-    "Home",
-    "IndexConfig",
-    "IndexReport",
-    "SandboxError",
-    "Store",
-    "check_read_only",
-    "index_runs",
-    "open_store",
-]
-
-
-def __getattr__(name: str) -> Any:
-    module = _LAZY.get(name)
-    if module is None:
-        raise AttributeError(f"module 'drivelog.store' has no attribute {name!r}")
-    import importlib
-
-    return getattr(importlib.import_module(module), name)
+__getattr__, __all__ = exports(__name__, _LAZY)

@@ -23,8 +23,7 @@ Importing it registers the gymnasium ids ``drivelog/Urban-v0`` and ``drivelog/Su
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from drivelog.lazy import exports
 
 _EXPORTS = {
     "DriveEnv": "env", "EnvConfig": "env",
@@ -40,7 +39,6 @@ _EXPORTS = {
     "PPO": "core.ppo", "LFPPO": "core.ppo", "Batch": "core.ppo", "make_learner": "core.ppo",
     "demo_train": "demo",
 }
-__all__ = list(_EXPORTS)
 
 
 def _register_gym_ids() -> None:
@@ -51,9 +49,4 @@ def _register_gym_ids() -> None:
 
 _register_gym_ids()
 
-
-def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'drivelog.train' has no attribute {name!r}")
-    return getattr(importlib.import_module(f"{__name__}.{module}"), name)
+__getattr__, __all__ = exports(__name__, _EXPORTS)

@@ -13,8 +13,7 @@ broker run from Maven Central jars; ``pom.xml`` here lists them). Public names a
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from drivelog.lazy import exports
 
 _EXPORTS = {
     "KafkaConfig": "client", "Producer": "client", "Consumer": "consumer", "KafkaDeliveryError": "client",
@@ -26,11 +25,5 @@ _EXPORTS = {
     "Spool": "spool", "expire_incomplete": "retention", "enforce_spool_bound": "retention",
     "BrokerConfig": "broker_setup", "BrokerHandle": "broker",
 }
-__all__ = sorted(_EXPORTS)
 
-
-def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'drivelog.ingest.kafka' has no attribute {name!r}")
-    return getattr(importlib.import_module(f"{__name__}.{module}"), name)
+__getattr__, __all__ = exports(__name__, _EXPORTS)

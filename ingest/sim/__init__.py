@@ -11,8 +11,7 @@ Public names are imported lazily (PEP 562): ``import drivelog.ingest.sim`` start
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from drivelog.lazy import exports
 
 _EXPORTS = {
     "SumoSim": "sumo", "sumo_version": "sumo",
@@ -24,11 +23,5 @@ _EXPORTS = {
     "Decision": "drivers", "Driver": "drivers", "BUILTIN_DRIVERS": "drivers", "make_driver": "drivers",
     "TickState": "capture",
 }
-__all__ = sorted(_EXPORTS)
 
-
-def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'drivelog.ingest.sim' has no attribute {name!r}")
-    return getattr(importlib.import_module(f"{__name__}.{module}"), name)
+__getattr__, __all__ = exports(__name__, _EXPORTS)

@@ -11,8 +11,7 @@ Public names are imported lazily (PEP 562): ``import drivelog.train.core.config`
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from drivelog.lazy import exports
 
 _EXPORTS = {
     "PPO": "ppo", "LFPPO": "ppo", "Batch": "ppo", "make_learner": "ppo", "derive_seed": "ppo",
@@ -23,11 +22,5 @@ _EXPORTS = {
     "BUNDLED_POLICIES": "policy_driver",
     "policy_session": "session_hints",
 }
-__all__ = sorted(_EXPORTS)
 
-
-def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'drivelog.train.core' has no attribute {name!r}")
-    return getattr(importlib.import_module(f"{__name__}.{module}"), name)
+__getattr__, __all__ = exports(__name__, _EXPORTS)

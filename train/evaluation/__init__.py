@@ -12,8 +12,7 @@ reported by :mod:`.paper_report` and :mod:`.paper_summary`). Public names are im
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from drivelog.lazy import exports
 
 _EXPORTS = {
     "EvalConfig": "evaluate", "EvalResult": "evaluate", "evaluate": "evaluate", "summarize": "evaluate",
@@ -28,11 +27,5 @@ _EXPORTS = {
     "write_paper_report": "paper_report",
     "write_summary": "paper_summary",
 }
-__all__ = sorted(_EXPORTS)
 
-
-def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'drivelog.train.evaluation' has no attribute {name!r}")
-    return getattr(importlib.import_module(f"{__name__}.{module}"), name)
+__getattr__, __all__ = exports(__name__, _EXPORTS)

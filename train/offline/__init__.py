@@ -16,20 +16,11 @@ docs/datasets.md describes the format.
 
 from __future__ import annotations
 
-from typing import Any
+from drivelog.lazy import exports
 
 _LAZY = {"BuildConfig": "builder", "BuildResult": "builder", "build_dataset": "builder",
          "FORMAT_VERSION": "layout", "Dataset": "layout", "dataset_dir": "layout", "read_dataset": "layout",
          "BCConfig": "config", "train_bc": "bc"}
 # Imported lazily: the trainer imports .lineage, and should not pull in the store's DuckDB for it.
 
-__all__ = sorted(_LAZY)
-
-
-def __getattr__(name: str) -> Any:
-    module = _LAZY.get(name)
-    if module is None:
-        raise AttributeError(f"module 'drivelog.train.offline' has no attribute {name!r}")
-    import importlib
-
-    return getattr(importlib.import_module(f"{__name__}.{module}"), name)
+__getattr__, __all__ = exports(__name__, _LAZY)

@@ -12,8 +12,7 @@ Public names are imported lazily (PEP 562)::
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from drivelog.lazy import exports
 
 _EXPORTS = {
     "Source": "source", "make_source": "source",
@@ -27,11 +26,5 @@ _EXPORTS = {
     "run_actor": "actor",
     "PolicyPublisher": "policy_bus", "PolicyFollower": "policy_bus",
 }
-__all__ = sorted(_EXPORTS)
 
-
-def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'drivelog.train.sources' has no attribute {name!r}")
-    return getattr(importlib.import_module(f"{__name__}.{module}"), name)
+__getattr__, __all__ = exports(__name__, _EXPORTS)
