@@ -36,7 +36,7 @@ from drivelog.ingest.sim.session import sumo_args
 from drivelog.ingest.sim.sumo import SumoSim
 from drivelog.store.home import Home
 from drivelog.train.env import DriveEnv, EnvConfig
-from drivelog.train.run_config import TrainConfig
+from drivelog.train.run_config import TrainConfig, train_session
 from drivelog.train.seeds import rollout_run_seed
 from drivelog.train.trainer import Trainer
 
@@ -85,7 +85,7 @@ def drive_env(home: Home, scenario: str, seeds: list[int], max_steps: int, actio
     """Seconds in ``DriveEnv.step`` and ticks per episode, uniform random actions."""
     rng = np.random.default_rng(action_seed)
     elapsed, ticks = 0.0, []
-    with DriveEnv(EnvConfig(scenario=scenario, max_steps=max_steps), networks_dir=home.networks) as env:
+    with DriveEnv(EnvConfig.of(scenario, max_steps=max_steps), networks_dir=home.networks) as env:
         n = int(env.action_space.n)
         for seed in seeds:
             env.reset(seed=seed)
@@ -102,7 +102,7 @@ def drive_env(home: Home, scenario: str, seeds: list[int], max_steps: int, actio
 def train_iteration(home: Home, scenario: str, seed: int, episodes: int, max_steps: int) -> tuple[float, int]:
     """Wall seconds and recorded ticks of one ``train --source sim --envs 1`` iteration."""
     config = TrainConfig(algo="ppo", scenario=scenario, seed=seed, iterations=1, episodes_per_iteration=episodes,
-                         max_steps=max_steps, envs=1)
+                         session=train_session(max_steps=max_steps), envs=1)
     trainer = Trainer(home, config)
     try:
         row = trainer.iterate()

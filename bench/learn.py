@@ -32,7 +32,7 @@ import pyarrow.parquet as pq
 
 from drivelog.store.home import Home
 from drivelog.train.evaluation.stats import wilson
-from drivelog.train.run_config import TrainConfig
+from drivelog.train.run_config import TrainConfig, train_session
 from drivelog.train.trainer import Trainer
 
 
@@ -121,9 +121,9 @@ def main() -> None:
     args = parser.parse_args()
     config = TrainConfig(algo=args.algo, scenario=args.scenario, seed=args.seed, iterations=100_000,
                          minutes=args.minutes, run_name=args.run_name, index_after=False)
-    episodes, max_steps = args.eval_episodes, config.max_steps
+    episodes, max_steps = args.eval_episodes, config.session.max_steps
     if args.quick:
-        config = replace(config, iterations=1, episodes_per_iteration=2, max_steps=120)
+        config = replace(config, iterations=1, episodes_per_iteration=2, session=train_session(max_steps=120))
         episodes, max_steps = 2, 120
     with tempfile.TemporaryDirectory(prefix="drivelog-learn-") as tmp:
         root = args.home or Path(tmp)

@@ -53,7 +53,7 @@ from drivelog.train.core.config import PPOConfig
 from drivelog.train.core.policy import ActorCritic, state_hash
 from drivelog.train.core.ppo import Batch, make_learner
 from drivelog.train.env import DriveEnv, EnvConfig
-from drivelog.train.run_config import SimConfig, TrainConfig
+from drivelog.train.run_config import SimConfig, TrainConfig, train_session
 from drivelog.train.seeds import rollout_run_seed
 from drivelog.train.sources.policy_bus import policy_topic
 from drivelog.train.sources.rollout import PolicySnapshot
@@ -67,7 +67,7 @@ def bare_env(home: Home, scenario: str, seed: int, episodes: int, max_steps: int
     """Seconds and env steps of random-action stepping over the first iteration's episode seeds."""
     rng = np.random.default_rng(seed)
     steps, elapsed = 0, 0.0
-    with DriveEnv(EnvConfig(scenario=scenario, max_steps=max_steps), networks_dir=home.networks) as env:
+    with DriveEnv(EnvConfig.of(scenario, max_steps=max_steps), networks_dir=home.networks) as env:
         run_seed = rollout_run_seed(seed, 0, 0)
         for k in range(episodes):
             started = time.perf_counter()
@@ -86,7 +86,7 @@ def interleaved(home: Home, scenario: str, seed: int, iterations: int, episodes:
     """PPO and LFPPO trained side by side, one iteration of each in turn (the order alternating), so that
     other load on the machine falls on both alike; every iteration's row, per algo."""
     trainers = {algo: Trainer(home, TrainConfig(algo=algo, scenario=scenario, seed=seed, iterations=iterations,
-                                                episodes_per_iteration=episodes, max_steps=max_steps,
+                                                episodes_per_iteration=episodes, session=train_session(max_steps=max_steps),
                                                 ppo=PPOConfig(lr=3e-4)))
                 for algo in ("ppo", "lfppo")}
     rows: dict[str, list[dict[str, Any]]] = {"ppo": [], "lfppo": []}

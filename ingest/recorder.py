@@ -64,9 +64,10 @@ class RunConfig:
     """One recording session."""
 
     scenario: str
-    """Scenario name (see ``drivelog scenarios``)."""
+    """Scenario name (see drivelog scenarios)."""
     driver: str
-    """Driver spec: idm, random or policy:<checkpoint.pt>."""
+    """Driver: idm (SUMO drives with IDM), sumo (SUMO drives with Krauss, its default), random or
+    policy:<checkpoint.pt or bundled name>."""
     seed: int = 0
     """Run seed; episode k uses seed × 1000 + k."""
     episodes: int = 1
@@ -74,7 +75,8 @@ class RunConfig:
     session: SessionConfig = field(default_factory=SessionConfig)
     writer: WriterConfig = field(default_factory=WriterConfig)
     run_id: str | None = None
-    """Run id; default ``<scenario>-<driver>-s<seed>-<UTC time>-<random>``."""
+    """Run id: up to 128 letters, digits, '.', '_' or '-', starting with a letter or digit (default:
+    <scenario>-<driver>-s<seed>-<UTC time>-<random>)."""
     only_episodes: tuple[int, ...] = ()
     """Play these episode numbers, in order (a re-simulation of a recording's episodes: each keeps its seed,
     seed × 1000 + k); () plays 0 … episodes − 1. Given, ``episodes`` must be its length."""

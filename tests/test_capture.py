@@ -207,7 +207,7 @@ def test_compiled_and_python_capture_give_the_env_the_same_transitions(monkeypat
     def transitions() -> list[tuple[bytes, float, bool, bool, str]]:
         rng = np.random.default_rng(5)
         out = []
-        with DriveEnv(EnvConfig(scenario="urban", max_steps=300), networks_dir=SHARED_NETWORKS) as env:
+        with DriveEnv(EnvConfig.of("urban", max_steps=300), networks_dir=SHARED_NETWORKS) as env:
             for seed in (4, 12):
                 obs, _info = env.reset(seed=seed)
                 out.append((obs.tobytes(), 0.0, False, False, ""))

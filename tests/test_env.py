@@ -24,7 +24,7 @@ FULL_SPEED, STOP = 7, 0  # the speed set's v100 and v000
 
 @pytest.fixture
 def env() -> Iterator[DriveEnv]:
-    with DriveEnv(EnvConfig(max_steps=120), networks_dir=SHARED_NETWORKS) as made:
+    with DriveEnv(EnvConfig.of(max_steps=120), networks_dir=SHARED_NETWORKS) as made:
         yield made
 
 
@@ -95,10 +95,10 @@ def test_env_sees_exactly_what_a_recording_holds(make_run, env: DriveEnv) -> Non
     run = make_run(driver="random", seed=7, episodes=1, max_steps=80)
     with RunFile(run.path) as rf:
         ego = [rec for _c, rec in rf.records([Channel.EGO]) if isinstance(rec, codec.Ego)]
-    with DriveEnv(EnvConfig(max_steps=80), networks_dir=Path(run.path).parents[1] / "networks") as again:
+    with DriveEnv(EnvConfig.of(max_steps=80), networks_dir=Path(run.path).parents[1] / "networks") as again:
         obs, _ = again.reset(seed=7000)  # run seed 7, episode 0
         assert np.array_equal(obs, np.asarray(ego[0].obs, dtype=np.float32))
-        ticks = again.config.decision_ticks
+        ticks = again.config.session.decision_ticks
         for k in range(0, len(ego) - 1, ticks):  # decision k's action held, then the state `ticks` later
             assert not ego[k].action_held and all(e.action_held for e in ego[k + 1:k + ticks][:len(ego) - k - 2])
             obs, reward, terminated, truncated, _ = again.step(ego[k].action)

@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 
 from drivelog.errors import UsageError
+from drivelog.ingest.sim.session import SessionConfig
 from drivelog.replay.source import RunSource, Selection
 from drivelog.store.channels import Channel
 from drivelog.store.home import Home
@@ -14,6 +15,7 @@ from drivelog.store.indexer import index_runs
 from drivelog.store.query import open_store
 from drivelog.train.core.config import PPOConfig
 from drivelog.train.evaluation.evaluate import EvalConfig, evaluate, held_out_run_seeds, read_rows, summarize
+from drivelog.train.run_config import train_session
 from drivelog.train.seeds import EVAL_RUN_SEED_BASE, TRAIN_RUN_SEEDS, is_training_run_seed
 from drivelog.train.trainer import TrainConfig, Trainer
 from tests.support import record_run, run_cli
@@ -25,7 +27,7 @@ TICKS = 40
 def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Home, Path]:
     """A data home with one tiny indexed training run (1 iteration x 2 episodes x 40 ticks) and its checkpoint."""
     home = Home(tmp_path_factory.mktemp("eval") / "home")
-    config = TrainConfig(algo="lfppo", iterations=1, episodes_per_iteration=2, max_steps=TICKS, seed=3,
+    config = TrainConfig(algo="lfppo", iterations=1, episodes_per_iteration=2, session=train_session(max_steps=TICKS), seed=3,
                          run_name="tiny-lfppo", ppo=PPOConfig(lr=1e-3))
     result = Trainer(home, config, indexer=index_runs).run()
     return home, result.checkpoint
@@ -45,7 +47,7 @@ def test_held_out_range_refuses_training_seeds() -> None:
 
 def test_evaluation_never_uses_a_training_seed(trained: tuple[Home, Path]) -> None:
     home, ckpt = trained
-    result = evaluate(home, EvalConfig(checkpoint=ckpt, episodes=2, max_steps=TICKS, seed_base=7),
+    result = evaluate(home, EvalConfig(checkpoint=ckpt, episodes=2, session=SessionConfig(max_steps=TICKS), seed_base=7),
                       indexer=index_runs)
     assert len(result.rows) == 2 and read_rows(home, result.eval_id) == result.rows
     with open_store(home) as store:
@@ -62,7 +64,8 @@ def test_evaluation_never_uses_a_training_seed(trained: tuple[Home, Path]) -> No
     summary = summarize(result.rows)
     assert summary.episodes == 2 and 0.0 <= summary.success.low <= summary.success.high <= 1.0
     assert sum(count for count, _, _ in summary.ttc_classes.values()) == 2
-    again = evaluate(home, EvalConfig(checkpoint=ckpt, episodes=2, max_steps=TICKS, seed_base=7, overwrite=True))
+    again = evaluate(home, EvalConfig(checkpoint=ckpt, episodes=2, session=SessionConfig(max_steps=TICKS), seed_base=7,
+                                       overwrite=True))
     strip = [{k: v for k, v in r.items() if k != "created_at"} for r in again.rows]
     assert strip == [{k: v for k, v in r.items() if k != "created_at"} for r in result.rows]  # deterministic
 

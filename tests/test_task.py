@@ -36,7 +36,7 @@ from drivelog.store.mcap_io import RunFile
 from drivelog.train import registration
 from drivelog.train.core.ppo import compute_gae
 from drivelog.train.env import DriveEnv, EnvConfig
-from drivelog.train.run_config import TrainConfig, assist_at
+from drivelog.train.run_config import TrainConfig, assist_at, train_session
 from drivelog.train.sources.rollout import TransitionCollector
 from drivelog.train.trainer import Trainer
 
@@ -49,7 +49,7 @@ RANDOM_SPEED_FLOOR_MPS = 2.0
 def test_random_exploration_moves_on_urban() -> None:
     speeds: list[float] = []
     rng = np.random.default_rng(3)
-    with DriveEnv(EnvConfig(max_steps=600), networks_dir=SHARED_NETWORKS) as env:
+    with DriveEnv(EnvConfig.of(max_steps=600), networks_dir=SHARED_NETWORKS) as env:
         for seed in (11, 12):
             env.reset(seed=seed)
             while True:
@@ -161,13 +161,13 @@ def test_the_curriculum_never_applies_during_evaluation(monkeypatch: pytest.Monk
     from drivelog.train.trainer import Trainer
 
     home = Home(tmp_path)
-    config = TrainConfig(iterations=1, episodes_per_iteration=1, envs=1, max_steps=30, assist=1.0,
+    config = TrainConfig(iterations=1, episodes_per_iteration=1, envs=1, session=train_session(max_steps=30), assist=1.0,
                          assist_iterations=100, index_after=False, run_name="assisted")
     modes = _speed_modes(monkeypatch)
     result = Trainer(home, config).run()
     assert modes == [SPEED_MODE_ASSISTED]  # the training rollout was assisted
     modes.clear()
-    evaluate(home, EvalConfig(checkpoint=result.checkpoint, episodes=2, max_steps=30))
+    evaluate(home, EvalConfig(checkpoint=result.checkpoint, episodes=2, session=SessionConfig(max_steps=30)))
     assert modes == [SPEED_MODE_CONTROLLED, SPEED_MODE_CONTROLLED]  # evaluation: the real task
 
 
@@ -176,7 +176,7 @@ def test_envs_by_id_pass_the_checker() -> None:
         env = gym.make(env_id, decision_ticks=5, max_steps=60, reward="progress",
                        networks_dir=SHARED_NETWORKS)
         try:
-            assert env.unwrapped.config.decision_ticks == 5  # type: ignore[attr-defined]
+            assert env.unwrapped.config.session.decision_ticks == 5  # type: ignore[attr-defined]
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 # skip_close_check: it makes a second env, and libsumo runs one simulation per process
@@ -248,7 +248,7 @@ def test_a_wall_budget_stops_training_and_anneals_the_learning_rate(tmp_path: Pa
     """--minutes ends a run once its iterations' summed wall time passes the budget, and --anneal-lr (the
     default) falls over the share of it spent. The iteration rows' wall times are set by hand (no clock)."""
     config = TrainConfig(scenario="urban", iterations=1000, minutes=1.0, episodes_per_iteration=1, envs=1,
-                         max_steps=40, index_after=False)
+                         session=train_session(max_steps=40), index_after=False)
     trainer = Trainer(Home(tmp_path), config)
     try:
         assert trainer.spent() == 0.0

@@ -24,7 +24,7 @@ from drivelog.train.core.policy import ActorCritic, load_checkpoint, state_hash
 from drivelog.train.core.policy_driver import PolicyDriver, load_policy_driver
 from drivelog.train.demo import demo_train
 from drivelog.train.iterations import COLUMNS, TABLE
-from drivelog.train.run_config import SimConfig, TrainConfig
+from drivelog.train.run_config import SimConfig, TrainConfig, train_session
 from drivelog.train.seeds import EVAL_RUN_SEED_BASE, TRAIN_RUN_SEEDS, rollout_run_seed
 from drivelog.train.sources.rollout import PolicySnapshot, RolloutPart, TransitionCollector, to_batch
 from drivelog.train.sources.sim import SimSource
@@ -34,7 +34,7 @@ from .support import run_cli
 
 torch.set_num_threads(1)
 
-TINY = TrainConfig(algo="lfppo", iterations=2, episodes_per_iteration=2, max_steps=60, seed=5, envs=1,
+TINY = TrainConfig(algo="lfppo", iterations=2, episodes_per_iteration=2, session=train_session(max_steps=60), seed=5, envs=1,
                    ppo=PPOConfig(lr=3e-4))
 TINY_FLAGS = ("--algo", "lfppo", "--episodes-per-iteration", "2", "--max-steps", "60", "--seed", "5",
               "--lr", "3e-4", "--envs", "1", "--quiet")
@@ -184,13 +184,13 @@ def test_training_seeds_stay_out_of_the_evaluation_range() -> None:
 
 def _route_completion(home: Home, driver_spec: str, driver: object, max_steps: int) -> list[float]:
     config = RunConfig(scenario="urban", driver=driver_spec, seed=EVAL_RUN_SEED_BASE + 1, episodes=4,
-                       session=SessionConfig(max_steps=max_steps, decision_ticks=LEARN.decision_ticks))
+                       session=SessionConfig(max_steps=max_steps, decision_ticks=LEARN.session.decision_ticks))
     summary = Recorder(home, config, driver, write_mcap=False).record()  # type: ignore[arg-type]
     return [e.metrics.route_completion for e in summary.episodes]
 
 
-LEARN = TrainConfig(algo="ppo", iterations=12, episodes_per_iteration=4, max_steps=200, seed=1, envs=1,
-                    decision_ticks=2, assist=0.0, index_after=False, ppo=PPOConfig(lr=1e-3))
+LEARN = TrainConfig(algo="ppo", iterations=12, episodes_per_iteration=4, seed=1, envs=1,
+                    session=train_session(max_steps=200, decision_ticks=2), assist=0.0, index_after=False, ppo=PPOConfig(lr=1e-3))
 """CI budget: 12 iterations x 4 episodes of 200 ticks (10 s of driving) at a decision every 2 ticks (~4,800
 decisions), no curriculum."""
 

@@ -30,7 +30,7 @@ from drivelog.store.home import Home
 from drivelog.store.mcap_io import RunFile
 from drivelog.train.core.config import PPOConfig
 from drivelog.train.core.policy import ActorCritic, state_hash
-from drivelog.train.run_config import ActorConfig, SimConfig, StreamConfig, TrainConfig
+from drivelog.train.run_config import ActorConfig, SimConfig, StreamConfig, TrainConfig, train_session
 from drivelog.train.sources.assembler import EpisodeBatcher, outcome_of
 from drivelog.train.sources.consumed_stream import (
     BatchMark,
@@ -211,13 +211,13 @@ def test_actors_record_the_learners_episode_settings() -> None:
     """The weights carry the learner's decision interval, action set, stall rule and reward weights, and an
     actor records its episodes with them (before, an actor kept its own defaults: a learner with --reward
     legacy or --decision-ticks 5 learned from progress-rewarded episodes decided every 10 ticks)."""
-    learner = TrainConfig(decision_ticks=5, action_set="speed", reward="legacy", idle_ticks=120)
+    learner = TrainConfig(session=train_session(decision_ticks=5, action_set="speed", reward="legacy", idle_ticks=120))
     messages = weights_messages("a", snapshot(version=3), session=session_header(learner.session))
     board = PolicyBoard()
     for headers, value in messages:
         board.take(dict(headers), value)
     assert board.latest is not None
-    actor = ActorConfig(max_steps=300, actor_radius_m=80.0)
+    actor = ActorConfig(session=SessionConfig(max_steps=300, actor_radius_m=80.0))
     got = adopt_session(actor.session, board.latest.session)
     assert (got.decision_ticks, got.action_set, got.idle_ticks) == (5, "speed", 120)
     assert got.reward == REWARD_PRESETS["legacy"] and got.reward != actor.session.reward

@@ -30,8 +30,8 @@ from gymnasium import spaces
 from drivelog.errors import ConfigError, SimulationError
 from drivelog.ingest.sim.scenarios import get_scenario
 from drivelog.ingest.sim.session import Session, SessionConfig, Tick
-from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM, OBS_FIELDS, RewardConfig, reward_preset
-from drivelog.store.metrics import MAX_EPISODE_TICKS
+from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM, OBS_FIELDS
+from drivelog.train.run_config import TRAIN_SESSION, session_from_dict
 from drivelog.train.seeds import MAX_EPISODE_SEED, TRAIN_RUN_SEEDS
 
 _OBS_BOUNDS: dict[str, tuple[float, float]] = {
@@ -66,32 +66,22 @@ class EnvConfig:
 
     scenario: str = "urban"
     """Scenario name (see ``drivelog scenarios``)."""
-    max_steps: int = MAX_EPISODE_TICKS
-    """Ticks (0.05 s each) before an episode is truncated; 2,000 (100 s) is the success time limit."""
-    actor_radius_m: float | None = None
-    """Consider (and, when recording, record) only actors within this distance of the ego (m); None: all."""
-    reward: RewardConfig | str = "signal"
-    """Reward weights (``drivelog.ingest.sim.shaping.RewardConfig``) or a preset name (signal, progress, legacy)."""
-    decision_ticks: int = SessionConfig.decision_ticks
-    """Ticks each action is held: one env step is this many 0.05 s ticks."""
-    action_set: str = SessionConfig.action_set
-    """``speed`` (target speeds, the default) or ``accel`` (the original accelerations)."""
-    assist: float = 0.0
-    """Probability that an episode is assisted (SUMO stops the ego for red lights and keeps it behind leaders);
-    0 is the real task."""
+    session: SessionConfig = TRAIN_SESSION
+    """The episodes' settings: length (``max_steps``; 2,000 ticks = 100 s is the success time limit), decision
+    interval, action set, reward, recorded radius, and ``assist``, the probability that an episode is assisted
+    (SUMO stops the ego for red lights and keeps it behind leaders; 0, the default, is the real task)."""
+
+    @classmethod
+    def of(cls, scenario: str = "urban", **session: Any) -> EnvConfig:
+        """An env config from ``SessionConfig`` field values (``reward`` may be a preset name), the rest
+        ``TRAIN_SESSION``'s: ``EnvConfig.of("urban", max_steps=600, decision_ticks=5)``; what
+        ``gymnasium.make``'s keyword arguments go through."""
+        return cls(scenario=scenario, session=session_from_dict(session, TRAIN_SESSION))
 
     def __post_init__(self) -> None:
         get_scenario(self.scenario)  # NotFoundError naming --scenario
-        if self.max_steps < 2:
-            raise ConfigError(f"max_steps must be >= 2, got {self.max_steps}", flag="--max-steps")
-        self.session  # noqa: B018 - validates the session's fields
-
-    @property
-    def session(self) -> SessionConfig:
-        """The session config this env runs."""
-        reward = reward_preset(self.reward) if isinstance(self.reward, str) else self.reward
-        return SessionConfig(max_steps=self.max_steps, actor_radius_m=self.actor_radius_m, reward=reward,
-                             decision_ticks=self.decision_ticks, action_set=self.action_set, assist=self.assist)
+        if self.session.max_steps < 2:
+            raise ConfigError(f"max_steps must be >= 2, got {self.session.max_steps}", flag="--max-steps")
 
 
 class DriveEnv(gym.Env[np.ndarray, np.int64]):
@@ -139,7 +129,7 @@ class DriveEnv(gym.Env[np.ndarray, np.int64]):
             raise ConfigError(f"action must be an int in [0, {N_ACTIONS}), got {action!r}")
         session, reward = self._require_session(), 0.0
         tick = self.last_tick
-        for k in range(self.config.decision_ticks):
+        for k in range(self.config.session.decision_ticks):
             tick.ego.action, tick.ego.action_held = int(action), k > 0
             tick = session.step(int(action))
             reward += float(tick.ego.reward)

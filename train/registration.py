@@ -2,8 +2,9 @@
 
 Importing :mod:`drivelog.train` registers them (gymnasium has no plugin discovery, so the import is the
 hook); ``gymnasium.make("drivelog.train:drivelog/Urban-v0")`` does the import itself. Keyword arguments are
-:class:`~drivelog.train.env.EnvConfig` fields: ``decision_ticks``, ``max_steps``, ``reward`` (a preset name or
-a ``RewardConfig``), ``action_set``, ``actor_radius_m``, ``assist``; plus ``networks_dir``.
+:class:`~drivelog.ingest.sim.session.SessionConfig` fields (:meth:`~drivelog.train.env.EnvConfig.of`):
+``decision_ticks``, ``max_steps``, ``reward`` (a preset name or a ``RewardConfig``), ``action_set``,
+``actor_radius_m``, ``assist``, ...; plus ``networks_dir``.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ def make_env(scenario: str, networks_dir: Any = None, **config: Any) -> Any:
     """The entry point behind the ids: a :class:`DriveEnv` on ``scenario`` with ``config``'s fields."""
     from drivelog.train.env import DriveEnv, EnvConfig
 
-    return DriveEnv(EnvConfig(scenario=scenario, **config), networks_dir=networks_dir)
+    return DriveEnv(EnvConfig.of(scenario, **config), networks_dir=networks_dir)
 
 
 def register() -> None:

@@ -13,20 +13,23 @@ import math
 import os
 import re
 import socket
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
 from drivelog.errors import ConfigError
 from drivelog.ingest.sim.scenarios import get_scenario
 from drivelog.ingest.sim.session import SessionConfig
-from drivelog.ingest.sim.shaping import REWARD_PRESETS, reward_preset
+from drivelog.ingest.sim.shaping import RewardConfig, preset_name, reward_preset
 from drivelog.store.home import fresh_name
-from drivelog.store.metrics import MAX_EPISODE_TICKS
 from drivelog.train.core.config import ALGOS, LevyConfig, PPOConfig
 from drivelog.train.seeds import MAX_ENVS, TRAIN_RUN_SEEDS
 
 SOURCE_KINDS = ("sim", "kafka", "replay:<run>")
+TRAIN_SESSION = SessionConfig(reward=reward_preset("signal"))
+"""The rollout episodes' settings by default: every ``SessionConfig`` default but the ``signal`` reward."""
+TRAIN_SESSION_FIELDS = ("max_steps", "decision_ticks", "idle_ticks", "reward", "action_set", "actor_radius_m")
+"""The session fields ``drivelog train`` has flags for."""
 _RUN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
 _ACTOR_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
 
@@ -116,6 +119,31 @@ class StreamConfig:
     """The learner's episode settings; the Kafka source publishes them with the weights for its actors."""
 
 
+_SESSION_KEYS = tuple(f.name for f in fields(SessionConfig) if f.name != "assist")
+"""The session fields a checkpoint's config carries flat (``assist`` is the curriculum's, a run field)."""
+
+
+def session_to_dict(session: SessionConfig) -> dict[str, Any]:
+    """A session's fields as plain data, ``assist`` left out and ``reward`` a preset name where it is one."""
+    values = {f: getattr(session, f) for f in _SESSION_KEYS}
+    values["reward"] = preset_name(session.reward) or asdict(session.reward)
+    return values
+
+
+def train_session(**fields: Any) -> SessionConfig:
+    """:data:`TRAIN_SESSION` with ``fields`` (``reward`` may be a preset name): ``train_session(max_steps=60)``."""
+    return session_from_dict(fields, TRAIN_SESSION)
+
+
+def session_from_dict(values: dict[str, Any], base: SessionConfig) -> SessionConfig:
+    """The inverse of :func:`session_to_dict`, missing keys from ``base``."""
+    given = dict(values)
+    if "reward" in given:
+        reward = given["reward"]
+        given["reward"] = reward_preset(reward) if isinstance(reward, str) else RewardConfig(**reward)
+    return replace(base, **given)
+
+
 @dataclass(frozen=True, kw_only=True)
 class TrainConfig:
     """One training run. Field ``foo_bar`` is the flag ``--foo-bar``; ``ppo`` and ``levy`` have their own."""
@@ -137,24 +165,15 @@ class TrainConfig:
     """Rollout envs: 1 runs in this process, K > 1 in K worker processes (one SUMO each)."""
     episodes_per_iteration: int = 16
     """Episodes recorded per iteration (split over the envs); the batch is all their decisions."""
-    max_steps: int = MAX_EPISODE_TICKS
-    """Ticks (0.05 s) before a rollout episode is truncated; 2,000 is the success time limit (100 s)."""
-    decision_ticks: int = SessionConfig.decision_ticks
-    """Ticks each decision's action is held (10 = 0.5 s); telemetry stays 20 Hz."""
-    idle_ticks: int = SessionConfig.idle_ticks
-    """Ticks stopped on a free road after which a rollout episode ends as stalled (300 = 15 s)."""
-    reward: str = "signal"
-    """Reward preset: signal (route progress dominates, infractions end the episode, a warning from a yellow
-    light the ego would reach under red), progress (the same without that warning) or legacy."""
-    action_set: str = SessionConfig.action_set
-    """Action set: speed (target speeds + lane changes) or accel (the original accelerations)."""
+    session: SessionConfig = TRAIN_SESSION
+    """The rollout episodes' settings (``--max-steps``, ``--decision-ticks``, ``--idle-ticks``, ``--reward``,
+    ``--action-set``, ``--actor-radius``: the flags of :data:`TRAIN_SESSION_FIELDS`, generated from
+    ``SessionConfig``); its ``assist`` stays 0, the curriculum is ``assist`` below."""
     assist: float = 0.5
     """Curriculum: probability that a rollout episode is assisted (SUMO stops the ego for red lights and keeps
     it behind leaders) at iteration 0, falling linearly to 0 at --assist-iterations. Evaluation never assists."""
     assist_iterations: int = 10
     """Iteration at which the curriculum's assistance reaches 0 (0: no curriculum)."""
-    actor_radius_m: float | None = None
-    """Record only actors within this many metres of the ego in rollout runs (default: all)."""
     threads: int = 1
     """torch threads in the learner and in each rollout process."""
     run_name: str | None = None
@@ -184,8 +203,9 @@ class TrainConfig:
             raise ConfigError(f"seed must be >= 0, got {self.seed}", flag="--seed")
         if self.threads < 1:
             raise ConfigError(f"threads must be >= 1, got {self.threads}", flag="--threads")
-        if self.reward not in REWARD_PRESETS:
-            reward_preset(self.reward)  # ConfigError naming --reward
+        if self.session.assist:
+            raise ConfigError("the session's assist is the curriculum's to set: give TrainConfig.assist instead",
+                              flag="--assist")
         if not 0.0 <= self.assist <= 1.0 or self.assist_iterations < 0:
             raise ConfigError("assist must be in [0, 1] and assist iterations >= 0", flag="--assist")
         if self.run_name is not None and not _RUN_NAME.fullmatch(self.run_name):
@@ -199,13 +219,6 @@ class TrainConfig:
                               flag="--replay-rate")
         if not self.idle_timeout_s > 0:
             raise ConfigError(f"idle timeout must be > 0 s, got {self.idle_timeout_s}", flag="--idle-timeout")
-
-    @property
-    def session(self) -> SessionConfig:
-        """Session config of the rollout episodes (without the curriculum's assistance)."""
-        return SessionConfig(max_steps=self.max_steps, actor_radius_m=self.actor_radius_m,
-                             decision_ticks=self.decision_ticks, idle_ticks=self.idle_ticks,
-                             reward=reward_preset(self.reward), action_set=self.action_set)
 
     def sim_config(self, home_root: Path, train_run: str) -> SimConfig:
         """Config of the sim source for this run."""
@@ -224,8 +237,11 @@ class TrainConfig:
         return self.run_name or fresh_name(self.scenario, self.algo, f"s{self.seed}")
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain data (what checkpoints store as ``config``)."""
-        return asdict(self)
+        """Plain data (what checkpoints store as ``config``): the session's fields sit flat beside the run's,
+        as in every checkpoint so far, with ``reward`` a preset name (its weights when they are no preset's)."""
+        values = asdict(self)
+        del values["session"]
+        return {**values, **session_to_dict(self.session)}
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
@@ -233,7 +249,8 @@ class TrainConfig:
         values = dict(data)
         values["ppo"] = PPOConfig(**values.get("ppo", {}))
         values["levy"] = LevyConfig(**values.get("levy", {}))
-        return cls(**values)
+        session = {f: values.pop(f) for f in _SESSION_KEYS if f in values}
+        return cls(**values, session=session_from_dict(session, TRAIN_SESSION))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -250,10 +267,9 @@ class ActorConfig:
     """Stop after this many episodes in total (default: until the learner finishes)."""
     episodes_per_run: int = 4
     """Episodes per recorded run; weights are refreshed before every episode, the learner only between runs."""
-    max_steps: int = MAX_EPISODE_TICKS
-    """Ticks (0.05 s) before an episode is truncated."""
-    actor_radius_m: float | None = None
-    """Record only actors within this many metres of the ego (default: all)."""
+    session: SessionConfig = SessionConfig()
+    """The episodes' length and recorded radius (``--max-steps``, ``--actor-radius``); the learner's weights
+    message sets the rest (its decision interval, action set, stall rule and reward)."""
     train_run: str | None = None
     """Follow only this learner (default: the newest one publishing weights)."""
     until_idle_s: float | None = None
@@ -278,7 +294,6 @@ class ActorConfig:
             raise ConfigError("--until-idle must be > 0 s", flag="--until-idle")
         if self.threads < 1:
             raise ConfigError(f"threads must be >= 1, got {self.threads}", flag="--threads")
-        SessionConfig(max_steps=self.max_steps, actor_radius_m=self.actor_radius_m)  # validates both
 
     @property
     def name(self) -> str:
@@ -288,6 +303,3 @@ class ActorConfig:
         host = re.sub(r"[^A-Za-z0-9._-]", "-", socket.gethostname().split(".")[0]) or "actor"
         return f"{host}-{os.getpid()}".lstrip("._-")[:64]
 
-    @property
-    def session(self) -> SessionConfig:
-        return SessionConfig(max_steps=self.max_steps, actor_radius_m=self.actor_radius_m)

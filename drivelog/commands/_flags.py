@@ -86,7 +86,7 @@ def add_fields(group: argparse._ActionsContainer, cls: type, *, prefix: str = ""
             kwargs.pop("metavar", None)
         flags = kwargs.pop("flags", (flag_of(f.name),))
         shown = "" if kwargs.get("default") is None else f" (default: {_show(kwargs['default'])})"
-        text = f"{docs.get(f.name, '')}{shown}".strip()
+        text = f"{kwargs.pop('help', None) or docs.get(f.name, '')}{shown}".strip()
         kwargs["help"] = text.replace("%", "%%")  # argparse formats help with %
         group.add_argument(*flags, dest=prefix + f.name, **kwargs)
 
@@ -97,3 +97,54 @@ def build(cls: type[T], args: argparse.Namespace, *, prefix: str = "", skip: Col
     values = {f.name: getattr(args, prefix + f.name) for f in dataclasses.fields(cls)  # type: ignore[arg-type]
               if f.name not in skip and f.name not in extra}
     return cls(**values, **extra)
+
+
+SESSION_PREFIX = "session."
+"""Dest prefix of the session flags (``args.session.max_steps``)."""
+_SESSION_FLAG_NAMES = {"actor_radius_m": "--actor-radius", "insert_timeout_s": "--insert-timeout"}
+
+
+_REWARD_HELP = ("Reward preset: signal (route progress dominates, infractions end the episode, a warning from a "
+                "yellow light the ego would reach under red), progress (the same without that warning) or legacy "
+                "(the weights of every run before decision intervals); docs/training.md lists the terms.")
+
+
+def session_flag(name: str) -> str:
+    """The flag of a ``SessionConfig`` field, the same in every verb (``actor_radius_m`` -> ``--actor-radius``)."""
+    return _SESSION_FLAG_NAMES.get(name, default_flag(name))
+
+
+def add_session_fields(group: argparse._ActionsContainer, base: Any, names: Collection[str],
+                       overrides: Mapping[str, Mapping[str, Any]] | None = None) -> None:
+    """Flags for the ``names`` fields of :class:`~drivelog.ingest.sim.session.SessionConfig`, generated from it
+    (its docstrings, types and validation) with ``base``'s values as defaults: every verb that runs sessions
+    declares its session flags here, once. ``reward`` is a preset name (``REWARD_PRESETS``)."""
+    from drivelog.ingest.sim.session import SessionConfig
+    from drivelog.ingest.sim.shaping import ACTION_SETS, REWARD_PRESETS, preset_name
+
+    patched: dict[str, dict[str, Any]] = {}
+    for name in names:
+        value = getattr(base, name)
+        patched[name] = {"default": value}
+        if name == "reward":
+            patched[name] = {"default": preset_name(value), "choices": list(REWARD_PRESETS), "help": _REWARD_HELP}
+        if name == "action_set":
+            patched[name]["choices"] = list(ACTION_SETS)
+        if name == "actor_radius_m":
+            patched[name]["metavar"] = "M"
+        patched[name].update((overrides or {}).get(name, {}))
+    skip = [f.name for f in dataclasses.fields(SessionConfig) if f.name not in names]
+    add_fields(group, SessionConfig, prefix=SESSION_PREFIX, flag_of=session_flag, skip=skip, overrides=patched)
+
+
+def build_session(args: argparse.Namespace, base: Any, names: Collection[str]) -> Any:
+    """``base`` with the ``names`` session flags' values (a None value keeps ``base``'s: "not given")."""
+    from drivelog.ingest.sim.shaping import reward_preset
+
+    values: dict[str, Any] = {}
+    for name in names:
+        value = getattr(args, SESSION_PREFIX + name)
+        if value is None:
+            continue
+        values[name] = reward_preset(value) if name == "reward" else value
+    return dataclasses.replace(base, **values)

@@ -10,12 +10,13 @@ import threading
 from typing import Any
 
 from drivelog.cli import add_home, resolve_home
-from drivelog.commands._flags import add_fields, build
+from drivelog.commands._flags import add_fields, add_session_fields, build, build_session
 from drivelog.commands._kafka_args import KAFKA_ENV, add_kafka_args, kafka_config
 from drivelog.train.run_config import ActorConfig
 
+_SESSION_FIELDS = ("max_steps", "actor_radius_m")
+"""The actor's own session flags; the learner's weights message sets the rest."""
 _OVERRIDES: dict[str, dict[str, Any]] = {
-    "actor_radius_m": {"flags": ("--actor-radius",), "metavar": "M"},
     "until_idle_s": {"flags": ("--until-idle",), "metavar": "S"},
     "write_mcap": {"flags": ("--mcap",)},
     "scenario": {"metavar": "NAME"},
@@ -28,7 +29,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("actor", help="drive with a Kafka learner's latest policy and publish the ticks",
                        description=inspect.cleandoc(run.__doc__ or ""),
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_fields(p.add_argument_group("actor"), ActorConfig, overrides=_OVERRIDES)
+    group = p.add_argument_group("actor")
+    add_fields(group, ActorConfig, overrides=_OVERRIDES, skip=("session",))
+    add_session_fields(group, ActorConfig.session, _SESSION_FIELDS)
     add_kafka_args(p, bootstrap_help=f"the learner's Kafka cluster (default ${KAFKA_ENV})")
     p.add_argument("--quiet", action="store_true", help="no line per run")
     add_home(p)
@@ -54,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
     from drivelog.store.home import Home
     from drivelog.train.sources.actor import run_actor
 
-    config = build(ActorConfig, args)
+    config = build(ActorConfig, args, session=build_session(args, ActorConfig.session, _SESSION_FIELDS))
     kafka = kafka_config(args, use_env=True)
     if kafka is None:
         raise UsageError(f"an actor needs the learner's cluster: give --kafka HOST:PORT or set ${KAFKA_ENV}",

@@ -8,15 +8,16 @@ from pathlib import Path
 from typing import Any
 
 from drivelog.cli import add_home, resolve_home
-from drivelog.commands._flags import add_fields, build
+from drivelog.commands._flags import add_fields, add_session_fields, build, build_session
 from drivelog.errors import UsageError
 from drivelog.train.evaluation.evaluate import BUILTIN_DRIVERS, EvalConfig
 
+_SESSION_FIELDS = ("max_steps", "actor_radius_m")
+"""Evaluation's session flags; what actions and rewards mean comes from the checkpoint or driver."""
 _OVERRIDES: dict[str, dict[str, Any]] = {
     "checkpoint": {"type": Path, "metavar": "CKPT"},
     "driver": {"choices": list(BUILTIN_DRIVERS)},
     "scenario": {"metavar": "NAME"},
-    "actor_radius_m": {"flags": ("--actor-radius",), "metavar": "M"},
     "eval_id": {"metavar": "ID"},
     "group": {"metavar": "LABEL"},
     "sample": {"action": "store_true"},
@@ -28,7 +29,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("eval", help="evaluate a checkpoint on held-out seeds, or against a recorded run",
                        description=inspect.cleandoc(run.__doc__ or ""),
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_fields(p.add_argument_group("evaluation"), EvalConfig, overrides=_OVERRIDES)
+    group = p.add_argument_group("evaluation")
+    add_fields(group, EvalConfig, overrides=_OVERRIDES, skip=("session",))
+    add_session_fields(group, EvalConfig.session, _SESSION_FIELDS)
     replay = p.add_argument_group("re-simulate a recorded run (--replay)")
     replay.add_argument("--replay", metavar="RUN", default=None,
                         help="re-simulate this run's episodes (run id or .mcap) with the checkpoint, side by side")
@@ -69,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
         return _replay(home, args)
     if args.replay_episodes is not None or args.out is not None:
         raise UsageError("--episodes-of-run and --out go with --replay", flag="--replay")
-    config = build(EvalConfig, args)
+    config = build(EvalConfig, args, session=build_session(args, EvalConfig.session, _SESSION_FIELDS))
     from drivelog.train.evaluation.evaluate import evaluate, summary_lines
 
     what = config.checkpoint.name if config.checkpoint is not None else config.driver

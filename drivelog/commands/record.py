@@ -11,37 +11,39 @@ from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
 from drivelog.cli import add_home, resolve_home
+from drivelog.commands._flags import SESSION_PREFIX, add_fields, add_session_fields, build, build_session
 from drivelog.commands._kafka_args import add_kafka_args, kafka_config
-from drivelog.store.metrics import MAX_EPISODE_TICKS
+from drivelog.ingest.recorder import RunConfig
+from drivelog.ingest.sim.session import SessionConfig
+from drivelog.store.mcap_io import Compression, WriterConfig
 
 if TYPE_CHECKING:
     from drivelog.ingest.kafka.client import KafkaConfig
     from drivelog.ingest.kafka.sink import KafkaRunSink
 
 
+_RUN_OVERRIDES: dict[str, dict[str, Any]] = {
+    "scenario": {"default": "urban", "metavar": "NAME"},
+    "driver": {"default": "idm", "metavar": "DRIVER"},
+    "run_id": {"metavar": "ID"},
+}
+_SESSION_FIELDS = ("max_steps", "decision_ticks", "actor_radius_m")
+_SESSION_OVERRIDES: dict[str, dict[str, Any]] = {
+    "decision_ticks": {"default": None, "help": "ticks each action of a random or policy driver is held "
+                                                "(default: the policy's own interval, 10 for random)"},
+}
+
+
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser(
         "record", help="record SUMO episodes to MCAP (and Kafka)",
         description=run.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--scenario", default="urban", help="scenario name (see drivelog scenarios; default urban)")
-    p.add_argument("--driver", default="idm", help="idm (SUMO drives with IDM), sumo (SUMO drives with Krauss, "
-                   "its default), random or policy:<checkpoint.pt> (default idm)")
-    p.add_argument("--episodes", type=int, default=1, help="episodes to record (default 1)")
-    p.add_argument("--seed", type=int, default=0, help="run seed; episode k uses seed*1000+k (default 0)")
-    p.add_argument("--max-steps", type=int, default=MAX_EPISODE_TICKS,
-                   help=f"ticks before an episode times out (default {MAX_EPISODE_TICKS}, the success deadline)")
-    p.add_argument("--decision-ticks", type=int, default=None, metavar="N",
-                   help="ticks each action of a random or policy driver is held (default: the policy's own "
-                        "interval, 10 for random)")
-    p.add_argument("--actor-radius", type=float, default=None,
-                   help="record only actors within this many metres of the ego (default: all)")
-    p.add_argument("--run-id", default=None,
-                   help="run id: up to 128 letters, digits, '.', '_' or '-', starting with a letter or digit "
-                        "(default: scenario-driver-seed-time-random)")
+    add_fields(p, RunConfig, skip=("session", "writer", "only_episodes"), overrides=_RUN_OVERRIDES)
+    add_session_fields(p, SessionConfig(), _SESSION_FIELDS, overrides=_SESSION_OVERRIDES)
+    add_fields(p, WriterConfig, skip=("chunk_size",),
+               overrides={"compression": {"choices": [c.value for c in Compression], "default": "zstd"}})
     p.add_argument("--overwrite", action="store_true",
                    help="replace runs/<run id>.mcap when it exists (default: refuse)")
-    p.add_argument("--compression", default="zstd", choices=["zstd", "lz4", "none"],
-                   help="MCAP chunk compression (default zstd)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_kafka_args(p, bootstrap_help="also publish every channel to Kafka at these bootstrap servers")
     p.add_argument("--no-mcap", action="store_true", help="write no MCAP file: Kafka only (needs --kafka)")
@@ -67,20 +69,18 @@ def run(args: argparse.Namespace) -> int:
     """
     from drivelog.commands._wiring import policy_loader, progress
     from drivelog.errors import UsageError
-    from drivelog.ingest.recorder import Recorder, RunConfig
+    from drivelog.ingest.recorder import Recorder
     from drivelog.ingest.sim.drivers import make_driver
-    from drivelog.ingest.sim.session import SessionConfig
     from drivelog.store.home import Home, check_name
-    from drivelog.store.mcap_io import WriterConfig
 
     if args.run_id is not None:
         check_name(args.run_id, flag="--run-id", what="run id")
     kafka = kafka_config(args, use_env=False)
     if args.no_mcap and kafka is None:
         raise UsageError("--no-mcap records to Kafka only: give --kafka HOST:PORT too", flag="--kafka")
-    session = SessionConfig(max_steps=args.max_steps, actor_radius_m=args.actor_radius)
-    config = RunConfig(scenario=args.scenario, driver=args.driver, seed=args.seed, episodes=args.episodes,
-                       session=session, writer=WriterConfig(compression=args.compression), run_id=args.run_id)
+    session = build_session(args, SessionConfig(), ("max_steps", "actor_radius_m"))
+    config = build(RunConfig, args, skip=("only_episodes",), session=session, writer=build(WriterConfig, args,
+                                                                                          skip=("chunk_size",)))
     home = Home(resolve_home(args.home)).ensure_writable()
     if args.run_id is not None:  # before Kafka and SUMO: a re-used id fails at once
         _check_new(home, args.run_id, args)
@@ -88,8 +88,9 @@ def run(args: argparse.Namespace) -> int:
         sinks = _kafka_sinks(stack, kafka, args.run_id)  # before the driver and SUMO load: fails in seconds
         driver = make_driver(args.driver, policy_loader())
         hints: dict[str, Any] = dict(driver.session_hints)
-        if args.decision_ticks is not None:
-            hints["decision_ticks"] = args.decision_ticks
+        decision_ticks = getattr(args, SESSION_PREFIX + "decision_ticks")
+        if decision_ticks is not None:  # given: it overrides the driver's own
+            hints["decision_ticks"] = decision_ticks
         config = replace(config, session=replace(session, **hints), run_id=config.make_run_id(driver.name))
         assert config.run_id is not None
         _check_new(home, config.run_id, args)

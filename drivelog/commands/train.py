@@ -11,11 +11,11 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from drivelog.cli import add_home, resolve_home
-from drivelog.commands._flags import add_fields, build
+from drivelog.commands._flags import add_fields, add_session_fields, build, build_session
 from drivelog.commands._kafka_args import add_kafka_args, kafka_config
 from drivelog.train.core.config import ALGOS, PPO_PRESETS, LevyConfig, PPOConfig, levy_flag, ppo_flag
 from drivelog.train.offline.config import BCConfig
-from drivelog.train.run_config import TrainConfig, check_source_spec
+from drivelog.train.run_config import TRAIN_SESSION, TRAIN_SESSION_FIELDS, TrainConfig, check_source_spec
 
 if TYPE_CHECKING:
     from drivelog.train.trainer import Trainer, TrainResult  # torch: imported in run, after the flags
@@ -33,7 +33,6 @@ def _rate(text: str) -> float | None:
 
 _TRAIN_OVERRIDES: dict[str, dict[str, Any]] = {
     "algo": {"choices": [*ALGOS, "bc"]},
-    "actor_radius_m": {"flags": ("--actor-radius",), "metavar": "M"},
     "source": {"metavar": "sim|kafka|replay:RUN"},
     "scenario": {"metavar": "NAME"},
     "run_name": {"metavar": "NAME"},
@@ -45,8 +44,9 @@ _TRAIN_OVERRIDES: dict[str, dict[str, Any]] = {
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("train", help="train PPO or LFPPO; every rollout is recorded as a run",
                        description=inspect.cleandoc(run.__doc__ or ""), formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_fields(p.add_argument_group("training"), TrainConfig, skip=("ppo", "levy"),
+    add_fields(p.add_argument_group("training"), TrainConfig, skip=("ppo", "levy", "session"),
                overrides=_TRAIN_OVERRIDES)
+    add_session_fields(p.add_argument_group("rollout episodes"), TRAIN_SESSION, TRAIN_SESSION_FIELDS)
     offline = p.add_argument_group("offline: behaviour cloning (--algo bc) and fine-tuning (--init)")
     add_fields(offline, BCConfig, prefix="bc.", skip=("seed", "threads", "run_name", "ppo"),
                overrides={"dataset": {"metavar": "NAME"}})
@@ -104,7 +104,8 @@ def run(args: argparse.Namespace) -> int:
     if args.init is not None and args.resume is not None:
         raise UsageError("--init starts a new run, --resume continues one: give one of them", flag="--init")
     config = build(TrainConfig, args, skip=("ppo", "levy"), ppo=ppo_config(args),
-                   levy=build(LevyConfig, args, prefix="levy."))
+                   levy=build(LevyConfig, args, prefix="levy."),
+                   session=build_session(args, TRAIN_SESSION, TRAIN_SESSION_FIELDS))
     check_source_spec(config.source)
     kafka = _check_source(config.source, args)
     home = Home(resolve_home(args.home)).ensure_writable()

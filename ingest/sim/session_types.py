@@ -43,24 +43,24 @@ class SessionConfig:
     """How a session runs its episodes."""
 
     max_steps: int = metrics.MAX_EPISODE_TICKS
-    """Ticks before an episode times out (truncated)."""
+    """Ticks (0.05 s) before an episode times out (truncated); 2,000 (100 s) is the success deadline."""
     stall_ticks: int = 1200
     """Consecutive ticks below 0.1 m/s after which the episode ends as stalled (60 s): gridlock."""
     idle_ticks: int = 300
     """Ticks below 0.1 m/s with the way free (no red/yellow light within 40 m, no leader within 15 m), counted
     since the ego last moved, after which the episode ends as stalled (15 s): standing in a free road."""
     decision_ticks: int = 10
-    """A controlling driver decides every this many ticks (10 = 0.5 s) and its action is held in between;
-    every tick is still recorded, and ``ego.action_held`` marks the ticks that were not decisions."""
+    """Ticks each decision's action is held (10 = 0.5 s; a policy or random driver decides every this many
+    ticks); telemetry stays 20 Hz: every tick is recorded, ego.action_held marks the ticks between decisions."""
     action_set: str = "skills"
-    """What action indices mean: ``skills`` (stop, stop at the line, follow, target speeds), ``speed`` (target
-    speeds) or ``accel`` (the original accelerations and lane changes)."""
+    """What action indices mean: skills (stop, stop at the line, follow, target speeds), speed (target
+    speeds) or accel (the original accelerations and lane changes)."""
     assist: float = 0.0
     """Probability that an episode of a controlled ego is *assisted*: SUMO keeps the ego at a safe speed
     behind leaders and stops it for red lights (speed mode 31). The training curriculum's knob; evaluation
     and recording always run 0 (the real task)."""
     actor_radius_m: float | None = None
-    """Record only actors within this distance of the ego; None records every vehicle."""
+    """Record (and observe) only actors within this many metres of the ego (default: all)."""
     insert_timeout_s: float = 60.0
     """How long after its departure time the ego may wait for insertion (s)."""
     reward: RewardConfig = field(default_factory=RewardConfig)

@@ -329,6 +329,11 @@ REWARD_PRESETS: dict[str, RewardConfig] = {
 yellow-light warning), ``progress`` (runs up to policy:urban-ppo e5) and ``legacy`` (every run before that)."""
 
 
+def preset_name(reward: RewardConfig) -> str | None:
+    """The name of the preset whose weights ``reward`` has, or None for custom weights."""
+    return next((name for name, weights in REWARD_PRESETS.items() if weights == reward), None)
+
+
 def reward_preset(name: str) -> RewardConfig:
     from drivelog.errors import ConfigError
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from drivelog.ingest.sim.shaping import reward_preset
+from drivelog.ingest.sim.shaping import RewardConfig, reward_preset
 
 
 def policy_session(train_config: dict[str, Any]) -> dict[str, Any]:
@@ -18,10 +18,11 @@ def policy_session(train_config: dict[str, Any]) -> dict[str, Any]:
     actions mean), its stall rule and its reward weights (what its recorded rewards mean). Checkpoints from
     before decision intervals (no such keys) decided every tick with the ``accel`` set and ``legacy`` rewards."""
     old = "decision_ticks" not in train_config
+    reward = train_config.get("reward", "legacy" if old else "progress")
     session: dict[str, Any] = {"decision_ticks": int(train_config.get("decision_ticks", 1)),
                                "action_set": str(train_config.get("action_set", "accel")),
-                               "reward": reward_preset(str(train_config.get("reward", "legacy" if old else
-                                                                            "progress")))}
+                               "reward": RewardConfig(**reward) if isinstance(reward, dict) else
+                               reward_preset(str(reward))}
     if "idle_ticks" in train_config:
         session["idle_ticks"] = int(train_config["idle_ticks"])
     return session

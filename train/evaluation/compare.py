@@ -105,7 +105,7 @@ def run_job(home: Home, config: CompareConfig, job: Job, *, indexer: Any, progre
     eval_id = config.eval_id(job.algo, job.seed, job.lr)
     if trained or not read_rows(home, eval_id):
         result = evaluate(home, EvalConfig(checkpoint=final, episodes=config.episodes, seed_base=config.seed_base,
-                                           sample=config.sample, max_steps=config.eval_max_steps, eval_id=eval_id,
+                                           sample=config.sample, session=config.eval_session, eval_id=eval_id,
                                            group=f"{config.label}/lr{job.lr:g}", overwrite=True), indexer=indexer)
         progress(f"evaluated {name}: success {result.summary.success.fmt(pct=True)} "
                  f"on {config.episodes} held-out episodes in {result.wall_s:.0f} s")

@@ -8,15 +8,16 @@ report; both read the comparison from here.
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from drivelog.errors import ConfigError
 from drivelog.ingest.sim.scenarios import get_scenario
+from drivelog.ingest.sim.session import SessionConfig
 from drivelog.store.metrics import MAX_EPISODE_TICKS
 from drivelog.train.core.config import ALGOS, PPOConfig
 from drivelog.train.evaluation.evaluate import held_out_run_seeds
 from drivelog.train.offline.config import BCConfig
-from drivelog.train.run_config import TrainConfig
+from drivelog.train.run_config import TRAIN_SESSION, TrainConfig
 
 TABLE1_LR = 3e-5
 """The paper's Table 1 learning rate: every comparison's first setting (the sweep adds others)."""
@@ -129,9 +130,14 @@ class CompareConfig:
         """Folder of the report under reports/: the name, plus -sample for a sampling-policy evaluation."""
         return self.label + ("-sample" if self.sample else "")
 
+    @property
+    def eval_session(self) -> SessionConfig:
+        """The held-out episodes' session: ``eval_max_steps`` long (the rest is each checkpoint's own)."""
+        return SessionConfig(max_steps=self.eval_max_steps)
+
     def train_config(self, algo: str, seed: int, lr: float) -> TrainConfig:
         """Table 1 with ``lr``: the one thing a setting changes (bc+ppo trains with ppo)."""
         return TrainConfig(algo="ppo" if algo == "bc+ppo" else algo, scenario=self.scenario, iterations=self.iterations, seed=seed,
                            envs=self.envs, episodes_per_iteration=self.episodes_per_iteration,
-                           max_steps=self.max_steps, threads=self.threads,
+                           session=replace(TRAIN_SESSION, max_steps=self.max_steps), threads=self.threads,
                            run_name=self.run_name(algo, seed, lr), ppo=PPOConfig(lr=lr))

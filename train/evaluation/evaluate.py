@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, Literal
@@ -32,7 +32,7 @@ from drivelog.ingest.recorder import EpisodeSummary, Recorder, RunConfig
 from drivelog.ingest.sim import drivers
 from drivelog.ingest.sim.session import SessionConfig
 from drivelog.store.home import Home
-from drivelog.store.metrics import MAX_EPISODE_TICKS, TTC_CLASSES
+from drivelog.store.metrics import TTC_CLASSES
 from drivelog.store.tables import write_table
 from drivelog.train.core.session_hints import policy_session
 from drivelog.train.evaluation.stats import Interval, mean_ci, wilson
@@ -80,10 +80,10 @@ class EvalConfig:
     """Offset of the held-out run seeds above EVAL_RUN_SEED_BASE (1,000,000); never reaches training seeds."""
     sample: bool = False
     """Sample actions from the policy instead of taking the most probable one (greedy)."""
-    max_steps: int = MAX_EPISODE_TICKS
-    """Ticks (0.05 s) before an episode times out; 2,000 (100 s) is the success deadline."""
-    actor_radius_m: float | None = None
-    """Record only actors within this many metres of the ego (default: all)."""
+    session: SessionConfig = SessionConfig()
+    """The episodes' length (``--max-steps``; 2,000 ticks = 100 s is the success deadline) and recorded radius
+    (``--actor-radius``); what the actions and rewards mean (decision interval, action set, stall rule, reward)
+    comes from the checkpoint (or the driver), and ``assist`` stays 0: evaluation is the real task."""
     eval_id: str | None = None
     """Evaluation id (default eval-<train run>-i<iteration>-<scenario>-b<seed base>-<mode>-n<episodes>)."""
     group: str = ""
@@ -100,8 +100,8 @@ class EvalConfig:
                              flag="--driver")
         if self.episodes < 1:
             raise ConfigError(f"episodes must be >= 1, got {self.episodes}", flag="--episodes")
-        if self.max_steps < 1:
-            raise ConfigError(f"max steps must be >= 1, got {self.max_steps}", flag="--max-steps")
+        if self.session.assist:
+            raise ConfigError("evaluation runs the real task: its session's assist must be 0", flag="--assist")
         held_out_run_seeds(self.seed_base, self.episodes)
 
     @property
@@ -208,10 +208,10 @@ def evaluate(home: Home, config: EvalConfig, *, indexer: RunIndexer | None = Non
     if not config.overwrite:
         refuse_existing(home, eval_id)
     # the real task: no curriculum assistance (SessionConfig.assist is 0), the checkpoint's own action meaning
-    session = SessionConfig(max_steps=config.max_steps, actor_radius_m=config.actor_radius_m, **ident["session"])
+    session = replace(config.session, **ident["session"])
     base = {"eval_id": eval_id, "group": config.group, "checkpoint": str(config.checkpoint or ""),
             "scenario": scenario, "mode": config.mode if config.driver is None else config.driver,
-            "max_steps": config.max_steps,
+            "max_steps": session.max_steps,
             **{k: ident[k] for k in ("checkpoint_hash", "train_run", "algo", "train_seed", "iteration", "lr")}}
     rows: list[dict[str, Any]] = []
     paths: list[Path] = []
@@ -345,7 +345,7 @@ def demo_eval(home: Home, checkpoint: Path, scenario: str, *, indexer: RunIndexe
     """For ``drivelog demo``: a small held-out evaluation (3 episodes of up to 300 ticks) of ``checkpoint``,
     its summary written to ``<home>/reports/demo/eval.md``; returns lines for the user (takes ~5-15 s)."""
     config = EvalConfig(checkpoint=checkpoint, scenario=scenario, episodes=DEMO_EPISODES,
-                        max_steps=DEMO_MAX_STEPS, group="demo", overwrite=True)
+                        session=SessionConfig(max_steps=DEMO_MAX_STEPS), group="demo", overwrite=True)
     result = evaluate(home, config, indexer=indexer)
     body = summary_lines(result.summary)
     report = home.reports / "demo" / "eval.md"
