@@ -44,12 +44,28 @@ need_java() {  # Kafka runs from Maven Central jars on Java 17
   fi
 }
 
+type_check() {
+  # mypy over the package as it imports (drivelog.store, drivelog.train, ...): the four folders are mapped into
+  # drivelog/ at install time, which mypy cannot follow, so it checks a tree of links that has that shape;
+  # without it every cross-package import would be Any and go unchecked.
+  local tree root mypy rc=0
+  root=$(pwd)
+  mypy=$(cd "$VENV/bin" && pwd)/mypy
+  tree=$(mktemp -d "${TMPDIR:-/tmp}/drivelog-mypy.XXXXXX")
+  mkdir "$tree/drivelog"
+  for f in drivelog/*; do ln -s "$root/$f" "$tree/drivelog/"; done
+  for d in store ingest replay train; do ln -s "$root/$d" "$tree/drivelog/$d"; done
+  (cd "$tree" && "$mypy" --config-file "$root/pyproject.toml" --cache-dir "$root/.mypy_cache/package" -p drivelog) || rc=$?
+  rm -rf "$tree"
+  return $rc
+}
+
 run_tests() {
   export RERUN_ANALYTICS=false MPLBACKEND=Agg  # tests switch rerun logging off themselves (conftest)
   "$VENV/bin/rerun" analytics disable >/dev/null 2>&1 || true  # no analytics notice or upload from tests
   echo "== lint and types"
   "$VENV/bin/ruff" check .
-  "$VENV/bin/mypy" drivelog store ingest replay train
+  type_check
   need_java
   local kdir
   kdir=$(mktemp -d "${TMPDIR:-/tmp}/drivelog-ci-kafka.XXXXXX")

@@ -155,7 +155,8 @@ def blueprint(prefixes: Sequence[str]) -> rrb.Blueprint:
                                                                        column_shares=[3, 1]),
                               row_shares=[map_parts, rest])
     return rrb.Blueprint(layout, rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
-                         rrb.TimePanel(state="collapsed", timeline=TIMELINE), collapse_panels=True)
+                         rrb.TimePanel(state="collapsed", timeline=TIMELINE, play_state="following"),
+                         collapse_panels=True)
 
 
 def _distinct_labels(runs: Sequence[RunSeries]) -> list[RunSeries]:

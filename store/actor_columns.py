@@ -129,6 +129,7 @@ class ActorColumns:
 
     def _add_slow(self, data: bytes) -> None:
         rec = codec.decode(Channel.ACTORS, data)
+        assert isinstance(rec, codec.Actors)
         count = len(rec.id)
         columns = [np.ascontiguousarray(getattr(rec, n), dtype="<f4") for n in self._floats]
         if any(len(c) != count for c in columns):

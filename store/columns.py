@@ -131,6 +131,7 @@ class TlsColumns:
             self._segments.append([*self._last, 1])
         else:
             rec = codec.decode(Channel.TLS, data)
+            assert isinstance(rec, codec.Tls)
             strings = {n: self._dictionaries[n].indices(list(getattr(rec, n))) for n in self._strings}
             floats = {n: np.ascontiguousarray(getattr(rec, n), dtype="<f4") for n in self._floats}
             count = len(rec.id)

@@ -213,6 +213,8 @@ def test_one_run_layout(red_run: tuple[Path, Path]) -> None:
     layout = _read(out, blueprint=True)
     for panel in ("/blueprint_panel", "/selection_panel"):
         assert layout[panel]["PanelBlueprint:state"] == [[2]]  # collapsed
+    time_panel = next(rows for rows in layout.values() if "TimePanelBlueprint:play_state" in rows)
+    assert time_panel["TimePanelBlueprint:play_state"] == [[3]]  # following: the cursor opens at the run's end
     root = next(rows for rows in layout.values() if "ContainerBlueprint:col_shares" in rows)
     shares, contents = root["ContainerBlueprint:col_shares"][0], root["ContainerBlueprint:contents"][0]
     maps = [k for k, c in enumerate(contents) if "ViewBlueprint:class_identifier" in layout["/" + c]

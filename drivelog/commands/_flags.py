@@ -101,7 +101,7 @@ def build(cls: type[T], args: argparse.Namespace, *, prefix: str = "", skip: Col
 
 SESSION_PREFIX = "session."
 """Dest prefix of the session flags (``args.session.max_steps``)."""
-_SESSION_FLAG_NAMES = {"actor_radius_m": "--actor-radius", "insert_timeout_s": "--insert-timeout"}
+_SESSION_FLAG_NAMES = {"actor_radius_m": "--actor-radius"}
 
 
 _REWARD_HELP = ("Reward preset: signal (route progress dominates, infractions end the episode, a warning from a "

@@ -35,11 +35,14 @@ class Driver(Protocol):
     """Chooses actions for the ego. ``controls`` False means SUMO drives and :meth:`act` is never called."""
 
     name: str
-    version: str
     controls: bool
     session_hints: dict[str, object]
     """Session settings the driver's actions assume (a policy's decision interval and action set); a
     recorder applies them unless told otherwise. Empty for drivers that work under any."""
+
+    @property
+    def version(self) -> str:
+        """What the driver is, precisely: a model name, or a policy's weights hash."""
 
     def reset(self, episode_seed: int) -> None: ...
 

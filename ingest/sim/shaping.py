@@ -285,7 +285,7 @@ class RewardConfig:
         ``red_ahead_m``: distance to the next light when it is red (inf otherwise)."""
         need = speed_mps * speed_mps / (2.0 * max(red_ahead_m, 0.5)) if math.isfinite(red_ahead_m) else 0.0
         over = min(max(need - self.red_margin_mps2, 0.0), 5.0)
-        terminal = {Outcome.SUCCESS: self.success, Outcome.COLLISION: self.collision,
+        terminal: dict[str, float] = {Outcome.SUCCESS: self.success, Outcome.COLLISION: self.collision,
                     Outcome.RED_LIGHT: self.red_light, Outcome.STALLED: self.stalled}
         return {
             "progress": self.progress_per_m * progress_m,

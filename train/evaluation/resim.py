@@ -30,6 +30,7 @@ from drivelog.ingest.sim.session import SessionConfig
 from drivelog.ingest.sim.shaping import RewardConfig
 from drivelog.replay.source import RunSource, Selection, resolve_run
 from drivelog.store.channels import Channel
+from drivelog.store.codec import Event
 from drivelog.store.home import Home
 from drivelog.store.metrics import EpisodeMetrics
 from drivelog.train.evaluation.evaluate import RunIndexer
@@ -58,8 +59,9 @@ def read_recorded(path: Path) -> Recorded:
         ends: dict[int, EpisodeMetrics] = {}
         for rec in source:
             event = rec.record
-            detail = json.loads(event.detail_json) if getattr(event, "detail_json", "") else {}
-            if event.kind == "run_start":  # type: ignore[union-attr]
+            assert isinstance(event, Event)
+            detail = json.loads(event.detail_json) if event.detail_json else {}
+            if event.kind == "run_start":
                 run_start = detail
             elif event.kind == "episode_start":  # type: ignore[union-attr]
                 starts[event.episode] = detail
