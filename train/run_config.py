@@ -136,11 +136,15 @@ def train_session(**fields: Any) -> SessionConfig:
 
 
 def session_from_dict(values: dict[str, Any], base: SessionConfig) -> SessionConfig:
-    """The inverse of :func:`session_to_dict`, missing keys from ``base``."""
+    """The inverse of :func:`session_to_dict`, missing keys from ``base``; ``reward`` may be a preset name, a
+    dict of weights or a ``RewardConfig``."""
     given = dict(values)
     if "reward" in given:
         reward = given["reward"]
-        given["reward"] = reward_preset(reward) if isinstance(reward, str) else RewardConfig(**reward)
+        if isinstance(reward, str):
+            given["reward"] = reward_preset(reward)
+        elif isinstance(reward, dict):
+            given["reward"] = RewardConfig(**reward)
     return replace(base, **given)
 
 
