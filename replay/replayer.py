@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from types import TracebackType
-from typing import Any, Self
+from typing import Any
 
+from drivelog.closing import Closing
 from drivelog.replay.pacer import Pacer, PacerConfig, PaceStats
 from drivelog.replay.source import ReplayRecord, RunSource, Selection, iter_records, resolve_run, selection_of
 from drivelog.store import codec
@@ -14,7 +14,7 @@ from drivelog.store.channels import Channel
 from drivelog.store.home import Home
 
 
-class Replay:
+class Replay(Closing):
     """A run opened for replay. Iterate it for :class:`ReplayRecord` in recorded order (released at their
     deadlines when a rate is set); :meth:`records` gives just the typed records. A context manager.
 
@@ -48,13 +48,6 @@ class Replay:
     def records(self) -> Iterator[codec.Record]:
         """The typed records (``Ego``, ``Actors``, ``Tls``, ``Event``) in recorded order, paced like iteration."""
         return iter_records(self)
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        self.close()
 
     def close(self) -> None:
         self.source.close()

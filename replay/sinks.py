@@ -15,11 +15,11 @@ import json
 import math
 import sys
 from collections.abc import Mapping
-from types import TracebackType
-from typing import Any, Protocol, Self, TextIO
+from typing import Any, Protocol, TextIO
 
 import numpy as np
 
+from drivelog.closing import Closing
 from drivelog.replay.source import ReplayRecord
 from drivelog.store import codec
 from drivelog.store.channels import Channel
@@ -33,21 +33,7 @@ class ReplaySink(Protocol):
     def close(self) -> None: ...
 
 
-class _Closing:
-    """Context-manager support for sinks: ``with NullSink() as sink: ...`` closes it."""
-
-    def close(self) -> None:
-        pass
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        self.close()
-
-
-class NullSink(_Closing):
+class NullSink(Closing):
     """Drops records; counts them (``records``) and their payload bytes (``bytes``)."""
 
     def __init__(self) -> None:
@@ -81,7 +67,7 @@ def record_json(rec: ReplayRecord) -> dict[str, Any]:
     return out
 
 
-class StdoutSink(_Closing):
+class StdoutSink(Closing):
     """One JSON line per record on ``stream`` (default stdout)."""
 
     def __init__(self, stream: TextIO | None = None) -> None:
@@ -121,7 +107,7 @@ def _media_type(name: str) -> str:
     return "application/xml" if name.endswith(".xml") else "application/octet-stream"
 
 
-class KafkaReplaySink(_Closing):
+class KafkaReplaySink(Closing):
     """Republishes a replayed run through a :class:`Publisher`, one published run per replay pass.
 
     Pass 0 is published under the recorded run id with the recorded key and headers: ``wall_time_ns`` = the

@@ -18,9 +18,9 @@ import math
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import TracebackType
-from typing import Any, Self
+from typing import Any
 
+from drivelog.closing import Closing
 from drivelog.errors import ConfigError, NotFoundError, UsageError
 from drivelog.store import codec
 from drivelog.store.channels import ALL_CHANNELS, TICK_NS, Channel
@@ -160,7 +160,7 @@ def selection_intervals(selection: Selection, spans: dict[int, Interval]) -> lis
     return [iv for iv in (_intersect(m, selection.window) for m in merged) if iv is not None]
 
 
-class RunSource:
+class RunSource(Closing):
     """An opened run file: yields its selected messages as :class:`ReplayRecord`, unpaced.
 
     Use as a context manager (it holds the file open). Iterating twice replays twice.
@@ -182,13 +182,6 @@ class RunSource:
             self._run.close()
             raise UsageError("the selection is empty: the window holds none of the chosen episodes",
                              flag="--start/--end/--episodes")
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        self.close()
 
     def close(self) -> None:
         self._run.close()

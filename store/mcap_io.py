@@ -26,6 +26,7 @@ from mcap.records import Attachment, Message, Metadata, Schema
 from mcap.records import Channel as McapChannel
 from mcap.stream_reader import StreamReader
 
+from drivelog.closing import Closing
 from drivelog.errors import FormatError, NotFoundError, TruncatedError, UsageError
 from drivelog.store import codec
 from drivelog.store.channels import ALL_CHANNELS, Channel
@@ -229,7 +230,7 @@ def _check_magic(path: Path) -> None:
                           f"and footer (at least {MIN_FILE_BYTES}); nothing to read or recover")
 
 
-class RunFile:
+class RunFile(Closing):
     """A finished run file, read with CRC validation. Raises :class:`TruncatedError` for a crashed recording."""
 
     def __init__(self, path: Path) -> None:
@@ -247,12 +248,6 @@ class RunFile:
             self._f.close()
             raise TruncatedError(f"{self.path} has no summary (crashed recorder?); "
                                  f"run: drivelog doctor --recover {self.path}")
-
-    def __enter__(self) -> RunFile:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     def close(self) -> None:
         self._f.close()

@@ -20,11 +20,11 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
-from types import TracebackType
-from typing import Any, Self
+from typing import Any
 
 import pyarrow as pa
 
+from drivelog.closing import Closing
 from drivelog.errors import NotFoundError, StoreError, UsageError
 from drivelog.store.catalog import QueryConnection, SandboxError, StaleError, ViewSpec
 from drivelog.store.channels import ALL_CHANNELS
@@ -69,7 +69,7 @@ def check_read_only(con: QueryConnection, sql: str) -> str:
     return sql
 
 
-class Store:
+class Store(Closing):
     """The store of one data home, read-only. Use as a context manager, or call :meth:`close`."""
 
     def __init__(self, home: Home) -> None:
@@ -79,13 +79,6 @@ class Store:
         self._con: QueryConnection | None = None
         self.generation = 0
         self.refresh()
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        self.close()
 
     def close(self) -> None:
         if self._con is not None:

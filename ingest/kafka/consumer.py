@@ -8,12 +8,12 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Self
 
 from confluent_kafka import Consumer as _Consumer
 from confluent_kafka import KafkaError as _RdKafkaError
 from confluent_kafka import KafkaException, TopicPartition
 
+from drivelog.closing import Closing
 from drivelog.errors import KafkaError
 from drivelog.ingest.kafka.client import SESSION_TIMEOUT_S, KafkaConfig, TopicOffsets, log, translate_error
 
@@ -47,7 +47,7 @@ def _header_dict(headers: Mapping[str, str | bytes | None] | list[tuple[str, str
     return {k: v.encode() if isinstance(v, str) else v or b"" for k, v in pairs}
 
 
-class Consumer:
+class Consumer(Closing):
     """A consumer-group member that never auto-commits. A context manager (closing leaves the group)."""
 
     def __init__(self, config: KafkaConfig, group: str, topics: list[str], *,
@@ -61,12 +61,6 @@ class Consumer:
         self._on_assign, self._on_revoke = on_assign, on_revoke
         self._assigned: set[tuple[str, int]] = set()
         self._consumer.subscribe(topics, on_assign=self._assign, on_revoke=self._revoke, on_lost=self._revoke)
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     def _assign(self, _consumer: object, partitions: list[TopicPartition]) -> None:
         parts = [(p.topic, p.partition) for p in partitions]

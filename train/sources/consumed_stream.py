@@ -27,8 +27,9 @@ import time
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Self
+from typing import Any
 
+from drivelog.closing import Closing
 from drivelog.replay.source import ReplayRecord
 from drivelog.store import codec
 from drivelog.store.channels import TICK_NS, Channel
@@ -67,7 +68,7 @@ class BatchMark:
         return cls(int(data["iteration"]), int(data["env_steps"]), [(str(r), int(e)) for r, e in data["episodes"]])
 
 
-class ConsumedWriter:
+class ConsumedWriter(Closing):
     """Writes a consumed stream (module docstring). A context manager; :meth:`batch` flushes to disk."""
 
     def __init__(self, path: Path, *, train_run: str, info: dict[str, Any]) -> None:
@@ -85,12 +86,6 @@ class ConsumedWriter:
             raise
         self._ticks = 0
         self._run = ""
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     @property
     def ticks(self) -> int:

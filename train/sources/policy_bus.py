@@ -23,11 +23,10 @@ import time
 import uuid
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, replace
-from types import TracebackType
-from typing import Self
 
 import torch
 
+from drivelog.closing import Closing
 from drivelog.errors import FormatError
 from drivelog.ingest.kafka.client import KafkaConfig, Producer, ensure_topics
 from drivelog.ingest.kafka.consumer import Consumer
@@ -120,7 +119,7 @@ def final_headers(train_run: str) -> Headers:
     return [(H_KIND, KIND_FINAL.encode()), (H_TRAIN_RUN, train_run.encode())]
 
 
-class PolicyPublisher:
+class PolicyPublisher(Closing):
     """The learner's side: :meth:`publish` each version once, :meth:`finish` at the end. A context manager."""
 
     def __init__(self, kafka: KafkaConfig, train_run: str, session: SessionConfig | None = None) -> None:
@@ -129,12 +128,6 @@ class PolicyPublisher:
         self.session = session_header(session) if session is not None else b""
         self._producer = Producer(kafka)
         self._published: set[int] = set()
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     def publish(self, policy: PolicySnapshot) -> bool:
         """Send ``policy`` unless its version was sent already, and wait for the acks; True when sent."""
@@ -224,7 +217,7 @@ class PolicyBoard:
         return latest if latest is not None and latest.train_run not in self.finished else None
 
 
-class PolicyFollower:
+class PolicyFollower(Closing):
     """The actor's side: a :class:`PolicyBoard` fed from the bus by a consumer of its own.
 
     :meth:`poll` reads what arrived (never blocking longer than ``timeout_s``); :meth:`catch_up` reads the
@@ -250,13 +243,6 @@ class PolicyFollower:
 
     def current(self) -> PublishedPolicy | None:
         return self.board.current()
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        self.close()
 
     def catch_up(self, timeout_s: float = 30.0) -> None:
         """Read the topic up to its end: until the partition is assigned and a poll finds nothing new."""

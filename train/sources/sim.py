@@ -12,11 +12,10 @@ import time
 from collections.abc import Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
-from types import TracebackType
-from typing import Self
 
 import torch
 
+from drivelog.closing import Closing
 from drivelog.errors import TrainError
 from drivelog.train.core.ppo import derive_seed
 from drivelog.train.run_config import SimConfig
@@ -34,7 +33,7 @@ _SAMPLE_STREAM = 2
 """``derive_seed`` stream of the rollouts' action sampling (0 and 1 are the learner's shuffle and noise)."""
 
 
-class SimSource:
+class SimSource(Closing):
     """Rollouts recorded from SUMO with the current weights; iteration ``start_iteration`` comes first."""
 
     name = "sim"
@@ -80,12 +79,6 @@ class SimSource:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
 
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        self.close()
 
 
 def _assemble(parts: Sequence[RolloutPart], wall_s: float) -> Rollout:
