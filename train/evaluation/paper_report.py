@@ -18,7 +18,7 @@ import math
 import os
 import shlex
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -82,6 +82,12 @@ class Data:
                 last[r["train_run"]] = r
         return [math.nan if r[column] is None else float(r[column]) for _, r in sorted(last.items())]
 
+    def evaluated(self) -> Iterator[tuple[str, list[Row]]]:
+        """Each arm with held-out rows, with its rows (arms never evaluated are left out of the tables)."""
+        for arm in self.arms:
+            if self.evals[arm]:
+                yield arm, self.evals[arm]
+
     def run_totals(self, arm: str, column: str) -> list[float]:
         totals: dict[str, float] = defaultdict(float)
         for r in self.iters.get(arm, []):
@@ -124,10 +130,7 @@ def table2_rows(data: Data) -> list[Row]:
     """Driving performance on the held-out episodes and the training's end (the paper's Table 2)."""
     out: list[Row] = []
     s = data.scenario
-    for arm in data.arms:
-        rows = data.evals[arm]
-        if not rows:
-            continue
+    for arm, rows in data.evaluated():
         runs = data.per_run(arm, "success")
         out.append(table_row("table2", "success", arm, wilson(sum(bool(r["success"]) for r in rows), len(rows)), s))
         if arm != REFERENCE:
@@ -168,10 +171,7 @@ def table4_rows(data: Data) -> list[Row]:
     """TTC classes (shares, mean min-TTC), jerk mean and range, emergency brakes (the paper's Table 4)."""
     out: list[Row] = []
     s = data.scenario
-    for arm in data.arms:
-        rows = data.evals[arm]
-        if not rows:
-            continue
+    for arm, rows in data.evaluated():
         for cls in TTC_CLASSES:
             members = [float(r["min_ttc_s"]) for r in rows if r["ttc_class"] == cls]
             out.append(table_row("table4", f"share_{cls}", arm, wilson(len(members), len(rows)), s))
