@@ -186,20 +186,22 @@ def test_envs_by_id_pass_the_checker() -> None:
             env.close()  # closing twice is safe
 
 
-def test_the_shipped_policy_drives_by_name(tmp_path: Path) -> None:
+@pytest.mark.parametrize("name", ["urban-ppo", "urban-lfppo"])
+def test_the_shipped_policy_drives_by_name(tmp_path: Path, name: str) -> None:
     import json
 
     from drivelog.train.core.policy_driver import load_policy_driver, resolve_policy
 
-    path = resolve_policy("urban-ppo")
+    path = resolve_policy(name)
     assert path.is_file() and path.parent.name == "policies"
     info = json.loads(path.with_suffix(".json").read_text())
     assert {"command", "commit", "budget", "held_out", "train_run"} <= set(info)
     assert info["held_out"]["episodes"] >= 100
-    driver = make_driver("policy:urban-ppo", load_policy_driver)
+    assert info["algo"] == name.removeprefix("urban-")
+    driver = make_driver(f"policy:{name}", load_policy_driver)
     assert driver.session_hints == {"decision_ticks": 10, "action_set": "skills", "idle_ticks": 300,
                                     "reward": REWARD_PRESETS["signal"]}
-    config = RunConfig(scenario="urban", driver="policy:urban-ppo", seed=3, episodes=1,
+    config = RunConfig(scenario="urban", driver=f"policy:{name}", seed=3, episodes=1,
                        session=SessionConfig(max_steps=600, **driver.session_hints))  # type: ignore[arg-type]
     summary = Recorder(Home(tmp_path), config, driver).record()
     assert summary.episodes[0].metrics.distance_m > 20.0  # it drives off

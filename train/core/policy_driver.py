@@ -124,8 +124,9 @@ def hidden_of(state: Mapping[str, torch.Tensor]) -> int:
         raise FormatError("checkpoint weights are not an ActorCritic (no actor.0.weight)") from exc
 
 
-BUNDLED_POLICIES = {"urban-ppo": "urban-ppo.pt"}
-"""Policies shipped inside the package (``drivelog/train/policies/``): ``policy:urban-ppo`` drives one."""
+BUNDLED_POLICIES = {"urban-ppo": "urban-ppo.pt", "urban-lfppo": "urban-lfppo.pt"}
+"""Policies shipped inside the package (``drivelog/train/policies/``): ``policy:urban-ppo`` drives one
+(``urban-lfppo``: the same task and budget trained by LFPPO)."""
 
 
 def resolve_policy(path: str | os.PathLike[str]) -> Path:
