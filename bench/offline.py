@@ -28,7 +28,7 @@ from typing import Any
 
 from drivelog.store.home import Home
 from drivelog.store.query import open_store
-from drivelog.train.evaluation.stats import wilson
+from drivelog.train.evaluation.stats import success_difference, wilson
 
 
 def drivelog(*args: str) -> str:
@@ -103,14 +103,18 @@ def main() -> int:
         print(f"{name:<7} success {a['success']:.0%} [{a['low']:.0%}, {a['high']:.0%}] on {a['episodes']} held-out "
               f"episodes; red-light violations {a['red_light_violations']}, collisions {a['collisions']}; "
               f"outcomes {a['outcomes']}")
-    gap = arms["sumo"]["success"] - arms["bc"]["success"]
-    beats = arms["bc-ppo"]["low"] > arms["bc"]["high"]
-    print(f"BC vs SUMO: {100 * gap:+.0f} points ({'within' if abs(gap) <= 0.10 else 'outside'} 10); BC+PPO vs BC: "
-          f"{'better (intervals apart)' if beats else 'no difference shown (intervals overlap)'}")
+    gap = arms["bc"]["success"] - arms["sumo"]["success"]
+    wins = {name: round(a["success"] * a["episodes"]) for name, a in arms.items()}
+    lift = success_difference(wins["bc-ppo"], arms["bc-ppo"]["episodes"], wins["bc"], arms["bc"]["episodes"])
+    print(f"BC - SUMO: {100 * gap:+.0f} points ({'within' if abs(gap) <= 0.10 else 'outside'} 10); BC+PPO - BC: "
+          f"{100 * lift.diff.value:+.0f} points [{100 * lift.diff.low:+.0f}, {100 * lift.diff.high:+.0f}] (Newcombe "
+          f"95%), Fisher exact p = {lift.p_value:.2f}")
     print(json.dumps({"bench": "offline", "quick": args.quick, "home": str(root), "record_s": round(record_s, 1),
                       "wall_s": round(time.perf_counter() - started, 1), "val_accuracy": accuracy,
                       "dataset_episodes": manifest["counts"]["episodes"], "arms": arms,
-                      "bc_gap_points": round(100 * gap, 1), "bc_ppo_beats_bc": beats}))
+                      "bc_minus_sumo_points": round(100 * gap, 1),
+                      "bc_ppo_minus_bc": {"points": round(100 * lift.diff.value, 1), "low": round(100 * lift.diff.low, 1),
+                                          "high": round(100 * lift.diff.high, 1), "fisher_p": round(lift.p_value, 4)}}))
     return 0
 
 
