@@ -378,6 +378,30 @@ def test_spool_bound_drops_junk_first(tmp_path: Path) -> None:
     assert [r.run_id for r in dropped] == ["real-idle", "real-live"] and left == 0
 
 
+def test_spool_bound_keeps_a_run_whose_metadata_is_still_in_flight(tmp_path: Path) -> None:
+    """Topics are consumed in no fixed order: a real run's telemetry can be spooled before its metadata, which
+    waits behind a flood on the metadata topic. Junk without telemetry goes first, however recent."""
+    spool = Spool(tmp_path / "archive", "test")
+    sizes = {}
+    for run_id, telemetry, age_s in [("real-early", True, 600), ("junk-late", False, 0)]:
+        writer = spool.part_writer(run_id)
+        if telemetry:
+            writer.append(Entry(MESSAGE, seq=1, data=b"t" * 20_000))
+            spool.mark_data(run_id)
+        else:
+            writer.append(Entry(ATTACHMENT, meta={"index": 0, "part": 0, "parts": 9, "name": "x",
+                                                  "media_type": "x", "log_time_ns": 0, "after_seq": 0},
+                                data=b"j" * 20_000))
+        writer.close()
+        when = time.time() - age_s
+        for path in [spool.run_dir(run_id), *spool.run_dir(run_id).iterdir()]:
+            os.utime(path, (when, when))
+        sizes[run_id] = sum(p.stat().st_size for p in spool.run_dir(run_id).iterdir())
+    left, dropped = enforce_spool_bound(spool, int(sizes["real-early"] / 0.9) + 100)
+    assert [r.run_id for r in dropped] == ["junk-late"]  # by idle time alone, real-early would have gone
+    assert [r.run_id for r in spool.runs()] == ["real-early"] and spool.runs()[0].has_data
+
+
 def test_part_writer_starts_a_new_file_when_its_run_was_removed(tmp_path: Path) -> None:
     spool = Spool(tmp_path / "archive", "a")
     writer = spool.part_writer("r1")
@@ -429,7 +453,7 @@ def test_archiver_expires_stalled_runs_and_keeps_its_spool_under_the_bound(tmp_p
     assert bounded and all("(--spool-max)" in line and "dropped" in line and "lacks run metadata" in line
                            for line in bounded)
     assert "zz-real-run" not in "".join(bounded)  # junk (no metadata) went first
-    assert "run zz-real-run:" in done.stdout and "archived 1 runs" in done.stderr
+    assert "run zz-real-run:" in done.stdout and "archived 1 runs" in done.stderr, done.stderr
     assert_same_run(source.path, lake / "runs" / "zz-real-run.mcap", run_id="zz-real-run")
     assert (lake / "runs" / "stalled-run.mcap").exists()
     spooled = sum(p.stat().st_size for p in (lake / "archive" / "spool").rglob("*") if p.is_file())

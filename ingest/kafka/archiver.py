@@ -48,6 +48,7 @@ from drivelog.ingest.kafka.retention import (
 from drivelog.ingest.kafka.spool import (
     END,
     INFO,
+    MESSAGE,
     PartWriter,
     RunIndex,
     Spool,
@@ -196,6 +197,7 @@ class Archiver:
         touched: set[str] = set()
         ended: set[str] = set()
         described: set[str] = set()
+        recorded: set[str] = set()
         for msg in batch:
             self.stats.consumed += 1
             partition = (msg.topic, msg.partition)
@@ -220,10 +222,14 @@ class Archiver:
                 ended.add(run_id)
             elif entry.kind == INFO:
                 described.add(run_id)
+            elif entry.kind == MESSAGE:
+                recorded.add(run_id)
         for run_id in touched:
             self._writers[run_id].sync()  # durable before the offsets are committed
         for run_id in described:
             self.spool.mark_info(run_id)
+        for run_id in recorded:  # a run's channel messages can arrive before its metadata
+            self.spool.mark_data(run_id)
         for run_id in ended:
             self.spool.mark_ended(run_id)
         self._commit()

@@ -99,15 +99,17 @@ def _expire(home: Home, spool: Spool, run: SpooledRun, reason: str, writer: Writ
 
 def enforce_spool_bound(spool: Spool, max_bytes: int) -> tuple[int, list[ExpiredRun]]:
     """If the spool holds more than ``max_bytes``, drop incomplete runs until it holds at most 90% of it:
-    runs without run metadata first (a drivelog producer sends it before anything else), then the runs
-    idle longest. Returns the spool's size after and the runs dropped."""
+    runs without run metadata first, and of those the ones without telemetry (a drivelog producer sends the
+    metadata first, but a consumer reads the topics in no fixed order: a real run's messages can be spooled
+    before its metadata, behind a flood on the metadata topic), then the runs idle longest. Returns the
+    spool's size after and the runs dropped."""
     runs = spool.runs()
     total = sum(run.size_bytes for run in runs)
     if total <= max_bytes:
         return total, []
     dropped = []
     reason = f"the spool held {format_size(total)}, over its bound of {format_size(max_bytes)}"
-    for run in sorted(runs, key=lambda r: (r.has_info, r.last_write_s)):
+    for run in sorted(runs, key=lambda r: (r.has_info, r.has_data, r.last_write_s)):
         if total <= 0.9 * max_bytes:
             break
         if spool.drop(run.run_id):

@@ -275,13 +275,14 @@ def _attach(w: RunWriter, items: list[tuple[int, bytes, Entry]]) -> None:
 @dataclass(frozen=True)
 class SpooledRun:
     """One incomplete run in the spool: its size, when anything was last spooled for it (Unix seconds), and
-    whether its metadata (``info``) and end records have arrived."""
+    whether its metadata (``info``), end records and any channel messages (``data``) have arrived."""
 
     run_id: str
     size_bytes: int
     last_write_s: float
     has_info: bool
     ended: bool
+    has_data: bool = False
 
     def idle_s(self, now_s: float | None = None) -> float:
         return max(0.0, (time.time() if now_s is None else now_s) - self.last_write_s)
@@ -309,6 +310,12 @@ class Spool:
     def ended(self, run_id: str) -> bool:
         return (self.run_dir(run_id) / "end").exists()
 
+    def mark_data(self, run_id: str) -> None:
+        """The run has channel messages spooled (telemetry, not only metadata or attachments)."""
+        run_dir = self.run_dir(run_id)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "data").touch()
+
     def mark_info(self, run_id: str) -> None:
         run_dir = self.run_dir(run_id)
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -327,7 +334,7 @@ class Spool:
             except FileNotFoundError:  # finished or dropped by another archiver meanwhile
                 continue
             out.append(SpooledRun(run_id, size, last, (self.run_dir(run_id) / "info").exists(),
-                                  self.ended(run_id)))
+                                  self.ended(run_id), (self.run_dir(run_id) / "data").exists()))
         return out
 
     def drop(self, run_id: str) -> bool:
