@@ -20,7 +20,7 @@ from typing import Any
 from drivelog.errors import ConfigError
 from drivelog.ingest.sim.scenarios import get_scenario
 from drivelog.ingest.sim.session import SessionConfig
-from drivelog.ingest.sim.shaping import RewardConfig, preset_name, reward_preset
+from drivelog.ingest.sim.shaping import preset_name, reward_of, reward_preset
 from drivelog.store.home import fresh_name
 from drivelog.train.core.config import ALGOS, LevyConfig, PPOConfig
 from drivelog.train.seeds import MAX_ENVS, TRAIN_RUN_SEEDS
@@ -140,11 +140,7 @@ def session_from_dict(values: dict[str, Any], base: SessionConfig) -> SessionCon
     dict of weights or a ``RewardConfig``."""
     given = dict(values)
     if "reward" in given:
-        reward = given["reward"]
-        if isinstance(reward, str):
-            given["reward"] = reward_preset(reward)
-        elif isinstance(reward, dict):
-            given["reward"] = RewardConfig(**reward)
+        given["reward"] = reward_of(given["reward"])
     return replace(base, **given)
 
 

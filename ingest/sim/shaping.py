@@ -31,7 +31,9 @@ ticks it was held). ``progress`` (the default, CaRL-style: progress dominates, i
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -342,3 +344,13 @@ def reward_preset(name: str) -> RewardConfig:
     except KeyError:
         raise ConfigError(f"unknown reward preset {name!r}; choose one of: {', '.join(REWARD_PRESETS)}",
                           flag="--reward") from None
+
+
+def reward_of(value: RewardConfig | str | Mapping[str, Any]) -> RewardConfig:
+    """Reward weights from a preset name, a dict of weights (how a checkpoint's config stores weights that are
+    no preset's) or the weights themselves."""
+    if isinstance(value, RewardConfig):
+        return value
+    if isinstance(value, Mapping):
+        return RewardConfig(**value)
+    return reward_preset(str(value))

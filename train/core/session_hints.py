@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from drivelog.ingest.sim.shaping import RewardConfig, reward_preset
+from drivelog.ingest.sim.shaping import reward_of
 
 
 def policy_session(train_config: dict[str, Any]) -> dict[str, Any]:
@@ -21,8 +21,7 @@ def policy_session(train_config: dict[str, Any]) -> dict[str, Any]:
     reward = train_config.get("reward", "legacy" if old else "progress")
     session: dict[str, Any] = {"decision_ticks": int(train_config.get("decision_ticks", 1)),
                                "action_set": str(train_config.get("action_set", "accel")),
-                               "reward": RewardConfig(**reward) if isinstance(reward, dict) else
-                               reward_preset(str(reward))}
+                               "reward": reward_of(reward)}
     if "idle_ticks" in train_config:
         session["idle_ticks"] = int(train_config["idle_ticks"])
     return session
