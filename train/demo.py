@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
 from pathlib import Path
 
 from drivelog.store.home import Home
 from drivelog.train.core.config import PPOConfig
-from drivelog.train.run_config import TRAIN_SESSION
+from drivelog.train.run_config import train_session
 from drivelog.train.trainer import RunIndexer, TrainConfig, Trainer
 
 DEMO_ITERATIONS = 3
@@ -20,7 +19,7 @@ DEMO_LR = 3e-4
 def demo_config(scenario: str, seed: int) -> TrainConfig:
     """The demo's training config: LFPPO, 3 iterations x 2 episodes x 150 ticks (7.5 s of driving each)."""
     return TrainConfig(algo="lfppo", scenario=scenario, seed=seed, iterations=DEMO_ITERATIONS,
-                       episodes_per_iteration=DEMO_EPISODES, session=replace(TRAIN_SESSION, max_steps=DEMO_MAX_STEPS),
+                       episodes_per_iteration=DEMO_EPISODES, session=train_session(max_steps=DEMO_MAX_STEPS),
                        envs=1,
                        ppo=PPOConfig(lr=DEMO_LR))
 

@@ -8,7 +8,7 @@ report; both read the comparison from here.
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 from drivelog.errors import ConfigError
 from drivelog.ingest.sim.scenarios import get_scenario
@@ -17,7 +17,7 @@ from drivelog.store.metrics import MAX_EPISODE_TICKS
 from drivelog.train.core.config import ALGOS, PPOConfig
 from drivelog.train.evaluation.evaluate import held_out_run_seeds
 from drivelog.train.offline.config import BCConfig
-from drivelog.train.run_config import TRAIN_SESSION, TrainConfig
+from drivelog.train.run_config import TrainConfig, train_session
 
 TABLE1_LR = 3e-5
 """The paper's Table 1 learning rate: every comparison's first setting (the sweep adds others)."""
@@ -139,5 +139,5 @@ class CompareConfig:
         """Table 1 with ``lr``: the one thing a setting changes (bc+ppo trains with ppo)."""
         return TrainConfig(algo="ppo" if algo == "bc+ppo" else algo, scenario=self.scenario, iterations=self.iterations, seed=seed,
                            envs=self.envs, episodes_per_iteration=self.episodes_per_iteration,
-                           session=replace(TRAIN_SESSION, max_steps=self.max_steps), threads=self.threads,
+                           session=train_session(max_steps=self.max_steps), threads=self.threads,
                            run_name=self.run_name(algo, seed, lr), ppo=PPOConfig(lr=lr))
