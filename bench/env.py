@@ -1,21 +1,26 @@
 """Environment speed: a bare libsumo step-only loop vs ``DriveEnv.step`` vs ``drivelog train --source sim``.
 
-All three play the same scenario and episode seeds (those of the first training iteration with one env):
+All three play the same scenario and episode seeds (those of the measured training iteration, the second, with
+one env):
 (a) step-only: load each episode's files, warm up until the ego is in the network, then ``simulationStep()``
     alone (no getters, no Python per vehicle) for as many ticks as (b) ran in that episode;
 (b) DriveEnv: ``DriveEnv.step`` with uniform random actions (each holds its action ``decision_ticks`` ticks;
-    every tick is captured, assembled, observed and rewarded as a recording would be); reset and warm-up not
-    timed, as in (a);
-(c) train: one ``Trainer`` iteration with ``--source sim --envs 1`` (policy forward passes, every tick recorded
-    to MCAP, the PPO update, the checkpoint): recorded ticks / wall time of the iteration (its warm-ups,
-    episode loads and the update included, which (a) and (b) leave out).
+    every tick is captured, assembled and rewarded, the observation built on decision ticks); reset and
+    warm-up not timed, as in (a); and (b') the same loop with ``reset`` timed too (episode load and warm-up:
+    what any rollout loop over DriveEnv pays per episode);
+(c) train: ``Trainer`` with ``--source sim --envs 1`` for two iterations (policy forward passes, every tick
+    recorded to MCAP, the PPO update, the checkpoint); the second iteration is the one measured (the first
+    pays torch's one-off lazy initialisation in its first update): recorded ticks / wall time of the
+    iteration, its episode loads, warm-ups and update included.
 Rates are simulation ticks per second (one tick = 0.05 s of traffic). Rounds alternate (a) and (b) so other load
 on the machine falls on both alike; the medians give env_over_step_ratio = rate(b) / rate(a) (target >= 0.75),
-train_over_step_ratio and train_over_env_ratio. The JSON line says whether the compiled capture
-(ingest/_capture.cpp) and the GIL-free step (ingest/_sumostep.cpp) ran. The last line is JSON.
+train_over_step_ratio, train_over_env_ratio = rate(c) / rate(b') (issue 14: train within 1.15x of env
+stepping, i.e. >= 0.87; both sides load and warm up the same episodes) and train_over_env_stepping_ratio =
+rate(c) / rate(b) (the stricter one, resets charged to training alone). The JSON line says whether the compiled
+capture (ingest/_capture.cpp) and the GIL-free step (ingest/_sumostep.cpp) ran. The last line is JSON.
 
-    python bench/env.py            # 3 rounds x 4 urban episodes x up to 1,000 ticks, then 1 training iteration
-    python bench/env.py --quick    # CI: 1 round x 2 episodes x 100 ticks, 1 short iteration (< 1 min)
+    python bench/env.py            # 3 rounds x 4 urban episodes x up to 1,000 ticks, then 2 training iterations
+    python bench/env.py --quick    # CI: 1 round x 2 episodes x 100 ticks, 2 short iterations (< 1 min)
 """
 
 from __future__ import annotations
@@ -41,11 +46,17 @@ from drivelog.train.seeds import rollout_run_seed
 from drivelog.train.trainer import Trainer
 
 TARGET_RATIO = 0.75
+TRAIN_TARGET_RATIO = round(1 / 1.15, 3)
+"""Issue 14: train within 1.15x of env stepping."""
 
 
-def episode_seeds(train_seed: int, episodes: int) -> list[int]:
-    """The episode seeds of the first training iteration's rollout with one env."""
-    run_seed = rollout_run_seed(train_seed, 0, 0)
+MEASURED_ITERATION = 1
+"""The training iteration (0-based) that (c) times; (a) and (b) play its episodes."""
+
+
+def episode_seeds(train_seed: int, episodes: int, iteration: int = MEASURED_ITERATION) -> list[int]:
+    """The episode seeds of training iteration ``iteration``'s rollout with one env."""
+    run_seed = rollout_run_seed(train_seed, iteration, 0)
     return [run_seed * 1000 + k for k in range(episodes)]
 
 
@@ -81,34 +92,43 @@ def step_only(home: Home, scenario_name: str, seeds: list[int], ticks: list[int]
 
 
 def drive_env(home: Home, scenario: str, seeds: list[int], max_steps: int, action_seed: int
-              ) -> tuple[float, list[int]]:
-    """Seconds in ``DriveEnv.step`` and ticks per episode, uniform random actions."""
+              ) -> tuple[float, float, list[int]]:
+    """Seconds in ``DriveEnv.step``, seconds in ``reset`` plus ``step``, and ticks per episode, uniform random
+    actions."""
     rng = np.random.default_rng(action_seed)
-    elapsed, ticks = 0.0, []
+    elapsed, with_reset, ticks = 0.0, 0.0, []
     with DriveEnv(EnvConfig.of(scenario, max_steps=max_steps), networks_dir=home.networks) as env:
         n = int(env.action_space.n)
         for seed in seeds:
+            begun = time.perf_counter()
             env.reset(seed=seed)
             done, info = False, {"step": 0}
             started = time.perf_counter()
             while not done:
                 _obs, _r, terminated, truncated, info = env.step(int(rng.integers(n)))
                 done = terminated or truncated
-            elapsed += time.perf_counter() - started
+            ended = time.perf_counter()
+            elapsed += ended - started
+            with_reset += ended - begun
             ticks.append(int(info["step"]))
-    return elapsed, ticks
+    return elapsed, with_reset, ticks
 
 
-def train_iteration(home: Home, scenario: str, seed: int, episodes: int, max_steps: int) -> tuple[float, int]:
-    """Wall seconds and recorded ticks of one ``train --source sim --envs 1`` iteration."""
-    config = TrainConfig(algo="ppo", scenario=scenario, seed=seed, iterations=1, episodes_per_iteration=episodes,
-                         session=train_session(max_steps=max_steps), envs=1)
+def train_iterations(home: Home, scenario: str, seed: int, episodes: int, max_steps: int
+                     ) -> list[dict[str, float]]:
+    """Wall, rollout and update seconds and recorded ticks of each iteration of a ``train --source sim
+    --envs 1`` run of ``MEASURED_ITERATION + 1`` iterations."""
+    config = TrainConfig(algo="ppo", scenario=scenario, seed=seed, iterations=MEASURED_ITERATION + 1,
+                         episodes_per_iteration=episodes, session=train_session(max_steps=max_steps), envs=1)
     trainer = Trainer(home, config)
+    rows = []
     try:
-        row = trainer.iterate()
+        for _ in range(MEASURED_ITERATION + 1):
+            row = trainer.iterate()
+            rows.append({k: float(row[k]) for k in ("wall_s", "rollout_s", "update_s", "ticks")})
     finally:
         trainer.source.close()
-    return float(row["wall_s"]), int(row["ticks"])
+    return rows
 
 
 def compiled_paths() -> tuple[bool, bool]:
@@ -128,29 +148,41 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as root:
         home = Home(Path(root)).ensure_writable()
         drive_env(home, args.scenario, seeds[:1], 20, 0)  # build the network, warm caches
-        step_rates, env_rates = [], []
+        step_rates, env_rates, reset_rates = [], [], []
         for r in range(rounds):
-            te, ticks = drive_env(home, args.scenario, seeds, max_steps, r)
+            te, tr, ticks = drive_env(home, args.scenario, seeds, max_steps, r)
             ts, n = step_only(home, args.scenario, seeds, ticks)
             step_rates.append(n / ts)
             env_rates.append(sum(ticks) / te)
+            reset_rates.append(sum(ticks) / tr)
             print(f"round {r}: step-only {n / ts:,.0f} ticks/s ({n} in {ts:.2f} s), DriveEnv "
-                  f"{sum(ticks) / te:,.0f} ticks/s ({sum(ticks)} in {te:.2f} s), ratio {(sum(ticks) / te) / (n / ts):.3f}",
-                  flush=True)
-        train_s, train_ticks = train_iteration(home, args.scenario, args.seed, episodes, max_steps)
+                  f"{sum(ticks) / te:,.0f} ticks/s ({sum(ticks)} in {te:.2f} s; {sum(ticks) / tr:,.0f} with resets), "
+                  f"ratio {(sum(ticks) / te) / (n / ts):.3f}", flush=True)
+        rows = train_iterations(home, args.scenario, args.seed, episodes, max_steps)
         capture_compiled, step_compiled = compiled_paths()
+    for i, row in enumerate(rows):
+        print(f"train iteration {i}: {row['ticks']:.0f} ticks in {row['wall_s']:.2f} s (rollout {row['rollout_s']:.2f} s,"
+              f" update {row['update_s']:.2f} s){'  <- measured' if i == MEASURED_ITERATION else ''}")
+    measured = rows[MEASURED_ITERATION]
     step_rate, env_rate = statistics.median(step_rates), statistics.median(env_rates)
-    train_rate = train_ticks / train_s
+    reset_rate = statistics.median(reset_rates)
+    train_rate = measured["ticks"] / measured["wall_s"]
     print(f"step-only {step_rate:,.0f} ticks/s, DriveEnv {env_rate:,.0f} ticks/s "
-          f"(x{env_rate / step_rate:.3f}, target >= {TARGET_RATIO}), train --source sim {train_rate:,.0f} ticks/s "
-          f"(x{train_rate / step_rate:.3f} of step-only, x{train_rate / env_rate:.3f} of DriveEnv)")
+          f"(x{env_rate / step_rate:.3f}, target >= {TARGET_RATIO}; with resets {reset_rate:,.0f}), "
+          f"train --source sim {train_rate:,.0f} ticks/s (x{train_rate / step_rate:.3f} of step-only, "
+          f"x{train_rate / reset_rate:.3f} of DriveEnv with resets, target >= {TRAIN_TARGET_RATIO}; "
+          f"x{train_rate / env_rate:.3f} of DriveEnv stepping alone)")
     print(json.dumps({
         "bench": "env", "scenario": args.scenario, "quick": args.quick, "rounds": rounds, "episodes": episodes,
         "max_steps": max_steps, "step_only_ticks_per_s": round(step_rate, 1),
         "env_ticks_per_s": round(env_rate, 1), "train_ticks_per_s": round(train_rate, 1),
         "env_over_step_ratio": round(env_rate / step_rate, 4), "target_ratio": TARGET_RATIO,
         "train_over_step_ratio": round(train_rate / step_rate, 4),
-        "train_over_env_ratio": round(train_rate / env_rate, 4),
+        "env_with_resets_ticks_per_s": round(reset_rate, 1),
+        "train_over_env_ratio": round(train_rate / reset_rate, 4), "train_target_ratio": TRAIN_TARGET_RATIO,
+        "train_over_env_stepping_ratio": round(train_rate / env_rate, 4),
+        "train_rollout_s": round(measured["rollout_s"], 3), "train_update_s": round(measured["update_s"], 3),
+        "train_wall_s": round(measured["wall_s"], 3), "measured_iteration": MEASURED_ITERATION,
         "capture_compiled": capture_compiled, "step_compiled": step_compiled, "cpus": os.cpu_count()}))
 
 

@@ -6,11 +6,15 @@
 (a0) bare: the same producer with payload and key only, no headers (what the headers themselves cost);
 (b) drivelog: ``KafkaRunSink.send`` -> ``KafkaPublisher`` -> ``drivelog.ingest.kafka.client.Producer`` (the recorder's path).
     Rounds run a0, a, b in turn; each produces N messages and flushes (drained = delivered).
-    throughput_ratio = b/a msg/s, median over rounds (target >= 0.8); bare_throughput_ratio = b/a0.
+    throughput_ratio = b/a msg/s, median over rounds (target >= 0.9); bare_throughput_ratio = b/a0.
 (c) latency: the same sink paced at 20 Hz (ego + actors + tls [+ events] per tick) into an Archiver running
     in this process; latency = the archiver consumer's receipt time - the ``wall_time_ns`` header
     (p50/p99/max and the stalls, receipts over STALL_MS; targets p99 < 10 ms, max < 50 ms), for ``--minutes``
     of 20 Hz ticks (default 0.5; issue 14's check is ``--minutes 10``). The archived run must come out complete.
+    Beside it, the archiver's own slow operations, timed in this process: every ``os.fsync`` (the spool's
+    durability before each commit) and every spool sweep, with their p99/max and how many took over STALL_MS.
+    ``--inline-fsync`` runs the archiver with its fsync in the poll loop (``ArchiverConfig.fsync_thread=False``,
+    the design before issue 14), to compare.
 
 Payloads are real: a short urban recording, its actor columns widened to --actors vehicles per tick (copies
 of the recorded vehicles, offset a few metres) to match a dense Town-10-like tick.
@@ -171,8 +175,30 @@ def paced(sink: KafkaRunSink, ticks: list[list[Message]], done: Callable[[int], 
     return len(ticks)
 
 
+class Probe:
+    """Durations (ms) of calls to a function, for the latency run's attribution of stalls."""
+
+    def __init__(self) -> None:
+        self.ms: list[float] = []
+
+    def wrap(self, fn: Callable[..., object]) -> Callable[..., object]:
+        def timed(*args: object, **kwargs: object) -> object:
+            began = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.ms.append((time.perf_counter() - began) * 1e3)
+        return timed
+
+    def summary(self) -> dict[str, float]:
+        if not self.ms:
+            return {"n": 0.0, "p99_ms": 0.0, "max_ms": 0.0, "over_stall": 0.0}
+        return {"n": float(len(self.ms)), "p99_ms": float(np.percentile(self.ms, 99)), "max_ms": max(self.ms),
+                "over_stall": float(sum(x > STALL_MS for x in self.ms))}
+
+
 def latency(kafka: KafkaConfig, ticks: list[list[Message]], info: dict[str, object], home: Path,
-            seconds: float) -> dict[str, float]:
+            seconds: float, *, fsync_thread: bool = True) -> dict[str, float]:
     """(c) produce -> archiver receipt latency (ms) at 20 Hz; checks the archived run is complete.
 
     A warm-up run (not counted, never ended) goes first until the archiver has received messages for
@@ -189,8 +215,12 @@ def latency(kafka: KafkaConfig, ticks: list[list[Message]], info: dict[str, obje
             elif m.headers.get("run_id") == warm_id.encode():
                 warm_received[0] += 1
 
-    archiver = Archiver(Home(home), ArchiverConfig(kafka=kafka, group=f"bench-{uuid.uuid4().hex[:8]}"),
-                        on_receive=on_receive)
+    archiver = Archiver(Home(home), ArchiverConfig(kafka=kafka, group=f"bench-{uuid.uuid4().hex[:8]}",
+                                                   fsync_thread=fsync_thread), on_receive=on_receive)
+    fsyncs, sweeps = Probe(), Probe()
+    real_fsync = os.fsync
+    os.fsync = fsyncs.wrap(real_fsync)  # type: ignore[assignment]  # this process: only the archiver fsyncs
+    archiver._sweep = sweeps.wrap(archiver._sweep)  # type: ignore[method-assign]
     stop = threading.Event()
     worker = threading.Thread(target=archiver.run, args=(stop,), daemon=True)
     worker.start()
@@ -217,12 +247,15 @@ def latency(kafka: KafkaConfig, ticks: list[list[Message]], info: dict[str, obje
         time.sleep(0.05)
     stop.set()
     worker.join(30)
+    os.fsync = real_fsync
     with RunFile(out) as run_file:
         archived = sum(run_file.message_counts().values())
     assert archived == sink.messages, f"archive holds {archived} of {sink.messages} messages"
     q = np.percentile(np.array(samples), [50, 99])
     return {"n": float(len(samples)), "p50_ms": float(q[0]), "p99_ms": float(q[1]), "max_ms": max(samples),
-            "ticks": float(n_ticks), "stalls": float(sum(x > STALL_MS for x in samples))}
+            "ticks": float(n_ticks), "stalls": float(sum(x > STALL_MS for x in samples)),
+            **{f"fsync_{k}": v for k, v in fsyncs.summary().items()},
+            **{f"sweep_{k}": v for k, v in sweeps.summary().items()}}
 
 
 
@@ -234,6 +267,8 @@ def main() -> None:
     parser.add_argument("--actors", type=int, default=150, help="actors per tick (default 150)")
     parser.add_argument("--minutes", type=float, default=None,
                         help="minutes of the 20 Hz latency run (default 0.5; --quick 4 s)")
+    parser.add_argument("--inline-fsync", action="store_true",
+                        help="the archiver fsyncs in its poll loop (the design before issue 14), to compare")
     args = parser.parse_args()
     rounds, messages, steps, lat_s = (2, 8_000, 100, 4.0) if args.quick else (5, 40_000, 600, 30.0)
     if args.minutes is not None:
@@ -273,24 +308,32 @@ def main() -> None:
             print(f"round {r}: " + ", ".join(f"{k} {v[-1]:,.0f} msg/s" for k, v in rates.items())
                   + f", ratio {rates['drivelog'][-1] / rates['raw'][-1]:.3f}")
         bare, a, b = (statistics.median(rates[k]) for k in ("bare", "raw", "drivelog"))
-        lat = latency(lat_cfg, ticks, info, tmp / "lake", lat_s)
+        lat = latency(lat_cfg, ticks, info, tmp / "lake", lat_s, fsync_thread=not args.inline_fsync)
     ratio, bare_ratio = b / a, b / bare
     print(f"(a) raw, same messages {a:,.0f} msg/s ({a * mean_bytes / 1e6:.1f} MB/s); (b) drivelog {b:,.0f} msg/s "
-          f"({b * mean_bytes / 1e6:.1f} MB/s): throughput ratio b/a {ratio:.3f} (target >= 0.8)")
+          f"({b * mean_bytes / 1e6:.1f} MB/s): throughput ratio b/a {ratio:.3f} (target >= 0.9)")
     print(f"(a0) raw, payload and key only (no headers) {bare:,.0f} msg/s: b/a0 {bare_ratio:.3f} "
           f"(the nine contract headers' own cost)")
     print(f"produce -> archiver receipt at 20 Hz over {lat['ticks']:.0f} ticks ({lat['n']:.0f} messages, after "
           f"a warm-up run): p50 {lat['p50_ms']:.2f} ms, p99 {lat['p99_ms']:.2f} ms, max {lat['max_ms']:.2f} ms, "
-          f"{lat['stalls']:.0f} stalls over {STALL_MS:.0f} ms (targets p99 < 10 ms, max < 50 ms)")
+          f"{lat['stalls']:.0f} stalls over {STALL_MS:.0f} ms (targets p99 < 10 ms, max < 50 ms); archiver fsync "
+          f"{'inline' if args.inline_fsync else 'on its own thread'}")
+    for name in ("fsync", "sweep"):
+        print(f"  archiver {name}: {lat[name + '_n']:.0f} calls, p99 {lat[name + '_p99_ms']:.1f} ms, max "
+              f"{lat[name + '_max_ms']:.1f} ms, {lat[name + '_over_stall']:.0f} over {STALL_MS:.0f} ms")
     print(json.dumps({"bench": "kafka", "quick": args.quick, "messages_per_round": len(stream), "rounds": rounds,
                       "mean_payload_bytes": round(mean_bytes), "actors_per_tick": round(actors),
                       "raw_msgs_per_s": round(a), "drivelog_msgs_per_s": round(b), "bare_msgs_per_s": round(bare),
-                      "throughput_ratio": round(ratio, 4), "target_throughput_ratio": 0.8,
+                      "throughput_ratio": round(ratio, 4), "target_throughput_ratio": 0.9,
                       "bare_throughput_ratio": round(bare_ratio, 4),
                       "latency_p50_ms": round(lat["p50_ms"], 3), "latency_p99_ms": round(lat["p99_ms"], 3),
                       "latency_max_ms": round(lat["max_ms"], 3), "latency_messages": int(lat["n"]),
                       "latency_stalls": int(lat["stalls"]), "latency_seconds": lat["ticks"] / 20,
-                      "target_latency_p99_ms": 10.0, "target_latency_max_ms": STALL_MS}))
+                      "target_latency_p99_ms": 10.0, "target_latency_max_ms": STALL_MS,
+                      "fsync_thread": not args.inline_fsync,
+                      "fsync_calls": int(lat["fsync_n"]), "fsync_p99_ms": round(lat["fsync_p99_ms"], 3),
+                      "fsync_max_ms": round(lat["fsync_max_ms"], 3), "fsync_over_stall": int(lat["fsync_over_stall"]),
+                      "sweep_max_ms": round(lat["sweep_max_ms"], 3)}))
 
 
 if __name__ == "__main__":

@@ -128,10 +128,10 @@ class DriveEnv(gym.Env[np.ndarray, np.int64]):
         if not self.action_space.contains(action):
             raise ConfigError(f"action must be an int in [0, {N_ACTIONS}), got {action!r}")
         session, reward = self._require_session(), 0.0
-        tick = self.last_tick
-        for k in range(self.config.session.decision_ticks):
+        tick, last = self.last_tick, self.config.session.decision_ticks - 1
+        for k in range(last + 1):
             tick.ego.action, tick.ego.action_held = int(action), k > 0
-            tick = session.step(int(action))
+            tick = session.step(int(action), observe=k == last)  # the held ticks' observations go unread
             reward += float(tick.ego.reward)
             if tick.done:
                 break

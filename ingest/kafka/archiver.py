@@ -1,9 +1,11 @@
 """The archiver: consume drivelog's Kafka topics and write one MCAP file per run, exactly once.
 
 At-least-once consumption, exactly-once files: each batch is validated, appended to the run's spool part
-file (:mod:`drivelog.ingest.kafka.spool`) and fsynced, and only then are its offsets committed. A killed archiver
-resumes at the last commit and re-spools at most one batch, which assembly drops again (dedup on run,
-channel, episode, step; events add the run's seq). A run's file is assembled when its ``end`` record, its
+file (:mod:`drivelog.ingest.kafka.spool`) and fsynced, and only then are its offsets committed. The fsync runs
+on a second thread (:class:`_Syncer`) while the consumer polls on, so a slow disk flush (0.1–4 s now and then
+on this project's VM) delays the commit, never the receipt of the next messages. A killed archiver resumes at
+the last commit and re-spools the batches after it (those whose fsync had not finished), which assembly drops
+again (dedup on run, channel, episode, step; events add the run's seq). A run's file is assembled when its ``end`` record, its
 metadata, every message seq 1..N and every attachment part are spooled — by whichever archiver of the group
 (sharing the data home) sees the last piece, under a file lock — sorted into the recorder's write order, and
 renamed into ``<home>/runs/<run_id>.mcap``. Messages that break the contract are skipped, counted and logged
@@ -86,6 +88,9 @@ class ArchiverConfig:
     None keeps them until they complete."""
     spool_max_bytes: int = DEFAULT_SPOOL_MAX_BYTES
     """Size bound of ``<home>/archive/spool`` in bytes; past it incomplete runs are dropped, junk first."""
+    fsync_thread: bool = True
+    """fsync spooled batches on a second thread while the consumer polls on; False: inline in the poll loop
+    (every slow flush then delays the receipt of the next messages; bench/kafka.py --inline-fsync compares)."""
 
     def __post_init__(self) -> None:
         if self.expire_incomplete_s is not None and self.expire_incomplete_s < 0:
@@ -121,6 +126,80 @@ class ArchiveStats:
     """Expired runs per action: ``finalised``, ``dropped``."""
 
 
+class _Syncer:
+    """Makes spooled batches durable in order on its own thread; a batch's offsets become committable once
+    the part files it wrote are fsynced.
+
+    :meth:`submit` hands over a batch's descriptors (already written, see ``PartWriter.write_out``) and its
+    offsets; :meth:`durable` returns the offsets of every batch fsynced since the last call; :meth:`drain`
+    waits for every submitted batch (before a part file is closed, a run assembled or the final commit). An
+    fsync error stops the syncer: its batch and later ones never become committable (a restart re-reads
+    them), and the error is raised by the next call.
+    """
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._jobs: list[tuple[list[int], TopicOffsets]] = []
+        self._done: TopicOffsets = {}
+        self._busy = False
+        self._error: BaseException | None = None
+        self._stopped = False
+        self._thread = threading.Thread(target=self._run, name="drivelog-archiver-fsync", daemon=True)
+        self._thread.start()
+
+    def submit(self, fds: list[int], offsets: TopicOffsets) -> None:
+        with self._cond:
+            self._raise()
+            self._jobs.append((fds, dict(offsets)))
+            self._cond.notify_all()
+
+    def durable(self) -> TopicOffsets:
+        with self._cond:
+            self._raise()
+            done, self._done = self._done, {}
+            return done
+
+    def drain(self) -> None:
+        with self._cond:
+            while (self._jobs or self._busy) and self._error is None:
+                self._cond.wait()
+            self._raise()
+
+    def close(self) -> None:
+        """Finish the submitted batches, then stop the thread (errors are left to :meth:`drain`)."""
+        with self._cond:
+            self._stopped = True
+            self._cond.notify_all()
+        self._thread.join()
+
+    def _raise(self) -> None:
+        if self._error is not None:
+            raise self._error
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not self._jobs and not self._stopped:
+                    self._cond.wait()
+                if not self._jobs or self._error is not None:
+                    return
+                fds, offsets = self._jobs.pop(0)
+                self._busy = True
+            try:
+                for fd in fds:
+                    os.fsync(fd)
+            except BaseException as exc:  # noqa: BLE001 - raised on the consumer's thread by the next call
+                with self._cond:
+                    self._error, self._busy = exc, False
+                    self._jobs.clear()
+                    self._cond.notify_all()
+                return
+            with self._cond:
+                self._done.update(offsets)
+                self._busy = False
+                self._cond.notify_all()
+
+
 class Archiver:
     """Consumes ``config.kafka``'s drivelog topics into ``home``. ``run()`` returns :class:`ArchiveStats`.
 
@@ -142,7 +221,9 @@ class Archiver:
         self._writers: dict[str, PartWriter] = {}
         self._indexes: dict[str, RunIndex] = {}
         self._done: set[str] = set()
-        self._pending: TopicOffsets = {}  # handled since the last commit
+        self._pending: TopicOffsets = {}  # handled and fsynced since the last commit
+        self._handled_since: TopicOffsets = {}  # handled in the batch being spooled, not yet handed to the syncer
+        self._syncer: _Syncer | None = None
         self._handled: TopicOffsets = {}  # every partition's next offset, for the final and revoke commits
         self._consumer: Consumer | None = None
         self._spool_bytes = 0  # the spool's size: measured each sweep, plus what this archiver spooled since
@@ -158,6 +239,7 @@ class Archiver:
         self._sweep()
         with Consumer(cfg.kafka, cfg.group, contract.topics(cfg.kafka), on_revoke=self._revoked) as consumer:
             self._consumer = consumer
+            self._syncer = _Syncer() if cfg.fsync_thread else None
             try:
                 while stop is None or not stop.is_set():
                     batch = consumer.poll(cfg.batch_max, 0.1)
@@ -177,6 +259,9 @@ class Archiver:
                 self._commit(final=True)
             finally:
                 self._consumer = None
+                syncer, self._syncer = self._syncer, None
+                if syncer is not None:
+                    syncer.close()  # every submitted fsync finished before a part file is closed
                 for writer in self._writers.values():
                     writer.close()
                 self._writers.clear()
@@ -201,7 +286,7 @@ class Archiver:
         for msg in batch:
             self.stats.consumed += 1
             partition = (msg.topic, msg.partition)
-            self._pending[partition] = self._handled[partition] = msg.offset + 1
+            self._handled_since[partition] = self._handled[partition] = msg.offset + 1
             try:
                 channel = self._channels.get(msg.topic)
                 run_id, entry = (parse_channel_message(channel, msg) if channel is not None
@@ -224,8 +309,8 @@ class Archiver:
                 described.add(run_id)
             elif entry.kind == MESSAGE:
                 recorded.add(run_id)
-        for run_id in touched:
-            self._writers[run_id].sync()  # durable before the offsets are committed
+        fds = [fd for fd in (self._writers[run_id].write_out() for run_id in sorted(touched)) if fd is not None]
+        self._submit_sync(fds)  # durable before the offsets are committed (see _commit)
         for run_id in described:
             self.spool.mark_info(run_id)
         for run_id in recorded:  # a run's channel messages can arrive before its metadata
@@ -256,12 +341,32 @@ class Archiver:
             return True
         return False
 
+    def _submit_sync(self, fds: list[int]) -> None:
+        """Hand this batch's written part files and its offsets to the syncer (inline without one)."""
+        offsets, self._handled_since = self._handled_since, {}
+        if self._syncer is None:
+            for fd in fds:
+                os.fsync(fd)
+            self._pending.update(offsets)
+        else:
+            self._syncer.submit(fds, offsets)
+
+    def _drain(self) -> None:
+        """Wait until every spooled batch is fsynced (before closing a part file or committing everything)."""
+        if self._syncer is not None:
+            self._syncer.drain()
+
     def _commit(self, *, final: bool = False) -> None:
-        """Commit what was spooled: asynchronously per batch (no round trip in the poll loop: a lost commit
-        only means a re-read that dedup drops), synchronously for every owned partition at the end."""
+        """Commit what was spooled and fsynced: asynchronously per batch (no round trip in the poll loop: a
+        lost commit only means a re-read that dedup drops), synchronously for every owned partition at the
+        end."""
         consumer = self._consumer
         if consumer is None:
             return
+        if final:
+            self._drain()
+        if self._syncer is not None:
+            self._pending.update(self._syncer.durable())
         offsets = ({p: o for p, o in self._handled.items() if p in consumer.assignment} if final
                    else self._pending)
         if not offsets:
@@ -274,6 +379,9 @@ class Archiver:
 
     def _revoked(self, partitions: list[tuple[str, int]]) -> None:
         """Rebalance: all consumed messages are spooled and synced; commit the revoked partitions now."""
+        self._drain()
+        if self._syncer is not None:
+            self._pending.update(self._syncer.durable())
         revoked = {p: self._handled[p] for p in partitions if p in self._handled}
         for p in partitions:
             self._pending.pop(p, None)
@@ -313,6 +421,7 @@ class Archiver:
         for run in runs:
             writer = self._writers.pop(run.run_id, None)
             if writer is not None:
+                self._drain()
                 writer.close()
             self._indexes.pop(run.run_id, None)
             if run.action == "finalised":
@@ -349,6 +458,7 @@ class Archiver:
     def _finish_spool(self, run_id: str, summary: dict[str, Any] | None) -> None:
         writer = self._writers.pop(run_id, None)
         if writer is not None:
+            self._drain()
             writer.close()
         self._indexes.pop(run_id, None)
         self._done.add(run_id)

@@ -117,16 +117,24 @@ class PartWriter:
         return len(data)
 
     def sync(self) -> None:
+        """Write the queued entries and fsync them."""
+        fd = self.write_out()
+        if fd is not None:
+            os.fsync(fd)
+
+    def write_out(self) -> int | None:
+        """Write the queued entries to the file (the OS has them; not yet durable) and return the descriptor
+        to fsync, or None when nothing was queued. The descriptor stays valid until :meth:`close`."""
         if not self._buffer:
-            return
+            return None
         if os.fstat(self._f.fileno()).st_nlink == 0:  # the run's spool was removed under us
             self._f.close()
             self._f = self._open()
         for data in self._buffer:
             self._f.write(data)
         self._f.flush()
-        os.fsync(self._f.fileno())
         self._buffer.clear()
+        return self._f.fileno()
 
     def close(self) -> None:
         with contextlib.suppress(OSError):

@@ -39,7 +39,7 @@ from drivelog.ingest.sim.shaping import (
     ACTION_SETS,
     MAX_BRAKE,
     idm_accel,
-    observe,
+    observe as observe_tick,
     red_ahead_m,
     skill_accel,
     speed_control,
@@ -54,12 +54,30 @@ __all__ = ["FOE_LOOKAHEAD_M", "SPEED_MODE_ASSISTED", "SPEED_MODE_CONTROLLED", "R
            "Tick", "assisted", "sumo_args"]
 
 
+_ROADNETS: dict[tuple[str, str, int], RoadNet] = {}
+"""Parsed networks of this process by (path, content hash, mtime): a trainer opens a session per iteration, and
+parsing the urban network's XML costs ~0.1 s each time. Nothing mutates a RoadNet."""
+
+
+def _roadnet(network: NetworkFiles) -> RoadNet:
+    try:
+        key = (str(network.path.resolve()), network.sha256, network.path.stat().st_mtime_ns)
+    except OSError:
+        return RoadNet.load(network.path)  # FormatError naming the file
+    found = _ROADNETS.get(key)
+    if found is None:
+        if len(_ROADNETS) >= 8:
+            _ROADNETS.clear()
+        found = _ROADNETS[key] = RoadNet.load(network.path)
+    return found
+
+
 class Session:
     """Runs episodes of ``scenario`` on ``network``. Context manager around the one libsumo simulation."""
 
     def __init__(self, scenario: Scenario, network: NetworkFiles, config: SessionConfig | None = None) -> None:
         self.scenario, self.network, self.config = scenario, network, config or SessionConfig()
-        self.roadnet = RoadNet.load(network.path)
+        self.roadnet = _roadnet(network)
         self._sim = SumoSim()
         self._tmp = tempfile.TemporaryDirectory(prefix="drivelog-session-")
         self._tick = 0  # run-wide tick counter: sim_time_ns = tick * TICK_NS, never goes back
@@ -127,9 +145,12 @@ class Session:
         return self.assemble(self.begin_episode_raw(episode, seed, controlled=controlled,
                                                     car_follow_model=car_follow_model))
 
-    def step(self, action: int | None) -> Tick:
-        """Apply ``action`` (an index into :data:`ACTIONS`, or None to let SUMO drive), advance one tick."""
-        return self.assemble(self.step_raw(action))
+    def step(self, action: int | None, *, observe: bool = True) -> Tick:
+        """Apply ``action`` (an index into :data:`ACTIONS`, or None to let SUMO drive), advance one tick.
+        ``observe=False``: leave ``ego.obs`` empty unless the tick ends the episode (for a caller that holds
+        the action and reads the observation only at the next decision, like ``DriveEnv``; a recording
+        observes every tick)."""
+        return self.assemble(self.step_raw(action), observe=observe)
 
     # The simulation side: libsumo calls and the outcome rule, on the thread that owns the session.
 
@@ -314,9 +335,10 @@ class Session:
 
     # The record side: no libsumo calls, so it may run on another thread (one at a time, in tick order).
 
-    def assemble(self, raw: RawTick) -> Tick:
+    def assemble(self, raw: RawTick, *, observe: bool = True) -> Tick:
         """The tick's records from ``raw``: ego (with observation, reward, flags), actors, lights, events, and on
-        the episode's last tick its metrics and ``episode_end`` event. Call once per raw tick, in order."""
+        the episode's last tick its metrics and ``episode_end`` event. Call once per raw tick, in order.
+        ``observe=False``: no observation (``ego.obs`` empty) unless the tick ends the episode."""
         if raw.ego_state is None:
             return self._vanished(raw)
         ep = raw.ep
@@ -338,9 +360,10 @@ class Session:
         ego.red_light = raw.red_light
         actors = Actors(ep.index, raw.step, raw.sim_time_ns, raw.actor_ids, *raw.actors)
         tls = Tls(ep.index, raw.step, raw.sim_time_ns, ep.tls_ids, raw.tls_states, ep.tls_x, ep.tls_y)
-        ego.obs = observe(ego, lane_count, self.roadnet.bounds, actors.x_m, actors.y_m, actors.speed_mps,
-                          actors.distance_m, signal_change_s=raw.signal_change_s, foe=raw.foe,
-                          near=raw.near)
+        if observe or raw.outcome is not None:
+            ego.obs = observe_tick(ego, lane_count, self.roadnet.bounds, actors.x_m, actors.y_m, actors.speed_mps,
+                                   actors.distance_m, signal_change_s=raw.signal_change_s, foe=raw.foe,
+                                   near=raw.near)
         return self._finish_tick(raw, ego, actors, tls)
 
     def _finish_tick(self, raw: RawTick, ego: Ego, actors: Actors, tls: Tls) -> Tick:
