@@ -11,7 +11,9 @@ one env):
 (c) train: ``Trainer`` with ``--source sim --envs 1`` for two iterations (policy forward passes, every tick
     recorded to MCAP, the PPO update, the checkpoint); the second iteration is the one measured (the first
     pays torch's one-off lazy initialisation in its first update): recorded ticks / wall time of the
-    iteration, its episode loads, warm-ups and update included.
+    iteration, its episode loads, warm-ups and update included;
+(d) the same with ``--envs 2`` (two spawned rollout processes, the episodes split between them; their own
+    seeds): envs2_over_envs1_ratio, the scaling on this machine's two cores.
 Rates are simulation ticks per second (one tick = 0.05 s of traffic). Rounds alternate (a) and (b) so other load
 on the machine falls on both alike; the medians give env_over_step_ratio = rate(b) / rate(a) (target >= 0.75),
 train_over_step_ratio, train_over_env_ratio = rate(c) / rate(b') (issue 14: train within 1.15x of env
@@ -19,7 +21,7 @@ stepping, i.e. >= 0.87; both sides load and warm up the same episodes) and train
 rate(c) / rate(b) (the stricter one, resets charged to training alone). The JSON line says whether the compiled
 capture (ingest/_capture.cpp) and the GIL-free step (ingest/_sumostep.cpp) ran. The last line is JSON.
 
-    python bench/env.py            # 3 rounds x 4 urban episodes x up to 1,000 ticks, then 2 training iterations
+    python bench/env.py            # 3 rounds x 4 urban episodes x up to 1,000 ticks, then 2 training iterations (--envs 1, then 2)
     python bench/env.py --quick    # CI: 1 round x 2 episodes x 100 ticks, 2 short iterations (< 1 min)
 """
 
@@ -114,12 +116,12 @@ def drive_env(home: Home, scenario: str, seeds: list[int], max_steps: int, actio
     return elapsed, with_reset, ticks
 
 
-def train_iterations(home: Home, scenario: str, seed: int, episodes: int, max_steps: int
+def train_iterations(home: Home, scenario: str, seed: int, episodes: int, max_steps: int, envs: int = 1
                      ) -> list[dict[str, float]]:
     """Wall, rollout and update seconds and recorded ticks of each iteration of a ``train --source sim
-    --envs 1`` run of ``MEASURED_ITERATION + 1`` iterations."""
+    --envs <envs>`` run of ``MEASURED_ITERATION + 1`` iterations."""
     config = TrainConfig(algo="ppo", scenario=scenario, seed=seed, iterations=MEASURED_ITERATION + 1,
-                         episodes_per_iteration=episodes, session=train_session(max_steps=max_steps), envs=1)
+                         episodes_per_iteration=episodes, session=train_session(max_steps=max_steps), envs=envs)
     trainer = Trainer(home, config)
     rows = []
     try:
@@ -159,11 +161,13 @@ def main() -> None:
                   f"{sum(ticks) / te:,.0f} ticks/s ({sum(ticks)} in {te:.2f} s; {sum(ticks) / tr:,.0f} with resets), "
                   f"ratio {(sum(ticks) / te) / (n / ts):.3f}", flush=True)
         rows = train_iterations(home, args.scenario, args.seed, episodes, max_steps)
+        rows2 = train_iterations(home, args.scenario, args.seed, episodes, max_steps, envs=2)
         capture_compiled, step_compiled = compiled_paths()
     for i, row in enumerate(rows):
         print(f"train iteration {i}: {row['ticks']:.0f} ticks in {row['wall_s']:.2f} s (rollout {row['rollout_s']:.2f} s,"
               f" update {row['update_s']:.2f} s){'  <- measured' if i == MEASURED_ITERATION else ''}")
-    measured = rows[MEASURED_ITERATION]
+    measured, measured2 = rows[MEASURED_ITERATION], rows2[MEASURED_ITERATION]
+    envs2_rate = measured2["ticks"] / measured2["wall_s"]
     step_rate, env_rate = statistics.median(step_rates), statistics.median(env_rates)
     reset_rate = statistics.median(reset_rates)
     train_rate = measured["ticks"] / measured["wall_s"]
@@ -172,6 +176,8 @@ def main() -> None:
           f"train --source sim {train_rate:,.0f} ticks/s (x{train_rate / step_rate:.3f} of step-only, "
           f"x{train_rate / reset_rate:.3f} of DriveEnv with resets, target >= {TRAIN_TARGET_RATIO}; "
           f"x{train_rate / env_rate:.3f} of DriveEnv stepping alone)")
+    print(f"train --envs 2 (two rollout processes, same episode count, its episodes split 2 ways): "
+          f"{envs2_rate:,.0f} ticks/s, x{envs2_rate / train_rate:.2f} of --envs 1")
     print(json.dumps({
         "bench": "env", "scenario": args.scenario, "quick": args.quick, "rounds": rounds, "episodes": episodes,
         "max_steps": max_steps, "step_only_ticks_per_s": round(step_rate, 1),
@@ -183,6 +189,7 @@ def main() -> None:
         "train_over_env_stepping_ratio": round(train_rate / env_rate, 4),
         "train_rollout_s": round(measured["rollout_s"], 3), "train_update_s": round(measured["update_s"], 3),
         "train_wall_s": round(measured["wall_s"], 3), "measured_iteration": MEASURED_ITERATION,
+        "train_envs2_ticks_per_s": round(envs2_rate, 1), "envs2_over_envs1_ratio": round(envs2_rate / train_rate, 4),
         "capture_compiled": capture_compiled, "step_compiled": step_compiled, "cpus": os.cpu_count()}))
 
 
