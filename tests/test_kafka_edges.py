@@ -416,6 +416,25 @@ def test_part_writer_starts_a_new_file_when_its_run_was_removed(tmp_path: Path) 
     writer.close()
 
 
+def test_a_written_out_descriptor_stays_valid_for_its_fsync_until_close(tmp_path: Path) -> None:
+    """The archiver's fsync thread may still hold the descriptor of a batch when the next batch finds the run
+    removed and starts a new file: the old descriptor must not be closed (or reused) under it."""
+    spool = Spool(tmp_path / "archive", "a")
+    writer = spool.part_writer("r1")
+    writer.append(Entry(MESSAGE, None, 1, data=b"x"))
+    old_fd = writer.write_out()
+    assert old_fd is not None and writer.write_out() is None  # nothing queued: nothing to fsync
+    assert spool.drop("r1")
+    writer.append(Entry(MESSAGE, None, 2, data=b"y"))
+    new_fd = writer.write_out()
+    assert new_fd is not None and new_fd != old_fd
+    os.fsync(old_fd)  # still open: the pending fsync of the first batch succeeds
+    os.fsync(new_fd)
+    writer.close()
+    with open(writer.path, "rb") as f:
+        assert [e.seq for e, _offset in read_entries(f)] == [2]
+
+
 # --- the archiver: expiry and the bound while consuming (CI broker) -------------------------------------------
 
 

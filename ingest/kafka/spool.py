@@ -95,7 +95,8 @@ def _fsync_dir(path: Path) -> None:
 
 
 class PartWriter:
-    """Appends entries to one part file; :meth:`sync` writes them and makes them durable (fsync).
+    """Appends entries to one part file; :meth:`sync` writes them and makes them durable (fsync), or
+    :meth:`write_out` writes them and leaves the fsync to the caller (the archiver's fsync thread).
 
     Entries wait in memory until :meth:`sync` (one batch): if another archiver removed the run meanwhile
     (expired or dropped it), the file is created anew instead of appending to a deleted one.
@@ -104,6 +105,7 @@ class PartWriter:
     def __init__(self, path: Path) -> None:
         self.path = path
         self._buffer: list[bytes] = []
+        self._retired: list[BinaryIO] = []
         self._f = self._open()
 
     def _open(self) -> BinaryIO:
@@ -128,7 +130,7 @@ class PartWriter:
         if not self._buffer:
             return None
         if os.fstat(self._f.fileno()).st_nlink == 0:  # the run's spool was removed under us
-            self._f.close()
+            self._retired.append(self._f)  # open until close(): an earlier write_out's fsync may still use it
             self._f = self._open()
         for data in self._buffer:
             self._f.write(data)
@@ -140,6 +142,9 @@ class PartWriter:
         with contextlib.suppress(OSError):
             self.sync()
         self._f.close()
+        for f in self._retired:
+            f.close()
+        self._retired.clear()
 
 
 @dataclass
