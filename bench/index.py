@@ -1,15 +1,20 @@
-"""Store benchmark: indexing throughput next to a bare MCAP read-and-decode of the same files, then queries.
+"""Store benchmark: indexing throughput next to the files' physical limit and a bare MCAP read, then queries.
 
+(z) limit: zstandard's decompression of every chunk of the files, nothing else (the bytes every reader must
+    produce; the rate no indexer of these files can beat on one core);
 (a) bare: the ``mcap`` library's reader (file order, CRCs checked) and ``codec.decode`` of every message;
 (b) drivelog: ``index_runs`` of the same files into a fresh data home (sha256, read, decode into Arrow
     columns, Parquet parts, episode metrics, catalog commit, manifest);
 (c) drivelog's read-and-decode alone (``mcap_scan`` + the column decoders, no Parquet) to show where (b)'s
     time goes;
 (d) ``index_runs`` with two worker processes (``drivelog index --jobs 2``), for the throughput on both cores.
-Rounds alternate a, b, c and d; the best round of each counts (the ratio compares the single-process b).
+Rounds alternate z, a, b, c and d; the best round of each counts (the ratios compare the single-process b).
 Then, on the indexed store: the episode-summary query over every episode (cold: a fresh ``open_store``;
 warm: again) and a jerk window query over every actor row (lag over each vehicle's acceleration), with
-rows/s. The last line is JSON (ratio = time per actor state of b / a; target <= 1.5 and >= 1M actor-states/s).
+rows/s. The last line is JSON: ``index_over_decompress_ratio`` = b's rate / z's rate, ``index_vs_bare_ratio``
+= time per actor state of b / a, and issue 14's target: ``index_runs`` at >= 3M actor-states/s on one core
+(``target_actor_states_per_s``, ``met``; measured per CPU second of this process, which another job's load
+does not change, and in wall-clock time).
 In ``--quick`` the fixed costs (catalog, first calls, worker start-up) dominate: it only proves the script
 works.
 
@@ -27,12 +32,14 @@ import argparse
 import json
 import os
 import shutil
+import struct
 import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from pathlib import Path
 
+import zstandard
 from mcap.reader import make_reader
 
 from drivelog.store import codec
@@ -90,6 +97,38 @@ def ensure_store(cache: Path, runs: int, episodes: int, max_steps: int) -> list[
                 print(f"  recorded {path}", flush=True)
         print(f"  {time.perf_counter() - started:.0f} s", flush=True)
     return wanted
+
+
+TARGET_ACTOR_STATES_PER_S = 3_000_000
+"""Issue 14: ``index_runs`` at >= 3M actor-states/s on one core (jobs=1)."""
+_RECORD, _CHUNK = struct.Struct("<BQ"), struct.Struct("<QQQII")  # MCAP record head; chunk fields
+_OP_CHUNK = 0x06
+
+
+def decompress_chunks(files: list[Path]) -> tuple[float, int]:
+    """Seconds and uncompressed bytes for reading the files and decompressing every chunk with zstandard.
+
+    The physical limit of indexing these files: no reader gets at the messages faster. Records are walked by
+    their (opcode, length) heads; nothing of a chunk is looked at but its compressed bytes.
+    """
+    started, total = time.perf_counter(), 0
+    decompressor = zstandard.ZstdDecompressor()
+    for path in files:
+        data = memoryview(path.read_bytes())
+        pos = 8  # the magic
+        while pos + 9 <= len(data):
+            opcode, length = _RECORD.unpack_from(data, pos)
+            body = pos + 9
+            pos = body + length
+            if opcode != _OP_CHUNK:
+                continue
+            size, clen = _CHUNK.unpack_from(data, body)[2], _CHUNK.unpack_from(data, body)[4]
+            compression = bytes(data[body + 32:body + 32 + clen])
+            assert compression == b"zstd", f"{path}: chunks are {compression!r}, the limit assumes zstd"
+            rlen = struct.unpack_from("<Q", data, body + 32 + clen)[0]
+            start = body + 40 + clen
+            total += len(decompressor.decompress(data[start:start + rlen], max_output_size=size))
+    return time.perf_counter() - started, total
 
 
 def bare_read_decode(files: list[Path]) -> tuple[float, int]:
@@ -175,7 +214,7 @@ def main() -> None:
     default_cache = Path(os.path.expanduser("~/.cache/drivelog/bench-index"))
     parser.add_argument("--cache", type=Path, default=default_cache,
                         help="where the recordings are kept (default ~/.cache/drivelog/bench-index)")
-    parser.add_argument("--rounds", type=int, default=None, help="rounds of a, b, c (default 2; quick 1)")
+    parser.add_argument("--rounds", type=int, default=None, help="rounds of z, a, b, c, d (default 2; quick 1)")
     parser.add_argument("--record-only", action="store_true", help="make the cached recordings and stop")
     args = parser.parse_args()
     runs, episodes, max_steps = (2, 10, 40) if args.quick else (10, 100, 100)
@@ -183,42 +222,61 @@ def main() -> None:
     files = ensure_store(args.cache / ("quick" if args.quick else "full"), runs, episodes, max_steps)
     if args.record_only:
         return
-    best = {"bare": 1e9, "index": 1e9, "decode": 1e9, "jobs2": 1e9}
-    cpu = {"bare": 1e9, "index": 1e9}  # this process's CPU seconds: what a free core would give
+    best = {"decompress": 1e9, "bare": 1e9, "index": 1e9, "decode": 1e9, "jobs2": 1e9}
+    cpu = {"decompress": 1e9, "bare": 1e9, "index": 1e9}  # this process's CPU seconds: what a free core gives
     roots: list[Path] = []
     for r in range(rounds):
         c0 = time.process_time()
-        ta, na = bare_read_decode(files)
+        tz, raw_bytes = decompress_chunks(files)
         c1 = time.process_time()
+        ta, na = bare_read_decode(files)
+        c2 = time.process_time()
         tb, nb, root = index_once(files)
-        cpu = {"bare": min(cpu["bare"], c1 - c0), "index": min(cpu["index"], time.process_time() - c1)}
+        c3 = time.process_time()
+        cpu = {k: min(cpu[k], v) for k, v in (("decompress", c1 - c0), ("bare", c2 - c1), ("index", c3 - c2))}
         tc, nc = drivelog_decode(files)
         td, nd, root2 = index_once(files, jobs=2)
         assert na == nb == nc == nd, (na, nb, nc, nd)
         roots += [root, root2]
-        best = {k: min(best[k], t) for k, t in (("bare", ta), ("index", tb), ("decode", tc), ("jobs2", td))}
-        print(f"round {r}: bare read+decode {na / ta:,.0f} actor-states/s ({ta:.2f} s), index {nb / tb:,.0f} "
+        best = {k: min(best[k], t) for k, t in (("decompress", tz), ("bare", ta), ("index", tb), ("decode", tc),
+                                                 ("jobs2", td))}
+        print(f"round {r}: zstd decompression alone {na / tz:,.0f} actor-states/s ({tz:.2f} s, "
+              f"{raw_bytes / 1e6:.0f} MB out), bare read+decode {na / ta:,.0f} ({ta:.2f} s), index {nb / tb:,.0f} "
               f"({tb:.2f} s), drivelog read+decode {nc / tc:,.0f} ({tc:.2f} s), "
               f"index --jobs 2 {nd / td:,.0f} ({td:.2f} s)")
     rates = {k: na / v for k, v in best.items()}
+    cpu_rates = {k: na / v for k, v in cpu.items()}
     ratio = best["index"] / best["bare"]
+    limit_ratio = rates["index"] / rates["decompress"]
+    cpu_limit_ratio = cpu_rates["index"] / cpu_rates["decompress"]
+    met = min(rates["index"], cpu_rates["index"]) >= TARGET_ACTOR_STATES_PER_S
     print(f"index {rates['index']:,.0f} actor-states/s vs bare read+decode {rates['bare']:,.0f}: "
-          f"ratio (time per actor state, index/bare) {ratio:.3f} "
-          f"(target <= 1.5, and >= 1,000,000 actor-states/s)")
-    print(f"per CPU second of this process: bare {na / cpu['bare']:,.0f}, index {na / cpu['index']:,.0f} "
-          f"actor-states/s (ratio {cpu['index'] / cpu['bare']:.3f}; the machine's other load does not count)")
+          f"ratio (time per actor state, index/bare) {ratio:.3f}")
+    print(f"physical limit (zstd decompression of the chunks alone) {rates['decompress']:,.0f} actor-states/s: "
+          f"index runs at {limit_ratio:.3f} of it")
+    print(f"per CPU second of this process: decompression {cpu_rates['decompress']:,.0f}, bare "
+          f"{cpu_rates['bare']:,.0f}, index {cpu_rates['index']:,.0f} actor-states/s (index/decompression "
+          f"{cpu_limit_ratio:.3f}; the machine's other load does not count)")
+    print(f"target: index >= {TARGET_ACTOR_STATES_PER_S:,} actor-states/s on one core (wall and CPU): "
+          f"{'met' if met else 'not met'}")
     figures = {**queries(roots[0]), **layout(roots[0], files)}
     for root in roots:
         shutil.rmtree(root, ignore_errors=True)
     print(json.dumps({
         "bench": "index", "quick": args.quick, "files": len(files), "actor_states": na,
+        "decompressed_bytes": raw_bytes,
+        "decompress_actor_states_per_s": round(rates["decompress"]),
         "bare_actor_states_per_s": round(rates["bare"]), "index_actor_states_per_s": round(rates["index"]),
         "decode_actor_states_per_s": round(rates["decode"]),
         "index_jobs2_actor_states_per_s": round(rates["jobs2"]), "index_vs_bare_ratio": round(ratio, 4),
-        "bare_actor_states_per_cpu_s": round(na / cpu["bare"]),
-        "index_actor_states_per_cpu_s": round(na / cpu["index"]),
+        "index_over_decompress_ratio": round(limit_ratio, 4),
+        "decompress_actor_states_per_cpu_s": round(cpu_rates["decompress"]),
+        "bare_actor_states_per_cpu_s": round(cpu_rates["bare"]),
+        "index_actor_states_per_cpu_s": round(cpu_rates["index"]),
         "index_vs_bare_cpu_ratio": round(cpu["index"] / cpu["bare"], 4),
-        "index_vs_decode_ratio": round(best["index"] / best["decode"], 4), "target_ratio": 1.5,
+        "index_over_decompress_cpu_ratio": round(cpu_limit_ratio, 4),
+        "index_vs_decode_ratio": round(best["index"] / best["decode"], 4),
+        "target_actor_states_per_s": TARGET_ACTOR_STATES_PER_S, "met": met,
         **{k: (round(v, 4) if isinstance(v, float) else v) for k, v in figures.items()}}))
 
 
