@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import struct
+from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -25,6 +27,22 @@ class _Layout:
         self.size = self.stride * len(tags) if count else 0
         self.check = struct.Struct("<" + "".join(f"{self.prefix}s{4 * count}x" for _ in tags))
         self.expected = tuple(bytes([tag]) + length for tag in tags)
+
+
+_Cut = Callable[[bytes, np.ndarray, bytes], tuple[bytes, bytes]]
+"""``drivelog.store._chunkwalk.cut_actors``: (records, int64 spans, the 7 float tags) -> (int64 meta per
+payload: episode, step, sim_time_ns, count, tail offset, taken, tail same as the previous one's; the float32
+columns of the payloads taken, one after the other)."""
+
+
+@dataclass(frozen=True, slots=True)
+class _Block:
+    """Consecutive ticks, decoded: header (ticks, 3), actor counts, the float columns and the id indices."""
+
+    header: np.ndarray
+    counts: np.ndarray
+    floats: list[np.ndarray]
+    ids: np.ndarray
 
 
 class StringDictionary:
@@ -67,6 +85,7 @@ class ActorColumns:
         self._floats = codec.column_fields(Channel.ACTORS)
         numbers = {n: i for i, n in enumerate(codec.field_names(Channel.ACTORS), start=1)}
         self._tags = [numbers[n] << 3 | 2 for n in self._floats]
+        self._tag_bytes = bytes(self._tags)
         self._ids_class = message_class(Channel.ACTORS)
         self._layouts: dict[int, _Layout] = {}
         self._ids = StringDictionary()
@@ -79,9 +98,11 @@ class ActorColumns:
         self._counts: list[int] = []
         self._sections: list[Any] = []
         self._id_indices: list[np.ndarray] = []
+        self._blocks: list[_Block] = []
+        """Ticks taken before the ones in the lists above, a block of consecutive ticks each."""
 
     def __len__(self) -> int:
-        return len(self._counts)
+        return len(self._counts) + sum(len(b.counts) for b in self._blocks)
 
     def _layout(self, count: int) -> _Layout:
         layout = self._layouts.get(count)
@@ -140,11 +161,73 @@ class ActorColumns:
         self._sections.append(b"".join(p for e, c in zip(expected, columns) for p in (e, c.tobytes())))
         self._id_indices.append(self._ids.indices(list(rec.id)))
 
-    def take(self) -> pa.RecordBatch:
+    def add_chunk(self, records: bytes, spans: np.ndarray, cut: _Cut) -> None:
+        """:meth:`add` of every payload ``records[start:end]`` of ``spans`` (int64 (n, 2)), in order, with
+        ``cut`` (``drivelog.store._chunkwalk.cut_actors``) doing the per-tick work: the ticks it takes become
+        one block; from the first tick it does not take (or whose ids do not fit), :meth:`add` goes on."""
+        spans = np.ascontiguousarray(spans, dtype=np.int64)
+        raw_meta, raw_floats = cut(records, spans, self._tag_bytes)
+        meta = np.frombuffer(raw_meta, dtype=np.int64).reshape(-1, 7)
+        n = len(meta)
+        taken = n if bool(meta[:, 5].all()) else int(np.argmin(meta[:, 5]))
+        counts = meta[:taken, 3]
+        segments: list[tuple[int, np.ndarray]] = []  # (first tick, ids) of each run of equal id tails
+        changed = np.flatnonzero(meta[:taken, 6] == 0)
+        bounds = [*changed.tolist(), taken]
+        for k, first in enumerate(bounds[:-1]):
+            count = int(counts[first])
+            tail = records[spans[first, 0] + meta[first, 4]:spans[first, 1]]
+            if tail != self._last_tail and not self._parse_ids(tail, count):
+                taken = first
+                break
+            ids = self._last_ids
+            wrong = np.flatnonzero(counts[first:bounds[k + 1]] != len(ids))
+            if len(wrong):
+                taken = first + int(wrong[0])
+                if taken > first:
+                    segments.append((first, ids))
+                break
+            segments.append((first, ids))
+        if taken:
+            self._block_from_lists()
+            total = int(counts[:taken].sum())
+            floats = np.frombuffer(raw_floats, dtype="<f4").reshape(len(self._floats), -1)[:, :total]
+            lengths = np.diff([s[0] for s in segments] + [taken])
+            indices = [np.tile(ids, int(m)) for (_, ids), m in zip(segments, lengths)]
+            self._blocks.append(_Block(meta[:taken, :3], counts[:taken].copy(), list(floats),
+                                       np.concatenate(indices) if indices else np.zeros(0, np.int32)))
+        for start, end in spans[taken:].tolist():
+            self.add(records[start:end])
+
+    def _block_from_lists(self) -> None:
+        """Move the ticks :meth:`add` appended into a block (so a block that follows keeps tick order)."""
+        if not self._counts:
+            return
         counts = np.array(self._counts, dtype=np.int64)
         header = np.array(self._ticks, dtype=np.int64).reshape(-1, 3)
-        total = int(counts.sum())
         indices = np.concatenate(self._id_indices) if self._id_indices else np.zeros(0, dtype=np.int32)
+        floats = self._float_columns(counts, int(counts.sum()))
+        blocks = self._blocks
+        self._reset()
+        self._blocks = blocks + [_Block(header, counts, floats, indices)]
+
+    def take(self) -> pa.RecordBatch:
+        if self._blocks:
+            self._block_from_lists()
+            blocks = self._blocks
+            counts = np.concatenate([b.counts for b in blocks])
+            header = np.concatenate([b.header for b in blocks])
+            indices = np.concatenate([b.ids for b in blocks])
+            floats = [np.concatenate([b.floats[k] for b in blocks]) for k in range(len(self._floats))]
+            return self._batch(counts, header, indices, floats)
+        counts = np.array(self._counts, dtype=np.int64)
+        header = np.array(self._ticks, dtype=np.int64).reshape(-1, 3)
+        indices = np.concatenate(self._id_indices) if self._id_indices else np.zeros(0, dtype=np.int32)
+        return self._batch(counts, header, indices, self._float_columns(counts, int(counts.sum())))
+
+    def _batch(self, counts: np.ndarray, header: np.ndarray, indices: np.ndarray,
+               floats: list[np.ndarray]) -> pa.RecordBatch:
+        total = int(counts.sum())
         arrays: dict[str, pa.Array] = {
             "run_id": constant_strings(self.run_id, total),
             "episode": pa.array(np.repeat(header[:, 0].astype(np.int32), counts)),
@@ -152,7 +235,7 @@ class ActorColumns:
             "sim_time_ns": pa.array(np.repeat(header[:, 2], counts)),
             "id": self._ids.column(indices),
         }
-        for name, column in zip(self._floats, self._float_columns(counts, total)):
+        for name, column in zip(self._floats, floats):
             arrays[name] = pa.array(column, pa.float32())
         self._reset()
         return pa.RecordBatch.from_arrays([arrays[f.name] for f in self.schema], schema=self.schema)

@@ -24,10 +24,14 @@ import pyarrow as pa
 from drivelog.errors import FormatError
 from drivelog.store import codec
 from drivelog.store.channels import ALL_CHANNELS, TICK_S, Channel
-from drivelog.store.columns import EventColumns, column_set
+from drivelog.store.actor_columns import ActorColumns
+from drivelog.store.columns import EgoColumns, EventColumns, column_set
+from drivelog.store.mcap_scan import ChunkSpans
 from drivelog.store.metrics import EpisodeMetrics, summarize_episode
 from drivelog.store.tables import EPISODES_SCHEMA, RUNS_SCHEMA, PartWriter, part_path, rows_table
 
+_CODES = {channel: code for code, channel in enumerate(ALL_CHANNELS)}
+_UNKNOWN, _UNDEFINED = -1, -2  # a channel of another topic (skipped); a channel id no record defined
 _METRIC_COLUMNS = ("episode", "step", "sim_time_ns", "accel_mps2", "ttc_s", "speed_mps", "distance_m",
                    "route_progress", "reward", "collision", "red_light", "policy_version")
 
@@ -80,6 +84,57 @@ class RunBuilder:
                 if self._ego_pending >= batch:
                     self._flush()
         self.messages += count
+
+    def feed_chunks(self, items: Iterable[ChunkSpans | tuple[str, int, bytes]], kernels: Any) -> None:
+        """:meth:`feed` of what :func:`~drivelog.store.mcap_scan.scan_chunks` yields: whole chunks, a channel at
+        a time (ego and actors through ``kernels``, the compiled ``drivelog.store._chunkwalk``), split where
+        :meth:`feed` would flush a batch, so every part gets the batches and rows the message-by-message feed
+        gives."""
+        for item in items:
+            if isinstance(item, ChunkSpans):
+                self._feed_chunk(item, kernels)
+            else:
+                self.feed((item,))
+
+    def _feed_chunk(self, chunk: ChunkSpans, kernels: Any) -> None:
+        ids = chunk.channel_ids
+        top = max(max(chunk.topics, default=0), int(ids.max()) if len(ids) else 0)
+        table = np.full(top + 1, _UNDEFINED, dtype=np.int64)
+        for cid, topic in chunk.topics.items():
+            table[cid] = _CODES[Channel(topic)] if topic in self._add else _UNKNOWN
+        codes = table[ids]
+        if bool(np.any(codes == _UNDEFINED)):
+            raise FormatError("a message names a channel no channel record defined")
+        self.messages += int(np.count_nonzero(codes >= 0))
+        egos = np.flatnonzero(codes == _CODES[Channel.EGO])
+        start = 0
+        while start < len(codes):
+            room = self.batch_ticks - self._ego_pending
+            ready = egos[egos >= start]
+            end = int(ready[room - 1]) + 1 if len(ready) >= room else len(codes)
+            self._feed_span(chunk, codes, start, end, kernels)
+            self._ego_pending += int(np.count_nonzero(codes[start:end] == _CODES[Channel.EGO]))
+            if self._ego_pending >= self.batch_ticks:
+                self._flush()
+            start = end
+
+    def _feed_span(self, chunk: ChunkSpans, codes: np.ndarray, start: int, end: int, kernels: Any) -> None:
+        """Messages ``start:end`` of ``chunk``, a channel at a time (each channel's in file order)."""
+        records, spans, codes = chunk.records, chunk.spans[start:end], codes[start:end]
+        for channel in ALL_CHANNELS:
+            mine = spans[codes == _CODES[channel]]
+            if not len(mine):
+                continue
+            columns = self.columns[channel]
+            if isinstance(columns, ActorColumns):
+                columns.add_chunk(records, mine, kernels.cut_actors)
+                continue
+            if isinstance(columns, EgoColumns):
+                columns.add_chunk(records, mine, kernels.decode_ego)
+                continue
+            add = columns.add
+            for begin, stop in mine.tolist():
+                add(records[begin:stop])
 
     def _flush(self) -> None:
         for channel, cols in self.columns.items():

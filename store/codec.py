@@ -349,6 +349,12 @@ def field_names(channel: Channel) -> list[str]:
     return list(_NAMES[channel])
 
 
+def field_kinds(channel: Channel) -> list[tuple[str, str]]:
+    """(name, protobuf kind) of a channel's message fields, in field-number order (``"double"``, ``"uint32"``,
+    ``"repeated float"``, ...)."""
+    return list(_FIELDS[channel])
+
+
 def column_fields(channel: Channel) -> list[str]:
     """Names of a channel's packed numeric column fields."""
     return list(_COLUMN_FIELDS[channel])

@@ -19,6 +19,7 @@ Anything unexpected (another encoder's field order, packed fields split in piece
 from __future__ import annotations
 
 import operator
+from collections.abc import Callable
 from typing import Any, TypeAlias
 
 import numpy as np
@@ -55,9 +56,12 @@ class EgoColumns:
         self._markers: dict[int, bytes] = {}
         self._rows: list[tuple[Any, ...]] = []
         self._obs_bytes: list[Any] = []
+        self._blocks: list[list[pa.Array]] = []
+        """Columns of ticks taken before those in ``_rows`` (by :meth:`add_chunk`), a block of ticks each."""
+        self._kinds = bytes(_EGO_KINDS[kind] for _name, kind in codec.field_kinds(Channel.EGO))
 
     def __len__(self) -> int:
-        return len(self._rows)
+        return len(self._rows) + sum(len(b[0]) for b in self._blocks)
 
     def add(self, data: bytes) -> None:
         try:
@@ -79,14 +83,57 @@ class EgoColumns:
         else:  # packed in pieces, NaNs, another layout: through Python floats
             self._obs_bytes.append(np.array(obs, dtype="<f4").tobytes())
 
-    def take(self) -> pa.RecordBatch:
+    def add_chunk(self, records: bytes, spans: np.ndarray, decode: Callable[..., Any]) -> None:
+        """:meth:`add` of every payload ``records[start:end]`` of ``spans`` (int64 (n, 2)), in order, with
+        ``decode`` (``drivelog.store._chunkwalk.decode_ego``) decoding the payloads it takes into one block of
+        columns; from the first one it does not take, :meth:`add` goes on."""
+        spans = np.ascontiguousarray(spans, dtype=np.int64)
+        taken, raw = decode(records, spans, self._kinds)
+        if taken:
+            self._block_from_rows()
+            self._blocks.append([_block_column(item, kind, taken) for item, kind in zip(raw, self._types)])
+        for start, end in spans[taken:].tolist():
+            self.add(records[start:end])
+
+    def _row_columns(self) -> list[pa.Array]:
         columns = list(zip(*self._rows)) if self._rows else [()] * len(self._types)
-        n = len(self._rows)
-        arrays = [constant_strings(self.run_id, n)]
-        arrays += [_obs_column(self._obs_bytes) if pa.types.is_list(kind) else pa.array(values, kind)
-                   for values, kind in zip(columns, self._types)]
+        arrays = [_obs_column(self._obs_bytes) if pa.types.is_list(kind) else pa.array(values, kind)
+                  for values, kind in zip(columns, self._types)]
         self._rows, self._obs_bytes = [], []
+        return arrays
+
+    def _block_from_rows(self) -> None:
+        if self._rows:
+            self._blocks.append(self._row_columns())
+
+    def take(self) -> pa.RecordBatch:
+        if self._blocks:
+            self._block_from_rows()
+            blocks, self._blocks = self._blocks, []
+            columns = [pa.concat_arrays(list(c)) if len(blocks) > 1 else c[0] for c in zip(*blocks)]
+        else:
+            columns = self._row_columns()
+        arrays = [constant_strings(self.run_id, len(columns[0]))] + columns
         return pa.RecordBatch.from_arrays(arrays, schema=self.schema)
+
+
+_EGO_KINDS = {"double": 1, "string": 2, "uint32": 3, "uint64": 4, "int32": 5, "int64": 6, "bool": 7,
+              "repeated float": 8}
+"""How ``decode_ego`` stores each protobuf kind (store/_chunkwalk.cpp's ``Kind``)."""
+_NUMPY_OF = {pa.float64(): "<f8", pa.int32(): "<i8", pa.int64(): "<i8", pa.bool_(): "?"}
+
+
+def _block_column(item: Any, kind: pa.DataType, n: int) -> pa.Array:
+    """One column of ``decode_ego``'s output as the store's type."""
+    if pa.types.is_string(kind):
+        offsets, data = item
+        return pa.StringArray.from_buffers(n, pa.py_buffer(offsets), pa.py_buffer(data))
+    if pa.types.is_list(kind):
+        offsets, data = item
+        return pa.ListArray.from_arrays(pa.array(np.frombuffer(offsets, dtype=np.int32)),
+                                        pa.array(np.frombuffer(data, dtype="<f4"), pa.float32()))
+    values = np.frombuffer(item, dtype=_NUMPY_OF[kind])
+    return pa.array(values.astype(np.int32) if kind == pa.int32() else values, kind)
 
 
 def _obs_column(pieces: list[Any]) -> pa.Array:

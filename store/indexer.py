@@ -31,7 +31,7 @@ from drivelog.store.builder import BuiltRun, RunBuilder, now_us
 from drivelog.store.catalog import CatalogWriter
 from drivelog.store.home import Home, index_lock, unwritable
 from drivelog.store.mcap_io import RECOVERED_METADATA, RUN_METADATA, RunFile, decode_metadata, salvage
-from drivelog.store.mcap_scan import scan_messages
+from drivelog.store.mcap_scan import compiled, scan_chunks, scan_messages
 from drivelog.store.tables import (
     CATALOG_DIR,
     CATALOG_SCHEMAS,
@@ -75,6 +75,9 @@ class IndexConfig:
     """Ticks decoded per Arrow batch (memory per channel ~ batch × actors per tick)."""
     jobs: int = 1
     """Worker processes reading files in parallel (1: read in this process)."""
+    compiled: bool = True
+    """Read chunks with the compiled chunk walk (``drivelog.store._chunkwalk``) when it is installed; False:
+    the pure-Python path (same parts, byte for byte; slower)."""
     commit_interval_s: float = 5.0
     """Publish a new generation at most this often while indexing many files (s); always at the end. A
     commit costs ~0.2 s (open catalog.duckdb, one transaction, three snapshots, the manifest)."""
@@ -351,7 +354,8 @@ def _build(home: Home, path: Path, sha: str, config: IndexConfig) -> BuiltRun:
     try:
         with RunFile(path) as run:
             info, metadata = run.run_info(), run.metadata()
-        messages: Any = scan_messages(path)
+        kernels = compiled() if config.compiled else None
+        messages: Any = scan_chunks(path, kernels.walk) if kernels else scan_messages(path)
         complete_file = True
     except TruncatedError:
         found = salvage(path)
@@ -361,14 +365,17 @@ def _build(home: Home, path: Path, sha: str, config: IndexConfig) -> BuiltRun:
         info = decode_metadata(metadata[RUN_METADATA])
         topics = {cid: ch.topic for cid, ch in found.channels.items()}
         messages = ((topics[m.channel_id], m.log_time, m.data) for m in found.messages)
-        complete_file = False
+        complete_file, kernels = False, None
     if "run_id" not in info:
         raise FormatError(f"{path}: {RUN_METADATA} metadata has no run_id")
     source = path.resolve()
     tag = hashlib.sha256(f"{source}\0{sha}".encode()).hexdigest()  # place and content: copies get own parts
     builder = RunBuilder(home.tables, info, source=source, tag=tag, batch_ticks=config.batch_ticks)
     try:
-        builder.feed(messages)
+        if kernels:
+            builder.feed_chunks(messages, kernels)
+        else:
+            builder.feed(messages)
         return builder.finish(complete_file=complete_file, recovered=RECOVERED_METADATA in metadata)
     except BaseException:
         builder.abort()

@@ -8,15 +8,24 @@ CRC checked, and their message records sliced with one ``struct.unpack_from`` ea
 summary, metadata, truncated files) stays with :mod:`drivelog.store.mcap_io`; a file is scanned here only
 after :class:`~drivelog.store.mcap_io.RunFile` has opened it. The record layout is MCAP's published
 specification (https://mcap.dev/spec), which the ``mcap`` library writes and reads.
+
+:func:`scan_chunks` gives the same messages a chunk at a time: each chunk's decompressed records with the
+(channel id, start, end) of its messages, walked by the optional compiled ``drivelog.store._chunkwalk``
+(store/_chunkwalk.cpp) when it is installed, so a batch decoder does no Python per message; without it, or for
+a chunk it does not walk (channel records inside it, a damaged record), the messages come one by one from the
+Python walk, as :func:`scan_messages` gives them.
 """
 
 from __future__ import annotations
 
 import struct
 import zlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
-from typing import BinaryIO
+from typing import Any, BinaryIO
+
+import numpy as np
 
 from drivelog.errors import FormatError
 
@@ -48,7 +57,8 @@ def _channel_topic(body: bytes) -> tuple[int, str]:
     return channel_id, body[8:8 + length].decode()
 
 
-def _chunk_messages(body: bytes, topics: dict[int, str]) -> Iterator[tuple[str, int, bytes]]:
+def _chunk_records(body: bytes) -> bytes:
+    """The decompressed records of a chunk record's body, their size and CRC checked."""
     _start, _end, size, crc, clen = _CHUNK.unpack_from(body, 0)
     compression = body[32:32 + clen].decode()
     pos = 32 + clen
@@ -56,6 +66,15 @@ def _chunk_messages(body: bytes, topics: dict[int, str]) -> Iterator[tuple[str, 
     records = _decompress(compression, body[pos + 8:pos + 8 + rlen], size)
     if len(records) != size or (crc and zlib.crc32(records) != crc):
         raise FormatError("a chunk's CRC or size does not match its records")
+    return records
+
+
+def _chunk_messages(body: bytes, topics: dict[int, str]) -> Iterator[tuple[str, int, bytes]]:
+    yield from _record_messages(_chunk_records(body), topics)
+
+
+def _record_messages(records: bytes, topics: dict[int, str]) -> Iterator[tuple[str, int, bytes]]:
+    size = len(records)
     unpack, record = _MESSAGE.unpack_from, _RECORD.unpack_from
     pos = 0
     while pos < size:
@@ -77,12 +96,45 @@ def scan_messages(path: Path) -> Iterator[tuple[str, int, bytes]]:
     Raises :class:`FormatError` for a damaged record; a file without its data end is the caller's to catch
     (open it with :class:`~drivelog.store.mcap_io.RunFile` first, which raises ``TruncatedError``).
     """
-    topics: dict[int, str] = {}
+    yield from _guarded(path, lambda f: _scan(f, {}))
+
+
+@dataclass(frozen=True, slots=True)
+class ChunkSpans:
+    """The messages of one decompressed chunk: ``records[spans[i, 0]:spans[i, 1]]`` is the payload of the
+    i-th message (file order) and ``channel_ids[i]`` its channel; ``topics`` maps channel ids to topics."""
+
+    records: bytes
+    channel_ids: np.ndarray
+    """int64, one per message."""
+    spans: np.ndarray
+    """int64 (messages, 2): start and end offset of each payload in ``records``."""
+    topics: dict[int, str]
+
+
+def compiled() -> Any | None:
+    """The compiled ``drivelog.store._chunkwalk`` module (``walk``, ``cut_actors``, ``decode_ego``), or None when
+    the extension is not installed."""
+    try:
+        from drivelog.store import _chunkwalk  # type: ignore[attr-defined]
+    except ImportError:
+        return None
+    return _chunkwalk
+
+
+def scan_chunks(path: Path, walk: Callable[[bytes], Any]) -> Iterator[ChunkSpans | tuple[str, int, bytes]]:
+    """The messages of :func:`scan_messages`, in the same order: a :class:`ChunkSpans` per chunk that ``walk``
+    (:func:`compiled`'s ``walk``) reads, else (topic, log time, payload) tuples."""
+    yield from _guarded(path, lambda f: _scan(f, {}, walk))
+
+
+def _guarded(path: Path, scan: Callable[[BinaryIO], Iterator[Any]]) -> Iterator[Any]:
+    """``scan`` of the file after its magic, with damage reported as :class:`FormatError`."""
     with open(path, "rb") as f:
         if f.read(len(MAGIC)) != MAGIC:
             raise FormatError(f"{path} is not an MCAP file")
         try:
-            yield from _scan(f, topics)
+            yield from scan(f)
         except (struct.error, KeyError, UnicodeDecodeError, zlib.error) as exc:
             raise FormatError(f"{path} is corrupt: {type(exc).__name__}: {exc}") from exc
         except Exception as exc:  # zstandard.ZstdError / lz4 RuntimeError (imported lazily)
@@ -91,7 +143,7 @@ def scan_messages(path: Path) -> Iterator[tuple[str, int, bytes]]:
             raise FormatError(f"{path} is corrupt: {exc}") from exc
 
 
-def _scan(f: BinaryIO, topics: dict[int, str]) -> Iterator[tuple[str, int, bytes]]:
+def _scan(f: BinaryIO, topics: dict[int, str], walk: Callable[[bytes], Any] | None = None) -> Iterator[Any]:
     while True:
         head = f.read(9)
         if len(head) < 9:
@@ -105,7 +157,15 @@ def _scan(f: BinaryIO, topics: dict[int, str]) -> Iterator[tuple[str, int, bytes
         body = f.read(length)
         if len(body) < length:
             raise FormatError("a record runs past the end of the file")
-        if opcode == _OP_CHUNK:
+        if opcode == _OP_CHUNK and walk is not None:
+            records = _chunk_records(body)
+            found = walk(records)
+            if found is None:  # channel records inside, or damage: the Python walk reads (or rejects) it
+                yield from _record_messages(records, topics)
+                continue
+            table = np.frombuffer(found, dtype=np.int64).reshape(-1, 3)
+            yield ChunkSpans(records, table[:, 0], table[:, 1:], topics)
+        elif opcode == _OP_CHUNK:
             yield from _chunk_messages(body, topics)
         elif opcode == _OP_CHANNEL:
             cid, topic = _channel_topic(body)
