@@ -16,6 +16,9 @@
 //   and concatenated column by column (bytes copied, NaN payloads included). The caller still checks the id
 //   tails (protobuf's parser, in Python) where they change, and hands every payload not taken to the Python
 //   path, so every tick gets the values the Python path gives.
+// * heads(records, spans): each payload's header fields 1..3 (as cut_actors reads them), where its body
+//   starts and whether the body is byte-identical to the previous payload's (the tls ticks whose lights did
+//   not change).
 // * decode_ego(records, spans, kinds): the ego payloads decoded into one column per field, as protobuf's
 //   parser reads them, up to the first payload it does not take (anything unusual: see decode_ego_one); the
 //   caller gives that one and the rest to the Python path.
@@ -248,6 +251,49 @@ PyObject* cut_actors(PyObject*, PyObject* args) {
     return Py_BuildValue("(NN)", m, f);
 }
 
+// ------------------------------------------------------------------------------------------- tls headers
+PyObject* heads(PyObject*, PyObject* args) {
+    Py_buffer rec, spans_buf;
+    if (!PyArg_ParseTuple(args, "y*y*", &rec, &spans_buf)) return nullptr;
+    if (spans_buf.len % (2 * sizeof(int64_t))) {
+        PyBuffer_Release(&rec);
+        PyBuffer_Release(&spans_buf);
+        PyErr_SetString(PyExc_ValueError, "heads: int64 (start, end) pairs expected");
+        return nullptr;
+    }
+    const uint8_t* data = static_cast<const uint8_t*>(rec.buf);
+    const int64_t* spans = static_cast<const int64_t*>(spans_buf.buf);
+    const Py_ssize_t n = spans_buf.len / Py_ssize_t(2 * sizeof(int64_t));
+    std::vector<int64_t> meta(static_cast<size_t>(n) * 6);
+    bool bad_span = false;
+    Py_BEGIN_ALLOW_THREADS
+    const uint8_t* last = nullptr;
+    int64_t last_len = -1;
+    for (Py_ssize_t i = 0; i < n; ++i) {
+        int64_t s = spans[2 * i], e = spans[2 * i + 1];
+        if (s < 0 || e < s || e > rec.len) { bad_span = true; break; }
+        const uint8_t* p = data + s;
+        Tick t;
+        int64_t* m = &meta[size_t(i) * 6];
+        bool ok = header(p, data + e, t);
+        m[0] = t.episode; m[1] = t.step; m[2] = t.time_ns; m[3] = p - (data + s); m[4] = ok; m[5] = 0;
+        if (!ok) { last = nullptr; last_len = -1; continue; }
+        int64_t len = (data + e) - p;
+        m[5] = last && len == last_len && std::memcmp(p, last, size_t(len)) == 0;
+        last = p;
+        last_len = len;
+    }
+    Py_END_ALLOW_THREADS
+    PyBuffer_Release(&rec);
+    PyBuffer_Release(&spans_buf);
+    if (bad_span) {
+        PyErr_SetString(PyExc_ValueError, "heads: a span outside the records");
+        return nullptr;
+    }
+    return PyBytes_FromStringAndSize(reinterpret_cast<const char*>(meta.data()),
+                                     Py_ssize_t(meta.size() * sizeof(int64_t)));
+}
+
 // ---------------------------------------------------------------------------------------------- ego records
 // One column per field of the message, in field-number order; kinds[k] says how field k + 1 is stored.
 enum Kind : uint8_t { kDouble = 1, kString = 2, kU32 = 3, kU64 = 4, kI32 = 5, kI64 = 6, kBool = 7, kFloats = 8 };
@@ -438,6 +484,9 @@ PyMethodDef methods[] = {
     {"cut_actors", cut_actors, METH_VARARGS,
      "cut_actors(records, spans, tags) -> (int64 meta: episode, step, time, count, tail, fast, same tail; "
      "float32 columns)."},
+    {"heads", heads, METH_VARARGS,
+     "heads(records, spans) -> int64 per payload: episode, step, time, body offset, read, body same as the "
+     "previous payload's."},
     {"decode_ego", decode_ego, METH_VARARGS,
      "decode_ego(records, spans, kinds) -> (payloads taken, one column per field: bytes, or (offsets, data))."},
     {nullptr, nullptr, 0, nullptr},

@@ -193,7 +193,7 @@ class ActorColumns:
             total = int(counts[:taken].sum())
             floats = np.frombuffer(raw_floats, dtype="<f4").reshape(len(self._floats), -1)[:, :total]
             lengths = np.diff([s[0] for s in segments] + [taken])
-            indices = [np.tile(ids, int(m)) for (_, ids), m in zip(segments, lengths)]
+            indices = [np.broadcast_to(ids, (int(m), len(ids))).reshape(-1) for (_, ids), m in zip(segments, lengths)]
             self._blocks.append(_Block(meta[:taken, :3], counts[:taken].copy(), list(floats),
                                        np.concatenate(indices) if indices else np.zeros(0, np.int32)))
         for start, end in spans[taken:].tolist():

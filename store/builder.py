@@ -25,7 +25,7 @@ from drivelog.errors import FormatError
 from drivelog.store import codec
 from drivelog.store.channels import ALL_CHANNELS, TICK_S, Channel
 from drivelog.store.actor_columns import ActorColumns
-from drivelog.store.columns import EgoColumns, EventColumns, column_set
+from drivelog.store.columns import EgoColumns, EventColumns, TlsColumns, column_set
 from drivelog.store.mcap_scan import ChunkSpans
 from drivelog.store.metrics import EpisodeMetrics, summarize_episode
 from drivelog.store.tables import EPISODES_SCHEMA, RUNS_SCHEMA, PartWriter, part_path, rows_table
@@ -131,6 +131,9 @@ class RunBuilder:
                 continue
             if isinstance(columns, EgoColumns):
                 columns.add_chunk(records, mine, kernels.decode_ego)
+                continue
+            if isinstance(columns, TlsColumns):
+                columns.add_chunk(records, mine, kernels.heads)
                 continue
             add = columns.add
             for begin, stop in mine.tolist():

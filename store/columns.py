@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import operator
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any, TypeAlias
 
 import numpy as np
@@ -56,12 +57,12 @@ class EgoColumns:
         self._markers: dict[int, bytes] = {}
         self._rows: list[tuple[Any, ...]] = []
         self._obs_bytes: list[Any] = []
-        self._blocks: list[list[pa.Array]] = []
+        self._blocks: list[_RawBlock | list[pa.Array]] = []
         """Columns of ticks taken before those in ``_rows`` (by :meth:`add_chunk`), a block of ticks each."""
         self._kinds = bytes(_EGO_KINDS[kind] for _name, kind in codec.field_kinds(Channel.EGO))
 
     def __len__(self) -> int:
-        return len(self._rows) + sum(len(b[0]) for b in self._blocks)
+        return len(self._rows) + sum(b.rows if isinstance(b, _RawBlock) else len(b[0]) for b in self._blocks)
 
     def add(self, data: bytes) -> None:
         try:
@@ -86,12 +87,12 @@ class EgoColumns:
     def add_chunk(self, records: bytes, spans: np.ndarray, decode: Callable[..., Any]) -> None:
         """:meth:`add` of every payload ``records[start:end]`` of ``spans`` (int64 (n, 2)), in order, with
         ``decode`` (``drivelog.store._chunkwalk.decode_ego``) decoding the payloads it takes into one block of
-        columns; from the first one it does not take, :meth:`add` goes on."""
+        raw columns; from the first one it does not take, :meth:`add` goes on."""
         spans = np.ascontiguousarray(spans, dtype=np.int64)
         taken, raw = decode(records, spans, self._kinds)
         if taken:
             self._block_from_rows()
-            self._blocks.append([_block_column(item, kind, taken) for item, kind in zip(raw, self._types)])
+            self._blocks.append(_RawBlock(taken, raw))
         for start, end in spans[taken:].tolist():
             self.add(records[start:end])
 
@@ -110,30 +111,62 @@ class EgoColumns:
         if self._blocks:
             self._block_from_rows()
             blocks, self._blocks = self._blocks, []
-            columns = [pa.concat_arrays(list(c)) if len(blocks) > 1 else c[0] for c in zip(*blocks)]
+            if all(isinstance(b, _RawBlock) for b in blocks):
+                columns = _merge_raw(blocks, self._types)  # type: ignore[arg-type]
+            else:
+                arrays = [b.arrays(self._types) if isinstance(b, _RawBlock) else b for b in blocks]
+                columns = [pa.concat_arrays(list(c)) for c in zip(*arrays)]
         else:
             columns = self._row_columns()
         arrays = [constant_strings(self.run_id, len(columns[0]))] + columns
         return pa.RecordBatch.from_arrays(arrays, schema=self.schema)
 
 
+@dataclass(frozen=True, slots=True)
+class _RawBlock:
+    """``decode_ego``'s output for ``rows`` ticks: per field, bytes (8 per row: float64 or int64; 1: bool) or
+    (int32 offsets, data) for strings and float lists."""
+
+    rows: int
+    columns: list[Any]
+
+    def arrays(self, types: list[pa.DataType]) -> list[pa.Array]:
+        return _merge_raw([self], types)
+
+
+def _merge_raw(blocks: list[_RawBlock], types: list[pa.DataType]) -> list[pa.Array]:
+    """The store's columns from consecutive raw blocks (one Arrow array per field)."""
+    rows = sum(b.rows for b in blocks)
+    out = []
+    for k, kind in enumerate(types):
+        items = [b.columns[k] for b in blocks]
+        if pa.types.is_string(kind) or pa.types.is_list(kind):
+            offsets, data = _join_offsets(items)
+            if pa.types.is_string(kind):
+                out.append(pa.StringArray.from_buffers(rows, pa.py_buffer(offsets), pa.py_buffer(data)))
+            else:
+                out.append(pa.ListArray.from_arrays(pa.array(offsets),
+                                                    pa.array(np.frombuffer(data, dtype="<f4"), pa.float32())))
+            continue
+        values = np.frombuffer(b"".join(items), dtype=_NUMPY_OF[kind])
+        out.append(pa.array(values.astype(np.int32) if kind == pa.int32() else values, kind))
+    return out
+
+
+def _join_offsets(items: list[tuple[bytes, bytes]]) -> tuple[np.ndarray, bytes]:
+    """One (offsets, data) from consecutive ones: each block's offsets shifted by the data before it."""
+    pieces, base = [np.zeros(1, dtype=np.int32)], 0
+    for offsets, data in items:
+        shifted = np.frombuffer(offsets, dtype=np.int32)[1:]
+        pieces.append(shifted + np.int32(base) if base else shifted)
+        base += int(shifted[-1]) if len(shifted) else 0
+    return np.concatenate(pieces), b"".join(d for _o, d in items)
+
+
 _EGO_KINDS = {"double": 1, "string": 2, "uint32": 3, "uint64": 4, "int32": 5, "int64": 6, "bool": 7,
               "repeated float": 8}
 """How ``decode_ego`` stores each protobuf kind (store/_chunkwalk.cpp's ``Kind``)."""
 _NUMPY_OF = {pa.float64(): "<f8", pa.int32(): "<i8", pa.int64(): "<i8", pa.bool_(): "?"}
-
-
-def _block_column(item: Any, kind: pa.DataType, n: int) -> pa.Array:
-    """One column of ``decode_ego``'s output as the store's type."""
-    if pa.types.is_string(kind):
-        offsets, data = item
-        return pa.StringArray.from_buffers(n, pa.py_buffer(offsets), pa.py_buffer(data))
-    if pa.types.is_list(kind):
-        offsets, data = item
-        return pa.ListArray.from_arrays(pa.array(np.frombuffer(offsets, dtype=np.int32)),
-                                        pa.array(np.frombuffer(data, dtype="<f4"), pa.float32()))
-    values = np.frombuffer(item, dtype=_NUMPY_OF[kind])
-    return pa.array(values.astype(np.int32) if kind == pa.int32() else values, kind)
 
 
 def _obs_column(pieces: list[Any]) -> pa.Array:
@@ -190,6 +223,26 @@ class TlsColumns:
             self._last = [count, strings, floats]
             self._segments.append([*self._last, 1])
         self._ticks.append((episode, step, time_ns))
+
+    def add_chunk(self, records: bytes, spans: np.ndarray, heads: Callable[..., Any]) -> None:
+        """:meth:`add` of every payload ``records[start:end]`` of ``spans`` (int64 (n, 2)), in order, with
+        ``heads`` (``drivelog.store._chunkwalk.heads``) finding the ticks whose lights are byte-identical to the
+        tick before: those extend the segment :meth:`add` left (when it may be extended), the rest go through
+        :meth:`add`."""
+        spans = np.ascontiguousarray(spans, dtype=np.int64)
+        meta = np.frombuffer(heads(records, spans), dtype=np.int64).reshape(-1, 6)
+        changes = [*np.flatnonzero(meta[:, 5] == 0).tolist(), len(meta)]
+        for first, stop in zip(changes[:-1], changes[1:]):
+            start, end = spans[first].tolist()
+            self.add(records[start:end])
+            if stop == first + 1:
+                continue
+            if self._last_body is not None:  # add() left this tick's lights as the ones to reuse
+                self._segments[-1][3] += stop - first - 1
+                self._ticks += meta[first + 1:stop, :3].tolist()
+            else:
+                for start, end in spans[first + 1:stop].tolist():
+                    self.add(records[start:end])
 
     def take(self) -> pa.RecordBatch:
         counts = np.repeat([s[0] for s in self._segments], [s[3] for s in self._segments]).astype(np.int64)

@@ -39,6 +39,10 @@ TMP_SUFFIX = ".tmp"
 ROW_GROUP_ROWS = 131_072
 """Rows per Parquet row group (a run with fewer rows has one group; see docs/store.md for the measurement)."""
 COMPRESSION = "zstd"
+WRITE_BATCH_ROWS = 32_768
+"""Values the Parquet writer encodes per call (Arrow's default: 1,024). Not part of the data: the same values,
+row groups and encodings, pages cut at the same size; ~10% less CPU writing the parts (fewer statistics and
+dictionary-index updates per row group, measured on the bench store's actors)."""
 EXTERNAL_VIEWS = ("train_iterations", "evaluations")
 """Views over Parquet files that other components write under ``tables/<view>/``."""
 
@@ -116,9 +120,9 @@ def part_path(channel: Channel, scenario: str, run_id: str, tag: str) -> str:
 
 def _options(schema: pa.Schema) -> dict[str, Any]:
     """Parquet writer options: zstd; dictionaries for strings only (dictionary-encoding floats writes slower
-    and bigger files of actor columns)."""
+    and bigger files of actor columns); :data:`WRITE_BATCH_ROWS` values per encoder call."""
     strings = [f.name for f in schema if pa.types.is_string(f.type) or pa.types.is_dictionary(f.type)]
-    return {"compression": COMPRESSION, "use_dictionary": strings}
+    return {"compression": COMPRESSION, "use_dictionary": strings, "write_batch_size": WRITE_BATCH_ROWS}
 
 
 def tmp_name(path: Path) -> Path:
