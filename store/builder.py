@@ -23,8 +23,8 @@ import pyarrow as pa
 
 from drivelog.errors import FormatError
 from drivelog.store import codec
-from drivelog.store.channels import ALL_CHANNELS, TICK_S, Channel
 from drivelog.store.actor_columns import ActorColumns
+from drivelog.store.channels import ALL_CHANNELS, TICK_S, Channel
 from drivelog.store.columns import EgoColumns, EventColumns, TlsColumns, column_set
 from drivelog.store.mcap_scan import ChunkSpans
 from drivelog.store.metrics import EpisodeMetrics, summarize_episode

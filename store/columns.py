@@ -156,7 +156,7 @@ def _merge_raw(blocks: list[_RawBlock], types: list[pa.DataType]) -> list[pa.Arr
 def _join_offsets(items: list[tuple[bytes, bytes]]) -> tuple[np.ndarray, bytes]:
     """One (offsets, data) from consecutive ones: each block's offsets shifted by the data before it."""
     pieces, base = [np.zeros(1, dtype=np.int32)], 0
-    for offsets, data in items:
+    for offsets, _data in items:
         shifted = np.frombuffer(offsets, dtype=np.int32)[1:]
         pieces.append(shifted + np.int32(base) if base else shifted)
         base += int(shifted[-1]) if len(shifted) else 0
