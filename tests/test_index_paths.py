@@ -20,7 +20,6 @@ import pytest
 
 from drivelog.ingest.recorder import RunSummary
 from drivelog.store import codec
-from drivelog.store.channels import Channel
 from drivelog.store.home import Home
 from drivelog.store.indexer import IndexConfig, index_runs
 from drivelog.store.mcap_io import RunWriter, WriterConfig
