@@ -5,8 +5,8 @@
 (a) bare: the ``mcap`` library's reader (file order, CRCs checked) and ``codec.decode`` of every message;
 (b) drivelog: ``index_runs`` of the same files into a fresh data home (sha256, read, decode into Arrow
     columns, Parquet parts, episode metrics, catalog commit, manifest);
-(c) drivelog's read-and-decode alone (``mcap_scan`` + the column decoders, no Parquet) to show where (b)'s
-    time goes;
+(c) drivelog's read-and-decode alone (``mcap_scan`` + the column decoders, no Parquet; the compiled chunk
+    walk when it is built) to show where (b)'s time goes;
 (d) ``index_runs`` with two worker processes (``drivelog index --jobs 2``), for the throughput on both cores.
 Rounds alternate z, a, b, c and d; the best round of each counts (the ratios compare the single-process b).
 Then, on the indexed store: the episode-summary query over every episode (cold: a fresh ``open_store``;
@@ -38,6 +38,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from pathlib import Path
+from typing import Any
 
 import zstandard
 from mcap.reader import make_reader
@@ -47,7 +48,7 @@ from drivelog.store.channels import Channel
 from drivelog.store.columns import column_set
 from drivelog.store.home import Home
 from drivelog.store.indexer import IndexConfig, index_runs
-from drivelog.store.mcap_scan import scan_messages
+from drivelog.store.mcap_scan import ChunkSpans, compiled, scan_chunks, scan_messages
 from drivelog.store.query import open_store
 
 SUMMARY_QUERY = """
@@ -145,15 +146,21 @@ def bare_read_decode(files: list[Path]) -> tuple[float, int]:
 
 
 def drivelog_decode(files: list[Path]) -> tuple[float, int]:
-    """Seconds and actor states for drivelog's scan and column decoders alone (no Parquet, no catalog)."""
+    """Seconds and actor states for drivelog's scan and column decoders alone (no Parquet, no catalog): the
+    compiled chunk walk when it is built (as ``index_runs`` reads), else the pure-Python scan."""
+    kernels = compiled()
     started, actors = time.perf_counter(), 0
     for path in files:
         columns = {c.topic: cols for c, cols in column_set(path.stem).items()}
         ego = 0
-        for topic, _t, data in scan_messages(path):
-            columns[topic].add(data)
-            ego += topic == "ego"
-            if ego == 2048:
+        items = scan_chunks(path, kernels.walk) if kernels else scan_messages(path)
+        for item in items:
+            if isinstance(item, ChunkSpans):
+                ego += _decode_chunk(item, columns, kernels)
+            else:
+                columns[item[0]].add(item[2])
+                ego += item[0] == "ego"
+            if ego >= 2048:
                 actors += sum(c.take().num_rows for t, c in columns.items() if t == "actors")
                 for t, c in columns.items():
                     if t != "actors":
@@ -161,6 +168,21 @@ def drivelog_decode(files: list[Path]) -> tuple[float, int]:
                 ego = 0
         actors += columns["actors"].take().num_rows
     return time.perf_counter() - started, actors
+
+
+def _decode_chunk(chunk: ChunkSpans, columns: dict[str, Any], kernels: Any) -> int:
+    """One chunk into the column decoders, a channel at a time; returns its ego ticks."""
+    kernel = {"ego": kernels.decode_ego, "actors": kernels.cut_actors, "tls": kernels.heads}
+    ticks = 0
+    for cid, topic in chunk.topics.items():
+        mine = chunk.spans[chunk.channel_ids == cid]
+        if topic in kernel:
+            columns[topic].add_chunk(chunk.records, mine, kernel[topic])
+        else:
+            for start, end in mine.tolist():
+                columns[topic].add(chunk.records[start:end])
+        ticks += len(mine) if topic == "ego" else 0
+    return ticks
 
 
 def index_once(files: list[Path], jobs: int = 1) -> tuple[float, int, Path]:
