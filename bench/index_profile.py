@@ -1,0 +1,105 @@
+"""Where ``index_runs`` (one process) spends its CPU time, stage by stage, on the benchmark's recordings.
+
+Each stage's functions are wrapped with a ``time.process_time`` clock (exclusive of the other wrapped stages
+they call), so the figures are CPU seconds of this process, which other jobs on the machine change little;
+the wrappers add a few percent. ``--pure`` indexes with the pure-Python path (``IndexConfig(compiled=False)``).
+
+    python bench/index_profile.py                     # the full store of bench/index.py (record it there first)
+    python bench/index_profile.py --pure              # the same through the pure-Python path
+    python bench/index_profile.py path/to/run.mcap    # any files
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from drivelog.store import actor_columns, builder, columns, indexer, mcap_scan, tables
+from drivelog.store.home import Home
+
+STAGES: list[tuple[Any, str, str]] = [
+    (indexer, "_sha256", "sha256"),
+    (mcap_scan, "_decompress", "zstd decompression"),
+    (mcap_scan.zlib, "crc32", "chunk crc32"),
+    (mcap_scan, "_chunk_records", "scan (record walk)"),
+    (columns.EgoColumns, "add", "ego decode"),
+    (columns.EgoColumns, "add_chunk", "ego decode"),
+    (columns.EgoColumns, "take", "ego decode"),
+    (actor_columns.ActorColumns, "add", "actors decode"),
+    (actor_columns.ActorColumns, "add_chunk", "actors decode"),
+    (actor_columns.ActorColumns, "take", "actors decode"),
+    (columns.TlsColumns, "add", "tls decode"),
+    (columns.TlsColumns, "add_chunk", "tls decode"),
+    (columns.TlsColumns, "take", "tls decode"),
+    (columns.EventColumns, "add", "events decode"),
+    (columns.EventColumns, "take", "events decode"),
+    *[(tables.PartWriter, name, "Parquet parts") for name in ("write", "_drain", "finish", "rewrite", "commit")],
+    (builder.RunBuilder, "_episode_row", "episode metrics"),
+    (builder, "_by_episode", "episode metrics"),
+    *[(builder.RunBuilder, name, "builder (feed, batches, scan generator)")
+      for name in ("feed", "_feed_chunk", "_feed_span", "_flush")],
+    *[(indexer._State, name, "catalog (load, commit, publish, collect)") for name in ("load", "commit", "collect")],
+    (indexer, "RunFile", "open file (summary, metadata)"),
+]
+"""(owner, attribute, stage): the functions timed. The Python scan is a generator, so its time counts where
+it is consumed (the builder's feed)."""
+
+
+def wrap_stages(spent: dict[str, float]) -> None:
+    """Wrap every function of :data:`STAGES` that exists so that its exclusive CPU time adds to ``spent``."""
+    stack: list[list[float]] = []
+
+    def clocked(f: Any, stage: str) -> Any:
+        @functools.wraps(f)
+        def run(*args: Any, **kwargs: Any) -> Any:
+            started = time.process_time()
+            stack.append([0.0])
+            try:
+                return f(*args, **kwargs)
+            finally:
+                inner, elapsed = stack.pop()[0], time.process_time() - started
+                spent[stage] = spent.get(stage, 0.0) + elapsed - inner
+                if stack:
+                    stack[-1][0] += elapsed
+        return run
+
+    for owner, name, stage in STAGES:
+        f = getattr(owner, name, None)
+        if f is not None:
+            setattr(owner, name, clocked(f, stage))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("files", nargs="*", type=Path, help="run files (default: bench/index.py's full store)")
+    parser.add_argument("--pure", action="store_true", help="the pure-Python path (IndexConfig(compiled=False))")
+    args = parser.parse_args()
+    default = Path(os.path.expanduser("~/.cache/drivelog/bench-index/full/runs"))
+    files = args.files or sorted(default.glob("*.mcap"))
+    if not files:
+        parser.error(f"no files: record them with python bench/index.py --record-only, or name some ({default})")
+    spent: dict[str, float] = {}
+    wrap_stages(spent)
+    root = Path(tempfile.mkdtemp(prefix="drivelog-bench-profile-"))
+    try:
+        started = time.process_time()
+        report = indexer.index_runs(Home(root), files, indexer.IndexConfig(compiled=not args.pure))
+        total = time.process_time() - started
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+    n = report.actor_states
+    print(f"index_runs ({'pure Python' if args.pure else 'compiled chunk walk when built'}): {total:.3f} CPU s for "
+          f"{n:,} actor states in {len(files)} files = {n / total:,.0f} actor-states per CPU second")
+    rest = ("other (indexer loop, imports, gc)", total - sum(spent.values()))
+    for stage, seconds in [*sorted(spent.items(), key=lambda kv: -kv[1]), rest]:
+        print(f"  {stage:42s} {seconds:6.3f} s {100 * seconds / total:5.1f}%")
+
+
+if __name__ == "__main__":
+    main()
