@@ -109,7 +109,7 @@ class RunBuilder:
         egos = np.flatnonzero(codes == _CODES[Channel.EGO])
         start = 0
         while start < len(codes):
-            room = self.batch_ticks - self._ego_pending
+            room = max(1, self.batch_ticks - self._ego_pending)  # feed flushes after >= batch_ticks
             ready = egos[egos >= start]
             end = int(ready[room - 1]) + 1 if len(ready) >= room else len(codes)
             self._feed_span(chunk, codes, start, end, kernels)

@@ -122,10 +122,11 @@ def _write_odd_run(path: Path) -> None:
         w.write_record(codec.Event(1, 59, t, "run_end", detail_json="{}"))
 
 
-def test_odd_payloads_index_the_same_both_ways(tmp_path: Path) -> None:
+@pytest.mark.parametrize("batch_ticks", [1, 16])
+def test_odd_payloads_index_the_same_both_ways(tmp_path: Path, batch_ticks: int) -> None:
     path = tmp_path / "odd.mcap"
     _write_odd_run(path)
-    tables = _assert_same_parts(_index_both_ways(tmp_path, path, batch_ticks=16))
+    tables = _assert_same_parts(_index_both_ways(tmp_path, path, batch_ticks=batch_ticks))
     assert tables["ego"].num_rows == 120
     assert tables["ego"].column("obs").to_pylist()[30] == []
     assert sum(len(v) == 0 for v in tables["ego"].column("leader_id").to_pylist()) > 0
