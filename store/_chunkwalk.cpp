@@ -156,6 +156,7 @@ bool cut_one(const uint8_t* begin, const uint8_t* end, const uint8_t* tags, Tick
         const uint8_t* q = p + 1;
         uint64_t length;
         if (!varint(q, end, length)) return false;
+        if (length > uint64_t(end - q)) return false;  // longer than the payload: and 7 x stride cannot wrap
         count = length / 4;
     }
     const uint8_t* sections = p;
@@ -414,6 +415,8 @@ PyObject* decode_ego(PyObject*, PyObject* args) {
     std::vector<EgoColumn> columns(static_cast<size_t>(fields));
     Py_ssize_t taken = 0;
     bool bad_span = false;
+    // the int32 offsets of string and float columns hold at most the records' size: past 2 GiB, Python reads
+    const Py_ssize_t limit = rec.len > Py_ssize_t(INT32_MAX) ? 0 : n;
     Py_BEGIN_ALLOW_THREADS
     for (int k = 0; k < fields; ++k) {
         EgoColumn& c = columns[size_t(k)];
@@ -423,7 +426,7 @@ PyObject* decode_ego(PyObject*, PyObject* args) {
     }
     EgoRow row;
     std::vector<float> floats;
-    for (; taken < n; ++taken) {
+    for (; taken < limit; ++taken) {
         int64_t s = spans[2 * taken], e = spans[2 * taken + 1];
         if (s < 0 || e < s || e > rec.len) { bad_span = true; break; }
         floats.clear();

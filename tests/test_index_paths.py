@@ -131,3 +131,20 @@ def test_odd_payloads_index_the_same_both_ways(tmp_path: Path, batch_ticks: int)
     assert tables["ego"].column("obs").to_pylist()[30] == []
     assert sum(len(v) == 0 for v in tables["ego"].column("leader_id").to_pylist()) > 0
     assert tables["ego"].column("lane_id").to_pylist()[33] == "É0_0"
+
+
+def test_a_hostile_float_length_is_handed_to_python_not_read_out_of_bounds() -> None:
+    """An actors payload whose first float field claims ~2^63 bytes: 7 x the field stride wraps around 64 bits
+    to a few dozen bytes, which once passed the bounds check (a read far outside the chunk). It must be
+    refused by the compiled cut (the Python path then raises FormatError for it), never read."""
+    from drivelog.store.actor_columns import ActorColumns
+    from drivelog.store.wire import varint_bytes
+
+    walk = compiled()
+    assert walk is not None
+    tags = bytes(ActorColumns("r")._tags)
+    count = (3 * 2**62 + 2) // 7  # 28 x count = 3 x 2^64 + 8: the stride check wraps to 15 + 7 x 9 bytes
+    payload = bytes([tags[0]]) + varint_bytes(4 * count) + bytes(200)
+    spans = np.array([0, len(payload)], dtype=np.int64).tobytes()
+    meta, floats = walk.cut_actors(payload, spans, tags)
+    assert np.frombuffer(meta, dtype=np.int64)[5] == 0 and floats == b""  # not taken
