@@ -267,6 +267,8 @@ def main() -> None:
     parser.add_argument("--actors", type=int, default=150, help="actors per tick (default 150)")
     parser.add_argument("--minutes", type=float, default=None,
                         help="minutes of the 20 Hz latency run (default 0.5; --quick 4 s)")
+    parser.add_argument("--linger-ms", type=float, default=None,
+                        help="producer linger.ms for every round (default: drivelog's, KafkaConfig.linger_ms)")
     parser.add_argument("--inline-fsync", action="store_true",
                         help="the archiver fsyncs in its poll loop (the design before issue 14), to compare")
     args = parser.parse_args()
@@ -291,7 +293,9 @@ def main() -> None:
         mean_bytes = statistics.fmean(len(m.payload) for m in stream)
         actors = statistics.fmean(len(m.record) for m in flat if isinstance(m.record, codec.Actors))
         tag = uuid.uuid4().hex[:8]
-        raw_cfg, ours_cfg, lat_cfg = (KafkaConfig(bootstrap=bootstrap, topic_prefix=f"drivelog.bench{tag}{v}.")
+        linger = {} if args.linger_ms is None else {"linger_ms": args.linger_ms}
+        raw_cfg, ours_cfg, lat_cfg = (KafkaConfig(bootstrap=bootstrap, topic_prefix=f"drivelog.bench{tag}{v}.",
+                                                  **linger)
                                       for v in ("a", "b", "c"))
         for cfg in (raw_cfg, ours_cfg, lat_cfg):
             ensure_topics(cfg, topics(cfg))
@@ -330,7 +334,7 @@ def main() -> None:
                       "latency_max_ms": round(lat["max_ms"], 3), "latency_messages": int(lat["n"]),
                       "latency_stalls": int(lat["stalls"]), "latency_seconds": lat["ticks"] / 20,
                       "target_latency_p99_ms": 10.0, "target_latency_max_ms": STALL_MS,
-                      "fsync_thread": not args.inline_fsync,
+                      "fsync_thread": not args.inline_fsync, "linger_ms": lat_cfg.linger_ms,
                       "fsync_calls": int(lat["fsync_n"]), "fsync_p99_ms": round(lat["fsync_p99_ms"], 3),
                       "fsync_max_ms": round(lat["fsync_max_ms"], 3), "fsync_over_stall": int(lat["fsync_over_stall"]),
                       "sweep_max_ms": round(lat["sweep_max_ms"], 3)}))
