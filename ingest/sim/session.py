@@ -39,11 +39,11 @@ from drivelog.ingest.sim.shaping import (
     ACTION_SETS,
     MAX_BRAKE,
     idm_accel,
-    observe as observe_tick,
     red_ahead_m,
     skill_accel,
     speed_control,
 )
+from drivelog.ingest.sim.shaping import observe as observe_tick
 from drivelog.ingest.sim.sumo import CaptureSpec, SumoSim
 from drivelog.store import metrics
 from drivelog.store.channels import TICK_NS, TICK_S
