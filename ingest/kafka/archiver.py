@@ -1,15 +1,15 @@
 """The archiver: consume drivelog's Kafka topics and write one MCAP file per run, exactly once.
 
-At-least-once consumption, exactly-once files: each batch is validated, appended to the run's spool part
-file (:mod:`drivelog.ingest.kafka.spool`) and fsynced, and only then are its offsets committed. The fsync runs
-on a second thread (:class:`_Syncer`) while the consumer polls on, so a slow disk flush (0.1–4 s now and then
-on this project's VM) delays the commit, never the receipt of the next messages. A killed archiver resumes at
-the last commit and re-spools the batches after it (those whose fsync had not finished), which assembly drops
-again (dedup on run, channel, episode, step; events add the run's seq). A run's file is assembled when its ``end`` record, its
+At-least-once consumption, exactly-once files: each batch is validated, appended to the run's spool part file
+(:mod:`drivelog.ingest.kafka.spool`) and fsynced, and only then are its offsets committed. The fsync runs on a
+second thread (:class:`_Syncer`) while the consumer polls on, so a slow disk flush (0.1–4 s now and then on this
+project's VM) delays the commit, never the receipt of the next messages. A killed archiver resumes at the last
+commit and re-spools the batches after it (those whose fsync had not finished), which assembly drops again (dedup
+on run, channel, episode, step; events add the run's seq). A run's file is assembled when its ``end`` record, its
 metadata, every message seq 1..N and every attachment part are spooled — by whichever archiver of the group
 (sharing the data home) sees the last piece, under a file lock — sorted into the recorder's write order, and
-renamed into ``<home>/runs/<run_id>.mcap``. Messages that break the contract are skipped, counted and logged
-once per reason. Runs that stay incomplete can be expired, and the spool has a size bound
+renamed into ``<home>/runs/<run_id>.mcap``. Messages that break the contract are skipped, counted and logged once
+per reason. Runs that stay incomplete can be expired, and the spool has a size bound
 (:mod:`drivelog.ingest.kafka.retention`).
 """
 
