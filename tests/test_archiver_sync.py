@@ -9,8 +9,8 @@ import threading
 
 import pytest
 
-from drivelog.ingest.kafka import archiver
-from drivelog.ingest.kafka.archiver import _Syncer
+from drivelog.ingest.kafka import syncer
+from drivelog.ingest.kafka.syncer import Syncer
 
 
 class Gate:
@@ -31,38 +31,38 @@ class Gate:
 
 def test_offsets_are_committable_only_after_their_fsync(monkeypatch: pytest.MonkeyPatch) -> None:
     gate = Gate()
-    monkeypatch.setattr(archiver.os, "fsync", gate)
-    syncer = _Syncer()
+    monkeypatch.setattr(syncer.os, "fsync", gate)
+    fsyncs = Syncer()
     try:
-        syncer.submit([11, 12], {("t", 0): 5})
-        syncer.submit([], {("t", 0): 9, ("t", 1): 3})  # a batch that wrote nothing waits for the one before
+        fsyncs.submit([11, 12], {("t", 0): 5})
+        fsyncs.submit([], {("t", 0): 9, ("t", 1): 3})  # a batch that wrote nothing waits for the one before
         assert gate.entered.wait(30)
-        assert syncer.durable() == {}  # the first fsync has not returned: nothing may be committed
+        assert fsyncs.durable() == {}  # the first fsync has not returned: nothing may be committed
         gate.open.set()
-        syncer.drain()
+        fsyncs.drain()
         assert gate.synced == [11, 12]
-        assert syncer.durable() == {("t", 0): 9, ("t", 1): 3}  # both batches, the later offsets winning
-        assert syncer.durable() == {}  # handed out once
+        assert fsyncs.durable() == {("t", 0): 9, ("t", 1): 3}  # both batches, the later offsets winning
+        assert fsyncs.durable() == {}  # handed out once
     finally:
         gate.open.set()
-        syncer.close()
+        fsyncs.close()
 
 
 def test_an_fsync_error_leaves_its_batch_and_later_ones_uncommitted(monkeypatch: pytest.MonkeyPatch) -> None:
     gate = Gate(fail_on=12)
-    monkeypatch.setattr(archiver.os, "fsync", gate)
-    syncer = _Syncer()
+    monkeypatch.setattr(syncer.os, "fsync", gate)
+    fsyncs = Syncer()
     try:
-        syncer.submit([11], {("t", 0): 5})
-        syncer.submit([12], {("t", 0): 8})
-        syncer.submit([13], {("t", 0): 9})
+        fsyncs.submit([11], {("t", 0): 5})
+        fsyncs.submit([12], {("t", 0): 8})
+        fsyncs.submit([13], {("t", 0): 9})
         gate.open.set()
         with pytest.raises(OSError, match="Input/output"):
-            syncer.drain()
+            fsyncs.drain()
         assert 13 not in gate.synced
         with pytest.raises(OSError):  # every later call says so; nothing of batch 2 or 3 is handed out
-            syncer.durable()
+            fsyncs.durable()
         with pytest.raises(OSError):
-            syncer.submit([14], {("t", 0): 10})
+            fsyncs.submit([14], {("t", 0): 10})
     finally:
-        syncer.close()
+        fsyncs.close()

@@ -2,7 +2,7 @@
 
 At-least-once consumption, exactly-once files: each batch is validated, appended to the run's spool part file
 (:mod:`drivelog.ingest.kafka.spool`) and fsynced, and only then are its offsets committed. The fsync runs on a
-second thread (:class:`_Syncer`) while the consumer polls on, so a slow disk flush (0.1–4 s now and then on this
+second thread (:class:`~drivelog.ingest.kafka.syncer.Syncer`) while the consumer polls on, so a slow disk flush (0.1–4 s now and then on this
 project's VM) delays the commit, never the receipt of the next messages. A killed archiver resumes at the last
 commit and re-spools the batches after it (those whose fsync had not finished), which assembly drops again (dedup
 on run, channel, episode, step; events add the run's seq). A run's file is assembled when its ``end`` record, its
@@ -56,6 +56,7 @@ from drivelog.ingest.kafka.spool import (
     Spool,
     assemble,
 )
+from drivelog.ingest.kafka.syncer import Syncer
 from drivelog.store.channels import ALL_CHANNELS
 from drivelog.store.home import Home
 from drivelog.store.mcap_io import WriterConfig
@@ -90,7 +91,7 @@ class ArchiverConfig:
     """Size bound of ``<home>/archive/spool`` in bytes; past it incomplete runs are dropped, junk first."""
     fsync_thread: bool = True
     """fsync spooled batches on a second thread while the consumer polls on; False: inline in the poll loop
-    (every slow flush then delays the receipt of the next messages; bench/kafka.py --inline-fsync compares)."""
+    (every slow flush then delays the receipt of the next messages; bench/kafka.py compares the two)."""
 
     def __post_init__(self) -> None:
         if self.expire_incomplete_s is not None and self.expire_incomplete_s < 0:
@@ -126,80 +127,6 @@ class ArchiveStats:
     """Expired runs per action: ``finalised``, ``dropped``."""
 
 
-class _Syncer:
-    """Makes spooled batches durable in order on its own thread; a batch's offsets become committable once
-    the part files it wrote are fsynced.
-
-    :meth:`submit` hands over a batch's descriptors (already written, see ``PartWriter.write_out``) and its
-    offsets; :meth:`durable` returns the offsets of every batch fsynced since the last call; :meth:`drain`
-    waits for every submitted batch (before a part file is closed, a run assembled or the final commit). An
-    fsync error stops the syncer: its batch and later ones never become committable (a restart re-reads
-    them), and the error is raised by the next call.
-    """
-
-    def __init__(self) -> None:
-        self._cond = threading.Condition()
-        self._jobs: list[tuple[list[int], TopicOffsets]] = []
-        self._done: TopicOffsets = {}
-        self._busy = False
-        self._error: BaseException | None = None
-        self._stopped = False
-        self._thread = threading.Thread(target=self._run, name="drivelog-archiver-fsync", daemon=True)
-        self._thread.start()
-
-    def submit(self, fds: list[int], offsets: TopicOffsets) -> None:
-        with self._cond:
-            self._raise()
-            self._jobs.append((fds, dict(offsets)))
-            self._cond.notify_all()
-
-    def durable(self) -> TopicOffsets:
-        with self._cond:
-            self._raise()
-            done, self._done = self._done, {}
-            return done
-
-    def drain(self) -> None:
-        with self._cond:
-            while (self._jobs or self._busy) and self._error is None:
-                self._cond.wait()
-            self._raise()
-
-    def close(self) -> None:
-        """Finish the submitted batches, then stop the thread (errors are left to :meth:`drain`)."""
-        with self._cond:
-            self._stopped = True
-            self._cond.notify_all()
-        self._thread.join()
-
-    def _raise(self) -> None:
-        if self._error is not None:
-            raise self._error
-
-    def _run(self) -> None:
-        while True:
-            with self._cond:
-                while not self._jobs and not self._stopped:
-                    self._cond.wait()
-                if not self._jobs or self._error is not None:
-                    return
-                fds, offsets = self._jobs.pop(0)
-                self._busy = True
-            try:
-                for fd in fds:
-                    os.fsync(fd)
-            except BaseException as exc:  # noqa: BLE001 - raised on the consumer's thread by the next call
-                with self._cond:
-                    self._error, self._busy = exc, False
-                    self._jobs.clear()
-                    self._cond.notify_all()
-                return
-            with self._cond:
-                self._done.update(offsets)
-                self._busy = False
-                self._cond.notify_all()
-
-
 class Archiver:
     """Consumes ``config.kafka``'s drivelog topics into ``home``. ``run()`` returns :class:`ArchiveStats`.
 
@@ -223,7 +150,7 @@ class Archiver:
         self._done: set[str] = set()
         self._pending: TopicOffsets = {}  # handled and fsynced since the last commit
         self._handled_since: TopicOffsets = {}  # handled in the batch being spooled, not yet handed to the syncer
-        self._syncer: _Syncer | None = None
+        self._syncer: Syncer | None = None
         self._handled: TopicOffsets = {}  # every partition's next offset, for the final and revoke commits
         self._consumer: Consumer | None = None
         self._spool_bytes = 0  # the spool's size: measured each sweep, plus what this archiver spooled since
@@ -239,7 +166,7 @@ class Archiver:
         self._sweep()
         with Consumer(cfg.kafka, cfg.group, contract.topics(cfg.kafka), on_revoke=self._revoked) as consumer:
             self._consumer = consumer
-            self._syncer = _Syncer() if cfg.fsync_thread else None
+            self._syncer = Syncer() if cfg.fsync_thread else None
             try:
                 while stop is None or not stop.is_set():
                     batch = consumer.poll(cfg.batch_max, 0.1)

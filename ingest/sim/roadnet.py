@@ -66,6 +66,21 @@ class RoadNet:
         self.internal_lanes = internal_lanes
 
     @classmethod
+    def cached(cls, path: Path, content_sha256: str) -> RoadNet:
+        """:meth:`load`, once per process for a file (path, content hash, mtime): a trainer opens a session per
+        iteration, and parsing the urban network costs ~0.1 s each time. Nothing mutates a RoadNet."""
+        try:
+            key = (str(path.resolve()), content_sha256, path.stat().st_mtime_ns)
+        except OSError:
+            return cls.load(path)  # FormatError naming the file
+        found = _LOADED.get(key)
+        if found is None:
+            if len(_LOADED) >= 8:
+                _LOADED.clear()
+            found = _LOADED[key] = cls.load(path)
+        return found
+
+    @classmethod
     def load(cls, path: Path) -> RoadNet:
         try:
             root = ET.parse(path).getroot()
@@ -106,3 +121,7 @@ class RoadNet:
             return self.junctions[tls_id]
         xmin, ymin, xmax, ymax = self.bounds
         return (xmin + xmax) / 2, (ymin + ymax) / 2
+
+
+_LOADED: dict[tuple[str, str, int], RoadNet] = {}
+"""RoadNet.cached's networks by (path, content hash, mtime)."""

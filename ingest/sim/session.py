@@ -54,30 +54,12 @@ __all__ = ["FOE_LOOKAHEAD_M", "SPEED_MODE_ASSISTED", "SPEED_MODE_CONTROLLED", "R
            "Tick", "assisted", "sumo_args"]
 
 
-_ROADNETS: dict[tuple[str, str, int], RoadNet] = {}
-"""Parsed networks of this process by (path, content hash, mtime): a trainer opens a session per iteration, and
-parsing the urban network's XML costs ~0.1 s each time. Nothing mutates a RoadNet."""
-
-
-def _roadnet(network: NetworkFiles) -> RoadNet:
-    try:
-        key = (str(network.path.resolve()), network.sha256, network.path.stat().st_mtime_ns)
-    except OSError:
-        return RoadNet.load(network.path)  # FormatError naming the file
-    found = _ROADNETS.get(key)
-    if found is None:
-        if len(_ROADNETS) >= 8:
-            _ROADNETS.clear()
-        found = _ROADNETS[key] = RoadNet.load(network.path)
-    return found
-
-
 class Session:
     """Runs episodes of ``scenario`` on ``network``. Context manager around the one libsumo simulation."""
 
     def __init__(self, scenario: Scenario, network: NetworkFiles, config: SessionConfig | None = None) -> None:
         self.scenario, self.network, self.config = scenario, network, config or SessionConfig()
-        self.roadnet = _roadnet(network)
+        self.roadnet = RoadNet.cached(network.path, network.sha256)
         self._sim = SumoSim()
         self._tmp = tempfile.TemporaryDirectory(prefix="drivelog-session-")
         self._tick = 0  # run-wide tick counter: sim_time_ns = tick * TICK_NS, never goes back
@@ -147,9 +129,7 @@ class Session:
 
     def step(self, action: int | None, *, observe: bool = True) -> Tick:
         """Apply ``action`` (an index into :data:`ACTIONS`, or None to let SUMO drive), advance one tick.
-        ``observe=False``: leave ``ego.obs`` empty unless the tick ends the episode (for a caller that holds
-        the action and reads the observation only at the next decision, like ``DriveEnv``; a recording
-        observes every tick)."""
+        ``observe=False``: ``ego.obs`` empty unless the tick ends the episode (``DriveEnv``'s held ticks)."""
         return self.assemble(self.step_raw(action), observe=observe)
 
     # The simulation side: libsumo calls and the outcome rule, on the thread that owns the session.
