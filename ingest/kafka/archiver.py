@@ -283,6 +283,14 @@ class Archiver:
         if self._syncer is not None:
             self._syncer.drain()
 
+    def _take_durable(self, *, wait: bool = False) -> None:
+        """Move the offsets of the batches fsynced so far into ``_pending``; ``wait``: after every pending
+        fsync (a rebalance, the final commit)."""
+        if self._syncer is not None:
+            if wait:
+                self._syncer.drain()
+            self._pending.update(self._syncer.durable())
+
     def _commit(self, *, final: bool = False) -> None:
         """Commit what was spooled and fsynced: asynchronously per batch (no round trip in the poll loop: a
         lost commit only means a re-read that dedup drops), synchronously for every owned partition at the
@@ -290,10 +298,7 @@ class Archiver:
         consumer = self._consumer
         if consumer is None:
             return
-        if final:
-            self._drain()
-        if self._syncer is not None:
-            self._pending.update(self._syncer.durable())
+        self._take_durable(wait=final)
         offsets = ({p: o for p, o in self._handled.items() if p in consumer.assignment} if final
                    else self._pending)
         if not offsets:
@@ -306,9 +311,7 @@ class Archiver:
 
     def _revoked(self, partitions: list[tuple[str, int]]) -> None:
         """Rebalance: all consumed messages are spooled and synced; commit the revoked partitions now."""
-        self._drain()
-        if self._syncer is not None:
-            self._pending.update(self._syncer.durable())
+        self._take_durable(wait=True)
         revoked = {p: self._handled[p] for p in partitions if p in self._handled}
         for p in partitions:
             self._pending.pop(p, None)

@@ -315,24 +315,23 @@ class Spool:
     def part_writer(self, run_id: str) -> PartWriter:
         return PartWriter(self.run_dir(run_id) / f"part-{self.instance}.spool")
 
-    def mark_ended(self, run_id: str) -> None:
+    def _mark(self, run_id: str, name: str) -> None:
         run_dir = self.run_dir(run_id)
         run_dir.mkdir(parents=True, exist_ok=True)  # gone if another archiver finished the run meanwhile
-        (run_dir / "end").touch()
+        (run_dir / name).touch()
+
+    def mark_ended(self, run_id: str) -> None:
+        self._mark(run_id, "end")
 
     def ended(self, run_id: str) -> bool:
         return (self.run_dir(run_id) / "end").exists()
 
     def mark_data(self, run_id: str) -> None:
         """The run has channel messages spooled (telemetry, not only metadata or attachments)."""
-        run_dir = self.run_dir(run_id)
-        run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / "data").touch()
+        self._mark(run_id, "data")
 
     def mark_info(self, run_id: str) -> None:
-        run_dir = self.run_dir(run_id)
-        run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / "info").touch()
+        self._mark(run_id, "info")
 
     def runs(self) -> list[SpooledRun]:
         """Every pending run with its size and last write, sorted by run id (one stat per file)."""
