@@ -175,7 +175,7 @@ struct Capture {
     double next_switch = 0, now = 0;
     int phase = 0;
     bool has_foe = false;
-    double foe_ego_dist = 0, foe_time = 0;
+    double foe_ego_dist = 0, foe_time = 0, foe_ego_exit = 0, foe_clear = 0;
     bool foe_yield = false;
     std::string lane, road;
     int lane_index = 0;
@@ -344,11 +344,13 @@ void gather(Capture& c) {
                     break;
                 }
             }
-            const double t = f.foeDist / (s < 0.5 ? 0.5 : s);  // Python's max(s, 0.5), NaN included
+            const double v = s < 0.5 ? 0.5 : s;  // Python's max(s, 0.5), NaN included
+            const double t = f.foeDist / v;
             if (t < best) {
                 best = t;
                 c.has_foe = true;
                 c.foe_ego_dist = f.egoDist, c.foe_time = t, c.foe_yield = f.egoResponse;
+                c.foe_ego_exit = f.egoExitDist, c.foe_clear = f.foeExitDist / v;
             }
         }
         c.lane = a.lane_id(ego);
@@ -455,7 +457,8 @@ PyObject* result(Capture& c) {
             tls = none();
             signal = none();
         }
-        foe = c.has_foe ? Py_BuildValue("(ddN)", c.foe_ego_dist, c.foe_time, py_bool(c.foe_yield)) : none();
+        foe = c.has_foe ? Py_BuildValue("(ddNdd)", c.foe_ego_dist, c.foe_time, py_bool(c.foe_yield),
+                                           c.foe_ego_exit, c.foe_clear) : none();
         lane = Py_BuildValue("(NNi)", str(c.lane), str(c.road), c.lane_index);
         driving = PyFloat_FromDouble(c.driving_distance);
         distance = PyFloat_FromDouble(c.distance);

@@ -223,7 +223,7 @@ def test_signal_reach_puts_the_red_light_decision_in_one_linear_test() -> None:
     assert signal_reach(20.0, 1.0) == (pytest.approx(0.05 / 30.0), 1.0)  # capped: cannot stop
     assert signal_reach(5.0, math.inf) == (1.0, 0.0)
     i = OBS_FIELDS.index("tls_eta")
-    assert OBS_FIELDS[i - 1] == "foe_time" and OBS_FIELDS[i + 1] == "stop_decel" and OBS_DIM == 45
+    assert OBS_FIELDS[i - 1] == "foe_time" and OBS_FIELDS[i + 1] == "stop_decel" and OBS_DIM == 51
 
 
 def test_the_signal_reward_warns_in_the_dilemma_zone_of_a_yellow_light() -> None:

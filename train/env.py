@@ -1,6 +1,6 @@
 """``DriveEnv``: the gymnasium API over one scenario session (one SUMO simulation, so one env per process).
 
-Observation: ``Box(float32, [45])``, the normalised vector of ``drivelog.ingest.sim.shaping.OBS_FIELDS`` (the
+Observation: ``Box(float32, [51])``, the normalised vector of ``drivelog.ingest.sim.shaping.OBS_FIELDS`` (the
 recorder logs exactly this vector as ``ego.obs``). Actions: ``Discrete(8)``, indices into the session's action
 set (``speed``: stop, crawl, slow, medium, fast, limit, lane_left, lane_right; ``shaping.ACTION_SETS``). One
 :meth:`DriveEnv.step` is one decision: the action is held for ``decision_ticks`` ticks (10 = 0.5 s) and the
@@ -42,6 +42,8 @@ _OBS_BOUNDS: dict[str, tuple[float, float]] = {
     "tls_none": (0.0, 1.0), "x": (-2.0, 2.0), "y": (-2.0, 2.0), "heading_sin": (-1.0, 1.0),
     "heading_cos": (-1.0, 1.0), "tls_change": (0.0, 2.0), "foe_yield": (0.0, 1.0),
     "foe_ego_distance": (-2.0, 1.0), "foe_time": (-1.0, 1.0), "tls_eta": (0.0, 1.0), "stop_decel": (0.0, 1.0),
+    "foe_clear": (-1.0, 1.0), "ego_reach": (-1.0, 1.0), "ego_clear": (-1.0, 1.0), "turn_foe_time": (0.0, 1.0),
+    "turn_foes": (0.0, 1.0), "turn_distance": (0.0, 1.0),
 }
 """Bounds of each observation field, from its normalisation (``shaping.observe``) with a margin; the
 ``actor*_dx/dy`` offsets are clipped to [-1, 1], ``actor*_rel_speed`` is a speed difference / 20 m/s."""

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from drivelog.ingest.sim.shaping import NEAR_SCALE_M, NEAREST_ACTORS, REL_SPEED_SCALE_MPS, near_features
+from drivelog.ingest.sim.shaping import NEAR_SCALE_M, NEAREST_ACTORS, REL_SPEED_SCALE_MPS, Foe, near_features
 
 ACTOR_ROWS = ("x_m", "y_m", "z_m", "speed_mps", "accel_mps2", "angle_deg", "distance_m")
 """The rows of :attr:`TickState.actors`, in order (``distance_m``: to the ego, m)."""
@@ -79,10 +79,11 @@ class TickState:
     """The first entry of SUMO's ``getNextTLS``: light id, link index, distance (m), state character."""
     signal: tuple[float, int, float] | None
     """For ``next_tls``'s light: its next switch time (s), its phase index, the simulation time (s)."""
-    foe: tuple[float, float, bool] | None
+    foe: Foe | None
     """Of SUMO's junction foes within ``foe_lookahead_m``, the one whose time to the conflict, its distance over
     max(its speed, 0.5 m/s), is lowest: the ego's distance to the conflict (m), that time (s), whether the
-    ego must yield. None: no foe (or none with a finite time)."""
+    ego must yield, the ego's distance to the conflict's far end (m), the foe's time to leave it (its exit
+    distance over the same speed, s). None: no foe (or none with a finite time)."""
     lane: tuple[str, str, int] | None
     """Lane id, road (edge) id, lane index."""
     driving_distance_m: float | None
@@ -191,16 +192,16 @@ def _columns(spec: CaptureSpec, ids: list[str], k: int, pos: list[tuple[float, f
     return actor_ids, block
 
 
-def _junction_foe(foes: Sequence[Any], ids: Sequence[str], speeds: list[float]) -> tuple[float, float, bool] | None:
+def _junction_foe(foes: Sequence[Any], ids: Sequence[str], speeds: list[float]) -> Foe | None:
     if not foes:
         return None
     index = {vid: i for i, vid in enumerate(ids)}
-    best: tuple[float, float, bool] | None = None
+    best: Foe | None = None
     best_t = math.inf
     for foe in foes:
         i = index.get(foe[0])
-        speed = speeds[i] if i is not None else 0.0
-        t = float(foe[2]) / max(speed, 0.5)
+        v = max(speeds[i] if i is not None else 0.0, 0.5)
+        t = float(foe[2]) / v
         if t < best_t:
-            best, best_t = (float(foe[1]), t, bool(foe[7])), t
+            best, best_t = (float(foe[1]), t, bool(foe[7]), float(foe[3]), float(foe[4]) / v), t
     return best

@@ -2,8 +2,7 @@
 
 The session owns the simulation (one per process), turns raw SUMO state into drivelog records with the store's
 metric definitions, and decides episode outcomes. Recorders and training environments both drive a session.
-Its data types (settings, episode state, raw and assembled ticks) live in :mod:`.session_types` and are
-exported here too.
+Its data types (settings, episode state, raw and assembled ticks) live in :mod:`.session_types`, exported here.
 """
 
 from __future__ import annotations
@@ -38,6 +37,7 @@ from drivelog.ingest.sim.session_types import (
 from drivelog.ingest.sim.shaping import (
     ACTION_SETS,
     MAX_BRAKE,
+    NO_FOE,
     idm_accel,
     red_ahead_m,
     skill_accel,
@@ -45,6 +45,7 @@ from drivelog.ingest.sim.shaping import (
 )
 from drivelog.ingest.sim.shaping import observe as observe_tick
 from drivelog.ingest.sim.sumo import CaptureSpec, SumoSim
+from drivelog.ingest.sim.turnfoe import NO_TURN, TurnFoes
 from drivelog.store import metrics
 from drivelog.store.channels import TICK_NS, TICK_S
 from drivelog.store.codec import Actors, Ego, Event, Tls
@@ -67,6 +68,7 @@ class Session:
         self._tls_index: dict[str, int] = {}
         self._route_cache: dict[tuple[str, str], float] = {}
         self._tls_programs: dict[str, list[tuple[float, str]]] = {}  # the network's fixed programs
+        self._turns = TurnFoes(self._sim.t)
 
     def _route_lengths(self, a: str, b: str) -> float:
         key = (a, b)
@@ -232,7 +234,7 @@ class Session:
         leader, next_tls, lane = ("", math.inf, 0.0), ("", math.inf), ("", 0, 1)
         distance = speed_limit = 0.0
         red = False
-        signal_change, foe = math.inf, (math.inf, math.inf, False)
+        signal_change, foe, turn = math.inf, NO_FOE, NO_TURN
         if state.ego is None:  # the ego left between ticks: its last state stands (see _vanished)
             speed, remaining = ep.last_speed, 0.0 if arrived else ep.last_remaining_m
         else:
@@ -247,13 +249,12 @@ class Session:
                 foe = state.foe
             assert state.lane is not None and state.driving_distance_m is not None
             lane_id, road_id, lane_index = state.lane
+            turn = self._turns.observe(EGO_ID, lane_id)
             edge = self.roadnet.edges.get(road_id)
             lane = (lane_id, lane_index, len(edge.lanes) if edge else 1)
-            d = state.driving_distance_m
-            remaining = d if d >= 0 else math.inf
+            remaining = state.driving_distance_m if state.driving_distance_m >= 0 else math.inf
             assert state.distance_m is not None and state.allowed_speed_mps is not None
-            distance, speed_limit = state.distance_m, state.allowed_speed_mps
-            speed = state.ego[3]
+            distance, speed_limit, speed = state.distance_m, state.allowed_speed_mps, state.ego[3]
             red = self._crossed_red(lane_id, tls_ahead, state.tls_states)
         stopped = speed < 0.1
         waiting = (next_tls[0] in ("r", "R", "y", "Y") and next_tls[1] < IDLE_CLEAR_TLS_M) or \
@@ -270,7 +271,7 @@ class Session:
         ep.over = outcome is not None
         return RawTick(ep, ep.step, self.sim_time_ns, events, state.ego, state.actor_ids, state.actors,
                        state.near, leader, next_tls, lane, remaining, distance, speed_limit, state.tls_states,
-                       state.hits, red, outcome, idle_free, signal_change, foe)
+                       state.hits, red, outcome, idle_free, signal_change, foe, turn)
 
     def _signal_change_s(self, tls_id: str, link: int, state: str, next_switch_s: float, phase: int,
                          now_s: float) -> float:
@@ -343,7 +344,7 @@ class Session:
         if observe or raw.outcome is not None:
             ego.obs = observe_tick(ego, lane_count, self.roadnet.bounds, actors.x_m, actors.y_m, actors.speed_mps,
                                    actors.distance_m, signal_change_s=raw.signal_change_s, foe=raw.foe,
-                                   near=raw.near)
+                                   turn=raw.turn, near=raw.near)
         return self._finish_tick(raw, ego, actors, tls)
 
     def _finish_tick(self, raw: RawTick, ego: Ego, actors: Actors, tls: Tls) -> Tick:

@@ -17,8 +17,9 @@ import numpy as np
 
 from drivelog.errors import ConfigError
 from drivelog.ingest.sim.scenarios import EpisodePlan
-from drivelog.ingest.sim.shaping import ACTION_SETS, RewardConfig
+from drivelog.ingest.sim.shaping import ACTION_SETS, NO_FOE, Foe, RewardConfig
 from drivelog.ingest.sim.sumo import Collision, TickState
+from drivelog.ingest.sim.turnfoe import NO_TURN
 from drivelog.store import metrics
 from drivelog.store.channels import TICK_S
 from drivelog.store.codec import Actors, Ego, Event, Tls
@@ -197,10 +198,13 @@ class RawTick:
     """Stopped with the way free (see ``SessionConfig.idle_ticks``)."""
     signal_change_s: float = math.inf
     """Seconds until the ego's next signal link changes colour (its SPaT countdown); inf with no light ahead."""
-    foe: tuple[float, float, bool] = (math.inf, math.inf, False)
+    foe: Foe = NO_FOE
     """The most urgent crossing/merging vehicle at the ego's next junction (SUMO's junction foes within
     :data:`FOE_LOOKAHEAD_M`): the ego's distance to the conflict (m), the foe's time to it (s), whether the ego
-    must yield to it. (inf, inf, False) when there is none."""
+    must yield to it, the ego's distance to the conflict's far end (m), the foe's time to leave it (s)
+    (:data:`~drivelog.ingest.sim.shaping.Foe`). :data:`~drivelog.ingest.sim.shaping.NO_FOE` when there is none."""
+    turn: tuple[float, float, float] = NO_TURN
+    """The foes of the ego's next minor turn, normalised (:meth:`drivelog.ingest.sim.turnfoe.TurnFoes.observe`)."""
 
 
 SERIES = ("accel", "ttc", "speed", "distance", "progress", "reward", "collision", "red_light")

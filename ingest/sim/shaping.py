@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from drivelog.ingest.sim.turnfoe import NO_TURN
 from drivelog.store.codec import Ego
 from drivelog.store.metrics import LEADER_LOOKAHEAD_M, Outcome
 
@@ -143,21 +144,32 @@ OBS_FIELDS: tuple[str, ...] = (
     "speed", "accel", "speed_limit", "route_progress", "route_remaining", "lane_index", "can_left", "can_right",
     "has_leader", "leader_gap", "leader_rel_speed", "ttc", "tls_distance", "tls_red", "tls_yellow", "tls_green",
     "tls_none", "x", "y", "heading_sin", "heading_cos", "tls_change", "foe_yield", "foe_ego_distance",
-    "foe_time", "tls_eta", "stop_decel",
+    "foe_time", "tls_eta", "stop_decel", "foe_clear", "ego_reach", "ego_clear",
+    "turn_foe_time", "turn_foes", "turn_distance",
 ) + tuple(f"actor{k}_{f}" for k in range(NEAREST_ACTORS) for f in ("dx", "dy", "rel_speed"))
 OBS_DIM = len(OBS_FIELDS)
+Foe = tuple[float, float, bool, float, float]
+"""The junction foe a tick's capture reports: the ego's distance to the conflict (m), the foe's time to it
+(s), whether the ego must yield, the ego's distance to the conflict's far end (m), the foe's time to leave it
+(s); see ``drivelog.ingest.sim.capture.TickState.foe``."""
+NO_FOE: Foe = (math.inf, math.inf, False, math.inf, math.inf)
+FOE_TIME_CAP_S = 10.0
+"""The junction-foe times (``foe_time``, ``foe_clear``, ``ego_reach``, ``ego_clear``) are min(s, this) / this."""
 
 
 def observe(ego: Ego, lane_count: int, bounds: tuple[float, float, float, float], actor_x: np.ndarray,
             actor_y: np.ndarray, actor_speed: np.ndarray, actor_distance: np.ndarray, *,
-            signal_change_s: float = math.inf, foe: tuple[float, float, bool] = (math.inf, math.inf, False),
-            near: list[float] | None = None) -> list[float]:
+            signal_change_s: float = math.inf, foe: Foe = NO_FOE,
+            turn: tuple[float, float, float] = NO_TURN, near: list[float] | None = None) -> list[float]:
     """The normalised observation vector (length :data:`OBS_DIM`, roughly in [−1, 1]) of one ego tick.
 
     Besides the ego record's fields it carries what a connected vehicle is told at a junction (not recorded
     elsewhere): ``signal_change_s``, the next light's SPaT countdown (seconds until its colour changes), and
     ``foe``, the crossing vehicle that reaches the junction's conflict first (the ego's distance to the
-    conflict, the foe's time to it, whether the ego must yield) — see ``Session``'s ``RawTick``. ``near``: the
+    conflict, the foe's time to it, whether the ego must yield; the foe's time to leave the conflict and the
+    ego's times to reach and to leave it at its speed, so that "the two occupy the conflict at once" is two
+    linear comparisons) — see ``Session``'s ``RawTick``; ``turn``, the foes of the ego's next minor turn
+    (:meth:`drivelog.ingest.sim.turnfoe.TurnFoes.observe`), which SUMO's junction foes miss. ``near``: the
     nearest actors' features, :func:`near_features` of the ego and the actor columns, when the caller has them
     (the session's state capture computes them); None computes them here."""
     xmin, ymin, xmax, ymax = bounds
@@ -175,13 +187,26 @@ def observe(ego: Ego, lane_count: int, bounds: tuple[float, float, float, float]
         float(tls == ""),
         2.0 * (ego.x_m - xmin) / max(xmax - xmin, 1.0) - 1.0, 2.0 * (ego.y_m - ymin) / max(ymax - ymin, 1.0) - 1.0,
         math.sin(head), math.cos(head),
-        min(signal_change_s, 30.0) / 30.0, float(foe[2]), min(foe[0], 60.0) / 60.0, min(foe[1], 10.0) / 10.0,
+        min(signal_change_s, 30.0) / 30.0, float(foe[2]), min(foe[0], 60.0) / 60.0, _foe_time(foe[1]),
         *signal_reach(ego.speed_mps, ego.tls_distance_m),
+        *_foe_window(foe, ego.speed_mps), *turn,
     ]
     if near is None:
         near = near_features(ego.x_m, ego.y_m, ego.heading_deg, ego.speed_mps, actor_x, actor_y, actor_speed,
                              actor_distance)
     return obs + near
+
+
+def _foe_time(t_s: float) -> float:
+    return min(t_s, FOE_TIME_CAP_S) / FOE_TIME_CAP_S
+
+
+def _foe_window(foe: Foe, speed_mps: float) -> tuple[float, float, float]:
+    """``foe_clear``, ``ego_reach``, ``ego_clear``: the foe's time to leave the conflict, and the ego's times
+    to reach and to leave it at its current speed (floored at 0.5 m/s, as the foe's are), each over
+    :data:`FOE_TIME_CAP_S` and within [−1, 1] (negative: already past that edge); (1, 1, 1) with no foe."""
+    v = max(speed_mps, 0.5)
+    return tuple(max(_foe_time(t), -1.0) for t in (foe[4], foe[0] / v, foe[3] / v))  # type: ignore[return-value]
 
 
 TLS_ETA_CAP_S = 30.0

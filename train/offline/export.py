@@ -5,7 +5,7 @@ one Minari episode (id = its position in the dataset, ``seed`` = its SUMO seed, 
 episode); ``observations`` are the n decision observations plus the last ``next_obs`` (n + 1 rows, Minari's
 convention), ``actions``, ``rewards``, ``terminations``, ``truncations`` the n transitions; ``infos`` carry
 ``step`` (the tick of each observation) and ``decided`` (False where the action was inferred; the final
-observation's is False). The spaces are the policy's: ``Box(obs_bounds)`` float32 [45] and
+observation's is False). The spaces are the policy's: ``Box(obs_bounds)`` float32 [51] and
 ``Discrete(N_ACTIONS)``. Storage is Minari's ``arrow`` format (pyarrow, already a dependency; ``hdf5`` would
 need h5py).
 """
