@@ -22,7 +22,7 @@ from google.protobuf.message import DecodeError
 from drivelog.errors import FormatError
 from drivelog.store.channels import Channel
 
-FORMAT_VERSION = "1.3"
+FORMAT_VERSION = "1.4"
 """Telemetry format version; bump the minor for added fields, the major for anything else."""
 PACKAGE = "drivelog.v1"
 ENCODING = "protobuf"

@@ -65,3 +65,25 @@ def test_unknown_driver_names_the_flag_and_the_choices() -> None:
     with pytest.raises(UsageError, match="idm, sumo, random") as info:
         make_driver("krauss")
     assert info.value.flag == "--driver"
+
+
+def test_a_policy_of_the_45_field_observation_drives_on_todays_observation() -> None:
+    """``model_from_state`` widens an earlier observation's policy with zero weights: on today's observation
+    its actions and values are the old network's on the fields it knew, whatever the new fields hold."""
+    import torch
+
+    from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM, OBS_FIELDS, OBS_LAYOUTS
+    from drivelog.train.core.policy import ActorCritic
+    from drivelog.train.core.policy_driver import model_from_state
+
+    old = ActorCritic(45, N_ACTIONS, 16, seed=3)
+    widened = model_from_state(old.state_dict(), 16)
+    obs = torch.randn(64, OBS_DIM, generator=torch.Generator().manual_seed(4))
+    known = obs[:, [OBS_FIELDS.index(name) for name in OBS_LAYOUTS[45]]]
+    assert known.shape[1] == 45 < OBS_DIM
+    with torch.no_grad():
+        assert torch.allclose(widened.dist(obs).logits, old.dist(known).logits, atol=1e-6)
+        assert torch.allclose(widened.value(obs), old.value(known), atol=1e-6)
+        moved = obs.clone()
+        moved[:, OBS_FIELDS.index("turn_foes")] += 5.0  # a field it never saw changes nothing
+        assert torch.equal(widened.dist(moved).logits, widened.dist(obs).logits)

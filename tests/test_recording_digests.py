@@ -18,10 +18,10 @@ from mcap.reader import make_reader
 from .support import record_run
 
 CASES: dict[tuple[str, str], str] = {
-    ("urban", "idm"): "1979a3e46c32c8aac88bca1f8456883607a8815ecb3222789a535713d2d3abcf",
-    ("urban", "random"): "c5fa8c6bd9678aae1928377b2f0ee6ec2ae2a30177149e64c4b0517839e2a843",
-    ("suburban", "idm"): "b786cb62e13293d189ebf692ec7667d47c5c55deb5fef5df64361dafeaca0df5",
-    ("suburban", "random"): "53e903c3cd6600b257955a967fd341c31e2c7ccb2cf0527a982c303ac7473c8d",
+    ("urban", "idm"): "6a35420e62c3c1556cdc91860ca93b16cf8df605dbc0a194906b8a51170d7018",
+    ("urban", "random"): "08b1f104e2ad7bb3d175db2c2903bb95dc1c5ed66e0337ef6667773dac3cb754",
+    ("suburban", "idm"): "0a37ce2e9eb094df0287e34d510408b8f680c79f384164a2ea707cceab59bc33",
+    ("suburban", "random"): "0546af5523c1dda38c9a2b3807df11b0217b482f899d9d1211a38a78916b9ec2",
 }
 """(scenario, driver) -> sha256 of a two-episode, 120-tick recording with seed 7 (see :func:`digest`)."""
 

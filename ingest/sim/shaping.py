@@ -148,6 +148,11 @@ OBS_FIELDS: tuple[str, ...] = (
     "turn_foe_time", "turn_foes", "turn_distance",
 ) + tuple(f"actor{k}_{f}" for k in range(NEAREST_ACTORS) for f in ("dx", "dy", "rel_speed"))
 OBS_DIM = len(OBS_FIELDS)
+OBS_LAYOUTS: dict[int, tuple[str, ...]] = {45: tuple(f for f in OBS_FIELDS if f not in (
+    "foe_clear", "ego_reach", "ego_clear", "turn_foe_time", "turn_foes", "turn_distance"))}
+"""Earlier observations by their width, fields named as in :data:`OBS_FIELDS`: 45 fields before the junction
+foe's window and the minor-turn foes (runs e5, e6, lf1). A policy trained on one still drives: its first
+layers are widened with zero weights for the fields it never saw (``policy_driver.model_from_state``)."""
 Foe = tuple[float, float, bool, float, float]
 """The junction foe a tick's capture reports: the ego's distance to the conflict (m), the foe's time to it
 (s), whether the ego must yield, the ego's distance to the conflict's far end (m), the foe's time to leave it

@@ -26,7 +26,7 @@ from torch import nn
 
 from drivelog.errors import FormatError, NotFoundError
 from drivelog.ingest.sim.drivers import Decision
-from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM
+from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM, OBS_FIELDS, OBS_LAYOUTS
 from drivelog.store.codec import Ego
 from drivelog.train.core.policy import ActorCritic, load_checkpoint, state_hash
 from drivelog.train.core.session_hints import policy_session
@@ -110,9 +110,19 @@ def _tanh_mlp(seq: nn.Sequential) -> Callable[[torch.Tensor], torch.Tensor]:
 
 
 def model_from_state(state: Mapping[str, torch.Tensor], hidden: int) -> ActorCritic:
-    """An ActorCritic for drivelog's ego (OBS_DIM inputs, N_ACTIONS outputs) holding the weights ``state``."""
+    """An ActorCritic for drivelog's ego (OBS_DIM inputs, N_ACTIONS outputs) holding the weights ``state``; a
+    policy of an earlier observation (``shaping.OBS_LAYOUTS``) with its first layers widened to OBS_DIM, zero
+    weights for the fields it never saw, so it computes what it did on the fields it knows."""
+    state = dict(state)
+    first = state.get("actor.0.weight")
+    layout = OBS_LAYOUTS.get(int(first.shape[1])) if first is not None and first.ndim == 2 else None
+    if layout is not None:
+        columns = torch.tensor([OBS_FIELDS.index(name) for name in layout])
+        for key in ("actor.0.weight", "critic.0.weight"):
+            old = state[key]
+            state[key] = old.new_zeros((old.shape[0], OBS_DIM)).index_copy_(1, columns, old)
     model = ActorCritic(OBS_DIM, N_ACTIONS, hidden)
-    model.load_state_dict(dict(state))
+    model.load_state_dict(state)
     return model
 
 
