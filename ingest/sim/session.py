@@ -132,7 +132,7 @@ class Session:
     def step(self, action: int | None, *, observe: bool = True) -> Tick:
         """Apply ``action`` (an index into :data:`ACTIONS`, or None to let SUMO drive), advance one tick.
         ``observe=False``: ``ego.obs`` empty unless the tick ends the episode (``DriveEnv``'s held ticks)."""
-        return self.assemble(self.step_raw(action), observe=observe)
+        return self.assemble(self.step_raw(action, observe=observe), observe=observe)
 
     # The simulation side: libsumo calls and the outcome rule, on the thread that owns the session.
 
@@ -173,9 +173,9 @@ class Session:
         }, sort_keys=True))
         return self._collect([start], arrived=False)
 
-    def step_raw(self, action: int | None) -> RawTick:
+    def step_raw(self, action: int | None, *, observe: bool = True) -> RawTick:
         """:meth:`step` without :meth:`assemble`: the raw tick is complete, and whether it ends the episode
-        (``outcome``) is known, before any record is built."""
+        (``outcome``) is known, before any record is built. ``observe=False``: no ``turn`` unless it ends it."""
         ep = self._ep
         if ep is None or ep.over:
             raise SimulationError("step() called without a running episode; call begin_episode() first")
@@ -184,7 +184,7 @@ class Session:
         self._sim.step()
         self._tick += 1
         ep.step += 1
-        return self._collect([], arrived=None)
+        return self._collect([], arrived=None, observe=observe)
 
     @property
     def decision_due(self) -> bool:
@@ -225,15 +225,14 @@ class Session:
         d = float(self._sim.t.vehicle.getDrivingDistance(EGO_ID, to.id, to.length_m))
         return d if d >= 0 else math.inf
 
-    def _collect(self, events: list[Event], *, arrived: bool | None) -> RawTick:
+    def _collect(self, events: list[Event], *, arrived: bool | None, observe: bool = True) -> RawTick:
         """The raw tick from this tick's capture; ``arrived`` None: as SUMO reports it."""
         ep = self._ep
         assert ep is not None and ep.capture is not None
         state = ep.capture()
         arrived = state.arrived if arrived is None else arrived
         leader, next_tls, lane = ("", math.inf, 0.0), ("", math.inf), ("", 0, 1)
-        distance = speed_limit = 0.0
-        red = False
+        distance, speed_limit, red = 0.0, 0.0, False
         signal_change, foe, turn = math.inf, NO_FOE, NO_TURN
         if state.ego is None:  # the ego left between ticks: its last state stands (see _vanished)
             speed, remaining = ep.last_speed, 0.0 if arrived else ep.last_remaining_m
@@ -249,7 +248,6 @@ class Session:
                 foe = state.foe
             assert state.lane is not None and state.driving_distance_m is not None
             lane_id, road_id, lane_index = state.lane
-            turn = self._turns.observe(EGO_ID, lane_id)
             edge = self.roadnet.edges.get(road_id)
             lane = (lane_id, lane_index, len(edge.lanes) if edge else 1)
             remaining = state.driving_distance_m if state.driving_distance_m >= 0 else math.inf
@@ -269,6 +267,8 @@ class Session:
         outcome = self._outcome(bool(state.hits), red, arrived or remaining <= max(3.0, 2 * speed * TICK_S),
                                 state.ego is None, state.teleporting)
         ep.over = outcome is not None
+        if state.ego is not None and (observe or ep.over):  # the turn's foes only for an observation
+            turn = self._turns.observe(EGO_ID, lane[0])
         return RawTick(ep, ep.step, self.sim_time_ns, events, state.ego, state.actor_ids, state.actors,
                        state.near, leader, next_tls, lane, remaining, distance, speed_limit, state.tls_states,
                        state.hits, red, outcome, idle_free, signal_change, foe, turn)
