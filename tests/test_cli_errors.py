@@ -89,3 +89,22 @@ def test_the_code_names_only_flags_that_exist() -> None:
                 if flag not in flags and flag not in FOREIGN_FLAGS and "foo-bar" not in flag:
                     unknown.setdefault(flag, str(path.relative_to(root)))
     assert not unknown, unknown
+
+
+def test_a_full_disk_is_one_line_and_exit_1(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str],
+                                            tmp_path: Path) -> None:
+    """An OSError a command does not handle (here ENOSPC, as a recording's last chunk write hit it) ends the
+    command with one line on stderr and exit 1, not a traceback."""
+    import errno
+    import os
+
+    from drivelog import cli
+    from drivelog.commands import doctor
+
+    def full(_args: object) -> int:
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(doctor, "run", full)
+    assert cli.main(["doctor", str(tmp_path / "x.mcap")]) == 1
+    err = capsys.readouterr().err
+    assert err == "drivelog doctor: error: No space left on device\n"
