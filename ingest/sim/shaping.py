@@ -211,7 +211,7 @@ def _foe_window(foe: Foe, speed_mps: float) -> tuple[float, float, float]:
     to reach and to leave it at its current speed (floored at 0.5 m/s, as the foe's are), each over
     :data:`FOE_TIME_CAP_S` and within [−1, 1] (negative: already past that edge); (1, 1, 1) with no foe."""
     v = max(speed_mps, 0.5)
-    return tuple(max(_foe_time(t), -1.0) for t in (foe[4], foe[0] / v, foe[3] / v))  # type: ignore[return-value]
+    return max(_foe_time(foe[4]), -1.0), max(_foe_time(foe[0] / v), -1.0), max(_foe_time(foe[3] / v), -1.0)
 
 
 TLS_ETA_CAP_S = 30.0
