@@ -26,4 +26,6 @@ setup(ext_modules=[
               extra_compile_args=_FLAGS, optional=True),
     Extension("drivelog.store._chunkwalk", sources=["store/_chunkwalk.cpp"], language="c++",
               extra_compile_args=["-O2", "-std=c++17"], optional=True),
+    Extension("drivelog.store._encode", sources=["store/_encode.cpp"], language="c++",
+              extra_compile_args=["-O2", "-std=c++17"], optional=True),
 ])

@@ -211,12 +211,45 @@ _CHANNEL_OF = {v: k for k, v in RECORD_TYPES.items()}
 
 
 def encode(record: Record) -> bytes:
-    """Serialize a record to its protobuf payload (deterministic bytes)."""
+    """Serialize a record to its protobuf payload (deterministic bytes): with the compiled encoder
+    (store/_encode.cpp) when it is built and takes the record's values, else :func:`encode_python`; both give
+    the same bytes."""
+    if _ENCODER is not None:
+        try:
+            return _ENCODER.encode(record, _SPECS[_CHANNEL_OF[type(record)]])  # type: ignore[no-any-return]
+        except (TypeError, ValueError, OverflowError):
+            pass  # a value it does not take (a numpy integer, say): protobuf's and numpy's conversions decide
+    return encode_python(record)
+
+
+def encode_python(record: Record) -> bytes:
+    """:func:`encode` without the compiled encoder: protobuf for ego and event records, numpy for the columnar
+    ones."""
     channel = _CHANNEL_OF[type(record)]
     if _COLUMN_FIELDS[channel]:
         return _encode_columnar(channel, record)
     kwargs = {name: getattr(record, name) for name in _NAMES[channel]}
     return _CLASSES[channel](**kwargs).SerializeToString(deterministic=True)
+
+
+try:
+    from drivelog.store import _encode as _ENCODER  # type: ignore[attr-defined]
+except ImportError:  # not built (no C++ compiler at install)
+    _ENCODER = None
+_WIRE_KINDS = {"uint32": 0, "uint64": 1, "int32": 2, "int64": 3, "double": 4, "bool": 5, "string": 6,
+               "repeated float": 7, "repeated string": 8}  # store/_encode.cpp's Kind
+
+
+def _spec(channel: Channel) -> tuple[tuple[str, int, int], ...]:
+    """(attribute, field number, kind) in the order the payload carries them: field-number order for ego and
+    events (protobuf's), header, float columns, then string columns for the columnar records
+    (:func:`_encode_columnar`'s)."""
+    fields = _FIELDS[channel]
+    order = [n for n, _ in fields]
+    if _COLUMN_FIELDS[channel]:
+        order = [n for n, _ in _HEADER] + _COLUMN_FIELDS[channel] + _STRING_COLUMNS[channel]
+    kinds, numbers = dict(fields), {name: n for n, (name, _) in enumerate(fields, start=1)}
+    return tuple((name, numbers[name], _WIRE_KINDS[kinds[name]]) for name in order)
 
 
 def decode(channel: Channel, data: bytes) -> Record:
@@ -289,6 +322,9 @@ def _encoded_string(number: int, text: str) -> bytes:
 
 _TAGS = {ch: {name: encode_varint(n << 3 | (_WIRE_LEN if kind.startswith("repeated") else _WIRE_VARINT))
               for n, (name, kind) in enumerate(fields, start=1)} for ch, fields in _FIELDS.items()}
+
+
+_SPECS = {ch: _spec(ch) for ch in RECORD_TYPES}
 
 
 def _encode_columnar(channel: Channel, record: Record) -> bytes:
