@@ -4,14 +4,17 @@ The ``mcap`` library's ``Writer`` spends ~13 µs of Python per message; at 3–4
 100+ vehicles that is a measurable share of a recording's cost. This writer packs Message records with one
 ``struct.pack`` into the open chunk and keeps the message indexes as plain lists; every other record (header,
 schemas, channels, chunks, message indexes, attachments, metadata, statistics, summary, footer) is written
-with the library's own record classes, so the file layout is the library's. Schemas and channels are written
+with the library's own record classes, so the file layout is the library's; message indexes are packed
+directly in the spec's layout (tests/test_store.py reads them back with the library). Schemas and channels are written
 in the data section at registration, outside chunks, so a crashed file always names its channels.
 """
 
 from __future__ import annotations
 
 import struct
+import sys
 import zlib
+from array import array
 from collections import defaultdict
 from typing import Protocol
 
@@ -28,7 +31,6 @@ from mcap.records import (
     DataEnd,
     Footer,
     Header,
-    MessageIndex,
     Metadata,
     MetadataIndex,
     Schema,
@@ -39,6 +41,9 @@ from mcap.records import (
 MAGIC = b"\x89MCAP0\r\n"
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
 _MESSAGE_FIXED = 2 + 4 + 8 + 8
+_INDEX_HEAD = struct.Struct("<BQHI")  # opcode, record length, channel id, byte length of the entries
+_OP_MESSAGE, _OP_MESSAGE_INDEX = int(Opcode.MESSAGE), int(Opcode.MESSAGE_INDEX)
+assert sys.byteorder == "little", "message indexes are written as native uint64 arrays"
 
 
 class Stream(Protocol):
@@ -56,7 +61,7 @@ class FastWriter:
         self._compression = "" if compression == "none" else compression
         self._zstd = zstandard.ZstdCompressor() if compression == "zstd" else None
         self._chunk = bytearray()
-        self._chunk_index: dict[int, list[tuple[int, int]]] = {}
+        self._chunk_index: dict[int, array[int]] = {}
         self._chunk_start = self._chunk_end = -1
         self._schemas: list[Schema] = []
         self._channels: list[Channel] = []
@@ -102,15 +107,16 @@ class FastWriter:
         chunk = self._chunk
         index = self._chunk_index.get(channel_id)
         if index is None:
-            index = self._chunk_index[channel_id] = []
-        index.append((log_time, len(chunk)))
-        chunk += _MESSAGE_HEAD.pack(Opcode.MESSAGE, _MESSAGE_FIXED + len(data), channel_id, sequence,
+            index = self._chunk_index[channel_id] = array("Q")
+        index.append(log_time)
+        index.append(len(chunk))
+        chunk += _MESSAGE_HEAD.pack(_OP_MESSAGE, _MESSAGE_FIXED + len(data), channel_id, sequence,
                                     log_time, publish_time)
         chunk += data
         if self._chunk_start < 0 or log_time < self._chunk_start:
             self._chunk_start = log_time
-        self._chunk_end = max(self._chunk_end, log_time)
-        self._stats.channel_message_counts[channel_id] += 1
+        if log_time > self._chunk_end:
+            self._chunk_end = log_time
         if len(chunk) >= self._chunk_size:
             self.flush()
 
@@ -145,13 +151,17 @@ class FastWriter:
                       uncompressed_size=len(raw), uncompressed_crc=zlib.crc32(raw),
                       compression=self._compression, data=self._compress(raw))
         chunk_offset, chunk_length = self._emit(chunk)
-        builder = RecordBuilder()
         offsets: dict[int, int] = {}
         base = self._out.tell()
-        for channel_id, records in self._chunk_index.items():
-            offsets[channel_id] = base + builder.count
-            MessageIndex(channel_id=channel_id, records=records).write(builder)
-        index_data = builder.end()
+        parts: list[bytes] = []
+        size = 0
+        for channel_id, entries in self._chunk_index.items():  # MessageIndex records, packed as the spec has them
+            offsets[channel_id] = base + size
+            pairs = entries.tobytes()  # (log time, offset in the chunk) pairs, uint64 little-endian
+            parts += (_INDEX_HEAD.pack(_OP_MESSAGE_INDEX, 2 + 4 + len(pairs), channel_id, len(pairs)), pairs)
+            size += _INDEX_HEAD.size + len(pairs)
+            self._stats.channel_message_counts[channel_id] += len(entries) // 2
+        index_data = b"".join(parts)
         self._out.write(index_data)
         self._chunk_indexes.append(ChunkIndex(
             message_start_time=chunk.message_start_time, message_end_time=chunk.message_end_time,
@@ -163,7 +173,7 @@ class FastWriter:
             stats.message_start_time = chunk.message_start_time
         stats.message_end_time = max(stats.message_end_time, chunk.message_end_time)
         stats.chunk_count += 1
-        stats.message_count += sum(len(r) for r in self._chunk_index.values())
+        stats.message_count += sum(len(r) // 2 for r in self._chunk_index.values())
         self._chunk = bytearray()
         self._chunk_index = {}
         self._chunk_start = self._chunk_end = -1
