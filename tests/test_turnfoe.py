@@ -40,3 +40,29 @@ def test_turn_foes_seen_on_a_permissive_left_where_junction_foes_are_not() -> No
     assert priority_ticks > 20, priority_ticks
     assert foe_ticks >= 20, (foe_ticks, blind_ticks)
     assert blind_ticks >= foe_ticks // 4, (blind_ticks, foe_ticks)  # why the features exist: 135 of 378
+
+
+def test_compiled_and_python_turn_foes_agree_on_every_tick() -> None:
+    """The compiled turn (ingest/_capture.cpp) and libsumo's Python getters give the same three features, bit for
+    bit, on every tick of held-out urban episodes with permissive turns, queried on the same SUMO state."""
+    from drivelog.ingest.sim.capture import compiled_module
+    from drivelog.ingest.sim.turnfoe import CompiledTurnFoes, TurnFoes
+
+    scenario = get_scenario("urban")
+    turns = foes = 0
+    with Session(scenario, scenario.network(SHARED_NETWORKS)) as session:
+        t = session._sim.t
+        module = compiled_module(t)
+        assert module is not None, "drivelog.ingest._capture was not built (needs a C++ compiler at install)"
+        compiled, python = CompiledTurnFoes(module), TurnFoes(t)
+        for seed in (1000000044, 1000000007):
+            tick = session.begin_episode(0, seed, controlled=False)
+            while not tick.outcome:
+                if EGO_ID in t.vehicle.getIDList():
+                    lane = t.vehicle.getLaneID(EGO_ID)
+                    a, b = compiled.observe(EGO_ID, lane), python.observe(EGO_ID, lane)
+                    assert a == b and all(type(x) is float for x in a), (seed, tick.ego.step, a, b)
+                    turns += a != NO_TURN
+                    foes += a[1] > 0
+                tick = session.step(None)
+    assert turns > 100 and foes > 20, (turns, foes)

@@ -45,7 +45,7 @@ from drivelog.ingest.sim.shaping import (
 )
 from drivelog.ingest.sim.shaping import observe as observe_tick
 from drivelog.ingest.sim.sumo import CaptureSpec, SumoSim
-from drivelog.ingest.sim.turnfoe import NO_TURN, TurnFoes
+from drivelog.ingest.sim.turnfoe import NO_TURN
 from drivelog.store import metrics
 from drivelog.store.channels import TICK_NS, TICK_S
 from drivelog.store.codec import Actors, Ego, Event, Tls
@@ -68,7 +68,7 @@ class Session:
         self._tls_index: dict[str, int] = {}
         self._route_cache: dict[tuple[str, str], float] = {}
         self._tls_programs: dict[str, list[tuple[float, str]]] = {}  # the network's fixed programs
-        self._turns = TurnFoes(self._sim.t)
+        self._turns = self._sim.turn_foes()
 
     def _route_lengths(self, a: str, b: str) -> float:
         key = (a, b)
@@ -268,7 +268,7 @@ class Session:
                                 state.ego is None, state.teleporting)
         ep.over = outcome is not None
         if state.ego is not None and (observe or ep.over):  # the turn's foes only for an observation
-            turn = self._turns.observe(EGO_ID, lane[0])
+            turn = self._turns(EGO_ID, lane[0])
         return RawTick(ep, ep.step, self.sim_time_ns, events, state.ego, state.actor_ids, state.actors,
                        state.near, leader, next_tls, lane, remaining, distance, speed_limit, state.tls_states,
                        state.hits, red, outcome, idle_free, signal_change, foe, turn)

@@ -21,6 +21,7 @@ from drivelog.ingest.sim.capture import (
     capture_python,
     compiled_module,
 )
+from drivelog.ingest.sim.turnfoe import CompiledTurnFoes, TurnFoes
 
 __all__ = ["CaptureSpec", "Collision", "SumoSim", "TickState", "sumo_binary", "sumo_tool", "sumo_version"]
 
@@ -146,6 +147,27 @@ class SumoSim:
     def captures_compiled(self) -> bool:
         """Whether :meth:`capture` runs the compiled ``_capture`` extension."""
         return _capture_module(self._t) is not None
+
+    def turn_foes(self) -> Callable[[str, str], tuple[float, float, float]]:
+        """A function (ego id, lane id) -> the minor turn's features (:meth:`TurnFoes.observe`) for the loaded
+        network, caches kept across its episodes: compiled when :attr:`captures_compiled`, else libsumo's
+        Python getters; the same values either way (tests/test_turnfoe.py)."""
+        module = _capture_module(self._t)
+        if module is not None:
+            fast = CompiledTurnFoes(module)
+
+            def run(ego_id: str, lane_id: str) -> tuple[float, float, float]:
+                try:
+                    return fast.observe(ego_id, lane_id)
+                except RuntimeError as exc:
+                    raise SimulationError(f"SUMO turn foes failed: {exc}") from exc
+            return run
+        slow = TurnFoes(self._t)
+
+        def run_python(ego_id: str, lane_id: str) -> tuple[float, float, float]:
+            with _translated("turn foes"):
+                return slow.observe(ego_id, lane_id)
+        return run_python
 
     def tls_ids(self) -> list[str]:
         return list(self._t.trafficlight.getIDList())

@@ -7,6 +7,10 @@ crossing the turn held vehicles, and 6 of that run's 7 collisions were on such t
 module reads the conflict from the network instead: the internal lanes of the ego's next minor turn (the
 link's via lane and the lanes it continues into), their foe lanes (``lane.getInternalFoes``), and the vehicles
 on those foe lanes or approaching them on the lanes that feed them through a link that is not red.
+
+Two interchangeable paths give the same features, bit for bit (tests/test_turnfoe.py): :class:`TurnFoes`
+through libsumo's Python wrapper, and :class:`CompiledTurnFoes` through ``drivelog.ingest._capture.turn``
+(ingest/_capture.cpp: the same getters and caches in C++, one call with the GIL released).
 """
 
 from __future__ import annotations
@@ -102,3 +106,17 @@ class TurnFoes:
                     soonest, count = min(soonest, time_s), count + 1
         return (soonest / TURN_TIME_CAP_S, min(count, TURN_FOES_CAP) / TURN_FOES_CAP,
                 min(max(wait, 0.0), TURN_LOOKAHEAD_M) / TURN_LOOKAHEAD_M)
+
+
+class CompiledTurnFoes:
+    """:meth:`TurnFoes.observe` in one call of ``module.turn`` (the bound ``drivelog.ingest._capture``), with
+    the per-network caches held by the extension."""
+
+    def __init__(self, module: Any) -> None:
+        self._m = module
+        self._h = module.turn_new(TURN_LOOKAHEAD_M, TURN_TIME_CAP_S, TURN_FOES_CAP)
+
+    def observe(self, ego_id: str, lane_id: str) -> tuple[float, float, float]:
+        """As :meth:`TurnFoes.observe`; a libsumo error is a RuntimeError."""
+        found: tuple[float, float, float] | None = self._m.turn(self._h, ego_id, lane_id)
+        return NO_TURN if found is None else found
