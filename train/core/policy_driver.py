@@ -136,7 +136,7 @@ def hidden_of(state: Mapping[str, torch.Tensor]) -> int:
 
 BUNDLED_POLICIES = {"urban-ppo": "urban-ppo.pt", "urban-lfppo": "urban-lfppo.pt"}
 """Policies shipped inside the package (``drivelog/train/policies/``): ``policy:urban-ppo`` drives one
-(``urban-lfppo``: the same task and budget trained by LFPPO)."""
+(``urban-lfppo``: the same task, observation and budget trained by LFPPO)."""
 
 
 def resolve_policy(path: str | os.PathLike[str]) -> Path:
