@@ -499,18 +499,15 @@ Capture* get(PyObject* capsule) {
     return static_cast<Capture*>(PyCapsule_GetPointer(capsule, kCapsule));
 }
 
-PyObject* tick(PyObject*, PyObject* capsule) {
-    if (!g_bound) {
-        PyErr_SetString(PyExc_RuntimeError, "_capture.bind() has not found libsumo");
-        return nullptr;
-    }
-    Capture* c = get(capsule);
-    if (c == nullptr) return nullptr;
+// Runs body() (libsumo calls only, no Python objects) with the GIL released; a C++ exception from a getter
+// becomes a RuntimeError and false.
+template <typename Body>
+bool released(Body&& body) {
     std::string error;
     bool failed = false;
     Py_BEGIN_ALLOW_THREADS
     try {
-        gather(*c);
+        body();
     } catch (const std::exception& exc) {
         failed = true;
         error = exc.what();
@@ -519,10 +516,18 @@ PyObject* tick(PyObject*, PyObject* capsule) {
         error = "unknown C++ exception in a libsumo getter";
     }
     Py_END_ALLOW_THREADS
-    if (failed) {
-        PyErr_SetString(PyExc_RuntimeError, error.c_str());
+    if (failed) PyErr_SetString(PyExc_RuntimeError, error.c_str());
+    return !failed;
+}
+
+PyObject* tick(PyObject*, PyObject* capsule) {
+    if (!g_bound) {
+        PyErr_SetString(PyExc_RuntimeError, "_capture.bind() has not found libsumo");
         return nullptr;
     }
+    Capture* c = get(capsule);
+    if (c == nullptr) return nullptr;
+    if (!released([c] { gather(*c); })) return nullptr;
     return result(*c);
 }
 
@@ -674,24 +679,10 @@ PyObject* turn(PyObject*, PyObject* args) {
     }
     auto* net = static_cast<TurnNet*>(PyCapsule_GetPointer(capsule, kTurnCapsule));
     if (net == nullptr) return nullptr;
-    std::string ego_id(ego), lane_id(lane), error;
+    std::string ego_id(ego), lane_id(lane);
     double out[3] = {0, 0, 0};
-    bool found = false, failed = false;
-    Py_BEGIN_ALLOW_THREADS
-    try {
-        found = observe_turn(*net, ego_id, lane_id, out);
-    } catch (const std::exception& exc) {
-        failed = true;
-        error = exc.what();
-    } catch (...) {
-        failed = true;
-        error = "unknown C++ exception in a libsumo getter";
-    }
-    Py_END_ALLOW_THREADS
-    if (failed) {
-        PyErr_SetString(PyExc_RuntimeError, error.c_str());
-        return nullptr;
-    }
+    bool found = false;
+    if (!released([&] { found = observe_turn(*net, ego_id, lane_id, out); })) return nullptr;
     if (!found) Py_RETURN_NONE;
     return Py_BuildValue("(ddd)", out[0], out[1], out[2]);
 }
