@@ -127,21 +127,14 @@ class SumoSim:
         compiled capture (one C++ call, the GIL released) when :attr:`captures_compiled`, else libsumo's
         Python getters; both give the same values bit for bit (tests/test_capture.py)."""
         module = _capture_module(self._t)
-        if module is not None:
-            fast = CompiledCapture(module, spec)
-
-            def run() -> TickState:
-                try:
-                    return fast()
-                except RuntimeError as exc:
-                    raise SimulationError(f"SUMO state capture failed: {exc}") from exc
-            return run
         t = self._t
+        read: Callable[[], TickState] = CompiledCapture(module, spec) if module is not None \
+            else lambda: capture_python(t, spec)
 
-        def run_python() -> TickState:
-            with _translated("state capture"):
-                return capture_python(t, spec)
-        return run_python
+        def run() -> TickState:
+            with _translated("state capture", compiled=module is not None):
+                return read()
+        return run
 
     @property
     def captures_compiled(self) -> bool:
@@ -153,21 +146,12 @@ class SumoSim:
         network, caches kept across its episodes: compiled when :attr:`captures_compiled`, else libsumo's
         Python getters; the same values either way (tests/test_turnfoe.py)."""
         module = _capture_module(self._t)
-        if module is not None:
-            fast = CompiledTurnFoes(module)
+        turns = CompiledTurnFoes(module) if module is not None else TurnFoes(self._t)
 
-            def run(ego_id: str, lane_id: str) -> tuple[float, float, float]:
-                try:
-                    return fast.observe(ego_id, lane_id)
-                except RuntimeError as exc:
-                    raise SimulationError(f"SUMO turn foes failed: {exc}") from exc
-            return run
-        slow = TurnFoes(self._t)
-
-        def run_python(ego_id: str, lane_id: str) -> tuple[float, float, float]:
-            with _translated("turn foes"):
-                return slow.observe(ego_id, lane_id)
-        return run_python
+        def run(ego_id: str, lane_id: str) -> tuple[float, float, float]:
+            with _translated("turn foes", compiled=module is not None):
+                return turns.observe(ego_id, lane_id)
+        return run
 
     def tls_ids(self) -> list[str]:
         return list(self._t.trafficlight.getIDList())
@@ -196,11 +180,17 @@ def _capture_module(libsumo: Any) -> Any | None:
 
 
 @contextmanager
-def _translated(what: str) -> Iterator[None]:
+def _translated(what: str, *, compiled: bool = False) -> Iterator[None]:
+    """A libsumo failure inside the block as :class:`SimulationError`: libsumo's exceptions through its Python
+    wrapper, or (``compiled``) the RuntimeError a compiled extension raises for a C++ exception of a getter."""
     import libsumo
 
     try:
         yield
+    except RuntimeError as exc:
+        if not compiled:
+            raise
+        raise SimulationError(f"SUMO {what} failed: {exc}") from exc
     except libsumo.TraCIException as exc:
         raise SimulationError(f"SUMO {what} failed: {exc}") from exc
     except libsumo.FatalTraCIError as exc:  # type: ignore[attr-defined]
