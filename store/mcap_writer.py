@@ -2,11 +2,12 @@
 
 The ``mcap`` library's ``Writer`` spends ~13 µs of Python per message; at 3–4 messages per 50 ms tick with
 100+ vehicles that is a measurable share of a recording's cost. This writer packs Message records with one
-``struct.pack`` into the open chunk and keeps the message indexes as plain lists; every other record (header,
-schemas, channels, chunks, message indexes, attachments, metadata, statistics, summary, footer) is written
-with the library's own record classes, so the file layout is the library's; message indexes are packed
-directly in the spec's layout (tests/test_store.py reads them back with the library). Schemas and channels are written
-in the data section at registration, outside chunks, so a crashed file always names its channels.
+``struct.pack`` into the open chunk and keeps each channel's message index as a ``uint64`` array of (log time,
+offset) pairs, written as a MessageIndex record in the spec's layout in one pass (tests/test_mcap_writer.py
+reads them back with the library); every other record (header, schemas, channels, chunks, attachments,
+metadata, statistics, summary, footer) is written with the library's own record classes, so the file layout is
+the library's. Schemas and channels are written in the data section at registration, outside chunks, so a
+crashed file always names its channels.
 """
 
 from __future__ import annotations
@@ -155,12 +156,14 @@ class FastWriter:
         base = self._out.tell()
         parts: list[bytes] = []
         size = 0
+        stats = self._stats
         for channel_id, entries in self._chunk_index.items():  # MessageIndex records, packed as the spec has them
             offsets[channel_id] = base + size
             pairs = entries.tobytes()  # (log time, offset in the chunk) pairs, uint64 little-endian
             parts += (_INDEX_HEAD.pack(_OP_MESSAGE_INDEX, 2 + 4 + len(pairs), channel_id, len(pairs)), pairs)
             size += _INDEX_HEAD.size + len(pairs)
-            self._stats.channel_message_counts[channel_id] += len(entries) // 2
+            stats.channel_message_counts[channel_id] += len(entries) // 2
+            stats.message_count += len(entries) // 2
         index_data = b"".join(parts)
         self._out.write(index_data)
         self._chunk_indexes.append(ChunkIndex(
@@ -168,12 +171,10 @@ class FastWriter:
             chunk_start_offset=chunk_offset, chunk_length=chunk_length, message_index_offsets=offsets,
             message_index_length=len(index_data), compression=chunk.compression,
             compressed_size=len(chunk.data), uncompressed_size=len(raw)))
-        stats = self._stats
         if stats.chunk_count == 0 or chunk.message_start_time < stats.message_start_time:
             stats.message_start_time = chunk.message_start_time
         stats.message_end_time = max(stats.message_end_time, chunk.message_end_time)
         stats.chunk_count += 1
-        stats.message_count += sum(len(r) // 2 for r in self._chunk_index.values())
         self._chunk = bytearray()
         self._chunk_index = {}
         self._chunk_start = self._chunk_end = -1
