@@ -10,8 +10,8 @@
 // Kinds (codec._WIRE_KINDS): 0 unsigned varint (uint32, 64-bit range only for uint64 fields: kind 1), 2 int32,
 // 3 int64 (negative values as ten-byte two's-complement varints, as protobuf writes them), 4 double (fixed64,
 // written when its bits are not all zero: -0.0 and NaN are written, as upb does), 5 bool, 6 string (UTF-8),
-// 7 packed repeated float (a float32 buffer is copied; a float64 buffer or any sequence is cast element by
-// element, the C cast numpy and protobuf both use), 8 repeated string. Scalars equal to their default and empty
+// 7 packed repeated float (a native 1-D float32 buffer is copied; a float64 buffer, or a list or tuple of Python
+// floats, is cast element by element, the C cast numpy and protobuf both use), 8 repeated string. Scalars equal to their default and empty
 // lists are left out, as proto3 does. A value of the wrong type or out of range raises TypeError/ValueError/
 // OverflowError, so codec.py falls back to protobuf's own encoder, which raises its usual error.
 
