@@ -8,7 +8,9 @@ bytes, slower.
 * ``drivelog.ingest._sumostep`` (ingest/_sumostep.cpp): libsumo's simulation step with the GIL released, so the
   recorder's writer thread runs while SUMO computes (recording about 20% slower without it).
 * ``drivelog.ingest._capture`` (ingest/_capture.cpp): one tick's state (every vehicle's columns, the ego's
-  leader, lights, lane and route values) in one call with the GIL released (``drivelog.ingest.sim.capture``).
+  leader, lights, lane and route values) in one call with the GIL released (``drivelog.ingest.sim.capture``),
+  and with the tick rules (leader, light countdown, red crossing, outcome) and the step itself in that call
+  (``drivelog.ingest.sim.tickrules``).
 * ``drivelog.store._chunkwalk`` (store/_chunkwalk.cpp): the indexer's walk of a decompressed MCAP chunk and
   the cutting of its actor columns, two calls per chunk instead of Python per message (``drivelog.store
   .mcap_scan``, ``drivelog.store.actor_columns``).
@@ -23,6 +25,7 @@ setup(ext_modules=[
     Extension("drivelog.ingest._sumostep", sources=["ingest/_sumostep.cpp"], language="c++",
               extra_compile_args=["-O2", "-std=c++17"], optional=True),
     Extension("drivelog.ingest._capture", sources=["ingest/_capture.cpp"], language="c++",
+              depends=["ingest/_capture_results.h", "ingest/_capture_rules.h", "ingest/_capture_turn.h"],
               extra_compile_args=_FLAGS, optional=True),
     Extension("drivelog.store._chunkwalk", sources=["store/_chunkwalk.cpp"], language="c++",
               extra_compile_args=["-O2", "-std=c++17"], optional=True),

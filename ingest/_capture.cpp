@@ -33,6 +33,7 @@
 #include <dlfcn.h>
 
 #include <algorithm>
+#include <cctype>
 #include <cmath>
 #include <exception>
 #include <string>
@@ -91,6 +92,8 @@ using TimeFn = double (*)();
 using CollisionsFn = std::vector<CollisionData> (*)();
 using LinksFn = std::vector<Connection> (*)(Str);
 using IdsOfFn = std::vector<std::string> (*)(Str);
+using StepFn = void (*)(double);
+using SetAccelFn = void (*)(Str, double, double);
 
 #define STR_ARG "ERKNSt7__cxx1112basic_stringIcSt11char_traitsIcESaIcEEE"
 
@@ -113,6 +116,9 @@ struct Api {
     LinksFn next_links, lane_links;
     IdsOfFn internal_foes, lane_vehicles;
     IdListFn lane_ids;
+    // advance(): the ego's acceleration for the tick, and the step itself
+    SetAccelFn set_accel;
+    StepFn sim_step;
 };
 
 Api g_api;
@@ -159,13 +165,43 @@ PyObject* bind(PyObject*, PyObject* arg) {
         && find(h, "_ZN7libsumo4Lane8getLinks" STR_ARG, a.lane_links)
         && find(h, "_ZN7libsumo4Lane15getInternalFoes" STR_ARG, a.internal_foes)
         && find(h, "_ZN7libsumo4Lane21getLastStepVehicleIDs" STR_ARG, a.lane_vehicles)
-        && find(h, "_ZN7libsumo4Lane9getIDListB5cxx11Ev", a.lane_ids);
+        && find(h, "_ZN7libsumo4Lane9getIDListB5cxx11Ev", a.lane_ids)
+        && find(h, "_ZN7libsumo7Vehicle15setAcceleration" STR_ARG "dd", a.set_accel)
+        && find(h, "_ZN7libsumo10Simulation4stepEd", a.sim_step);
     dlclose(h);  // drops only our reference; the module stays loaded by Python
     if (!ok) Py_RETURN_FALSE;
     g_api = a;
     g_bound = true;
     Py_RETURN_TRUE;
 }
+
+// The tick rules' inputs and state (functions in _capture_rules.h).
+struct Rules {  // a session's fixed inputs: SessionConfig's limits and the network's lanes and programs
+    long stall_ticks = 0, idle_ticks = 0, max_steps = 0;
+    double clear_tls_m = 0, clear_leader_m = 0, tick_s = 0;
+    std::unordered_map<std::string, long> lane_counts;  // edge id -> its lane count
+    std::unordered_map<std::string, std::vector<std::pair<double, std::string>>> programs;  // (duration, state)
+};
+
+// Outcome codes, as drivelog.ingest.sim.tickrules.OUTCOMES orders them.
+enum Outcome { kNone = 0, kCollision, kRedLight, kSuccess, kStalled, kTimeout };
+
+// One episode's rule state and the tick's results (kept in the Capture, which is made per episode).
+struct Ruled {
+    // state across ticks (the session's EpisodeState simulation-side fields)
+    long stopped = 0, idle = 0;
+    double last_speed = 0, last_remaining = INFINITY, last_limit = 0, last_gap = INFINITY, last_leader_speed = 0;
+    double last_tls_m = INFINITY;
+    bool has_prev_tls = false;
+    NextTLS prev_tls{};
+    std::string prev_lane;
+    // this tick
+    char tls_char = 0;  // 0: no light ahead
+    double tls_dist = INFINITY, signal_change = INFINITY, remaining = 0, speed = 0;
+    long lane_count = 1;
+    bool red = false, idle_free = false;
+    int outcome = kNone;
+};
 
 constexpr int kRows = 7;  // x y z speed accel angle distance
 
@@ -205,9 +241,14 @@ struct Capture {
     std::vector<std::string> tls_states;
     std::vector<CollisionData> hits;
     bool arrived = false, teleporting = false;
+    // the tick rules (advance/collect), once attach_rules() gave them
+    const Rules* rules = nullptr;
+    PyObject* rules_owner = nullptr;  // the Rules capsule, kept alive while this capture uses it
+    Ruled ruled;
 
     ~Capture() {
         for (PyObject* o : tls_state_objs) Py_XDECREF(o);
+        Py_XDECREF(rules_owner);
     }
 };
 
@@ -391,109 +432,7 @@ void gather(Capture& c) {
     c.teleporting = contains(a.teleporting(), c.ego_id);
 }
 
-PyObject* str(const std::string& s) {
-    return PyUnicode_DecodeUTF8(s.data(), static_cast<Py_ssize_t>(s.size()), "surrogateescape");
-}
-
-PyObject* py_bool(bool b) {
-    PyObject* o = b ? Py_True : Py_False;
-    Py_INCREF(o);
-    return o;
-}
-
-PyObject* none() {
-    Py_INCREF(Py_None);
-    return Py_None;
-}
-
-// The tick's Python objects (see drivelog/ingest/capture.py, CompiledCapture, for the layout).
-PyObject* result(Capture& c) {
-    const size_t m = c.kept.size();
-    PyObject* ids = PyList_New(static_cast<Py_ssize_t>(m));
-    if (ids == nullptr) return nullptr;
-    for (size_t j = 0; j < m; ++j) {
-        PyObject* s = str(c.ids[c.kept[j]]);
-        if (s == nullptr) {
-            Py_DECREF(ids);
-            return nullptr;
-        }
-        PyList_SET_ITEM(ids, static_cast<Py_ssize_t>(j), s);
-    }
-    PyObject* near;
-    if (c.has_ego) {
-        near = PyList_New(static_cast<Py_ssize_t>(c.features.size()));
-        if (near == nullptr) {
-            Py_DECREF(ids);
-            return nullptr;
-        }
-        for (size_t j = 0; j < c.features.size(); ++j)
-            PyList_SET_ITEM(near, static_cast<Py_ssize_t>(j), PyFloat_FromDouble(c.features[j]));
-    } else {
-        near = none();
-    }
-    PyObject* states = PyList_New(static_cast<Py_ssize_t>(c.tls_ids.size()));
-    if (states == nullptr) {
-        Py_DECREF(ids);
-        Py_DECREF(near);
-        return nullptr;
-    }
-    for (size_t i = 0; i < c.tls_ids.size(); ++i) {
-        if (c.tls_state_objs[i] == nullptr || c.tls_state_strs[i] != c.tls_states[i]) {
-            PyObject* s = str(c.tls_states[i]);
-            if (s == nullptr) {
-                Py_DECREF(ids);
-                Py_DECREF(near);
-                Py_DECREF(states);
-                return nullptr;
-            }
-            Py_XDECREF(c.tls_state_objs[i]);
-            c.tls_state_objs[i] = s;
-            c.tls_state_strs[i] = c.tls_states[i];
-        }
-        Py_INCREF(c.tls_state_objs[i]);
-        PyList_SET_ITEM(states, static_cast<Py_ssize_t>(i), c.tls_state_objs[i]);
-    }
-    PyObject* hits = PyList_New(0);
-    for (const CollisionData& h : c.hits) {
-        PyObject* t = Py_BuildValue("(NNN)", str(h.collider), str(h.victim), str(h.type));
-        if (t == nullptr || PyList_Append(hits, t) < 0) {
-            Py_XDECREF(t);
-            Py_DECREF(ids);
-            Py_DECREF(near);
-            Py_DECREF(states);
-            Py_DECREF(hits);
-            return nullptr;
-        }
-        Py_DECREF(t);
-    }
-    PyObject *ego, *leader, *tls, *signal, *foe, *lane, *driving, *distance, *allowed;
-    if (c.has_ego) {
-        ego = Py_BuildValue("(dddddd)", c.ego_state[0], c.ego_state[1], c.ego_state[2], c.ego_state[3], c.ego_state[4],
-                            c.ego_state[5]);
-        leader = c.has_leader ? Py_BuildValue("(Ndd)", str(c.leader_id), c.leader_gap, c.leader_speed) : none();
-        if (c.has_tls) {
-            tls = Py_BuildValue("(NidN)", str(c.tls.id), c.tls.tlIndex, c.tls.dist,
-                                PyUnicode_FromStringAndSize(&c.tls.state, 1));
-            signal = Py_BuildValue("(did)", c.next_switch, c.phase, c.now);
-        } else {
-            tls = none();
-            signal = none();
-        }
-        foe = c.has_foe ? Py_BuildValue("(ddNdd)", c.foe_ego_dist, c.foe_time, py_bool(c.foe_yield),
-                                           c.foe_ego_exit, c.foe_clear) : none();
-        lane = Py_BuildValue("(NNi)", str(c.lane), str(c.road), c.lane_index);
-        driving = PyFloat_FromDouble(c.driving_distance);
-        distance = PyFloat_FromDouble(c.distance);
-        allowed = PyFloat_FromDouble(c.allowed_speed);
-    } else {
-        ego = none(), leader = none(), tls = none(), signal = none(), foe = none(), lane = none();
-        driving = none(), distance = none(), allowed = none();
-    }
-    // "N" steals each reference; Py_BuildValue fails (and releases them) if any is NULL
-    return Py_BuildValue("(NnNNNNNNNNNNNNNN)", ids, static_cast<Py_ssize_t>(m), near, ego, leader, tls, signal,
-                         foe, lane, driving, distance, allowed, states, hits, py_bool(c.arrived),
-                         py_bool(c.teleporting));
-}
+#include "_capture_results.h"
 
 Capture* get(PyObject* capsule) {
     return static_cast<Capture*>(PyCapsule_GetPointer(capsule, kCapsule));
@@ -550,142 +489,9 @@ PyObject* columns(PyObject*, PyObject* args) {
     Py_RETURN_NONE;
 }
 
-// ------------------------------------------------------------------------------------------- the minor turn
-// drivelog.ingest.sim.turnfoe.TurnFoes.observe, call for call and comparison for comparison: the same libsumo
-// getters in the same order, the same per-network caches (lane lengths, each turn's conflict lanes, which
-// normal lane feeds each internal lane), so the three features are the Python path's bit for bit.
+#include "_capture_rules.h"
 
-struct TurnNet {
-    double lookahead = 60, time_cap = 10;
-    long foes_cap = 3;
-    bool fed = false;
-    std::unordered_map<std::string, std::string> feeder;  // internal lane -> the normal lane whose link enters it
-    std::unordered_map<std::string, std::vector<std::string>> foes;
-    std::unordered_map<std::string, double> lengths;
-};
-
-const char kTurnCapsule[] = "drivelog.ingest._capture.TurnNet";
-
-void destroy_turn(PyObject* capsule) {
-    delete static_cast<TurnNet*>(PyCapsule_GetPointer(capsule, kTurnCapsule));
-}
-
-PyObject* turn_new(PyObject*, PyObject* args) {
-    auto* net = new TurnNet();
-    if (!PyArg_ParseTuple(args, "ddl", &net->lookahead, &net->time_cap, &net->foes_cap)) {
-        delete net;
-        return nullptr;
-    }
-    PyObject* capsule = PyCapsule_New(net, kTurnCapsule, destroy_turn);
-    if (capsule == nullptr) delete net;
-    return capsule;
-}
-
-double lane_length(TurnNet& net, const std::string& lane) {
-    auto it = net.lengths.find(lane);
-    if (it != net.lengths.end()) return it->second;
-    return net.lengths[lane] = g_api.lane_length(lane);
-}
-
-const std::vector<std::string>& conflicts(TurnNet& net, const std::string& via) {
-    auto it = net.foes.find(via);
-    if (it != net.foes.end()) return it->second;
-    std::vector<std::string> chain{via};
-    std::string next = via;
-    while (true) {
-        std::string after;
-        for (const Connection& link : g_api.lane_links(next)) {
-            if (!link.approachedInternal.empty()) {
-                after = link.approachedInternal;
-                break;
-            }
-        }
-        if (after.empty() || contains(chain, after)) break;
-        next = after;
-        chain.push_back(next);
-    }
-    std::vector<std::string> found;
-    for (const std::string& c : chain)
-        for (std::string& f : g_api.internal_foes(c))
-            if (!contains(chain, f) && !contains(found, f)) found.push_back(std::move(f));
-    std::sort(found.begin(), found.end());
-    return net.foes[via] = std::move(found);
-}
-
-void feed(TurnNet& net) {
-    if (net.fed) return;
-    for (const std::string& lane : g_api.lane_ids()) {
-        if (!lane.empty() && lane[0] == ':') continue;
-        for (const Connection& link : g_api.lane_links(lane))
-            if (!link.approachedInternal.empty()) net.feeder[link.approachedInternal] = lane;
-    }
-    net.fed = true;
-}
-
-// (turn_foe_time, turn_foes, turn_distance); has_turn false: TurnFoes' NO_TURN.
-bool observe_turn(TurnNet& net, const std::string& ego, const std::string& lane_id, double out[3]) {
-    const Api& a = g_api;
-    const double left = lane_length(net, lane_id) - a.lane_position(ego);
-    if (left > net.lookahead) return false;
-    std::string via;
-    double wait;
-    if (!lane_id.empty() && lane_id[0] == ':') {
-        std::vector<Connection> exits = a.lane_links(lane_id);
-        if (exits.empty() || exits[0].hasPrio) return false;
-        via = lane_id, wait = left;
-    } else {
-        std::vector<Connection> links = a.next_links(ego);
-        if (links.empty() || links[0].hasPrio || links[0].approachedInternal.empty()) return false;
-        via = links[0].approachedInternal;
-        wait = left + lane_length(net, via);
-    }
-    double soonest = net.time_cap;
-    long count = 0;
-    feed(net);
-    for (const std::string& foe_lane : conflicts(net, via)) {
-        const size_t inside = a.lane_vehicles(foe_lane).size();
-        if (inside) soonest = 0.0, count += long(inside);
-        auto source = net.feeder.find(foe_lane);
-        if (source == net.feeder.end()) continue;
-        bool red = false;
-        for (const Connection& link : a.lane_links(source->second))
-            if (link.approachedInternal == foe_lane && (link.state == "r" || link.state == "R")) red = true;
-        if (red) continue;
-        const double length = lane_length(net, source->second);
-        for (const std::string& vid : a.lane_vehicles(source->second)) {
-            const double d = length - a.lane_position(vid);
-            const double s = a.speed(vid);
-            const double time_s = d / (s < 0.5 ? 0.5 : s);  // Python's max(s, 0.5), NaN included
-            if (d <= net.lookahead && time_s < net.time_cap) {
-                if (time_s < soonest) soonest = time_s;
-                count += 1;
-            }
-        }
-    }
-    const double w = 0.0 > wait ? 0.0 : wait;  // min(max(wait, 0.0), lookahead) as Python compares
-    out[0] = soonest / net.time_cap;
-    out[1] = double(count < net.foes_cap ? count : net.foes_cap) / double(net.foes_cap);
-    out[2] = (net.lookahead < w ? net.lookahead : w) / net.lookahead;
-    return true;
-}
-
-PyObject* turn(PyObject*, PyObject* args) {
-    PyObject* capsule;
-    const char *ego, *lane;
-    if (!PyArg_ParseTuple(args, "Oss", &capsule, &ego, &lane)) return nullptr;
-    if (!g_bound) {
-        PyErr_SetString(PyExc_RuntimeError, "_capture.bind() has not found libsumo");
-        return nullptr;
-    }
-    auto* net = static_cast<TurnNet*>(PyCapsule_GetPointer(capsule, kTurnCapsule));
-    if (net == nullptr) return nullptr;
-    std::string ego_id(ego), lane_id(lane);
-    double out[3] = {0, 0, 0};
-    bool found = false;
-    if (!released([&] { found = observe_turn(*net, ego_id, lane_id, out); })) return nullptr;
-    if (!found) Py_RETURN_NONE;
-    return Py_BuildValue("(ddd)", out[0], out[1], out[2]);
-}
+#include "_capture_turn.h"
 
 PyMethodDef methods[] = {
     {"bind", bind, METH_O, "bind(path) -> bool: find the libsumo getters in the loaded _libsumo at path."},
@@ -694,6 +500,14 @@ PyMethodDef methods[] = {
      "tls_ids) -> capsule: an episode's capture (radius NaN: every vehicle)."},
     {"tick", tick, METH_O, "tick(capture) -> tuple: gather this tick's state with the GIL released."},
     {"columns", columns, METH_VARARGS, "columns(capture, out): copy the last tick's (7, m) float32 columns."},
+    {"rules_new", rules_new, METH_VARARGS,
+     "rules_new(stall_ticks, idle_ticks, max_steps, clear_tls_m, clear_leader_m, tick_s, lane_counts, programs) "
+     "-> capsule: a session's tick rules."},
+    {"attach_rules", attach_rules, METH_VARARGS, "attach_rules(capture, rules): the rules advance/collect apply."},
+    {"advance", advance, METH_VARARGS,
+     "advance(capture, step, accel) -> tuple: set the ego's acceleration (NaN: none), step SUMO, gather, apply "
+     "the rules."},
+    {"collect", collect, METH_VARARGS, "collect(capture, step, arrived) -> tuple: gather, apply the rules."},
     {"turn_new", turn_new, METH_VARARGS,
      "turn_new(lookahead_m, time_cap_s, foes_cap) -> capsule: one network's minor-turn caches."},
     {"turn", turn, METH_VARARGS,

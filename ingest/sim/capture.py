@@ -107,7 +107,7 @@ class CompiledCapture:
     def __init__(self, module: Any, spec: CaptureSpec) -> None:
         radius = math.nan if spec.radius_m is None else float(spec.radius_m)
         self._m = module
-        self._h = module.new(spec.ego_id, spec.to_edge, float(spec.to_pos_m), float(spec.leader_lookahead_m),
+        self._h = self.handle = module.new(spec.ego_id, spec.to_edge, float(spec.to_pos_m), float(spec.leader_lookahead_m),
                              float(spec.foe_lookahead_m), radius, int(spec.nearest), float(spec.near_scale_m),
                              float(spec.rel_speed_scale_mps), list(spec.tls_ids))
 

@@ -31,7 +31,6 @@ from drivelog.ingest.sim.session_types import (
     SessionConfig,
     Tick,
     assisted,
-    signal_change_s,
     sumo_args,
 )
 from drivelog.ingest.sim.shaping import (
@@ -45,6 +44,7 @@ from drivelog.ingest.sim.shaping import (
 )
 from drivelog.ingest.sim.shaping import observe as observe_tick
 from drivelog.ingest.sim.sumo import CaptureSpec, SumoSim
+from drivelog.ingest.sim.tickrules import OUTCOMES, RuleConfig
 from drivelog.ingest.sim.turnfoe import NO_TURN
 from drivelog.store import metrics
 from drivelog.store.channels import TICK_NS, TICK_S
@@ -65,9 +65,8 @@ class Session:
         self._tmp = tempfile.TemporaryDirectory(prefix="drivelog-session-")
         self._tick = 0  # run-wide tick counter: sim_time_ns = tick * TICK_NS, never goes back
         self._ep: EpisodeState | None = None
-        self._tls_index: dict[str, int] = {}
         self._route_cache: dict[tuple[str, str], float] = {}
-        self._tls_programs: dict[str, list[tuple[float, str]]] = {}  # the network's fixed programs
+        self._rules: RuleConfig | None = None  # the tick rules' inputs, once the network is loaded
         self._turns = self._sim.turn_foes()
 
     def _route_lengths(self, a: str, b: str) -> float:
@@ -157,13 +156,13 @@ class Session:
             t.vehicle.setSpeedMode(EGO_ID, SPEED_MODE_ASSISTED if ep.assisted else SPEED_MODE_CONTROLLED)
             t.vehicle.setLaneChangeMode(EGO_ID, LANE_CHANGE_MODE_CONTROLLED)
         ep.tls_ids = self._sim.tls_ids()
-        self._tls_index = {tls: i for i, tls in enumerate(ep.tls_ids)}
         xy = np.array([self.roadnet.tls_position(i) for i in ep.tls_ids], dtype=np.float32).reshape(-1, 2)
         ep.tls_x, ep.tls_y = xy[:, 0].copy(), xy[:, 1].copy()  # contiguous: encoded every tick
         to = self.roadnet.edges[plan.ego_to]
-        ep.capture = self._sim.capture(CaptureSpec(
+        ep.ticks = self._sim.ticks(CaptureSpec(
             ego_id=EGO_ID, to_edge=to.id, to_pos_m=to.length_m, leader_lookahead_m=metrics.LEADER_LOOKAHEAD_M,
-            foe_lookahead_m=FOE_LOOKAHEAD_M, radius_m=self.config.actor_radius_m, tls_ids=tuple(ep.tls_ids)))
+            foe_lookahead_m=FOE_LOOKAHEAD_M, radius_m=self.config.actor_radius_m, tls_ids=tuple(ep.tls_ids)),
+            self._rule_config(ep.tls_ids))
         ep.route_total_m = self._remaining_m()
         ep.prev_distance_m = float(t.vehicle.getDistance(EGO_ID))
         start = Event(episode, 0, self.sim_time_ns, "episode_start", detail_json=json.dumps({
@@ -171,7 +170,7 @@ class Session:
             "assisted": ep.assisted,
             "route_length_m": round(ep.route_total_m, 3), "sumo_args": self.episode_args(episode),
         }, sort_keys=True))
-        return self._collect([start], arrived=False)
+        return self._collect([start], first=True)
 
     def step_raw(self, action: int | None, *, observe: bool = True) -> RawTick:
         """:meth:`step` without :meth:`assemble`: the raw tick is complete, and whether it ends the episode
@@ -179,12 +178,10 @@ class Session:
         ep = self._ep
         if ep is None or ep.over:
             raise SimulationError("step() called without a running episode; call begin_episode() first")
-        if action is not None:
-            self._apply(action)
-        self._sim.step()
+        accel = None if action is None else self._apply(action)
         self._tick += 1
         ep.step += 1
-        return self._collect([], arrived=None, observe=observe)
+        return self._collect([], observe=observe, accel=accel)
 
     @property
     def decision_due(self) -> bool:
@@ -192,10 +189,10 @@ class Session:
         assert self._ep is not None
         return self.config.is_decision(self._ep.step)
 
-    def _apply(self, action: int) -> None:
-        """Apply ``action`` for one tick: its acceleration (fixed, a skill's IDM, or the controller towards a
-        target speed) from this tick's state. The same action is applied on every tick of its interval; a lane
-        change (``accel`` set) is asked for only on the decision tick."""
+    def _apply(self, action: int) -> float:
+        """Apply ``action`` for one tick; returns its acceleration (fixed, a skill's IDM, or the controller towards
+        a target speed, from this tick's state), which the step sets. The same action is applied on every tick of
+        its interval; a lane change (``accel`` set) is asked for only on the decision tick."""
         actions = ACTION_SETS[self.config.action_set]
         if not 0 <= action < len(actions):
             raise ConfigError(f"action {action} out of range 0..{len(actions) - 1}")
@@ -211,13 +208,13 @@ class Session:
             accel = speed_control(spec.target_speed * ep.last_limit, ep.last_speed, TICK_S)
             if spec.follows_leader and math.isfinite(ep.last_leader[0]):
                 accel = min(accel, idm_accel(ep.last_speed, ep.last_limit, *ep.last_leader))
-        v.setAcceleration(EGO_ID, max(accel, -MAX_BRAKE), TICK_S)
         if spec.lane_change and decision:
             lane_id = v.getLaneID(EGO_ID)
             edge = self.roadnet.edges.get(v.getRoadID(EGO_ID))
             target = v.getLaneIndex(EGO_ID) + spec.lane_change
             if edge is not None and not lane_id.startswith(":") and 0 <= target < len(edge.lanes):
                 v.changeLane(EGO_ID, target, 1.0)
+        return max(accel, -MAX_BRAKE)
 
     def _remaining_m(self) -> float:
         assert self._ep is not None
@@ -225,94 +222,38 @@ class Session:
         d = float(self._sim.t.vehicle.getDrivingDistance(EGO_ID, to.id, to.length_m))
         return d if d >= 0 else math.inf
 
-    def _collect(self, events: list[Event], *, arrived: bool | None, observe: bool = True) -> RawTick:
-        """The raw tick from this tick's capture; ``arrived`` None: as SUMO reports it."""
+    def _rule_config(self, tls_ids: list[str]) -> RuleConfig:
+        """The tick rules' inputs: the session's limits, every edge's lane count, every light's fixed program
+        (read once per session: the network does not change)."""
+        if self._rules is None:
+            programs = {}
+            for tls in tls_ids:
+                logics = self._sim.t.trafficlight.getAllProgramLogics(tls)
+                programs[tls] = [(float(p.duration), p.state) for p in logics[0].phases] if logics else []
+            c = self.config
+            self._rules = RuleConfig(
+                stall_ticks=c.stall_ticks, idle_ticks=c.idle_ticks, max_steps=c.max_steps,
+                clear_tls_m=IDLE_CLEAR_TLS_M, clear_leader_m=IDLE_CLEAR_LEADER_M, tick_s=TICK_S,
+                lane_counts={eid: len(e.lanes) for eid, e in self.roadnet.edges.items()}, programs=programs)
+        return self._rules
+
+    def _collect(self, events: list[Event], *, first: bool = False, observe: bool = True,
+                 accel: float | None = None) -> RawTick:
+        """The raw tick: on ``first`` the episode's first (no step, the ego has not arrived), else the ego's
+        ``accel`` set for one tick (None: SUMO drives), one simulation step and the tick after it, through the
+        episode's ticks (:mod:`.tickrules`)."""
         ep = self._ep
-        assert ep is not None and ep.capture is not None
-        state = ep.capture()
-        arrived = state.arrived if arrived is None else arrived
-        leader, next_tls, lane = ("", math.inf, 0.0), ("", math.inf), ("", 0, 1)
-        distance, speed_limit, red = 0.0, 0.0, False
-        signal_change, foe, turn = math.inf, NO_FOE, NO_TURN
-        if state.ego is None:  # the ego left between ticks: its last state stands (see _vanished)
-            speed, remaining = ep.last_speed, 0.0 if arrived else ep.last_remaining_m
-        else:
-            if state.leader is not None:
-                leader = state.leader
-            tls_ahead = state.next_tls
-            if tls_ahead is not None:
-                assert state.signal is not None
-                next_tls = (tls_ahead[3], tls_ahead[2])
-                signal_change = self._signal_change_s(tls_ahead[0], tls_ahead[1], tls_ahead[3], *state.signal)
-            if state.foe is not None:
-                foe = state.foe
-            assert state.lane is not None and state.driving_distance_m is not None
-            lane_id, road_id, lane_index = state.lane
-            edge = self.roadnet.edges.get(road_id)
-            lane = (lane_id, lane_index, len(edge.lanes) if edge else 1)
-            remaining = state.driving_distance_m if state.driving_distance_m >= 0 else math.inf
-            assert state.distance_m is not None and state.allowed_speed_mps is not None
-            distance, speed_limit, speed = state.distance_m, state.allowed_speed_mps, state.ego[3]
-            red = self._crossed_red(lane_id, tls_ahead, state.tls_states)
-        stopped = speed < 0.1
-        waiting = (next_tls[0] in ("r", "R", "y", "Y") and next_tls[1] < IDLE_CLEAR_TLS_M) or \
-            leader[1] < IDLE_CLEAR_LEADER_M
-        idle_free = stopped and not waiting and state.ego is not None
-        ep.stopped_ticks = ep.stopped_ticks + 1 if stopped else 0
-        ep.idle_ticks = 0 if not stopped else ep.idle_ticks + int(idle_free)
-        ep.last_speed, ep.last_remaining_m = speed, remaining
-        if speed_limit > 0:
-            ep.last_limit = speed_limit
-        ep.last_leader, ep.last_tls_m = (leader[1], leader[2]), next_tls[1]
-        outcome = self._outcome(bool(state.hits), red, arrived or remaining <= max(3.0, 2 * speed * TICK_S),
-                                state.ego is None, state.teleporting)
+        assert ep is not None and ep.ticks is not None
+        r, actors = ep.ticks.first(ep.step) if first else ep.ticks.advance(ep.step, accel)
+        ep.last_speed, ep.last_limit, ep.last_leader, ep.last_tls_m = r[17]
+        outcome = OUTCOMES[r[13]]
         ep.over = outcome is not None
-        if state.ego is not None and (observe or ep.over):  # the turn's foes only for an observation
-            turn = self._turns(EGO_ID, lane[0])
-        return RawTick(ep, ep.step, self.sim_time_ns, events, state.ego, state.actor_ids, state.actors,
-                       state.near, leader, next_tls, lane, remaining, distance, speed_limit, state.tls_states,
-                       state.hits, red, outcome, idle_free, signal_change, foe, turn)
-
-    def _signal_change_s(self, tls_id: str, link: int, state: str, next_switch_s: float, phase: int,
-                         now_s: float) -> float:
-        """:func:`~drivelog.ingest.sim.session_types.signal_change_s` over ``tls_id``'s fixed program (read once)."""
-        phases = self._tls_programs.get(tls_id)
-        if phases is None:
-            logics = self._sim.t.trafficlight.getAllProgramLogics(tls_id)
-            phases = self._tls_programs[tls_id] = [(float(p.duration), p.state) for p in logics[0].phases] \
-                if logics else []
-        return signal_change_s(phases, link, state, next_switch_s - now_s, phase)
-
-    def _crossed_red(self, lane_id: str, next_tls: tuple[str, int, float, str] | None,
-                     tls_states: list[str]) -> bool:
-        """True on the tick the ego enters a junction (normal lane -> internal lane) through a link whose light
-        was red on the tick before and is red now."""
-        ep = self._ep
-        assert ep is not None
-        prev, prev_lane = ep.prev_tls, ep.prev_lane
-        ep.prev_tls, ep.prev_lane = next_tls, lane_id
-        if prev is None or prev_lane.startswith(":") or not lane_id.startswith(":") or prev[2] > 20.0:
-            return False
-        i = self._tls_index.get(prev[0])
-        state = tls_states[i] if i is not None else self._sim.t.trafficlight.getRedYellowGreenState(prev[0])
-        return prev[3] in "rR" and prev[1] < len(state) and state[prev[1]] in "rR"
-
-    def _outcome(self, collision: bool, red_light: bool, reached: bool, vanished: bool,
-                 teleporting: bool) -> str | None:
-        ep = self._ep
-        assert ep is not None
-        if collision:
-            return Outcome.COLLISION
-        if red_light:
-            return Outcome.RED_LIGHT
-        if reached:
-            return Outcome.SUCCESS
-        if vanished or ep.stopped_ticks >= self.config.stall_ticks or ep.idle_ticks >= self.config.idle_ticks \
-                or teleporting:
-            return Outcome.STALLED
-        if ep.step >= self.config.max_steps - 1:
-            return Outcome.TIMEOUT
-        return None
+        turn = NO_TURN
+        if r[3] is not None and (observe or ep.over):  # the turn's foes only for an observation
+            turn = self._turns(EGO_ID, r[6][0])
+        return RawTick(ep, ep.step, self.sim_time_ns, events, r[3], r[0], actors, r[2], r[4], r[5], r[6], r[7],
+                       r[8], r[9], r[10], r[11], r[12], outcome, r[14], r[15], NO_FOE if r[16] is None else r[16],
+                       turn)
 
     # The record side: no libsumo calls, so it may run on another thread (one at a time, in tick order).
 
@@ -365,16 +306,14 @@ class Session:
         if raw.step == 0 and outcome is None:
             ego.reward = 0.0
         else:
-            terms = self.config.reward.terms(
+            terms = self.config.reward.term_values(
                 progress_m=progress_m, jerk_mps3=ego.jerk_mps3, ttc_s=ego.ttc_s, speed_mps=ego.speed_mps,
                 speed_limit_mps=ego.speed_limit_mps, emergency_brake=ego.emergency_brake, outcome=outcome,
                 idle_free=raw.idle_free,
                 red_ahead_m=red_ahead_m(ego.tls_state, ego.tls_distance_m, ego.speed_mps, raw.signal_change_s,
                                         yellow=self.config.reward.red_approach_yellow))
-            ego.reward = sum(terms.values())
-            if not ep.term_names:
-                ep.term_names = tuple(terms)
-            ep.term_rows.append(tuple(terms.values()))
+            ego.reward = sum(terms)
+            ep.term_rows.append(terms)
         ego.terminated = outcome not in (None, Outcome.TIMEOUT)
         ego.truncated = outcome == Outcome.TIMEOUT
         ep.prev_accel, ep.prev_distance_m = ego.accel_mps2, ego.distance_m

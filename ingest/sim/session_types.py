@@ -10,15 +10,15 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from drivelog.errors import ConfigError
 from drivelog.ingest.sim.scenarios import EpisodePlan
-from drivelog.ingest.sim.shaping import ACTION_SETS, NO_FOE, Foe, RewardConfig
-from drivelog.ingest.sim.sumo import Collision, TickState
+from drivelog.ingest.sim.shaping import ACTION_SETS, NO_FOE, REWARD_TERMS, Foe, RewardConfig
+from drivelog.ingest.sim.sumo import Collision
+from drivelog.ingest.sim.tickrules import CompiledTicks, PythonTicks
 from drivelog.ingest.sim.turnfoe import NO_TURN
 from drivelog.store import metrics
 from drivelog.store.channels import TICK_S
@@ -119,27 +119,23 @@ class EpisodeState:
     # simulation side
     step: int = 0
     over: bool = False
-    stopped_ticks: int = 0
-    idle_ticks: int = 0
     last_limit: float = 0.0
     last_leader: tuple[float, float] = (math.inf, 0.0)
     last_tls_m: float = math.inf
-    prev_tls: tuple[str, int, float, str] | None = None
-    prev_lane: str = ""
     last_speed: float = 0.0
-    last_remaining_m: float = math.inf
+    """``last_*``: the last tick's values the next action is computed from (``tickrules`` ``drive``)."""
     tls_ids: list[str] = field(default_factory=list)
     tls_x: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.float32))
     tls_y: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.float32))
-    capture: Callable[[], TickState] | None = None
-    """This episode's state capture (``SumoSim.capture``)."""
+    ticks: CompiledTicks | PythonTicks | None = None
+    """This episode's ticks (``SumoSim.ticks``: step, state capture and the tick rules)."""
     # record side
     prev_accel: float | None = None
     prev_distance_m: float = 0.0
     last: Tick | None = None
-    term_names: tuple[str, ...] = ()
+    term_names: tuple[str, ...] = REWARD_TERMS
     term_rows: list[tuple[float, ...]] = field(default_factory=list)
-    """Each rewarded tick's reward terms (``RewardConfig.terms``, in ``term_names`` order); summed at the end."""
+    """Each rewarded tick's reward terms (``RewardConfig.term_values``, in ``term_names`` order); summed at the end."""
     series: list[tuple[float, ...]] = field(default_factory=list)
     """Per tick: the :data:`SERIES` values, for the episode's metrics."""
 
@@ -220,24 +216,6 @@ def sumo_args(net: str, routes: str, seed: int, car_follow_model: str | None = N
             "--collision.action", "warn", "--collision.check-junctions", "true", "--collision.mingap-factor", "0",
             "--time-to-teleport", "30", "--no-step-log", "true", "--no-warnings", "true",
             "--ignore-route-errors", "true", "--begin", "0"]
-
-
-def signal_change_s(phases: list[tuple[float, str]], link: int, state: str, phase_left_s: float,
-                    phase: int) -> float:
-    """Seconds until link ``link`` of a fixed signal program (``phases``: duration, state string), now showing
-    ``state`` in phase ``phase`` with ``phase_left_s`` of it left, changes colour: the rest of the current phase
-    and the following phases' durations in which it keeps its colour (at most 60 s)."""
-    left = max(phase_left_s, 0.0)
-    if not phases:
-        return left
-    colour, j = state.lower(), phase
-    for _ in range(len(phases)):
-        j = (j + 1) % len(phases)
-        duration, states = phases[j]
-        if left >= 60.0 or link >= len(states) or states[link].lower() != colour:
-            break
-        left += duration
-    return min(left, 60.0)
 
 
 def assisted(probability: float, seed: int) -> bool:

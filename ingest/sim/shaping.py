@@ -315,21 +315,31 @@ class RewardConfig:
               idle_free: bool = False, red_ahead_m: float = math.inf) -> dict[str, float]:
         """Each term of a tick's reward (:data:`REWARD_TERMS`), so its share of a return can be measured.
         ``red_ahead_m``: distance to the next light when it is red (inf otherwise)."""
+        return dict(zip(REWARD_TERMS, self.term_values(
+            progress_m=progress_m, jerk_mps3=jerk_mps3, ttc_s=ttc_s, speed_mps=speed_mps,
+            speed_limit_mps=speed_limit_mps, emergency_brake=emergency_brake, outcome=outcome, idle_free=idle_free,
+            red_ahead_m=red_ahead_m), strict=True))
+
+    def term_values(self, *, progress_m: float, jerk_mps3: float, ttc_s: float, speed_mps: float,
+                    speed_limit_mps: float, emergency_brake: bool, outcome: str | None,
+                    idle_free: bool = False, red_ahead_m: float = math.inf) -> tuple[float, ...]:
+        """:meth:`terms`' values in :data:`REWARD_TERMS` order (what a session computes every tick)."""
         need = speed_mps * speed_mps / (2.0 * max(red_ahead_m, 0.5)) if math.isfinite(red_ahead_m) else 0.0
         over = min(max(need - self.red_margin_mps2, 0.0), 5.0)
-        terminal: dict[str, float] = {Outcome.SUCCESS: self.success, Outcome.COLLISION: self.collision,
-                    Outcome.RED_LIGHT: self.red_light, Outcome.STALLED: self.stalled}
-        return {
-            "progress": self.progress_per_m * progress_m,
-            "time": self.time_per_tick,
-            "idle": self.idle_per_tick if idle_free else 0.0,
-            "jerk": self.jerk * abs(jerk_mps3),
-            "ttc": self.ttc * (self.ttc_margin_s - ttc_s) if ttc_s < self.ttc_margin_s else 0.0,
-            "red_approach": self.red_approach * over if over > 0 else 0.0,
-            "overspeed": self.overspeed * (speed_mps - speed_limit_mps) if speed_mps > speed_limit_mps > 0 else 0.0,
-            "emergency_brake": self.emergency_brake if emergency_brake else 0.0,
-            "terminal": terminal.get(outcome or "", 0.0),
-        }
+        terminal = (self.success if outcome == Outcome.SUCCESS else self.collision if outcome == Outcome.COLLISION
+                    else self.red_light if outcome == Outcome.RED_LIGHT else self.stalled
+                    if outcome == Outcome.STALLED else 0.0)
+        return (
+            self.progress_per_m * progress_m,
+            self.time_per_tick,
+            self.idle_per_tick if idle_free else 0.0,
+            self.jerk * abs(jerk_mps3),
+            self.ttc * (self.ttc_margin_s - ttc_s) if ttc_s < self.ttc_margin_s else 0.0,
+            self.red_approach * over if over > 0 else 0.0,
+            self.overspeed * (speed_mps - speed_limit_mps) if speed_mps > speed_limit_mps > 0 else 0.0,
+            self.emergency_brake if emergency_brake else 0.0,
+            terminal,
+        )
 
 
 def red_ahead_m(tls_state: str, tls_distance_m: float, speed_mps: float, signal_change_s: float, *,

@@ -21,6 +21,13 @@ from drivelog.ingest.sim.capture import (
     capture_python,
     compiled_module,
 )
+from drivelog.ingest.sim.tickrules import (
+    CompiledTicks,
+    PythonRules,
+    PythonTicks,
+    RuleConfig,
+    compiled_rules,
+)
 from drivelog.ingest.sim.turnfoe import CompiledTurnFoes, TurnFoes
 
 __all__ = ["CaptureSpec", "Collision", "SumoSim", "TickState", "sumo_binary", "sumo_tool", "sumo_version"]
@@ -62,6 +69,7 @@ class SumoSim:
         self._t = libsumo
         self._open = False
         self._step_nogil = _nogil_step(libsumo)
+        self._rules: tuple[RuleConfig, Any] | None = None  # the compiled rules of the last config ticks() got
 
     def __enter__(self) -> SumoSim:
         global _ACTIVE
@@ -135,6 +143,21 @@ class SumoSim:
             with _translated("state capture", compiled=module is not None):
                 return read()
         return run
+
+    def ticks(self, spec: CaptureSpec, rules: RuleConfig) -> CompiledTicks | PythonTicks:
+        """An episode's ticks (``first``/``advance``: the ruled tick, :mod:`.tickrules`) for ``spec`` under
+        ``rules``: one compiled call per tick (step, capture and rules, the GIL released) when
+        :attr:`captures_compiled`, else :meth:`step`, libsumo's Python getters and the Python rules; the same
+        values either way (tests/test_tickrules.py)."""
+        module = _capture_module(self._t)
+        if module is None:
+            t = self._t
+            return PythonTicks(self.step, self.capture(spec), PythonRules(
+                rules, spec.tls_ids, lambda tls: t.trafficlight.getRedYellowGreenState(tls)),
+                lambda accel: t.vehicle.setAcceleration(spec.ego_id, accel, rules.tick_s))
+        if self._rules is None or self._rules[0] is not rules:
+            self._rules = (rules, compiled_rules(module, rules))
+        return CompiledTicks(module, CompiledCapture(module, spec).handle, self._rules[1])
 
     @property
     def captures_compiled(self) -> bool:

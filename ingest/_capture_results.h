@@ -1,0 +1,166 @@
+// The Python objects drivelog.ingest._capture returns for a gathered tick: tick()'s TickState layout
+// (drivelog/ingest/sim/capture.py, CompiledCapture) and advance()/collect()'s ruled tuple
+// (drivelog/ingest/sim/tickrules.py, RULED_FIELDS).
+//
+// Included by _capture.cpp inside its anonymous namespace, after gather(). Every function returns a new
+// reference, or nullptr with a Python error set and nothing leaked.
+
+PyObject* str(const std::string& s) {
+    return PyUnicode_DecodeUTF8(s.data(), static_cast<Py_ssize_t>(s.size()), "surrogateescape");
+}
+
+PyObject* py_bool(bool b) {
+    PyObject* o = b ? Py_True : Py_False;
+    Py_INCREF(o);
+    return o;
+}
+
+PyObject* none() {
+    Py_INCREF(Py_None);
+    return Py_None;
+}
+
+// The kept actors' ids.
+PyObject* ids_list(const Capture& c) {
+    const size_t m = c.kept.size();
+    PyObject* ids = PyList_New(static_cast<Py_ssize_t>(m));
+    if (ids == nullptr) return nullptr;
+    for (size_t j = 0; j < m; ++j) {
+        PyObject* s = str(c.ids[c.kept[j]]);
+        if (s == nullptr) {
+            Py_DECREF(ids);
+            return nullptr;
+        }
+        PyList_SET_ITEM(ids, static_cast<Py_ssize_t>(j), s);
+    }
+    return ids;
+}
+
+// The nearest-actor features (None without an ego).
+PyObject* near_list(const Capture& c) {
+    if (!c.has_ego) return none();
+    PyObject* near = PyList_New(static_cast<Py_ssize_t>(c.features.size()));
+    if (near == nullptr) return nullptr;
+    for (size_t j = 0; j < c.features.size(); ++j) {
+        PyObject* f = PyFloat_FromDouble(c.features[j]);
+        if (f == nullptr) {
+            Py_DECREF(near);
+            return nullptr;
+        }
+        PyList_SET_ITEM(near, static_cast<Py_ssize_t>(j), f);
+    }
+    return near;
+}
+
+// Every light's state string, each reused from the last tick while unchanged.
+PyObject* states_list(Capture& c) {
+    PyObject* states = PyList_New(static_cast<Py_ssize_t>(c.tls_ids.size()));
+    if (states == nullptr) return nullptr;
+    for (size_t i = 0; i < c.tls_ids.size(); ++i) {
+        if (c.tls_state_objs[i] == nullptr || c.tls_state_strs[i] != c.tls_states[i]) {
+            PyObject* s = str(c.tls_states[i]);
+            if (s == nullptr) {
+                Py_DECREF(states);
+                return nullptr;
+            }
+            Py_XDECREF(c.tls_state_objs[i]);
+            c.tls_state_objs[i] = s;
+            c.tls_state_strs[i] = c.tls_states[i];
+        }
+        Py_INCREF(c.tls_state_objs[i]);
+        PyList_SET_ITEM(states, static_cast<Py_ssize_t>(i), c.tls_state_objs[i]);
+    }
+    return states;
+}
+
+// The ego's collisions as (collider, victim, type).
+PyObject* hits_list(const Capture& c) {
+    PyObject* hits = PyList_New(0);
+    if (hits == nullptr) return nullptr;
+    for (const CollisionData& h : c.hits) {
+        PyObject* t = Py_BuildValue("(NNN)", str(h.collider), str(h.victim), str(h.type));
+        if (t == nullptr || PyList_Append(hits, t) < 0) {
+            Py_XDECREF(t);
+            Py_DECREF(hits);
+            return nullptr;
+        }
+        Py_DECREF(t);
+    }
+    return hits;
+}
+
+// The four lists every result starts from; false (and nothing owned) on failure.
+bool lists(Capture& c, PyObject* out[4]) {
+    out[0] = ids_list(c);
+    out[1] = out[0] ? near_list(c) : nullptr;
+    out[2] = out[1] ? states_list(c) : nullptr;
+    out[3] = out[2] ? hits_list(c) : nullptr;
+    if (out[3] != nullptr) return true;
+    for (int i = 0; i < 3; ++i) Py_XDECREF(out[i]);
+    return false;
+}
+
+PyObject* foe_tuple(const Capture& c) {
+    return c.has_foe ? Py_BuildValue("(ddNdd)", c.foe_ego_dist, c.foe_time, py_bool(c.foe_yield), c.foe_ego_exit,
+                                     c.foe_clear)
+                     : none();
+}
+
+// The tick's Python objects (see drivelog/ingest/capture.py, CompiledCapture, for the layout).
+PyObject* result(Capture& c) {
+    PyObject* l[4];
+    if (!lists(c, l)) return nullptr;
+    PyObject *ego, *leader, *tls, *signal, *foe, *lane, *driving, *distance, *allowed;
+    if (c.has_ego) {
+        ego = Py_BuildValue("(dddddd)", c.ego_state[0], c.ego_state[1], c.ego_state[2], c.ego_state[3], c.ego_state[4],
+                            c.ego_state[5]);
+        leader = c.has_leader ? Py_BuildValue("(Ndd)", str(c.leader_id), c.leader_gap, c.leader_speed) : none();
+        if (c.has_tls) {
+            tls = Py_BuildValue("(NidN)", str(c.tls.id), c.tls.tlIndex, c.tls.dist,
+                                PyUnicode_FromStringAndSize(&c.tls.state, 1));
+            signal = Py_BuildValue("(did)", c.next_switch, c.phase, c.now);
+        } else {
+            tls = none();
+            signal = none();
+        }
+        foe = foe_tuple(c);
+        lane = Py_BuildValue("(NNi)", str(c.lane), str(c.road), c.lane_index);
+        driving = PyFloat_FromDouble(c.driving_distance);
+        distance = PyFloat_FromDouble(c.distance);
+        allowed = PyFloat_FromDouble(c.allowed_speed);
+    } else {
+        ego = none(), leader = none(), tls = none(), signal = none(), foe = none(), lane = none();
+        driving = none(), distance = none(), allowed = none();
+    }
+    // "N" steals each reference; Py_BuildValue fails (and releases them) if any is NULL
+    return Py_BuildValue("(NnNNNNNNNNNNNNNN)", l[0], static_cast<Py_ssize_t>(c.kept.size()), l[1], ego, leader,
+                         tls, signal, foe, lane, driving, distance, allowed, l[2], l[3], py_bool(c.arrived),
+                         py_bool(c.teleporting));
+}
+
+// The raw tick after the rules (see drivelog/ingest/sim/tickrules.py, RULED_FIELDS, for the layout).
+PyObject* ruled_result(Capture& c) {
+    const Ruled& e = c.ruled;
+    PyObject* l[4];
+    if (!lists(c, l)) return nullptr;
+    PyObject *ego, *leader, *lane;
+    if (c.has_ego) {
+        ego = Py_BuildValue("(dddddd)", c.ego_state[0], c.ego_state[1], c.ego_state[2], c.ego_state[3], c.ego_state[4],
+                            c.ego_state[5]);
+        leader = c.has_leader ? Py_BuildValue("(Ndd)", str(c.leader_id), c.leader_gap, c.leader_speed)
+                              : Py_BuildValue("(sdd)", "", INFINITY, 0.0);
+        lane = Py_BuildValue("(Nil)", str(c.lane), c.lane_index, e.lane_count);
+    } else {
+        ego = none();
+        leader = Py_BuildValue("(sdd)", "", INFINITY, 0.0);
+        lane = Py_BuildValue("(sil)", "", 0, 1L);
+    }
+    PyObject* tls = c.has_ego && c.has_tls
+        ? Py_BuildValue("(Nd)", PyUnicode_FromStringAndSize(&c.tls.state, 1), c.tls.dist)
+        : Py_BuildValue("(sd)", "", INFINITY);
+    const double distance = c.has_ego ? c.distance : 0.0, limit = c.has_ego ? c.allowed_speed : 0.0;
+    return Py_BuildValue("(NnNNNNNdddNNNiNdN(dd(dd)d))", l[0], static_cast<Py_ssize_t>(c.kept.size()), l[1], ego,
+                         leader, tls, lane, e.remaining, distance, limit, l[2], l[3], py_bool(e.red), e.outcome,
+                         py_bool(e.idle_free), e.signal_change, c.has_ego ? foe_tuple(c) : none(), e.last_speed,
+                         e.last_limit, e.last_gap, e.last_leader_speed, e.last_tls_m);
+}

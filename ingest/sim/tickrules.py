@@ -1,0 +1,214 @@
+"""The simulation side's rules for one tick: from SUMO's captured state, what the session's raw tick says.
+
+From one :class:`~drivelog.ingest.sim.capture.TickState`: the ego's leader, its next light's state and distance
+and that link's countdown over the light's fixed program, the lane with its edge's lane count, the route left,
+whether the ego crossed a red light, the stopped and idle counters, and the episode's outcome. The result is a
+plain tuple (:data:`RULED_FIELDS`), the same from both paths, bit for bit (tests/test_tickrules.py):
+
+* :class:`CompiledTicks`: ``drivelog.ingest._capture`` steps SUMO, gathers the state and applies the rules in
+  one call with the GIL released (ingest/_capture_rules.h);
+* :class:`PythonTicks`: :meth:`SumoSim.step <drivelog.ingest.sim.sumo.SumoSim.step>`, the state capture and
+  :class:`PythonRules` (the reference, and the fallback without the extension).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from drivelog.errors import SimulationError
+from drivelog.ingest.sim.capture import Collision, TickState
+from drivelog.store.metrics import Outcome
+
+OUTCOMES: tuple[str | None, ...] = (None, Outcome.COLLISION, Outcome.RED_LIGHT, Outcome.SUCCESS, Outcome.STALLED,
+                                    Outcome.TIMEOUT)
+"""Outcome by its code in :data:`RULED_FIELDS` ``outcome`` (0: the episode goes on)."""
+
+RULED_FIELDS = ("actor_ids", "actor_count", "near", "ego", "leader", "next_tls", "lane", "remaining_m",
+                "distance_m", "speed_limit_mps", "tls_states", "hits", "red_light", "outcome", "idle_free",
+                "signal_change_s", "foe", "drive")
+"""The ruled tick's tuple, in order. ``leader`` ("" , inf, 0.0 for none), ``next_tls`` (state, distance; "", inf
+for none) and ``lane`` (id, index, lane count; "", 0, 1 without an ego) as :class:`RawTick` holds them;
+``hits``: :class:`Collision` list; ``outcome``: a code into :data:`OUTCOMES`; ``foe``: None for none; ``drive``:
+(speed, speed limit, (leader gap, leader speed), next light's distance), the last known values the next
+tick's action is computed from."""
+NO_LEADER = ("", math.inf, 0.0)
+
+
+def signal_change_s(phases: list[tuple[float, str]], link: int, state: str, phase_left_s: float,
+                    phase: int) -> float:
+    """Seconds until link ``link`` of a fixed signal program (``phases``: duration, state string), now showing
+    ``state`` in phase ``phase`` with ``phase_left_s`` of it left, changes colour: the rest of the current phase
+    and the following phases' durations in which it keeps its colour (at most 60 s)."""
+    left = max(phase_left_s, 0.0)
+    if not phases:
+        return left
+    colour, j = state.lower(), phase
+    for _ in range(len(phases)):
+        j = (j + 1) % len(phases)
+        duration, states = phases[j]
+        if left >= 60.0 or not 0 <= link < len(states) or states[link].lower() != colour:
+            break
+        left += duration
+    return min(left, 60.0)
+
+
+@dataclass(frozen=True, kw_only=True)
+class RuleConfig:
+    """A session's fixed inputs of the rules: its limits, and its network's lanes and signal programs."""
+
+    stall_ticks: int
+    idle_ticks: int
+    max_steps: int
+    clear_tls_m: float
+    """A red or yellow light closer than this (m) means waiting, not idling."""
+    clear_leader_m: float
+    """A leader closer than this (m) means waiting, not idling."""
+    tick_s: float
+    lane_counts: Mapping[str, int]
+    """Edge id -> its lane count (1 for an edge not listed)."""
+    programs: Mapping[str, list[tuple[float, str]]]
+    """Light id -> its fixed program's phases (duration s, state string)."""
+
+
+class PythonRules:
+    """The rules over one episode's ticks (their state: the counters and the last tick's light and lane)."""
+
+    def __init__(self, config: RuleConfig, tls_ids: Sequence[str], tls_state: Callable[[str], str]) -> None:
+        self.config = config
+        self._tls_index = {tls: i for i, tls in enumerate(tls_ids)}
+        self._tls_state = tls_state
+        self.stopped = self.idle = 0
+        self.last_speed, self.last_remaining, self.last_limit = 0.0, math.inf, 0.0
+        self.prev_tls: tuple[str, int, float, str] | None = None
+        self.prev_lane = ""
+
+    def apply(self, s: TickState, step: int, arrived: bool | None = None) -> tuple[Any, ...]:
+        """The ruled tick (:data:`RULED_FIELDS`) of state ``s`` at episode tick ``step``; ``arrived`` None: as
+        SUMO reports it."""
+        c = self.config
+        arrived = s.arrived if arrived is None else arrived
+        leader, next_tls, lane = NO_LEADER, ("", math.inf), ("", 0, 1)
+        distance, speed_limit, red, signal_change = 0.0, 0.0, False, math.inf
+        if s.ego is None:  # the ego left between ticks: its last state stands
+            speed, remaining = self.last_speed, 0.0 if arrived else self.last_remaining
+        else:
+            if s.leader is not None:
+                leader = s.leader
+            if s.next_tls is not None:
+                assert s.signal is not None
+                tls_id, link, tls_m, state = s.next_tls
+                next_tls = (state, tls_m)
+                signal_change = signal_change_s(c.programs.get(tls_id, []), link, state, s.signal[0] - s.signal[2],
+                                                s.signal[1])
+            assert s.lane is not None and s.driving_distance_m is not None
+            lane_id, road_id, lane_index = s.lane
+            lane = (lane_id, lane_index, c.lane_counts.get(road_id, 1))
+            remaining = s.driving_distance_m if s.driving_distance_m >= 0 else math.inf
+            assert s.distance_m is not None and s.allowed_speed_mps is not None
+            distance, speed_limit, speed = s.distance_m, s.allowed_speed_mps, s.ego[3]
+            red = self._crossed_red(lane_id, s.next_tls, s.tls_states)
+        stopped = speed < 0.1
+        waiting = (next_tls[0] in ("r", "R", "y", "Y") and next_tls[1] < c.clear_tls_m) or \
+            leader[1] < c.clear_leader_m
+        idle_free = stopped and not waiting and s.ego is not None
+        self.stopped = self.stopped + 1 if stopped else 0
+        self.idle = 0 if not stopped else self.idle + int(idle_free)
+        self.last_speed, self.last_remaining = speed, remaining
+        if speed_limit > 0:
+            self.last_limit = speed_limit
+        outcome = self._outcome(bool(s.hits), red, arrived or remaining <= max(3.0, 2 * speed * c.tick_s),
+                                s.ego is None, s.teleporting, step)
+        return (s.actor_ids, len(s.actor_ids), s.near, s.ego, leader, next_tls, lane, remaining, distance,
+                speed_limit, s.tls_states, s.hits, red, outcome, idle_free, signal_change, s.foe,
+                (speed, self.last_limit, (leader[1], leader[2]), next_tls[1]))
+
+    def _crossed_red(self, lane_id: str, next_tls: tuple[str, int, float, str] | None,
+                     tls_states: list[str]) -> bool:
+        """True on the tick the ego enters a junction (normal lane -> internal lane) through a link whose light
+        was red on the tick before and is red now."""
+        prev, prev_lane = self.prev_tls, self.prev_lane
+        self.prev_tls, self.prev_lane = next_tls, lane_id
+        if prev is None or prev_lane.startswith(":") or not lane_id.startswith(":") or prev[2] > 20.0:
+            return False
+        i = self._tls_index.get(prev[0])
+        state = tls_states[i] if i is not None else self._tls_state(prev[0])
+        return prev[3] in "rR" and 0 <= prev[1] < len(state) and state[prev[1]] in "rR"
+
+    def _outcome(self, collision: bool, red_light: bool, reached: bool, vanished: bool, teleporting: bool,
+                 step: int) -> int:
+        c = self.config
+        if collision:
+            return 1
+        if red_light:
+            return 2
+        if reached:
+            return 3
+        if vanished or self.stopped >= c.stall_ticks or self.idle >= c.idle_ticks or teleporting:
+            return 4
+        if step >= c.max_steps - 1:
+            return 5
+        return 0
+
+
+class PythonTicks:
+    """An episode's ticks through ``step`` and ``capture`` (libsumo's Python getters, or the compiled capture
+    in tests) and :class:`PythonRules`."""
+
+    def __init__(self, step: Callable[[], None], capture: Callable[[], TickState], rules: PythonRules,
+                 set_accel: Callable[[float], None]) -> None:
+        self._step, self._capture, self.rules, self._set_accel = step, capture, rules, set_accel
+
+    def first(self, step: int) -> tuple[tuple[Any, ...], np.ndarray]:
+        """The episode's first tick (no simulation step; the ego has not arrived): ruled tuple, actor columns."""
+        s = self._capture()
+        return self.rules.apply(s, step, False), s.actors
+
+    def advance(self, step: int, accel: float | None = None) -> tuple[tuple[Any, ...], np.ndarray]:
+        """The ego's acceleration for the coming tick (None: SUMO's), one simulation step, then tick ``step``'s
+        ruled tuple and actor columns."""
+        if accel is not None:
+            self._set_accel(accel)
+        self._step()
+        s = self._capture()
+        return self.rules.apply(s, step), s.actors
+
+
+class CompiledTicks:
+    """The same through ``drivelog.ingest._capture`` (``module``): one call per tick, the GIL released."""
+
+    def __init__(self, module: Any, handle: Any, rules: Any) -> None:
+        self._m, self._h = module, handle
+        module.attach_rules(handle, rules)
+
+    def first(self, step: int) -> tuple[tuple[Any, ...], np.ndarray]:
+        try:
+            r = self._m.collect(self._h, step, 0)
+        except RuntimeError as exc:  # a libsumo getter's C++ exception
+            raise SimulationError(f"SUMO state capture failed: {exc}") from exc
+        return self._out(r)
+
+    def advance(self, step: int, accel: float | None = None) -> tuple[tuple[Any, ...], np.ndarray]:
+        try:
+            r = self._m.advance(self._h, step, math.nan if accel is None else accel)
+        except RuntimeError as exc:  # libsumo's step or a getter raised in C++
+            raise SimulationError(f"SUMO simulationStep failed: {exc}") from exc
+        return self._out(r)
+
+    def _out(self, r: tuple[Any, ...]) -> tuple[tuple[Any, ...], np.ndarray]:
+        actors = np.empty((7, r[1]), dtype=np.float32)
+        self._m.columns(self._h, actors)
+        if r[11]:
+            r = (*r[:11], [Collision(*h) for h in r[11]], *r[12:])
+        return r, actors
+
+
+def compiled_rules(module: Any, config: RuleConfig) -> Any:
+    """``config`` as the extension's rules capsule (made once per session; every episode's capture uses it)."""
+    return module.rules_new(config.stall_ticks, config.idle_ticks, config.max_steps, config.clear_tls_m,
+                            config.clear_leader_m, config.tick_s, dict(config.lane_counts),
+                            {k: [(float(d), s) for d, s in v] for k, v in config.programs.items()})

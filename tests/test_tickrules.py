@@ -1,0 +1,104 @@
+"""The compiled tick rules (ingest/_capture_rules.h) against their Python twin, on every tick of real episodes.
+
+The session's raw ticks come from the compiled path (step, capture and rules in one call); on the same
+simulation, each tick's state read through libsumo's Python getters goes through ``PythonRules``; the ruled
+values and the state the next action is computed from must be equal bit for bit. Whole recordings through the
+Python fallback are compared byte for byte in tests/test_capture.py.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from drivelog.errors import SimulationError
+from drivelog.ingest.sim import capture
+from drivelog.ingest.sim.scenarios import get_scenario
+from drivelog.ingest.sim.session import RawTick, Session, SessionConfig
+from drivelog.ingest.sim.shaping import NO_FOE
+from drivelog.ingest.sim.tickrules import OUTCOMES, CompiledTicks, PythonRules, signal_change_s
+
+from .support import SHARED_NETWORKS
+from .test_capture import same, spec_of
+
+
+def ruled_of(raw: RawTick) -> tuple[object, ...]:
+    """The RawTick's fields that the rules produce, in RULED_FIELDS order (foe None for none, drive last)."""
+    ep = raw.ep
+    return (raw.actor_ids, len(raw.actor_ids), raw.near, raw.ego_state, raw.leader, raw.next_tls, raw.lane,
+            raw.remaining_m, raw.distance_m, raw.speed_limit_mps, raw.tls_states, raw.hits, raw.red_light,
+            OUTCOMES.index(raw.outcome), raw.idle_free, raw.signal_change_s, None if raw.foe == NO_FOE else raw.foe,
+            (ep.last_speed, ep.last_limit, ep.last_leader, ep.last_tls_m))
+
+
+@pytest.mark.parametrize(("scenario", "action_set", "controlled", "seed", "assist"), [
+    ("urban", "skills", True, 3, 0.0), ("urban", "accel", True, 5, 0.0), ("urban", "skills", False, 8, 0.0),
+    ("suburban", "speed", True, 2, 0.0), ("urban", "skills", True, 11, 1.0)])
+def test_compiled_and_python_rules_agree_on_every_tick(scenario: str, action_set: str, controlled: bool, seed: int,
+                                                      assist: float) -> None:
+    sc = get_scenario(scenario)
+    config = SessionConfig(max_steps=500, action_set=action_set, assist=assist, idle_ticks=60, stall_ticks=120)
+    rng = np.random.default_rng(seed)
+    seen = {"tls": 0, "countdown": 0, "leader": 0, "stopped": 0, "idle_free": 0, "foe": 0}
+    outcomes = set()
+    with Session(sc, sc.network(SHARED_NETWORKS), config) as session:
+        for episode in range(2):
+            raw = session.begin_episode_raw(episode, seed + 100 * episode, controlled=controlled)
+            ep = raw.ep
+            assert isinstance(ep.ticks, CompiledTicks), "drivelog.ingest._capture was not built"
+            spec, t = spec_of(session), session._sim.t
+            rules = PythonRules(session._rule_config(ep.tls_ids), spec.tls_ids, t.trafficlight.getRedYellowGreenState)
+            arrived: bool | None = False
+            while True:
+                state = capture.capture_python(t, spec)
+                same(rules.apply(state, raw.step, arrived), ruled_of(raw), f"episode {episode} tick {raw.step}")
+                seen["tls"] += raw.next_tls[0] != ""
+                seen["countdown"] += 0 < raw.signal_change_s < 60
+                seen["leader"] += raw.leader[0] != ""
+                seen["stopped"] += raw.ego_state is not None and raw.ego_state[3] < 0.1
+                seen["idle_free"] += raw.idle_free
+                seen["foe"] += raw.foe != NO_FOE
+                session.assemble(raw, observe=False)
+                if raw.outcome is not None:
+                    outcomes.add(raw.outcome)
+                    break
+                arrived = None
+                raw = session.step_raw(int(rng.integers(8)) if controlled else None, observe=False)
+    assert seen["tls"] > 20 and seen["countdown"] > 20 and seen["leader"] > 10 and seen["stopped"] > 0, seen
+    assert outcomes, "every episode ended"
+
+
+def test_the_rules_end_episodes_as_the_session_says() -> None:
+    """A stall limit of 1 tick: the first tick the ego stands still ends the episode as stalled, on both paths
+    (the parity test above sees the same rule; this pins the outcome code's meaning)."""
+    sc = get_scenario("urban")
+    with Session(sc, sc.network(SHARED_NETWORKS), SessionConfig(max_steps=300, stall_ticks=1)) as session:
+        raw = session.begin_episode_raw(0, 4, controlled=True)
+        while raw.outcome is None:
+            raw = session.step_raw(0)  # "stop"
+        assert raw.outcome == "stalled" and raw.ego_state is not None and raw.ego_state[3] < 0.1
+
+
+def test_signal_countdown_over_a_fixed_program() -> None:
+    phases = [(30.0, "GGrr"), (4.0, "yyrr"), (30.0, "rrGG"), (4.0, "rryy")]
+    assert signal_change_s(phases, 0, "G", 12.5, 0) == 12.5  # green until its phase ends
+    assert signal_change_s(phases, 2, "r", 12.5, 0) == 12.5 + 4.0  # red through the next (yellow) phase too
+    assert signal_change_s(phases, 2, "r", -1.0, 0) == 4.0  # a switch already due counts from 0
+    assert signal_change_s(phases, 0, "r", 30.0, 2) == 30.0 + 4.0  # wraps around the program
+    assert signal_change_s([(90.0, "rr"), (90.0, "rr")], 0, "r", 10.0, 0) == 60.0  # capped at 60 s
+    assert signal_change_s([], 0, "r", 7.0, 0) == 7.0
+    assert math.isnan(signal_change_s(phases, 0, "G", math.nan, 0))  # max(nan, 0.0) keeps NaN, as C++ does
+
+
+def test_a_failed_step_is_a_simulation_error() -> None:
+    sc = get_scenario("urban")
+    with Session(sc, sc.network(SHARED_NETWORKS), SessionConfig(max_steps=50)) as session:
+        raw = session.begin_episode_raw(0, 1, controlled=False)
+        ticks = raw.ep.ticks
+        assert ticks is not None
+        session._sim.t.close()  # libsumo's simulation gone under the session: its C++ step throws
+        session._sim._open = False
+        with pytest.raises(SimulationError, match="SUMO"):
+            ticks.advance(1)
