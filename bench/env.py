@@ -1,28 +1,29 @@
 """Environment speed: a bare libsumo step-only loop vs ``DriveEnv.step`` vs ``drivelog train --source sim``.
 
-All three play the same scenario and episode seeds (those of the measured training iteration, the second, with
-one env):
+Each round plays one training iteration's episodes (round r: iteration r + 1's seeds with one env) in all three,
+one after the other, so a drift in the machine's speed falls on all three alike:
 (a) step-only: load each episode's files, warm up until the ego is in the network, then ``simulationStep()``
     alone (no getters, no Python per vehicle) for as many ticks as (b) ran in that episode;
 (b) DriveEnv: ``DriveEnv.step`` with uniform random actions (each holds its action ``decision_ticks`` ticks;
     every tick is captured, assembled and rewarded, the observation built on decision ticks); reset and
     warm-up not timed, as in (a); and (b') the same loop with ``reset`` timed too (episode load and warm-up:
     what any rollout loop over DriveEnv pays per episode);
-(c) train: ``Trainer`` with ``--source sim --envs 1`` for two iterations (policy forward passes, every tick
-    recorded to MCAP, the PPO update, the checkpoint); the second iteration is the one measured (the first
-    pays torch's one-off lazy initialisation in its first update): recorded ticks / wall time of the
-    iteration, its episode loads, warm-ups and update included;
-(d) the same with ``--envs 2`` (two spawned rollout processes, the episodes split between them; their own
-    seeds): envs2_over_envs1_ratio, the scaling on this machine's two cores.
-Rates are simulation ticks per second (one tick = 0.05 s of traffic). Rounds alternate (a) and (b) so other load
-on the machine falls on both alike; the medians give env_over_step_ratio = rate(b) / rate(a) (target >= 0.75),
+(c) train: that iteration of one ``Trainer`` with ``--source sim --envs 1`` (policy forward passes, every tick
+    recorded to MCAP, the PPO update, the checkpoint), run on after iteration 0 (not measured: it pays torch's
+    one-off lazy initialisation in its first update): recorded ticks / wall time of the iteration, its episode
+    loads, warm-ups and update included;
+(d) after the rounds, the same with ``--envs 2`` (two spawned rollout processes, the episodes split between
+    them; their own seeds), iterations 1 .. rounds: envs2_over_envs1_ratio, the scaling on this machine's two
+    cores.
+Rates are simulation ticks per second (one tick = 0.05 s of traffic). The medians over rounds give
+env_over_step_ratio = rate(b) / rate(a) (target >= 0.75),
 train_over_step_ratio, train_over_env_ratio = rate(c) / rate(b') (issue 14: train within 1.15x of env
 stepping, i.e. >= 0.87; both sides load and warm up the same episodes) and train_over_env_stepping_ratio =
 rate(c) / rate(b) (the stricter one, resets charged to training alone). The JSON line says whether the compiled
 capture (ingest/_capture.cpp) and the GIL-free step (ingest/_sumostep.cpp) ran. The last line is JSON.
 
-    python bench/env.py            # 3 rounds x 4 urban episodes x up to 1,000 ticks, then 2 training iterations (--envs 1, then 2)
-    python bench/env.py --quick    # CI: 1 round x 2 episodes x 100 ticks, 2 short iterations (< 1 min)
+    python bench/env.py            # 3 rounds x 4 urban episodes x up to 1,000 ticks (+ 4 iterations of --envs 2)
+    python bench/env.py --quick    # CI: 1 round x 2 episodes x 100 ticks, short iterations (< 1 min)
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ import statistics
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -53,7 +55,7 @@ TRAIN_TARGET_RATIO = round(1 / 1.15, 3)
 
 
 MEASURED_ITERATION = 1
-"""The training iteration (0-based) that (c) times; (a) and (b) play its episodes."""
+"""The first training iteration (0-based) that (c) times; round r plays iteration MEASURED_ITERATION + r."""
 
 
 def episode_seeds(train_seed: int, episodes: int, iteration: int = MEASURED_ITERATION) -> list[int]:
@@ -62,12 +64,13 @@ def episode_seeds(train_seed: int, episodes: int, iteration: int = MEASURED_ITER
     return [run_seed * 1000 + k for k in range(episodes)]
 
 
-def step_only(home: Home, scenario_name: str, seeds: list[int], ticks: list[int]) -> tuple[float, int]:
-    """Seconds and ticks of ``simulationStep()`` alone over the episodes ``seeds``, ``ticks[k]`` ticks each."""
+def step_only(home: Home, scenario_name: str, seeds: list[int], ticks: list[int]) -> tuple[float, float, int]:
+    """Seconds of ``simulationStep()`` alone over the episodes ``seeds``, ``ticks[k]`` ticks each; the same with
+    each episode's load and warm-up timed too; and the ticks."""
     scenario = get_scenario(scenario_name)
     net = scenario.network(home.networks)
     roadnet = RoadNet.load(net.path)
-    elapsed, done = 0.0, 0
+    elapsed, with_load, done = 0.0, 0.0, 0
     with SumoSim() as sim, tempfile.TemporaryDirectory() as tmp:
         t = sim.t
         sim.load(["-n", str(net.path), "--no-step-log", "true", "--no-warnings", "true"])
@@ -80,6 +83,7 @@ def step_only(home: Home, scenario_name: str, seeds: list[int], ticks: list[int]
                 return float("inf")
 
         for seed, n_ticks in zip(seeds, ticks):
+            begun = time.perf_counter()
             routes = Path(tmp) / f"e{seed}.rou.xml"
             routes.write_text(plan_episode(scenario, roadnet, seed, length).routes_xml)
             sim.load(sumo_args(str(net.path), str(routes), seed))
@@ -88,9 +92,11 @@ def step_only(home: Home, scenario_name: str, seeds: list[int], ticks: list[int]
             started = time.perf_counter()
             for _ in range(n_ticks):
                 t.simulationStep()
-            elapsed += time.perf_counter() - started
+            ended = time.perf_counter()
+            elapsed += ended - started
+            with_load += ended - begun
             done += n_ticks
-    return elapsed, done
+    return elapsed, with_load, done
 
 
 def drive_env(home: Home, scenario: str, seeds: list[int], max_steps: int, action_seed: int
@@ -116,21 +122,31 @@ def drive_env(home: Home, scenario: str, seeds: list[int], max_steps: int, actio
     return elapsed, with_reset, ticks
 
 
-def train_iterations(home: Home, scenario: str, seed: int, episodes: int, max_steps: int, envs: int = 1
-                     ) -> list[dict[str, float]]:
-    """Wall, rollout and update seconds and recorded ticks of each iteration of a ``train --source sim
-    --envs <envs>`` run of ``MEASURED_ITERATION + 1`` iterations."""
-    config = TrainConfig(algo="ppo", scenario=scenario, seed=seed, iterations=MEASURED_ITERATION + 1,
+def trainer(home: Home, scenario: str, seed: int, episodes: int, max_steps: int, iterations: int, envs: int = 1
+            ) -> Trainer:
+    """A ``train --source sim --envs <envs>`` run of ``iterations`` iterations (close its ``source`` after)."""
+    config = TrainConfig(algo="ppo", scenario=scenario, seed=seed, iterations=iterations,
                          episodes_per_iteration=episodes, session=train_session(max_steps=max_steps), envs=envs)
-    trainer = Trainer(home, config)
-    rows = []
+    return Trainer(home, config)
+
+
+def iteration(trainer: Trainer) -> tuple[dict[str, float], list[tuple[int, int]]]:
+    """Wall, rollout and update seconds and recorded ticks of the trainer's next iteration, and its episodes'
+    (seed, ticks stepped after tick 0)."""
+    played: list[tuple[int, int]] = []
+    next_batch = trainer.source.next_batch
+
+    def recording(snapshot: Any) -> Any:
+        rollout = next_batch(snapshot)
+        played.extend((e.seed, e.steps - 1) for e in rollout.episodes)
+        return rollout
+
+    trainer.source.next_batch = recording  # type: ignore[method-assign]
     try:
-        for _ in range(MEASURED_ITERATION + 1):
-            row = trainer.iterate()
-            rows.append({k: float(row[k]) for k in ("wall_s", "rollout_s", "update_s", "ticks")})
+        row = trainer.iterate()
     finally:
-        trainer.source.close()
-    return rows
+        trainer.source.next_batch = next_batch  # type: ignore[method-assign]
+    return {k: float(row[k]) for k in ("wall_s", "rollout_s", "update_s", "ticks")}, played
 
 
 def compiled_paths() -> tuple[bool, bool]:
@@ -146,36 +162,60 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0, help="training seed (its first iteration's episodes)")
     args = parser.parse_args()
     rounds, episodes, max_steps = (1, 2, 100) if args.quick else (3, 4, 1000)
-    seeds = episode_seeds(args.seed, episodes)
     with tempfile.TemporaryDirectory() as root:
         home = Home(Path(root)).ensure_writable()
-        drive_env(home, args.scenario, seeds[:1], 20, 0)  # build the network, warm caches
-        step_rates, env_rates, reset_rates = [], [], []
-        for r in range(rounds):
-            te, tr, ticks = drive_env(home, args.scenario, seeds, max_steps, r)
-            ts, n = step_only(home, args.scenario, seeds, ticks)
-            step_rates.append(n / ts)
-            env_rates.append(sum(ticks) / te)
-            reset_rates.append(sum(ticks) / tr)
-            print(f"round {r}: step-only {n / ts:,.0f} ticks/s ({n} in {ts:.2f} s), DriveEnv "
-                  f"{sum(ticks) / te:,.0f} ticks/s ({sum(ticks)} in {te:.2f} s; {sum(ticks) / tr:,.0f} with resets), "
-                  f"ratio {(sum(ticks) / te) / (n / ts):.3f}", flush=True)
-        rows = train_iterations(home, args.scenario, args.seed, episodes, max_steps)
-        rows2 = train_iterations(home, args.scenario, args.seed, episodes, max_steps, envs=2)
+        drive_env(home, args.scenario, episode_seeds(args.seed, 1), 20, 0)  # build the network, warm caches
+        r_step, r_env, r_reset, r_train, r_ratio, rows = [], [], [], [], [], []
+        train1 = trainer(home, args.scenario, args.seed, episodes, max_steps, MEASURED_ITERATION + rounds)
+        try:
+            first, _ = iteration(train1)
+            print(f"train iteration 0: {first['ticks']:.0f} ticks in {first['wall_s']:.2f} s (not measured)")
+            for r in range(rounds):
+                seeds = episode_seeds(args.seed, episodes, MEASURED_ITERATION + r)
+                te, tr, ticks = drive_env(home, args.scenario, seeds, max_steps, r)
+                ts, ts_load, n = step_only(home, args.scenario, seeds, ticks)
+                row, played = iteration(train1)
+                rows.append(row)
+                _, train_load, train_n = step_only(home, args.scenario, [e[0] for e in played], [e[1] for e in played])
+                r_step.append(n / ts)
+                r_env.append(sum(ticks) / te)
+                r_reset.append(sum(ticks) / tr)
+                r_train.append(row["ticks"] / row["wall_s"])
+                # each side over the bare loop on its own episodes (loads and warm-ups timed on both)
+                r_ratio.append((r_train[-1] / (train_n / train_load)) / (r_reset[-1] / (n / ts_load)))
+                print(f"round {r}: step-only {r_step[-1]:,.0f} ticks/s ({n} in {ts:.2f} s), DriveEnv "
+                      f"{r_env[-1]:,.0f} ticks/s ({sum(ticks)} in {te:.2f} s; {r_reset[-1]:,.0f} with resets, x"
+                      f"{r_reset[-1] / (n / ts_load):.3f} of step-only with loads), ratio {r_env[-1] / r_step[-1]:.3f}; "
+                      f"train iteration {MEASURED_ITERATION + r} {r_train[-1]:,.0f} ticks/s ({row['ticks']:.0f} in "
+                      f"{row['wall_s']:.2f} s: rollout {row['rollout_s']:.2f} s, update {row['update_s']:.2f} s; x"
+                      f"{r_train[-1] / (train_n / train_load):.3f} of step-only with loads on its episodes), "
+                      f"train/env {r_ratio[-1]:.3f}", flush=True)
+        finally:
+            train1.source.close()
+        train2 = trainer(home, args.scenario, args.seed, episodes, max_steps, MEASURED_ITERATION + rounds, envs=2)
+        try:
+            rows2 = [iteration(train2)[0] for _ in range(MEASURED_ITERATION + rounds)][MEASURED_ITERATION:]
+        finally:
+            train2.source.close()
         capture_compiled, step_compiled = compiled_paths()
-    for i, row in enumerate(rows):
-        print(f"train iteration {i}: {row['ticks']:.0f} ticks in {row['wall_s']:.2f} s (rollout {row['rollout_s']:.2f} s,"
-              f" update {row['update_s']:.2f} s){'  <- measured' if i == MEASURED_ITERATION else ''}")
-    measured, measured2 = rows[MEASURED_ITERATION], rows2[MEASURED_ITERATION]
-    envs2_rate = measured2["ticks"] / measured2["wall_s"]
-    step_rate, env_rate = statistics.median(step_rates), statistics.median(env_rates)
-    reset_rate = statistics.median(reset_rates)
-    train_rate = measured["ticks"] / measured["wall_s"]
+    report(args, rounds, episodes, max_steps, r_step, r_env, r_reset, r_train, r_ratio, rows, rows2,
+           capture_compiled, step_compiled)
+
+
+def report(args: argparse.Namespace, rounds: int, episodes: int, max_steps: int, r_step: list[float],
+           r_env: list[float], r_reset: list[float], r_train: list[float], r_ratio: list[float],
+           rows: list[dict[str, float]], rows2: list[dict[str, float]], capture_compiled: bool,
+           step_compiled: bool) -> None:
+    med = statistics.median
+    step_rate, env_rate, reset_rate, train_rate = med(r_step), med(r_env), med(r_reset), med(r_train)
+    ratio = med(r_ratio)
+    envs2_rate = med(row["ticks"] / row["wall_s"] for row in rows2)
+    measured = sorted(rows, key=lambda row: row["ticks"] / row["wall_s"])[len(rows) // 2]  # the median's
     print(f"step-only {step_rate:,.0f} ticks/s, DriveEnv {env_rate:,.0f} ticks/s "
           f"(x{env_rate / step_rate:.3f}, target >= {TARGET_RATIO}; with resets {reset_rate:,.0f}), "
-          f"train --source sim {train_rate:,.0f} ticks/s (x{train_rate / step_rate:.3f} of step-only, "
-          f"x{train_rate / reset_rate:.3f} of DriveEnv with resets, target >= {TRAIN_TARGET_RATIO}; "
-          f"x{train_rate / env_rate:.3f} of DriveEnv stepping alone)")
+          f"train --source sim {train_rate:,.0f} ticks/s: train/env x{ratio:.3f} (each over the bare loop on "
+          f"its own episodes), target >= {TRAIN_TARGET_RATIO}; raw rates x{train_rate / reset_rate:.3f} of "
+          f"DriveEnv with resets, x{train_rate / env_rate:.3f} of DriveEnv stepping alone; medians of {rounds} rounds")
     print(f"train --envs 2 (two rollout processes, same episode count, its episodes split 2 ways): "
           f"{envs2_rate:,.0f} ticks/s, x{envs2_rate / train_rate:.2f} of --envs 1")
     print(json.dumps({
@@ -183,12 +223,15 @@ def main() -> None:
         "max_steps": max_steps, "step_only_ticks_per_s": round(step_rate, 1),
         "env_ticks_per_s": round(env_rate, 1), "train_ticks_per_s": round(train_rate, 1),
         "env_over_step_ratio": round(env_rate / step_rate, 4), "target_ratio": TARGET_RATIO,
+        "env_round_ratios": [round(e / st, 4) for e, st in zip(r_env, r_step)],
         "train_over_step_ratio": round(train_rate / step_rate, 4),
         "env_with_resets_ticks_per_s": round(reset_rate, 1),
-        "train_over_env_ratio": round(train_rate / reset_rate, 4), "train_target_ratio": TRAIN_TARGET_RATIO,
+        "train_over_env_ratio": round(ratio, 4), "train_target_ratio": TRAIN_TARGET_RATIO,
+        "train_round_ratios": [round(x, 4) for x in r_ratio],
+        "train_over_env_raw_ratio": round(train_rate / reset_rate, 4),
         "train_over_env_stepping_ratio": round(train_rate / env_rate, 4),
         "train_rollout_s": round(measured["rollout_s"], 3), "train_update_s": round(measured["update_s"], 3),
-        "train_wall_s": round(measured["wall_s"], 3), "measured_iteration": MEASURED_ITERATION,
+        "train_wall_s": round(measured["wall_s"], 3), "measured_iterations": [MEASURED_ITERATION, rounds],
         "train_envs2_ticks_per_s": round(envs2_rate, 1), "envs2_over_envs1_ratio": round(envs2_rate / train_rate, 4),
         "capture_compiled": capture_compiled, "step_compiled": step_compiled, "cpus": os.cpu_count()}))
 
