@@ -1,8 +1,8 @@
 """Kafka producer throughput and produce -> archiver latency: raw confluent-kafka vs drivelog's publisher.
 
 (a) raw: a bare ``confluent_kafka.Producer`` with drivelog's producer settings (idempotent, acks=all,
-    linger 5 ms, zstd, poll(0) per message, a counting delivery callback) producing the same messages drivelog
-    sends: same payload bytes, same key, the nine contract headers built inline per message;
+    drivelog's linger.ms (1 ms), zstd, poll(0) per message, a counting delivery callback) producing the same
+    messages drivelog sends: same payload bytes, same key, the nine contract headers built inline per message;
 (a0) bare: the same producer with payload and key only, no headers (what the headers themselves cost);
 (b) drivelog: ``KafkaRunSink.send`` -> ``KafkaPublisher`` -> ``drivelog.ingest.kafka.client.Producer`` (the recorder's path).
     Rounds run a0, a, b in turn; each produces N messages and flushes (drained = delivered).

@@ -152,7 +152,8 @@ def _format_storage(config: BrokerConfig, java: str) -> str:
 
 def _launch(config: BrokerConfig, java: str) -> int:
     """Start ``kafka.Kafka`` detached (new session, output to ``broker.out``); return its pid."""
-    cmd = _java_cmd(config, java, config.heap_opts, "kafka.Kafka") + [str(config.file(PROPERTIES_FILE))]
+    cmd = _java_cmd(config, java, (*config.heap_opts, *config.jvm_opts), "kafka.Kafka") + [
+        str(config.file(PROPERTIES_FILE))]
     with open(config.file(STDOUT_FILE), "ab") as out:
         process = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
                                    cwd=config.data_dir, start_new_session=True, close_fds=True)

@@ -27,6 +27,13 @@ PROPERTIES_FILE, LOG4J_FILE, PID_FILE, STATE_FILE, STDOUT_FILE = (
     "server.properties", "log4j2.properties", "broker.pid", "broker.json", "broker.out")
 
 
+JVM_PERFORMANCE_OPTS = ("-server", "-XX:+UseG1GC", "-XX:MaxGCPauseMillis=20", "-XX:InitiatingHeapOccupancyPercent=35",
+                        "-XX:+ExplicitGCInvokesConcurrent")
+"""The G1 settings Kafka's ``kafka-run-class.sh`` starts a broker with (``KAFKA_JVM_PERFORMANCE_OPTS``). Without
+them Java 17's G1 aims at 200 ms pauses: the broker's young collections, every ~50 s at 20 Hz telemetry, took
+18-49 ms and were most of the produce -> archive latency tail (docs/performance.md); with them 7-25 ms."""
+
+
 @dataclass(frozen=True, kw_only=True)
 class BrokerConfig:
     """Where and how the local broker runs."""
@@ -43,6 +50,8 @@ class BrokerConfig:
     """Apache Kafka release of ``org.apache.kafka:kafka_2.13`` on Maven Central (4.x)."""
     heap_opts: tuple[str, ...] = ("-Xms512m", "-Xmx1g")
     """JVM heap flags of the broker."""
+    jvm_opts: tuple[str, ...] = JVM_PERFORMANCE_OPTS
+    """Further JVM flags of the broker (default: Kafka's own launcher's, :data:`JVM_PERFORMANCE_OPTS`)."""
     ready_timeout_s: float = 60.0
     """Seconds ``start`` waits for the broker to answer a metadata request."""
     stop_timeout_s: float = 30.0

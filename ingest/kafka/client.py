@@ -78,8 +78,10 @@ class KafkaConfig:
     """Replicas of each created topic; -1 = the cluster's ``default.replication.factor``."""
     connect_timeout_s: float = 5.0
     """Seconds the start-up metadata request may take before the cluster counts as unreachable."""
-    linger_ms: float = 5.0
-    """Producer batching delay (ms), well under a 50 ms tick."""
+    linger_ms: float = 1.0
+    """Producer batching delay (ms), well under a 50 ms tick. 1 ms: the 10-minute 20 Hz latency run's p99 was
+    7.8 ms at 1 ms against 14.1 ms at 5 ms, with the same throughput against raw confluent-kafka at the same
+    setting (bench/kafka.py, docs/performance.md)."""
     compression: str = "zstd"
     """Producer batch compression: zstd, lz4, gzip, snappy or none."""
     message_timeout_s: float = 120.0
