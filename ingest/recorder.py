@@ -315,18 +315,16 @@ def writer_thread_off(step_releases_gil: bool) -> str | None:
 
 
 def _cpus() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
+    affinity = getattr(os, "sched_getaffinity", None)  # Linux only
+    return len(affinity(0)) if affinity else os.cpu_count() or 1
 
 
 class _WriterThread:
     """Runs submitted calls on one thread, in order: the recorder's encode-and-write half of each tick.
 
     The simulation thread releases the GIL while SUMO steps (``SumoSim.releases_gil``), so the writer works on
-    the previous tick meanwhile instead of after it. At most ``depth`` calls wait; ``submit`` blocks beyond
-    that. An exception on the writer thread stops it (later calls are skipped) and is raised by the next
+    the previous tick meanwhile instead of after it. At most ``depth`` calls wait; beyond that ``submit`` waits
+    until the writer has caught up. An exception on the writer thread stops it (later calls are skipped) and is raised by the next
     ``submit``, ``drain`` or the exit of the ``with`` block. Leaving the block drains the queue first, so every
     tick submitted before an error or interrupt on the simulation thread still reaches the file.
 
@@ -340,7 +338,8 @@ class _WriterThread:
 
     def __init__(self, *, threaded: bool, depth: int = 64) -> None:
         self.threaded = threaded
-        self._queue: queue.Queue[tuple[Callable[..., None], tuple[Any, ...]] | None] = queue.Queue(depth)
+        self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()  # one C call a put (queue.Queue: ~20 us a tick)
+        self._depth = depth
         self._error: BaseException | None = None
         self._thread = threading.Thread(target=self._run, name="drivelog-writer", daemon=True)
         self._switch = sys.getswitchinterval()
@@ -367,13 +366,17 @@ class _WriterThread:
             fn(*args)
             return
         self._raise()
+        if self._queue.qsize() >= self._depth:
+            self.drain()
         self._queue.put((fn, args))
 
     def drain(self) -> None:
         """Wait until every submitted call has run; raise the writer's error if one failed."""
         if not self.threaded:
             return
-        self._queue.join()
+        done = threading.Event()
+        self._queue.put(done)
+        done.wait()
         self._raise()
 
     def _raise(self) -> None:
@@ -383,13 +386,14 @@ class _WriterThread:
     def _run(self) -> None:
         while True:
             item = self._queue.get()
-            try:
-                if item is None:
-                    return
-                if self._error is None:
-                    fn, args = item
+            if item is None:
+                return
+            if isinstance(item, threading.Event):  # drain()'s marker: everything before it has run
+                item.set()
+                continue
+            if self._error is None:
+                fn, args = item
+                try:
                     fn(*args)
-            except BaseException as exc:  # noqa: BLE001 - handed to the simulation thread
-                self._error = exc
-            finally:
-                self._queue.task_done()
+                except BaseException as exc:  # noqa: BLE001 - handed to the simulation thread
+                    self._error = exc

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import warnings
 from collections.abc import Iterator
 from pathlib import Path
@@ -116,3 +117,15 @@ def test_bad_seed_and_action_are_refused(env: DriveEnv) -> None:
     env.reset(seed=1)
     with pytest.raises(ConfigError):
         env.step(N_ACTIONS)
+
+
+def test_the_sessions_long_lived_objects_are_out_of_the_collectors_reach(env: DriveEnv) -> None:
+    """Entering a session freezes what is alive (``gc.freeze``): the parsed network is in no generation, so the
+    full collections during stepping do not traverse it again and again; objects made later still are."""
+    session = env._require_session()
+    tracked = {id(o) for o in gc.get_objects()}
+    assert id(session.roadnet.edges) not in tracked and gc.get_freeze_count() > 0
+    env.reset(seed=3)
+    env.step(0)
+    assert env.last_tick is not None and gc.is_tracked(env.last_tick.events)
+    assert id(env.last_tick.events) in {id(o) for o in gc.get_objects()}

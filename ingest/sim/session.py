@@ -7,6 +7,7 @@ Its data types (settings, episode state, raw and assembled ticks) live in :mod:`
 
 from __future__ import annotations
 
+import gc
 import json
 import math
 import tempfile
@@ -82,6 +83,10 @@ class Session:
         except BaseException:
             self._sim.close()
             raise
+        # Everything alive now (the parsed network, libsumo's wrappers, numpy, torch...) lives as long as the
+        # session: moved out of the collector's generations, so its full collections, which otherwise traverse
+        # those ~200k objects for ~90 ms every few seconds of stepping, no longer do (tests/test_env.py).
+        gc.freeze()
         return self
 
     def route_length_m(self, from_edge: str, to_edge: str) -> float:
