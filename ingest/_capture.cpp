@@ -203,6 +203,16 @@ struct Ruled {
     int outcome = kNone;
 };
 
+struct TurnNet;  // the minor turn's caches (_capture_turn.h)
+
+// What the observation needs beyond the tick's state (attach_observe()): the network's bounds, the episode's
+// route length, the minor turn's caches.
+struct Observing {
+    TurnNet* turn = nullptr;
+    PyObject* turn_owner = nullptr;  // the TurnNet capsule, kept alive while this capture uses it
+    double xmin = 0, ymin = 0, xmax = 0, ymax = 0, route_total = 1;
+};
+
 constexpr int kRows = 7;  // x y z speed accel angle distance
 
 // One episode's fixed inputs and the buffers reused tick after tick.
@@ -245,10 +255,16 @@ struct Capture {
     const Rules* rules = nullptr;
     PyObject* rules_owner = nullptr;  // the Rules capsule, kept alive while this capture uses it
     Ruled ruled;
+    // the observation (advance/collect with observe), once attach_observe() gave its inputs
+    Observing observing;
+    bool has_obs = false;
+    std::vector<double> obs;
+    double turn[3] = {1, 0, 1};
 
     ~Capture() {
         for (PyObject* o : tls_state_objs) Py_XDECREF(o);
         Py_XDECREF(rules_owner);
+        Py_XDECREF(observing.turn_owner);
     }
 };
 
@@ -489,9 +505,9 @@ PyObject* columns(PyObject*, PyObject* args) {
     Py_RETURN_NONE;
 }
 
-#include "_capture_rules.h"
-
 #include "_capture_turn.h"
+
+#include "_capture_rules.h"
 
 PyMethodDef methods[] = {
     {"bind", bind, METH_O, "bind(path) -> bool: find the libsumo getters in the loaded _libsumo at path."},
@@ -505,9 +521,12 @@ PyMethodDef methods[] = {
      "-> capsule: a session's tick rules."},
     {"attach_rules", attach_rules, METH_VARARGS, "attach_rules(capture, rules): the rules advance/collect apply."},
     {"advance", advance, METH_VARARGS,
-     "advance(capture, step, accel) -> tuple: set the ego's acceleration (NaN: none), step SUMO, gather, apply "
-     "the rules."},
-    {"collect", collect, METH_VARARGS, "collect(capture, step, arrived) -> tuple: gather, apply the rules."},
+     "advance(capture, step, accel, observe) -> tuple: set the ego's acceleration (NaN: none), step SUMO, "
+     "gather, apply the rules, observe when asked or on the last tick."},
+    {"collect", collect, METH_VARARGS,
+     "collect(capture, step, arrived) -> tuple: gather, apply the rules, observe."},
+    {"attach_observe", attach_observe, METH_VARARGS,
+     "attach_observe(capture, turn_net, xmin, ymin, xmax, ymax, route_total_m): the observation's inputs."},
     {"turn_new", turn_new, METH_VARARGS,
      "turn_new(lookahead_m, time_cap_s, foes_cap) -> capsule: one network's minor-turn caches."},
     {"turn", turn, METH_VARARGS,

@@ -36,21 +36,23 @@ PyObject* ids_list(const Capture& c) {
     return ids;
 }
 
-// The nearest-actor features (None without an ego).
-PyObject* near_list(const Capture& c) {
-    if (!c.has_ego) return none();
-    PyObject* near = PyList_New(static_cast<Py_ssize_t>(c.features.size()));
-    if (near == nullptr) return nullptr;
-    for (size_t j = 0; j < c.features.size(); ++j) {
-        PyObject* f = PyFloat_FromDouble(c.features[j]);
+// A list of floats.
+PyObject* doubles(const std::vector<double>& values) {
+    PyObject* out = PyList_New(static_cast<Py_ssize_t>(values.size()));
+    if (out == nullptr) return nullptr;
+    for (size_t j = 0; j < values.size(); ++j) {
+        PyObject* f = PyFloat_FromDouble(values[j]);
         if (f == nullptr) {
-            Py_DECREF(near);
+            Py_DECREF(out);
             return nullptr;
         }
-        PyList_SET_ITEM(near, static_cast<Py_ssize_t>(j), f);
+        PyList_SET_ITEM(out, static_cast<Py_ssize_t>(j), f);
     }
-    return near;
+    return out;
 }
+
+// The nearest-actor features (None without an ego).
+PyObject* near_list(const Capture& c) { return c.has_ego ? doubles(c.features) : none(); }
 
 // Every light's state string, each reused from the last tick while unchanged.
 PyObject* states_list(Capture& c) {
@@ -159,8 +161,15 @@ PyObject* ruled_result(Capture& c) {
         ? Py_BuildValue("(Nd)", PyUnicode_FromStringAndSize(&c.tls.state, 1), c.tls.dist)
         : Py_BuildValue("(sd)", "", INFINITY);
     const double distance = c.has_ego ? c.distance : 0.0, limit = c.has_ego ? c.allowed_speed : 0.0;
-    return Py_BuildValue("(NnNNNNNdddNNNiNdN(dd(dd)d))", l[0], static_cast<Py_ssize_t>(c.kept.size()), l[1], ego,
+    PyObject *obs = none(), *turn = none();
+    if (c.has_obs) {
+        Py_DECREF(obs);
+        Py_DECREF(turn);
+        obs = doubles(c.obs);
+        turn = Py_BuildValue("(ddd)", c.turn[0], c.turn[1], c.turn[2]);
+    }
+    return Py_BuildValue("(NnNNNNNdddNNNiNdN(dd(dd)d)NN)", l[0], static_cast<Py_ssize_t>(c.kept.size()), l[1], ego,
                          leader, tls, lane, e.remaining, distance, limit, l[2], l[3], py_bool(e.red), e.outcome,
                          py_bool(e.idle_free), e.signal_change, c.has_ego ? foe_tuple(c) : none(), e.last_speed,
-                         e.last_limit, e.last_gap, e.last_leader_speed, e.last_tls_m);
+                         e.last_limit, e.last_gap, e.last_leader_speed, e.last_tls_m, obs, turn);
 }

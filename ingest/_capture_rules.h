@@ -93,6 +93,55 @@ void apply_rules(const Rules& r, Capture& c, Ruled& e, long step, int arrived_fl
     e.outcome = outcome_of(r, c, e, arrived || e.remaining <= (reach > 3.0 ? reach : 3.0), step);
 }
 
+// ------------------------------------------------------------------------------------------ the observation
+// drivelog.ingest.sim.shaping.observe of the tick's ego record, term for term and in its order (the ego record's
+// values as Session.assemble sets them: TTC as drivelog.store.metrics.ttc_s, route progress over the episode's
+// route length); tests/test_capture.py compares whole recordings with the Python path byte for byte.
+
+double min_py(double a, double b) { return b < a ? b : a; }  // Python's min(a, b)
+double max_py(double a, double b) { return b > a ? b : a; }  // Python's max(a, b)
+double foe_time(double t) { return min_py(t, 10.0) / 10.0; }  // shaping.FOE_TIME_CAP_S
+
+void observe_tick(Capture& c) {
+    const Ruled& e = c.ruled;
+    const Observing& o = c.observing;
+    c.turn[0] = 1.0, c.turn[1] = 0.0, c.turn[2] = 1.0;  // turnfoe.NO_TURN
+    if (o.turn != nullptr) observe_turn(*o.turn, c.ego_id, c.lane, c.turn);
+    const double speed = c.ego_state[3], rem = e.remaining;
+    const double gap = c.has_leader ? c.leader_gap : INFINITY, lspeed = c.has_leader ? c.leader_speed : 0.0;
+    const bool leader = gap <= 100.0;  // metrics.LEADER_LOOKAHEAD_M
+    const double closing = speed - lspeed;
+    const double ttc = (!(gap <= 100.0) || closing <= 0.0) ? INFINITY : max_py(gap, 0.0) / closing;
+    const char tls = c.has_tls ? static_cast<char>(std::tolower(static_cast<unsigned char>(c.tls.state))) : 0;
+    const double d = e.tls_dist, head = c.ego_state[5] * (M_PI / 180.0);
+    const double foe_dist = c.has_foe ? c.foe_ego_dist : INFINITY, foe_t = c.has_foe ? c.foe_time : INFINITY;
+    const double foe_exit = c.has_foe ? c.foe_ego_exit : INFINITY, foe_clear = c.has_foe ? c.foe_clear : INFINITY;
+    double eta = 1.0, need = 0.0;  // shaping.signal_reach
+    if (std::isfinite(d)) {
+        const double dd = max_py(d, 0.0);
+        eta = min_py(speed > 0.01 ? dd / speed : INFINITY, 30.0) / 30.0;
+        need = min_py(speed * speed / (2.0 * max_py(dd, 0.5)), 12.0) / 12.0;
+    }
+    const double v = max_py(speed, 0.5);  // shaping._foe_window
+    c.obs.assign({
+        speed / 20.0, c.ego_state[4] / 5.0, c.allowed_speed / 20.0,
+        std::isfinite(rem) ? min_py(1.0, max_py(0.0, 1.0 - rem / o.route_total)) : 0.0,
+        min_py(rem, 1000.0) / 1000.0, c.lane_index / 3.0,
+        double(c.lane_index + 1 < e.lane_count), double(c.lane_index > 0),
+        double(leader), leader ? gap / 100.0 : 1.0, leader ? (speed - lspeed) / 20.0 : 0.0,
+        leader ? min_py(ttc, 10.0) / 10.0 : 1.0,
+        min_py(d, 200.0) / 200.0, double(tls == 'r'), double(tls == 'y'), double(tls == 'g'), double(tls == 0),
+        2.0 * (c.ego_state[0] - o.xmin) / max_py(o.xmax - o.xmin, 1.0) - 1.0,
+        2.0 * (c.ego_state[1] - o.ymin) / max_py(o.ymax - o.ymin, 1.0) - 1.0,
+        std::sin(head), std::cos(head),
+        min_py(e.signal_change, 30.0) / 30.0, double(c.has_foe && c.foe_yield), min_py(foe_dist, 60.0) / 60.0,
+        foe_time(foe_t), eta, need,
+        max_py(foe_time(foe_clear), -1.0), max_py(foe_time(foe_dist / v), -1.0), max_py(foe_time(foe_exit / v), -1.0),
+        c.turn[0], c.turn[1], c.turn[2],
+    });
+    c.obs.insert(c.obs.end(), c.features.begin(), c.features.end());
+}
+
 // The extension's functions: a session's rules (rules_new), attached to an episode's capture (attach_rules),
 // applied each tick (advance, collect).
 
@@ -171,26 +220,34 @@ Capture* ruled_capture(PyObject* capsule) {
     return c;
 }
 
+// The tick's state and rules; with the observation when asked for (observe) or on the episode's last tick.
+void ruled_tick(Capture& c, long step, int arrived_flag, bool observe) {
+    gather(c);
+    apply_rules(*c.rules, c, c.ruled, step, arrived_flag);
+    c.has_obs = c.has_ego && (observe || c.ruled.outcome != kNone) && c.observing.turn != nullptr;
+    if (c.has_obs) observe_tick(c);
+}
+
 // The ego's acceleration for the coming tick (accel NaN: none, SUMO drives), one simulation step, then the
-// tick's state and rules, all with the GIL released.
+// tick's state, rules and observation, all with the GIL released.
 PyObject* advance(PyObject*, PyObject* args) {
     PyObject* capsule;
     long step;
     double accel;
-    if (!PyArg_ParseTuple(args, "Old", &capsule, &step, &accel)) return nullptr;
+    int observe;
+    if (!PyArg_ParseTuple(args, "Oldp", &capsule, &step, &accel, &observe)) return nullptr;
     Capture* c = ruled_capture(capsule);
     if (c == nullptr) return nullptr;
-    if (!released([c, step, accel] {
+    if (!released([c, step, accel, observe] {
             if (!std::isnan(accel)) g_api.set_accel(c->ego_id, accel, c->rules->tick_s);
             g_api.sim_step(0.0);
-            gather(*c);
-            apply_rules(*c->rules, *c, c->ruled, step, -1);
+            ruled_tick(*c, step, -1, observe != 0);
         }))
         return nullptr;
     return ruled_result(*c);
 }
 
-// The tick's state and rules without a step (an episode's first tick: arrived 0).
+// The tick's state, rules and observation without a step (an episode's first tick: arrived 0).
 PyObject* collect(PyObject*, PyObject* args) {
     PyObject* capsule;
     long step;
@@ -198,10 +255,23 @@ PyObject* collect(PyObject*, PyObject* args) {
     if (!PyArg_ParseTuple(args, "Oli", &capsule, &step, &arrived)) return nullptr;
     Capture* c = ruled_capture(capsule);
     if (c == nullptr) return nullptr;
-    if (!released([c, step, arrived] {
-            gather(*c);
-            apply_rules(*c->rules, *c, c->ruled, step, arrived);
-        }))
-        return nullptr;
+    if (!released([c, step, arrived] { ruled_tick(*c, step, arrived, true); })) return nullptr;
     return ruled_result(*c);
+}
+
+// The observation's inputs beyond the tick's state: the minor turn's caches, the network's bounds, the
+// episode's route length (as Session.assemble normalises progress by it).
+PyObject* attach_observe(PyObject*, PyObject* args) {
+    PyObject *capsule, *turn;
+    Observing o;
+    if (!PyArg_ParseTuple(args, "OOddddd", &capsule, &turn, &o.xmin, &o.ymin, &o.xmax, &o.ymax, &o.route_total))
+        return nullptr;
+    Capture* c = get(capsule);
+    o.turn = static_cast<TurnNet*>(PyCapsule_GetPointer(turn, kTurnCapsule));
+    if (c == nullptr || o.turn == nullptr) return nullptr;
+    Py_INCREF(turn);
+    o.turn_owner = turn;
+    Py_XDECREF(c->observing.turn_owner);
+    c->observing = o;
+    Py_RETURN_NONE;
 }

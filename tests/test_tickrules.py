@@ -15,10 +15,13 @@ import pytest
 
 from drivelog.errors import SimulationError
 from drivelog.ingest.sim import capture
-from drivelog.ingest.sim.scenarios import get_scenario
+from drivelog.ingest.sim.scenarios import EGO_ID, get_scenario
 from drivelog.ingest.sim.session import RawTick, Session, SessionConfig
-from drivelog.ingest.sim.shaping import NO_FOE
+from drivelog.ingest.sim.shaping import NO_FOE, observe
 from drivelog.ingest.sim.tickrules import OUTCOMES, CompiledTicks, PythonRules, signal_change_s
+from drivelog.ingest.sim.turnfoe import TurnFoes
+from drivelog.store import metrics
+from drivelog.store.codec import Ego
 
 from .support import SHARED_NETWORKS
 from .test_capture import same, spec_of
@@ -30,7 +33,23 @@ def ruled_of(raw: RawTick) -> tuple[object, ...]:
     return (raw.actor_ids, len(raw.actor_ids), raw.near, raw.ego_state, raw.leader, raw.next_tls, raw.lane,
             raw.remaining_m, raw.distance_m, raw.speed_limit_mps, raw.tls_states, raw.hits, raw.red_light,
             OUTCOMES.index(raw.outcome), raw.idle_free, raw.signal_change_s, None if raw.foe == NO_FOE else raw.foe,
-            (ep.last_speed, ep.last_limit, ep.last_leader, ep.last_tls_m))
+            (ep.last_speed, ep.last_limit, ep.last_leader, ep.last_tls_m), None, None)
+
+
+def python_obs(session: Session, raw: RawTick, turns: TurnFoes) -> list[float]:
+    """``shaping.observe`` of the raw tick as ``Session.assemble`` builds the ego record (TTC before a
+    collision sets it to 0), with the Python minor-turn features."""
+    x, y, z, speed, accel, angle = raw.ego_state  # type: ignore[misc]
+    remaining, total = raw.remaining_m, raw.ep.progress_over_m
+    ego = Ego(episode=0, step=raw.step, sim_time_ns=0, x_m=x, y_m=y, z_m=z, heading_deg=angle, speed_mps=speed,
+              accel_mps2=accel, lane_index=raw.lane[1],
+              route_progress=min(1.0, max(0.0, 1.0 - remaining / total)) if math.isfinite(remaining) else 0.0,
+              route_remaining_m=remaining, leader_gap_m=raw.leader[1], leader_speed_mps=raw.leader[2],
+              ttc_s=metrics.ttc_s(raw.leader[1], speed, raw.leader[2]), tls_state=raw.next_tls[0],
+              tls_distance_m=raw.next_tls[1], speed_limit_mps=raw.speed_limit_mps)
+    a = raw.actors
+    return observe(ego, raw.lane[2], session.roadnet.bounds, a[0], a[1], a[3], a[6], signal_change_s=raw.signal_change_s,
+                   foe=raw.foe, turn=turns.observe(EGO_ID, raw.lane[0]), near=raw.near)
 
 
 @pytest.mark.parametrize(("scenario", "action_set", "controlled", "seed", "assist"), [
@@ -41,7 +60,7 @@ def test_compiled_and_python_rules_agree_on_every_tick(scenario: str, action_set
     sc = get_scenario(scenario)
     config = SessionConfig(max_steps=500, action_set=action_set, assist=assist, idle_ticks=60, stall_ticks=120)
     rng = np.random.default_rng(seed)
-    seen = {"tls": 0, "countdown": 0, "leader": 0, "stopped": 0, "idle_free": 0, "foe": 0}
+    seen = {"tls": 0, "countdown": 0, "leader": 0, "stopped": 0, "idle_free": 0, "foe": 0, "observed": 0}
     outcomes = set()
     with Session(sc, sc.network(SHARED_NETWORKS), config) as session:
         for episode in range(2):
@@ -50,23 +69,31 @@ def test_compiled_and_python_rules_agree_on_every_tick(scenario: str, action_set
             assert isinstance(ep.ticks, CompiledTicks), "drivelog.ingest._capture was not built"
             spec, t = spec_of(session), session._sim.t
             rules = PythonRules(session._rule_config(ep.tls_ids), spec.tls_ids, t.trafficlight.getRedYellowGreenState)
+            turns = TurnFoes(t)
             arrived: bool | None = False
+            observe = True
             while True:
                 state = capture.capture_python(t, spec)
-                same(rules.apply(state, raw.step, arrived), ruled_of(raw), f"episode {episode} tick {raw.step}")
+                where = f"episode {episode} tick {raw.step}"
+                same(rules.apply(state, raw.step, arrived), ruled_of(raw), where)
+                assert (raw.obs is not None) == (raw.ego_state is not None and (observe or raw.outcome is not None))
+                if raw.obs is not None:  # the compiled observation is shaping.observe's, bit for bit
+                    same(raw.obs, python_obs(session, raw, turns), f"{where} obs")
+                    seen["observed"] += 1
                 seen["tls"] += raw.next_tls[0] != ""
                 seen["countdown"] += 0 < raw.signal_change_s < 60
                 seen["leader"] += raw.leader[0] != ""
                 seen["stopped"] += raw.ego_state is not None and raw.ego_state[3] < 0.1
                 seen["idle_free"] += raw.idle_free
                 seen["foe"] += raw.foe != NO_FOE
-                session.assemble(raw, observe=False)
+                session.assemble(raw, observe=observe)
                 if raw.outcome is not None:
                     outcomes.add(raw.outcome)
                     break
-                arrived = None
-                raw = session.step_raw(int(rng.integers(8)) if controlled else None, observe=False)
+                arrived, observe = None, bool(rng.integers(2))
+                raw = session.step_raw(int(rng.integers(8)) if controlled else None, observe=observe)
     assert seen["tls"] > 20 and seen["countdown"] > 20 and seen["leader"] > 10 and seen["stopped"] > 0, seen
+    assert seen["observed"] > 100, seen
     assert outcomes, "every episode ended"
 
 

@@ -164,11 +164,11 @@ class Session:
         xy = np.array([self.roadnet.tls_position(i) for i in ep.tls_ids], dtype=np.float32).reshape(-1, 2)
         ep.tls_x, ep.tls_y = xy[:, 0].copy(), xy[:, 1].copy()  # contiguous: encoded every tick
         to = self.roadnet.edges[plan.ego_to]
+        ep.route_total_m = self._remaining_m()
         ep.ticks = self._sim.ticks(CaptureSpec(
             ego_id=EGO_ID, to_edge=to.id, to_pos_m=to.length_m, leader_lookahead_m=metrics.LEADER_LOOKAHEAD_M,
             foe_lookahead_m=FOE_LOOKAHEAD_M, radius_m=self.config.actor_radius_m, tls_ids=tuple(ep.tls_ids)),
-            self._rule_config(ep.tls_ids))
-        ep.route_total_m = self._remaining_m()
+            self._rule_config(ep.tls_ids), self.roadnet.bounds, ep.progress_over_m)
         ep.prev_distance_m = float(t.vehicle.getDistance(EGO_ID))
         start = Event(episode, 0, self.sim_time_ns, "episode_start", detail_json=json.dumps({
             "seed": seed, "ego_from": plan.ego_from, "ego_to": plan.ego_to, "controlled": controlled,
@@ -249,16 +249,16 @@ class Session:
         episode's ticks (:mod:`.tickrules`)."""
         ep = self._ep
         assert ep is not None and ep.ticks is not None
-        r, actors = ep.ticks.first(ep.step) if first else ep.ticks.advance(ep.step, accel)
+        r, actors = ep.ticks.first(ep.step) if first else ep.ticks.advance(ep.step, accel, observe)
         ep.last_speed, ep.last_limit, ep.last_leader, ep.last_tls_m = r[17]
         outcome = OUTCOMES[r[13]]
         ep.over = outcome is not None
-        turn = NO_TURN
-        if r[3] is not None and (observe or ep.over):  # the turn's foes only for an observation
+        turn = NO_TURN if r[19] is None else r[19]  # the compiled path observed (r[18]), or
+        if r[19] is None and r[3] is not None and (observe or ep.over):  # the turn's foes only for an observation
             turn = self._turns(EGO_ID, r[6][0])
         return RawTick(ep, ep.step, self.sim_time_ns, events, r[3], r[0], actors, r[2], r[4], r[5], r[6], r[7],
                        r[8], r[9], r[10], r[11], r[12], outcome, r[14], r[15], NO_FOE if r[16] is None else r[16],
-                       turn)
+                       turn, r[18])
 
     # The record side: no libsumo calls, so it may run on another thread (one at a time, in tick order).
 
@@ -272,8 +272,7 @@ class Session:
         x, y, z, ego_speed, ego_accel, ego_angle = raw.ego_state
         leader_id, gap, leader_speed = raw.leader
         lane_id, lane_index, lane_count = raw.lane
-        remaining = raw.remaining_m
-        total = ep.route_total_m if math.isfinite(ep.route_total_m) and ep.route_total_m > 0 else 1.0
+        remaining, total = raw.remaining_m, ep.progress_over_m
         ego = Ego(
             episode=ep.index, step=raw.step, sim_time_ns=raw.sim_time_ns,
             x_m=x, y_m=y, z_m=z, heading_deg=ego_angle, speed_mps=ego_speed, accel_mps2=ego_accel,
@@ -287,7 +286,9 @@ class Session:
         ego.red_light = raw.red_light
         actors = Actors(ep.index, raw.step, raw.sim_time_ns, raw.actor_ids, *raw.actors)
         tls = Tls(ep.index, raw.step, raw.sim_time_ns, ep.tls_ids, raw.tls_states, ep.tls_x, ep.tls_y)
-        if observe or raw.outcome is not None:
+        if raw.obs is not None and (observe or raw.outcome is not None):  # built by the compiled capture
+            ego.obs = raw.obs
+        elif observe or raw.outcome is not None:
             ego.obs = observe_tick(ego, lane_count, self.roadnet.bounds, actors.x_m, actors.y_m, actors.speed_mps,
                                    actors.distance_m, signal_change_s=raw.signal_change_s, foe=raw.foe,
                                    turn=raw.turn, near=raw.near)

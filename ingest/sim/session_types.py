@@ -139,6 +139,12 @@ class EpisodeState:
     series: list[tuple[float, ...]] = field(default_factory=list)
     """Per tick: the :data:`SERIES` values, for the episode's metrics."""
 
+    @property
+    def progress_over_m(self) -> float:
+        """The length route progress is measured over: the route's, or 1 m when it is not a positive length."""
+        total = self.route_total_m
+        return total if math.isfinite(total) and total > 0 else 1.0
+
     def end(self, tick: Tick, outcome: str) -> None:
         """Close the episode on its last tick: ``tick`` gets the outcome, the episode's metrics (from
         :data:`SERIES`), each reward term's sum and the ``episode_end`` event."""
@@ -201,6 +207,9 @@ class RawTick:
     (:data:`~drivelog.ingest.sim.shaping.Foe`). :data:`~drivelog.ingest.sim.shaping.NO_FOE` when there is none."""
     turn: tuple[float, float, float] = NO_TURN
     """The foes of the ego's next minor turn, normalised (:meth:`drivelog.ingest.sim.turnfoe.TurnFoes.observe`)."""
+    obs: list[float] | None = None
+    """The tick's observation when the compiled capture built it (``shaping.observe``'s values); None: the
+    session builds it when it is wanted."""
 
 
 SERIES = ("accel", "ttc", "speed", "distance", "progress", "reward", "collision", "red_light")

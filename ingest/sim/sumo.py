@@ -70,6 +70,7 @@ class SumoSim:
         self._open = False
         self._step_nogil = _nogil_step(libsumo)
         self._rules: tuple[RuleConfig, Any] | None = None  # the compiled rules of the last config ticks() got
+        self._compiled_turns: CompiledTurnFoes | None = None
 
     def __enter__(self) -> SumoSim:
         global _ACTIVE
@@ -144,11 +145,13 @@ class SumoSim:
                 return read()
         return run
 
-    def ticks(self, spec: CaptureSpec, rules: RuleConfig) -> CompiledTicks | PythonTicks:
+    def ticks(self, spec: CaptureSpec, rules: RuleConfig, bounds: tuple[float, float, float, float],
+              route_m: float) -> CompiledTicks | PythonTicks:
         """An episode's ticks (``first``/``advance``: the ruled tick, :mod:`.tickrules`) for ``spec`` under
-        ``rules``: one compiled call per tick (step, capture and rules, the GIL released) when
+        ``rules``: one compiled call per tick (step, capture, rules and observation, the GIL released) when
         :attr:`captures_compiled`, else :meth:`step`, libsumo's Python getters and the Python rules; the same
-        values either way (tests/test_tickrules.py)."""
+        values either way (tests/test_tickrules.py, tests/test_capture.py). ``bounds`` (the network's) and
+        ``route_m`` (the length progress is measured over) are the compiled observation's."""
         module = _capture_module(self._t)
         if module is None:
             t = self._t
@@ -157,7 +160,8 @@ class SumoSim:
                 lambda accel: t.vehicle.setAcceleration(spec.ego_id, accel, rules.tick_s))
         if self._rules is None or self._rules[0] is not rules:
             self._rules = (rules, compiled_rules(module, rules))
-        return CompiledTicks(module, CompiledCapture(module, spec).handle, self._rules[1])
+        observing = (self._turns(module).handle, *bounds, route_m)
+        return CompiledTicks(module, CompiledCapture(module, spec).handle, self._rules[1], observing)
 
     @property
     def captures_compiled(self) -> bool:
@@ -169,12 +173,18 @@ class SumoSim:
         network, caches kept across its episodes: compiled when :attr:`captures_compiled`, else libsumo's
         Python getters; the same values either way (tests/test_turnfoe.py)."""
         module = _capture_module(self._t)
-        turns = CompiledTurnFoes(module) if module is not None else TurnFoes(self._t)
+        turns = self._turns(module) if module is not None else TurnFoes(self._t)
 
         def run(ego_id: str, lane_id: str) -> tuple[float, float, float]:
             with _translated("turn foes", compiled=module is not None):
                 return turns.observe(ego_id, lane_id)
         return run
+
+    def _turns(self, module: Any) -> CompiledTurnFoes:
+        """The loaded network's compiled minor-turn caches, one per simulation (turn_foes and ticks share them)."""
+        if self._compiled_turns is None:
+            self._compiled_turns = CompiledTurnFoes(module)
+        return self._compiled_turns
 
     def tls_ids(self) -> list[str]:
         return list(self._t.trafficlight.getIDList())

@@ -30,12 +30,14 @@ OUTCOMES: tuple[str | None, ...] = (None, Outcome.COLLISION, Outcome.RED_LIGHT, 
 
 RULED_FIELDS = ("actor_ids", "actor_count", "near", "ego", "leader", "next_tls", "lane", "remaining_m",
                 "distance_m", "speed_limit_mps", "tls_states", "hits", "red_light", "outcome", "idle_free",
-                "signal_change_s", "foe", "drive")
+                "signal_change_s", "foe", "drive", "obs", "turn")
 """The ruled tick's tuple, in order. ``leader`` ("" , inf, 0.0 for none), ``next_tls`` (state, distance; "", inf
 for none) and ``lane`` (id, index, lane count; "", 0, 1 without an ego) as :class:`RawTick` holds them;
 ``hits``: :class:`Collision` list; ``outcome``: a code into :data:`OUTCOMES`; ``foe``: None for none; ``drive``:
 (speed, speed limit, (leader gap, leader speed), next light's distance), the last known values the next
-tick's action is computed from."""
+tick's action is computed from; ``obs`` and ``turn``: the tick's observation (``shaping.observe``) and its
+minor-turn features, when the compiled path built them (asked to observe, or the episode's last tick), else
+None (the session builds them)."""
 NO_LEADER = ("", math.inf, 0.0)
 
 
@@ -125,7 +127,7 @@ class PythonRules:
                                 s.ego is None, s.teleporting, step)
         return (s.actor_ids, len(s.actor_ids), s.near, s.ego, leader, next_tls, lane, remaining, distance,
                 speed_limit, s.tls_states, s.hits, red, outcome, idle_free, signal_change, s.foe,
-                (speed, self.last_limit, (leader[1], leader[2]), next_tls[1]))
+                (speed, self.last_limit, (leader[1], leader[2]), next_tls[1]), None, None)
 
     def _crossed_red(self, lane_id: str, next_tls: tuple[str, int, float, str] | None,
                      tls_states: list[str]) -> bool:
@@ -168,9 +170,10 @@ class PythonTicks:
         s = self._capture()
         return self.rules.apply(s, step, False), s.actors
 
-    def advance(self, step: int, accel: float | None = None) -> tuple[tuple[Any, ...], np.ndarray]:
+    def advance(self, step: int, accel: float | None = None, observe: bool = True
+                ) -> tuple[tuple[Any, ...], np.ndarray]:
         """The ego's acceleration for the coming tick (None: SUMO's), one simulation step, then tick ``step``'s
-        ruled tuple and actor columns."""
+        ruled tuple and actor columns (``observe`` is the compiled path's; here the session observes)."""
         if accel is not None:
             self._set_accel(accel)
         self._step()
@@ -181,9 +184,12 @@ class PythonTicks:
 class CompiledTicks:
     """The same through ``drivelog.ingest._capture`` (``module``): one call per tick, the GIL released."""
 
-    def __init__(self, module: Any, handle: Any, rules: Any) -> None:
+    def __init__(self, module: Any, handle: Any, rules: Any, observing: tuple[Any, ...]) -> None:
+        """``observing``: the minor turn's caches (``CompiledTurnFoes.handle``), the network's bounds and the
+        episode's route length, the observation's inputs beyond the tick's state."""
         self._m, self._h = module, handle
         module.attach_rules(handle, rules)
+        module.attach_observe(handle, *observing)
 
     def first(self, step: int) -> tuple[tuple[Any, ...], np.ndarray]:
         try:
@@ -192,9 +198,10 @@ class CompiledTicks:
             raise SimulationError(f"SUMO state capture failed: {exc}") from exc
         return self._out(r)
 
-    def advance(self, step: int, accel: float | None = None) -> tuple[tuple[Any, ...], np.ndarray]:
+    def advance(self, step: int, accel: float | None = None, observe: bool = True
+                ) -> tuple[tuple[Any, ...], np.ndarray]:
         try:
-            r = self._m.advance(self._h, step, math.nan if accel is None else accel)
+            r = self._m.advance(self._h, step, math.nan if accel is None else accel, observe)
         except RuntimeError as exc:  # libsumo's step or a getter raised in C++
             raise SimulationError(f"SUMO simulationStep failed: {exc}") from exc
         return self._out(r)

@@ -114,7 +114,7 @@ class CompiledTurnFoes:
 
     def __init__(self, module: Any) -> None:
         self._m = module
-        self._h = module.turn_new(TURN_LOOKAHEAD_M, TURN_TIME_CAP_S, TURN_FOES_CAP)
+        self._h = self.handle = module.turn_new(TURN_LOOKAHEAD_M, TURN_TIME_CAP_S, TURN_FOES_CAP)
 
     def observe(self, ego_id: str, lane_id: str) -> tuple[float, float, float]:
         """As :meth:`TurnFoes.observe`; a libsumo error is a RuntimeError."""
