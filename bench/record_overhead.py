@@ -8,11 +8,11 @@
     With the compiled step (ingest/_sumostep.cpp) and two CPUs, the recorder builds, encodes and writes each
     tick on a writer thread while SUMO computes the next one; the JSON says which path ran (writer_thread).
 Rounds alternate a and b. Prints vehicle-states/s of both and overhead_ratio = time(b) / time(a) per
-vehicle-state (target <= 1.05). With ``--busy`` every round is also run with one core kept busy by a child
+vehicle-state, the median of the rounds' ratios (each round's pair runs back to back; target <= 1.05). With ``--busy`` every round is also run with one core kept busy by a child
 process (a Python spin loop, like ``yes >/dev/null``) that the bench starts before and stops after those
 measurements: busy_overhead_ratio (target <= 1.3). The last line is JSON.
 
-    python bench/record_overhead.py                   # 3 rounds x 3 urban episodes (a few minutes)
+    python bench/record_overhead.py                   # 5 rounds x 3 urban episodes (a minute or two)
     python bench/record_overhead.py --busy            # the same, then each round again beside a busy core
     python bench/record_overhead.py --quick [--busy]  # CI: 1 round, 1 short episode
 """
@@ -122,7 +122,7 @@ def main() -> None:
     parser.add_argument("--scenario", default="urban")
     parser.add_argument("--seed", type=int, default=7)
     args = parser.parse_args()
-    rounds, episodes, max_steps = (1, 1, 200) if args.quick else (3, 3, 2000)
+    rounds, episodes, max_steps = (1, 1, 200) if args.quick else (5, 3, 2000)
     quiet: list[tuple[float, float]] = []
     busy: list[tuple[float, float]] = []
     with tempfile.TemporaryDirectory() as root:
@@ -134,21 +134,24 @@ def main() -> None:
                 with busy_core():
                     busy.append(measure(home, args.scenario, args.seed, episodes, max_steps, f"round {r}, busy"))
     a, b = statistics.median(x for x, _ in quiet), statistics.median(y for _, y in quiet)
-    ratio = a / b
+    ratio = statistics.median(x / y for x, y in quiet)  # each round's pair ran back to back
     sim = SumoSim()
     result = {"bench": "record_overhead", "scenario": args.scenario, "quick": args.quick,
               "bare_vehicle_states_per_s": round(a), "recorder_vehicle_states_per_s": round(b),
               "overhead_ratio": round(ratio, 4), "target_ratio": 1.05,
+              "round_ratios": [round(x / y, 4) for x, y in quiet],
               "writer_thread": uses_writer_thread(sim.releases_gil), "capture_compiled": sim.captures_compiled,
               "cpus": os.cpu_count()}
     print(f"bare {a:,.0f} vehicle-states/s, recorder {b:,.0f} vehicle-states/s, "
           f"overhead ratio (time per state, b/a) {ratio:.3f} (target <= 1.05)")
     if busy:
         ab, bb = statistics.median(x for x, _ in busy), statistics.median(y for _, y in busy)
+        busy_ratio = statistics.median(x / y for x, y in busy)
         print(f"beside a busy core: bare {ab:,.0f} vehicle-states/s, recorder {bb:,.0f} vehicle-states/s, "
-              f"overhead ratio {ab / bb:.3f} (target <= 1.3)")
+              f"overhead ratio {busy_ratio:.3f} (target <= 1.3)")
         result.update({"busy_bare_vehicle_states_per_s": round(ab), "busy_recorder_vehicle_states_per_s": round(bb),
-                       "busy_overhead_ratio": round(ab / bb, 4), "busy_target_ratio": 1.3})
+                       "busy_overhead_ratio": round(busy_ratio, 4), "busy_target_ratio": 1.3,
+                       "busy_round_ratios": [round(x / y, 4) for x, y in busy]})
     print(json.dumps(result))
 
 
