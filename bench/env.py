@@ -1,28 +1,31 @@
 """Environment speed: a bare libsumo step-only loop vs ``DriveEnv.step`` vs ``drivelog train --source sim``.
 
-Each round plays one training iteration's episodes (round r: iteration r + 1's seeds with one env) in all three,
-one after the other, so a drift in the machine's speed falls on all three alike:
+Each round plays one training iteration's episode seeds (round r: iteration r + 1's, one env), one
+measurement after the other, so a drift in the machine's speed falls on all of them alike:
 (a) step-only: load each episode's files, warm up until the ego is in the network, then ``simulationStep()``
-    alone (no getters, no Python per vehicle) for as many ticks as (b) ran in that episode;
+    alone (no getters, no Python per vehicle) for as many ticks as (b) ran in that episode, right after it in
+    the same process (the same route file);
 (b) DriveEnv: ``DriveEnv.step`` with uniform random actions (each holds its action ``decision_ticks`` ticks;
     every tick is captured, assembled and rewarded, the observation built on decision ticks); reset and
-    warm-up not timed, as in (a); and (b') the same loop with ``reset`` timed too (episode load and warm-up:
-    what any rollout loop over DriveEnv pays per episode);
+    warm-up not timed, as in (a); with ``reset`` timed too for env_with_resets (episode load and warm-up);
 (c) train: that iteration of one ``Trainer`` with ``--source sim --envs 1`` (policy forward passes, every tick
     recorded to MCAP, the PPO update, the checkpoint), run on after iteration 0 (not measured: it pays torch's
     one-off lazy initialisation in its first update): recorded ticks / wall time of the iteration, its episode
     loads, warm-ups and update included;
-(d) after the rounds, the same with ``--envs 2`` (two spawned rollout processes, the episodes split between
-    them; their own seeds), iterations 1 .. rounds: envs2_over_envs1_ratio, the scaling on this machine's two
-    cores.
-Rates are simulation ticks per second (one tick = 0.05 s of traffic). The medians over rounds give
-env_over_step_ratio = rate(b) / rate(a) (target >= 0.75),
-train_over_step_ratio, train_over_env_ratio = rate(c) / rate(b') (issue 14: train within 1.15x of env
-stepping, i.e. >= 0.87; both sides load and warm up the same episodes) and train_over_env_stepping_ratio =
-rate(c) / rate(b) (the stricter one, resets charged to training alone). The JSON line says whether the compiled
-capture (ingest/_capture.cpp) and the GIL-free step (ingest/_sumostep.cpp) ran. The last line is JSON.
+(c') the same episodes again through ``DriveEnv`` (reset and step timed), the actions drawn by that iteration's
+    policy with the rollout's sampling seeds: the same trajectories as (c) (checked by their lengths:
+    train_same_trajectories), without the recording, the update and the checkpoint;
+(d) after the rounds, (c) with ``--envs 2`` (two spawned rollout processes, the episodes split between them;
+    their own seeds), iterations 1 .. rounds: envs2_over_envs1_ratio, the scaling on this machine's two cores.
+Rates are simulation ticks per second (one tick = 0.05 s of traffic). Medians over rounds of each round's
+ratio: env_over_step_ratio = rate(b) / rate(a) (target >= 0.75) and train_over_env_ratio = rate(c) / rate(c')
+(issue 14: train within 1.15x of env stepping, i.e. >= 0.87, on the same episodes and the same driving);
+train_over_random_env_ratio = rate(c) / rate(b with resets) is the comparison this bench made before (a random
+policy drives differently from a trained one, so traffic, and the cost of a tick, differ). The JSON line says
+whether the compiled capture (ingest/_capture.cpp) and the GIL-free step (ingest/_sumostep.cpp) ran. The last
+line is JSON.
 
-    python bench/env.py            # 3 rounds x 4 urban episodes x up to 1,000 ticks (+ 4 iterations of --envs 2)
+    python bench/env.py            # 5 rounds x 4 urban episodes x up to 1,000 ticks (+ 4 iterations of --envs 2)
     python bench/env.py --quick    # CI: 1 round x 2 episodes x 100 ticks, short iterations (< 1 min)
 """
 
@@ -34,6 +37,7 @@ import os
 import statistics
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -44,9 +48,12 @@ from drivelog.ingest.sim.scenarios import EGO_ID, get_scenario, plan_episode
 from drivelog.ingest.sim.session import sumo_args
 from drivelog.ingest.sim.sumo import SumoSim
 from drivelog.store.home import Home
+from drivelog.train.core.policy_driver import PolicyDriver, hidden_of, model_from_state
 from drivelog.train.env import DriveEnv, EnvConfig
 from drivelog.train.run_config import TrainConfig, train_session
 from drivelog.train.seeds import rollout_run_seed
+from drivelog.train.sources.rollout import PolicySnapshot, RolloutTask
+from drivelog.train.sources.sim import SimSource
 from drivelog.train.trainer import Trainer
 
 TARGET_RATIO = 0.75
@@ -64,13 +71,29 @@ def episode_seeds(train_seed: int, episodes: int, iteration: int = MEASURED_ITER
     return [run_seed * 1000 + k for k in range(episodes)]
 
 
+def bare_episode(t: Any, tmp: Path, net_path: Path, routes_xml: str, seed: int, n_ticks: int) -> tuple[float, float]:
+    """(a) on libsumo module ``t``: load the episode, warm up until the ego is in, then ``n_ticks`` bare steps;
+    returns the steps' seconds and the seconds with the load and warm-up."""
+    begun = time.perf_counter()
+    routes = tmp / f"e{seed}.rou.xml"
+    routes.write_text(routes_xml)
+    t.load(sumo_args(str(net_path), str(routes), seed))
+    while EGO_ID not in t.vehicle.getIDList():
+        t.simulationStep()
+    started = time.perf_counter()
+    for _ in range(n_ticks):
+        t.simulationStep()
+    ended = time.perf_counter()
+    return ended - started, ended - begun
+
+
 def step_only(home: Home, scenario_name: str, seeds: list[int], ticks: list[int]) -> tuple[float, float, int]:
-    """Seconds of ``simulationStep()`` alone over the episodes ``seeds``, ``ticks[k]`` ticks each; the same with
-    each episode's load and warm-up timed too; and the ticks."""
+    """Seconds of ``simulationStep()`` alone over the episodes ``seeds`` (planned as a session plans them),
+    ``ticks[k]`` ticks each; the same with each episode's load and warm-up timed too; and the ticks."""
     scenario = get_scenario(scenario_name)
     net = scenario.network(home.networks)
     roadnet = RoadNet.load(net.path)
-    elapsed, with_load, done = 0.0, 0.0, 0
+    elapsed, with_load = 0.0, 0.0
     with SumoSim() as sim, tempfile.TemporaryDirectory() as tmp:
         t = sim.t
         sim.load(["-n", str(net.path), "--no-step-log", "true", "--no-warnings", "true"])
@@ -82,31 +105,25 @@ def step_only(home: Home, scenario_name: str, seeds: list[int], ticks: list[int]
             except Exception:  # noqa: BLE001 - libsumo raises TraCIException for unreachable pairs
                 return float("inf")
 
-        for seed, n_ticks in zip(seeds, ticks):
-            begun = time.perf_counter()
-            routes = Path(tmp) / f"e{seed}.rou.xml"
-            routes.write_text(plan_episode(scenario, roadnet, seed, length).routes_xml)
-            sim.load(sumo_args(str(net.path), str(routes), seed))
-            while EGO_ID not in t.vehicle.getIDList():
-                t.simulationStep()
-            started = time.perf_counter()
-            for _ in range(n_ticks):
-                t.simulationStep()
-            ended = time.perf_counter()
-            elapsed += ended - started
-            with_load += ended - begun
-            done += n_ticks
-    return elapsed, with_load, done
+        plans = [plan_episode(scenario, roadnet, seed, length).routes_xml for seed in seeds]
+        for seed, xml, n_ticks in zip(seeds, plans, ticks):
+            step_s, total_s = bare_episode(t, Path(tmp), net.path, xml, seed, n_ticks)
+            elapsed += step_s
+            with_load += total_s
+    return elapsed, with_load, sum(ticks)
 
 
 def drive_env(home: Home, scenario: str, seeds: list[int], max_steps: int, action_seed: int
-              ) -> tuple[float, float, list[int]]:
+              ) -> tuple[float, float, list[int], float, float]:
     """Seconds in ``DriveEnv.step``, seconds in ``reset`` plus ``step``, and ticks per episode, uniform random
-    actions."""
+    actions; after each episode, (a) on the same route file for as many ticks, in the same process (so each
+    pair of measurements is a second apart): its stepping seconds and its seconds with loads, summed."""
     rng = np.random.default_rng(action_seed)
-    elapsed, with_reset, ticks = 0.0, 0.0, []
-    with DriveEnv(EnvConfig.of(scenario, max_steps=max_steps), networks_dir=home.networks) as env:
+    elapsed, with_reset, ticks, bare_s, bare_load_s = 0.0, 0.0, [], 0.0, 0.0
+    with DriveEnv(EnvConfig.of(scenario, max_steps=max_steps), networks_dir=home.networks) as env, \
+            tempfile.TemporaryDirectory() as tmp:
         n = int(env.action_space.n)
+        session = env._require_session()
         for seed in seeds:
             begun = time.perf_counter()
             env.reset(seed=seed)
@@ -119,7 +136,11 @@ def drive_env(home: Home, scenario: str, seeds: list[int], max_steps: int, actio
             elapsed += ended - started
             with_reset += ended - begun
             ticks.append(int(info["step"]))
-    return elapsed, with_reset, ticks
+            step_s, total_s = bare_episode(session._sim.t, Path(tmp), session.network.path,
+                                           session.plan.routes_xml, seed, ticks[-1])
+            bare_s += step_s
+            bare_load_s += total_s
+    return elapsed, with_reset, ticks, bare_s, bare_load_s
 
 
 def trainer(home: Home, scenario: str, seed: int, episodes: int, max_steps: int, iterations: int, envs: int = 1
@@ -130,23 +151,65 @@ def trainer(home: Home, scenario: str, seed: int, episodes: int, max_steps: int,
     return Trainer(home, config)
 
 
-def iteration(trainer: Trainer) -> tuple[dict[str, float], list[tuple[int, int]]]:
-    """Wall, rollout and update seconds and recorded ticks of the trainer's next iteration, and its episodes'
-    (seed, ticks stepped after tick 0)."""
-    played: list[tuple[int, int]] = []
-    next_batch = trainer.source.next_batch
+@dataclass
+class Played:
+    """What a training iteration's rollout (one env) played: its policy, session settings and episodes."""
 
-    def recording(snapshot: Any) -> Any:
+    task: RolloutTask
+    episodes: list[tuple[int, int]]
+    """(episode seed, ticks after tick 0)."""
+
+
+def iteration(trainer: Trainer) -> tuple[dict[str, float], Played]:
+    """Wall, rollout and update seconds and recorded ticks of the trainer's next iteration (one env), and what
+    its rollout played."""
+    source = trainer.source
+    assert isinstance(source, SimSource)
+    played: list[Played] = []
+    next_batch = source.next_batch
+
+    def recording(snapshot: PolicySnapshot) -> Any:
+        (task,) = source.tasks(snapshot, source.iteration)
         rollout = next_batch(snapshot)
-        played.extend((e.seed, e.steps - 1) for e in rollout.episodes)
+        played.append(Played(task, [(e.seed, e.steps - 1) for e in rollout.episodes]))
         return rollout
 
-    trainer.source.next_batch = recording  # type: ignore[method-assign]
+    source.next_batch = recording  # type: ignore[method-assign]
     try:
         row = trainer.iterate()
     finally:
-        trainer.source.next_batch = next_batch  # type: ignore[method-assign]
-    return {k: float(row[k]) for k in ("wall_s", "rollout_s", "update_s", "ticks")}, played
+        source.next_batch = next_batch  # type: ignore[method-assign]
+    return {k: float(row[k]) for k in ("wall_s", "rollout_s", "update_s", "ticks")}, played[0]
+
+
+def iteration2(trainer: Trainer) -> dict[str, float]:
+    """:func:`iteration`'s row for a trainer with several envs."""
+    row = trainer.iterate()
+    return {k: float(row[k]) for k in ("wall_s", "rollout_s", "update_s", "ticks")}
+
+
+def policy_env(home: Home, scenario: str, played: Played) -> tuple[float, list[int]]:
+    """(b'') the iteration's episodes again through ``DriveEnv`` (reset and step timed), the actions drawn by
+    the rollout's own policy and sampling seeds as the recorder draws them, so the ego drives the same way:
+    seconds, and ticks per episode (equal to the rollout's when the trajectories are the same)."""
+    task = played.task
+    snap = task.policy
+    driver = PolicyDriver(model_from_state(snap.state, hidden_of(snap.state)), policy_version=snap.policy_version,
+                          mode="sample", sample_seed=task.sample_seed, version=snap.version)
+    elapsed, ticks = 0.0, []
+    with DriveEnv(EnvConfig(scenario=scenario, session=task.session), networks_dir=home.networks) as env:
+        for seed, _ in played.episodes:
+            begun = time.perf_counter()
+            env.reset(seed=seed)
+            driver.reset(seed)
+            done, info = False, {"step": 0}
+            while not done:
+                assert env.last_tick is not None
+                _obs, _r, terminated, truncated, info = env.step(driver.act(env.last_tick.ego).action)
+                done = terminated or truncated
+            elapsed += time.perf_counter() - begun
+            ticks.append(int(info["step"]))
+    return elapsed, ticks
 
 
 def compiled_paths() -> tuple[bool, bool]:
@@ -161,74 +224,75 @@ def main() -> None:
     parser.add_argument("--scenario", default="urban")
     parser.add_argument("--seed", type=int, default=0, help="training seed (its first iteration's episodes)")
     args = parser.parse_args()
-    rounds, episodes, max_steps = (1, 2, 100) if args.quick else (3, 4, 1000)
+    rounds, episodes, max_steps = (1, 2, 100) if args.quick else (5, 4, 1000)
     with tempfile.TemporaryDirectory() as root:
         home = Home(Path(root)).ensure_writable()
         drive_env(home, args.scenario, episode_seeds(args.seed, 1), 20, 0)  # build the network, warm caches
         r_step, r_env, r_reset, r_train, r_ratio, rows = [], [], [], [], [], []
+        same = True
         train1 = trainer(home, args.scenario, args.seed, episodes, max_steps, MEASURED_ITERATION + rounds)
         try:
             first, _ = iteration(train1)
             print(f"train iteration 0: {first['ticks']:.0f} ticks in {first['wall_s']:.2f} s (not measured)")
             for r in range(rounds):
                 seeds = episode_seeds(args.seed, episodes, MEASURED_ITERATION + r)
-                te, tr, ticks = drive_env(home, args.scenario, seeds, max_steps, r)
-                ts, ts_load, n = step_only(home, args.scenario, seeds, ticks)
+                te, tr, ticks, ts, ts_load = drive_env(home, args.scenario, seeds, max_steps, r)
+                n = sum(ticks)
                 row, played = iteration(train1)
                 rows.append(row)
-                _, train_load, train_n = step_only(home, args.scenario, [e[0] for e in played], [e[1] for e in played])
+                tp, p_ticks = policy_env(home, args.scenario, played)
+                same &= p_ticks == [e[1] for e in played.episodes]
                 r_step.append(n / ts)
                 r_env.append(sum(ticks) / te)
                 r_reset.append(sum(ticks) / tr)
                 r_train.append(row["ticks"] / row["wall_s"])
-                # each side over the bare loop on its own episodes (loads and warm-ups timed on both)
-                r_ratio.append((r_train[-1] / (train_n / train_load)) / (r_reset[-1] / (n / ts_load)))
+                r_ratio.append(r_train[-1] / ((sum(p_ticks) + len(p_ticks)) / tp))  # recorded ticks: steps + 1
                 print(f"round {r}: step-only {r_step[-1]:,.0f} ticks/s ({n} in {ts:.2f} s), DriveEnv "
-                      f"{r_env[-1]:,.0f} ticks/s ({sum(ticks)} in {te:.2f} s; {r_reset[-1]:,.0f} with resets, x"
-                      f"{r_reset[-1] / (n / ts_load):.3f} of step-only with loads), ratio {r_env[-1] / r_step[-1]:.3f}; "
-                      f"train iteration {MEASURED_ITERATION + r} {r_train[-1]:,.0f} ticks/s ({row['ticks']:.0f} in "
-                      f"{row['wall_s']:.2f} s: rollout {row['rollout_s']:.2f} s, update {row['update_s']:.2f} s; x"
-                      f"{r_train[-1] / (train_n / train_load):.3f} of step-only with loads on its episodes), "
-                      f"train/env {r_ratio[-1]:.3f}", flush=True)
+                      f"{r_env[-1]:,.0f} ticks/s ({sum(ticks)} in {te:.2f} s; {r_reset[-1]:,.0f} with resets), "
+                      f"ratio {r_env[-1] / r_step[-1]:.3f}; train iteration {MEASURED_ITERATION + r} "
+                      f"{r_train[-1]:,.0f} ticks/s ({row['ticks']:.0f} in {row['wall_s']:.2f} s: rollout "
+                      f"{row['rollout_s']:.2f} s, update {row['update_s']:.2f} s), its episodes through DriveEnv "
+                      f"with its policy in {tp:.2f} s: train/env {r_ratio[-1]:.3f}", flush=True)
         finally:
             train1.source.close()
         train2 = trainer(home, args.scenario, args.seed, episodes, max_steps, MEASURED_ITERATION + rounds, envs=2)
         try:
-            rows2 = [iteration(train2)[0] for _ in range(MEASURED_ITERATION + rounds)][MEASURED_ITERATION:]
+            rows2 = [iteration2(train2) for _ in range(MEASURED_ITERATION + rounds)][MEASURED_ITERATION:]
         finally:
             train2.source.close()
         capture_compiled, step_compiled = compiled_paths()
     report(args, rounds, episodes, max_steps, r_step, r_env, r_reset, r_train, r_ratio, rows, rows2,
-           capture_compiled, step_compiled)
+           capture_compiled, step_compiled, same)
 
 
 def report(args: argparse.Namespace, rounds: int, episodes: int, max_steps: int, r_step: list[float],
            r_env: list[float], r_reset: list[float], r_train: list[float], r_ratio: list[float],
            rows: list[dict[str, float]], rows2: list[dict[str, float]], capture_compiled: bool,
-           step_compiled: bool) -> None:
+           step_compiled: bool, same: bool) -> None:
     med = statistics.median
     step_rate, env_rate, reset_rate, train_rate = med(r_step), med(r_env), med(r_reset), med(r_train)
-    ratio = med(r_ratio)
+    env_ratio, ratio = med(e / st for e, st in zip(r_env, r_step)), med(r_ratio)
     envs2_rate = med(row["ticks"] / row["wall_s"] for row in rows2)
     measured = sorted(rows, key=lambda row: row["ticks"] / row["wall_s"])[len(rows) // 2]  # the median's
-    print(f"step-only {step_rate:,.0f} ticks/s, DriveEnv {env_rate:,.0f} ticks/s "
-          f"(x{env_rate / step_rate:.3f}, target >= {TARGET_RATIO}; with resets {reset_rate:,.0f}), "
-          f"train --source sim {train_rate:,.0f} ticks/s: train/env x{ratio:.3f} (each over the bare loop on "
-          f"its own episodes), target >= {TRAIN_TARGET_RATIO}; raw rates x{train_rate / reset_rate:.3f} of "
-          f"DriveEnv with resets, x{train_rate / env_rate:.3f} of DriveEnv stepping alone; medians of {rounds} rounds")
+    print(f"step-only {step_rate:,.0f} ticks/s, DriveEnv {env_rate:,.0f} ticks/s: x{env_ratio:.3f} (target >= "
+          f"{TARGET_RATIO}); train --source sim {train_rate:,.0f} ticks/s: x{ratio:.3f} of DriveEnv driven by the "
+          f"iteration's own policy on its episodes (target >= {TRAIN_TARGET_RATIO}; the same trajectories: "
+          f"{'yes' if same else 'NO'}); x{train_rate / reset_rate:.3f} of the random-action DriveEnv with resets; "
+          f"medians of {rounds} rounds")
     print(f"train --envs 2 (two rollout processes, same episode count, its episodes split 2 ways): "
           f"{envs2_rate:,.0f} ticks/s, x{envs2_rate / train_rate:.2f} of --envs 1")
     print(json.dumps({
         "bench": "env", "scenario": args.scenario, "quick": args.quick, "rounds": rounds, "episodes": episodes,
         "max_steps": max_steps, "step_only_ticks_per_s": round(step_rate, 1),
         "env_ticks_per_s": round(env_rate, 1), "train_ticks_per_s": round(train_rate, 1),
-        "env_over_step_ratio": round(env_rate / step_rate, 4), "target_ratio": TARGET_RATIO,
+        "env_over_step_ratio": round(env_ratio, 4), "target_ratio": TARGET_RATIO,
         "env_round_ratios": [round(e / st, 4) for e, st in zip(r_env, r_step)],
         "train_over_step_ratio": round(train_rate / step_rate, 4),
         "env_with_resets_ticks_per_s": round(reset_rate, 1),
         "train_over_env_ratio": round(ratio, 4), "train_target_ratio": TRAIN_TARGET_RATIO,
+        "train_same_trajectories": same,
         "train_round_ratios": [round(x, 4) for x in r_ratio],
-        "train_over_env_raw_ratio": round(train_rate / reset_rate, 4),
+        "train_over_random_env_ratio": round(train_rate / reset_rate, 4),
         "train_over_env_stepping_ratio": round(train_rate / env_rate, 4),
         "train_rollout_s": round(measured["rollout_s"], 3), "train_update_s": round(measured["update_s"], 3),
         "train_wall_s": round(measured["wall_s"], 3), "measured_iterations": [MEASURED_ITERATION, rounds],
