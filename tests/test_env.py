@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import gc
 import warnings
+import weakref
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -129,3 +130,18 @@ def test_the_sessions_long_lived_objects_are_out_of_the_collectors_reach(env: Dr
     env.step(0)
     assert env.last_tick is not None and gc.is_tracked(env.last_tick.events)
     assert id(env.last_tick.events) in {id(o) for o in gc.get_objects()}
+
+
+def test_a_closed_session_is_freed_though_entering_one_freezes_the_heap() -> None:
+    """``gc.freeze`` keeps whatever cyclic garbage exists at that moment for good, so a session must not be
+    such garbage: once closed and dropped, it, its episode state and its ticks are gone, session after session."""
+    gone = []
+    for seed in (1, 2):
+        with DriveEnv(EnvConfig.of(max_steps=60), networks_dir=SHARED_NETWORKS) as made:
+            made.reset(seed=seed)
+            made.step(0)
+            session = made._require_session()
+            refs = (weakref.ref(session), weakref.ref(session._ep), weakref.ref(session._ep.ticks))
+        del made, session
+        gone.append([r() is None for r in refs])
+    assert gone == [[True, True, True], [True, True, True]]
