@@ -43,8 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from drivelog.ingest.sim.roadnet import RoadNet
-from drivelog.ingest.sim.scenarios import EGO_ID, get_scenario, plan_episode
+from drivelog.ingest.sim.scenarios import EGO_ID
 from drivelog.ingest.sim.session import sumo_args
 from drivelog.ingest.sim.sumo import SumoSim
 from drivelog.store.home import Home
@@ -85,32 +84,6 @@ def bare_episode(t: Any, tmp: Path, net_path: Path, routes_xml: str, seed: int, 
         t.simulationStep()
     ended = time.perf_counter()
     return ended - started, ended - begun
-
-
-def step_only(home: Home, scenario_name: str, seeds: list[int], ticks: list[int]) -> tuple[float, float, int]:
-    """Seconds of ``simulationStep()`` alone over the episodes ``seeds`` (planned as a session plans them),
-    ``ticks[k]`` ticks each; the same with each episode's load and warm-up timed too; and the ticks."""
-    scenario = get_scenario(scenario_name)
-    net = scenario.network(home.networks)
-    roadnet = RoadNet.load(net.path)
-    elapsed, with_load = 0.0, 0.0
-    with SumoSim() as sim, tempfile.TemporaryDirectory() as tmp:
-        t = sim.t
-        sim.load(["-n", str(net.path), "--no-step-log", "true", "--no-warnings", "true"])
-
-        def length(a: str, b: str) -> float:
-            try:
-                stage = t.simulation.findRoute(a, b)
-                return float(stage.length) if stage.edges else float("inf")
-            except Exception:  # noqa: BLE001 - libsumo raises TraCIException for unreachable pairs
-                return float("inf")
-
-        plans = [plan_episode(scenario, roadnet, seed, length).routes_xml for seed in seeds]
-        for seed, xml, n_ticks in zip(seeds, plans, ticks):
-            step_s, total_s = bare_episode(t, Path(tmp), net.path, xml, seed, n_ticks)
-            elapsed += step_s
-            with_load += total_s
-    return elapsed, with_load, sum(ticks)
 
 
 def drive_env(home: Home, scenario: str, seeds: list[int], max_steps: int, action_seed: int

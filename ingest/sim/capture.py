@@ -107,16 +107,17 @@ class CompiledCapture:
     def __init__(self, module: Any, spec: CaptureSpec) -> None:
         radius = math.nan if spec.radius_m is None else float(spec.radius_m)
         self._m = module
-        self._h = self.handle = module.new(spec.ego_id, spec.to_edge, float(spec.to_pos_m), float(spec.leader_lookahead_m),
-                             float(spec.foe_lookahead_m), radius, int(spec.nearest), float(spec.near_scale_m),
-                             float(spec.rel_speed_scale_mps), list(spec.tls_ids))
+        self.handle = module.new(spec.ego_id, spec.to_edge, float(spec.to_pos_m), float(spec.leader_lookahead_m),
+                                 float(spec.foe_lookahead_m), radius, int(spec.nearest), float(spec.near_scale_m),
+                                 float(spec.rel_speed_scale_mps), list(spec.tls_ids))
+        """The extension's capsule of this episode's capture (``tickrules.CompiledTicks`` steps through it)."""
 
     def __call__(self) -> TickState:
         # r: TickState's fields in order, the actor count in place of the columns (copied out next) and the
         # hits as (collider, victim, type). A libsumo exception is a RuntimeError; SumoSim translates it.
-        r = self._m.tick(self._h)
+        r = self._m.tick(self.handle)
         actors = np.empty((7, r[1]), dtype=np.float32)
-        self._m.columns(self._h, actors)
+        self._m.columns(self.handle, actors)
         hits = [Collision(*h) for h in r[13]] if r[13] else []
         return TickState(r[0], actors, r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9], r[10], r[11], r[12], hits,
                          r[14], r[15])

@@ -253,9 +253,9 @@ class Session:
         ep.last_speed, ep.last_limit, ep.last_leader, ep.last_tls_m = r[17]
         outcome = OUTCOMES[r[13]]
         ep.over = outcome is not None
-        turn = NO_TURN if r[19] is None else r[19]  # the compiled path observed (r[18]), or
-        if r[19] is None and r[3] is not None and (observe or ep.over):  # the turn's foes only for an observation
-            turn = self._turns(EGO_ID, r[6][0])
+        turn = r[19]  # the compiled path's, with its observation (r[18]); else the turn's foes for one here
+        if turn is None:
+            turn = self._turns(EGO_ID, r[6][0]) if r[3] is not None and (observe or ep.over) else NO_TURN
         return RawTick(ep, ep.step, self.sim_time_ns, events, r[3], r[0], actors, r[2], r[4], r[5], r[6], r[7],
                        r[8], r[9], r[10], r[11], r[12], outcome, r[14], r[15], NO_FOE if r[16] is None else r[16],
                        turn, r[18])
@@ -286,12 +286,10 @@ class Session:
         ego.red_light = raw.red_light
         actors = Actors(ep.index, raw.step, raw.sim_time_ns, raw.actor_ids, *raw.actors)
         tls = Tls(ep.index, raw.step, raw.sim_time_ns, ep.tls_ids, raw.tls_states, ep.tls_x, ep.tls_y)
-        if raw.obs is not None and (observe or raw.outcome is not None):  # built by the compiled capture
-            ego.obs = raw.obs
-        elif observe or raw.outcome is not None:
-            ego.obs = observe_tick(ego, lane_count, self.roadnet.bounds, actors.x_m, actors.y_m, actors.speed_mps,
-                                   actors.distance_m, signal_change_s=raw.signal_change_s, foe=raw.foe,
-                                   turn=raw.turn, near=raw.near)
+        if observe or raw.outcome is not None:  # raw.obs: built by the compiled capture
+            ego.obs = raw.obs if raw.obs is not None else observe_tick(
+                ego, lane_count, self.roadnet.bounds, actors.x_m, actors.y_m, actors.speed_mps, actors.distance_m,
+                signal_change_s=raw.signal_change_s, foe=raw.foe, turn=raw.turn, near=raw.near)
         return self._finish_tick(raw, ego, actors, tls)
 
     def _finish_tick(self, raw: RawTick, ego: Ego, actors: Actors, tls: Tls) -> Tick:

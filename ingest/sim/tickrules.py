@@ -143,18 +143,20 @@ class PythonRules:
 
     def _outcome(self, collision: bool, red_light: bool, reached: bool, vanished: bool, teleporting: bool,
                  step: int) -> int:
+        """The outcome's code in :data:`OUTCOMES` (the C++ rules' ``Outcome`` enum has the same order)."""
         c = self.config
+        outcome: str | None = None
         if collision:
-            return 1
-        if red_light:
-            return 2
-        if reached:
-            return 3
-        if vanished or self.stopped >= c.stall_ticks or self.idle >= c.idle_ticks or teleporting:
-            return 4
-        if step >= c.max_steps - 1:
-            return 5
-        return 0
+            outcome = Outcome.COLLISION
+        elif red_light:
+            outcome = Outcome.RED_LIGHT
+        elif reached:
+            outcome = Outcome.SUCCESS
+        elif vanished or self.stopped >= c.stall_ticks or self.idle >= c.idle_ticks or teleporting:
+            outcome = Outcome.STALLED
+        elif step >= c.max_steps - 1:
+            outcome = Outcome.TIMEOUT
+        return OUTCOMES.index(outcome)
 
 
 class PythonTicks:

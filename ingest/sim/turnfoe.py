@@ -114,9 +114,9 @@ class CompiledTurnFoes:
 
     def __init__(self, module: Any) -> None:
         self._m = module
-        self._h = self.handle = module.turn_new(TURN_LOOKAHEAD_M, TURN_TIME_CAP_S, TURN_FOES_CAP)
+        self.handle = module.turn_new(TURN_LOOKAHEAD_M, TURN_TIME_CAP_S, TURN_FOES_CAP)
 
     def observe(self, ego_id: str, lane_id: str) -> tuple[float, float, float]:
         """As :meth:`TurnFoes.observe`; a libsumo error is a RuntimeError."""
-        found: tuple[float, float, float] | None = self._m.turn(self._h, ego_id, lane_id)
+        found: tuple[float, float, float] | None = self._m.turn(self.handle, ego_id, lane_id)
         return NO_TURN if found is None else found
