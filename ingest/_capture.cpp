@@ -94,6 +94,7 @@ using LinksFn = std::vector<Connection> (*)(Str);
 using IdsOfFn = std::vector<std::string> (*)(Str);
 using StepFn = void (*)(double);
 using SetAccelFn = void (*)(Str, double, double);
+using ChangeLaneFn = void (*)(Str, int, double);
 
 #define STR_ARG "ERKNSt7__cxx1112basic_stringIcSt11char_traitsIcESaIcEEE"
 
@@ -118,6 +119,7 @@ struct Api {
     IdListFn lane_ids;
     // advance(): the ego's acceleration for the tick, and the step itself
     SetAccelFn set_accel;
+    ChangeLaneFn change_lane;
     StepFn sim_step;
 };
 
@@ -167,6 +169,7 @@ PyObject* bind(PyObject*, PyObject* arg) {
         && find(h, "_ZN7libsumo4Lane21getLastStepVehicleIDs" STR_ARG, a.lane_vehicles)
         && find(h, "_ZN7libsumo4Lane9getIDListB5cxx11Ev", a.lane_ids)
         && find(h, "_ZN7libsumo7Vehicle15setAcceleration" STR_ARG "dd", a.set_accel)
+        && find(h, "_ZN7libsumo7Vehicle10changeLane" STR_ARG "id", a.change_lane)
         && find(h, "_ZN7libsumo10Simulation4stepEd", a.sim_step);
     dlclose(h);  // drops only our reference; the module stays loaded by Python
     if (!ok) Py_RETURN_FALSE;
@@ -181,7 +184,22 @@ struct Rules {  // a session's fixed inputs: SessionConfig's limits and the netw
     double clear_tls_m = 0, clear_leader_m = 0, tick_s = 0;
     std::unordered_map<std::string, long> lane_counts;  // edge id -> its lane count
     std::unordered_map<std::string, std::vector<std::pair<double, std::string>>> programs;  // (duration, state)
+    // the reward's weights (shaping.RewardConfig, in rules_new()'s order) and red_approach_yellow
+    double progress_per_m = 0, time_per_tick = 0, idle_per_tick = 0, jerk = 0, ttc_margin_s = 0, ttc = 0;
+    double red_margin_mps2 = 0, red_approach = 0, overspeed = 0, emergency_brake = 0;
+    double success = 0, collision = 0, red_light = 0, stalled = 0;
+    bool red_approach_yellow = false;
+    // a controlled ego's action set (tickrules.drive_accel) and the controllers' limits (shaping's constants)
+    struct Action {
+        double accel, target;  // target NaN: no target speed
+        bool follows_leader;
+        long lane_change, skill;  // skill 0 none, 1 line, 2 follow
+    };
+    std::vector<Action> actions;
+    double max_accel = 0, max_brake = 0, speed_gain = 0, idm_gap = 0, idm_headway = 0, idm_comfort = 0;
 };
+
+constexpr int kTerms = 9;  // shaping.REWARD_TERMS
 
 // Outcome codes, as drivelog.ingest.sim.tickrules.OUTCOMES orders them.
 enum Outcome { kNone = 0, kCollision, kRedLight, kSuccess, kStalled, kTimeout };
@@ -201,6 +219,15 @@ struct Ruled {
     long lane_count = 1;
     bool red = false, idle_free = false;
     int outcome = kNone;
+    // the ego record's values (tickrules.RECORD_FIELDS): the last ego tick's, and the state they follow from
+    bool has_prev_accel = false, has_last_ego = false;
+    double prev_accel = 0, prev_distance = 0;
+    struct {
+        double accel, jerk, progress, ttc, speed, limit, tls_dist, distance;
+        char tls_char;
+    } last_ego{};
+    bool brake = false, has_terms = false;
+    double ttc_after = 0, reward = 0, terms[kTerms] = {};
 };
 
 struct TurnNet;  // the minor turn's caches (_capture_turn.h)
@@ -517,12 +544,13 @@ PyMethodDef methods[] = {
     {"tick", tick, METH_O, "tick(capture) -> tuple: gather this tick's state with the GIL released."},
     {"columns", columns, METH_VARARGS, "columns(capture, out): copy the last tick's (7, m) float32 columns."},
     {"rules_new", rules_new, METH_VARARGS,
-     "rules_new(stall_ticks, idle_ticks, max_steps, clear_tls_m, clear_leader_m, tick_s, lane_counts, programs) "
-     "-> capsule: a session's tick rules."},
+     "rules_new(stall_ticks, idle_ticks, max_steps, clear_tls_m, clear_leader_m, tick_s, lane_counts, programs, "
+     "weights, red_approach_yellow, actions, limits) -> capsule: a session's tick rules, reward and actions."},
     {"attach_rules", attach_rules, METH_VARARGS, "attach_rules(capture, rules): the rules advance/collect apply."},
     {"advance", advance, METH_VARARGS,
-     "advance(capture, step, accel, observe) -> tuple: set the ego's acceleration (NaN: none), step SUMO, "
-     "gather, apply the rules, observe when asked or on the last tick."},
+     "advance(capture, step, action, decision, observe, lean=False) -> tuple: apply the ego's action (-1: none), "
+     "step SUMO, gather, apply the rules, observe when asked or on the last tick; lean: no actors or lights "
+     "unless the tick ends the episode."},
     {"collect", collect, METH_VARARGS,
      "collect(capture, step, arrived) -> tuple: gather, apply the rules, observe."},
     {"attach_observe", attach_observe, METH_VARARGS,

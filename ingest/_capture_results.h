@@ -91,11 +91,12 @@ PyObject* hits_list(const Capture& c) {
     return hits;
 }
 
-// The four lists every result starts from; false (and nothing owned) on failure.
-bool lists(Capture& c, PyObject* out[4]) {
-    out[0] = ids_list(c);
-    out[1] = out[0] ? near_list(c) : nullptr;
-    out[2] = out[1] ? states_list(c) : nullptr;
+// The four lists every result starts from; false (and nothing owned) on failure. ``lean``: no actor ids, nearest
+// actors' features or light states (empty lists, None), the ego's collisions only.
+bool lists(Capture& c, PyObject* out[4], bool lean = false) {
+    out[0] = lean ? PyList_New(0) : ids_list(c);
+    out[1] = out[0] ? (lean ? none() : near_list(c)) : nullptr;
+    out[2] = out[1] ? (lean ? PyList_New(0) : states_list(c)) : nullptr;
     out[3] = out[2] ? hits_list(c) : nullptr;
     if (out[3] != nullptr) return true;
     for (int i = 0; i < 3; ++i) Py_XDECREF(out[i]);
@@ -140,11 +141,29 @@ PyObject* result(Capture& c) {
                          py_bool(c.teleporting));
 }
 
-// The raw tick after the rules (see drivelog/ingest/sim/tickrules.py, RULED_FIELDS, for the layout).
-PyObject* ruled_result(Capture& c) {
+// The ruled tick's record (see drivelog/ingest/sim/tickrules.py, RECORD_FIELDS); None before the ego's first tick.
+PyObject* record_tuple(const Capture& c) {
     const Ruled& e = c.ruled;
+    if (!e.has_last_ego) return none();
+    const auto& l = e.last_ego;
+    PyObject* terms = none();
+    if (e.has_terms) {
+        Py_DECREF(terms);
+        const double* t = e.terms;
+        terms = Py_BuildValue("(ddddddddd)", t[0], t[1], t[2], t[3], t[4], t[5], t[6], t[7], t[8]);
+    }
+    return Py_BuildValue("(dddNdN(dddddd" "NN))", l.jerk, l.progress, l.ttc, py_bool(e.brake), e.reward, terms,
+                         l.accel, e.ttc_after, l.speed, l.distance, l.progress, e.reward, py_bool(!c.hits.empty()),
+                         py_bool(e.red));
+}
+
+// The raw tick after the rules (see drivelog/ingest/sim/tickrules.py, RULED_FIELDS, for the layout); ``lean``
+// (a tick whose records nobody builds) leaves the actors and lights out unless the tick ends the episode.
+PyObject* ruled_result(Capture& c, bool lean = false) {
+    const Ruled& e = c.ruled;
+    lean = lean && e.outcome == kNone;
     PyObject* l[4];
-    if (!lists(c, l)) return nullptr;
+    if (!lists(c, l, lean)) return nullptr;
     PyObject *ego, *leader, *lane;
     if (c.has_ego) {
         ego = Py_BuildValue("(dddddd)", c.ego_state[0], c.ego_state[1], c.ego_state[2], c.ego_state[3], c.ego_state[4],
@@ -168,8 +187,8 @@ PyObject* ruled_result(Capture& c) {
         obs = doubles(c.obs);
         turn = Py_BuildValue("(ddd)", c.turn[0], c.turn[1], c.turn[2]);
     }
-    return Py_BuildValue("(NnNNNNNdddNNNiNdN(dd(dd)d)NN)", l[0], static_cast<Py_ssize_t>(c.kept.size()), l[1], ego,
-                         leader, tls, lane, e.remaining, distance, limit, l[2], l[3], py_bool(e.red), e.outcome,
+    const Py_ssize_t count = lean ? 0 : static_cast<Py_ssize_t>(c.kept.size());
+    return Py_BuildValue("(NnNNNNNdddNNNiNdN(dd(dd)d)NNN)", l[0], count, l[1], ego, leader, tls, lane, e.remaining, distance, limit, l[2], l[3], py_bool(e.red), e.outcome,
                          py_bool(e.idle_free), e.signal_change, c.has_ego ? foe_tuple(c) : none(), e.last_speed,
-                         e.last_limit, e.last_gap, e.last_leader_speed, e.last_tls_m, obs, turn);
+                         e.last_limit, e.last_gap, e.last_leader_speed, e.last_tls_m, obs, turn, record_tuple(c));
 }

@@ -8,6 +8,9 @@
 // left, a red-light crossing, the stopped and idle counters, and the outcome. Python's min()/max() return
 // their first argument unless the second compares greater/less, NaN included, and are written out as such.
 
+double min_py(double a, double b) { return b < a ? b : a; }  // Python's min(a, b)
+double max_py(double a, double b) { return b > a ? b : a; }  // Python's max(a, b)
+
 double signal_change_s(const Rules& r, const std::string& tls, long link, char state, double phase_left,
                        long phase) {
     double left = 0.0 > phase_left ? 0.0 : phase_left;
@@ -58,6 +61,110 @@ int outcome_of(const Rules& r, const Capture& c, const Ruled& e, bool reached, l
     return kNone;
 }
 
+// shaping.red_ahead_m: the next light's distance where red_approach applies, else inf.
+double red_ahead(const Rules& r, char state, double tls_m, double speed, double signal_change) {
+    if (state == 'r' || state == 'R') return tls_m;
+    if (r.red_approach_yellow && (state == 'y' || state == 'Y') && speed * signal_change < tls_m) return tls_m;
+    return INFINITY;
+}
+
+// shaping.RewardConfig.term_values, term for term.
+void reward_terms(const Rules& r, Ruled& e, double progress_m, double jerk, double ttc, double speed, double limit,
+                  bool brake, double red_m) {
+    const double need = std::isfinite(red_m) ? speed * speed / (2.0 * max_py(red_m, 0.5)) : 0.0;
+    const double over = min_py(max_py(need - r.red_margin_mps2, 0.0), 5.0);
+    const int o = e.outcome;
+    const double terminal = o == kSuccess ? r.success : o == kCollision ? r.collision : o == kRedLight ? r.red_light
+        : o == kStalled ? r.stalled : 0.0;
+    const double t[kTerms] = {
+        r.progress_per_m * progress_m, r.time_per_tick, e.idle_free ? r.idle_per_tick : 0.0, r.jerk * std::fabs(jerk),
+        ttc < r.ttc_margin_s ? r.ttc * (r.ttc_margin_s - ttc) : 0.0, over > 0 ? r.red_approach * over : 0.0,
+        speed > limit && limit > 0 ? r.overspeed * (speed - limit) : 0.0, brake ? r.emergency_brake : 0.0, terminal,
+    };
+    e.reward = 0.0;
+    for (int k = 0; k < kTerms; ++k) {  // in order from 0.0, as Python's sum() of floats (up to 3.11)
+        e.terms[k] = t[k];
+        e.reward += t[k];
+    }
+}
+
+// tickrules.PythonRules._record: the ego record's values of the tick (without an ego, its last tick's).
+void record_tick(const Rules& r, const Capture& c, Ruled& e, long step, double limit, double gap, double lspeed) {
+    auto& l = e.last_ego;
+    if (c.has_ego) {
+        const double accel = c.ego_state[4], speed = e.speed, rem = e.remaining;
+        const double closing = speed - lspeed;
+        l.accel = accel;
+        l.jerk = e.has_prev_accel ? (accel - e.prev_accel) / r.tick_s : 0.0;  // metrics.jerk_mps3
+        l.progress = std::isfinite(rem) ? min_py(1.0, max_py(0.0, 1.0 - rem / c.observing.route_total)) : 0.0;
+        l.ttc = (!(gap <= 100.0) || closing <= 0.0) ? INFINITY : max_py(gap, 0.0) / closing;  // metrics.ttc_s
+        l.speed = speed, l.limit = limit, l.tls_char = e.tls_char, l.tls_dist = e.tls_dist, l.distance = c.distance;
+        e.has_last_ego = true;
+    }
+    if (!e.has_last_ego) return;
+    const bool hit = !c.hits.empty();
+    const double prev = c.has_ego ? (e.has_prev_accel ? e.prev_accel : 0.0) : l.accel;
+    e.brake = l.accel < -4.0 && -4.0 <= prev;  // metrics.emergency_brake_edge
+    e.ttc_after = hit ? 0.0 : l.ttc;
+    e.has_terms = step != 0 || e.outcome != kNone;
+    e.reward = 0.0;
+    if (e.has_terms) {
+        const double d = l.distance - e.prev_distance;
+        reward_terms(r, e, step != 0 && c.has_ego ? max_py(0.0, d) : 0.0, l.jerk, e.ttc_after, l.speed, l.limit,
+                     e.brake, red_ahead(r, l.tls_char, l.tls_dist, l.speed, e.signal_change));
+    }
+    e.has_prev_accel = true;
+    e.prev_accel = l.accel, e.prev_distance = l.distance;
+}
+
+// ------------------------------------------------------------------------------------------ the ego's action
+// drivelog.ingest.sim.tickrules.drive_accel and shaping's controllers (idm_accel, skill_accel, speed_control),
+// operation for operation: Python's x ** n on floats is libm's pow(), its min()/max() are min_py()/max_py().
+
+double clamp_accel(const Rules& r, double a) { return min_py(max_py(a, -r.max_brake), r.max_accel); }
+
+double idm(const Rules& r, double speed, double limit, double gap, double obstacle) {
+    const double v0 = max_py(limit, 0.1);
+    const double free = 1.0 - std::pow(speed / v0, 4.0);
+    if (!std::isfinite(gap)) return clamp_accel(r, r.max_accel * free);
+    const double dv = speed - obstacle;
+    const double wanted = r.idm_gap
+        + max_py(0.0, speed * r.idm_headway + speed * dv / (2.0 * std::sqrt(r.max_accel * r.idm_comfort)));
+    return clamp_accel(r, r.max_accel * (free - std::pow(wanted / max_py(gap, 0.1), 2.0)));
+}
+
+double speed_control(const Rules& r, double target, double speed) {
+    const double error = target - speed, dt = r.tick_s;
+    if (std::fabs(error) <= r.max_accel * dt) return error > 0 ? error / dt : max_py(error / dt, -r.max_brake);
+    return clamp_accel(r, r.speed_gain * error);
+}
+
+// The action's acceleration from the last tick's values (the ruled tick's drive).
+double drive_accel(const Rules& r, const Rules::Action& a, const Ruled& e) {
+    const double speed = e.last_speed, limit = e.last_limit, gap = e.last_gap, lspeed = e.last_leader_speed;
+    double accel;
+    if (a.skill != 0) {
+        accel = idm(r, speed, limit, gap, lspeed);
+        if (a.skill == 1 && std::isfinite(e.last_tls_m))
+            accel = min_py(accel, idm(r, speed, limit, max_py(e.last_tls_m - 1.0, 0.1), 0.0));
+    } else if (std::isnan(a.target)) {
+        accel = a.accel;
+    } else {
+        accel = speed_control(r, a.target * limit, speed);
+        if (a.follows_leader && std::isfinite(gap)) accel = min_py(accel, idm(r, speed, limit, gap, lspeed));
+    }
+    return max_py(accel, -r.max_brake);
+}
+
+// tickrules.change_lane from the last tick's lane (the ego has not moved since).
+void change_lane(const Rules& r, const Capture& c, long delta) {
+    auto lanes = r.lane_counts.find(c.road);
+    const long target = c.lane_index + delta;
+    if (lanes != r.lane_counts.end() && !(!c.lane.empty() && c.lane[0] == ':') && 0 <= target
+        && target < lanes->second)
+        g_api.change_lane(c.ego_id, static_cast<int>(target), 1.0);
+}
+
 // arrived: -1 as SUMO reports it, 0/1 as given (the episode's first tick says 0).
 void apply_rules(const Rules& r, Capture& c, Ruled& e, long step, int arrived_flag) {
     const bool arrived = arrived_flag < 0 ? c.arrived : arrived_flag != 0;
@@ -91,6 +198,7 @@ void apply_rules(const Rules& r, Capture& c, Ruled& e, long step, int arrived_fl
     e.last_gap = leader_gap, e.last_leader_speed = leader_speed, e.last_tls_m = e.tls_dist;
     const double reach = 2 * e.speed * r.tick_s;
     e.outcome = outcome_of(r, c, e, arrived || e.remaining <= (reach > 3.0 ? reach : 3.0), step);
+    record_tick(r, c, e, step, limit, leader_gap, leader_speed);
 }
 
 // ------------------------------------------------------------------------------------------ the observation
@@ -98,8 +206,6 @@ void apply_rules(const Rules& r, Capture& c, Ruled& e, long step, int arrived_fl
 // values as Session.assemble sets them: TTC as drivelog.store.metrics.ttc_s, route progress over the episode's
 // route length); tests/test_capture.py compares whole recordings with the Python path byte for byte.
 
-double min_py(double a, double b) { return b < a ? b : a; }  // Python's min(a, b)
-double max_py(double a, double b) { return b > a ? b : a; }  // Python's max(a, b)
 double foe_time(double t) { return min_py(t, 10.0) / 10.0; }  // shaping.FOE_TIME_CAP_S
 
 void observe_tick(Capture& c) {
@@ -179,15 +285,37 @@ bool read_rules(Rules& r, PyObject* lane_counts, PyObject* programs) {
     return true;
 }
 
+// actions: [(accel, target speed or NaN, follows leader, lane change, skill code), ...].
+bool read_actions(Rules& r, PyObject* actions) {
+    for (Py_ssize_t i = 0; i < PyList_GET_SIZE(actions); ++i) {
+        Rules::Action a{};
+        int follows = 0;
+        if (!PyArg_ParseTuple(PyList_GET_ITEM(actions, i), "ddpll", &a.accel, &a.target, &follows, &a.lane_change,
+                              &a.skill))
+            return false;
+        a.follows_leader = follows != 0;
+        r.actions.push_back(a);
+    }
+    return true;
+}
+
 PyObject* rules_new(PyObject*, PyObject* args) {
     auto* r = new Rules();
     PyObject *lane_counts, *programs;
-    if (!PyArg_ParseTuple(args, "llldddO!O!", &r->stall_ticks, &r->idle_ticks, &r->max_steps, &r->clear_tls_m,
-                          &r->clear_leader_m, &r->tick_s, &PyDict_Type, &lane_counts, &PyDict_Type, &programs)
-        || !read_rules(*r, lane_counts, programs)) {
+    PyObject* actions;
+    int yellow = 0;
+    if (!PyArg_ParseTuple(args, "llldddO!O!(dddddddddddddd)pO!(dddddd)", &r->stall_ticks, &r->idle_ticks,
+                          &r->max_steps, &r->clear_tls_m, &r->clear_leader_m, &r->tick_s, &PyDict_Type, &lane_counts,
+                          &PyDict_Type, &programs, &r->progress_per_m, &r->time_per_tick, &r->idle_per_tick,
+                          &r->jerk, &r->ttc_margin_s, &r->ttc, &r->red_margin_mps2, &r->red_approach, &r->overspeed,
+                          &r->emergency_brake, &r->success, &r->collision, &r->red_light, &r->stalled, &yellow,
+                          &PyList_Type, &actions, &r->max_accel, &r->max_brake, &r->speed_gain, &r->idm_gap,
+                          &r->idm_headway, &r->idm_comfort)
+        || !read_rules(*r, lane_counts, programs) || !read_actions(*r, actions)) {
         delete r;
         return nullptr;
     }
+    r->red_approach_yellow = yellow != 0;
     PyObject* capsule = PyCapsule_New(r, kRulesCapsule, destroy_rules);
     if (capsule == nullptr) delete r;
     return capsule;
@@ -228,23 +356,31 @@ void ruled_tick(Capture& c, long step, int arrived_flag, bool observe) {
     if (c.has_obs) observe_tick(c);
 }
 
-// The ego's acceleration for the coming tick (accel NaN: none, SUMO drives), one simulation step, then the
-// tick's state, rules and observation, all with the GIL released.
+// The ego's action for the coming tick (-1: none, SUMO drives; a lane change only on a decision tick), one
+// simulation step, then the tick's state, rules and observation, all with the GIL released; ``lean``: the result
+// without the actors and lights (ruled_result) unless the tick ends the episode.
 PyObject* advance(PyObject*, PyObject* args) {
     PyObject* capsule;
-    long step;
-    double accel;
-    int observe;
-    if (!PyArg_ParseTuple(args, "Oldp", &capsule, &step, &accel, &observe)) return nullptr;
+    long step, action;
+    int decision, observe, lean = 0;
+    if (!PyArg_ParseTuple(args, "Ollpp|p", &capsule, &step, &action, &decision, &observe, &lean)) return nullptr;
     Capture* c = ruled_capture(capsule);
     if (c == nullptr) return nullptr;
-    if (!released([c, step, accel, observe] {
-            if (!std::isnan(accel)) g_api.set_accel(c->ego_id, accel, c->rules->tick_s);
+    if (action >= static_cast<long>(c->rules->actions.size())) {
+        PyErr_SetString(PyExc_IndexError, "advance(): action out of the rules' action set");
+        return nullptr;
+    }
+    if (!released([c, step, action, decision, observe] {
+            if (action >= 0) {
+                const Rules::Action& a = c->rules->actions[action];
+                if (a.lane_change != 0 && decision) change_lane(*c->rules, *c, a.lane_change);
+                g_api.set_accel(c->ego_id, drive_accel(*c->rules, a, c->ruled), c->rules->tick_s);
+            }
             g_api.sim_step(0.0);
             ruled_tick(*c, step, -1, observe != 0);
         }))
         return nullptr;
-    return ruled_result(*c);
+    return ruled_result(*c, lean != 0);
 }
 
 // The tick's state, rules and observation without a step (an episode's first tick: arrived 0).

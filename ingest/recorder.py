@@ -200,48 +200,48 @@ class Recorder:
         return summary
 
     def _driven_episode(self, session: Session, k: int, seed: int, writer: _WriterThread) -> Tick:
-        """The driver chooses an action from the tick's records every ``decision_ticks`` ticks (held between), so
-        they are built here; the writer thread encodes and writes them while SUMO computes the next tick."""
-        tick = session.begin_episode(k, seed, controlled=True)
-        self._attach_routes(session, k, tick.ego.sim_time_ns)
-        held = -1
-        while True:
-            action: int | None = None
-            if not tick.done:
-                if session.decision_due:  # a new decision; on the ticks between, the action is held
-                    decision = self.driver.act(tick.ego)
-                    held = action = decision.action
-                    tick.ego.action, tick.ego.behaviour_logprob = decision.action, decision.logprob
-                    tick.ego.value, tick.ego.policy_version = decision.value, decision.policy_version
-                else:
-                    action = held
-                    tick.ego.action, tick.ego.action_held = held, True
-                    tick.ego.policy_version = decision.policy_version
-            writer.submit(self._write_tick, tick)
-            if tick.done:
-                return tick
-            tick = session.step(action)
+        """The driver chooses an action from the tick's records every ``decision_ticks`` ticks, so those ticks
+        are built here; the ticks between (the action held) are built, and every tick encoded and written, on
+        the writer thread while SUMO computes the next tick."""
+        raw = session.begin_episode_raw(k, seed, controlled=True)
+        self._attach_routes(session, k, raw.sim_time_ns)
+        held, version = -1, -1
+        while raw.outcome is None:
+            if session.decision_due:  # a new decision; on the ticks between, the action is held
+                tick = session.assemble(raw)
+                decision = self.driver.act(tick.ego)
+                held, version = decision.action, decision.policy_version
+                tick.ego.action, tick.ego.behaviour_logprob = decision.action, decision.logprob
+                tick.ego.value, tick.ego.policy_version = decision.value, decision.policy_version
+                writer.submit(self._write_tick, tick)
+            else:
+                writer.submit(self._build_and_write, session, raw, held, version)
+            raw = session.step_raw(held)
+        return self._last_tick(session, raw, writer)
 
     def _sumo_episode(self, session: Session, k: int, seed: int, writer: _WriterThread) -> Tick:
         """SUMO drives the ego, so nothing here needs the tick's records: this thread only steps SUMO and reads
         its state (:meth:`Session.step_raw`); the writer thread builds, encodes and writes the records."""
         raw = session.begin_episode_raw(k, seed, controlled=False, car_follow_model=car_follow_model(self.driver))
         self._attach_routes(session, k, raw.sim_time_ns)
-        final: list[Tick] = []
-
-        def assemble_and_write(raw: RawTick) -> None:
-            tick = session.assemble(raw)
-            self._write_tick(tick)
-            if tick.done:
-                final.append(tick)
-
-        while True:
-            writer.submit(assemble_and_write, raw)
-            if raw.outcome is not None:
-                break
+        while raw.outcome is None:
+            writer.submit(self._build_and_write, session, raw)
             raw = session.step_raw(None)
+        return self._last_tick(session, raw, writer)
+
+    def _build_and_write(self, session: Session, raw: RawTick, held: int | None = None, version: int = -1) -> None:
+        """A tick built and written on the writer thread; ``held``: the driver's action, held on this tick."""
+        tick = session.assemble(raw)
+        if held is not None:
+            tick.ego.action, tick.ego.action_held, tick.ego.policy_version = held, True, version
+        self._write_tick(tick)
+
+    def _last_tick(self, session: Session, raw: RawTick, writer: _WriterThread) -> Tick:
+        """The episode's last tick, built after all the others (it may repeat the one before), and written."""
         writer.drain()
-        return final[0]
+        tick = session.assemble(raw)
+        writer.submit(self._write_tick, tick)
+        return tick
 
     def _attach_routes(self, session: Session, k: int, log_time_ns: int) -> None:
         self._attach(f"episode-{k:04d}.rou.xml", session.plan.routes_xml.encode(), "application/xml", log_time_ns)

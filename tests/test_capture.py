@@ -200,14 +200,19 @@ def test_compiled_and_python_capture_record_the_same_bytes(make_run, monkeypatch
     assert compiled_radius == python_radius
 
 
-def test_compiled_and_python_capture_give_the_env_the_same_transitions(monkeypatch) -> None:
+@pytest.mark.parametrize("action_set", ["skills", "accel", "speed"])
+def test_compiled_and_python_capture_give_the_env_the_same_transitions(monkeypatch, action_set: str) -> None:
+    """DriveEnv's transitions either way: the compiled actions (ingest/_capture_rules.h) are
+    ``tickrules.drive_accel`` and ``change_lane`` bit for bit, for each action set."""
     from drivelog.ingest.sim import sumo
+    from drivelog.ingest.sim.shaping import OBS_FIELDS
     from drivelog.train.env import DriveEnv, EnvConfig
 
     def transitions() -> list[tuple[bytes, float, bool, bool, str]]:
         rng = np.random.default_rng(5)
         out = []
-        with DriveEnv(EnvConfig.of("urban", max_steps=300), networks_dir=SHARED_NETWORKS) as env:
+        with DriveEnv(EnvConfig.of("urban", max_steps=300, action_set=action_set),
+                      networks_dir=SHARED_NETWORKS) as env:
             for seed in (4, 12):
                 obs, _info = env.reset(seed=seed)
                 out.append((obs.tobytes(), 0.0, False, False, ""))
@@ -222,6 +227,9 @@ def test_compiled_and_python_capture_give_the_env_the_same_transitions(monkeypat
     monkeypatch.setattr(sumo, "_capture_module", lambda libsumo: None)
     assert compiled == transitions()
     assert len(compiled) > 20
+    if action_set == "accel":  # its lane changes happened
+        lane = OBS_FIELDS.index("lane_index")
+        assert len({np.frombuffer(o, np.float32)[lane] for o, *_ in compiled}) > 1
 
 
 def test_the_extension_source_is_in_the_build() -> None:

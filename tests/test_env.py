@@ -81,6 +81,9 @@ def test_truncated_at_the_time_limit_terminated_at_a_real_end(env: DriveEnv) -> 
             break
     assert flags[-1] == (False, True) and info["outcome"] == "timeout" and len(flags) == 12
     assert not any(a or b for a, b in flags[:-1]) and info["metrics"]["steps"] == 120
+    last = env.last_tick  # the last tick is a held one (119 = 110 + 9), and is built whole for last_tick
+    assert last is not None and last.ego.step == 119 and last.done and last.reward_terms
+    assert len(last.actors) > 0 and len(last.tls.state) == len(last.tls.id) > 0 and len(last.ego.obs) == OBS_DIM
     with pytest.raises(SimulationError):
         env.step(STOP)
     env.reset(seed=7006)  # full speed through the grid ends in a red light or a collision

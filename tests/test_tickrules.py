@@ -33,7 +33,7 @@ def ruled_of(raw: RawTick) -> tuple[object, ...]:
     return (raw.actor_ids, len(raw.actor_ids), raw.near, raw.ego_state, raw.leader, raw.next_tls, raw.lane,
             raw.remaining_m, raw.distance_m, raw.speed_limit_mps, raw.tls_states, raw.hits, raw.red_light,
             OUTCOMES.index(raw.outcome), raw.idle_free, raw.signal_change_s, None if raw.foe == NO_FOE else raw.foe,
-            (ep.last_speed, ep.last_limit, ep.last_leader, ep.last_tls_m), None, None)
+            (ep.last_speed, ep.last_limit, ep.last_leader, ep.last_tls_m), None, None, raw.record)
 
 
 def python_obs(session: Session, raw: RawTick, turns: TurnFoes) -> list[float]:
@@ -60,7 +60,8 @@ def test_compiled_and_python_rules_agree_on_every_tick(scenario: str, action_set
     sc = get_scenario(scenario)
     config = SessionConfig(max_steps=500, action_set=action_set, assist=assist, idle_ticks=60, stall_ticks=120)
     rng = np.random.default_rng(seed)
-    seen = {"tls": 0, "countdown": 0, "leader": 0, "stopped": 0, "idle_free": 0, "foe": 0, "observed": 0}
+    seen = {"tls": 0, "countdown": 0, "leader": 0, "stopped": 0, "idle_free": 0, "foe": 0, "observed": 0,
+            "rewarded": 0, "jerk": 0}
     outcomes = set()
     with Session(sc, sc.network(SHARED_NETWORKS), config) as session:
         for episode in range(2):
@@ -68,7 +69,8 @@ def test_compiled_and_python_rules_agree_on_every_tick(scenario: str, action_set
             ep = raw.ep
             assert isinstance(ep.ticks, CompiledTicks), "drivelog.ingest._capture was not built"
             spec, t = spec_of(session), session._sim.t
-            rules = PythonRules(session._rule_config(ep.tls_ids), spec.tls_ids, t.trafficlight.getRedYellowGreenState)
+            rules = PythonRules(session._rule_config(ep.tls_ids), spec.tls_ids, t.trafficlight.getRedYellowGreenState,
+                                ep.progress_over_m)
             turns = TurnFoes(t)
             arrived: bool | None = False
             observe = True
@@ -86,6 +88,9 @@ def test_compiled_and_python_rules_agree_on_every_tick(scenario: str, action_set
                 seen["stopped"] += raw.ego_state is not None and raw.ego_state[3] < 0.1
                 seen["idle_free"] += raw.idle_free
                 seen["foe"] += raw.foe != NO_FOE
+                assert raw.record is not None
+                seen["rewarded"] += raw.record[4] != 0.0 and raw.record[5] is not None
+                seen["jerk"] += raw.record[0] != 0.0
                 session.assemble(raw, observe=observe)
                 if raw.outcome is not None:
                     outcomes.add(raw.outcome)
@@ -93,7 +98,7 @@ def test_compiled_and_python_rules_agree_on_every_tick(scenario: str, action_set
                 arrived, observe = None, bool(rng.integers(2))
                 raw = session.step_raw(int(rng.integers(8)) if controlled else None, observe=observe)
     assert seen["tls"] > 20 and seen["countdown"] > 20 and seen["leader"] > 10 and seen["stopped"] > 0, seen
-    assert seen["observed"] > 100, seen
+    assert seen["observed"] > 100 and seen["rewarded"] > 100 and seen["jerk"] > 10, seen
     assert outcomes, "every episode ended"
 
 
@@ -106,6 +111,38 @@ def test_the_rules_end_episodes_as_the_session_says() -> None:
         while raw.outcome is None:
             raw = session.step_raw(0)  # "stop"
         assert raw.outcome == "stalled" and raw.ego_state is not None and raw.ego_state[3] < 0.1
+
+
+def test_an_ego_that_left_repeats_its_last_record_on_both_paths(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The ego removed mid-episode: the last tick (no ego) repeats the last record, stalled, with the same
+    reward, terms and metrics from the compiled rules as from PythonRules."""
+    from drivelog.ingest.sim import sumo
+    from drivelog.store import codec
+
+    def episode() -> tuple[list[object], bytes, dict[str, float]]:
+        sc = get_scenario("urban")
+        with Session(sc, sc.network(SHARED_NETWORKS), SessionConfig(max_steps=300)) as session:
+            raw = session.begin_episode_raw(0, 4, controlled=True)
+            records = [raw.record]
+            for step in range(40):
+                session.assemble(raw)
+                if step == 39:
+                    session._sim.t.vehicle.remove(EGO_ID)  # gone at once: no action for it on this step
+                raw = session.step_raw(7 if step < 39 else None)  # full speed
+                records.append(raw.record)
+            assert raw.ego_state is None and raw.outcome == "stalled"
+            tick = session.assemble(raw)
+            assert tick.metrics is not None and tick.reward_terms is not None
+            return records, codec.encode(tick.ego), tick.reward_terms
+
+    compiled = episode()
+    monkeypatch.setattr(sumo, "_capture_module", lambda libsumo: None)
+    python = episode()
+    same(compiled[0], python[0], "records")
+    assert compiled[1:] == python[1:]
+    last, before = compiled[0][-1], compiled[0][-2]
+    assert isinstance(last, tuple) and isinstance(before, tuple)
+    assert last[:3] == before[:3] and last[6][0] == before[6][0] and last[3] is False  # jerk, progress, ttc, accel
 
 
 def test_signal_countdown_over_a_fixed_program() -> None:

@@ -129,14 +129,20 @@ class DriveEnv(gym.Env[np.ndarray, np.int64]):
             raise SimulationError("step() called without a running episode; call reset() first")
         if not self.action_space.contains(action):
             raise ConfigError(f"action must be an int in [0, {N_ACTIONS}), got {action!r}")
-        session, reward = self._require_session(), 0.0
-        tick, last = self.last_tick, self.config.session.decision_ticks - 1
+        session, reward, act = self._require_session(), 0.0, int(action)
+        self.last_tick.ego.action, self.last_tick.ego.action_held = act, False
+        tick, held, last = self.last_tick, None, self.config.session.decision_ticks - 1
         for k in range(last + 1):
-            tick.ego.action, tick.ego.action_held = int(action), k > 0
-            tick = session.step(int(action), observe=k == last)  # the held ticks' observations go unread
-            reward += float(tick.ego.reward)
-            if tick.done:
-                break
+            raw = session.step_raw(act, observe=k == last, lean=k < last)  # held ticks' records go unread
+            reward += raw.record[4] if raw.record is not None else 0.0  # the tick's reward (assemble's ego.reward)
+            if k < last and raw.outcome is None:
+                held = raw  # not built
+                continue
+            if raw.ego_state is None and held is not None:  # the ego left: its last record is repeated, so built
+                before = session.assemble(held, observe=False).ego
+                before.action, before.action_held = act, True
+            tick = session.assemble(raw, observe=k == last)
+            break
         self.last_tick = tick
         ego = tick.ego
         return self._obs(tick), reward, bool(ego.terminated), bool(ego.truncated), self._info(tick)

@@ -34,15 +34,7 @@ from drivelog.ingest.sim.session_types import (
     assisted,
     sumo_args,
 )
-from drivelog.ingest.sim.shaping import (
-    ACTION_SETS,
-    MAX_BRAKE,
-    NO_FOE,
-    idm_accel,
-    red_ahead_m,
-    skill_accel,
-    speed_control,
-)
+from drivelog.ingest.sim.shaping import ACTION_SETS, NO_FOE
 from drivelog.ingest.sim.shaping import observe as observe_tick
 from drivelog.ingest.sim.sumo import CaptureSpec, SumoSim
 from drivelog.ingest.sim.tickrules import OUTCOMES, RuleConfig
@@ -68,6 +60,7 @@ class Session:
         self._ep: EpisodeState | None = None
         self._route_cache: dict[tuple[str, str], float] = {}
         self._rules: RuleConfig | None = None  # the tick rules' inputs, once the network is loaded
+        self._actions = ACTION_SETS[self.config.action_set]
         self._turns = self._sim.turn_foes()
 
     def _route_lengths(self, a: str, b: str) -> float:
@@ -134,7 +127,7 @@ class Session:
                                                     car_follow_model=car_follow_model))
 
     def step(self, action: int | None, *, observe: bool = True) -> Tick:
-        """Apply ``action`` (an index into :data:`ACTIONS`, or None to let SUMO drive), advance one tick.
+        """Apply ``action`` (an index into the session's action set, or None to let SUMO drive), advance one tick.
         ``observe=False``: ``ego.obs`` empty unless the tick ends the episode (``DriveEnv``'s held ticks)."""
         return self.assemble(self.step_raw(action, observe=observe), observe=observe)
 
@@ -169,7 +162,6 @@ class Session:
             ego_id=EGO_ID, to_edge=to.id, to_pos_m=to.length_m, leader_lookahead_m=metrics.LEADER_LOOKAHEAD_M,
             foe_lookahead_m=FOE_LOOKAHEAD_M, radius_m=self.config.actor_radius_m, tls_ids=tuple(ep.tls_ids)),
             self._rule_config(ep.tls_ids), self.roadnet.bounds, ep.progress_over_m)
-        ep.prev_distance_m = float(t.vehicle.getDistance(EGO_ID))
         start = Event(episode, 0, self.sim_time_ns, "episode_start", detail_json=json.dumps({
             "seed": seed, "ego_from": plan.ego_from, "ego_to": plan.ego_to, "controlled": controlled,
             "assisted": ep.assisted,
@@ -177,49 +169,29 @@ class Session:
         }, sort_keys=True))
         return self._collect([start], first=True)
 
-    def step_raw(self, action: int | None, *, observe: bool = True) -> RawTick:
+    def step_raw(self, action: int | None, *, observe: bool = True, lean: bool = False) -> RawTick:
         """:meth:`step` without :meth:`assemble`: the raw tick is complete, and whether it ends the episode
-        (``outcome``) is known, before any record is built. ``observe=False``: no ``turn`` unless it ends it."""
+        (``outcome``) is known, before any record is built. ``observe=False``: no ``turn`` unless it ends it.
+        ``lean``: for a tick that will not be assembled (``DriveEnv``'s held ticks): the compiled capture leaves
+        its actors and light states out (empty) unless it ends the episode; its ego values are all there.
+        The action is applied for one tick (its acceleration from the last tick's state, ``tickrules``
+        ``drive_accel``); the same action is applied on every tick of its interval, a lane change asked for
+        only on the decision tick."""
         ep = self._ep
         if ep is None or ep.over:
             raise SimulationError("step() called without a running episode; call begin_episode() first")
-        accel = None if action is None else self._apply(action)
+        if action is not None and not 0 <= action < len(self._actions):
+            raise ConfigError(f"action {action} out of range 0..{len(self._actions) - 1}")
+        decision = self.config.is_decision(ep.step)
         self._tick += 1
         ep.step += 1
-        return self._collect([], observe=observe, accel=accel)
+        return self._collect([], observe=observe, action=action, decision=decision, lean=lean)
 
     @property
     def decision_due(self) -> bool:
         """Whether the next :meth:`step` is a decision tick (a controlling driver chooses a new action)."""
         assert self._ep is not None
         return self.config.is_decision(self._ep.step)
-
-    def _apply(self, action: int) -> float:
-        """Apply ``action`` for one tick; returns its acceleration (fixed, a skill's IDM, or the controller towards
-        a target speed, from this tick's state), which the step sets. The same action is applied on every tick of
-        its interval; a lane change (``accel`` set) is asked for only on the decision tick."""
-        actions = ACTION_SETS[self.config.action_set]
-        if not 0 <= action < len(actions):
-            raise ConfigError(f"action {action} out of range 0..{len(actions) - 1}")
-        ep = self._ep
-        assert ep is not None
-        spec, v = actions[action], self._sim.t.vehicle
-        decision = self.config.is_decision(ep.step)
-        if spec.skill:
-            accel = skill_accel(spec.skill, ep.last_speed, ep.last_limit, *ep.last_leader, ep.last_tls_m)
-        elif spec.target_speed is None:
-            accel = spec.accel_mps2
-        else:
-            accel = speed_control(spec.target_speed * ep.last_limit, ep.last_speed, TICK_S)
-            if spec.follows_leader and math.isfinite(ep.last_leader[0]):
-                accel = min(accel, idm_accel(ep.last_speed, ep.last_limit, *ep.last_leader))
-        if spec.lane_change and decision:
-            lane_id = v.getLaneID(EGO_ID)
-            edge = self.roadnet.edges.get(v.getRoadID(EGO_ID))
-            target = v.getLaneIndex(EGO_ID) + spec.lane_change
-            if edge is not None and not lane_id.startswith(":") and 0 <= target < len(edge.lanes):
-                v.changeLane(EGO_ID, target, 1.0)
-        return max(accel, -MAX_BRAKE)
 
     def _remaining_m(self) -> float:
         assert self._ep is not None
@@ -239,49 +211,55 @@ class Session:
             self._rules = RuleConfig(
                 stall_ticks=c.stall_ticks, idle_ticks=c.idle_ticks, max_steps=c.max_steps,
                 clear_tls_m=IDLE_CLEAR_TLS_M, clear_leader_m=IDLE_CLEAR_LEADER_M, tick_s=TICK_S,
-                lane_counts={eid: len(e.lanes) for eid, e in self.roadnet.edges.items()}, programs=programs)
+                lane_counts={eid: len(e.lanes) for eid, e in self.roadnet.edges.items()}, programs=programs,
+                reward=c.reward, actions=self._actions)
         return self._rules
 
     def _collect(self, events: list[Event], *, first: bool = False, observe: bool = True,
-                 accel: float | None = None) -> RawTick:
+                 action: int | None = None, decision: bool = False, lean: bool = False) -> RawTick:
         """The raw tick: on ``first`` the episode's first (no step, the ego has not arrived), else the ego's
-        ``accel`` set for one tick (None: SUMO drives), one simulation step and the tick after it, through the
+        ``action`` for one tick (None: SUMO drives), one simulation step and the tick after it, through the
         episode's ticks (:mod:`.tickrules`)."""
         ep = self._ep
         assert ep is not None and ep.ticks is not None
-        r, actors = ep.ticks.first(ep.step) if first else ep.ticks.advance(ep.step, accel, observe)
+        r, actors = ep.ticks.first(ep.step) if first else ep.ticks.advance(ep.step, action, decision, observe, lean)
         ep.last_speed, ep.last_limit, ep.last_leader, ep.last_tls_m = r[17]
         outcome = OUTCOMES[r[13]]
         ep.over = outcome is not None
         turn = r[19]  # the compiled path's, with its observation (r[18]); else the turn's foes for one here
         if turn is None:
             turn = self._turns(EGO_ID, r[6][0]) if r[3] is not None and (observe or ep.over) else NO_TURN
+        record = r[20]
+        if record is not None:  # the episode's metrics and reward terms, in tick order on this side
+            ep.series.append(record[6])
+            if record[5] is not None:
+                ep.term_rows.append(record[5])
         return RawTick(ep, ep.step, self.sim_time_ns, events, r[3], r[0], actors, r[2], r[4], r[5], r[6], r[7],
                        r[8], r[9], r[10], r[11], r[12], outcome, r[14], r[15], NO_FOE if r[16] is None else r[16],
-                       turn, r[18])
+                       turn, r[18], record)
 
     # The record side: no libsumo calls, so it may run on another thread (one at a time, in tick order).
 
     def assemble(self, raw: RawTick, *, observe: bool = True) -> Tick:
         """The tick's records from ``raw``: ego (with observation, reward, flags), actors, lights, events, and on
-        the episode's last tick its metrics and ``episode_end`` event. Call once per raw tick, in order.
+        the episode's last tick its metrics and ``episode_end`` event. Every value comes from ``raw`` (its
+        ``record``: the tick rules'), so ticks may be assembled on any thread, and need not all be, but each at
+        most once and the episode's last after the others (its ``vanished`` copy repeats the last assembled).
         ``observe=False``: no observation (``ego.obs`` empty) unless the tick ends the episode."""
         if raw.ego_state is None:
             return self._vanished(raw)
-        ep = raw.ep
+        ep, record = raw.ep, raw.record
+        assert record is not None
         x, y, z, ego_speed, ego_accel, ego_angle = raw.ego_state
         leader_id, gap, leader_speed = raw.leader
         lane_id, lane_index, lane_count = raw.lane
-        remaining, total = raw.remaining_m, ep.progress_over_m
         ego = Ego(
             episode=ep.index, step=raw.step, sim_time_ns=raw.sim_time_ns,
             x_m=x, y_m=y, z_m=z, heading_deg=ego_angle, speed_mps=ego_speed, accel_mps2=ego_accel,
-            jerk_mps3=metrics.jerk_mps3(ego_accel, ep.prev_accel), lane_id=lane_id, lane_index=lane_index,
-            route_progress=min(1.0, max(0.0, 1.0 - remaining / total)) if math.isfinite(remaining) else 0.0,
-            distance_m=raw.distance_m, route_remaining_m=remaining,
-            leader_id=leader_id, leader_gap_m=gap, leader_speed_mps=leader_speed,
-            ttc_s=metrics.ttc_s(gap, ego_speed, leader_speed), tls_state=raw.next_tls[0],
-            tls_distance_m=raw.next_tls[1], speed_limit_mps=raw.speed_limit_mps,
+            jerk_mps3=record[0], lane_id=lane_id, lane_index=lane_index, route_progress=record[1],
+            distance_m=raw.distance_m, route_remaining_m=raw.remaining_m,
+            leader_id=leader_id, leader_gap_m=gap, leader_speed_mps=leader_speed, ttc_s=record[2],
+            tls_state=raw.next_tls[0], tls_distance_m=raw.next_tls[1], speed_limit_mps=raw.speed_limit_mps,
         )
         ego.red_light = raw.red_light
         actors = Actors(ep.index, raw.step, raw.sim_time_ns, raw.actor_ids, *raw.actors)
@@ -293,40 +271,29 @@ class Session:
         return self._finish_tick(raw, ego, actors, tls)
 
     def _finish_tick(self, raw: RawTick, ego: Ego, actors: Actors, tls: Tls) -> Tick:
-        ep, events, hits, outcome = raw.ep, raw.events, raw.hits, raw.outcome
+        ep, events, hits, outcome, record = raw.ep, raw.events, raw.hits, raw.outcome, raw.record
+        assert record is not None
         ego.collision = bool(hits)
         if hits:
             ego.ttc_s = 0.0
             other = hits[0].victim if hits[0].collider == EGO_ID else hits[0].collider
             events.append(Event(ep.index, raw.step, ego.sim_time_ns, "collision", other_id=other,
                                 detail_json=json.dumps({"type": hits[0].kind}, sort_keys=True)))
-        ego.emergency_brake = metrics.emergency_brake_edge(ego.accel_mps2, ep.prev_accel)
+        ego.emergency_brake = record[3]
         if ego.emergency_brake:
             events.append(Event(ep.index, raw.step, ego.sim_time_ns, "emergency_brake",
                                 detail_json=json.dumps({"accel_mps2": round(ego.accel_mps2, 3)})))
         if ego.red_light:
             events.append(Event(ep.index, raw.step, ego.sim_time_ns, "red_light"))
-        progress_m = max(0.0, ego.distance_m - ep.prev_distance_m) if raw.step else 0.0
-        if raw.step == 0 and outcome is None:
-            ego.reward = 0.0
-        else:
-            terms = self.config.reward.term_values(
-                progress_m=progress_m, jerk_mps3=ego.jerk_mps3, ttc_s=ego.ttc_s, speed_mps=ego.speed_mps,
-                speed_limit_mps=ego.speed_limit_mps, emergency_brake=ego.emergency_brake, outcome=outcome,
-                idle_free=raw.idle_free,
-                red_ahead_m=red_ahead_m(ego.tls_state, ego.tls_distance_m, ego.speed_mps, raw.signal_change_s,
-                                        yellow=self.config.reward.red_approach_yellow))
-            ego.reward = sum(terms)
-            ep.term_rows.append(terms)
+        ego.reward = record[4]
         ego.terminated = outcome not in (None, Outcome.TIMEOUT)
         ego.truncated = outcome == Outcome.TIMEOUT
-        ep.prev_accel, ep.prev_distance_m = ego.accel_mps2, ego.distance_m
-        ep.series.append((ego.accel_mps2, ego.ttc_s, ego.speed_mps, ego.distance_m, ego.route_progress, ego.reward,
-                          ego.collision, ego.red_light))
         tick = Tick(ego, actors, tls, events)
         if outcome is not None:
             ep.end(tick, outcome)
-        ep.last = tick
+        with ep.lock:  # ticks may be assembled on two threads (the recorder's): the latest stands
+            if ep.last is None or ep.last.ego.step < raw.step:
+                ep.last = tick
         return tick
 
     def _vanished(self, raw: RawTick) -> Tick:

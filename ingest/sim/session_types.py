@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import json
 import math
+import threading
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -18,7 +20,7 @@ from drivelog.errors import ConfigError
 from drivelog.ingest.sim.scenarios import EpisodePlan
 from drivelog.ingest.sim.shaping import ACTION_SETS, NO_FOE, REWARD_TERMS, Foe, RewardConfig
 from drivelog.ingest.sim.sumo import Collision
-from drivelog.ingest.sim.tickrules import CompiledTicks, PythonTicks
+from drivelog.ingest.sim.tickrules import SERIES, CompiledTicks, PythonTicks
 from drivelog.ingest.sim.turnfoe import NO_TURN
 from drivelog.store import metrics
 from drivelog.store.channels import TICK_S
@@ -104,9 +106,10 @@ class Tick:
 
 @dataclass
 class EpisodeState:
-    """One episode's state. The simulation side (``step`` and below, written by :meth:`Session.step_raw`) decides
-    the outcome; the record side (``prev_accel`` and below, written by :meth:`Session.assemble`) builds records.
-    The two sides may run on different threads, so neither writes the other's fields."""
+    """One episode's state. The simulation side (``step`` to ``series``, written by :meth:`Session.step_raw`)
+    decides the outcome and every value of the records; the record side (``last``, written by
+    :meth:`Session.assemble`) builds them. The two sides may run on different threads, so neither writes the
+    other's fields."""
 
     index: int
     seed: int
@@ -129,15 +132,15 @@ class EpisodeState:
     tls_y: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.float32))
     ticks: CompiledTicks | PythonTicks | None = None
     """This episode's ticks (``SumoSim.ticks``: step, state capture and the tick rules)."""
-    # record side
-    prev_accel: float | None = None
-    prev_distance_m: float = 0.0
-    last: Tick | None = None
     term_names: tuple[str, ...] = REWARD_TERMS
     term_rows: list[tuple[float, ...]] = field(default_factory=list)
     """Each rewarded tick's reward terms (``RewardConfig.term_values``, in ``term_names`` order); summed at the end."""
     series: list[tuple[float, ...]] = field(default_factory=list)
-    """Per tick: the :data:`SERIES` values, for the episode's metrics."""
+    """Per tick: the :data:`SERIES` values, for the episode's metrics (the tick rules' ``record``)."""
+    # record side
+    last: Tick | None = None
+    """The latest tick assembled (under ``lock``)."""
+    lock: threading.Lock = field(default_factory=threading.Lock)
 
     @property
     def progress_over_m(self) -> float:
@@ -210,10 +213,10 @@ class RawTick:
     obs: list[float] | None = None
     """The tick's observation when the compiled capture built it (``shaping.observe``'s values); None: the
     session builds it when it is wanted."""
+    record: tuple[Any, ...] | None = None
+    """The ego record's values beyond its state, from the tick rules (``tickrules.RECORD_FIELDS``)."""
 
 
-SERIES = ("accel", "ttc", "speed", "distance", "progress", "reward", "collision", "red_light")
-"""The per-tick values an episode's metrics are computed from (``EpisodeState.series``)."""
 
 
 def sumo_args(net: str, routes: str, seed: int, car_follow_model: str | None = None) -> list[str]:

@@ -26,6 +26,7 @@ from drivelog.ingest.sim.tickrules import (
     PythonRules,
     PythonTicks,
     RuleConfig,
+    change_lane,
     compiled_rules,
 )
 from drivelog.ingest.sim.turnfoe import CompiledTurnFoes, TurnFoes
@@ -156,8 +157,9 @@ class SumoSim:
         if module is None:
             t = self._t
             return PythonTicks(self.step, self.capture(spec), PythonRules(
-                rules, spec.tls_ids, lambda tls: t.trafficlight.getRedYellowGreenState(tls)),
-                lambda accel: t.vehicle.setAcceleration(spec.ego_id, accel, rules.tick_s))
+                rules, spec.tls_ids, lambda tls: t.trafficlight.getRedYellowGreenState(tls), route_m),
+                lambda accel: t.vehicle.setAcceleration(spec.ego_id, accel, rules.tick_s),
+                lambda delta: change_lane(t.vehicle, spec.ego_id, rules.lane_counts, delta))
         if self._rules is None or self._rules[0] is not rules:
             self._rules = (rules, compiled_rules(module, rules))
         observing = (self._turns(module).handle, *bounds, route_m)

@@ -22,6 +22,21 @@ import numpy as np
 
 from drivelog.errors import SimulationError
 from drivelog.ingest.sim.capture import Collision, TickState
+from drivelog.ingest.sim.shaping import (
+    IDM_COMFORT_DECEL,
+    IDM_GAP_M,
+    IDM_HEADWAY_S,
+    MAX_ACCEL,
+    MAX_BRAKE,
+    SPEED_GAIN,
+    Action,
+    RewardConfig,
+    idm_accel,
+    red_ahead_m,
+    skill_accel,
+    speed_control,
+)
+from drivelog.store import metrics
 from drivelog.store.metrics import Outcome
 
 OUTCOMES: tuple[str | None, ...] = (None, Outcome.COLLISION, Outcome.RED_LIGHT, Outcome.SUCCESS, Outcome.STALLED,
@@ -30,15 +45,25 @@ OUTCOMES: tuple[str | None, ...] = (None, Outcome.COLLISION, Outcome.RED_LIGHT, 
 
 RULED_FIELDS = ("actor_ids", "actor_count", "near", "ego", "leader", "next_tls", "lane", "remaining_m",
                 "distance_m", "speed_limit_mps", "tls_states", "hits", "red_light", "outcome", "idle_free",
-                "signal_change_s", "foe", "drive", "obs", "turn")
+                "signal_change_s", "foe", "drive", "obs", "turn", "record")
 """The ruled tick's tuple, in order. ``leader`` ("" , inf, 0.0 for none), ``next_tls`` (state, distance; "", inf
 for none) and ``lane`` (id, index, lane count; "", 0, 1 without an ego) as :class:`RawTick` holds them;
 ``hits``: :class:`Collision` list; ``outcome``: a code into :data:`OUTCOMES`; ``foe``: None for none; ``drive``:
 (speed, speed limit, (leader gap, leader speed), next light's distance), the last known values the next
 tick's action is computed from; ``obs`` and ``turn``: the tick's observation (``shaping.observe``) and its
 minor-turn features, when the compiled path built them (asked to observe, or the episode's last tick), else
-None (the session builds them)."""
+None (the session builds them); ``record``: what the ego record and the episode's metrics take from the tick
+beyond its state (:data:`RECORD_FIELDS`)."""
+RECORD_FIELDS = ("jerk_mps3", "route_progress", "ttc_s", "emergency_brake", "reward", "terms", "series")
+"""The ruled tick's ``record``, in order: the ego record's jerk, route progress and TTC (before a collision sets
+it to 0), the emergency-brake edge and the reward (the sum of ``terms``, :meth:`RewardConfig.term_values`,
+None on an episode's first tick unless it ends it: reward 0), and the tick's :data:`SERIES` row for the
+episode's metrics. Without an ego (it left the network) they are its last tick's values, as the session
+repeats its last record; None if it left before its first tick."""
+SERIES = ("accel", "ttc", "speed", "distance", "progress", "reward", "collision", "red_light")
+"""The per-tick values an episode's metrics are computed from (``EpisodeState.series``)."""
 NO_LEADER = ("", math.inf, 0.0)
+_NO_ACTORS = np.empty((7, 0), dtype=np.float32)  # no elements, so nothing to share
 
 
 def signal_change_s(phases: list[tuple[float, str]], link: int, state: str, phase_left_s: float,
@@ -75,19 +100,57 @@ class RuleConfig:
     """Edge id -> its lane count (1 for an edge not listed)."""
     programs: Mapping[str, list[tuple[float, str]]]
     """Light id -> its fixed program's phases (duration s, state string)."""
+    reward: RewardConfig = RewardConfig()
+    """The reward's weights (the session's)."""
+    actions: tuple[Action, ...] = ()
+    """What a controlled ego's action indices mean (the session's action set)."""
+
+
+def drive_accel(spec: Action, speed: float, limit: float, leader: tuple[float, float], tls_m: float,
+                tick_s: float) -> float:
+    """Action ``spec``'s acceleration for the coming tick from the last tick's values (the ruled tick's
+    ``drive``): a skill's IDM, a fixed acceleration, or the controller towards a target speed (behind the
+    leader when it follows one), braking at most ``MAX_BRAKE``."""
+    if spec.skill:
+        accel = skill_accel(spec.skill, speed, limit, *leader, tls_m)
+    elif spec.target_speed is None:
+        accel = spec.accel_mps2
+    else:
+        accel = speed_control(spec.target_speed * limit, speed, tick_s)
+        if spec.follows_leader and math.isfinite(leader[0]):
+            accel = min(accel, idm_accel(speed, limit, *leader))
+    return max(accel, -MAX_BRAKE)
+
+
+def change_lane(vehicle: Any, ego_id: str, lane_counts: Mapping[str, int], delta: int) -> None:
+    """Ask SUMO (libsumo's ``vehicle`` domain) for a lane change by ``delta`` lanes when that lane exists and
+    the ego is not inside a junction."""
+    lane_id = vehicle.getLaneID(ego_id)
+    lanes = lane_counts.get(vehicle.getRoadID(ego_id))
+    target = vehicle.getLaneIndex(ego_id) + delta
+    if lanes is not None and not lane_id.startswith(":") and 0 <= target < lanes:
+        vehicle.changeLane(ego_id, target, 1.0)
 
 
 class PythonRules:
     """The rules over one episode's ticks (their state: the counters and the last tick's light and lane)."""
 
-    def __init__(self, config: RuleConfig, tls_ids: Sequence[str], tls_state: Callable[[str], str]) -> None:
-        self.config = config
+    def __init__(self, config: RuleConfig, tls_ids: Sequence[str], tls_state: Callable[[str], str],
+                 route_m: float = 1.0) -> None:
+        """``route_m``: the length route progress is measured over (``EpisodeState.progress_over_m``)."""
+        self.config, self.route_m = config, route_m
         self._tls_index = {tls: i for i, tls in enumerate(tls_ids)}
         self._tls_state = tls_state
         self.stopped = self.idle = 0
         self.last_speed, self.last_remaining, self.last_limit = 0.0, math.inf, 0.0
         self.prev_tls: tuple[str, int, float, str] | None = None
         self.prev_lane = ""
+        self.prev_accel: float | None = None
+        self.prev_distance = 0.0
+        self.drive: tuple[float, float, tuple[float, float], float] = (0.0, 0.0, (math.inf, 0.0), math.inf)
+        """The ruled tick's ``drive``: the values the next action is computed from."""
+        self.last_ego: tuple[Any, ...] | None = None
+        """The last ego tick's (accel, jerk, progress, ttc, speed, limit, tls state, tls distance, distance)."""
 
     def apply(self, s: TickState, step: int, arrived: bool | None = None) -> tuple[Any, ...]:
         """The ruled tick (:data:`RULED_FIELDS`) of state ``s`` at episode tick ``step``; ``arrived`` None: as
@@ -125,9 +188,40 @@ class PythonRules:
             self.last_limit = speed_limit
         outcome = self._outcome(bool(s.hits), red, arrived or remaining <= max(3.0, 2 * speed * c.tick_s),
                                 s.ego is None, s.teleporting, step)
+        if s.ego is not None:
+            accel = s.ego[4]
+            self.last_ego = (accel, metrics.jerk_mps3(accel, self.prev_accel),
+                             min(1.0, max(0.0, 1.0 - remaining / self.route_m)) if math.isfinite(remaining) else 0.0,
+                             metrics.ttc_s(leader[1], speed, leader[2]), speed, speed_limit, *next_tls, distance)
+        record = None if self.last_ego is None else self._record(
+            step, bool(s.hits), red, OUTCOMES[outcome], idle_free, signal_change, s.ego is not None)
+        self.drive = (speed, self.last_limit, (leader[1], leader[2]), next_tls[1])
         return (s.actor_ids, len(s.actor_ids), s.near, s.ego, leader, next_tls, lane, remaining, distance,
-                speed_limit, s.tls_states, s.hits, red, outcome, idle_free, signal_change, s.foe,
-                (speed, self.last_limit, (leader[1], leader[2]), next_tls[1]), None, None)
+                speed_limit, s.tls_states, s.hits, red, outcome, idle_free, signal_change, s.foe, self.drive, None,
+                None, record)
+
+    def _record(self, step: int, hit: bool, red: bool, outcome: str | None, idle_free: bool, signal_change: float,
+                has_ego: bool) -> tuple[Any, ...]:
+        """The tick's ``record`` (:data:`RECORD_FIELDS`) from :attr:`last_ego` (this tick's, or without an ego
+        the last one's: its jerk and TTC stand, it made no progress, and its brake edge is not a new one)."""
+        assert self.last_ego is not None
+        accel, jerk, progress, ttc, speed, limit, tls_state, tls_m, distance = self.last_ego
+        prev_accel = self.prev_accel if has_ego else accel
+        brake = metrics.emergency_brake_edge(accel, prev_accel)
+        after = 0.0 if hit else ttc  # a collision's TTC is 0
+        reward, terms = 0.0, None
+        if step or outcome is not None:
+            w = self.config.reward
+            terms = w.term_values(
+                progress_m=max(0.0, distance - self.prev_distance) if step and has_ego else 0.0, jerk_mps3=jerk,
+                ttc_s=after, speed_mps=speed, speed_limit_mps=limit, emergency_brake=brake, outcome=outcome,
+                idle_free=idle_free, red_ahead_m=red_ahead_m(tls_state, tls_m, speed, signal_change,
+                                                             yellow=w.red_approach_yellow))
+            for value in terms:  # in order from 0.0, as sum() adds floats up to Python 3.11 (and the C++ rules)
+                reward += value
+        self.prev_accel, self.prev_distance = accel, distance
+        return (jerk, progress, ttc, brake, reward, terms,
+                (accel, after, speed, distance, progress, reward, hit, red))
 
     def _crossed_red(self, lane_id: str, next_tls: tuple[str, int, float, str] | None,
                      tls_states: list[str]) -> bool:
@@ -161,23 +255,30 @@ class PythonRules:
 
 class PythonTicks:
     """An episode's ticks through ``step`` and ``capture`` (libsumo's Python getters, or the compiled capture
-    in tests) and :class:`PythonRules`."""
+    in tests) and :class:`PythonRules`; ``set_accel`` and ``lane_change`` (:func:`change_lane`) drive the ego."""
 
     def __init__(self, step: Callable[[], None], capture: Callable[[], TickState], rules: PythonRules,
-                 set_accel: Callable[[float], None]) -> None:
-        self._step, self._capture, self.rules, self._set_accel = step, capture, rules, set_accel
+                 set_accel: Callable[[float], None], lane_change: Callable[[int], None]) -> None:
+        self._step, self._capture, self.rules = step, capture, rules
+        self._set_accel, self._lane_change = set_accel, lane_change
 
     def first(self, step: int) -> tuple[tuple[Any, ...], np.ndarray]:
         """The episode's first tick (no simulation step; the ego has not arrived): ruled tuple, actor columns."""
         s = self._capture()
         return self.rules.apply(s, step, False), s.actors
 
-    def advance(self, step: int, accel: float | None = None, observe: bool = True
-                ) -> tuple[tuple[Any, ...], np.ndarray]:
-        """The ego's acceleration for the coming tick (None: SUMO's), one simulation step, then tick ``step``'s
-        ruled tuple and actor columns (``observe`` is the compiled path's; here the session observes)."""
-        if accel is not None:
-            self._set_accel(accel)
+    def advance(self, step: int, action: int | None = None, decision: bool = False, observe: bool = True,
+                lean: bool = False) -> tuple[tuple[Any, ...], np.ndarray]:
+        """The ego's ``action`` for the coming tick (an index into the rules' action set, None: SUMO drives; a
+        lane change only on a ``decision`` tick), one simulation step, then tick ``step``'s ruled tuple and
+        actor columns (``observe`` and ``lean`` are the compiled path's: here the session observes, and every
+        tick is whole)."""
+        if action is not None:
+            c = self.rules.config
+            spec = c.actions[action]
+            if spec.lane_change and decision:
+                self._lane_change(spec.lane_change)
+            self._set_accel(drive_accel(spec, *self.rules.drive, c.tick_s))
         self._step()
         s = self._capture()
         return self.rules.apply(s, step), s.actors
@@ -200,17 +301,21 @@ class CompiledTicks:
             raise SimulationError(f"SUMO state capture failed: {exc}") from exc
         return self._out(r)
 
-    def advance(self, step: int, accel: float | None = None, observe: bool = True
-                ) -> tuple[tuple[Any, ...], np.ndarray]:
+    def advance(self, step: int, action: int | None = None, decision: bool = False, observe: bool = True,
+                lean: bool = False) -> tuple[tuple[Any, ...], np.ndarray]:
+        """``lean``: a tick whose records nobody builds, so no actors, nearest-actor features or light states
+        (empty) unless it ends the episode."""
         try:
-            r = self._m.advance(self._h, step, math.nan if accel is None else accel, observe)
+            r = self._m.advance(self._h, step, -1 if action is None else action, decision, observe, lean)
         except RuntimeError as exc:  # libsumo's step or a getter raised in C++
             raise SimulationError(f"SUMO simulationStep failed: {exc}") from exc
         return self._out(r)
 
     def _out(self, r: tuple[Any, ...]) -> tuple[tuple[Any, ...], np.ndarray]:
-        actors = np.empty((7, r[1]), dtype=np.float32)
-        self._m.columns(self._h, actors)
+        actors = _NO_ACTORS
+        if r[1]:
+            actors = np.empty((7, r[1]), dtype=np.float32)
+            self._m.columns(self._h, actors)
         if r[11]:
             r = (*r[:11], [Collision(*h) for h in r[11]], *r[12:])
         return r, actors
@@ -218,6 +323,15 @@ class CompiledTicks:
 
 def compiled_rules(module: Any, config: RuleConfig) -> Any:
     """``config`` as the extension's rules capsule (made once per session; every episode's capture uses it)."""
+    w = config.reward
+    weights = (w.progress_per_m, w.time_per_tick, w.idle_per_tick, w.jerk, w.ttc_margin_s, w.ttc, w.red_margin_mps2,
+               w.red_approach, w.overspeed, w.emergency_brake, w.success, w.collision, w.red_light, w.stalled)
+    actions = [(float(a.accel_mps2), math.nan if a.target_speed is None else float(a.target_speed),
+                a.follows_leader, a.lane_change, 1 if a.skill == "line" else 2 if a.skill else 0)
+               for a in config.actions]
+    limits = (MAX_ACCEL, MAX_BRAKE, SPEED_GAIN, IDM_GAP_M, IDM_HEADWAY_S, IDM_COMFORT_DECEL)
     return module.rules_new(config.stall_ticks, config.idle_ticks, config.max_steps, config.clear_tls_m,
                             config.clear_leader_m, config.tick_s, dict(config.lane_counts),
-                            {k: [(float(d), s) for d, s in v] for k, v in config.programs.items()})
+                            {k: [(float(d), s) for d, s in v] for k, v in config.programs.items()},
+                            tuple(float(v) for v in weights), w.red_approach_yellow, actions,
+                            tuple(float(v) for v in limits))
