@@ -1,6 +1,8 @@
 """Recorder overhead: a bare capture loop vs the full recorder to MCAP, same scenario, seed and ticks.
 
-(a) bare: load the same episode files, warm up, then per tick the SUMO step and the session's state capture
+(a) bare: load the same episode files (the same SUMO options: the ego driven by SUMO's IDM as in (b), so the
+    same simulation vehicle for vehicle, same_vehicle_states), warm up, then per tick the SUMO step and the
+    session's state capture
     (``SumoSim.capture``: every vehicle's columns, the ego's leader/lights/lane/route values, all light states,
     collisions, arrivals, teleports — the compiled ``_capture`` when built, as the session runs it), for exactly
     the ticks the recorder recorded;
@@ -32,13 +34,17 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from drivelog.ingest.recorder import Recorder, RunConfig, uses_writer_thread
-from drivelog.ingest.sim.drivers import make_driver
+from drivelog.ingest.sim.drivers import car_follow_model, make_driver
 from drivelog.ingest.sim.roadnet import RoadNet
 from drivelog.ingest.sim.scenarios import EGO_ID, episode_seed, get_scenario, plan_episode
 from drivelog.ingest.sim.session import FOE_LOOKAHEAD_M, SessionConfig, sumo_args
 from drivelog.ingest.sim.sumo import CaptureSpec, SumoSim
 from drivelog.store.home import Home
 from drivelog.store.metrics import LEADER_LOOKAHEAD_M
+
+DRIVER = "idm"
+"""SUMO drives the ego (its IDM car-following model), in the recorder and in the bare loop alike, so both are the
+same simulation, vehicle for vehicle."""
 
 
 def bare_loop(home: Home, scenario_name: str, seed: int, ticks_per_episode: list[int]) -> tuple[float, int]:
@@ -65,7 +71,7 @@ def bare_loop(home: Home, scenario_name: str, seed: int, ticks_per_episode: list
             routes = Path(tmp) / f"e{k}.rou.xml"
             routes.write_text(plan.routes_xml)
             start = time.perf_counter()
-            sim.load(sumo_args(str(net.path), str(routes), s))
+            sim.load(sumo_args(str(net.path), str(routes), s, car_follow_model(make_driver(DRIVER))))
             while EGO_ID not in t.vehicle.getIDList():
                 t.simulationStep()
             to = roadnet.edges[plan.ego_to]
@@ -84,10 +90,10 @@ def bare_loop(home: Home, scenario_name: str, seed: int, ticks_per_episode: list
 
 
 def recorder_run(home: Home, scenario: str, seed: int, episodes: int, max_steps: int) -> tuple[float, int, list[int]]:
-    config = RunConfig(scenario=scenario, driver="idm", seed=seed, episodes=episodes,
+    config = RunConfig(scenario=scenario, driver=DRIVER, seed=seed, episodes=episodes,
                        session=SessionConfig(max_steps=max_steps))
     start = time.perf_counter()
-    summary = Recorder(home, config, make_driver("idm")).record()
+    summary = Recorder(home, config, make_driver(DRIVER)).record()
     elapsed = time.perf_counter() - start
     # vehicle-states: actors plus the ego, per tick
     return elapsed, summary.actor_states + summary.ticks, [e.metrics.steps for e in summary.episodes]
@@ -105,10 +111,15 @@ def busy_core() -> Iterator[None]:
         child.wait(timeout=10)
 
 
+SAME_STATES: list[bool] = []
+"""Per measured round: whether the bare loop saw exactly the recorder's vehicle-states (the same simulation)."""
+
+
 def measure(home: Home, scenario: str, seed: int, episodes: int, max_steps: int, label: str) -> tuple[float, float]:
     """(bare, recorder) vehicle-states/s of one round."""
     tb, nb, ticks = recorder_run(home, scenario, seed, episodes, max_steps)
     ta, na = bare_loop(home, scenario, seed, ticks)
+    SAME_STATES.append(na == nb)
     print(f"{label}: bare {na / ta:,.0f} vehicle-states/s ({na} in {ta:.2f} s), "
           f"recorder {nb / tb:,.0f} vehicle-states/s ({nb} in {tb:.2f} s), ratio {(tb / nb) / (ta / na):.3f}",
           flush=True)
@@ -141,7 +152,7 @@ def main() -> None:
               "overhead_ratio": round(ratio, 4), "target_ratio": 1.05,
               "round_ratios": [round(x / y, 4) for x, y in quiet],
               "writer_thread": uses_writer_thread(sim.releases_gil), "capture_compiled": sim.captures_compiled,
-              "cpus": os.cpu_count()}
+              "same_vehicle_states": all(SAME_STATES), "cpus": os.cpu_count()}
     print(f"bare {a:,.0f} vehicle-states/s, recorder {b:,.0f} vehicle-states/s, "
           f"overhead ratio (time per state, b/a) {ratio:.3f} (target <= 1.05)")
     if busy:
