@@ -253,6 +253,8 @@ struct Capture {
     std::vector<std::string> tls_ids;
     std::vector<PyObject*> tls_state_objs;  // last tick's state strings, reused while unchanged
     std::vector<std::string> tls_state_strs;
+    std::vector<std::string> id_keys;  // the last tick's kept actor ids and their Python strings (ids_list)
+    std::vector<PyObject*> id_objs;
     // per tick
     std::vector<std::string> ids;
     std::vector<double> x, y, z, speed, accel, angle;
@@ -290,6 +292,7 @@ struct Capture {
 
     ~Capture() {
         for (PyObject* o : tls_state_objs) Py_XDECREF(o);
+        for (PyObject* o : id_objs) Py_DECREF(o);
         Py_XDECREF(rules_owner);
         Py_XDECREF(observing.turn_owner);
     }

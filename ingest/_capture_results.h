@@ -20,19 +20,44 @@ PyObject* none() {
     return Py_None;
 }
 
-// The kept actors' ids.
-PyObject* ids_list(const Capture& c) {
+// The kept actors' ids. The last tick's string objects are reused for the ids it had (vehicles stay for many
+// ticks, listed in the same order: one forward pass, looking a few places ahead, finds them), so a tick makes
+// strings for new ids only.
+PyObject* ids_list(Capture& c) {
     const size_t m = c.kept.size();
     PyObject* ids = PyList_New(static_cast<Py_ssize_t>(m));
     if (ids == nullptr) return nullptr;
+    std::vector<std::string> keys;
+    std::vector<PyObject*> objs;
+    keys.reserve(m);
+    objs.reserve(m);
+    size_t p = 0;
     for (size_t j = 0; j < m; ++j) {
-        PyObject* s = str(c.ids[c.kept[j]]);
+        const std::string& id = c.ids[c.kept[j]];
+        const size_t end = std::min(c.id_keys.size(), p + 8);  // a few arrivals or departures in between
+        size_t q = p;
+        while (q < end && c.id_keys[q] != id) ++q;
+        PyObject* s;
+        if (q < end) {
+            s = c.id_objs[q];
+            Py_INCREF(s);
+            p = q + 1;
+        } else {
+            s = str(id);
+        }
         if (s == nullptr) {
+            for (PyObject* o : objs) Py_DECREF(o);
             Py_DECREF(ids);
             return nullptr;
         }
         PyList_SET_ITEM(ids, static_cast<Py_ssize_t>(j), s);
+        Py_INCREF(s);  // the cache's reference
+        keys.push_back(id);
+        objs.push_back(s);
     }
+    for (PyObject* o : c.id_objs) Py_DECREF(o);
+    c.id_keys.swap(keys);
+    c.id_objs.swap(objs);
     return ids;
 }
 
