@@ -17,7 +17,7 @@ from drivelog.errors import SimulationError
 from drivelog.ingest.sim import capture
 from drivelog.ingest.sim.scenarios import EGO_ID, get_scenario
 from drivelog.ingest.sim.session import RawTick, Session, SessionConfig
-from drivelog.ingest.sim.shaping import NO_FOE, observe
+from drivelog.ingest.sim.shaping import NO_FOE, observe, reward_preset
 from drivelog.ingest.sim.tickrules import OUTCOMES, CompiledTicks, PythonRules, signal_change_s
 from drivelog.ingest.sim.turnfoe import TurnFoes
 from drivelog.store import metrics
@@ -58,7 +58,9 @@ def python_obs(session: Session, raw: RawTick, turns: TurnFoes) -> list[float]:
 def test_compiled_and_python_rules_agree_on_every_tick(scenario: str, action_set: str, controlled: bool, seed: int,
                                                       assist: float) -> None:
     sc = get_scenario(scenario)
-    config = SessionConfig(max_steps=500, action_set=action_set, assist=assist, idle_ticks=60, stall_ticks=120)
+    reward = reward_preset("signal" if assist else "progress")  # red_approach on yellow lights, and without
+    config = SessionConfig(max_steps=500, action_set=action_set, assist=assist, idle_ticks=60, stall_ticks=120,
+                           reward=reward)
     rng = np.random.default_rng(seed)
     seen = {"tls": 0, "countdown": 0, "leader": 0, "stopped": 0, "idle_free": 0, "foe": 0, "observed": 0,
             "rewarded": 0, "jerk": 0}

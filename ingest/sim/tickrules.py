@@ -2,7 +2,9 @@
 
 From one :class:`~drivelog.ingest.sim.capture.TickState`: the ego's leader, its next light's state and distance
 and that link's countdown over the light's fixed program, the lane with its edge's lane count, the route left,
-whether the ego crossed a red light, the stopped and idle counters, and the episode's outcome. The result is a
+whether the ego crossed a red light, the stopped and idle counters, the episode's outcome, and the ego record's
+values beyond its state (jerk, route progress, TTC, the emergency-brake edge, the reward's terms and the
+metrics' row); and before the step, the ego's action for the tick (:func:`drive_accel`). The result is a
 plain tuple (:data:`RULED_FIELDS`), the same from both paths, bit for bit (tests/test_tickrules.py):
 
 * :class:`CompiledTicks`: ``drivelog.ingest._capture`` steps SUMO, gathers the state and applies the rules in

@@ -6,9 +6,9 @@ at recorded tick t and is held for n ticks (until the next decision tick, or the
 1. the *recorded* mean acceleration of the interval is (v[t + n] − v[t]) / (n · 0.05 s), from the recorded
    ego speeds (m/s);
 2. each action of the action set is rolled forward n ticks from the recorded state at t with the session's
-   own controllers (``shaping.skill_accel``, ``speed_control``, ``idm_accel``, as ``Session._apply`` calls
-   them): speed v, the lane's limit, the leader's bumper gap and speed (held constant: its future is not the
-   ego's to choose), the distance to the next stop line; each tick applies the controller's acceleration
+   own controllers (``tickrules.drive_accel``, as a session applies an action): speed v, the lane's limit, the
+   leader's bumper gap and speed (held constant: its future is not the ego's to choose), the distance to the
+   next stop line; each tick applies the controller's acceleration
    (clipped at −``MAX_BRAKE``), v ← max(0, v + a · dt), and the gap and stop-line distance shrink by v · dt;
 3. the label is the action whose rolled-forward mean acceleration (v_n − v) / (n · dt) is nearest the recorded
    one (absolute difference, m/s²); actions within :data:`TIE_MPS2` of the nearest count as tied, and a tie
@@ -25,13 +25,13 @@ lane actions predict the same acceleration as ``keep`` and lose the tie).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-from drivelog.ingest.sim.shaping import ACTION_SETS, MAX_BRAKE, Action, idm_accel, skill_accel, speed_control
+from drivelog.ingest.sim.shaping import ACTION_SETS, Action
+from drivelog.ingest.sim.tickrules import drive_accel
 from drivelog.store.channels import TICK_S
 
 RULE = "nearest-rollout"
@@ -50,7 +50,7 @@ RULE_TEXT = ("label = the action whose n-tick rollout from the recorded state (s
 
 @dataclass(frozen=True, slots=True)
 class State:
-    """The recorded ego state a decision starts from (what ``Session._apply`` reads)."""
+    """The recorded ego state a decision starts from (what ``tickrules.drive_accel`` reads)."""
 
     speed_mps: float
     limit_mps: float
@@ -62,22 +62,11 @@ class State:
     """Distance to the next signal's stop line; inf without one."""
 
 
-def _accel(spec: Action, v: float, s: State, gap: float, tls: float) -> float:
-    if spec.skill:
-        return skill_accel(spec.skill, v, s.limit_mps, gap, s.leader_speed_mps, tls)
-    if spec.target_speed is None:
-        return spec.accel_mps2
-    accel = speed_control(spec.target_speed * s.limit_mps, v, TICK_S)
-    if spec.follows_leader and math.isfinite(gap):
-        accel = min(accel, idm_accel(v, s.limit_mps, gap, s.leader_speed_mps))
-    return accel
-
-
 def rollout_accel(spec: Action, state: State, ticks: int) -> float:
     """Mean acceleration (m/s²) over ``ticks`` ticks of holding ``spec`` from ``state`` (module docstring)."""
     v, gap, tls = state.speed_mps, state.leader_gap_m, state.tls_distance_m
     for _ in range(ticks):
-        v_next = max(0.0, v + max(_accel(spec, v, state, gap, tls), -MAX_BRAKE) * TICK_S)
+        v_next = max(0.0, v + drive_accel(spec, v, state.limit_mps, (gap, state.leader_speed_mps), tls, TICK_S) * TICK_S)
         gap += (state.leader_speed_mps - v_next) * TICK_S
         tls -= v_next * TICK_S
         v = v_next
