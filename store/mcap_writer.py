@@ -44,6 +44,10 @@ _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, s
 _MESSAGE_FIXED = 2 + 4 + 8 + 8
 _INDEX_HEAD = struct.Struct("<BQHI")  # opcode, record length, channel id, byte length of the entries
 _OP_MESSAGE, _OP_MESSAGE_INDEX = int(Opcode.MESSAGE), int(Opcode.MESSAGE_INDEX)
+ZSTD_LEVEL = 1
+"""zstd level of the chunks. On recorded telemetry (the index bench's first run, 102 chunks, 37.8 MB) level 1
+compresses ~1.4x faster than zstandard's default 3 (490 vs 350 MB/s, CPU time) to the same size (9.99 vs
+10.00 MB), and decompresses as fast (~800 MB/s): the recorder's writer spends ~26 us a tick compressing."""
 assert sys.byteorder == "little", "message indexes are written as native uint64 arrays"
 
 
@@ -60,7 +64,7 @@ class FastWriter:
         self._out = stream
         self._chunk_size = chunk_size
         self._compression = "" if compression == "none" else compression
-        self._zstd = zstandard.ZstdCompressor() if compression == "zstd" else None
+        self._zstd = zstandard.ZstdCompressor(level=ZSTD_LEVEL) if compression == "zstd" else None
         self._chunk = bytearray()
         self._chunk_index: dict[int, array[int]] = {}
         self._chunk_start = self._chunk_end = -1
