@@ -238,7 +238,8 @@ class Session:
                        r[8], r[9], r[10], r[11], r[12], outcome, r[14], r[15], NO_FOE if r[16] is None else r[16],
                        turn, r[18], record)
 
-    # The record side: no libsumo calls, so it may run on another thread (one at a time, in tick order).
+    # The record side: no libsumo calls and no state of its own, so ticks may be built on any thread, in any
+    # order, or not at all; an episode's last tick after the others (see assemble).
 
     def assemble(self, raw: RawTick, *, observe: bool = True) -> Tick:
         """The tick's records from ``raw``: ego (with observation, reward, flags), actors, lights, events, and on
