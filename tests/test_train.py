@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import statistics
 from dataclasses import replace
 from pathlib import Path
@@ -235,3 +236,33 @@ def test_rollouts_are_indexed_and_rows_reach_the_sql_view(tmp_path: Path) -> Non
     run_id = f"{result.train_run}-i0000-e00"
     assert rows == [{"iteration": 1, "rollout_run_ids": [run_id], "policy_hash": runs[0]["driver_version"]}]
     assert [r["run_id"] for r in runs] == [run_id]
+
+
+def test_a_truncated_episode_is_bootstrapped_when_the_arrays_are_taken() -> None:
+    """The collector values a truncated episode's final observation in ``arrays()`` (on the caller's thread: the
+    recorder feeds ``on_tick`` from its writer thread), with the same critic call, and a terminated one not at all."""
+    import threading
+
+    calls: list[tuple[float, str]] = []
+
+    def bootstrap(obs: object) -> float:
+        calls.append((float(obs[0]), threading.current_thread().name))  # type: ignore[index]
+        return 7.5
+
+    def ego(episode: int, step: int, *, held: bool = False, end: str = "") -> codec.Ego:
+        return codec.Ego(episode=episode, step=step, sim_time_ns=0, obs=[float(10 * episode + step)] * OBS_DIM,
+                         action=-1 if end else 2, behaviour_logprob=math.nan if held or end else -1.0,
+                         value=math.nan if held or end else 0.5, reward=1.0, action_held=held,
+                         truncated=end == "truncated", terminated=end == "terminated")
+
+    collector = TransitionCollector(bootstrap)
+    worker = threading.Thread(target=lambda: [collector.add(e) for e in (
+        ego(0, 0), ego(0, 1, held=True), ego(0, 2, end="truncated"), ego(1, 0), ego(1, 1, end="terminated"))],
+        name="writer")
+    worker.start()
+    worker.join()
+    assert calls == []  # nothing valued while the ticks arrive
+    arrays = collector.arrays()
+    assert calls == [(2.0, threading.current_thread().name)]  # episode 0's final observation, here
+    assert arrays["next_values"].tolist() == [7.5, 0.0] and arrays["truncated"].tolist() == [True, False]
+    assert collector.arrays()["next_values"].tolist() == [7.5, 0.0] and len(calls) == 1

@@ -168,6 +168,10 @@ class TransitionCollector:
     def __init__(self, bootstrap: Callable[[np.ndarray], float]) -> None:
         self._bootstrap = bootstrap
         self._data = _Pending()
+        self._truncated: list[tuple[int, np.ndarray]] = []
+        """(index into next_values, final observation) of truncated episodes, valued in :meth:`arrays`: on the
+        thread that asks for the arrays, not the recorder's writer thread that feeds :meth:`on_tick` (there each
+        episode's new thread paid torch's per-thread set-up, ~8 ms, on the episode's last tick)."""
         self._open = 0  # 1 while a decision's transition waits for its reward sum and next value
         self._reward = 0.0
 
@@ -214,8 +218,9 @@ class TransitionCollector:
         if not self._open:  # an episode that ended on its first tick has no transition
             return
         # terminated: no bootstrap (GAE ignores it anyway); truncated: V of the observation it was cut at
-        final = self._bootstrap(np.asarray(ego.obs, dtype=np.float32)) if ego.truncated else 0.0
-        self._data.next_values.append(final)
+        if ego.truncated:
+            self._truncated.append((len(self._data.next_values), np.asarray(ego.obs, dtype=np.float32)))
+        self._data.next_values.append(0.0)
         self._open = 0
 
     def arrays(self) -> dict[str, np.ndarray]:
@@ -223,6 +228,9 @@ class TransitionCollector:
         d = self._data
         if self._open or not (len(d.actions) == len(d.rewards) == len(d.next_values)):
             raise TrainError("rollout ended inside an episode: transitions are incomplete")
+        for index, final in self._truncated:
+            d.next_values[index] = self._bootstrap(final)
+        self._truncated = []
         obs = np.stack(d.obs).astype(np.float32) if d.obs else np.zeros((0, OBS_DIM), np.float32)
         return {"obs": obs, "actions": np.asarray(d.actions, np.int64),
                 "logprobs": np.asarray(d.logprobs, np.float32), "values": np.asarray(d.values, np.float32),
