@@ -255,13 +255,18 @@ def kill(config: BrokerConfig) -> bool:
     return _end(config, graceful=False)
 
 
+_KILL_WAIT_S = 60.0
+"""How long a SIGKILLed broker may take to be gone: the kernel tears a JVM down thread by thread, and a thread
+in uninterruptible I/O (an fsync on a slow disk) holds the rest; 10 s was once too short on a loaded VM."""
+
+
 def _end(config: BrokerConfig, *, graceful: bool) -> bool:
     """Signal the broker (SIGTERM if ``graceful``, then SIGKILL) until it is gone; True if one was running."""
     pid = _running_pid(config)
     if pid is None:
         return False
     signals = [(signal.SIGTERM, config.stop_timeout_s)] if graceful else []
-    for sig, timeout_s in signals + [(signal.SIGKILL, 10.0)]:
+    for sig, timeout_s in signals + [(signal.SIGKILL, _KILL_WAIT_S)]:
         with contextlib.suppress(ProcessLookupError):
             os.kill(pid, sig)
         deadline = time.monotonic() + timeout_s
