@@ -220,7 +220,7 @@ struct Ruled {
     bool red = false, idle_free = false;
     int outcome = kNone;
     // the ego record's values (tickrules.RECORD_FIELDS): the last ego tick's, and the state they follow from
-    bool has_prev_accel = false, has_last_ego = false;
+    bool has_last_ego = false;
     double prev_accel = 0, prev_distance = 0;
     struct {
         double accel, jerk, progress, ttc, speed, limit, tls_dist, distance;

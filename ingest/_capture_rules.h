@@ -91,11 +91,12 @@ void reward_terms(const Rules& r, Ruled& e, double progress_m, double jerk, doub
 // tickrules.PythonRules._record: the ego record's values of the tick (without an ego, its last tick's).
 void record_tick(const Rules& r, const Capture& c, Ruled& e, long step, double limit, double gap, double lspeed) {
     auto& l = e.last_ego;
+    const bool had_ego = e.has_last_ego;  // an earlier tick's record, so prev_accel is its acceleration
     if (c.has_ego) {
         const double accel = c.ego_state[4], speed = e.speed, rem = e.remaining;
         const double closing = speed - lspeed;
         l.accel = accel;
-        l.jerk = e.has_prev_accel ? (accel - e.prev_accel) / r.tick_s : 0.0;  // metrics.jerk_mps3
+        l.jerk = had_ego ? (accel - e.prev_accel) / r.tick_s : 0.0;  // metrics.jerk_mps3
         l.progress = std::isfinite(rem) ? min_py(1.0, max_py(0.0, 1.0 - rem / c.observing.route_total)) : 0.0;
         l.ttc = (!(gap <= 100.0) || closing <= 0.0) ? INFINITY : max_py(gap, 0.0) / closing;  // metrics.ttc_s
         l.speed = speed, l.limit = limit, l.tls_char = e.tls_char, l.tls_dist = e.tls_dist, l.distance = c.distance;
@@ -103,7 +104,7 @@ void record_tick(const Rules& r, const Capture& c, Ruled& e, long step, double l
     }
     if (!e.has_last_ego) return;
     const bool hit = !c.hits.empty();
-    const double prev = c.has_ego ? (e.has_prev_accel ? e.prev_accel : 0.0) : l.accel;
+    const double prev = c.has_ego ? (had_ego ? e.prev_accel : 0.0) : l.accel;
     e.brake = l.accel < -4.0 && -4.0 <= prev;  // metrics.emergency_brake_edge
     e.ttc_after = hit ? 0.0 : l.ttc;
     e.has_terms = step != 0 || e.outcome != kNone;
@@ -113,7 +114,6 @@ void record_tick(const Rules& r, const Capture& c, Ruled& e, long step, double l
         reward_terms(r, e, step != 0 && c.has_ego ? max_py(0.0, d) : 0.0, l.jerk, e.ttc_after, l.speed, l.limit,
                      e.brake, red_ahead(r, l.tls_char, l.tls_dist, l.speed, e.signal_change));
     }
-    e.has_prev_accel = true;
     e.prev_accel = l.accel, e.prev_distance = l.distance;
 }
 
