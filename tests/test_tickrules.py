@@ -27,13 +27,13 @@ from .support import SHARED_NETWORKS
 from .test_capture import same, spec_of
 
 
-def ruled_of(raw: RawTick) -> tuple[object, ...]:
-    """The RawTick's fields that the rules produce, in RULED_FIELDS order (foe None for none, drive last)."""
-    ep = raw.ep
+def ruled_of(raw: RawTick, drive: object) -> tuple[object, ...]:
+    """The RawTick's fields that the rules produce, in RULED_FIELDS order (foe None for none), with ``drive``,
+    the compiled tuple's own (the session keeps it only in the compiled rules, which apply the next action)."""
     return (raw.actor_ids, len(raw.actor_ids), raw.near, raw.ego_state, raw.leader, raw.next_tls, raw.lane,
             raw.remaining_m, raw.distance_m, raw.speed_limit_mps, raw.tls_states, raw.hits, raw.red_light,
             OUTCOMES.index(raw.outcome), raw.idle_free, raw.signal_change_s, None if raw.foe == NO_FOE else raw.foe,
-            (ep.last_speed, ep.last_limit, ep.last_leader, ep.last_tls_m), None, None, raw.record)
+            drive, None, None, raw.record)
 
 
 def python_obs(session: Session, raw: RawTick, turns: TurnFoes) -> list[float]:
@@ -56,7 +56,15 @@ def python_obs(session: Session, raw: RawTick, turns: TurnFoes) -> list[float]:
     ("urban", "skills", True, 3, 0.0), ("urban", "accel", True, 5, 0.0), ("urban", "skills", False, 8, 0.0),
     ("suburban", "speed", True, 2, 0.0), ("urban", "skills", True, 11, 1.0)])
 def test_compiled_and_python_rules_agree_on_every_tick(scenario: str, action_set: str, controlled: bool, seed: int,
-                                                      assist: float) -> None:
+                                                      assist: float, monkeypatch: pytest.MonkeyPatch) -> None:
+    drives: list[object] = []  # each compiled tick's drive values, as CompiledTicks receives them
+    out = CompiledTicks._out
+
+    def recording(self: CompiledTicks, r: tuple[object, ...]) -> object:
+        drives.append(r[17])
+        return out(self, r)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(CompiledTicks, "_out", recording)
     sc = get_scenario(scenario)
     reward = reward_preset("signal" if assist else "progress")  # red_approach on yellow lights, and without
     config = SessionConfig(max_steps=500, action_set=action_set, assist=assist, idle_ticks=60, stall_ticks=120,
@@ -79,7 +87,7 @@ def test_compiled_and_python_rules_agree_on_every_tick(scenario: str, action_set
             while True:
                 state = capture.capture_python(t, spec)
                 where = f"episode {episode} tick {raw.step}"
-                same(rules.apply(state, raw.step, arrived), ruled_of(raw), where)
+                same(rules.apply(state, raw.step, arrived), ruled_of(raw, drives[-1]), where)
                 assert (raw.obs is not None) == (raw.ego_state is not None and (observe or raw.outcome is not None))
                 if raw.obs is not None:  # the compiled observation is shaping.observe's, bit for bit
                     same(raw.obs, python_obs(session, raw, turns), f"{where} obs")

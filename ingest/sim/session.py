@@ -223,7 +223,6 @@ class Session:
         ep = self._ep
         assert ep is not None and ep.ticks is not None
         r, actors = ep.ticks.first(ep.step) if first else ep.ticks.advance(ep.step, action, decision, observe, lean)
-        ep.last_speed, ep.last_limit, ep.last_leader, ep.last_tls_m = r[17]
         outcome = OUTCOMES[r[13]]
         ep.over = outcome is not None
         turn = r[19]  # the compiled path's, with its observation (r[18]); else the turn's foes for one here

@@ -122,11 +122,6 @@ class EpisodeState:
     # simulation side
     step: int = 0
     over: bool = False
-    last_limit: float = 0.0
-    last_leader: tuple[float, float] = (math.inf, 0.0)
-    last_tls_m: float = math.inf
-    last_speed: float = 0.0
-    """``last_*``: the last tick's values the next action is computed from (``tickrules`` ``drive``)."""
     tls_ids: list[str] = field(default_factory=list)
     tls_x: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.float32))
     tls_y: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.float32))
