@@ -1,6 +1,6 @@
 """Environment speed: a bare libsumo step-only loop vs ``DriveEnv.step`` vs ``drivelog train --source sim``.
 
-Each round plays one training iteration's episode seeds (round r: iteration r + 1's, one env), one
+Each round plays one training iteration's episode seeds (round r: iteration 2r + 2's, one env), one
 measurement after the other, so a drift in the machine's speed falls on all of them alike:
 (a) step-only: load each episode's files, warm up until the ego is in the network, then ``simulationStep()``
     alone (no getters, no Python per vehicle) for as many ticks as (b) ran in that episode, right after it in
@@ -8,10 +8,12 @@ measurement after the other, so a drift in the machine's speed falls on all of t
 (b) DriveEnv: ``DriveEnv.step`` with uniform random actions (each holds its action ``decision_ticks`` ticks;
     every tick is captured, assembled and rewarded, the observation built on decision ticks); reset and
     warm-up not timed, as in (a); with ``reset`` timed too for env_with_resets (episode load and warm-up);
-(c) train: that iteration of one ``Trainer`` with ``--source sim --envs 1`` (policy forward passes, every tick
-    recorded to MCAP, the PPO update, the checkpoint), run on after iteration 0 (not measured: it pays torch's
-    one-off lazy initialisation in its first update): recorded ticks / wall time of the iteration, its episode
-    loads, warm-ups and update included;
+(c) train: one iteration of a ``Trainer`` with ``--source sim --envs 1`` (policy forward passes, every tick
+    recorded to MCAP, the PPO update, the checkpoint): recorded ticks / wall time of the iteration, its episode
+    loads, warm-ups and update included. Each round runs two iterations and measures the second: in training
+    every iteration after the first has its session opened and first episode loaded during the update before
+    it (``SimSource``), and (a)/(b) run SUMO in this process between rounds, which closes a prepared session;
+    iteration 0 is not measured either (it pays torch's one-off lazy initialisation in its first update);
 (c') the same episodes again through ``DriveEnv`` (reset and step timed), the actions drawn by that iteration's
     policy with the rollout's sampling seeds: the same trajectories as (c) (checked by their lengths:
     train_same_trajectories), without the recording, the update and the checkpoint;
@@ -61,7 +63,8 @@ TRAIN_TARGET_RATIO = round(1 / 1.15, 3)
 
 
 MEASURED_ITERATION = 1
-"""The first training iteration (0-based) that (c) times; round r plays iteration MEASURED_ITERATION + r."""
+"""Iteration 0 is not timed; round r runs iteration MEASURED_ITERATION + 2r (not timed: its update prepares the next
+one) and times MEASURED_ITERATION + 2r + 1."""
 
 
 def episode_seeds(train_seed: int, episodes: int, iteration: int = MEASURED_ITERATION) -> list[int]:
@@ -203,14 +206,16 @@ def main() -> None:
         drive_env(home, args.scenario, episode_seeds(args.seed, 1), 20, 0)  # build the network, warm caches
         r_step, r_env, r_reset, r_train, r_ratio, rows = [], [], [], [], [], []
         same = True
-        train1 = trainer(home, args.scenario, args.seed, episodes, max_steps, MEASURED_ITERATION + rounds)
+        train1 = trainer(home, args.scenario, args.seed, episodes, max_steps, MEASURED_ITERATION + 2 * rounds)
         try:
             first, _ = iteration(train1)
             print(f"train iteration 0: {first['ticks']:.0f} ticks in {first['wall_s']:.2f} s (not measured)")
             for r in range(rounds):
-                seeds = episode_seeds(args.seed, episodes, MEASURED_ITERATION + r)
+                measured = MEASURED_ITERATION + 2 * r + 1
+                seeds = episode_seeds(args.seed, episodes, measured)
                 te, tr, ticks, ts, ts_load = drive_env(home, args.scenario, seeds, max_steps, r)
                 n = sum(ticks)
+                train1.iterate()  # its update prepares the measured iteration's session (see (c))
                 row, played = iteration(train1)
                 rows.append(row)
                 tp, p_ticks = policy_env(home, args.scenario, played)
@@ -222,7 +227,7 @@ def main() -> None:
                 r_ratio.append(r_train[-1] / ((sum(p_ticks) + len(p_ticks)) / tp))  # recorded ticks: steps + 1
                 print(f"round {r}: step-only {r_step[-1]:,.0f} ticks/s ({n} in {ts:.2f} s), DriveEnv "
                       f"{r_env[-1]:,.0f} ticks/s ({sum(ticks)} in {te:.2f} s; {r_reset[-1]:,.0f} with resets), "
-                      f"ratio {r_env[-1] / r_step[-1]:.3f}; train iteration {MEASURED_ITERATION + r} "
+                      f"ratio {r_env[-1] / r_step[-1]:.3f}; train iteration {measured} "
                       f"{r_train[-1]:,.0f} ticks/s ({row['ticks']:.0f} in {row['wall_s']:.2f} s: rollout "
                       f"{row['rollout_s']:.2f} s, update {row['update_s']:.2f} s), its episodes through DriveEnv "
                       f"with its policy in {tp:.2f} s: train/env {r_ratio[-1]:.3f}", flush=True)
@@ -268,7 +273,8 @@ def report(args: argparse.Namespace, rounds: int, episodes: int, max_steps: int,
         "train_over_random_env_ratio": round(train_rate / reset_rate, 4),
         "train_over_env_stepping_ratio": round(train_rate / env_rate, 4),
         "train_rollout_s": round(measured["rollout_s"], 3), "train_update_s": round(measured["update_s"], 3),
-        "train_wall_s": round(measured["wall_s"], 3), "measured_iterations": [MEASURED_ITERATION, rounds],
+        "train_wall_s": round(measured["wall_s"], 3),
+        "measured_iterations": [MEASURED_ITERATION + 2 * r + 1 for r in range(rounds)],
         "train_envs2_ticks_per_s": round(envs2_rate, 1), "envs2_over_envs1_ratio": round(envs2_rate / train_rate, 4),
         "capture_compiled": capture_compiled, "step_compiled": step_compiled, "cpus": os.cpu_count()}))
 

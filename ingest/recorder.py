@@ -8,18 +8,14 @@ Within a tick, messages are written in a fixed order: ``episode_start``/``run_st
 from __future__ import annotations
 
 import json
-import os
 import platform
-import queue
 import socket
 import sys
-import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from types import TracebackType
 from typing import Any, Protocol
 
 from drivelog.errors import ConfigError, KafkaError
@@ -27,6 +23,7 @@ from drivelog.ingest.sim.drivers import Driver, car_follow_model
 from drivelog.ingest.sim.scenarios import episode_seed, get_scenario
 from drivelog.ingest.sim.session import RawTick, Session, SessionConfig, Tick
 from drivelog.ingest.sim.sumo import sumo_version
+from drivelog.ingest.writer_thread import WriterThread, uses_writer_thread, writer_thread_off
 from drivelog.store import codec
 from drivelog.store.channels import Channel
 from drivelog.store.home import Home, fresh_name
@@ -128,8 +125,11 @@ class Recorder:
 
     def __init__(self, home: Home, config: RunConfig, driver: Driver, *, sinks: Sequence[RunSink] = (),
                  write_mcap: bool = True, on_tick: TickCallback | None = None,
-                 on_episode: Callable[[EpisodeSummary], None] | None = None) -> None:
+                 on_episode: Callable[[EpisodeSummary], None] | None = None, session: Session | None = None) -> None:
+        """``session``: an open session of the run's scenario and session settings to record on (the recording
+        closes it), for example one whose first episode was prepared ahead; None: the recording opens one."""
         self.home, self.config, self.driver = home, config, driver
+        self.session = session
         self.sinks, self.write_mcap = list(sinks), write_mcap
         self.on_tick, self.on_episode = on_tick, on_episode
         self._writer: RunWriter | None = None
@@ -144,7 +144,11 @@ class Recorder:
         path = home.run_file(run_id) if self.write_mcap else None
         started = time.perf_counter()
         episodes: list[EpisodeSummary] = []
-        with Session(scenario, network, cfg.session) as session:
+        given, self.session = self.session, None  # used once: the recording closes it
+        if given is not None and (given.scenario.name != scenario.name or given.config != cfg.session):
+            given.close()
+            raise ConfigError("the session handed to the recorder is not of the run's scenario and settings")
+        with given or Session(scenario, network, cfg.session) as session:
             run_start = self._run_config(network.sha256, network.build_command, network.path.name)
             info = self._provenance(run_id, run_start)
             self._writer = RunWriter(path, cfg.writer) if path else None
@@ -186,7 +190,7 @@ class Recorder:
     def _episode(self, session: Session, k: int) -> EpisodeSummary:
         seed = episode_seed(self.config.seed, k)
         self.driver.reset(seed)
-        with _WriterThread(threaded=uses_writer_thread(session.releases_gil)) as writer:
+        with WriterThread(threaded=uses_writer_thread(session.releases_gil)) as writer:
             if self.driver.controls:
                 tick = self._driven_episode(session, k, seed, writer)
             else:
@@ -199,7 +203,7 @@ class Recorder:
             self.on_episode(summary)
         return summary
 
-    def _driven_episode(self, session: Session, k: int, seed: int, writer: _WriterThread) -> Tick:
+    def _driven_episode(self, session: Session, k: int, seed: int, writer: WriterThread) -> Tick:
         """The driver chooses an action from the tick's records every ``decision_ticks`` ticks, so those ticks
         are built here; the ticks between (the action held) are built, and every tick encoded and written, on
         the writer thread while SUMO computes the next tick."""
@@ -219,7 +223,7 @@ class Recorder:
             raw = session.step_raw(held)
         return self._last_tick(session, raw, writer)
 
-    def _sumo_episode(self, session: Session, k: int, seed: int, writer: _WriterThread) -> Tick:
+    def _sumo_episode(self, session: Session, k: int, seed: int, writer: WriterThread) -> Tick:
         """SUMO drives the ego, so nothing here needs the tick's records: this thread only steps SUMO and reads
         its state (:meth:`Session.step_raw`); the writer thread builds, encodes and writes the records."""
         raw = session.begin_episode_raw(k, seed, controlled=False, car_follow_model=car_follow_model(self.driver))
@@ -236,7 +240,7 @@ class Recorder:
             tick.ego.action, tick.ego.action_held, tick.ego.policy_version = held, True, version
         self._write_tick(tick)
 
-    def _last_tick(self, session: Session, raw: RawTick, writer: _WriterThread) -> Tick:
+    def _last_tick(self, session: Session, raw: RawTick, writer: WriterThread) -> Tick:
         """The episode's last tick, built after all the others (it may repeat the one before), and written."""
         writer.drain()
         tick = session.assemble(raw)
@@ -297,103 +301,3 @@ class Recorder:
         """Run id plus what differs between identical runs (wall clock, host): MCAP metadata, Kafka headers."""
         return {"run_id": run_id, **run_start, "created_at_ns": time.time_ns(), "host": socket.gethostname(),
                 "python": sys.version.split()[0], "platform": platform.platform()}
-
-
-def uses_writer_thread(step_releases_gil: bool) -> bool:
-    """Whether the recorder encodes and writes on a second thread: only when SUMO's step lets it run meanwhile
-    and a second CPU is there to run it."""
-    return writer_thread_off(step_releases_gil) is None
-
-
-def writer_thread_off(step_releases_gil: bool) -> str | None:
-    """Why the recorder runs without its writer thread (about 20% slower), or None when it uses it."""
-    if not step_releases_gil:
-        return "drivelog.ingest._sumostep is not built: install a C++ compiler (g++) and reinstall drivelog"
-    if _cpus() < 2:
-        return "only one CPU is available to this process"
-    return None
-
-
-def _cpus() -> int:
-    affinity = getattr(os, "sched_getaffinity", None)  # Linux only
-    return len(affinity(0)) if affinity else os.cpu_count() or 1
-
-
-class _WriterThread:
-    """Runs submitted calls on one thread, in order: the recorder's encode-and-write half of each tick.
-
-    The simulation thread releases the GIL while SUMO steps (``SumoSim.releases_gil``), so the writer works on
-    the previous tick meanwhile instead of after it. At most ``depth`` calls wait; beyond that ``submit`` waits
-    until the writer has caught up. An exception on the writer thread stops it (later calls are skipped) and is raised by the next
-    ``submit``, ``drain`` or the exit of the ``with`` block. Leaving the block drains the queue first, so every
-    tick submitted before an error or interrupt on the simulation thread still reaches the file.
-
-    With ``threaded=False`` (libsumo's own step, which holds the GIL, or a single CPU) calls run inline on the
-    caller's thread: a second thread would only add switching there (bench/record_overhead.py measures it).
-    """
-
-    _SWITCH_S = 0.0002
-    """GIL switch interval while the writer runs (default 5 ms): a thread wanting the GIL waits at most this long
-    for the other to let go, so neither the simulation nor the writer stalls for milliseconds at a time."""
-
-    def __init__(self, *, threaded: bool, depth: int = 64) -> None:
-        self.threaded = threaded
-        self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()  # one C call a put (queue.Queue: ~20 us a tick)
-        self._depth = depth
-        self._error: BaseException | None = None
-        self._thread = threading.Thread(target=self._run, name="drivelog-writer", daemon=True)
-        self._switch = sys.getswitchinterval()
-
-    def __enter__(self) -> _WriterThread:
-        if not self.threaded:
-            return self
-        sys.setswitchinterval(min(self._switch, self._SWITCH_S))
-        self._thread.start()
-        return self
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        if not self.threaded:
-            return
-        self._queue.put(None)
-        self._thread.join()
-        sys.setswitchinterval(self._switch)
-        if exc is None:
-            self._raise()
-
-    def submit(self, fn: Callable[..., None], *args: Any) -> None:
-        if not self.threaded:
-            fn(*args)
-            return
-        self._raise()
-        if self._queue.qsize() >= self._depth:
-            self.drain()
-        self._queue.put((fn, args))
-
-    def drain(self) -> None:
-        """Wait until every submitted call has run; raise the writer's error if one failed."""
-        if not self.threaded:
-            return
-        done = threading.Event()
-        self._queue.put(done)
-        done.wait()
-        self._raise()
-
-    def _raise(self) -> None:
-        if self._error is not None:
-            raise self._error
-
-    def _run(self) -> None:
-        while True:
-            item = self._queue.get()
-            if item is None:
-                return
-            if isinstance(item, threading.Event):  # drain()'s marker: everything before it has run
-                item.set()
-                continue
-            if self._error is None:
-                fn, args = item
-                try:
-                    fn(*args)
-                except BaseException as exc:  # noqa: BLE001 - handed to the simulation thread
-                    self._error = exc

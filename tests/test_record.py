@@ -195,7 +195,7 @@ def test_step_releases_the_gil() -> None:
 
 
 def test_writer_thread_and_inline_paths_record_the_same_bytes(make_run, monkeypatch) -> None:
-    from drivelog.ingest import recorder
+    from drivelog.ingest import writer_thread
     from drivelog.ingest.sim import sumo
 
     def runs(off: str | None) -> list[list[tuple[str, int, bytes]]]:
@@ -204,9 +204,9 @@ def test_writer_thread_and_inline_paths_record_the_same_bytes(make_run, monkeypa
             assert summary.writer_thread_off is None if off is None else off in (summary.writer_thread_off or "")
         return [_payloads(summary.path) for summary in summaries]
 
-    monkeypatch.setattr(recorder, "_cpus", lambda: 2)  # the threaded path even where only one CPU is given
+    monkeypatch.setattr(writer_thread, "_cpus", lambda: 2)  # the threaded path even where only one CPU is given
     threaded = runs(None)
-    monkeypatch.setattr(recorder, "_cpus", lambda: 1)  # one CPU: everything on the simulation thread
+    monkeypatch.setattr(writer_thread, "_cpus", lambda: 1)  # one CPU: everything on the simulation thread
     inline = runs("one CPU")
     monkeypatch.setattr(sumo, "_nogil_step", lambda libsumo: None)  # no extension: libsumo's own step
     plain = runs("_sumostep is not built")

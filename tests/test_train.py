@@ -266,3 +266,48 @@ def test_a_truncated_episode_is_bootstrapped_when_the_arrays_are_taken() -> None
     assert calls == [(2.0, threading.current_thread().name)]  # episode 0's final observation, here
     assert arrays["next_values"].tolist() == [7.5, 0.0] and arrays["truncated"].tolist() == [True, False]
     assert collector.arrays()["next_values"].tolist() == [7.5, 0.0] and len(calls) == 1
+
+
+def _messages(path: Path) -> list[tuple[str, int, bytes]]:
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        return [(ch.topic, m.log_time, m.data) for _s, ch, m in make_reader(f).iter_messages(log_time_order=False)]
+
+
+def test_a_rollout_prepared_during_the_update_gives_the_same_batches_and_files(tmp_path: Path, monkeypatch) -> None:
+    from drivelog.train import env as train_env
+    from drivelog.train.sources import sim
+
+    given: list[bool] = []
+    run_rollout = sim.run_rollout
+    monkeypatch.setattr(sim, "run_rollout", lambda task, session=None: (given.append(session is not None),
+                                                                         run_rollout(task, session))[1])
+    snap = snapshot_of(2)
+    base = SimConfig(home=tmp_path / "a", scenario="urban", train_run="p", seed=4,
+                     session=SessionConfig(max_steps=40), episodes=2)
+
+    def play(config: SimConfig, *, env_between: bool = False) -> list:
+        with SimSource(config) as source:
+            rollouts = [source.next_batch(snap), source.next_batch(snap)]
+            if env_between:  # another simulation in this process takes the slot: the prepared one yields it
+                with train_env.DriveEnv(train_env.EnvConfig.of(max_steps=20), networks_dir=config.home / "networks") as e:
+                    e.reset(seed=1)
+                    e.step(0)
+            rollouts.append(source.next_batch(snap))
+            return rollouts
+
+    ahead = play(base)
+    assert given == [False, True, True]  # iteration 0 opens its own; 1 and 2 were prepared during the "update"
+    given.clear()
+    fresh = play(replace(base, home=tmp_path / "b", prepare_ahead=False))
+    assert given == [False, False, False]
+    given.clear()
+    yielded = play(replace(base, home=tmp_path / "c"), env_between=True)
+    assert given == [False, True, False]
+    for a, f, y in zip(ahead, fresh, yielded):
+        assert a.run_ids == f.run_ids == y.run_ids
+        for name in BATCH_FIELDS:
+            assert torch.equal(getattr(a.batch, name), getattr(f.batch, name)), name
+            assert torch.equal(getattr(y.batch, name), getattr(f.batch, name)), name
+        assert _messages(a.run_paths[0]) == _messages(f.run_paths[0]) == _messages(y.run_paths[0])

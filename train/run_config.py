@@ -73,6 +73,11 @@ class SimConfig:
     processes: bool | None = None
     """Run envs in worker processes; None means "when envs > 1". False runs them one after another here (the
     same tasks, so the same batches: a check that results do not depend on process timing)."""
+    prepare_ahead: bool = True
+    """In this process: open the next iteration's session and load its first episode while the learner updates
+    (``sim._Prepared``); the same batches either way."""
+    iterations: int | None = None
+    """The run's iteration count: nothing is prepared for iteration ``iterations`` or later (None: no end)."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.envs <= MAX_ENVS:
@@ -224,7 +229,8 @@ class TrainConfig:
         """Config of the sim source for this run."""
         return SimConfig(home=home_root, scenario=self.scenario, train_run=train_run, seed=self.seed,
                          session=self.session, assist=self.assist, assist_iterations=self.assist_iterations,
-                         envs=self.envs, episodes=self.episodes_per_iteration, threads=self.threads)
+                         envs=self.envs, episodes=self.episodes_per_iteration, threads=self.threads,
+                         iterations=self.iterations)
 
     def stream_config(self, home_root: Path, train_run: str) -> StreamConfig:
         """Config of the kafka and replay sources for this run."""

@@ -11,6 +11,7 @@ import gc
 import json
 import math
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from types import TracebackType
 
@@ -62,6 +63,8 @@ class Session:
         self._rules: RuleConfig | None = None  # the tick rules' inputs, once the network is loaded
         self._actions = ACTION_SETS[self.config.action_set]
         self._turns = self._sim.turn_foes()
+        self._entered = False
+        self._prepared: tuple[tuple[int, int, bool, str | None], RawTick] | None = None
 
     def _route_lengths(self, a: str, b: str) -> float:
         key = (a, b)
@@ -70,7 +73,11 @@ class Session:
         return self._route_cache[key]
 
     def __enter__(self) -> Session:
+        """Start the simulation; a session already entered (handed over open) is returned as it is."""
+        if self._entered:
+            return self
         self._sim.__enter__()
+        self._entered = True
         try:  # the network alone, so the planner can ask SUMO's router for route lengths
             self._sim.load(["-n", str(self.network.path), "--no-step-log", "true", "--no-warnings", "true"])
         except BaseException:
@@ -81,6 +88,11 @@ class Session:
         # those ~200k objects for ~90 ms every few seconds of stepping, no longer do (tests/test_env.py).
         gc.freeze()
         return self
+
+    def hold_yielding(self, release: Callable[[], None] | None) -> None:
+        """This session is open only ahead of its use: a simulation entered meanwhile in this process first calls
+        ``release`` (which must close this session) instead of failing (``SumoSim.hold_yielding``)."""
+        self._sim.hold_yielding(release)
 
     def route_length_m(self, from_edge: str, to_edge: str) -> float:
         """Driving distance of SUMO's fastest route between two edges (m), inf when none."""
@@ -96,6 +108,7 @@ class Session:
 
     def close(self) -> None:
         self._sim.close()
+        self._prepared = None
         self._tmp.cleanup()
 
     @property
@@ -133,9 +146,23 @@ class Session:
 
     # The simulation side: libsumo calls and the outcome rule, on the thread that owns the session.
 
+    def prepare_episode(self, episode: int, seed: int, *, controlled: bool,
+                        car_follow_model: str | None = None) -> None:
+        """Do the SUMO half of :meth:`begin_episode_raw` now (load, warm-up, first capture); the call with the
+        same arguments then returns it at once. For work done ahead, on another thread, while the caller waits on
+        something else (``SimSource``: the next rollout's first episode during the PPO update); the same state
+        and ticks as without it. Nothing may use the session in between."""
+        raw = self.begin_episode_raw(episode, seed, controlled=controlled, car_follow_model=car_follow_model)
+        self._prepared = ((episode, seed, controlled, car_follow_model), raw)
+
     def begin_episode_raw(self, episode: int, seed: int, *, controlled: bool,
                           car_follow_model: str | None = None) -> RawTick:
         """:meth:`begin_episode` without :meth:`assemble`."""
+        prepared, self._prepared = self._prepared, None
+        if prepared is not None:
+            if prepared[0] != (episode, seed, controlled, car_follow_model):
+                raise SimulationError(f"episode {prepared[0][:2]} was prepared, not {(episode, seed)}")
+            return prepared[1]
         plan = plan_episode(self.scenario, self.roadnet, seed, self._route_lengths)
         routes = Path(self._tmp.name) / f"episode-{episode:04d}.rou.xml"
         routes.write_text(plan.routes_xml)
@@ -146,6 +173,9 @@ class Session:
             self.config.assist, seed), car_follow_model=car_follow_model)
         t = self._sim.t
         deadline = self.scenario.warmup_s + self.config.insert_timeout_s
+        # The ego departs at warmup_s (plan_episode): until two ticks before, SUMO steps in one call (the same
+        # ticks; no Python, no GIL per tick); from there each tick is checked for the ego as before.
+        self._sim.step_to(round(self.scenario.warmup_s - 2 * TICK_S, 2))
         while EGO_ID not in t.vehicle.getIDList():
             if self._sim.time_s() > deadline:
                 raise SimulationError(f"ego could not be inserted within {deadline:.0f} s (seed {seed})")

@@ -6,6 +6,7 @@ Speaks SUMO's units at the edge (seconds, metres, m/s, degrees) and returns plai
 from __future__ import annotations
 
 import shutil
+import threading
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
@@ -34,6 +35,19 @@ from drivelog.ingest.sim.turnfoe import CompiledTurnFoes, TurnFoes
 __all__ = ["CaptureSpec", "Collision", "SumoSim", "TickState", "sumo_binary", "sumo_tool", "sumo_version"]
 
 _ACTIVE: SumoSim | None = None
+_SLOT = threading.Lock()
+_YIELD: tuple[SumoSim, Callable[[], None]] | None = None
+"""A simulation held open only ahead of its use (:meth:`SumoSim.hold_yielding`) and the call that closes it."""
+
+
+def _yield_slot() -> None:
+    """Close the simulation in the process's one slot if it is only held ahead (its release call)."""
+    global _YIELD
+    with _SLOT:
+        if _YIELD is None or _ACTIVE is not _YIELD[0]:
+            return
+        (_, release), _YIELD = _YIELD, None
+    release()
 
 
 def sumo_binary() -> str:
@@ -70,33 +84,58 @@ class SumoSim:
         self._t = libsumo
         self._open = False
         self._step_nogil = _nogil_step(libsumo)
+        self._load_nogil = _nogil_load() if self._step_nogil is not None else None
         self._rules: tuple[RuleConfig, Any] | None = None  # the compiled rules of the last config ticks() got
         self._compiled_turns: CompiledTurnFoes | None = None
 
     def __enter__(self) -> SumoSim:
         global _ACTIVE
-        if _ACTIVE is not None:
-            raise SimulationError("libsumo allows one simulation per process; close the other session first")
-        _ACTIVE = self
+        _yield_slot()
+        with _SLOT:
+            if _ACTIVE is not None:
+                raise SimulationError("libsumo allows one simulation per process; close the other session first")
+            _ACTIVE = self
         return self
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
         self.close()
 
+    def hold_yielding(self, release: Callable[[], None] | None) -> None:
+        """Mark this simulation as held open only ahead of its use: another entered while it holds the slot
+        first calls ``release``, which must close this one, instead of failing. None: in use again."""
+        global _YIELD
+        with _SLOT:
+            if release is not None:
+                _YIELD = (self, release)
+            elif _YIELD is not None and _YIELD[0] is self:
+                _YIELD = None
+
     def close(self) -> None:
-        global _ACTIVE
+        global _ACTIVE, _YIELD
         if self._open:
             try:
                 self._t.close()
             except Exception:  # noqa: BLE001 - closing a broken simulation must not mask the original error
                 pass
             self._open = False
-        if _ACTIVE is self:
-            _ACTIVE = None
+        with _SLOT:
+            if _ACTIVE is self:
+                _ACTIVE = None
+            if _YIELD is not None and _YIELD[0] is self:
+                _YIELD = None
 
     def load(self, args: Sequence[str]) -> None:
-        """(Re)start the simulation with SUMO options ``args`` (no binary name)."""
+        """(Re)start the simulation with SUMO options ``args`` (no binary name). With the ``_sumostep`` extension
+        the GIL is released meanwhile (libsumo's ``start`` and ``load`` both come down to
+        ``libsumo::Simulation::load``), so another thread runs while SUMO parses the network and routes."""
+        if self._load_nogil is not None:
+            try:
+                self._load_nogil(list(args))
+            except RuntimeError as exc:
+                raise SimulationError(f"SUMO start failed: {exc}") from exc
+            self._open = True
+            return
         with _translated("start"):
             if self._open:
                 self._t.load(list(args))
@@ -120,6 +159,20 @@ class SumoSim:
             return
         with _translated("simulationStep"):
             self._t.simulationStep()
+
+    def step_to(self, time_s: float) -> None:
+        """Step until the simulation time reaches ``time_s`` (libsumo's ``simulationStep(time_s)``: SUMO's own loop
+        of ticks, one call, the GIL released like :meth:`step`); nothing when it is there already."""
+        if time_s <= self.time_s():
+            return
+        if self._step_nogil is not None:
+            try:
+                self._step_nogil(time_s)
+            except RuntimeError as exc:
+                raise SimulationError(f"SUMO simulationStep failed: {exc}") from exc
+            return
+        with _translated("simulationStep"):
+            self._t.simulationStep(time_s)
 
     @property
     def releases_gil(self) -> bool:
@@ -206,6 +259,14 @@ def _nogil_step(libsumo: Any) -> Callable[[float], None] | None:
     except (AttributeError, OSError):
         return None
     return _sumostep.step if found else None
+
+
+def _nogil_load() -> Callable[[list[str]], None] | None:
+    """``_sumostep.load`` (after :func:`_nogil_step` bound the extension), or None when it lacks the symbol."""
+    from drivelog.ingest import _sumostep  # type: ignore[attr-defined]
+
+    can_load = getattr(_sumostep, "can_load", None)  # an extension built before load() was added has neither
+    return _sumostep.load if can_load is not None and can_load() else None
 
 
 def _capture_module(libsumo: Any) -> Any | None:

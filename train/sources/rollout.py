@@ -24,7 +24,8 @@ import torch
 
 from drivelog.errors import FormatError, TrainError
 from drivelog.ingest.recorder import EpisodeSummary, Recorder, RunConfig
-from drivelog.ingest.sim.session import SessionConfig, Tick
+from drivelog.ingest.sim.scenarios import episode_seed, get_scenario
+from drivelog.ingest.sim.session import Session, SessionConfig, Tick
 from drivelog.ingest.sim.shaping import OBS_DIM
 from drivelog.store.codec import Ego
 from drivelog.store.home import Home
@@ -238,8 +239,25 @@ class TransitionCollector:
                 "truncated": np.asarray(d.truncated, bool), "next_values": np.asarray(d.next_values, np.float32)}
 
 
-def run_rollout(task: RolloutTask) -> RolloutPart:
-    """Record ``task``'s run with a sampling policy driver; returns its transitions and episode outcomes."""
+def open_prepared(task: RolloutTask, on_open: Callable[[Session], None]) -> Session:
+    """A session for ``task``'s run, opened, with its first episode loaded and warmed up
+    (``Session.prepare_episode``): what :func:`run_rollout` would do first, done ahead. ``on_open`` gets the
+    session before it starts the simulation (to mark it as held ahead)."""
+    scenario = get_scenario(task.scenario)
+    session = Session(scenario, scenario.network(Home(task.home).networks), task.session)
+    on_open(session)
+    try:
+        session.__enter__()
+        session.prepare_episode(0, episode_seed(task.run_seed, 0), controlled=True)  # a policy drives the ego
+    except BaseException:
+        session.close()
+        raise
+    return session
+
+
+def run_rollout(task: RolloutTask, session: Session | None = None) -> RolloutPart:
+    """Record ``task``'s run with a sampling policy driver; returns its transitions and episode outcomes.
+    ``session``: one from :func:`open_prepared` for this task (the recording closes it)."""
     torch.set_num_threads(task.threads)
     snap = task.policy
     model = model_from_state(snap.state, hidden_of(snap.state))
@@ -248,7 +266,7 @@ def run_rollout(task: RolloutTask) -> RolloutPart:
     collector = TransitionCollector(driver.value_of)
     config = RunConfig(scenario=task.scenario, driver=snap.driver_spec, seed=task.run_seed,
                        episodes=task.episodes, session=task.session, run_id=task.run_id)
-    summary = Recorder(Home(task.home), config, driver, on_tick=collector.on_tick).record()
+    summary = Recorder(Home(task.home), config, driver, on_tick=collector.on_tick, session=session).record()
     return RolloutPart(run_id=summary.run_id, path=summary.path, **collector.arrays(),
                        episodes=[_stats(summary.run_id, e) for e in summary.episodes],
                        ticks=summary.ticks, wall_s=summary.wall_s)

@@ -3,11 +3,18 @@ worker processes (the :class:`~drivelog.train.sources.source.Source` interface).
 
 libsumo allows one simulation per process, so ``envs`` > 1 runs each env's rollout in its own worker process;
 workers are spawned, not forked, because torch and fork do not mix.
+
+In the learner's process, the next iteration's session is opened and its first episode loaded and warmed up
+(SUMO alone: no policy is needed until the ego is in) on a thread of its own while the learner updates:
+:class:`_Prepared`. The GIL-free step lets that run on the second core; the episodes, transitions and files
+are the same as without it (tests/test_train.py). Another simulation opened in the process meanwhile (an
+evaluation, a ``DriveEnv``) closes the prepared one first and the rollout then opens its own.
 """
 
 from __future__ import annotations
 
 import multiprocessing
+import threading
 import time
 from collections.abc import Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
@@ -17,6 +24,7 @@ import torch
 
 from drivelog.closing import Closing
 from drivelog.errors import TrainError
+from drivelog.ingest.sim.session import Session
 from drivelog.train.core.ppo import derive_seed
 from drivelog.train.run_config import SimConfig
 from drivelog.train.seeds import rollout_run_seed
@@ -25,6 +33,7 @@ from drivelog.train.sources.rollout import (
     Rollout,
     RolloutPart,
     RolloutTask,
+    open_prepared,
     run_rollout,
     to_batch,
 )
@@ -44,6 +53,7 @@ class SimSource(Closing):
         self.sample_seed = derive_seed(config.seed, _SAMPLE_STREAM)
         """Base seed of the rollout policies' action sampling."""
         self._pool: ProcessPoolExecutor | None = None
+        self._prepared: _Prepared | None = None
 
     def tasks(self, policy: PolicySnapshot, iteration: int) -> list[RolloutTask]:
         """The rollout tasks of ``iteration``, one per env, in env order."""
@@ -58,7 +68,16 @@ class SimSource(Closing):
         """Record this iteration's episodes with ``policy``; returns them as one batch (env order)."""
         started = time.perf_counter()
         tasks = self.tasks(policy, self.iteration)
-        parts = self._run(tasks) if self.config.use_processes else [run_rollout(t) for t in tasks]
+        if self.config.use_processes:
+            parts = self._run(tasks)
+        else:
+            prepared, self._prepared = self._prepared, None
+            first = prepared.take(tasks[0]) if prepared is not None else None
+            parts = [run_rollout(t, first if k == 0 else None) for k, t in enumerate(tasks)]
+            last = self.config.iterations
+            if self.config.prepare_ahead and (last is None or self.iteration + 1 < last):
+                (task, *_) = self.tasks(policy, self.iteration + 1)  # only the policy differs, unused until then
+                self._prepared = _Prepared(task)
         self.iteration += 1
         return _assemble(parts, time.perf_counter() - started)
 
@@ -75,10 +94,59 @@ class SimSource(Closing):
             raise TrainError(f"a rollout worker process died ({exc})") from exc
 
     def close(self) -> None:
+        prepared, self._prepared = self._prepared, None
+        if prepared is not None:
+            prepared.release()
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
 
+
+
+class _Prepared:
+    """The session of a rollout task, opened and its first episode prepared on a thread of its own."""
+
+    def __init__(self, task: RolloutTask) -> None:
+        self.task = task
+        self._session: Session | None = None
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self._open, name="drivelog-prepare", daemon=True)
+        self._thread.start()
+
+    def _open(self) -> None:
+        try:
+            session = open_prepared(self.task, lambda s: s.hold_yielding(self.release))
+        except Exception:  # noqa: BLE001 - not prepared: the rollout opens its own session and meets the error
+            return
+        with self._lock:
+            self._session = session
+
+    def take(self, task: RolloutTask) -> Session | None:
+        """The prepared session if it was prepared for ``task`` (now the caller's to close), else None."""
+        self._thread.join()
+        with self._lock:
+            session, self._session = self._session, None
+        if session is None:
+            return None
+        session.hold_yielding(None)
+        if _key(task) != _key(self.task):
+            session.close()
+            return None
+        return session
+
+    def release(self) -> None:
+        """Close the prepared session (once the thread preparing it is done)."""
+        if threading.current_thread() is not self._thread:
+            self._thread.join()
+        with self._lock:
+            session, self._session = self._session, None
+        if session is not None:
+            session.close()
+
+
+def _key(task: RolloutTask) -> tuple[object, ...]:
+    """What a prepared session and its first episode depend on."""
+    return task.home, task.scenario, task.run_seed, task.session
 
 
 def _assemble(parts: Sequence[RolloutPart], wall_s: float) -> Rollout:
