@@ -29,6 +29,7 @@ line is JSON.
 
     python bench/env.py            # 5 rounds x 4 urban episodes x up to 1,000 ticks (+ 4 iterations of --envs 2)
     python bench/env.py --quick    # CI: 1 round x 2 episodes x 100 ticks, short iterations (< 1 min)
+    python bench/env.py --rounds 15   # more rounds: medians that a noisy machine moves less
 """
 
 from __future__ import annotations
@@ -199,8 +200,9 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--scenario", default="urban")
     parser.add_argument("--seed", type=int, default=0, help="training seed (its first iteration's episodes)")
+    parser.add_argument("--rounds", type=int, default=5, help="rounds (medians over them; not in --quick)")
     args = parser.parse_args()
-    rounds, episodes, max_steps = (1, 2, 100) if args.quick else (5, 4, 1000)
+    rounds, episodes, max_steps = (1, 2, 100) if args.quick else (max(1, args.rounds), 4, 1000)
     with tempfile.TemporaryDirectory() as root:
         home = Home(Path(root)).ensure_writable()
         drive_env(home, args.scenario, episode_seeds(args.seed, 1), 20, 0)  # build the network, warm caches

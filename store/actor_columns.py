@@ -91,6 +91,7 @@ class ActorColumns:
         self._ids = StringDictionary()
         self._last_tail: bytes | None = None
         self._last_ids = np.zeros(0, dtype=np.int32)
+        self.taken_keys = np.zeros(0, np.int64)
         self._reset()
 
     def _reset(self) -> None:
@@ -227,6 +228,9 @@ class ActorColumns:
 
     def _batch(self, counts: np.ndarray, header: np.ndarray, indices: np.ndarray,
                floats: list[np.ndarray]) -> pa.RecordBatch:
+        """The batch of the ticks taken; :attr:`taken_keys` holds their (episode << 32 | step) keys, one per
+        tick with actors (``PartWriter.write`` checks the order on them)."""
+        self.taken_keys = (header[:, 0] << 32 | header[:, 1])[counts > 0]
         total = int(counts.sum())
         arrays: dict[str, pa.Array] = {
             "run_id": constant_strings(self.run_id, total),

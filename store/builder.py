@@ -146,7 +146,7 @@ class RunBuilder:
                 if channel is Channel.EGO:
                     self._metrics.append({n: batch.column(n).to_numpy(zero_copy_only=False)
                                           for n in _METRIC_COLUMNS})
-                self.writers[channel].write(batch)
+                self.writers[channel].write(batch, getattr(cols, "taken_keys", None))
         self._ego_pending = 0
 
     def abort(self) -> None:

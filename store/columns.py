@@ -193,6 +193,7 @@ class TlsColumns:
         self._dictionaries = {n: StringDictionary() for n in self._strings}
         self._last_body: bytes | None = None
         self._last: list[Any] = []
+        self.taken_keys = np.zeros(0, np.int64)
         self._reset()
 
     def _reset(self) -> None:
@@ -245,8 +246,11 @@ class TlsColumns:
                     self.add(records[start:end])
 
     def take(self) -> pa.RecordBatch:
+        """The ticks added since the last call; :attr:`taken_keys` then holds their (episode << 32 | step) keys,
+        one per tick with lights."""
         counts = np.repeat([s[0] for s in self._segments], [s[3] for s in self._segments]).astype(np.int64)
         header = np.array(self._ticks, dtype=np.int64).reshape(-1, 3)
+        self.taken_keys = (header[:, 0] << 32 | header[:, 1])[counts > 0]
         arrays: dict[str, pa.Array] = {
             "run_id": constant_strings(self.run_id, int(counts.sum())),
             "episode": pa.array(np.repeat(header[:, 0].astype(np.int32), counts)),

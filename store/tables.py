@@ -52,6 +52,15 @@ _DICT = pa.dictionary(pa.int32(), pa.string())
 _TS = pa.timestamp("us")
 _HEADER = [("episode", _I32), ("step", _I32), ("sim_time_ns", _I64)]
 
+
+
+def _required(fields: list[tuple[str, pa.DataType]]) -> pa.Schema:
+    """A schema of columns that always have a value (Parquet ``REQUIRED``: no definition levels to encode).
+    The per-actor tables: writing their parts takes ~25% less CPU than with nullable columns (the same values
+    and size; docs/performance.md, 2026-12-23)."""
+    return pa.schema([pa.field(name, kind, nullable=False) for name, kind in fields])
+
+
 # Column order follows the telemetry schema (docs/telemetry.md); ``run_id`` comes from the container.
 CHANNEL_SCHEMAS: dict[Channel, pa.Schema] = {
     Channel.EGO: pa.schema([("run_id", _DICT), *_HEADER] + [
@@ -63,10 +72,10 @@ CHANNEL_SCHEMAS: dict[Channel, pa.Schema] = {
         ("reward", _F64), ("terminated", _BOOL), ("truncated", _BOOL), ("behaviour_logprob", _F64),
         ("value", _F64), ("policy_version", _I64), ("collision", _BOOL), ("emergency_brake", _BOOL),
         ("red_light", _BOOL), ("action_held", _BOOL)]),
-    Channel.ACTORS: pa.schema([("run_id", _DICT), *_HEADER, ("id", _DICT)] + [
+    Channel.ACTORS: _required([("run_id", _DICT), *_HEADER, ("id", _DICT)] + [
         (name, _F32)
         for name in ("x_m", "y_m", "z_m", "speed_mps", "accel_mps2", "angle_deg", "distance_m")]),
-    Channel.TLS: pa.schema([("run_id", _DICT), *_HEADER, ("id", _DICT), ("state", _DICT), ("x_m", _F32),
+    Channel.TLS: _required([("run_id", _DICT), *_HEADER, ("id", _DICT), ("state", _DICT), ("x_m", _F32),
                             ("y_m", _F32)]),
     Channel.EVENTS: pa.schema([("run_id", _DICT), *_HEADER, ("kind", _STR), ("outcome", _STR),
                                ("other_id", _STR), ("detail_json", _STR)]),
@@ -182,14 +191,14 @@ class PartWriter:
         self._buffered = 0
         self._writer: pq.ParquetWriter | None = None
 
-    def write(self, batch: pa.RecordBatch) -> None:
+    def write(self, batch: pa.RecordBatch, keys: np.ndarray | None = None) -> None:
+        """Buffer ``batch``. ``keys``: its rows' sort keys (``episode << 32 | step``) a tick at a time, for rows
+        that come in ticks (actors, tls: every row of a tick has its tick's key), so the order is checked on
+        the ticks rather than on every row; None: computed from the rows."""
         if batch.num_rows == 0:
             return
-        if self.channel is Channel.EVENTS:  # events are in time order (run_end comes after the last step)
-            keys = batch.column("sim_time_ns").to_numpy()
-        else:
-            episode = batch.column("episode").to_numpy().astype(np.int64)
-            keys = (episode << 32) | batch.column("step").to_numpy()
+        if keys is None:
+            keys = self._row_keys(batch)
         if self.sorted and (keys[0] < self._last_key or bool(np.any(np.diff(keys) < 0))):
             self.sorted = False
         self._last_key = int(keys[-1])
@@ -198,6 +207,12 @@ class PartWriter:
         self.rows += batch.num_rows
         if self._buffered >= ROW_GROUP_ROWS:
             self._drain(final=False)
+
+    def _row_keys(self, batch: pa.RecordBatch) -> np.ndarray:
+        if self.channel is Channel.EVENTS:  # events are in time order (run_end comes after the last step)
+            return np.asarray(batch.column("sim_time_ns").to_numpy())
+        episode = np.asarray(batch.column("episode").to_numpy()).astype(np.int64)
+        return (episode << 32) | np.asarray(batch.column("step").to_numpy())
 
     def _drain(self, *, final: bool = True) -> None:
         """Write the buffered rows in whole row groups (all of them when ``final``), keep the remainder."""

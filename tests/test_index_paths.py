@@ -43,6 +43,12 @@ def _bits(table: pa.Table) -> pa.Table:
     return pa.table(columns, names=table.column_names)
 
 
+def _decoded(table: pa.Table) -> pa.Table:
+    """``table`` with dictionary columns as plain strings."""
+    columns = [c.cast(c.type.value_type) if pa.types.is_dictionary(c.type) else c for c in table.columns]
+    return pa.table(columns, names=table.column_names)
+
+
 def _parts(root: Path) -> dict[str, Path]:
     return {p.relative_to(root).as_posix(): p for p in (root / "tables").rglob("*.parquet")
             if "_catalog" not in p.parts}
@@ -85,14 +91,28 @@ def _generic(record: codec.Record) -> bytes:
     return codec.message_class(channel)(**values).SerializeToString()
 
 
-def _write_odd_run(path: Path) -> None:
+class _Later:
+    """Collects a writer's calls per episode, to play them in another order (:func:`_write_odd_run`)."""
+
+    def __init__(self, w: RunWriter) -> None:
+        self.calls: dict[int, list[tuple[str, tuple[object, ...]]]] = {}
+        self.episode = 0
+
+    def __getattr__(self, name: str) -> object:
+        return lambda *args: self.calls.setdefault(self.episode, []).append((name, args))
+
+
+def _write_odd_run(path: Path, order: tuple[int, ...] = (0, 1)) -> None:
+    """The hand-made run (module docstring); ``order``: the order its episodes are written in."""
     rng = np.random.default_rng(3)
     ids = [f"veh{i}" for i in range(30)]
-    with RunWriter(path, WriterConfig(chunk_size=4096)) as w:
-        w.add_metadata("drivelog.run", {"run_id": "odd", "scenario": "urban"})
-        w.write_record(codec.Event(0, 0, 0, "run_start", detail_json="{}"))
+    with RunWriter(path, WriterConfig(chunk_size=4096)) as writer:
+        writer.add_metadata("drivelog.run", {"run_id": "odd", "scenario": "urban"})
+        writer.write_record(codec.Event(0, 0, 0, "run_start", detail_json="{}"))
+        w = _Later(writer)
         t = 0
         for episode in range(2):
+            w.episode = episode
             w.write_record(codec.Event(episode, 0, t, "episode_start", detail_json=json.dumps({"seed": episode})))
             for step in range(60):
                 t += 50_000_000
@@ -119,7 +139,10 @@ def _write_odd_run(path: Path) -> None:
                     else:
                         w.write_record(record)
             w.write_record(codec.Event(episode, 59, t, "episode_end", outcome="timeout", detail_json="{}"))
-        w.write_record(codec.Event(1, 59, t, "run_end", detail_json="{}"))
+        for episode in order:
+            for name, args in w.calls[episode]:
+                getattr(writer, name)(*args)
+        writer.write_record(codec.Event(1, 59, t, "run_end", detail_json="{}"))
 
 
 @pytest.mark.parametrize("batch_ticks", [1, 16])
@@ -131,6 +154,28 @@ def test_odd_payloads_index_the_same_both_ways(tmp_path: Path, batch_ticks: int)
     assert tables["ego"].column("obs").to_pylist()[30] == []
     assert sum(len(v) == 0 for v in tables["ego"].column("leader_id").to_pylist()) > 0
     assert tables["ego"].column("lane_id").to_pylist()[33] == "É0_0"
+
+
+def test_episodes_written_out_of_order_index_as_in_order(tmp_path: Path) -> None:
+    """The parts are in (episode, step) order whatever order the file holds the ticks in: the order check (made
+    on whole ticks for actors and lights) finds the second episode first and the parts are rewritten sorted."""
+    _write_odd_run(tmp_path / "in-order.mcap")
+    _write_odd_run(tmp_path / "reversed.mcap", order=(1, 0))
+    tables = {}
+    for name in ("in-order", "reversed"):
+        parts = _index_both_ways(tmp_path / name, tmp_path / f"{name}.mcap", batch_ticks=16)
+        tables[name] = {rel.split("/")[1]: pq.read_table(fast) for rel, (fast, _slow) in parts.items()}
+        for rel, (fast, slow) in parts.items():
+            assert _bits(pq.read_table(fast)).equals(_bits(pq.read_table(slow))), rel
+    for channel in ("ego", "actors", "tls"):  # ids: the same strings, in dictionaries of another order
+        reversed_, in_order = (_bits(_decoded(tables[name][channel])) for name in ("reversed", "in-order"))
+        assert reversed_.equals(in_order), channel
+    events = [tables[name]["events"].to_pylist() for name in ("reversed", "in-order")]
+    assert [e["sim_time_ns"] for e in events[0]] == sorted(e["sim_time_ns"] for e in events[0])
+    # episode 0's end and episode 1's start share a sim time: among equal times the file's order stays
+    assert sorted(events[0], key=repr) == sorted(events[1], key=repr)
+    steps = tables["reversed"]["actors"].select(["episode", "step"]).to_pylist()
+    assert steps == sorted(steps, key=lambda r: (r["episode"], r["step"])) and steps[0]["episode"] == 0
 
 
 def test_a_hostile_float_length_is_handed_to_python_not_read_out_of_bounds() -> None:
