@@ -19,6 +19,7 @@ import signal
 import socket
 import subprocess
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -97,6 +98,20 @@ def _pid_alive(pid: int, config: BrokerConfig) -> bool:
         return os.fsencode(config.file(PROPERTIES_FILE)) in cmdline.split(b"\0")
     except (OSError, IndexError):
         return True  # no /proc (not Linux): trust kill(0)
+
+
+def _threads_left(pid: int) -> str:
+    """What holds a killed process up, for the error: its threads' states and kernel wait channels."""
+    states: list[str] = []
+    try:
+        for tid in sorted(os.listdir(f"/proc/{pid}/task")):
+            task = Path(f"/proc/{pid}/task/{tid}")
+            state = (task / "stat").read_text().rsplit(")", 1)[1].split()[0]
+            states.append(f"{state}:{(task / 'wchan').read_text().strip() or '-'}")
+    except (OSError, IndexError):
+        pass
+    counts = Counter(states)
+    return f"{len(states)} threads left: " + ", ".join(f"{n} x {s}" for s, n in counts.most_common(6))
 
 
 def _running_pid(config: BrokerConfig) -> int | None:
@@ -276,4 +291,4 @@ def _end(config: BrokerConfig, *, graceful: bool) -> bool:
             config.file(PID_FILE).unlink(missing_ok=True)
             return True
         log.warning("broker pid %d outlived %s for %.0f s", pid, sig.name, timeout_s)
-    raise KafkaError(f"broker pid {pid} survived SIGKILL")
+    raise KafkaError(f"broker pid {pid} survived SIGKILL ({_threads_left(pid)})")
