@@ -137,17 +137,21 @@ class Recorder:
 
     def record(self) -> RunSummary:
         cfg, home = self.config, self.home
-        home.ensure_writable()
-        scenario = get_scenario(cfg.scenario)
-        network = scenario.network(home.networks)
-        run_id = cfg.make_run_id(self.driver.name)
-        path = home.run_file(run_id) if self.write_mcap else None
+        given, self.session = self.session, None  # used once: the recording closes it, also on an early error
+        try:
+            home.ensure_writable()
+            scenario = get_scenario(cfg.scenario)
+            network = scenario.network(home.networks)
+            run_id = cfg.make_run_id(self.driver.name)
+            path = home.run_file(run_id) if self.write_mcap else None
+            if given is not None and (given.scenario.name != scenario.name or given.config != cfg.session):
+                raise ConfigError("the session handed to the recorder is not of the run's scenario and settings")
+        except BaseException:
+            if given is not None:
+                given.close()
+            raise
         started = time.perf_counter()
         episodes: list[EpisodeSummary] = []
-        given, self.session = self.session, None  # used once: the recording closes it
-        if given is not None and (given.scenario.name != scenario.name or given.config != cfg.session):
-            given.close()
-            raise ConfigError("the session handed to the recorder is not of the run's scenario and settings")
         with given or Session(scenario, network, cfg.session) as session:
             run_start = self._run_config(network.sha256, network.build_command, network.path.name)
             info = self._provenance(run_id, run_start)

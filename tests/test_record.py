@@ -248,3 +248,24 @@ def test_an_error_on_the_writer_thread_ends_the_recording(tmp_path: Path) -> Non
     assert sink.sent == 200  # nothing sent after the failure
     written = _payloads(tmp_path / "runs" / "fails.mcap")  # closed properly: summary, CRCs
     assert 199 <= len(written) < 4 * 400
+
+
+def test_a_session_handed_over_is_closed_when_the_run_refuses_it(tmp_path: Path) -> None:
+    import pytest
+
+    from drivelog.errors import ConfigError
+    from drivelog.ingest.recorder import Recorder, RunConfig
+    from drivelog.ingest.sim.drivers import make_driver
+    from drivelog.ingest.sim.scenarios import get_scenario
+    from drivelog.ingest.sim.session import Session, SessionConfig
+    from drivelog.store.home import Home
+
+    home = Home(tmp_path)
+    home.ensure_writable()
+    scenario = get_scenario("urban")
+    given = Session(scenario, scenario.network(home.networks), SessionConfig(max_steps=30)).__enter__()
+    config = RunConfig(scenario="urban", driver="idm", seed=1, episodes=1, session=SessionConfig(max_steps=40))
+    with pytest.raises(ConfigError, match="not of the run's scenario and settings"):
+        Recorder(home, config, make_driver("idm"), session=given).record()
+    summary = Recorder(home, config, make_driver("idm")).record()  # the slot is free again: a session opens
+    assert summary.episodes and summary.ticks > 0
