@@ -13,7 +13,7 @@ import pyarrow as pa
 from drivelog.errors import FormatError
 from drivelog.store import codec
 from drivelog.store.channels import Channel
-from drivelog.store.tables import CHANNEL_SCHEMAS, constant_strings
+from drivelog.store.tables import CHANNEL_SCHEMAS, constant_strings, tick_keys
 from drivelog.store.wire import HeaderCache, message_class, varint, varint_bytes
 
 
@@ -230,7 +230,7 @@ class ActorColumns:
                floats: list[np.ndarray]) -> pa.RecordBatch:
         """The batch of the ticks taken; :attr:`taken_keys` holds their (episode << 32 | step) keys, one per
         tick with actors (``PartWriter.write`` checks the order on them)."""
-        self.taken_keys = (header[:, 0] << 32 | header[:, 1])[counts > 0]
+        self.taken_keys = tick_keys(header[:, 0], header[:, 1])[counts > 0]
         total = int(counts.sum())
         arrays: dict[str, pa.Array] = {
             "run_id": constant_strings(self.run_id, total),

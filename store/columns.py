@@ -30,7 +30,7 @@ from drivelog.errors import FormatError
 from drivelog.store import codec
 from drivelog.store.actor_columns import ActorColumns, StringDictionary
 from drivelog.store.channels import Channel
-from drivelog.store.tables import CHANNEL_SCHEMAS, constant_strings
+from drivelog.store.tables import CHANNEL_SCHEMAS, constant_strings, tick_keys
 from drivelog.store.wire import FLOAT, HeaderCache, message_class, varint_bytes
 
 
@@ -250,7 +250,7 @@ class TlsColumns:
         one per tick with lights."""
         counts = np.repeat([s[0] for s in self._segments], [s[3] for s in self._segments]).astype(np.int64)
         header = np.array(self._ticks, dtype=np.int64).reshape(-1, 3)
-        self.taken_keys = (header[:, 0] << 32 | header[:, 1])[counts > 0]
+        self.taken_keys = tick_keys(header[:, 0], header[:, 1])[counts > 0]
         arrays: dict[str, pa.Array] = {
             "run_id": constant_strings(self.run_id, int(counts.sum())),
             "episode": pa.array(np.repeat(header[:, 0].astype(np.int32), counts)),

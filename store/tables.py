@@ -53,6 +53,10 @@ _TS = pa.timestamp("us")
 _HEADER = [("episode", _I32), ("step", _I32), ("sim_time_ns", _I64)]
 
 
+def tick_keys(episode: np.ndarray, step: np.ndarray) -> np.ndarray:
+    """The (episode, step) order as one int64 key per row or tick: ``episode << 32 | step``."""
+    return (np.asarray(episode).astype(np.int64) << 32) | np.asarray(step)
+
 
 def _required(fields: list[tuple[str, pa.DataType]]) -> pa.Schema:
     """A schema of columns that always have a value (Parquet ``REQUIRED``: no definition levels to encode).
@@ -211,8 +215,7 @@ class PartWriter:
     def _row_keys(self, batch: pa.RecordBatch) -> np.ndarray:
         if self.channel is Channel.EVENTS:  # events are in time order (run_end comes after the last step)
             return np.asarray(batch.column("sim_time_ns").to_numpy())
-        episode = np.asarray(batch.column("episode").to_numpy()).astype(np.int64)
-        return (episode << 32) | np.asarray(batch.column("step").to_numpy())
+        return tick_keys(batch.column("episode").to_numpy(), batch.column("step").to_numpy())
 
     def _drain(self, *, final: bool = True) -> None:
         """Write the buffered rows in whole row groups (all of them when ``final``), keep the remainder."""

@@ -151,20 +151,16 @@ class SumoSim:
     def step(self) -> None:
         """One tick. Releases the GIL while SUMO computes when the ``_sumostep`` extension is built, so another
         thread (the recorder's writer) runs meanwhile; libsumo must not be called from that thread."""
-        if self._step_nogil is not None:
-            try:
-                self._step_nogil(0.0)
-            except RuntimeError as exc:
-                raise SimulationError(f"SUMO simulationStep failed: {exc}") from exc
-            return
-        with _translated("simulationStep"):
-            self._t.simulationStep()
+        self._simulation_step(0.0)
 
     def step_to(self, time_s: float) -> None:
         """Step until the simulation time reaches ``time_s`` (libsumo's ``simulationStep(time_s)``: SUMO's own loop
         of ticks, one call, the GIL released like :meth:`step`); nothing when it is there already."""
-        if time_s <= self.time_s():
-            return
+        if time_s > self.time_s():
+            self._simulation_step(time_s)
+
+    def _simulation_step(self, time_s: float) -> None:
+        """libsumo's ``simulationStep(time_s)`` (0: one tick), through ``_sumostep`` when it is built."""
         if self._step_nogil is not None:
             try:
                 self._step_nogil(time_s)
