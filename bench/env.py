@@ -25,7 +25,8 @@ ratio: env_over_step_ratio = rate(b) / rate(a) (target >= 0.75) and train_over_e
 train_over_random_env_ratio = rate(c) / rate(b with resets) is the comparison this bench made before (a random
 policy drives differently from a trained one, so traffic, and the cost of a tick, differ). The JSON line says
 whether the compiled capture (ingest/_capture.cpp) and the GIL-free step (ingest/_sumostep.cpp) ran. The last
-line is JSON.
+line is JSON. rollout_over_env_ratio = the rollout's rate alone (no update) / rate(c'): what recording every tick
+and the rollout's bookkeeping cost; update_share_of_iteration = the update's share of each measured iteration.
 
     python bench/env.py            # 5 rounds x 4 urban episodes x up to 1,000 ticks (+ 4 iterations of --envs 2)
     python bench/env.py --quick    # CI: 1 round x 2 episodes x 100 ticks, short iterations (< 1 min)
@@ -226,7 +227,9 @@ def main() -> None:
                 r_env.append(sum(ticks) / te)
                 r_reset.append(sum(ticks) / tr)
                 r_train.append(row["ticks"] / row["wall_s"])
-                r_ratio.append(r_train[-1] / ((sum(p_ticks) + len(p_ticks)) / tp))  # recorded ticks: steps + 1
+                env_same = (sum(p_ticks) + len(p_ticks)) / tp  # recorded ticks: steps + 1
+                r_ratio.append(r_train[-1] / env_same)
+                row["rollout_over_env"] = row["ticks"] / row["rollout_s"] / env_same
                 print(f"round {r}: step-only {r_step[-1]:,.0f} ticks/s ({n} in {ts:.2f} s), DriveEnv "
                       f"{r_env[-1]:,.0f} ticks/s ({sum(ticks)} in {te:.2f} s; {r_reset[-1]:,.0f} with resets), "
                       f"ratio {r_env[-1] / r_step[-1]:.3f}; train iteration {measured} "
@@ -259,6 +262,10 @@ def report(args: argparse.Namespace, rounds: int, episodes: int, max_steps: int,
           f"iteration's own policy on its episodes (target >= {TRAIN_TARGET_RATIO}; the same trajectories: "
           f"{'yes' if same else 'NO'}); x{train_rate / reset_rate:.3f} of the random-action DriveEnv with resets; "
           f"medians of {rounds} rounds")
+    rollout_ratio = med(row["rollout_over_env"] for row in rows)
+    update_share = med(row["update_s"] / row["wall_s"] for row in rows)
+    print(f"where train's time goes: its rollout alone (recording every tick included) x{rollout_ratio:.3f} of "
+          f"the same episodes through DriveEnv; the PPO update {update_share:.1%} of each iteration (medians)")
     print(f"train --envs 2 (two rollout processes, same episode count, its episodes split 2 ways): "
           f"{envs2_rate:,.0f} ticks/s, x{envs2_rate / train_rate:.2f} of --envs 1")
     print(json.dumps({
@@ -276,6 +283,7 @@ def report(args: argparse.Namespace, rounds: int, episodes: int, max_steps: int,
         "train_over_env_stepping_ratio": round(train_rate / env_rate, 4),
         "train_rollout_s": round(measured["rollout_s"], 3), "train_update_s": round(measured["update_s"], 3),
         "train_wall_s": round(measured["wall_s"], 3),
+        "rollout_over_env_ratio": round(rollout_ratio, 4), "update_share_of_iteration": round(update_share, 4),
         "measured_iterations": [MEASURED_ITERATION + 2 * r + 1 for r in range(rounds)],
         "train_envs2_ticks_per_s": round(envs2_rate, 1), "envs2_over_envs1_ratio": round(envs2_rate / train_rate, 4),
         "capture_compiled": capture_compiled, "step_compiled": step_compiled, "cpus": os.cpu_count()}))

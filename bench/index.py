@@ -7,8 +7,13 @@
     columns, Parquet parts, episode metrics, catalog commit, manifest);
 (c) drivelog's read-and-decode alone (``mcap_scan`` + the column decoders, no Parquet; the compiled chunk
     walk when it is built) to show where (b)'s time goes;
-(d) ``index_runs`` with two worker processes (``drivelog index --jobs 2``), for the throughput on both cores.
-Rounds alternate z, a, b, c and d; the best round of each counts (the ratios compare the single-process b).
+(d) ``index_runs`` with two worker processes (``drivelog index --jobs 2``), for the throughput on both cores;
+(w) the library floor of (b): only the library calls every index of these files into this store's layout
+    makes, on the same bytes: sha256 of each file, zstandard's decompression and zlib's CRC-32 of every chunk,
+    and pyarrow's Parquet write of every part (b) wrote, with the store's options (the tables read first, not
+    counted). (b) can go no faster than this however little its own code costs (``floor_*``,
+    ``index_over_floor_cpu_ratio``: the share of (b)'s CPU time that is these calls).
+Rounds alternate z, a, b, c, d and w; the best round of each counts (the ratios compare the single-process b).
 Then, on the indexed store: the episode-summary query over every episode (cold: a fresh ``open_store``;
 warm: again) and a jerk window query over every actor row (lag over each vehicle's acceleration), with
 rows/s. The last line is JSON: ``index_over_decompress_ratio`` = b's rate / z's rate, ``index_vs_bare_ratio``
@@ -106,30 +111,63 @@ _RECORD, _CHUNK = struct.Struct("<BQ"), struct.Struct("<QQQII")  # MCAP record h
 _OP_CHUNK = 0x06
 
 
+def _chunks(path: Path) -> list[tuple[memoryview, int]]:
+    """(compressed bytes, uncompressed size) of every chunk of ``path``; records walked by their (opcode,
+    length) heads, nothing of a chunk looked at but its compressed bytes."""
+    data = memoryview(path.read_bytes())
+    chunks, pos = [], 8  # the magic
+    while pos + 9 <= len(data):
+        opcode, length = _RECORD.unpack_from(data, pos)
+        body = pos + 9
+        pos = body + length
+        if opcode != _OP_CHUNK:
+            continue
+        size, clen = _CHUNK.unpack_from(data, body)[2], _CHUNK.unpack_from(data, body)[4]
+        compression = bytes(data[body + 32:body + 32 + clen])
+        assert compression == b"zstd", f"{path}: chunks are {compression!r}, the limit assumes zstd"
+        rlen = struct.unpack_from("<Q", data, body + 32 + clen)[0]
+        start = body + 40 + clen
+        chunks.append((data[start:start + rlen], size))
+    return chunks
+
+
 def decompress_chunks(files: list[Path]) -> tuple[float, int]:
     """Seconds and uncompressed bytes for reading the files and decompressing every chunk with zstandard.
 
-    The physical limit of indexing these files: no reader gets at the messages faster. Records are walked by
-    their (opcode, length) heads; nothing of a chunk is looked at but its compressed bytes.
+    The physical limit of indexing these files: no reader gets at the messages faster.
     """
     started, total = time.perf_counter(), 0
     decompressor = zstandard.ZstdDecompressor()
     for path in files:
-        data = memoryview(path.read_bytes())
-        pos = 8  # the magic
-        while pos + 9 <= len(data):
-            opcode, length = _RECORD.unpack_from(data, pos)
-            body = pos + 9
-            pos = body + length
-            if opcode != _OP_CHUNK:
-                continue
-            size, clen = _CHUNK.unpack_from(data, body)[2], _CHUNK.unpack_from(data, body)[4]
-            compression = bytes(data[body + 32:body + 32 + clen])
-            assert compression == b"zstd", f"{path}: chunks are {compression!r}, the limit assumes zstd"
-            rlen = struct.unpack_from("<Q", data, body + 32 + clen)[0]
-            start = body + 40 + clen
-            total += len(decompressor.decompress(data[start:start + rlen], max_output_size=size))
+        for chunk, size in _chunks(path):
+            total += len(decompressor.decompress(chunk, max_output_size=size))
     return time.perf_counter() - started, total
+
+
+def library_floor(files: list[Path], root: Path) -> float:
+    """CPU seconds of (w): sha256, chunk decompression and CRC-32, and the Parquet write of every part."""
+    import hashlib
+    import zlib
+
+    import pyarrow.parquet as pq
+
+    from drivelog.store.tables import ROW_GROUP_ROWS, _options
+
+    parts = [p for p in (root / "tables").rglob("*.parquet") if "_catalog" not in p.parts]
+    tables = [pq.ParquetFile(p).read() for p in parts]
+    out = Path(tempfile.mkdtemp(prefix="drivelog-bench-floor-"))
+    started = time.process_time()
+    decompressor = zstandard.ZstdDecompressor()
+    for path in files:
+        with open(path, "rb") as f:
+            hashlib.file_digest(f, "sha256")
+        for chunk in _chunks(path):
+            zlib.crc32(decompressor.decompress(chunk[0], max_output_size=chunk[1]))
+    for k, table in enumerate(tables):
+        pq.write_table(table, out / f"{k}.parquet", row_group_size=ROW_GROUP_ROWS, **_options(table.schema))
+    elapsed = time.process_time() - started
+    shutil.rmtree(out, ignore_errors=True)
+    return elapsed
 
 
 def bare_read_decode(files: list[Path]) -> tuple[float, int]:
@@ -247,6 +285,7 @@ def main() -> None:
     best = {"decompress": 1e9, "bare": 1e9, "index": 1e9, "decode": 1e9, "jobs2": 1e9}
     cpu = {"decompress": 1e9, "bare": 1e9, "index": 1e9}  # this process's CPU seconds: what a free core gives
     roots: list[Path] = []
+    floor = 1e9  # (w)'s CPU seconds
     for r in range(rounds):
         c0 = time.process_time()
         tz, raw_bytes = decompress_chunks(files)
@@ -259,13 +298,14 @@ def main() -> None:
         tc, nc = drivelog_decode(files)
         td, nd, root2 = index_once(files, jobs=2)
         assert na == nb == nc == nd, (na, nb, nc, nd)
+        floor = min(floor, library_floor(files, root))
         roots += [root, root2]
         best = {k: min(best[k], t) for k, t in (("decompress", tz), ("bare", ta), ("index", tb), ("decode", tc),
                                                  ("jobs2", td))}
         print(f"round {r}: zstd decompression alone {na / tz:,.0f} actor-states/s ({tz:.2f} s, "
               f"{raw_bytes / 1e6:.0f} MB out), bare read+decode {na / ta:,.0f} ({ta:.2f} s), index {nb / tb:,.0f} "
               f"({tb:.2f} s), drivelog read+decode {nc / tc:,.0f} ({tc:.2f} s), "
-              f"index --jobs 2 {nd / td:,.0f} ({td:.2f} s)")
+              f"index --jobs 2 {nd / td:,.0f} ({td:.2f} s), library floor {na / floor:,.0f} per CPU s")
     rates = {k: na / v for k, v in best.items()}
     cpu_rates = {k: na / v for k, v in cpu.items()}
     ratio = best["index"] / best["bare"]
@@ -279,6 +319,10 @@ def main() -> None:
     print(f"per CPU second of this process: decompression {cpu_rates['decompress']:,.0f}, bare "
           f"{cpu_rates['bare']:,.0f}, index {cpu_rates['index']:,.0f} actor-states/s (index/decompression "
           f"{cpu_limit_ratio:.3f}; the machine's other load does not count)")
+    print(f"library floor (sha256, chunk decompression + CRC-32, the Parquet write of every part) "
+          f"{na / floor:,.0f} actor-states/CPU-s: {floor:.2f} of index's {cpu['index']:.2f} CPU s "
+          f"({floor / cpu['index']:.2f}); the target leaves {na / TARGET_ACTOR_STATES_PER_S - floor:.2f} CPU s "
+          f"for everything else index does")
     print(f"target: index >= {TARGET_ACTOR_STATES_PER_S:,} actor-states/s on one core (wall and CPU): "
           f"{'met' if met else 'not met'}")
     figures = {**queries(roots[0]), **layout(roots[0], files)}
@@ -298,6 +342,8 @@ def main() -> None:
         "index_vs_bare_cpu_ratio": round(cpu["index"] / cpu["bare"], 4),
         "index_over_decompress_cpu_ratio": round(cpu_limit_ratio, 4),
         "index_vs_decode_ratio": round(best["index"] / best["decode"], 4),
+        "floor_actor_states_per_cpu_s": round(na / floor), "floor_cpu_s": round(floor, 3),
+        "index_over_floor_cpu_ratio": round(floor / cpu["index"], 4),
         "target_actor_states_per_s": TARGET_ACTOR_STATES_PER_S, "met": met,
         **{k: (round(v, 4) if isinstance(v, float) else v) for k, v in figures.items()}}))
 
