@@ -13,6 +13,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from drivelog.errors import ConfigError, SimulationError
+from drivelog.ingest.sim.scenarios import EGO_ID
 from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM, OBS_FIELDS
 from drivelog.store import codec
 from drivelog.store.channels import Channel
@@ -93,6 +94,32 @@ def test_truncated_at_the_time_limit_terminated_at_a_real_end(env: DriveEnv) -> 
             break
     assert (terminated, truncated) == (True, False) and info["outcome"] in ("red_light", "collision")
     assert reward < -4.0  # the terminal penalty is in the last step's reward
+
+
+def test_an_ego_leaving_the_network_on_a_held_tick_ends_with_a_whole_observation(env: DriveEnv) -> None:
+    """The ego taken out of the network by SUMO's step on a held tick (put at its route's end, it arrives):
+    the episode ends, and the final observation is a whole one (the decision tick's, the last the ego was
+    observed at), not the held tick's empty one."""
+    obs, _ = env.reset(seed=7002)
+    obs, *_ = env.step(FULL_SPEED)
+    session = env._require_session()
+    step_raw, calls = session.step_raw, []
+
+    def arrive_in_the_third_tick(*args: object, **kwargs: object) -> object:
+        calls.append(1)
+        if len(calls) == 3:  # the route cut to the ego's edge, the ego put at its lane's end: it arrives
+            vehicle = session._sim.t.vehicle  # during the coming step
+            lane = vehicle.getLaneID(EGO_ID)
+            vehicle.setRoute(EGO_ID, [vehicle.getRoadID(EGO_ID)])
+            vehicle.moveTo(EGO_ID, lane, session._sim.t.lane.getLength(lane) - 0.1)
+        return step_raw(*args, **kwargs)
+
+    session.step_raw = arrive_in_the_third_tick  # type: ignore[method-assign]
+    final, _reward, terminated, truncated, info = env.step(FULL_SPEED)
+    assert len(calls) == 3 and (terminated, truncated) == (True, False) and info["outcome"] == "success"
+    assert final.shape == (OBS_DIM,) and env.observation_space.contains(final)
+    assert np.array_equal(final, obs)  # the decision tick's observation, repeated
+    assert env.last_tick is not None and env.last_tick.ego.step == 13 and env.last_tick.done
 
 
 def test_env_sees_exactly_what_a_recording_holds(make_run, env: DriveEnv) -> None:

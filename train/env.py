@@ -7,7 +7,9 @@ set (``speed``: stop, crawl, slow, medium, fast, limit, lane_left, lane_right; `
 reward is the sum of the session's per-tick rewards over them (``shaping.RewardConfig``, docs/training.md).
 ``terminated`` is a real end (success, collision, red light, stalled); ``truncated`` is the time limit
 (``max_steps`` ticks). With ``decision_ticks=1`` the values :meth:`DriveEnv.step` returns for step k are the ones a
-recording holds on ego message k + 1 (docs/telemetry.md, "ego: one transition step").
+recording holds on ego message k + 1 (docs/telemetry.md, "ego: one transition step"). When SUMO takes the
+ego out of the network on a held tick (it arrived, or was teleported), the episode ends there and the final
+observation repeats the decision tick's (held ticks are not observed), so it always has the Box's shape.
 
 Seeds: ``reset(seed=s)`` plays SUMO episode seed ``s`` (the recorder's run seed r, episode k is
 ``s = r * 1000 + k``), so an env episode and a recorded episode with the same seed are the same traffic.
@@ -141,6 +143,7 @@ class DriveEnv(gym.Env[np.ndarray, np.int64]):
             if raw.ego_state is None and held is not None:  # the ego left: its last record is repeated, so built
                 before = session.assemble(held, observe=False).ego
                 before.action, before.action_held = act, True
+                before.obs = tick.ego.obs  # held ticks are captured lean: the last observation is the decision's
             tick = session.assemble(raw, observe=k == last)
             break
         self.last_tick = tick
