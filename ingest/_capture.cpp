@@ -367,12 +367,24 @@ bool contains(const std::vector<std::string>& ids, const std::string& id) {
 }
 
 // The libsumo calls; no Python objects are touched here (the GIL is released).
-void gather(Capture& c) {
+// Every vehicle's position, speed, acceleration and angle (``whole``), or only the ego's (a lean tick: the
+// same getters on the ego alone); the ego's index in ``c.ids`` (``c.ids.size()`` if it is not in the network).
+size_t read_vehicles(Capture& c, bool whole) {
     const Api& a = g_api;
     c.ids = a.vehicle_ids();
     const size_t n = c.ids.size();
-    for (auto* v : {&c.x, &c.y, &c.z, &c.speed, &c.accel, &c.angle}) v->resize(n);
     size_t k = n;
+    if (!whole) {
+        for (size_t i = 0; i < n && k == n; ++i)
+            if (c.ids[i] == c.ego_id) k = i;
+        if (k < n) {
+            const Position p = a.position3d(c.ego_id);
+            c.ego_state[0] = p.x, c.ego_state[1] = p.y, c.ego_state[2] = p.z;
+            c.ego_state[3] = a.speed(c.ego_id), c.ego_state[4] = a.accel(c.ego_id), c.ego_state[5] = a.angle(c.ego_id);
+        }
+        return k;
+    }
+    for (auto* v : {&c.x, &c.y, &c.z, &c.speed, &c.accel, &c.angle}) v->resize(n);
     for (size_t i = 0; i < n; ++i) {
         const std::string& id = c.ids[i];
         Position p = a.position3d(id);
@@ -382,46 +394,64 @@ void gather(Capture& c) {
         c.angle[i] = a.angle(id);
         if (k == n && id == c.ego_id) k = i;
     }
+    if (k < n) {
+        c.ego_state[0] = c.x[k], c.ego_state[1] = c.y[k], c.ego_state[2] = c.z[k];
+        c.ego_state[3] = c.speed[k], c.ego_state[4] = c.accel[k], c.ego_state[5] = c.angle[k];
+    }
+    return k;
+}
+
+// The actor columns of every vehicle but the ego (``k``) within the radius, and the nearest ones' features.
+void actor_block(Capture& c, size_t k) {
+    const size_t n = c.ids.size();
+    const double ex = c.ego_state[0], ey = c.ego_state[1];
+    std::vector<float> dist;
+    dist.reserve(n);
+    for (size_t i = 0; i < n; ++i) {
+        if (i == k) continue;
+        const float d = static_cast<float>(std::hypot(c.x[i] - ex, c.y[i] - ey));
+        if (c.has_radius && !(d <= c.radius)) continue;
+        c.kept.push_back(i);
+        dist.push_back(d);
+    }
+    const size_t m = c.kept.size();
+    c.block.resize(kRows * m);
+    float* b = c.block.data();
+    for (size_t j = 0; j < m; ++j) {
+        const size_t i = c.kept[j];
+        b[j] = static_cast<float>(c.x[i]);
+        b[m + j] = static_cast<float>(c.y[i]);
+        b[2 * m + j] = static_cast<float>(c.z[i]);
+        b[3 * m + j] = static_cast<float>(c.speed[i]);
+        b[4 * m + j] = static_cast<float>(c.accel[i]);
+        b[5 * m + j] = static_cast<float>(c.angle[i]);
+        b[6 * m + j] = dist[j];
+    }
+    const size_t take = std::min(c.nearest, m);
+    if (take) {
+        c.near.resize(m);
+        for (size_t j = 0; j < m; ++j) c.near[j] = j;
+        auto closer = [&dist](size_t p, size_t q) { return dist[p] < dist[q] || (dist[p] == dist[q] && p < q); };
+        std::partial_sort(c.near.begin(), c.near.begin() + take, c.near.end(), closer);
+        c.near.resize(take);
+    }
+    near_features(c, m);
+}
+
+// The tick's state. ``whole``: every vehicle, the actor columns, the junction foes and every light's state; a lean
+// tick (a held tick nobody observes or builds records of) reads only what the tick rules use: the ego's own
+// values, its leader, next light and lane, the collisions, arrivals and teleports (the same values either way).
+void gather(Capture& c, bool whole = true) {
+    const Api& a = g_api;
+    const size_t k = read_vehicles(c, whole);
+    const size_t n = c.ids.size();
     c.has_ego = k < n;
     c.kept.clear();
     c.near.clear();
     c.block.clear();
     c.has_leader = c.has_tls = c.has_foe = false;
     if (c.has_ego) {
-        const double ex = c.x[k], ey = c.y[k];
-        c.ego_state[0] = ex, c.ego_state[1] = ey, c.ego_state[2] = c.z[k];
-        c.ego_state[3] = c.speed[k], c.ego_state[4] = c.accel[k], c.ego_state[5] = c.angle[k];
-        std::vector<float> dist;
-        dist.reserve(n);
-        for (size_t i = 0; i < n; ++i) {
-            if (i == k) continue;
-            const float d = static_cast<float>(std::hypot(c.x[i] - ex, c.y[i] - ey));
-            if (c.has_radius && !(d <= c.radius)) continue;
-            c.kept.push_back(i);
-            dist.push_back(d);
-        }
-        const size_t m = c.kept.size();
-        c.block.resize(kRows * m);
-        float* b = c.block.data();
-        for (size_t j = 0; j < m; ++j) {
-            const size_t i = c.kept[j];
-            b[j] = static_cast<float>(c.x[i]);
-            b[m + j] = static_cast<float>(c.y[i]);
-            b[2 * m + j] = static_cast<float>(c.z[i]);
-            b[3 * m + j] = static_cast<float>(c.speed[i]);
-            b[4 * m + j] = static_cast<float>(c.accel[i]);
-            b[5 * m + j] = static_cast<float>(c.angle[i]);
-            b[6 * m + j] = dist[j];
-        }
-        const size_t take = std::min(c.nearest, m);
-        if (take) {
-            c.near.resize(m);
-            for (size_t j = 0; j < m; ++j) c.near[j] = j;
-            auto closer = [&dist](size_t p, size_t q) { return dist[p] < dist[q] || (dist[p] == dist[q] && p < q); };
-            std::partial_sort(c.near.begin(), c.near.begin() + take, c.near.end(), closer);
-            c.near.resize(take);
-        }
-        near_features(c, m);
+        if (whole) actor_block(c, k);
         const std::string& ego = c.ego_id;
         std::pair<std::string, double> leader = a.leader(ego, c.leader_lookahead);
         if (!leader.first.empty()) {
@@ -443,7 +473,7 @@ void gather(Capture& c) {
             c.phase = a.tls_phase(c.tls.id);
             c.now = a.time();
         }
-        std::vector<JunctionFoe> foes = a.junction_foes(ego, c.foe_lookahead);
+        std::vector<JunctionFoe> foes = whole ? a.junction_foes(ego, c.foe_lookahead) : std::vector<JunctionFoe>();
         double best = INFINITY;
         for (const JunctionFoe& f : foes) {
             double s = 0.0;
@@ -469,8 +499,8 @@ void gather(Capture& c) {
         c.distance = a.distance(ego);
         c.allowed_speed = a.allowed_speed(ego);
     }
-    c.tls_states.resize(c.tls_ids.size());
-    for (size_t i = 0; i < c.tls_ids.size(); ++i) c.tls_states[i] = a.tls_state(c.tls_ids[i]);
+    c.tls_states.resize(whole ? c.tls_ids.size() : 0);  // lean: crossed_red reads the one light it needs
+    for (size_t i = 0; i < c.tls_states.size(); ++i) c.tls_states[i] = a.tls_state(c.tls_ids[i]);
     c.hits.clear();
     for (CollisionData& h : a.collisions())
         if (h.collider == c.ego_id || h.victim == c.ego_id) c.hits.push_back(std::move(h));
@@ -552,8 +582,9 @@ PyMethodDef methods[] = {
     {"attach_rules", attach_rules, METH_VARARGS, "attach_rules(capture, rules): the rules advance/collect apply."},
     {"advance", advance, METH_VARARGS,
      "advance(capture, step, action, decision, observe, lean=False) -> tuple: apply the ego's action (-1: none), "
-     "step SUMO, gather, apply the rules, observe when asked or on the last tick; lean: no actors or lights "
-     "unless the tick ends the episode."},
+     "step SUMO, gather, apply the rules, observe when asked or on the last tick; lean (not observed): only "
+     "the rules' inputs read (the ego's own values, no other vehicle, light or junction foe), no actors, lights "
+     "or foe in the result, unless the tick ends the episode (then read whole)."},
     {"collect", collect, METH_VARARGS,
      "collect(capture, step, arrived) -> tuple: gather, apply the rules, observe."},
     {"attach_observe", attach_observe, METH_VARARGS,

@@ -46,8 +46,8 @@ bool crossed_red(Capture& c, Ruled& e) {
     if (!had || (!prev_lane.empty() && prev_lane[0] == ':') || !internal || prev.dist > 20.0) return false;
     std::string state;
     size_t i = 0;
-    while (i < c.tls_ids.size() && c.tls_ids[i] != prev.id) ++i;
-    state = i < c.tls_ids.size() ? c.tls_states[i] : g_api.tls_state(prev.id);
+    while (i < c.tls_states.size() && c.tls_ids[i] != prev.id) ++i;  // a lean tick read no light's state
+    state = i < c.tls_states.size() ? c.tls_states[i] : g_api.tls_state(prev.id);
     return red_char(prev.state) && prev.tlIndex >= 0 && prev.tlIndex < static_cast<int>(state.size())
         && red_char(state[prev.tlIndex]);
 }
@@ -349,9 +349,13 @@ Capture* ruled_capture(PyObject* capsule) {
 }
 
 // The tick's state and rules; with the observation when asked for (observe) or on the episode's last tick.
-void ruled_tick(Capture& c, long step, int arrived_flag, bool observe) {
-    gather(c);
+// ``lean`` (and not observed): the rules' inputs only (gather); a lean tick that ends the episode is read again
+// whole after the rules (SUMO has not stepped: the same state), so the episode's last tick is always whole.
+void ruled_tick(Capture& c, long step, int arrived_flag, bool observe, bool lean = false) {
+    const bool whole = !lean || observe;
+    gather(c, whole);
     apply_rules(*c.rules, c, c.ruled, step, arrived_flag);
+    if (!whole && c.ruled.outcome != kNone) gather(c);
     c.has_obs = c.has_ego && (observe || c.ruled.outcome != kNone) && c.observing.turn != nullptr;
     if (c.has_obs) observe_tick(c);
 }
@@ -370,14 +374,14 @@ PyObject* advance(PyObject*, PyObject* args) {
         PyErr_SetString(PyExc_IndexError, "advance(): action out of the rules' action set");
         return nullptr;
     }
-    if (!released([c, step, action, decision, observe] {
+    if (!released([c, step, action, decision, observe, lean] {
             if (action >= 0) {
                 const Rules::Action& a = c->rules->actions[action];
                 if (a.lane_change != 0 && decision) change_lane(*c->rules, *c, a.lane_change);
                 g_api.set_accel(c->ego_id, drive_accel(*c->rules, a, c->ruled), c->rules->tick_s);
             }
             g_api.sim_step(0.0);
-            ruled_tick(*c, step, -1, observe != 0);
+            ruled_tick(*c, step, -1, observe != 0, lean != 0);
         }))
         return nullptr;
     return ruled_result(*c, lean != 0);

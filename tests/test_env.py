@@ -5,7 +5,7 @@ from __future__ import annotations
 import gc
 import warnings
 import weakref
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +18,7 @@ from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM, OBS_FIELDS
 from drivelog.store import codec
 from drivelog.store.channels import Channel
 from drivelog.store.mcap_io import RunFile
+from drivelog.train.core.policy_driver import load_policy_driver
 from drivelog.train.env import DriveEnv, EnvConfig, obs_bounds
 
 from .support import SHARED_NETWORKS
@@ -120,6 +121,46 @@ def test_an_ego_leaving_the_network_on_a_held_tick_ends_with_a_whole_observation
     assert final.shape == (OBS_DIM,) and env.observation_space.contains(final)
     assert np.array_equal(final, obs)  # the decision tick's observation, repeated
     assert env.last_tick is not None and env.last_tick.ego.step == 13 and env.last_tick.done
+
+
+def _play(env: DriveEnv, seed: int, choose: Callable[[int], int]) -> list[tuple[object, ...]]:
+    """Every value ``env`` returns over episode ``seed``, the action of step k ``choose(k)``."""
+    obs, _ = env.reset(seed=seed)
+    steps: list[tuple[object, ...]] = [(obs.tobytes(),)]
+    for k in range(10_000):
+        obs, reward, terminated, truncated, info = env.step(choose(k))
+        steps.append((obs.tobytes(), reward, terminated, truncated, info["step"], info["outcome"]))
+        if terminated or truncated:
+            assert env.last_tick is not None
+            return [*steps, (info["metrics"], env.last_tick.reward_terms)]
+    raise AssertionError("the episode did not end")
+
+
+def test_lean_held_ticks_change_nothing_the_env_returns() -> None:
+    """DriveEnv's held ticks read only the tick rules' inputs from SUMO (``lean``: the ego, its leader, light
+    and foes, no other vehicle, no other light). The same episodes with every tick read whole return the same
+    observations, rewards, ends and episode metrics, to the bit: the shipped policy's (a success and a
+    collision, with leaders and junction foes on the way) and random actions' (red lights)."""
+    driver = load_policy_driver("urban-ppo")
+    rng = np.random.default_rng(5)
+    random_plans = {seed: rng.integers(N_ACTIONS, size=100).tolist() for seed in (7001, 7006)}
+    with DriveEnv(EnvConfig.of(max_steps=2000, **driver.session_hints), networks_dir=SHARED_NETWORKS) as env:
+
+        def policy(_k: int) -> int:
+            assert env.last_tick is not None
+            return driver.act(env.last_tick.ego).action
+
+        def episodes() -> list[list[tuple[object, ...]]]:
+            return [_play(env, 9000001, policy), _play(env, 9000002, policy),
+                    *(_play(env, seed, plan.__getitem__) for seed, plan in random_plans.items())]
+
+        session = env._require_session()
+        step_raw = session.step_raw
+        lean = episodes()
+        session.step_raw = lambda *a, **k: step_raw(*a, **{**k, "lean": False})  # type: ignore[method-assign]
+        whole = episodes()
+    assert [steps[-2][-1] for steps in lean] == ["collision", "success", "red_light", "red_light"]
+    assert lean == whole
 
 
 def test_env_sees_exactly_what_a_recording_holds(make_run, env: DriveEnv) -> None:

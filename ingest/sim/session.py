@@ -202,8 +202,9 @@ class Session:
     def step_raw(self, action: int | None, *, observe: bool = True, lean: bool = False) -> RawTick:
         """:meth:`step` without :meth:`assemble`: the raw tick is complete, and whether it ends the episode
         (``outcome``) is known, before any record is built. ``observe=False``: no ``turn`` unless it ends it.
-        ``lean``: for a tick that will not be assembled (``DriveEnv``'s held ticks): the compiled capture leaves
-        its actors and light states out (empty) unless it ends the episode; its ego values are all there.
+        ``lean``: for a tick that will not be assembled (``DriveEnv``'s held ticks): the compiled capture reads
+        only what the tick rules use and leaves actors, light states and the junction foe out (empty) unless the
+        tick ends the episode; its ego values, reward and outcome are all there, the same as a whole tick's.
         The action is applied for one tick (its acceleration from the last tick's state, ``tickrules``
         ``drive_accel``); the same action is applied on every tick of its interval, a lane change asked for
         only on the decision tick."""

@@ -305,8 +305,10 @@ class CompiledTicks:
 
     def advance(self, step: int, action: int | None = None, decision: bool = False, observe: bool = True,
                 lean: bool = False) -> tuple[tuple[Any, ...], np.ndarray]:
-        """``lean``: a tick whose records nobody builds, so no actors, nearest-actor features or light states
-        (empty) unless it ends the episode."""
+        """``lean``: a tick whose records nobody builds (not observed): SUMO is asked only for what the tick
+        rules use (the ego's own values, its leader, next light and lane; no other vehicle, light state or
+        junction foe), so no actors, nearest-actor features, light states or foe (empty) unless the tick ends
+        the episode, which is then read whole. The ruled values are the same either way."""
         try:
             r = self._m.advance(self._h, step, -1 if action is None else action, decision, observe, lean)
         except RuntimeError as exc:  # libsumo's step or a getter raised in C++
