@@ -6,8 +6,9 @@ measurement after the other, so a drift in the machine's speed falls on all of t
     alone (no getters, no Python per vehicle) for as many ticks as (b) ran in that episode, right after it in
     the same process (the same route file);
 (b) DriveEnv: ``DriveEnv.step`` with uniform random actions (each holds its action ``decision_ticks`` ticks;
-    every tick is captured, assembled and rewarded, the observation built on decision ticks); reset and
-    warm-up not timed, as in (a); with ``reset`` timed too for env_with_resets (episode load and warm-up);
+    every tick is stepped, read and rewarded, the held ones lean (only the tick rules' inputs read from
+    SUMO), each decision's last tick read whole, assembled and observed); reset and warm-up not timed, as in
+    (a); with ``reset`` timed too for env_with_resets (episode load and warm-up);
 (c) train: one iteration of a ``Trainer`` with ``--source sim --envs 1`` (policy forward passes, every tick
     recorded to MCAP, the PPO update, the checkpoint): recorded ticks / wall time of the iteration, its episode
     loads, warm-ups and update included. Each round runs two iterations and measures the second: in training
