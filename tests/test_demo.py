@@ -26,3 +26,8 @@ def test_demo_runs_every_stage(tmp_path: Path) -> None:
     assert list((home / "rerun").glob("*.rrd"))
     assert list((home / "checkpoints").rglob("iter-0003.pt"))
     assert "(3 rows)" in out.split("6. SQL over the training run")[1]
+    again = run_cli("demo", "--home", str(home), "--episodes", "1", "--quiet",
+                    env={"RERUN": "on", "RERUN_ANALYTICS": "false"}, timeout=600)
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert len(list((home / "checkpoints").iterdir())) == 2  # two training runs in the home now
+    assert "(3 rows)" in again.stdout.split("6. SQL over the training run")[1]  # the query shows this demo's

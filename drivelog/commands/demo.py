@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 
 from drivelog.cli import add_home, resolve_home
 
 FINAL_QUERY = ("SELECT iteration, round(return_mean, 2) AS return_mean, round(success_rate, 2) AS success, "
                "round(entropy, 3) AS entropy, round(steps_per_s) AS steps_per_s FROM train_iterations "
-               "ORDER BY iteration")
+               "WHERE train_run = '{train_run}' ORDER BY iteration")
+"""The demo's last query: this demo's training run only (a home the demo ran in before holds earlier ones)."""
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -55,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
     checkpoint = _train(home, args, index_runs)
     _evaluate(home, checkpoint, args.scenario)
     _show([f"5. {line}" if i == 0 else f"   {line}" for i, line in enumerate(demo_view(home, summary.run_id))])
-    _final_sql(home)
+    _final_sql(home, checkpoint.parent.name)  # checkpoints/<train_run>/iter-<k>.pt
     _bundled(home, index_runs)
     print(f"done in {time.perf_counter() - started:.0f} s. Explore: drivelog runs --home {home.root}")
     return 0
@@ -66,7 +68,7 @@ def _show(lines: list[str]) -> None:
         print(line)
 
 
-def _train(home: object, args: argparse.Namespace, indexer: object) -> object:
+def _train(home: object, args: argparse.Namespace, indexer: object) -> Path:
     from drivelog.train.demo import demo_train
 
     checkpoint, lines = demo_train(home, args.scenario, args.seed, indexer=indexer)  # type: ignore[arg-type]
@@ -93,11 +95,12 @@ def _bundled(home: object, indexer: object) -> None:
         _show([f"   side by side in rerun: rerun {out}"])
 
 
-def _final_sql(home: object) -> None:
+def _final_sql(home: object, train_run: str) -> None:
     from drivelog.commands.sql import render_table
     from drivelog.store.query import open_store
 
+    query = FINAL_QUERY.format(train_run=train_run)  # a run name: letters, digits, '.', '_' and '-' only
     with open_store(home) as store:  # type: ignore[arg-type]
-        table = store.sql(FINAL_QUERY)
-    print(f"6. SQL over the training run: {FINAL_QUERY}")
+        table = store.sql(query)
+    print(f"6. SQL over the training run: {query}")
     _show([f"   {line}" for line in render_table(table, max_rows=20)])
