@@ -30,4 +30,6 @@ def test_demo_runs_every_stage(tmp_path: Path) -> None:
                     env={"RERUN": "on", "RERUN_ANALYTICS": "false"}, timeout=600)
     assert again.returncode == 0, again.stderr[-2000:]
     assert len(list((home / "checkpoints").iterdir())) == 2  # two training runs in the home now
-    assert "(3 rows)" in again.stdout.split("6. SQL over the training run")[1]  # the query shows this demo's
+    indexed = again.stdout.split("2. indexed")[1].split("3. trained")[0]
+    assert "(1 row)" in indexed  # the episode this demo recorded, not the first demo's as well
+    assert "(3 rows)" in again.stdout.split("6. SQL over the training run")[1]  # this demo's training run

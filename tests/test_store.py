@@ -362,10 +362,11 @@ def test_index_cli_lines_and_demo_hook(tmp_path: Path, recordings) -> None:
     first = cli.stdout.splitlines()[0]
     assert first.startswith(f"indexed    {home.run_file('run-a')}  run run-a: 2 episode(s)")
     shutil.copy2(recordings["b"].path, home.runs)
-    lines = demo_index_and_query(home)
+    lines = demo_index_and_query(home, "run-b")
     assert lines[0].startswith("2. indexed 2 recording(s): 2 new episode(s)")
+    assert "WHERE run_id = 'run-b'" in lines[1]
     assert any(line.strip().startswith("episode") and "outcome" in line for line in lines)
-    assert any(line.strip() == "(4 rows)" for line in lines)
+    assert any(line.strip() == "(2 rows)" for line in lines)  # run-b's two episodes, not run-a's as well
 
 
 def test_nothing_indexed_yet_and_missing_home(tmp_path: Path, capsys) -> None:

@@ -53,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
           f"{summary.actor_states} actor states -> {summary.path}")
     for ep in summary.episodes:
         print(f"   {episode_line(ep)}")
-    _show(demo_index_and_query(home))
+    _show(demo_index_and_query(home, summary.run_id))
     checkpoint = _train(home, args, index_runs)
     _evaluate(home, checkpoint, args.scenario)
     _show([f"5. {line}" if i == 0 else f"   {line}" for i, line in enumerate(demo_view(home, summary.run_id))])

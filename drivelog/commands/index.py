@@ -11,7 +11,9 @@ from drivelog.cli import add_home, resolve_home
 
 DEMO_QUERY = ("SELECT episode, outcome, steps, min_ttc_s, ttc_class, emergency_brakes, "
               "round(mean_abs_jerk_mps3, 2) AS mean_abs_jerk, round(reward_sum, 1) AS reward "
-              "FROM episodes ORDER BY run_id, episode")
+              "FROM episodes WHERE run_id = '{run_id}' ORDER BY episode")
+"""The demo's first query: the episodes of the run the demo just recorded (a run id: letters, digits, '.', '_',
+'-'), not every run a home the demo ran in before holds."""
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -116,8 +118,9 @@ class _Progress:
             print(text, file=stream)
 
 
-def demo_index_and_query(home: Any) -> list[str]:
-    """For ``drivelog demo``: index the home's recordings, then one SQL answer; returns the lines to print."""
+def demo_index_and_query(home: Any, run_id: str) -> list[str]:
+    """For ``drivelog demo``: index the home's recordings, then one SQL answer about run ``run_id``; returns
+    the lines to print."""
     from drivelog.commands.sql import render_table
     from drivelog.store.indexer import index_runs
     from drivelog.store.query import open_store
@@ -126,9 +129,10 @@ def demo_index_and_query(home: Any) -> list[str]:
     episodes = sum(r.episodes for r in report.results)
     lines = [(f"2. indexed {len(report.results)} recording(s): {episodes} new episode(s), "
               f"{report.actor_states:,} actor states -> {home.tables} (catalog {home.catalog})")]
+    query = DEMO_QUERY.format(run_id=run_id)
     with open_store(home) as store:
-        table = store.sql(DEMO_QUERY)
-    lines.append(f"   SQL: {DEMO_QUERY}")
+        table = store.sql(query)
+    lines.append(f"   SQL: {query}")
     lines += [f"   {line}" for line in render_table(table, max_rows=20)]
     lines.append(f'   ask your own: drivelog sql "SELECT outcome, count(*) FROM episodes GROUP BY 1" '
                  f"--home {home.root}")
