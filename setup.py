@@ -23,9 +23,10 @@ _FLAGS = ["-O2", "-std=c++17", "-ffp-contract=off", "-fno-builtin-sin", "-fno-bu
 
 setup(ext_modules=[
     Extension("drivelog.ingest._sumostep", sources=["ingest/_sumostep.cpp"], language="c++",
-              extra_compile_args=["-O2", "-std=c++17"], optional=True),
+              depends=["ingest/_nogil.h"], extra_compile_args=["-O2", "-std=c++17"], optional=True),
     Extension("drivelog.ingest._capture", sources=["ingest/_capture.cpp"], language="c++",
-              depends=["ingest/_capture_results.h", "ingest/_capture_rules.h", "ingest/_capture_turn.h"],
+              depends=["ingest/_nogil.h", "ingest/_capture_results.h", "ingest/_capture_rules.h",
+                       "ingest/_capture_turn.h"],
               extra_compile_args=_FLAGS, optional=True),
     Extension("drivelog.store._chunkwalk", sources=["store/_chunkwalk.cpp"], language="c++",
               extra_compile_args=["-O2", "-std=c++17"], optional=True),

@@ -41,6 +41,8 @@
 #include <utility>
 #include <vector>
 
+#include "_nogil.h"
+
 namespace {
 
 // Mirrors of the libsumo structs returned by value (libsumo/TraCIDefs.h, SUMO 1.28).
@@ -518,21 +520,7 @@ Capture* get(PyObject* capsule) {
 // becomes a RuntimeError and false.
 template <typename Body>
 bool released(Body&& body) {
-    std::string error;
-    bool failed = false;
-    Py_BEGIN_ALLOW_THREADS
-    try {
-        body();
-    } catch (const std::exception& exc) {
-        failed = true;
-        error = exc.what();
-    } catch (...) {
-        failed = true;
-        error = "unknown C++ exception in a libsumo getter";
-    }
-    Py_END_ALLOW_THREADS
-    if (failed) PyErr_SetString(PyExc_RuntimeError, error.c_str());
-    return !failed;
+    return call_nogil(std::forward<Body>(body), "unknown C++ exception in a libsumo getter");
 }
 
 PyObject* tick(PyObject*, PyObject* capsule) {

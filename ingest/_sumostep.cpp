@@ -26,6 +26,8 @@
 #include <string>
 #include <vector>
 
+#include "_nogil.h"
+
 namespace {
 
 using StepFn = void (*)(double);
@@ -37,26 +39,6 @@ const char kStepSymbol[] = "_ZN7libsumo10Simulation4stepEd";  // libsumo::Simula
 // libsumo::Simulation::load(std::vector<std::string> const&): what libsumo.start and libsumo.load call
 const char kLoadSymbol[] =
     "_ZN7libsumo10Simulation4loadERKSt6vectorINSt7__cxx1112basic_stringIcSt11char_traitsIcESaIcEEESaIS7_EE";
-
-// Runs fn with the GIL released; a C++ exception becomes a RuntimeError (returns false).
-template <typename Fn>
-bool call_nogil(Fn fn, const char* what) {
-    std::string error;
-    bool failed = false;
-    Py_BEGIN_ALLOW_THREADS
-    try {
-        fn();
-    } catch (const std::exception& exc) {
-        failed = true;
-        error = exc.what();
-    } catch (...) {
-        failed = true;
-        error = what;
-    }
-    Py_END_ALLOW_THREADS
-    if (failed) PyErr_SetString(PyExc_RuntimeError, error.c_str());
-    return !failed;
-}
 
 PyObject* bind(PyObject*, PyObject* arg) {
     const char* path = PyUnicode_AsUTF8(arg);

@@ -1,0 +1,28 @@
+// Shared by drivelog's libsumo extensions (ingest/_sumostep.cpp, ingest/_capture.cpp): run C++ that calls
+// libsumo with Python's GIL released, and turn any C++ exception it throws into a Python RuntimeError.
+// Include after <Python.h>.
+#pragma once
+
+#include <exception>
+#include <string>
+
+// Runs fn() (libsumo calls only, no Python objects) with the GIL released. A C++ exception becomes a
+// RuntimeError with its message (``unknown``'s for one that is not a std::exception) and false.
+template <typename Fn>
+bool call_nogil(Fn&& fn, const char* unknown) {
+    std::string error;
+    bool failed = false;
+    Py_BEGIN_ALLOW_THREADS
+    try {
+        fn();
+    } catch (const std::exception& exc) {
+        failed = true;
+        error = exc.what();
+    } catch (...) {
+        failed = true;
+        error = unknown;
+    }
+    Py_END_ALLOW_THREADS
+    if (failed) PyErr_SetString(PyExc_RuntimeError, error.c_str());
+    return !failed;
+}
