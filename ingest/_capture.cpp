@@ -375,10 +375,8 @@ size_t read_vehicles(Capture& c, bool whole) {
     const Api& a = g_api;
     c.ids = a.vehicle_ids();
     const size_t n = c.ids.size();
-    size_t k = n;
+    const size_t k = static_cast<size_t>(std::find(c.ids.begin(), c.ids.end(), c.ego_id) - c.ids.begin());
     if (!whole) {
-        for (size_t i = 0; i < n && k == n; ++i)
-            if (c.ids[i] == c.ego_id) k = i;
         if (k < n) {
             const Position p = a.position3d(c.ego_id);
             c.ego_state[0] = p.x, c.ego_state[1] = p.y, c.ego_state[2] = p.z;
@@ -394,7 +392,6 @@ size_t read_vehicles(Capture& c, bool whole) {
         c.speed[i] = a.speed(id);
         c.accel[i] = a.accel(id);
         c.angle[i] = a.angle(id);
-        if (k == n && id == c.ego_id) k = i;
     }
     if (k < n) {
         c.ego_state[0] = c.x[k], c.ego_state[1] = c.y[k], c.ego_state[2] = c.z[k];
