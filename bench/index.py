@@ -144,6 +144,11 @@ def decompress_chunks(files: list[Path]) -> tuple[float, int]:
     return time.perf_counter() - started, total
 
 
+def _parts(root: Path) -> list[Path]:
+    """The Parquet parts an index wrote under ``root`` (not the catalog's snapshots)."""
+    return [p for p in (root / "tables").rglob("*.parquet") if "_catalog" not in p.parts]
+
+
 def library_floor(files: list[Path], root: Path) -> float:
     """CPU seconds of (w): sha256, chunk decompression and CRC-32, and the Parquet write of every part."""
     import hashlib
@@ -151,20 +156,19 @@ def library_floor(files: list[Path], root: Path) -> float:
 
     import pyarrow.parquet as pq
 
-    from drivelog.store.tables import ROW_GROUP_ROWS, _options
+    from drivelog.store.tables import write_table
 
-    parts = [p for p in (root / "tables").rglob("*.parquet") if "_catalog" not in p.parts]
-    tables = [pq.ParquetFile(p).read() for p in parts]
+    tables = [pq.ParquetFile(p).read() for p in _parts(root)]
     out = Path(tempfile.mkdtemp(prefix="drivelog-bench-floor-"))
     started = time.process_time()
     decompressor = zstandard.ZstdDecompressor()
     for path in files:
         with open(path, "rb") as f:
             hashlib.file_digest(f, "sha256")
-        for chunk in _chunks(path):
-            zlib.crc32(decompressor.decompress(chunk[0], max_output_size=chunk[1]))
+        for chunk, size in _chunks(path):
+            zlib.crc32(decompressor.decompress(chunk, max_output_size=size))
     for k, table in enumerate(tables):
-        pq.write_table(table, out / f"{k}.parquet", row_group_size=ROW_GROUP_ROWS, **_options(table.schema))
+        write_table(table, out / f"{k}.parquet")  # the store's writer and options, as the index's parts
     elapsed = time.process_time() - started
     shutil.rmtree(out, ignore_errors=True)
     return elapsed
@@ -256,7 +260,7 @@ def queries(root: Path) -> dict[str, float]:
 def layout(root: Path, files: list[Path]) -> dict[str, float]:
     import pyarrow.parquet as pq
 
-    parts = [p for p in (root / "tables").rglob("*.parquet") if "_catalog" not in p.parts]
+    parts = _parts(root)
     groups = [pq.ParquetFile(p).metadata.num_row_groups for p in parts]
     parquet = sum(p.stat().st_size for p in parts)
     mcap = sum(p.stat().st_size for p in files)
