@@ -37,12 +37,35 @@ def test_held_out_range_refuses_training_seeds() -> None:
     seeds = held_out_run_seeds(0, 2500)
     assert seeds == (EVAL_RUN_SEED_BASE, EVAL_RUN_SEED_BASE + 1, EVAL_RUN_SEED_BASE + 2)
     assert not any(is_training_run_seed(s) for s in seeds)
-    for bad in (-1, -EVAL_RUN_SEED_BASE, 2_000_000):
+    for bad in (-1, -EVAL_RUN_SEED_BASE, 600_000):
         with pytest.raises(UsageError) as err:
             held_out_run_seeds(bad, 10)
         assert err.value.flag == "--seed-base"
     with pytest.raises(UsageError, match="seed-base"):
         EvalConfig(checkpoint=Path("x.pt"), seed_base=-5)
+
+
+def test_the_splits_never_overlap_each_other_or_training() -> None:
+    """val and test are disjoint ranges above every training run seed; an evaluation stays inside its split,
+    and every episode seed of both fits SUMO's 32-bit seed."""
+    from drivelog.train.seeds import MAX_EPISODE_SEED, SPLITS, split_of
+
+    (v0, v1), (t0, t1) = SPLITS["val"], SPLITS["test"]
+    assert TRAIN_RUN_SEEDS <= v0 < v1 <= t0 < t1 and (t1 - 1) * 1000 + 999 <= MAX_EPISODE_SEED
+    assert split_of(v0) == "val" and split_of(v1 - 1) == "val" and split_of(t0) == "test"
+    assert split_of(TRAIN_RUN_SEEDS - 1) is None and split_of(t1) is None
+    val, test = held_out_run_seeds(0, 1000, "val"), held_out_run_seeds(0, 1000, "test")
+    assert val == (v0, v0 + 1) and test == (t0, t0 + 1)
+    assert {split_of(s) for s in val} == {"val"} and {split_of(s) for s in test} == {"test"}
+    last_val = v1 - v0 - 1
+    assert held_out_run_seeds(last_val, 10, "val") == (v1 - 1,)
+    for split, base in (("val", last_val + 1), ("test", t1 - t0)):
+        with pytest.raises(UsageError, match="split") as err:
+            held_out_run_seeds(base, 10, split)  # would run into test, or past SUMO's largest seed
+        assert err.value.flag == "--seed-base"
+    with pytest.raises(UsageError) as err:
+        EvalConfig(driver="sumo", split="train")  # type: ignore[arg-type]
+    assert err.value.flag == "--split"
 
 
 def test_evaluation_never_uses_a_training_seed(trained: tuple[Home, Path]) -> None:
@@ -80,6 +103,25 @@ def test_eval_cli_prints_intervals(trained: tuple[Home, Path]) -> None:
         assert text in done.stdout
     bad = run_cli("eval", "--home", str(home.root), "--checkpoint", str(ckpt), "--seed-base", "-1")
     assert bad.returncode == 2 and "--seed-base" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_eval_on_the_test_split_stores_the_split_and_counts_the_looks(trained: tuple[Home, Path]) -> None:
+    from drivelog.train.seeds import SPLITS
+
+    home, ckpt = trained
+    args = ("eval", "--home", str(home.root), "--checkpoint", str(ckpt), "--episodes", "1", "--max-steps", str(TICKS),
+            "--quiet", "--split", "test")
+    first = run_cli(*args)
+    assert first.returncode == 0, first.stderr
+    assert "held-out test episodes" in first.stdout and "evaluation 1 of these weights on the test split" in first.stderr
+    second = run_cli(*args, "--eval-id", "second-look")
+    assert "evaluation 2 of these weights on the test split" in second.stderr
+    with open_store(home) as store:
+        rows = store.sql("SELECT eval_id, split, run_seed FROM evaluations WHERE split = 'test' "
+                         "ORDER BY eval_id").to_pylist()
+        val = store.sql("SELECT count(*) FROM evaluations WHERE split = 'val'").column(0).to_pylist()[0]
+    assert [r["run_seed"] for r in rows] == [SPLITS["test"][0]] * 2 and "-test-b0-" in rows[0]["eval_id"]
+    assert val >= 2  # the evaluations above this one were on val, the default
 
 
 def test_replay_resimulates_the_same_traffic(trained: tuple[Home, Path], monkeypatch: pytest.MonkeyPatch) -> None:

@@ -128,9 +128,9 @@ def test_a_truncated_last_decision_bootstraps_from_the_final_observation() -> No
     assert arrays["next_values"].tolist() == [7.0]
 
 
-def test_curriculum_schedule_falls_to_zero() -> None:
-    assert [assist_at(1.0, 4, i) for i in range(6)] == [1.0, 0.75, 0.5, 0.25, 0.0, 0.0]
-    assert assist_at(1.0, 0, 0) == 0.0
+def test_curriculum_schedule_falls_to_zero_over_the_budget_share() -> None:
+    assert [assist_at(1.0, 0.4, i / 10) for i in range(6)] == pytest.approx([1.0, 0.75, 0.5, 0.25, 0.0, 0.0])
+    assert assist_at(1.0, 0.0, 0.0) == 0.0
 
 
 def _speed_modes(monkeypatch: pytest.MonkeyPatch) -> list[int]:
@@ -162,7 +162,7 @@ def test_the_curriculum_never_applies_during_evaluation(monkeypatch: pytest.Monk
 
     home = Home(tmp_path)
     config = TrainConfig(iterations=1, episodes_per_iteration=1, envs=1, session=train_session(max_steps=30), assist=1.0,
-                         assist_iterations=100, index_after=False, run_name="assisted")
+                         assist_until=1.0, index_after=False, run_name="assisted")
     modes = _speed_modes(monkeypatch)
     result = Trainer(home, config).run()
     assert modes == [SPEED_MODE_ASSISTED]  # the training rollout was assisted
@@ -246,26 +246,51 @@ def test_the_signal_reward_warns_in_the_dilemma_zone_of_a_yellow_light() -> None
     assert approach(30.0) < 0.0 and approach(15.0) < approach(30.0)
 
 
-def test_a_wall_budget_stops_training_and_anneals_the_learning_rate(tmp_path: Path) -> None:
-    """--minutes ends a run once its iterations' summed wall time passes the budget, and --anneal-lr (the
-    default) falls over the share of it spent. The iteration rows' wall times are set by hand (no clock)."""
-    config = TrainConfig(scenario="urban", iterations=1000, minutes=1.0, episodes_per_iteration=1, envs=1,
+def test_a_wall_stop_ends_training_but_never_moves_the_schedule(tmp_path: Path) -> None:
+    """--minutes only stops a run: the learning rate anneals over the tick budget whatever the iterations'
+    wall times say. The rows' wall times are set by hand (no clock)."""
+    config = TrainConfig(scenario="urban", ticks=10_000, minutes=1.0, episodes_per_iteration=1, envs=1,
                          session=train_session(max_steps=40), index_after=False)
     trainer = Trainer(Home(tmp_path), config)
     try:
-        assert trainer.spent() == 0.0
+        assert trainer.spent() == 0.0 and not trainer.done()
         trainer.iterate()
         trainer.iterate()
-        trainer.rows[0]["wall_s"], trainer.rows[1]["wall_s"] = 15.0, 30.0  # 45 s of a 60 s budget
-        assert trainer.spent() == pytest.approx(0.75)
+        trainer.rows[0]["wall_s"], trainer.rows[1]["wall_s"] = 15.0, 30.0  # 45 s of the 60 s stop
+        ticks = trainer.ticks
+        assert 0 < ticks < 10_000 and trainer.spent() == pytest.approx(ticks / 10_000)
         trainer.iterate()
-        assert trainer.learner.optimizer.param_groups[0]["lr"] == pytest.approx(0.25 * config.ppo.lr)
-        trainer.rows[-1]["wall_s"] = 15.0  # now exactly 60 s: the budget is spent
-        assert trainer.spent() == 1.0
+        lr = trainer.learner.optimizer.param_groups[0]["lr"]
+        assert lr == pytest.approx((1.0 - ticks / 10_000) * config.ppo.lr)  # the ticks' share, not 0.75
+        trainer.rows[-1]["wall_s"] = 15.0  # now exactly 60 s: the stop is reached, the budget is not
+        assert trainer.spent() < 1.0 and trainer.done()
         before = trainer.iteration
         trainer.run()
-        assert trainer.iteration == before  # run() does no iteration past the budget
+        assert trainer.iteration == before  # run() does no iteration past the stop
     finally:
         trainer.source.close()
     with pytest.raises(ConfigError, match="minutes"):
         TrainConfig(minutes=-1.0)
+
+
+def test_a_tick_budget_ends_the_run_at_the_first_iteration_past_it(tmp_path: Path) -> None:
+    """The run does iterations until its ticks reach the budget, never capped by an iteration default; the
+    learning rate and the curriculum fall over the ticks' share (the rows' assist is the rollout's own)."""
+    config = TrainConfig(scenario="urban", ticks=100, episodes_per_iteration=1, envs=1, assist=1.0, assist_until=1.0,
+                         session=train_session(max_steps=30), index_after=False)
+    assert config.budget.ticks == 100 and config.iterations is None
+    result = Trainer(Home(tmp_path), config).run()
+    ticks = [r["total_ticks"] for r in result.rows]
+    assert ticks[-1] >= 100 and all(t < 100 for t in ticks[:-1]) and len(ticks) >= 4  # 30-tick episodes
+    assert [r["assist"] for r in result.rows] == pytest.approx([1.0] + [1.0 - t / 100 for t in ticks[:-1]])
+
+
+def test_one_budget_at_a_time_and_the_default_is_ticks() -> None:
+    from drivelog.train.run_config import DEFAULT_TICKS
+
+    assert TrainConfig().budget.ticks == DEFAULT_TICKS and TrainConfig(iterations=5).budget.iterations == 5
+    with pytest.raises(ConfigError, match="one budget") as err:
+        TrainConfig(ticks=1000, iterations=5)
+    assert err.value.flag == "--ticks"
+    with pytest.raises(ConfigError, match="ticks"):
+        TrainConfig(ticks=0)

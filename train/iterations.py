@@ -56,8 +56,14 @@ SCHEMA = pa.schema([
     ("policy_version", pa.int64()),   # version of the policy that collected the batch (ego.policy_version)
     ("policy_hash", pa.string()),     # its driver version: state-hash prefix of those weights
     ("state_hash", pa.string()),      # full state hash of the weights after the update
+    ("val_success", pa.float64()),    # the learning curve (--curve-episodes): greedy success on the fixed val
+    ("val_expert_success", pa.float64()),  # episodes, SUMO's on the same ones; null between curve points
+    ("val_eval_id", pa.string()),     # that evaluation's id (its rows: the evaluations view)
+    ("val_s", pa.float64()),          # the evaluation's seconds (off the training clock: not in wall_s)
 ])
 COLUMNS = tuple(SCHEMA.names)
+OPTIONAL = ("val_success", "val_expert_success", "val_eval_id", "val_s")
+"""Columns only a curve point's row has."""
 
 
 def table_path(home: Home, train_run: str) -> Path:
@@ -67,7 +73,7 @@ def table_path(home: Home, train_run: str) -> Path:
 
 def write_rows(home: Home, train_run: str, rows: Sequence[Mapping[str, Any]]) -> Path:
     """Rewrite ``train_run``'s file with ``rows`` (every iteration so far) atomically; returns its path."""
-    missing = sorted(set(COLUMNS) - {k for row in rows for k in row})
+    missing = sorted(set(COLUMNS) - set(OPTIONAL) - {k for row in rows for k in row})
     if rows and missing:
         raise StoreError(f"train_iterations rows miss columns {missing}")
     table = pa.Table.from_pylist([{k: row.get(k) for k in COLUMNS} for row in rows], schema=SCHEMA)

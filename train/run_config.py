@@ -41,12 +41,47 @@ def check_source_spec(spec: str) -> str:
     raise ConfigError(f"unknown source {spec!r}; choose one of: {', '.join(SOURCE_KINDS)}", flag="--source")
 
 
-def assist_at(start: float, iterations: int, iteration: int) -> float:
-    """The curriculum's assist probability at ``iteration``: ``start`` falling linearly to 0 at
-    ``iterations`` (and 0 from there on)."""
-    if iterations <= 0 or iteration >= iterations:
+DEFAULT_TICKS = 3_000_000
+"""The budget of a run that names none: env ticks (0.05 s each; 3M ticks take about 30 minutes of training on
+the 2-core machine of docs/results.md)."""
+MAX_TICKS = 10**12
+"""Largest ``--ticks`` budget."""
+
+
+def assist_at(start: float, until: float, share: float) -> float:
+    """The curriculum's assist probability once ``share`` of the budget is spent: ``start`` falling linearly to 0
+    at share ``until`` (and 0 from there on; ``until`` 0: no curriculum)."""
+    if until <= 0 or share >= until:
         return 0.0
-    return start * (1.0 - iteration / iterations)
+    return start * (1.0 - share / until)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Budget:
+    """A training run's budget: env ticks or iterations (exactly one). Every schedule (the learning rate's
+    annealing, the curriculum) runs over the share of it spent, so the same budget and seed give the same
+    weights on any machine; wall time is never an input (``--minutes`` only stops a run early)."""
+
+    ticks: int | None = None
+    iterations: int | None = None
+
+    def __post_init__(self) -> None:
+        if (self.ticks is None) == (self.iterations is None):
+            raise ConfigError("give one budget: --ticks N or --iterations N", flag="--ticks")
+        if self.ticks is not None and not 1 <= self.ticks <= MAX_TICKS:
+            raise ConfigError(f"ticks must be in [1, {MAX_TICKS}], got {self.ticks}", flag="--ticks")
+        if self.iterations is not None and self.iterations < 1:
+            raise ConfigError(f"iterations must be >= 1, got {self.iterations}", flag="--iterations")
+
+    def share(self, iterations_done: int, ticks_done: int) -> float:
+        """The share spent after ``iterations_done`` iterations of ``ticks_done`` ticks in all, in [0, 1]."""
+        if self.ticks is not None:
+            return min(ticks_done / self.ticks, 1.0)
+        assert self.iterations is not None
+        return min(iterations_done / self.iterations, 1.0)
+
+    def describe(self) -> str:
+        return f"{self.ticks:,} ticks" if self.ticks is not None else f"{self.iterations} iterations"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -63,9 +98,11 @@ class SimConfig:
     session: SessionConfig
     """Session of every rollout episode; its ``assist`` is replaced per iteration by the curriculum."""
     assist: float = 0.0
-    """Curriculum: assist probability at iteration 0 ..."""
-    assist_iterations: int = 0
-    """... falling linearly to 0 at this iteration (0: no curriculum)."""
+    """Curriculum: assist probability at the run's start ..."""
+    assist_until: float = 0.0
+    """... falling linearly to 0 once this share of the budget is spent (0: no curriculum)."""
+    budget: Budget = Budget(iterations=1_000_000)
+    """The run's budget: the curriculum runs over it, and nothing is prepared past it."""
     envs: int = 1
     episodes: int = 8
     threads: int = 1
@@ -76,9 +113,6 @@ class SimConfig:
     prepare_ahead: bool = True
     """In this process: open the next iteration's session and load its first episode while the learner updates
     (``sim._Prepared``); the same batches either way."""
-    iterations: int | None = None
-    """The run's iteration count: nothing is prepared for iteration ``iterations`` or later (None: no end)."""
-
     def __post_init__(self) -> None:
         if not 1 <= self.envs <= MAX_ENVS:
             raise ConfigError(f"envs must be in [1, {MAX_ENVS}], got {self.envs}", flag="--envs")
@@ -94,9 +128,10 @@ class SimConfig:
         base, extra = divmod(self.episodes, self.envs)
         return tuple(base + (1 if e < extra else 0) for e in range(self.envs))
 
-    def session_at(self, iteration: int) -> SessionConfig:
-        """The rollout session of ``iteration``: ``session`` with the curriculum's assist probability."""
-        return replace(self.session, assist=assist_at(self.assist, self.assist_iterations, iteration))
+    def session_at(self, share: float) -> SessionConfig:
+        """The rollout session once ``share`` of the budget is spent: ``session`` with the curriculum's assist
+        probability."""
+        return replace(self.session, assist=assist_at(self.assist, self.assist_until, share))
 
     @property
     def use_processes(self) -> bool:
@@ -159,11 +194,15 @@ class TrainConfig:
     """Scenario to train in (see drivelog scenarios)."""
     source: str = "sim"
     """Where batches come from: sim (SUMO here), kafka (actors), replay:<run> (a recording)."""
-    iterations: int = 100
-    """Iterations (rollout + update) in total; a resumed run continues up to this many."""
+    ticks: int | None = None
+    """Budget in env ticks (0.05 s each, every rollout tick counted): the learning rate and the curriculum run
+    over it and the run ends at the first iteration boundary past it. The default budget when neither --ticks
+    nor --iterations is given: 3,000,000 ticks. A resumed run keeps its budget unless one is given."""
+    iterations: int | None = None
+    """Budget in iterations (rollout + update) instead of ticks (small runs, tests, the paper's protocol)."""
     minutes: float = 0.0
-    """Wall budget: stop once the iterations' summed wall time passes this many minutes (0: none; --iterations
-    still caps). With --anneal-lr the learning rate falls over whichever of the two budgets is further spent."""
+    """A stop only: end the run early once its iterations' summed wall time passes this many minutes (0: none).
+    It never changes a schedule, so a run it stops has the weights of the same run's earlier checkpoint."""
     seed: int = 1
     """Training seed: weights, shuffles, jumps, rollout traffic and action sampling derive from it."""
     envs: int = 2
@@ -176,11 +215,17 @@ class TrainConfig:
     ``SessionConfig``); its ``assist`` stays 0, the curriculum is ``assist`` below."""
     assist: float = 0.5
     """Curriculum: probability that a rollout episode is assisted (SUMO stops the ego for red lights and keeps
-    it behind leaders) at iteration 0, falling linearly to 0 at --assist-iterations. Evaluation never assists."""
-    assist_iterations: int = 10
-    """Iteration at which the curriculum's assistance reaches 0 (0: no curriculum)."""
+    it behind leaders) at the run's start, falling linearly to 0 at --assist-until. Evaluation never assists."""
+    assist_until: float = 0.05
+    """Share of the budget at which the curriculum's assistance reaches 0 (0: no curriculum)."""
     threads: int = 1
     """torch threads in the learner and in each rollout process."""
+    curve_episodes: int = 0
+    """The learning curve: greedy success on this many fixed val episodes (and SUMO's on the same ones) every
+    --curve-every of the budget, stored on train_iterations (val_success); off the training clock and the
+    budget (0: none; 50 is the release recipe's)."""
+    curve_every: float = 0.1
+    """Share of the budget between two curve evaluations (the last one is at the budget's end)."""
     run_name: str | None = None
     """Training run name (default <scenario>-<algo>-s<seed>-<UTC time>-<random>)."""
     index_after: bool = True
@@ -200,8 +245,7 @@ class TrainConfig:
             raise ConfigError(f"unknown algorithm {self.algo!r}; choose one of {', '.join(ALGOS)}", flag="--algo")
         get_scenario(self.scenario)
         check_source_spec(self.source)
-        if self.iterations < 1:
-            raise ConfigError(f"iterations must be >= 1, got {self.iterations}", flag="--iterations")
+        _ = self.budget  # one budget, in range
         if not (math.isfinite(self.minutes) and self.minutes >= 0):
             raise ConfigError(f"minutes must be a number >= 0, got {self.minutes}", flag="--minutes")
         if self.seed < 0:
@@ -211,11 +255,16 @@ class TrainConfig:
         if self.session.assist:
             raise ConfigError("the session's assist is the curriculum's to set: give TrainConfig.assist instead",
                               flag="--assist")
-        if not 0.0 <= self.assist <= 1.0 or self.assist_iterations < 0:
-            raise ConfigError("assist must be in [0, 1] and assist iterations >= 0", flag="--assist")
+        if not (0.0 <= self.assist <= 1.0 and 0.0 <= self.assist_until <= 1.0):
+            raise ConfigError("assist and assist-until must be in [0, 1]", flag="--assist")
         if self.run_name is not None and not _RUN_NAME.fullmatch(self.run_name):
             raise ConfigError(f"run name {self.run_name!r} must be letters, digits, '.', '_' or '-'",
                               flag="--run-name")
+        if not 0 <= self.curve_episodes <= 999:
+            raise ConfigError(f"curve episodes must be in [0, 999], got {self.curve_episodes}",
+                              flag="--curve-episodes")
+        if not 0.0 < self.curve_every <= 1.0:
+            raise ConfigError(f"curve every must be in (0, 1], got {self.curve_every}", flag="--curve-every")
         self.sim_config(Path("."), "check")  # validates --max-steps, --actor-radius, --envs, --episodes-...
         if self.max_policy_lag < 0:
             raise ConfigError(f"max policy lag must be >= 0, got {self.max_policy_lag}", flag="--max-policy-lag")
@@ -225,12 +274,22 @@ class TrainConfig:
         if not self.idle_timeout_s > 0:
             raise ConfigError(f"idle timeout must be > 0 s, got {self.idle_timeout_s}", flag="--idle-timeout")
 
+    @property
+    def budget(self) -> Budget:
+        """The run's budget: ``ticks`` or ``iterations``, else :data:`DEFAULT_TICKS` ticks."""
+        if self.ticks is None and self.iterations is None:
+            return Budget(ticks=DEFAULT_TICKS)
+        if self.ticks is not None and self.iterations is not None:
+            raise ConfigError("give one budget, --ticks or --iterations, not both (--minutes may stop either "
+                              "early)", flag="--ticks")
+        return Budget(ticks=self.ticks, iterations=self.iterations)
+
     def sim_config(self, home_root: Path, train_run: str) -> SimConfig:
         """Config of the sim source for this run."""
         return SimConfig(home=home_root, scenario=self.scenario, train_run=train_run, seed=self.seed,
-                         session=self.session, assist=self.assist, assist_iterations=self.assist_iterations,
+                         session=self.session, assist=self.assist, assist_until=self.assist_until,
                          envs=self.envs, episodes=self.episodes_per_iteration, threads=self.threads,
-                         iterations=self.iterations)
+                         budget=self.budget)
 
     def stream_config(self, home_root: Path, train_run: str) -> StreamConfig:
         """Config of the kafka and replay sources for this run."""
@@ -253,6 +312,9 @@ class TrainConfig:
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
         """The inverse of :meth:`to_dict`."""
         values = dict(data)
+        legacy_assist = values.pop("assist_iterations", None)  # checkpoints before tick budgets
+        if legacy_assist is not None and "assist_until" not in values:
+            values["assist_until"] = min(1.0, legacy_assist / values["iterations"]) if values.get("iterations") else 0.0
         values["ppo"] = PPOConfig(**values.get("ppo", {}))
         values["levy"] = LevyConfig(**values.get("levy", {}))
         session = {f: values.pop(f) for f in _SESSION_KEYS if f in values}

@@ -34,6 +34,7 @@ from drivelog.train.core.config import Algo
 from drivelog.train.core.policy import ActorCritic, load_checkpoint, save_checkpoint, state_hash
 from drivelog.train.core.policy_driver import VERSION_DIGITS
 from drivelog.train.core.ppo import PPO, derive_seed, make_learner
+from drivelog.train.evaluation.curve import curve_due
 from drivelog.train.offline import lineage as offline_lineage
 from drivelog.train.run_config import TrainConfig, check_source_spec
 from drivelog.train.sources.rollout import PolicySnapshot, Rollout
@@ -41,6 +42,7 @@ from drivelog.train.sources.source import Source, make_source
 
 if TYPE_CHECKING:
     from drivelog.ingest.kafka.client import KafkaConfig
+    from drivelog.train.evaluation.curve import CurveProbe
 
 _INIT_STREAM = 3
 """``derive_seed`` stream of the weights' initialisation (0-2: shuffles, jumps, rollout sampling)."""
@@ -77,9 +79,12 @@ class Trainer:
         self.home = home.ensure_writable()
         self.indexer = indexer
         payload = load_checkpoint(resume) if resume is not None else None
-        if payload is not None:
-            config = replace(TrainConfig.from_dict(payload["config"]), iterations=config.iterations,
-                             index_after=config.index_after, threads=config.threads)
+        if payload is not None:  # the run's own config; a budget given now replaces its budget
+            given = config.ticks is not None or config.iterations is not None
+            saved = TrainConfig.from_dict(payload["config"])
+            config = replace(saved, index_after=config.index_after, threads=config.threads,
+                             ticks=config.ticks if given else saved.ticks,
+                             iterations=config.iterations if given else saved.iterations)
         # --init: start from another run's weights (BC or any checkpoint); its width wins over --hidden
         start = offline_lineage.load_init(init) if init is not None and payload is None else None
         if start is not None:
@@ -96,6 +101,7 @@ class Trainer:
         self.learner: PPO = make_learner(config.algo, self.model, config.ppo, config.levy, config.seed)
         self.rows: list[dict[str, Any]] = []
         self.iteration = 0
+        self._probe: CurveProbe | None = None
         if payload is not None:
             self.model.load_state_dict(payload["model"])
             self.learner.load_state_dict(payload["learner"])
@@ -103,26 +109,36 @@ class Trainer:
         else:
             self._save(0)
         self.source = source or make_source(config.source, config.sim_config(self.home.root, self.train_run),
-                                            start_iteration=self.iteration, kafka=kafka,
+                                            start_iteration=self.iteration, start_ticks=self.ticks, kafka=kafka,
                                             stream=config.stream_config(self.home.root, self.train_run))
 
     def checkpoint_path(self, iteration: int) -> Path:
         """``<home>/checkpoints/<train_run>/iter-<iteration>.pt``."""
         return checkpoint_path(self.home, self.train_run, iteration)
 
+    @property
+    def ticks(self) -> int:
+        """Env ticks the run has recorded so far (every iteration's rollout)."""
+        return int(self.rows[-1].get("total_ticks") or 0) if self.rows else 0
+
     def spent(self) -> float:
-        """The share of the run's budget used so far, in [0, 1]: iterations done of ``config.iterations``, or
-        the iterations' summed wall time of ``config.minutes`` when that is further along."""
-        share = self.iteration / self.config.iterations
-        if self.config.minutes > 0:
-            share = max(share, sum(float(r["wall_s"]) for r in self.rows) / (60.0 * self.config.minutes))
-        return min(share, 1.0)
+        """The share of the run's budget (``config.budget``: ticks or iterations) used so far, in [0, 1]: what
+        every schedule runs over. Wall time is not in it."""
+        return self.config.budget.share(self.iteration, self.ticks)
+
+    def wall_minutes(self) -> float:
+        """The iterations' summed wall time so far, in minutes (what ``--minutes`` stops at)."""
+        return sum(float(r["wall_s"]) for r in self.rows) / 60.0
+
+    def done(self) -> bool:
+        """The budget is spent, or the ``--minutes`` stop is reached."""
+        return self.spent() >= 1.0 or (self.config.minutes > 0 and self.wall_minutes() >= self.config.minutes)
 
     def run(self, on_iteration: IterationCallback | None = None) -> TrainResult:
-        """Iterate until ``config.iterations`` updates are done or ``config.minutes`` of iteration wall time are
-        spent; ``on_iteration`` gets each new row."""
+        """Iterate until the budget is spent (or the ``--minutes`` stop is reached); ``on_iteration`` gets each
+        new row."""
         try:
-            while self.spent() < 1.0:
+            while not self.done():
                 row = self.iterate()
                 if on_iteration is not None:
                     on_iteration(row)
@@ -134,13 +150,13 @@ class Trainer:
     def iterate(self) -> dict[str, Any]:
         """One iteration: rollout with the current weights, update, checkpoint, metrics row, index."""
         started = time.perf_counter()
-        i = self.iteration
+        i, share = self.iteration, self.spent()  # the schedules' position: the budget spent before this rollout
         acting = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
         snapshot = PolicySnapshot(state=acting, policy_version=i, version=state_hash(acting)[:VERSION_DIGITS],
                                   checkpoint=self.checkpoint_path(i))
         rollout = self.source.next_batch(snapshot)
         if self.config.ppo.anneal_lr:
-            self.learner.set_lr_fraction(1.0 - self.spent())
+            self.learner.set_lr_fraction(1.0 - share)
         update_started = time.perf_counter()
         if self.value_head == "none":  # an --init checkpoint with an untrained critic: fit it first
             metrics = self._fit_value(rollout.batch)
@@ -148,9 +164,12 @@ class Trainer:
             metrics = self.learner.update(rollout.batch)
         update_s = time.perf_counter() - update_started
         self.iteration = i + 1
-        row = self._row(rollout, metrics, snapshot, update_s, time.perf_counter() - started)
+        row = self._row(rollout, metrics, snapshot, update_s, time.perf_counter() - started, share)
         self.rows.append(row)
         self._save(self.iteration)
+        if self.config.curve_episodes and curve_due(share, self.spent(), self.config.curve_every):
+            row.update(self._curve_probe()(self.checkpoint_path(self.iteration), self.iteration))
+            self._save(self.iteration)  # the history with the curve point, for a resumed run's curve
         if self.lineage is None:
             iterations.write_rows(self.home, self.train_run, self.rows)
         else:
@@ -160,7 +179,7 @@ class Trainer:
         return row
 
     def _row(self, rollout: Rollout, metrics: dict[str, float], acted: PolicySnapshot, update_s: float,
-             wall_s: float) -> dict[str, Any]:
+             wall_s: float, share: float) -> dict[str, Any]:
         cfg, episodes = self.config, rollout.episodes
         n = max(len(episodes), 1)
         total = (self.rows[-1]["total_env_steps"] if self.rows else 0) + rollout.env_steps
@@ -173,7 +192,7 @@ class Trainer:
             "total_env_steps": total, "episodes": len(episodes), "ticks": rollout.ticks,
             "total_ticks": total_ticks,
             "route_completion": float(np.mean([e.route_completion for e in episodes])) if episodes else None,
-            "assist": sim.session_at(self.iteration - 1).assist if cfg.source == "sim" else None,
+            "assist": sim.session_at(share).assist if cfg.source == "sim" else None,
             "reward_mean": float(rollout.batch.rewards.double().mean()),
             "return_mean": float(np.mean([e.reward_sum for e in episodes])) if episodes else float("nan"),
             "success_rate": sum(e.success for e in episodes) / n,
@@ -189,6 +208,14 @@ class Trainer:
             "policy_version": acted.policy_version, "policy_hash": acted.version,
             "state_hash": state_hash(self.model),
         }
+
+    def _curve_probe(self) -> CurveProbe:
+        if self._probe is None:
+            from drivelog.train.evaluation.curve import CurveProbe
+
+            self._probe = CurveProbe(self.home, self.train_run, self.config.scenario, self.config.curve_episodes,
+                                     self.config.session.max_steps)
+        return self._probe
 
     def _fit_value(self, batch: Any) -> dict[str, float]:
         """The value warm-up of ``offline.lineage``: one iteration that fits only the critic."""

@@ -47,11 +47,16 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 def run(args: argparse.Namespace) -> int:
     """Evaluate a policy: success, collisions, TTC classes, |jerk|, emergency brakes, reward, with 95% intervals.
 
-    Held-out episodes use run seeds from 1,000,000 + --seed-base (training never goes there); the runs are
-    recorded, indexed, and their per-episode results land in the store's evaluations view.
+    Held-out episodes come from one of two splits that training never reaches: --split val (the default; run
+    seeds from 1,000,000 + --seed-base) for every design and tuning choice, --split test (from 1,600,000) for a
+    release's figures, looked at once per release (the command says how often this home has done so for the
+    checkpoint). The runs are recorded, indexed, and their per-episode results (with their split) land in the
+    store's evaluations view.
 
     examples:
       drivelog eval --checkpoint drivelog-data/checkpoints/<run>/iter-0050.pt --scenario urban --episodes 100
+      drivelog eval --checkpoint urban-ppo --split test --episodes 1000   # a release's figure
+      drivelog eval --driver sumo --split test --episodes 1000            # the expert on the same episodes
       drivelog eval --checkpoint ckpt.pt --episodes 20 --seed-base 500 --sample
       drivelog eval --driver idm --scenario urban --episodes 100     # SUMO's driver (IDM) on the same seeds
       drivelog eval --driver sumo --scenario urban --episodes 100    # SUMO's default model, Krauss
@@ -79,13 +84,29 @@ def run(args: argparse.Namespace) -> int:
     with progress(config.episodes, f"eval {what}", args.quiet) as bar:
         result = evaluate(home, config, indexer=run_indexer(), on_episode=bar.on_episode)
     mode = f"{config.mode} policy" if config.driver is None else f"driver {config.driver}"
-    print(f"evaluation {result.eval_id}: {mode} on {config.episodes} held-out episodes "
+    print(f"evaluation {result.eval_id}: {mode} on {config.episodes} held-out {config.split} episodes "
           f"(run seeds {', '.join(str(s) for s in config.run_seeds)}), {result.wall_s:.0f} s")
+    if config.split == "test":
+        _count_test_looks(home, result.rows)
     for line in summary_lines(result.summary):
         print(line)
     print(f"runs: {', '.join(str(p) for p in result.run_paths)}")
     print(f"rows: {result.table} (view evaluations, eval_id = '{result.eval_id}')")
     return 0
+
+
+def _count_test_looks(home: Any, rows: list[dict[str, Any]]) -> None:
+    """On stderr: how often this home has evaluated these weights on the test split (a release looks once)."""
+    import sys
+
+    from drivelog.train.evaluation.evaluate import split_evaluations
+
+    if not rows:
+        return
+    who = rows[0]["checkpoint_hash"] or rows[0]["algo"]
+    looks = split_evaluations(home, who, "test")
+    print(f"test split: evaluation {len(looks)} of these weights on the test split in this home "
+          f"({', '.join(looks)}); a release's figures come from one look", file=sys.stderr)
 
 
 def _replay(home: object, args: argparse.Namespace) -> int:

@@ -124,8 +124,7 @@ def run(args: argparse.Namespace) -> int:
     trainer = Trainer(home, config, resume=resume, indexer=run_indexer(), kafka=kafka,
                       init=Path(args.init) if args.init is not None else None)
     _announce(trainer, resume)
-    cfg = trainer.config
-    with _progress(cfg.iterations, trainer.iteration, f"train {cfg.scenario}/{cfg.algo}", args.quiet) as bar:
+    with _progress(trainer, args.quiet) as bar:
         result = trainer.run(bar)
     _summarize(trainer, result)
     return 0
@@ -134,8 +133,8 @@ def run(args: argparse.Namespace) -> int:
 def _announce(trainer: Trainer, resume: Path | None) -> None:
     """On stderr: the run resumed, or the checkpoint a new run starts from."""
     if resume is not None:
-        print(f"resuming {trainer.train_run} from {resume} at iteration {trainer.iteration} of "
-              f"{trainer.config.iterations}", file=sys.stderr)
+        print(f"resuming {trainer.train_run} from {resume} at iteration {trainer.iteration}, "
+              f"{trainer.ticks:,} ticks, of a budget of {trainer.config.budget.describe()}", file=sys.stderr)
     if trainer.lineage is not None and resume is None:
         print(f"starting from {trainer.lineage['init_checkpoint']} (run {trainer.lineage['init_train_run']}"
               + (f", dataset {trainer.lineage['dataset']}" if trainer.lineage.get("dataset") else "")
@@ -152,8 +151,24 @@ def _summarize(trainer: Trainer, result: TrainResult) -> None:
               f"collisions {last['collision_rate']:.0%}, entropy {last['entropy']:.3f}, "
               f"{last['steps_per_s']:.0f} env steps/s")
     _print_stream(trainer.source)
+    _print_curve(result.rows)
     print(f"checkpoint {result.checkpoint}")
     print(f"weights {result.state_hash}")
+
+
+def _print_curve(rows: list[dict[str, Any]]) -> None:
+    """The learning curve's points (--curve-episodes) and the time to the target, when the run has a curve."""
+    from drivelog.train.evaluation.curve import TARGET_GAP, curve_points, time_to
+
+    points = curve_points(rows)
+    if not points:
+        return
+    print("val curve (greedy success on the fixed val episodes; SUMO's beside it): " + ", ".join(
+        f"{p.ticks:,} ticks {p.minutes:.1f} min {p.success:.0%}" for p in points)
+        + f"; SUMO {points[-1].expert:.0%}")
+    hit = time_to(points)
+    print(f"time to target (within {TARGET_GAP:.0%} of SUMO): "
+          + (f"{hit.minutes:.1f} min, {hit.ticks:,} ticks (iteration {hit.iteration})" if hit else "not reached"))
 
 
 def _run_bc(args: argparse.Namespace) -> int:
@@ -242,10 +257,12 @@ def _print_stream(source: Any) -> None:
 
 
 class _Progress:
-    """tqdm over iterations with reward, success and steps/s in the postfix (no bar when quiet)."""
+    """tqdm over the budget (ticks or iterations) with reward, success and steps/s in the postfix (no bar when
+    quiet)."""
 
-    def __init__(self, bar: Any) -> None:
+    def __init__(self, bar: Any, by_ticks: bool = False) -> None:
         self._bar = bar
+        self._by_ticks = by_ticks
 
     def __call__(self, row: dict[str, Any]) -> None:
         if self._bar is None:
@@ -253,17 +270,23 @@ class _Progress:
         self._bar.set_postfix_str(f"return {row['return_mean']:.1f} reward {row['reward_mean']:.3f} "
                                   f"success {row['success_rate']:.0%} {row['steps_per_s']:.0f} steps/s",
                                   refresh=False)
-        self._bar.update(1)
+        self._bar.update(int(row["ticks"]) if self._by_ticks else 1)
 
 
 @contextmanager
-def _progress(total: int, initial: int, desc: str, quiet: bool) -> Iterator[_Progress]:
-    """A tqdm bar on stderr counting iterations from ``initial`` (disabled when quiet or not a terminal)."""
+def _progress(trainer: Trainer, quiet: bool) -> Iterator[_Progress]:
+    """A tqdm bar on stderr over the trainer's budget, ticks or iterations, from where it stands (disabled when
+    quiet or not a terminal)."""
     if quiet:
         yield _Progress(None)
         return
     from tqdm import tqdm
 
-    with tqdm(total=total, initial=initial, desc=desc, unit="it", file=sys.stderr, dynamic_ncols=True,
-              disable=None) as bar:
-        yield _Progress(bar)
+    cfg, budget = trainer.config, trainer.config.budget
+    by_ticks = budget.ticks is not None
+    total, initial = (budget.ticks, trainer.ticks) if by_ticks else (budget.iterations, trainer.iteration)
+    desc = f"train {cfg.scenario}/{cfg.algo}"
+
+    with tqdm(total=total, initial=initial, desc=desc, unit="tick" if by_ticks else "it", file=sys.stderr,
+              dynamic_ncols=True, disable=None, unit_scale=by_ticks) as bar:
+        yield _Progress(bar, by_ticks)

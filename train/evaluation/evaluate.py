@@ -4,11 +4,12 @@ Reading order: :class:`EvalConfig` (each field is a ``drivelog eval`` flag), :fu
 guard that keeps evaluation off the training seeds), :func:`evaluate` (record -> rows -> Parquet -> index),
 :func:`summarize` (the paper's Table 2 and 4 quantities with confidence intervals).
 
-Seeds: evaluation run ``j`` uses run seed ``EVAL_RUN_SEED_BASE + seed_base + j`` and its episode ``k`` the SUMO
-seed ``run_seed * 1000 + k`` (the recorder's rule). Training rollouts use run seeds below
-``EVAL_RUN_SEED_BASE`` (:mod:`drivelog.train.seeds`), so no evaluated episode was ever trained on; a range
-that would reach into the training seeds, or past SUMO's 32-bit seed, is refused naming ``--seed-base``.
-Every arm evaluated with the same ``seed_base`` and ``episodes`` drives exactly the same episodes.
+Seeds: an evaluation drives one of two held-out splits (:data:`drivelog.train.seeds.SPLITS`): ``val`` for every
+design and tuning choice (the default), ``test`` for the release's figures. Its run ``j`` uses run seed
+``first + seed_base + j`` (``first``: the split's first run seed) and its episode ``k`` the SUMO seed
+``run_seed * 1000 + k`` (the recorder's rule). Training rollouts use run seeds below both splits, so no
+evaluated episode was ever trained on; a range that would leave its split is refused naming ``--seed-base``.
+Every arm evaluated with the same split, ``seed_base`` and ``episodes`` drives exactly the same episodes.
 
 Results: one row per evaluated episode in ``<home>/tables/evaluations/<eval_id>.parquet`` (the store's
 ``evaluations`` view, :data:`SCHEMA`), and the recorded runs ``<eval_id>-r<j>`` indexed like any other.
@@ -36,7 +37,7 @@ from drivelog.store.metrics import TTC_CLASSES
 from drivelog.store.tables import write_table
 from drivelog.train.core.session_hints import policy_session
 from drivelog.train.evaluation.stats import Interval, mean_ci, wilson
-from drivelog.train.seeds import EVAL_RUN_SEED_BASE, MAX_RUN_SEED, is_training_run_seed
+from drivelog.train.seeds import SPLITS, is_training_run_seed
 
 TABLE = "evaluations"
 BUILTIN_DRIVERS = drivers.BUILTIN_DRIVERS
@@ -48,6 +49,7 @@ EpisodeCallback = Callable[[EpisodeSummary], None]
 
 SCHEMA = pa.schema([
     ("eval_id", pa.string()), ("group", pa.string()),   # evaluation id; free label (compare name, setting)
+    ("split", pa.string()),                              # held-out split: val (design) or test (release)
     ("run_id", pa.string()), ("checkpoint", pa.string()), ("checkpoint_hash", pa.string()),
     ("train_run", pa.string()), ("algo", pa.string()), ("train_seed", pa.int64()), ("iteration", pa.int64()),
     ("lr", pa.float64()), ("scenario", pa.string()), ("mode", pa.string()), ("max_steps", pa.int64()),
@@ -76,8 +78,11 @@ class EvalConfig:
     """Scenario to evaluate in (default: the one the checkpoint was trained in; urban for a driver)."""
     episodes: int = 100
     """Held-out episodes to drive."""
+    split: Literal["val", "test"] = "val"
+    """Held-out split: val (run seeds from 1,000,000: design and tune on these) or test (from 1,600,000: the
+    release's figures, looked at once per release)."""
     seed_base: int = 0
-    """Offset of the held-out run seeds above EVAL_RUN_SEED_BASE (1,000,000); never reaches training seeds."""
+    """Offset of the run seeds within the split (val: run seed 1,000,000 + seed base)."""
     sample: bool = False
     """Sample actions from the policy instead of taking the most probable one (greedy)."""
     session: SessionConfig = SessionConfig()
@@ -102,7 +107,7 @@ class EvalConfig:
             raise ConfigError(f"episodes must be >= 1, got {self.episodes}", flag="--episodes")
         if self.session.assist:
             raise ConfigError("evaluation runs the real task: its session's assist must be 0", flag="--assist")
-        held_out_run_seeds(self.seed_base, self.episodes)
+        held_out_run_seeds(self.seed_base, self.episodes, self.split)
 
     @property
     def mode(self) -> Literal["greedy", "sample"]:
@@ -111,21 +116,24 @@ class EvalConfig:
     @property
     def run_seeds(self) -> tuple[int, ...]:
         """The held-out run seeds this evaluation records (one run per up to 999 episodes)."""
-        return held_out_run_seeds(self.seed_base, self.episodes)
+        return held_out_run_seeds(self.seed_base, self.episodes, self.split)
 
 
-def held_out_run_seeds(seed_base: int, episodes: int) -> tuple[int, ...]:
-    """Run seeds of ``episodes`` held-out episodes from ``seed_base``; UsageError naming ``--seed-base`` for
-    any range that overlaps the training seeds or passes SUMO's largest seed."""
+def held_out_run_seeds(seed_base: int, episodes: int, split: str = "val") -> tuple[int, ...]:
+    """Run seeds of ``episodes`` held-out episodes of ``split`` from ``seed_base``; UsageError naming
+    ``--seed-base`` for any range that leaves the split (into training, the other split, or past SUMO's largest
+    seed)."""
+    if split not in SPLITS:
+        raise UsageError(f"--split must be one of {', '.join(SPLITS)}, got {split!r}", flag="--split")
+    first, end = SPLITS[split]
     runs = -(-episodes // EPISODES_PER_RUN)
-    seeds = tuple(EVAL_RUN_SEED_BASE + seed_base + j for j in range(runs))
-    bad = [s for s in seeds if is_training_run_seed(s) or s < 0]
-    if bad:
-        raise UsageError(f"seed base {seed_base} puts evaluation run seed {bad[0]} among the training seeds "
-                         f"[0, {EVAL_RUN_SEED_BASE:,}); use a seed base >= 0", flag="--seed-base")
-    if seeds[-1] > MAX_RUN_SEED:
-        raise UsageError(f"seed base {seed_base} needs run seed {seeds[-1]}, past the largest SUMO allows "
-                         f"({MAX_RUN_SEED:,}); use a seed base <= {MAX_RUN_SEED - EVAL_RUN_SEED_BASE - runs + 1}",
+    seeds = tuple(first + seed_base + j for j in range(runs))
+    if seed_base < 0 or any(is_training_run_seed(s) for s in seeds):
+        raise UsageError(f"seed base {seed_base} puts evaluation run seed {seeds[0]} among the training seeds; "
+                         "use a seed base >= 0", flag="--seed-base")
+    if seeds[-1] >= end:
+        raise UsageError(f"seed base {seed_base} with {episodes} episodes needs run seed {seeds[-1]:,}, past the "
+                         f"{split} split's last ({end - 1:,}); use a seed base <= {end - first - runs}",
                          flag="--seed-base")
     return seeds
 
@@ -175,9 +183,12 @@ def driver_identity(driver: str) -> dict[str, Any]:
 
 
 def default_eval_id(ident: dict[str, Any], config: EvalConfig, scenario: str) -> str:
+    """``eval-<driver or train run and iteration>-<scenario>[-test]-b<seed base>[-<mode>]-n<episodes>`` (val, the
+    default split, is not named: its ids are the ids of every evaluation before the split)."""
+    split = "-test" if config.split == "test" else ""
     if config.driver is not None:
-        return f"eval-{config.driver}-{scenario}-b{config.seed_base}-n{config.episodes}"
-    return (f"eval-{ident['train_run']}-i{ident['iteration']:04d}-{scenario}-b{config.seed_base}-"
+        return f"eval-{config.driver}-{scenario}{split}-b{config.seed_base}-n{config.episodes}"
+    return (f"eval-{ident['train_run']}-i{ident['iteration']:04d}-{scenario}{split}-b{config.seed_base}-"
             f"{config.mode}-n{config.episodes}")
 
 
@@ -209,7 +220,8 @@ def evaluate(home: Home, config: EvalConfig, *, indexer: RunIndexer | None = Non
         refuse_existing(home, eval_id)
     # the real task: no curriculum assistance (SessionConfig.assist is 0), the checkpoint's own action meaning
     session = replace(config.session, **ident["session"])
-    base = {"eval_id": eval_id, "group": config.group, "checkpoint": str(config.checkpoint or ""),
+    base = {"eval_id": eval_id, "group": config.group, "split": config.split,
+            "checkpoint": str(config.checkpoint or ""),
             "scenario": scenario, "mode": config.mode if config.driver is None else config.driver,
             "max_steps": session.max_steps,
             **{k: ident[k] for k in ("checkpoint_hash", "train_run", "algo", "train_seed", "iteration", "lr")}}
@@ -259,6 +271,21 @@ def write_rows(home: Home, eval_id: str, rows: Sequence[dict[str, Any]]) -> Path
     path = table_path(home, eval_id)
     write_table(pa.Table.from_pylist([{k: r.get(k) for k in SCHEMA.names} for r in rows], schema=SCHEMA), path)
     return path
+
+
+def split_evaluations(home: Home, checkpoint_hash: str, split: str = "test") -> list[str]:
+    """The ids of ``home``'s evaluations of the weights ``checkpoint_hash`` (a driver's name for a built-in
+    driver) on ``split``, oldest first: how often a release looked at the test split."""
+    found: list[tuple[Any, str]] = []
+    for path in sorted((home.tables / TABLE).glob("*.parquet")):
+        table = pq.read_table(path, columns=None)
+        if "split" not in table.column_names or table.num_rows == 0:
+            continue
+        row = table.slice(0, 1).to_pylist()[0]
+        who = row["checkpoint_hash"] or row["algo"]
+        if row["split"] == split and who == checkpoint_hash:
+            found.append((row["created_at"], str(row["eval_id"])))
+    return [eval_id for _, eval_id in sorted(found)]
 
 
 def read_rows(home: Home, eval_id: str) -> list[dict[str, Any]]:

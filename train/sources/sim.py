@@ -43,25 +43,33 @@ _SAMPLE_STREAM = 2
 
 
 class SimSource(Closing):
-    """Rollouts recorded from SUMO with the current weights; iteration ``start_iteration`` comes first."""
+    """Rollouts recorded from SUMO with the current weights; iteration ``start_iteration`` comes first, after
+    ``start_ticks`` ticks of the run (the curriculum's position in the budget)."""
 
     name = "sim"
 
-    def __init__(self, config: SimConfig, *, start_iteration: int = 0) -> None:
+    def __init__(self, config: SimConfig, *, start_iteration: int = 0, start_ticks: int = 0) -> None:
         self.config = config
         self.iteration = start_iteration
+        self.ticks = start_ticks
+        """Ticks recorded by the run so far (this source's rollouts and, when resumed, the ones before)."""
         self.sample_seed = derive_seed(config.seed, _SAMPLE_STREAM)
         """Base seed of the rollout policies' action sampling."""
         self._pool: ProcessPoolExecutor | None = None
         self._prepared: _Prepared | None = None
 
+    def share(self) -> float:
+        """The share of the run's budget spent before the next rollout."""
+        return self.config.budget.share(self.iteration, self.ticks)
+
     def tasks(self, policy: PolicySnapshot, iteration: int) -> list[RolloutTask]:
-        """The rollout tasks of ``iteration``, one per env, in env order."""
+        """The rollout tasks of ``iteration`` (the next one: the curriculum's assist is the budget's present
+        share's), one per env, in env order."""
         cfg = self.config
+        session = cfg.session_at(self.share())
         return [RolloutTask(home=cfg.home, scenario=cfg.scenario, run_id=f"{cfg.train_run}-i{iteration:04d}-e{e:02d}",
                             run_seed=rollout_run_seed(cfg.seed, iteration, e), episodes=n,
-                            session=cfg.session_at(iteration), policy=policy, sample_seed=self.sample_seed,
-                            threads=cfg.threads)
+                            session=session, policy=policy, sample_seed=self.sample_seed, threads=cfg.threads)
                 for e, n in enumerate(cfg.env_episodes)]
 
     def next_batch(self, policy: PolicySnapshot) -> Rollout:
@@ -74,12 +82,13 @@ class SimSource(Closing):
             prepared, self._prepared = self._prepared, None
             first = prepared.take(tasks[0]) if prepared is not None else None
             parts = [run_rollout(t, first if k == 0 else None) for k, t in enumerate(tasks)]
-            last = self.config.iterations
-            if self.config.prepare_ahead and (last is None or self.iteration + 1 < last):
-                (task, *_) = self.tasks(policy, self.iteration + 1)  # only the policy differs, unused until then
-                self._prepared = _Prepared(task)
+        rollout = _assemble(parts, time.perf_counter() - started)
         self.iteration += 1
-        return _assemble(parts, time.perf_counter() - started)
+        self.ticks += rollout.ticks
+        if not self.config.use_processes and self.config.prepare_ahead and self.share() < 1.0:
+            (task, *_) = self.tasks(policy, self.iteration)  # only the policy differs, unused until then
+            self._prepared = _Prepared(task)
+        return rollout
 
     def _run(self, tasks: Sequence[RolloutTask]) -> list[RolloutPart]:
         if self._pool is None:

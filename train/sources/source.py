@@ -37,16 +37,17 @@ class Source(Protocol):
     def close(self) -> None: ...
 
 
-def make_source(spec: str, sim: SimConfig, *, start_iteration: int = 0, stream: StreamConfig | None = None,
-                kafka: KafkaConfig | None = None) -> Source:
-    """The source a ``--source`` value names, positioned at ``start_iteration``.
+def make_source(spec: str, sim: SimConfig, *, start_iteration: int = 0, start_ticks: int = 0,
+                stream: StreamConfig | None = None, kafka: KafkaConfig | None = None) -> Source:
+    """The source a ``--source`` value names, positioned at ``start_iteration`` (``start_ticks`` ticks into the
+    run's budget: the sim source's curriculum).
 
     ``kafka`` and ``replay:<run>`` take ``stream`` (default: built from ``sim`` with the default lag limit and
     no pacing); ``kafka`` needs the cluster (``kafka``), else a UsageError naming ``--kafka``.
     """
     check_source_spec(spec)
     if spec == "sim":
-        return SimSource(sim, start_iteration=start_iteration)
+        return SimSource(sim, start_iteration=start_iteration, start_ticks=start_ticks)
     stream = stream or StreamConfig(home=sim.home, train_run=sim.train_run, episodes=sim.episodes)
     if spec == "kafka":
         if kafka is None:

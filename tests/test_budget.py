@@ -1,0 +1,88 @@
+"""Budgets that reproduce: a tick budget gives the same weights on a busy machine and a quiet one, a budget flag
+is never capped by a default, and the learning curve's val points sit on the iterations' rows."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pyarrow.parquet as pq
+
+from drivelog.store.home import Home
+from drivelog.train.evaluation.curve import curve_due, curve_points, time_to
+from drivelog.train.run_config import TrainConfig, train_session
+from drivelog.train.trainer import Trainer
+from tests.support import run_cli
+
+_SPIN = "import time\nend = time.monotonic() + 600\nwhile time.monotonic() < end:\n    pass\n"
+
+
+def _tiny(run_name: str, **fields: object) -> TrainConfig:
+    values: dict[str, object] = {"ticks": 150, "episodes_per_iteration": 2, "envs": 1, "seed": 4,
+                                 "session": train_session(max_steps=30), "index_after": False,
+                                 "run_name": run_name, **fields}
+    return TrainConfig(**values)  # type: ignore[arg-type]
+
+
+def test_the_same_tick_budget_and_seed_give_the_same_weights_with_a_busy_core(tmp_path: Path) -> None:
+    """The schedule runs over ticks: a run beside a process that keeps a core busy (slower iterations) ends with
+    the weights of the same run on a quiet machine, bit for bit; wall time is no input, not even with a
+    --minutes stop that is not reached (it once moved the learning rate's annealing)."""
+    quiet = Trainer(Home(tmp_path / "quiet"), _tiny("quiet", minutes=500.0)).run()
+    spinners = [subprocess.Popen([sys.executable, "-c", _SPIN]) for _ in range(2)]
+    try:
+        busy = Trainer(Home(tmp_path / "busy"), _tiny("busy", minutes=500.0)).run()
+    finally:
+        for p in spinners:
+            p.kill()
+            p.wait()
+    assert busy.iterations == quiet.iterations >= 2
+    assert [r["total_ticks"] for r in busy.rows] == [r["total_ticks"] for r in quiet.rows]
+    assert busy.state_hash == quiet.state_hash
+    other_seed = Trainer(Home(tmp_path / "other"), _tiny("other", seed=5)).run()
+    assert other_seed.state_hash != quiet.state_hash  # the hash tells runs apart
+
+
+def test_a_budget_flag_is_never_capped_by_a_default(tmp_path: Path) -> None:
+    """``--ticks`` alone, or ``--minutes`` alone, leaves no iteration cap; ``--ticks`` with ``--iterations`` is
+    refused (one line, exit 2)."""
+    from drivelog.cli import build_parser
+    from drivelog.commands._flags import build
+    from drivelog.train.run_config import DEFAULT_TICKS
+
+    parser = build_parser()
+    for argv, ticks in ((["train", "--ticks", "50000000"], 50_000_000), (["train", "--minutes", "90"], DEFAULT_TICKS)):
+        args = parser.parse_args(argv)
+        config = build(TrainConfig, args, skip=("ppo", "levy", "session"))
+        assert config.iterations is None and config.budget.ticks == ticks and config.budget.iterations is None
+    both = run_cli("train", "--home", str(tmp_path), "--ticks", "100", "--iterations", "3")
+    assert both.returncode == 2 and "--ticks" in both.stderr and len(both.stderr.strip().splitlines()) == 1
+
+
+def test_the_curve_evaluates_on_val_off_the_clock(tmp_path: Path) -> None:
+    """With --curve-episodes, every --curve-every of the budget (and at its end) a row carries the greedy val
+    success and SUMO's on the same episodes; the evaluation's seconds are not in the iteration's wall_s."""
+    home = Home(tmp_path)
+    config = _tiny("curved", ticks=120, curve_episodes=2, curve_every=0.5)
+    result = Trainer(home, config).run()
+    points = curve_points(result.rows)
+    assert len(points) == 2 and points[-1].iteration == result.iterations  # the middle and the end
+    assert all(0.0 <= p.success <= 1.0 and 0.0 <= p.expert <= 1.0 for p in points)
+    marked = [r for r in result.rows if r.get("val_success") is not None]
+    assert all(r["val_s"] > 0 and r["val_eval_id"].startswith("curved-curve-i") for r in marked)
+    table = pq.read_table(home.tables / "train_iterations" / "curved.parquet").to_pylist()
+    assert [r["val_success"] for r in table if r["val_success"] is not None] == [p.success for p in points]
+    evals = {p.name for p in (home.tables / "evaluations").glob("*.parquet")}
+    assert any(n.startswith("curve-sumo-val-") for n in evals) and len(evals) == 3  # the expert once
+
+
+def test_time_to_target_is_the_first_point_within_five_points_of_the_expert() -> None:
+    rows = [{"iteration": i + 1, "total_ticks": 1000 * (i + 1), "wall_s": 60.0, "val_success": s,
+             "val_expert_success": 0.9} for i, s in enumerate((0.5, None, 0.84, 0.86, 0.95))]
+    points = curve_points(rows)
+    assert [p.iteration for p in points] == [1, 3, 4, 5]
+    hit = time_to(points)
+    assert hit is not None and hit.iteration == 4 and hit.ticks == 4000 and hit.minutes == 4.0
+    assert time_to(points, bar=0.99) is None
+    assert curve_due(0.05, 0.12, 0.1) and not curve_due(0.12, 0.18, 0.1) and curve_due(0.95, 1.0, 0.1)
