@@ -80,6 +80,9 @@ def test_report_from_a_small_store(tmp_path: Path) -> None:
     assert "100.0% [51.0, 100.0]" in lfppo_row
     assert "3e-05 (Table 1) | 0.0% |" in text and "0.0003 **chosen** | 50.0% |" in text
     assert "| lfppo | 0 (0.0% [0.0, 49.0]) | 0 (0.0% [0.0, 49.0]) | 2 (50.0% [15.0, 85.0])" in text
+    # min TTC of ppo's episodes: 3, 0 (a collision) for each seed: the interval stays at or above 0
+    ttc = ppo_row.split(" | ")[6]
+    assert ttc == "1.50 [0.00, 3.00]" and "means over episodes or iterations mean, 95% BCa bootstrap" in text
     for tag in ("table1", "tuned"):
         for fig in FIGURES:
             assert (home.reports / "t" / f"{tag}-{fig}.png").stat().st_size > 1000

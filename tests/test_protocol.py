@@ -117,6 +117,11 @@ def test_paper_report_from_a_small_store(tmp_path: Path) -> None:
     assert "No difference in held-out success between lfppo and ppo detected" in text
     assert "| success (Wilson, pooled episodes) | 50.0% [15.0%, 85.0%] | 100.0% [51.0%, 100.0%] |" in text
     assert "| 81.0% | 99.0% |" in text  # the paper's column
+    signed = {"reward", "policy_loss", "entropy"}  # every other quantity is a rate, a time, a count or a TTC
+    for r in (*t2, *t3, *t4):
+        if math.isfinite(float(r["low"])) and r["metric"] not in signed:
+            assert 0.0 <= float(r["low"]) <= float(r["value"]) <= float(r["high"]), r
+    assert "| emergency brakes / episode: mean, 95% BCa bootstrap (var) |" in text
     summary = write_summary(home, protocol)
     assert summary is not None and "| lfppo | 1.00 [1.00, 1.00] | – |" in summary.read_text()
     rows = _table(summary.with_suffix(".csv"))

@@ -8,7 +8,10 @@ import numpy as np
 import pytest
 from scipy import stats as sps
 
+from drivelog.store.metrics import ttc_class
+from drivelog.train.evaluation.evaluate import summarize, summary_lines
 from drivelog.train.evaluation.stats import (
+    MEAN_CI,
     bootstrap_ci,
     improvement,
     improvement_ci,
@@ -35,12 +38,52 @@ def test_wilson_known_values() -> None:
     assert wilson(7, 25).low == pytest.approx(centre - half) and wilson(7, 25).high == pytest.approx(centre + half)
 
 
-def test_mean_ci_uses_student_t() -> None:
-    iv = mean_ci([1.0, 2.0, 3.0, 4.0])
-    # mean 2.5, sd 1.2910, t(3) = 3.182 -> half width 2.054
-    assert iv.value == 2.5 and iv.high - iv.value == pytest.approx(2.054, abs=1e-3)
-    assert mean_ci([5.0, float("inf"), float("nan")]).n == 1
+def test_mean_ci_is_a_seeded_bca_bootstrap_inside_the_values_range() -> None:
+    """Mostly small values and two huge ones (steps, brakes, a TTC): Student t gives 105.9 [-59.9, 271.7],
+    a negative bound for a non-negative quantity; the bootstrap's bounds are resampled means, inside [1, 1500]."""
+    skewed = [1.0] * 18 + [600.0, 1500.0]
+    t_low = sps.t.interval(0.95, 19, loc=np.mean(skewed), scale=sps.sem(skewed))[0]
+    assert t_low < 0  # the defect: what the Student-t interval said
+    iv = mean_ci(skewed)
+    assert iv.value == pytest.approx(105.9) and iv.n == 20
+    assert 1.0 <= iv.low < iv.value < iv.high <= 1500.0
+    assert mean_ci(skewed) == iv and mean_ci(skewed, seed=1) != iv  # seeded
+    x = np.random.default_rng(4).exponential(2.0, size=60)
+    ref = sps.bootstrap((x,), np.mean, n_resamples=5000, method="BCa", batch=1000, rng=np.random.default_rng(0))
+    assert (mean_ci(x).low, mean_ci(x).high) == pytest.approx((ref.confidence_interval.low,
+                                                               ref.confidence_interval.high))
+    assert mean_ci([5.0, float("inf"), float("nan")]).n == 1 and math.isnan(mean_ci([5.0]).low)
     assert mean_ci([2.0, 2.0, 2.0]).low == 2.0  # no spread, no interval width
+    # one non-zero count in ten (emergency brakes): the bounds stay in [0, 5]
+    sparse = mean_ci([0.0] * 9 + [5.0])
+    assert 0.0 <= sparse.low <= sparse.value <= sparse.high <= 5.0 and sparse.high > sparse.low
+
+
+def _episode(i: int, steps: float, ttc_s: float, brakes: float) -> dict[str, object]:
+    collided = ttc_s == 0.0
+    return {"success": not collided and i % 3 == 0, "collisions": int(collided),
+            "outcome": "collision" if collided else "timeout", "ttc_class": ttc_class(ttc_s, collided),
+            "min_ttc_s": ttc_s, "mean_abs_jerk_mps3": 0.1 if i < 27 else 40.0, "min_abs_jerk_mps3": 0.0,
+            "max_abs_jerk_mps3": 80.0, "emergency_brakes": brakes, "reward_sum": steps / 10.0 - 5.0, "steps": steps}
+
+
+def test_summarize_keeps_every_interval_inside_its_quantitys_range() -> None:
+    """Issue 33's skew: mostly short episodes and a few very long ones, TTCs mostly small with a few huge, brakes
+    mostly 0: every interval of the eval summary lies in its quantity's range (rates in [0, 1], the rest >= 0)."""
+    rows = [_episode(i, steps=3.0 if i < 27 else 2000.0, ttc_s=0.0 if i < 4 else 0.3 if i < 27 else 900.0,
+                     brakes=0.0 if i < 28 else 30.0) for i in range(30)]
+    s = summarize(rows)
+    rates = [s.success, s.collision, *(share for _, share, _ in s.ttc_classes.values())]
+    assert all(0.0 <= r.low <= r.value <= r.high <= 1.0 for r in rates)
+    means = [s.min_ttc_s, s.mean_abs_jerk_mps3, s.emergency_brakes, s.steps,
+             *(ttc for count, _, ttc in s.ttc_classes.values() if count > 1)]
+    assert all(0.0 <= m.low <= m.value <= m.high for m in means), means
+    for m, col in ((s.steps, "steps"), (s.min_ttc_s, "min_ttc_s"), (s.emergency_brakes, "emergency_brakes")):
+        assert min(r[col] for r in rows) <= m.low and m.high <= max(r[col] for r in rows)
+    assert s.reward.low >= min(r["reward_sum"] for r in rows)  # reward may be negative: its range is the data's
+    assert summarize(rows) == s  # seeded
+    text = "\n".join(summary_lines(s))
+    assert "Wilson 95%" in text and text.count(MEAN_CI) >= 6 and "-" not in text.split("steps")[1]
 
 
 def test_bootstrap_is_seeded_and_covers_the_mean() -> None:

@@ -107,7 +107,7 @@ def run_job(home: Home, config: CompareConfig, job: Job, *, indexer: Any, progre
         result = evaluate(home, EvalConfig(checkpoint=final, episodes=config.episodes, seed_base=config.seed_base,
                                            sample=config.sample, session=config.eval_session, eval_id=eval_id,
                                            group=f"{config.label}/lr{job.lr:g}", overwrite=True), indexer=indexer)
-        progress(f"evaluated {name}: success {result.summary.success.fmt(pct=True)} "
+        progress(f"evaluated {name}: success {result.summary.success.fmt(pct=True)} (Wilson 95%) "
                  f"on {config.episodes} held-out episodes in {result.wall_s:.0f} s")
     return trained
 

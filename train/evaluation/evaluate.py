@@ -35,7 +35,7 @@ from drivelog.store.home import Home
 from drivelog.store.metrics import TTC_CLASSES
 from drivelog.store.tables import write_table
 from drivelog.train.core.session_hints import policy_session
-from drivelog.train.evaluation.stats import Interval, mean_ci, wilson
+from drivelog.train.evaluation.stats import MEAN_CI, RATE_CI, Interval, mean_ci, wilson
 from drivelog.train.seeds import EVAL_RUN_SEED_BASE, MAX_RUN_SEED, is_training_run_seed
 
 TABLE = "evaluations"
@@ -271,8 +271,10 @@ def read_rows(home: Home, eval_id: str) -> list[dict[str, Any]]:
 class EvalSummary:
     """The paper's Table 2 and 4 quantities over evaluated episodes, each with a 95% interval.
 
-    Rates use Wilson intervals over episodes; means use Student t over episodes. ``ttc_classes`` maps each
-    class to (count, share, mean min-TTC in s over the class's episodes with a finite minimum).
+    Rates use Wilson intervals over episodes; means use the seeded BCa bootstrap over episodes
+    (:func:`~drivelog.train.evaluation.stats.mean_ci`), whose bounds stay within the values' range.
+    ``ttc_classes`` maps each class to (count, share, mean min-TTC in s over the class's episodes with a finite
+    minimum).
     """
 
     episodes: int
@@ -321,19 +323,20 @@ def _fmt(i: Interval, digits: int = 2) -> str:
 
 
 def summary_lines(summary: EvalSummary) -> list[str]:
-    """Human lines of a summary (what ``drivelog eval`` prints); intervals are 95%."""
+    """Human lines of a summary (what ``drivelog eval`` prints); each interval says what it is."""
     s = summary
-    lines = [(f"episodes {s.episodes}: success {s.success.fmt(pct=True)} (Wilson 95%), "
-             f"collisions {s.collision.fmt(pct=True)}"),
+    mean = f"({MEAN_CI})"
+    lines = [(f"episodes {s.episodes}: success {s.success.fmt(pct=True)} ({RATE_CI}), "
+             f"collisions {s.collision.fmt(pct=True)} ({RATE_CI})"),
              "outcomes " + ", ".join(f"{k} {v}" for k, v in sorted(s.outcomes.items())),
-             "TTC classes (count, share [95%], mean min-TTC s [95%]):"]
-    for cls, (count, share, mean) in s.ttc_classes.items():
-        lines.append(f"   {cls:<10} {count:>4}  {share.fmt(pct=True):<22} {_fmt(mean)}")
-    lines += [f"mean min-TTC (finite) {_fmt(s.min_ttc_s)} s",
-              (f"mean |jerk| {s.mean_abs_jerk_mps3.fmt()} m/s³, range [{s.jerk_range_mps3[0]:.2f}, "
+             f"TTC classes (count, share [{RATE_CI}], min-TTC s [{MEAN_CI}]):"]
+    for cls, (count, share, ttc) in s.ttc_classes.items():
+        lines.append(f"   {cls:<10} {count:>4}  {share.fmt(pct=True):<22} {_fmt(ttc)}")
+    lines += [f"mean min-TTC (finite) {_fmt(s.min_ttc_s)} s {mean}",
+              (f"mean |jerk| {_fmt(s.mean_abs_jerk_mps3)} m/s³ {mean}, range [{s.jerk_range_mps3[0]:.2f}, "
               f"{s.jerk_range_mps3[1]:.2f}] m/s³"),
-              f"emergency brakes per episode {s.emergency_brakes.fmt()}",
-              f"reward per episode {s.reward.fmt(1)}, steps {s.steps.fmt(0)}"]
+              f"emergency brakes per episode {_fmt(s.emergency_brakes)} {mean}",
+              f"reward per episode {_fmt(s.reward, 1)} {mean}, steps {_fmt(s.steps, 0)} {mean}"]
     return lines
 
 

@@ -32,6 +32,7 @@ from drivelog.train.evaluation.compare_config import CompareConfig
 from drivelog.train.evaluation.protocol_config import REFERENCE, ProtocolConfig, reference_eval_id
 from drivelog.train.evaluation.report import arms_of, eval_ids, figures, query, run_names, settings
 from drivelog.train.evaluation.stats import (
+    MEAN_CI,
     Difference,
     Interval,
     bootstrap_ci,
@@ -263,14 +264,16 @@ def conclusion(data: Data, pairs: Sequence[Comparison], paper_budget: bool) -> l
     return out
 
 
+_RUNS_CI = "mean, 95% percentile bootstrap"
 LABELS = {"success": "success (Wilson, pooled episodes)", "success_iqm": "success IQM over runs (bootstrap)",
-          "success_per_run": "success per run: mean (var)", "collision": "collisions (Wilson)",
-          "reward": "reward per episode: mean over runs (var)", "entropy": "entropy, last iteration (var)",
-          "policy_loss": "policy loss, last iteration (var)", "train_s": "training wall per run (s, var)",
-          "iteration_s": "wall per iteration (s)", "update_s": "update per iteration (s)",
-          "train_ratio": "training time / PPO's", "jerk_mean": "mean \\|jerk\\| (m/s³, var)",
-          "jerk_min": "\\|jerk\\| min (m/s³)", "jerk_max": "\\|jerk\\| max (m/s³)",
-          "emergency_brakes": "emergency brakes / episode (var)"}
+          "success_per_run": f"success per run: {_RUNS_CI} (var)", "collision": "collisions (Wilson)",
+          "reward": f"reward per episode: {_RUNS_CI} (var)", "entropy": f"entropy, last iteration: {_RUNS_CI} (var)",
+          "policy_loss": f"policy loss, last iteration: {_RUNS_CI} (var)",
+          "train_s": f"training wall per run (s): {_RUNS_CI} (var)", "iteration_s": f"wall per iteration (s): {MEAN_CI}",
+          "update_s": f"update per iteration (s): {MEAN_CI}", "train_ratio": "training time / PPO's",
+          "jerk_mean": f"mean \\|jerk\\| (m/s³): {MEAN_CI} (var)", "jerk_min": "\\|jerk\\| min (m/s³)",
+          "jerk_max": "\\|jerk\\| max (m/s³)", "emergency_brakes": f"emergency brakes / episode: {MEAN_CI} (var)"}
+_TTC_LABEL = f"mean min-TTC (s; {MEAN_CI}) "
 
 
 def _num(x: float, pct: bool) -> str:
@@ -296,7 +299,8 @@ def markdown(rows: Sequence[Row], arms: Sequence[str]) -> list[str]:
     head = ["metric", *[(f"SUMO ({REFERENCE})" if a == REFERENCE else a) for a in arms], "paper: PPO", "paper: LFPPO"]
     lines = ["| " + " | ".join(head) + " |", "| " + " | ".join("---" for _ in head) + " |"]
     for m in metrics:
-        label = LABELS.get(m) or m.replace("share_", "share ").replace("ttc_s_", "mean min-TTC (s) ")
+        label = LABELS.get(m) or (f"share {m[6:]} (Wilson)" if m.startswith("share_") else
+                                  m.replace("ttc_s_", _TTC_LABEL))
         paper = [by.get((m, a)) for a in ("ppo", "lfppo")]
         cells = [_cell(by.get((m, a))) for a in arms]
         cells += ["–" if p is None or math.isnan(p["paper"]) else _cell({**p, "value": p["paper"], "low": math.nan,
@@ -335,7 +339,9 @@ def write_paper_report(home: Home, protocol: ProtocolConfig, config: CompareConf
              f"- Machine: {os.cpu_count()} CPUs; wall time of this invocation: "
              + (f"{compare_wall_s:.0f} s (a resumed comparison counts only its own part)" if compare_wall_s is not None
                 else "not measured (--report-only)"),
-             ("- Statistics: Wilson intervals for rates over pooled held-out episodes; over training runs the "
+             ("- Statistics: Wilson intervals for rates over pooled held-out episodes; the BCa bootstrap of the mean "
+              "for means over episodes or iterations, and the percentile bootstrap for means over runs (seeded; "
+              "every bound lies within its quantity's range); over training runs the "
               "interquartile mean and the probability of improvement with stratified percentile bootstraps "
               "(Agarwal et al. 2021); success differences by Newcombe's interval and Fisher's exact test "
               "(scipy.stats). Intervals are 95%. Paper cells are its figures as quoted in issue 15 (– where it "

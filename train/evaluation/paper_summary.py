@@ -49,7 +49,8 @@ def write_summary(home: Home, protocol: ProtocolConfig) -> Path | None:
     lines = [f"# The paper's protocol over {', '.join(protocol.scenarios)} (setting `table1`)", "",
              *protocol.budget_lines(), f"- Per-scenario reports: {names}", "",
              "Each run is scored by its held-out success; scenarios are the strata of every bootstrap (95%).", "",
-             "| arm or pair | IQM of run success over scenarios | P(A > B) over scenarios |", "| --- | --- | --- |"]
+             ("| arm or pair | IQM of run success over scenarios (95% stratified bootstrap) | P(A > B) over scenarios "
+              "(95% stratified bootstrap) |"), "| --- | --- | --- |"]
     for r in rows:
         iqm_cell, poi_cell = (_fmt(r), "–") if r["metric"] == "success_iqm" else ("–", _fmt(r))
         lines.append(f"| {r['arm']} | {iqm_cell} | {poi_cell} |")

@@ -43,7 +43,7 @@ def run_reference(home: Home, config: CompareConfig, *, indexer: Any = None,
     result = evaluate(home, EvalConfig(driver=REFERENCE, scenario=config.scenario, episodes=config.episodes,
                                        seed_base=config.seed_base, session=config.eval_session,
                                        eval_id=eval_id, group=f"{config.label}/{REFERENCE}"), indexer=indexer)
-    progress(f"evaluated SUMO's driver: success {result.summary.success.fmt(pct=True)} on {config.episodes} "
+    progress(f"evaluated SUMO's driver: success {result.summary.success.fmt(pct=True)} (Wilson 95%) on {config.episodes} "
              f"held-out {config.scenario} episodes in {result.wall_s:.0f} s")
     return True
 

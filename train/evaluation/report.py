@@ -6,9 +6,10 @@ Reading order: :func:`write_report` (one section per setting), then one ``_table
 can check a figure with ``drivelog sql``.
 
 Tables, as analogues of the paper's: **Table 2** (success, collisions, min TTC, |jerk|, emergency brakes,
-reward per arm; Wilson intervals for rates over the pooled held-out episodes, bootstrap intervals of the
-per-seed success across training seeds), **Table 3** (training time per run and per iteration, with the
-paper's figures beside), **Table 4** (TTC classes: counts, shares, mean min-TTC). Intervals are 95%.
+reward per arm; Wilson intervals for rates over the pooled held-out episodes, BCa bootstrap intervals of means
+over episodes, percentile bootstrap intervals of the per-seed success across training seeds), **Table 3**
+(training time per run and per iteration, with the paper's figures beside), **Table 4** (TTC classes: counts,
+shares, mean min-TTC). Intervals are 95% and seeded; every bound lies within its quantity's range.
 """
 
 from __future__ import annotations
@@ -26,12 +27,14 @@ from drivelog.store.query import Store, open_store
 from drivelog.train.evaluation import report_figures as figs
 from drivelog.train.evaluation.compare_config import TABLE1_LR, CompareConfig
 from drivelog.train.evaluation.evaluate import summarize
-from drivelog.train.evaluation.stats import Interval, bootstrap_ci, mean_ci
+from drivelog.train.evaluation.stats import MEAN_CI, RATE_CI, Interval, bootstrap_ci, mean_ci
 from drivelog.train.evaluation.sweep import sweep_scores
 
 PAPER = {"success": {"ppo": 0.81, "lfppo": 0.99}, "train_s": {"ppo": 726.76, "lfppo": 3242.54}}
 """The paper's CARLA Town 10 figures (Sensors 2025, 25(6):1941): success rate and training time (s)."""
 TARGET_SUCCESS = 0.95
+_INTERVALS = (f"Intervals: rates {RATE_CI} over pooled episodes; means over episodes or iterations {MEAN_CI}; "
+              "across seeds (success, training wall per run) mean, 95% percentile bootstrap over the seeds.")
 CURVE_METRICS = (("return_mean", "episode return"), ("success_rate", "rollout success"),
                  ("entropy", "policy entropy (nats)"), ("policy_loss", "policy loss"))
 
@@ -89,8 +92,9 @@ def _header(config: CompareConfig, tuned_lr: float, wall_s: float | None) -> lis
     lines = [f"# Compare {', '.join(c.algos)} on {c.scenario}: {c.label}", "",
              ("Every number below is a SQL query over the store of the data home that ran the comparison "
              "(views `train_iterations`, `evaluations`, `episodes`, `ego`). Intervals are 95%: Wilson for rates "
-             "over pooled held-out episodes, Student t for means over episodes, percentile bootstrap for the "
-             "spread of per-seed figures across training seeds."), "",
+             "over pooled held-out episodes, the BCa bootstrap of the mean for means over episodes or iterations "
+             "(seeded; its bounds are resampled means, so a time, a count or a TTC never gets a negative bound), "
+             "percentile bootstrap for the spread of per-seed figures across training seeds."), "",
              (f"- Arms: {', '.join(c.algos)} (`ppo_gauss` = PPO with Gaussian parameter jumps on LFPPO's schedule "
              "and scale: the noise ablation)."),
              (f"- Training: seeds 1..{c.seeds} per arm and setting, {c.iterations} iterations x "
@@ -155,7 +159,7 @@ def per_seed_success(rows: Sequence[dict[str, Any]]) -> list[float]:
 
 
 def _table2(by_algo: dict[str, list[dict[str, Any]]]) -> list[str]:
-    lines = ["### Table 2 analogue: driving performance on held-out episodes", "",
+    lines = ["### Table 2 analogue: driving performance on held-out episodes", "", _INTERVALS, "",
              ("| arm | seeds | episodes | success | success across seeds (bootstrap) | collisions | "
              "mean min-TTC (s, finite) | mean \\|jerk\\| (m/s³) | \\|jerk\\| range | emergency brakes / ep | "
              "reward / ep | route completion | outcomes |"),
@@ -214,7 +218,7 @@ def _table3(config: CompareConfig, iters: list[dict[str, Any]]) -> list[str]:
     for r in iters:
         per = runs[r["arm"]]
         per[r["train_run"]].append(r["wall_s"])
-    lines = ["### Table 3 analogue: training time", "",
+    lines = ["### Table 3 analogue: training time", "", _INTERVALS, "",
              ("| arm | runs | iterations | training wall per run (s) | wall per iteration (s) | update per iteration "
              "(s) | env steps / s | vs ppo | paper (s) |"), "| --- | ---: | ---: | --- | --- | --- | --- | --- | --- |"]
     ppo_mean = None
@@ -238,7 +242,8 @@ def _table3(config: CompareConfig, iters: list[dict[str, Any]]) -> list[str]:
 def _table4(by_algo: dict[str, list[dict[str, Any]]]) -> list[str]:
     lines = ["### Table 4 analogue: TTC classes of the held-out episodes", "",
              ("Classes from each episode's minimum TTC: collision (0), critical (< 0.5 s), near miss (0.5–5 s), "
-             "moderate (5–10 s), safe (> 10 s, including never closing on a leader)."), "",
+             "moderate (5–10 s), safe (> 10 s, including never closing on a leader). Shares: Wilson 95%; mean "
+             f"min-TTC: {MEAN_CI}."), "",
              "| arm | " + " | ".join(TTC_CLASSES) + " | mean min-TTC per class (s) |",
              "| --- | " + " | ".join("---" for _ in TTC_CLASSES) + " | --- |"]
     for algo, rows in by_algo.items():

@@ -1,7 +1,10 @@
 """Confidence intervals and comparisons for evaluation reports, computed by ``scipy.stats``.
 
 - Rates: Wilson score intervals (:func:`wilson`, ``scipy.stats.binomtest(...).proportion_ci(method="wilson")``).
-- Means over episodes: Student t (:func:`mean_ci`, ``scipy.stats.t``).
+- Means over episodes (TTC, jerk, brakes, steps, reward, times): the BCa bootstrap of the mean (:func:`mean_ci`,
+  ``scipy.stats.bootstrap``, seeded). Every bound is the mean of a resample, so it lies within the values' own
+  [min, max] and hence within the quantity's range: a time, a count or a TTC never gets a negative bound, as a
+  Student-t interval on skewed, non-negative values does (issue 33: "steps 237 [-32, 507]").
 - Across training runs, the estimators of Agarwal et al. (NeurIPS 2021, "Deep RL at the Edge of the
   Statistical Precipice", the ``rliable`` library): the interquartile mean with a stratified percentile
   bootstrap (:func:`iqm_ci`) and the probability of improvement with its bootstrap interval
@@ -16,6 +19,7 @@ All intervals are two-sided 95% unless ``level`` says otherwise; functions are p
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -26,6 +30,11 @@ from scipy import stats as sps
 Scores = Sequence[float] | np.ndarray
 """One score per training run (e.g. each run's held-out success rate)."""
 RESAMPLES = 5000
+MEAN_CI = "mean, 95% BCa bootstrap"
+"""What a :func:`mean_ci` interval is, for the lines and tables that print one."""
+RATE_CI = "Wilson 95%"
+"""What a :func:`wilson` interval is."""
+_BATCH = 1000  # resamples per batch: memory stays ~1000 x n floats for thousands of iteration rows
 
 
 @dataclass(frozen=True, slots=True)
@@ -66,31 +75,38 @@ def wilson(successes: int, n: int, level: float = 0.95) -> Interval:
     return Interval(successes / n, low, high, n)
 
 
-def mean_ci(values: Scores, level: float = 0.95) -> Interval:
-    """Mean with a Student-t interval; NaNs and infinities are dropped (one value: no interval)."""
+def mean_ci(values: Scores, *, level: float = 0.95, resamples: int = RESAMPLES, seed: int = 0) -> Interval:
+    """Mean with a bias-corrected and accelerated (BCa) bootstrap interval, seeded; NaNs and infinities are
+    dropped (one value: no interval). The bounds are quantiles of resampled means, so they lie within
+    [min, max] of the values: inside the quantity's range whatever its skew. Should BCa be undefined (scipy
+    returns NaN when its bias correction or acceleration degenerates) the percentile bootstrap is used."""
     x = _finite(values)
-    n = len(x)
-    if n == 0:
+    if len(x) == 0:
         return NAN
-    mean = float(x.mean())
-    if n == 1:
-        return Interval(mean, math.nan, math.nan, 1)
-    sem = float(sps.sem(x))
-    if sem == 0.0:
-        return Interval(mean, mean, mean, n)
-    low, high = sps.t.interval(level, n - 1, loc=mean, scale=sem)
-    return Interval(mean, float(low), float(high), n)
+    value = float(x.mean())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", category=sps.DegenerateDataWarning)
+        iv = _bootstrap([x], _mean, value, len(x), level=level, resamples=resamples, seed=seed, method="BCa")
+    if math.isnan(iv.low) and len(x) > 1:
+        iv = _bootstrap([x], _mean, value, len(x), level=level, resamples=resamples, seed=seed)
+    return iv
+
+
+def _mean(s: np.ndarray, axis: int = -1) -> np.ndarray:
+    return np.asarray(np.mean(s, axis=axis))
 
 
 def _bootstrap(samples: Sequence[np.ndarray], statistic: Any, value: float, n: int, *, level: float,
-               resamples: int, seed: int) -> Interval:
-    """Percentile bootstrap of ``statistic`` over independently resampled ``samples`` (scipy.stats.bootstrap)."""
+               resamples: int, seed: int, method: str = "percentile") -> Interval:
+    """Bootstrap interval (``method``: percentile or BCa) of ``statistic`` over independently resampled
+    ``samples`` (scipy.stats.bootstrap)."""
     if any(len(s) < 2 for s in samples):  # scipy needs two observations per sample: no interval
         return Interval(value, math.nan, math.nan, n)
     if all(np.all(s == s[0]) for s in samples):  # every resample is the data itself
         return Interval(value, value, value, n)
-    res = sps.bootstrap(tuple(samples), statistic, n_resamples=resamples, confidence_level=level,
-                        method="percentile", vectorized=True, paired=False, rng=np.random.default_rng(seed))
+    batch = _BATCH if method == "BCa" else None  # the percentile draws stay those of one unbatched call
+    res = sps.bootstrap(tuple(samples), statistic, n_resamples=resamples, confidence_level=level, batch=batch,
+                        method=method, vectorized=True, paired=False, rng=np.random.default_rng(seed))
     ci = res.confidence_interval
     return Interval(value, float(ci.low), float(ci.high), n)
 
@@ -100,8 +116,7 @@ def bootstrap_ci(values: Scores, *, level: float = 0.95, resamples: int = RESAMP
     x = _finite(values)
     if len(x) == 0:
         return NAN
-    return _bootstrap([x], lambda s, axis: np.mean(s, axis=axis), float(x.mean()), len(x), level=level,
-                      resamples=resamples, seed=seed)
+    return _bootstrap([x], _mean, float(x.mean()), len(x), level=level, resamples=resamples, seed=seed)
 
 
 def iqm(scores: Scores) -> float:
