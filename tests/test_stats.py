@@ -150,10 +150,22 @@ def test_success_difference_newcombe_and_fisher() -> None:
     assert same.diff.value == 0.0 and not same.detected and same.p_value == 1.0
 
 
-def test_against_rliable_when_installed() -> None:
-    rliable = pytest.importorskip("rliable.metrics")
+def test_against_rliable() -> None:
+    """Our IQM and probability of improvement against rliable's (the ``dev`` extra installs it: a missing rliable
+    fails here rather than skipping the cross-check). Only ``rliable.metrics``: ``rliable.library`` (its
+    bootstrap) imports ``arch``, and rliable 1.2 pins arch < 8, which does not import under pandas 3."""
+    from rliable import metrics
+
     scores_x = np.array([[0.1, 0.9], [0.5, 0.7], [0.3, 0.8], [0.6, 0.95]])  # runs x tasks
     scores_y = np.array([[0.2, 0.6], [0.4, 0.5], [0.0, 0.9]])
-    assert iqm(scores_x) == pytest.approx(rliable.aggregate_iqm(scores_x))
+    assert iqm(scores_x) == pytest.approx(metrics.aggregate_iqm(scores_x))
+    assert iqm_ci(list(scores_x.T)).value == pytest.approx(metrics.aggregate_iqm(scores_x))
     assert improvement_ci(list(scores_x.T), list(scores_y.T)).value == pytest.approx(
-        rliable.probability_of_improvement(scores_x, scores_y))
+        metrics.probability_of_improvement(scores_x, scores_y))
+    rng = np.random.default_rng(7)  # ties (success rates of 20 episodes), three tasks, unequal arms
+    x, y = rng.integers(0, 21, (5, 3)) / 20, rng.integers(0, 21, (4, 3)) / 20
+    assert iqm(x) == pytest.approx(metrics.aggregate_iqm(x))
+    assert improvement_ci(list(x.T), list(y.T)).value == pytest.approx(metrics.probability_of_improvement(x, y))
+    for k in range(3):
+        assert improvement(x[:, k], y[:, k]) == pytest.approx(
+            metrics.probability_of_improvement(x[:, k:k + 1], y[:, k:k + 1]))
