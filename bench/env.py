@@ -5,7 +5,8 @@ measurement after the other, so a drift in the machine's speed falls on all of t
 (a) step-only: load each episode's files, warm up until the ego is in the network, then ``simulationStep()``
     alone (no getters, no Python per vehicle) for as many ticks as (b) ran in that episode, right after it in
     the same process (the same route file);
-(b) DriveEnv: ``DriveEnv.step`` with uniform random actions (each holds its action ``decision_ticks`` ticks;
+(b) DriveEnv: ``DriveEnv.step`` with ``drivelog train``'s session (``EnvConfig.of``: the ``skills`` actions, the
+    ``signal`` reward) and uniform random actions (each holds its action ``decision_ticks`` = 10 ticks;
     every tick is stepped, read and rewarded, the held ones lean (only the tick rules' inputs read from
     SUMO), each decision's last tick read whole, assembled and observed); reset and warm-up not timed, as in
     (a); with ``reset`` timed too for env_with_resets (episode load and warm-up);
@@ -29,7 +30,7 @@ whether the compiled capture (ingest/_capture.cpp) and the GIL-free step (ingest
 line is JSON. rollout_over_env_ratio = the rollout's rate alone (no update) / rate(c'): what recording every tick
 and the rollout's bookkeeping cost; update_share_of_iteration = the update's share of each measured iteration.
 
-    python bench/env.py            # 5 rounds x 4 urban episodes x up to 1,000 ticks (+ 4 iterations of --envs 2)
+    python bench/env.py            # 5 rounds x 4 urban episodes x up to 1,000 ticks (+ 6 iterations of --envs 2)
     python bench/env.py --quick    # CI: 1 round x 2 episodes x 100 ticks, short iterations (< 1 min)
     python bench/env.py --rounds 15   # more rounds: medians that a noisy machine moves less
 """

@@ -1,13 +1,14 @@
 """fsync latency of the data home's disk: the archiver's durability step, timed alone (issue 14's stall hunt).
 
-Appends ``--kb`` kB to a file in ``--dir`` (default: a temporary folder under the data home's disk, /tmp) and
-fsyncs it, ``--n`` times at 20 Hz, as the archiver does per batch; prints p50/p99/max and how many took over
+Appends ``--kb`` kB to a file in a temporary folder under ``--dir`` (default: the system's temporary folder,
+usually /tmp; give the data home to measure its disk) and fsyncs it, ``--n`` times at 20 Hz, as the archiver does per batch; prints p50/p99/max and how many took over
 50 ms (a Kafka stall, bench/kafka.py). Run it on a quiet machine and again while something else writes (a
 training run recording its rollouts, say): the tail is what the archiver's fsync thread keeps off the receive
 path. No baseline: it measures the disk. The last line is JSON.
 
     python bench/fsync_latency.py                 # 400 fsyncs of 30 kB at 20 Hz (20 s)
     python bench/fsync_latency.py --dir ~/.local/share/drivelog --n 1200
+    python bench/fsync_latency.py --quick         # CI: 20 fsyncs
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@
     and pyarrow's Parquet write of every part (b) wrote, with the store's options (the tables read first, not
     counted). (b) can go no faster than this however little its own code costs (``floor_*``,
     ``index_over_floor_cpu_ratio``: the share of (b)'s CPU time that is these calls).
-Rounds alternate z, a, b, c, d and w; the best round of each counts (the ratios compare the single-process b).
+Rounds (2, 1 in ``--quick``, or ``--rounds``) alternate z, a, b, c, d and w; the best round of each counts (the ratios compare the single-process b).
 Then, on the indexed store: the episode-summary query over every episode (cold: a fresh ``open_store``;
 warm: again) and a jerk window query over every actor row (lag over each vehicle's acceleration), with
 rows/s. The last line is JSON: ``index_over_decompress_ratio`` = b's rate / z's rate, ``index_vs_bare_ratio``

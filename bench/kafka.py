@@ -5,7 +5,8 @@
     messages drivelog sends: same payload bytes, same key, the nine contract headers built inline per message;
 (a0) bare: the same producer with payload and key only, no headers (what the headers themselves cost);
 (b) drivelog: ``KafkaRunSink.send`` -> ``KafkaPublisher`` -> ``drivelog.ingest.kafka.client.Producer`` (the recorder's path).
-    Rounds run a0, a, b in turn; each produces N messages and flushes (drained = delivered).
+    Rounds (5; 2 in --quick) run a0, a, b in turn; each produces 40,000 messages (8,000 in --quick) and
+    flushes (drained = delivered); ``--linger-ms`` sets every round's linger.ms.
     throughput_ratio = b/a msg/s, median over rounds (target >= 0.9); bare_throughput_ratio = b/a0.
 (c) latency: the same sink paced at 20 Hz (ego + actors + tls [+ events] per tick) into an Archiver running
     in this process; latency = the archiver consumer's receipt time - the ``wall_time_ns`` header

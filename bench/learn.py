@@ -1,20 +1,22 @@
 """Learning: PPO trained from scratch with ``drivelog train``'s defaults for a fixed wall budget, then evaluated.
 
-1. trains one run (``Trainer`` with the default ``TrainConfig``: decision every 10 ticks, target-speed actions,
-   the ``progress`` reward, the assist curriculum, 2 envs) until its iterations' wall time reaches the budget
-   (default 90 minutes, ``--minutes``: ``drivelog train --minutes``, so the learning rate anneals to 0
-   over the budget; an interrupted run resumes from its last checkpoint with ``--run-name``);
-2. evaluates the final checkpoint greedily on held-out urban episodes (default 100), and SUMO's own driver on
-   the same episodes beside it (``drivelog eval --checkpoint`` and ``drivelog eval --driver sumo``: SUMO driving the ego with its default model, Krauss, the expert
-   of every figure in docs/results.md; run as two
-   processes at once);
+1. trains one run (``Trainer`` with the default ``TrainConfig``: 2 envs, 16 episodes per iteration, a decision
+   every 10 ticks, the ``skills`` actions (stop, stop at the line, follow, target speeds), the ``signal``
+   reward (``progress`` with the yellow-light warning), the assist curriculum (0.5 at iteration 0 falling to 0
+   at iteration 10)) until its iterations' wall time reaches the budget (default 90 minutes, ``--minutes``:
+   ``drivelog train --minutes``, so the learning rate anneals to 0 over the budget; an interrupted run
+   resumes from its last checkpoint with ``--run-name``);
+2. evaluates the final checkpoint greedily on ``--eval-episodes`` held-out episodes of ``--scenario`` (default
+   100, urban) of the training's episode length, and SUMO's own driver on the same episodes beside it
+   (``drivelog eval --checkpoint`` and ``drivelog eval --driver sumo``: SUMO driving the ego with its default
+   model, Krauss, the expert of every figure in docs/results.md; run as two processes at once);
 3. prints the learning curve (rollout success, route completion, return against wall time and env ticks),
-   writes it as a PNG (``--png``), and a JSON last line with ``success``, ``success_low`` (Wilson 95%),
-   ``expert_success``, ``wall_s``, ``ticks``.
+   writes it as a PNG (``--png``), and a JSON last line with ``success``, ``success_low``, ``success_high``
+   (Wilson 95%), ``expert_success``, ``expert_success_low``, ``wall_s``, ``ticks``.
 
     python bench/learn.py                      # 90 min of training, 100 held-out episodes (~2 h in all)
     python bench/learn.py --minutes 30 --eval-episodes 50
-    python bench/learn.py --quick              # CI: 1 iteration of 2 short episodes, 2 eval episodes
+    python bench/learn.py --quick              # CI: 1 iteration of 2 episodes x 120 ticks, 2 eval episodes
 """
 
 from __future__ import annotations

@@ -1,18 +1,22 @@
 """Offline: behaviour cloning on SUMO's driver, then PPO from the clone, beside SUMO's driver on the same seeds.
 
-1. records ``--episodes`` urban episodes of SUMO's driver (``sumo``: Krauss, training run seeds) and indexes them;
+1. records ``--episodes`` urban episodes of up to ``--max-steps`` ticks of SUMO's driver (``sumo``: Krauss; run
+   seed 11, not an evaluation seed) and indexes them;
 2. builds the dataset of its **successful** episodes (``drivelog dataset build --where "driver = 'sumo' AND
-   success AND scenario = 'urban'"``; actions inferred by the documented rule);
+   scenario = 'urban' AND success"``; every episode in ``--quick``; actions inferred by the documented rule);
 3. behaviour cloning (``train --algo bc``, ``--bc-epochs``) and a greedy evaluation on ``--eval-episodes``
-   held-out episodes, and SUMO's own driver (``eval --driver sumo``, Krauss) on the same episodes: the issue's check is
-   BC's success within 10 points of SUMO's;
-4. PPO fine-tuning from the BC checkpoint (``train --algo ppo --init``) for ``--iterations``, evaluated on the
-   same seeds: BC+PPO against BC with Wilson intervals;
-5. red-light violations and outcomes per arm (why BC misses, when it does), and a JSON last line.
+   held-out episodes, and SUMO's own driver (``eval --driver sumo``, Krauss) on the same episodes: the issue's
+   check is BC's success within 10 points of SUMO's;
+4. PPO fine-tuning from the BC checkpoint (``train --algo ppo --init``, ``drivelog train``'s defaults: 2 envs,
+   the ``skills`` actions, the ``signal`` reward, the assist curriculum) for ``--iterations`` of
+   ``--episodes-per-iteration`` episodes, evaluated on the same seeds: BC+PPO against BC by Newcombe's 95%
+   interval of the difference and Fisher's exact test;
+5. success (Wilson 95%), red-light violations, collisions and outcomes per arm (why BC misses, when it does),
+   and a JSON last line.
 
     python bench/offline.py                    # 100 sumo episodes, 100 held-out, 20 PPO iterations (hours)
     python bench/offline.py --episodes 40 --eval-episodes 50 --iterations 10
-    python bench/offline.py --quick            # CI: 3 short episodes, 2 held-out, 1 iteration; asserts nothing
+    python bench/offline.py --quick            # CI: 3 x 150 ticks, 2 BC epochs, 2 held-out, 1 iteration of 2
 """
 
 from __future__ import annotations

@@ -2,21 +2,21 @@
 
 (a) bare: load the same episode files (the same SUMO options: the ego driven by SUMO's IDM as in (b), so the
     same simulation vehicle for vehicle, same_vehicle_states), warm up, then per tick the SUMO step and the
-    session's state capture
-    (``SumoSim.capture``: every vehicle's columns, the ego's leader/lights/lane/route values, all light states,
-    collisions, arrivals, teleports — the compiled ``_capture`` when built, as the session runs it), for exactly
-    the ticks the recorder recorded;
+    session's state capture (``SumoSim.capture``: every vehicle's columns, the ego's leader/lights/lane/route
+    values, all light states, collisions, arrivals, teleports — the compiled ``_capture`` when built, as the
+    session runs it), for exactly the ticks the recorder recorded;
 (b) drivelog: Recorder -> MCAP (records, metrics, observation, reward, encode, write), every vehicle captured.
     With the compiled step (ingest/_sumostep.cpp) and two CPUs, the recorder builds, encodes and writes each
     tick on a writer thread while SUMO computes the next one; the JSON says which path ran (writer_thread).
-Rounds alternate a and b. Prints vehicle-states/s of both and overhead_ratio = time(b) / time(a) per
-vehicle-state, the median of the rounds' ratios (each round's pair runs back to back; target <= 1.05). With ``--busy`` every round is also run with one core kept busy by a child
-process (a Python spin loop, like ``yes >/dev/null``) that the bench starts before and stops after those
-measurements: busy_overhead_ratio (target <= 1.3). The last line is JSON.
+Each round runs (b), then (a) over the ticks (b) recorded, back to back. Prints vehicle-states/s of both and
+overhead_ratio = time(b) / time(a) per vehicle-state, the median of the rounds' ratios (target <= 1.05). With
+``--busy`` every round is also run with one core kept busy by a child process (a Python spin loop, like
+``yes >/dev/null``) that the bench starts before and stops after those measurements: busy_overhead_ratio
+(target <= 1.3). The last line is JSON.
 
-    python bench/record_overhead.py                   # 5 rounds x 3 urban episodes (a minute or two)
+    python bench/record_overhead.py                   # 5 rounds x 3 urban episodes x up to 2,000 ticks
     python bench/record_overhead.py --busy            # the same, then each round again beside a busy core
-    python bench/record_overhead.py --quick [--busy]  # CI: 1 round, 1 short episode
+    python bench/record_overhead.py --quick [--busy]  # CI: 1 round, 1 episode of 200 ticks
 """
 
 from __future__ import annotations

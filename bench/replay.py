@@ -13,7 +13,7 @@ The recording is made once and cached under ~/.cache/drivelog/bench-replay. Roun
 drivelog; the best round of each is reported. The last line is JSON.
 
     python bench/replay.py            # 11 urban episodes (~12,000 ticks), 60 s paced each way (~3 minutes)
-    python bench/replay.py --quick    # CI: one short episode, 3 s paced each way (< 60 s)
+    python bench/replay.py --quick    # CI: one episode of up to 300 ticks, 3 s paced each way (< 60 s)
 """
 
 from __future__ import annotations

@@ -1,9 +1,12 @@
 """Reward terms: each term's share of the episode return for a random, SUMO-driven and trained policy.
 
-Drives held-out urban episodes (run seed 1,000,000 + seed base, the evaluation seeds) with each driver through
-the recorder (no file written), sums each term of ``RewardConfig.terms`` over every episode, and prints the
-mean per episode and its share of the summed absolute terms, plus a JSON last line. Drivers: ``random``,
-``idm`` and, with ``--checkpoint`` (default: the bundled ``urban-ppo``, when present), the greedy policy.
+Drives held-out urban episodes of up to 2,000 ticks (run seed 1,000,000 + ``--seed-base``, the evaluation seeds)
+with each driver through the recorder (no file written), under the ``--reward`` preset (default ``signal``,
+``drivelog train``'s) and the session's other defaults (``skills`` actions, a decision every 10 ticks), sums
+each term of ``RewardConfig.terms`` over every episode, and prints the mean per episode and its share of the
+summed absolute terms, plus a JSON last line. Drivers: ``random`` (uniform random actions), ``idm`` (SUMO drives
+the ego with its IDM car-following model) and, when ``--checkpoint`` resolves to a file (default: the bundled
+``urban-ppo``), that policy, greedy.
 
     python bench/reward_terms.py                       # 10 episodes per driver
     python bench/reward_terms.py --episodes 3 --reward legacy

@@ -1,9 +1,11 @@
 """Training throughput: bare env stepping vs ``drivelog train --source sim``, and LFPPO's cost over PPO.
 
-(a) bare: ``DriveEnv`` stepped with uniform random actions (no policy, no recording, no learner), the same
-    scenario, episode length and number of episodes as one training iteration;
-(b) train: ``Trainer`` with ``--source sim`` (policy forward passes, every tick recorded to MCAP, the PPO
-    update, a checkpoint and the train_iterations row per iteration): environment steps / wall time;
+(a) bare: one ``DriveEnv`` in this process with ``drivelog train``'s session (``skills`` actions, ``signal``
+    reward) stepped with uniform random actions (no policy, no recording, no learner), the same scenario,
+    episode length and number of episodes as one training iteration;
+(b) train: ``Trainer`` with ``--source sim`` and ``drivelog train``'s other defaults (2 rollout envs in worker
+    processes, the assist curriculum; policy forward passes, every tick recorded to MCAP, the PPO update, a
+    checkpoint and the train_iterations row per iteration): environment steps / wall time;
     learner_overhead_ratio = time per step of (b) / time per step of (a);
 (c) PPO and LFPPO trained with the same config, one iteration of each in turn: wall time per iteration and
     lfppo_over_ppo_ratio (target <= 1.05; the paper's LFPPO took 4.46x PPO's time), plus the update alone on one
