@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -59,7 +60,7 @@ def test_mean_ci_is_a_seeded_bca_bootstrap_inside_the_values_range() -> None:
     assert 0.0 <= sparse.low <= sparse.value <= sparse.high <= 5.0 and sparse.high > sparse.low
 
 
-def _episode(i: int, steps: float, ttc_s: float, brakes: float) -> dict[str, object]:
+def _episode(i: int, steps: float, ttc_s: float, brakes: float) -> dict[str, Any]:
     collided = ttc_s == 0.0
     return {"success": not collided and i % 3 == 0, "collisions": int(collided),
             "outcome": "collision" if collided else "timeout", "ttc_class": ttc_class(ttc_s, collided),
