@@ -43,7 +43,8 @@ def test_docstring_names_the_default_envs(name: str) -> None:
 def test_learn_docstring_states_the_curriculum_and_decision_period() -> None:
     doc, config = _doc("learn.py"), TrainConfig()
     assert f"a decision every {config.session.decision_ticks} ticks" in doc
-    assert f"{config.assist} at iteration 0 falling to 0 at iteration {config.assist_iterations}" in doc
+    assert f"{config.assist} at the start falling to 0 at {config.assist_until:.0%} of the budget" in doc
+    assert f"default {config.budget.ticks:,}" in doc
     assert f"{config.episodes_per_iteration} episodes per iteration" in doc
 
 
