@@ -79,6 +79,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name in COMMAND_MODULES:  # a missing or misspelt module fails here, at start-up, not as a lost verb
         importlib.import_module(f"drivelog.commands.{name}").register(sub)
+    from drivelog.commands._ranges import show_ranges
+
+    show_ranges(parser)
     return parser
 
 

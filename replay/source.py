@@ -105,17 +105,25 @@ def parse_channels(text: str | None) -> tuple[Channel, ...]:
         raise UsageError(str(exc), flag="--channels") from None
 
 
+MAX_EPISODE = 998
+"""Highest episode index of a run (a run has at most 999 episodes)."""
+
+
 def parse_episodes(text: str | None) -> tuple[int, ...] | None:
-    """``"0,3"`` or ``"0-2,5"`` → episode indices; None → all."""
+    """``"0,3"`` or ``"0-2,5"`` → episode indices (each in [0, MAX_EPISODE]); None → all."""
     if text is None:
         return None
     found: list[int] = []
     try:
         for part in (p.strip() for p in text.split(",") if p.strip()):
             lo, _, hi = part.partition("-")
-            found += range(int(lo), int(hi or lo) + 1)
+            first, last = int(lo), int(hi or lo)
+            if not (0 <= first <= MAX_EPISODE and 0 <= last <= MAX_EPISODE):
+                raise ValueError(part)
+            found += range(first, last + 1)
     except ValueError:
-        raise UsageError(f"episodes must look like 0,3 or 0-2, got {text!r}", flag="--episodes") from None
+        raise UsageError(f"episodes must look like 0,3 or 0-2 (each in [0, {MAX_EPISODE}]), got {text!r}",
+                         flag="--episodes") from None
     if not found:
         raise UsageError(f"no episodes in {text!r}", flag="--episodes")
     return tuple(sorted(set(found)))

@@ -1,5 +1,7 @@
 """The bad-input sweep (issue 12): every verb that reads a file, given each kind of bad file, and every verb on a
-read-only home: exit 1 or 2, one line on stderr, no traceback, and the data home left exactly as it was.
+read-only home: exit 1 or 2, one line on stderr, no traceback, and the data home left exactly as it was. Issue 33:
+every numeric flag out of its range, and Kafka client settings librdkafka refuses: exit 2, one line naming the
+flag, nothing written.
 
 Verbs run in this process (``drivelog.cli.main``), so an escaping exception fails the test with its traceback.
 Root reads and writes through file modes, so the unreadable-file and read-only-home cases run the CLI as the
@@ -8,6 +10,7 @@ Root reads and writes through file modes, so the unreadable-file and read-only-h
 
 from __future__ import annotations
 
+import argparse
 import os
 import shutil
 import subprocess
@@ -18,7 +21,8 @@ from pathlib import Path
 
 import pytest
 
-from drivelog.cli import main
+from drivelog.cli import build_parser, main
+from drivelog.commands._ranges import range_of
 
 from .test_hardening import synthetic_run
 
@@ -182,3 +186,88 @@ def test_a_read_only_home_refuses_writes_and_answers_reads(args: list[str], allo
     done = _as_nobody([*args, "--home", str(home)])
     _check(done.returncode, done.stderr, allowed=allowed)
     assert snapshot(home) == before
+
+
+BIG = "99999999999999999999"
+KAFKA_AT = ["--kafka", "127.0.0.1:9"]
+"""An address nothing listens on: bad client settings must be refused before any connection is tried."""
+
+RANGE_CASES: dict[str, tuple[list[str], str]] = {
+    "record-max-steps": (["record", "--max-steps", BIG], "--max-steps"),
+    "train-max-steps": (["train", "--max-steps", BIG], "--max-steps"),
+    "eval-max-steps": (["eval", "--driver", "idm", "--max-steps", BIG], "--max-steps"),
+    "compare-max-steps": (["compare", "--max-steps", BIG], "--max-steps"),
+    "train-seed-float": (["train", "--seed", "1e20"], "--seed"),
+    "train-seed-big": (["train", "--seed", BIG, "--iterations", "1"], "--seed"),
+    "train-lr": (["train", "--lr", "1e308"], "--lr"),
+    "train-hidden-huge": (["train", "--hidden", "99999999"], "--hidden"),
+    "train-hidden-20000": (["train", "--hidden", "20000"], "--hidden"),
+    "train-threads": (["train", "--threads", "1024"], "--threads"),
+    "replay-rate": (["replay", "syn", "--to", "null", "--rate", "1e-300"], "--rate"),
+    "replay-start": (["replay", "syn", "--to", "null", "--start", "1e308"], "--start"),
+    "replay-episodes": (["replay", "syn", "--to", "null", "--episodes", f"0-{BIG}"], "--episodes"),
+    "view-episodes": (["view", "syn", "--episodes", f"0-{BIG}"], "--episodes"),
+    "compare-seeds": (["compare", "--seeds", "1e20"], "--seeds"),
+    "compare-seeds-big": (["compare", "--seeds", BIG], "--seeds"),
+    "compare-runs": (["compare", "--protocol", "paper", "--runs", BIG], "--runs"),
+    "compare-bc-epochs": (["compare", "--bc-epochs", "-1"], "--bc-epochs"),
+    "sql-max-rows": (["sql", "--max-rows", BIG, "SELECT 1"], "--max-rows"),
+    "record-actor-radius-nan": (["record", "--actor-radius", "nan"], "--actor-radius"),
+    "archive-until-idle-nan": (["archive", *KAFKA_AT, "--until-idle", "nan"], "--until-idle"),
+    # SUMO takes seeds < 2**31; run seed r plays episode seeds r * 1000 + k
+    "record-seed-sumo": (["record", "--seed", "2147483648"], "--seed"),
+    "record-seed-episodes": (["record", "--seed", "2147484"], "--seed"),
+    "record-kafka-X": (["record", *KAFKA_AT, "-X", "unknown.prop=1"], "-X"),
+    "replay-kafka-X": (["replay", "syn", "--to", "kafka", *KAFKA_AT, "-X", "unknown.prop=1"], "-X"),
+    "archive-kafka-X": (["archive", *KAFKA_AT, "-X", "unknown.prop=1", "--until-idle", "1"], "-X"),
+    "actor-kafka-X": (["actor", *KAFKA_AT, "-X", "linger.ms=abc", "--episodes", "1"], "-X"),
+    "record-kafka-config": (["record", *KAFKA_AT, "--kafka-config", "{props}"], "--kafka-config"),
+    "archive-kafka-config": (["archive", *KAFKA_AT, "--kafka-config", "{props}", "--until-idle", "1"],
+                             "--kafka-config"),
+}
+"""The hostile sweep's numeric and Kafka-setting cases (issue 33): argv, and the flag the one line must name."""
+
+
+def _main_exit(argv: list[str]) -> int:
+    """``main``'s exit code, also when argparse refuses the command line (SystemExit)."""
+    try:
+        return main(argv)
+    except SystemExit as exc:
+        return int(exc.code or 0)
+
+
+@pytest.mark.parametrize("case", list(RANGE_CASES))
+def test_a_value_out_of_range_gives_one_line_naming_its_flag(case: str, store_home: Path, tmp_path: Path,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
+    home = _fresh_home(store_home, tmp_path)
+    before = snapshot(home)
+    props = tmp_path / "client.properties"
+    props.write_text("security.protocol=bogus\n")
+    args, flag = RANGE_CASES[case]
+    capsys.readouterr()
+    code = _main_exit([a.replace("{props}", str(props)) for a in args] + ["--home", str(home)])
+    err = capsys.readouterr().err.strip()
+    assert code == 2, err
+    assert "Traceback" not in err and len(err.splitlines()) == 1, err
+    assert flag in err, err
+    assert snapshot(home) == before
+
+
+def _actions(parser: argparse.ArgumentParser, path: str = "drivelog") -> Iterator[tuple[str, argparse.Action]]:
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield from _actions(sub, f"{path} {name}")
+        elif action.option_strings:
+            yield path, action
+
+
+def test_every_numeric_flag_has_a_range_shown_in_its_help() -> None:
+    ranged = 0
+    for verb, action in _actions(build_parser()):
+        assert action.type not in (int, float), f"{verb} {action.option_strings[0]} is a number without a range"
+        found = range_of(action.type)
+        if found is not None:
+            ranged += 1
+            assert str(found) in (action.help or ""), f"{verb} {action.option_strings[0]}: no range in --help"
+    assert ranged > 80  # every verb's counts, steps, seeds, rates and learner settings

@@ -20,7 +20,7 @@ def _assert_one_line_error(result, needle: str) -> None:
     (["record", "--scenario", "moon"], "unknown scenario 'moon'"),
     (["record", "--driver", "teleport"], "unknown driver 'teleport'"),
     (["record", "--episodes", "0"], "--episodes"),
-    (["record", "--episodes", "two"], "invalid int value"),
+    (["record", "--episodes", "two"], "--episodes: 'two' is not an integer in [1, 999]"),
 ])
 def test_record_bad_input(tmp_path: Path, args: list[str], needle: str) -> None:
     _assert_one_line_error(run_cli(*args, "--home", str(tmp_path)), needle)

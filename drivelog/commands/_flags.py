@@ -1,8 +1,9 @@
 """Command-line flags generated from config dataclasses: one flag per field, its docstring as ``--help``.
 
 CleanRL-style: the dataclass is the single place a hyper-parameter, its default and its meaning are written.
-A field ``foo_bar`` becomes ``--foo-bar`` (or what ``flag_of`` says), typed from its annotation; defaults
-show in ``--help``; :func:`build` reads the parsed values back into the dataclass, whose validation names the
+A field ``foo_bar`` becomes ``--foo-bar`` (or what ``flag_of`` says), typed from its annotation; a numeric
+field is checked against its range (``_ranges.FIELD_RANGES``) as the command line is parsed; defaults and
+ranges show in ``--help``; :func:`build` reads the parsed values back into the dataclass, whose validation names the
 flag to change.
 """
 
@@ -11,6 +12,7 @@ from __future__ import annotations
 import argparse
 import ast
 import dataclasses
+import functools
 import inspect
 import itertools
 import math
@@ -19,6 +21,8 @@ import types
 import typing
 from collections.abc import Callable, Collection, Mapping
 from typing import Any, TypeVar
+
+from drivelog.commands._ranges import Range, field_range
 
 T = TypeVar("T")
 FlagOf = Callable[[str], str]
@@ -41,27 +45,20 @@ def field_docs(cls: type) -> dict[str, str]:
     return docs
 
 
-def _parse_float(text: str) -> float:
-    try:
-        return float(text)  # accepts inf, nan (rejected by the config's own validation)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-
-
-def _argument(hint: Any, default: Any) -> dict[str, Any]:
-    """argparse keyword arguments for a field of type ``hint``."""
+def _argument(hint: Any, default: Any, numbers: Callable[[], Range]) -> dict[str, Any]:
+    """argparse keyword arguments for a field of type ``hint``; ``numbers()`` is a numeric field's range."""
     args = typing.get_args(hint)
     if typing.get_origin(hint) in (typing.Union, types.UnionType) and type(None) in args:
         inner = next(a for a in args if a is not type(None))
-        return {**_argument(inner, default), "default": default}
+        return {**_argument(inner, default, numbers), "default": default}
     if typing.get_origin(hint) is typing.Literal:
         return {"choices": list(args), "default": default}
     if hint is bool:
         return {"action": argparse.BooleanOptionalAction, "default": default}
     if hint is float:
-        return {"type": _parse_float, "default": default, "metavar": "X"}
+        return {"type": numbers(), "default": default, "metavar": "X"}
     if hint is int:
-        return {"type": int, "default": default, "metavar": "N"}
+        return {"type": numbers(), "default": default, "metavar": "N"}
     return {"type": str, "default": default, "metavar": "TEXT"}
 
 
@@ -80,7 +77,7 @@ def add_fields(group: argparse._ActionsContainer, cls: type, *, prefix: str = ""
         if f.name in skip:
             continue
         default = f.default if f.default is not dataclasses.MISSING else None
-        kwargs = _argument(hints[f.name], default)
+        kwargs = _argument(hints[f.name], default, functools.partial(field_range, cls, f.name))
         kwargs.update((overrides or {}).get(f.name, {}))
         if "choices" in kwargs:
             kwargs.pop("metavar", None)

@@ -54,7 +54,7 @@ def _read_properties(path: Path) -> dict[str, str]:
 def kafka_config(args: argparse.Namespace, *, use_env: bool) -> KafkaConfig | None:
     """The ``KafkaConfig`` the flags describe; None when no bootstrap is given (nor, with ``use_env``, set
     in ``$DRIVELOG_KAFKA``)."""
-    from drivelog.ingest.kafka.client import KafkaConfig
+    from drivelog.ingest.kafka.client import KafkaConfig, check_options
 
     bootstrap = args.kafka or (os.environ.get(KAFKA_ENV) if use_env else None)
     if not bootstrap:
@@ -65,4 +65,8 @@ def kafka_config(args: argparse.Namespace, *, use_env: bool) -> KafkaConfig | No
         if not sep or not key:
             raise ConfigError(f"{item!r} is not KEY=VALUE", flag="-X")
         options[key] = value
-    return KafkaConfig(bootstrap=bootstrap, options=options, topic_prefix=args.topic_prefix)
+    config = KafkaConfig(bootstrap=bootstrap, options=options, topic_prefix=args.topic_prefix)
+    # librdkafka's refusal names the property; the flag says where the settings came from
+    flags = [f for f, used in (("--kafka-config", args.kafka_config is not None), ("-X", args.kafka_options)) if used]
+    check_options(config.options, flag=" or ".join(flags) or "-X")
+    return config

@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING, Any
 
 from drivelog.cli import add_home, resolve_home
 from drivelog.commands._kafka_args import KAFKA_ENV, add_kafka_args, kafka_config
+from drivelog.commands._ranges import SECONDS, Range
 
 if TYPE_CHECKING:
     from drivelog.ingest.kafka.archiver import ArchivedRun, ArchiverConfig, ArchiveStats
@@ -25,7 +26,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         description=inspect.cleandoc(run.__doc__ or ""), formatter_class=argparse.RawDescriptionHelpFormatter)
     add_kafka_args(p, bootstrap_help=f"bootstrap servers (default ${KAFKA_ENV})")
     p.add_argument("--group", default=None, help="consumer group (default drivelog-archiver)")
-    p.add_argument("--until-idle", type=float, default=None, metavar="SECONDS",
+    p.add_argument("--until-idle", type=SECONDS, default=None, metavar="SECONDS",
                    help="exit after this many seconds without a new message (default: run until Ctrl-C)")
     p.add_argument("--expire-incomplete", metavar="AGE", type=_age, default=None,
                    help="take incomplete runs nothing arrived for in AGE (90s, 10m, 2h, 1d) out of the spool: "
@@ -121,20 +122,36 @@ _UNITS_B = {"": 1, "b": 1, "k": 1 << 10, "kib": 1 << 10, "m": 1 << 20, "mib": 1 
 _QUANTITY = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*([a-zA-Z]*)\s*$")
 
 
+_AGES = Range(0, 10**9)
+"""``--expire-incomplete`` in seconds (up to ~31 years)."""
+_SIZES = Range(1, 1 << 50)
+"""``--spool-max`` in bytes (up to 1 PiB)."""
+
+
 def _age(text: str) -> float:
-    """``--expire-incomplete``: ``90s``, ``10m``, ``2h``, ``1d`` or plain seconds."""
+    """``--expire-incomplete``: ``90s``, ``10m``, ``2h``, ``1d`` or plain seconds, in :data:`_AGES`."""
     match = _QUANTITY.match(text)
     if not match or match.group(2).lower() not in _UNITS_S:
         raise argparse.ArgumentTypeError(f"{text!r} is not an age such as 90s, 10m, 2h or 1d")
-    return float(match.group(1)) * _UNITS_S[match.group(2).lower()]
+    age = float(match.group(1)) * _UNITS_S[match.group(2).lower()]
+    if not _AGES.contains(age):
+        raise argparse.ArgumentTypeError(f"{text!r} is not an age in {_AGES} seconds")
+    return age
 
 
 def _size(text: str) -> int:
-    """``--spool-max``: ``500M``, ``4G``, ``1.5GiB`` (binary units) or plain bytes; positive."""
+    """``--spool-max``: ``500M``, ``4G``, ``1.5GiB`` (binary units) or plain bytes, in :data:`_SIZES`."""
     match = _QUANTITY.match(text)
-    if not match or match.group(2).lower() not in _UNITS_B or float(match.group(1)) <= 0:
+    if not match or match.group(2).lower() not in _UNITS_B:
         raise argparse.ArgumentTypeError(f"{text!r} is not a positive size such as 500M or 4G")
-    return int(float(match.group(1)) * _UNITS_B[match.group(2).lower()])
+    size = float(match.group(1)) * _UNITS_B[match.group(2).lower()]
+    if not (_SIZES.contains(size) and size >= 1):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a size in {_SIZES} bytes")
+    return int(size)
+
+
+_age.range = _AGES  # type: ignore[attr-defined]  # shown in --help by _ranges.show_ranges
+_size.range = _SIZES  # type: ignore[attr-defined]
 
 
 def _list_incomplete(home: Any, expire_s: float | None) -> int:

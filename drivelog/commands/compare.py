@@ -32,7 +32,7 @@ _OVERRIDES: dict[str, dict[str, Any]] = {
     "algos": {"type": str, "default": "ppo,lfppo,ppo_gauss", "metavar": "A,B,..."},
     "sweep_lr": {"type": str, "default": "", "metavar": "LR,LR,..."},
     "scenario": {"metavar": "NAME", "default": None},
-    "eval_max_steps": {"type": int, "default": None, "metavar": "N"},
+    "eval_max_steps": {"default": None},
     "name": {"metavar": "NAME"},
     "dataset": {"metavar": "NAME"},
     "sample": {"action": "store_true"},

@@ -8,6 +8,7 @@ import json
 from pathlib import Path
 
 from drivelog.cli import add_home, resolve_home
+from drivelog.commands._ranges import FIELD_RANGES
 
 _ACTIONS = ("build", "export", "show")
 
@@ -21,7 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     build.add_argument("name", metavar="NAME", help="dataset name (letters, digits, '.', '_', '-')")
     build.add_argument("--where", required=True, metavar="SQL",
                        help="condition over the episodes view, e.g. \"driver = 'idm' AND success\"")
-    build.add_argument("--decision-ticks", type=int, default=10, metavar="N",
+    build.add_argument("--decision-ticks", type=FIELD_RANGES["SessionConfig"]["decision_ticks"], default=10, metavar="N",
                        help="ticks per decision (default 10, the policy's 0.5 s)")
     build.add_argument("--action-set", default="skills", choices=["skills", "speed", "accel"],
                        help="the dataset's actions; inferred in this set for drivers that chose none "

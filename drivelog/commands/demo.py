@@ -7,6 +7,7 @@ import time
 from pathlib import Path
 
 from drivelog.cli import add_home, resolve_home
+from drivelog.commands._ranges import EPISODES_PER_RUN, RUN_SEEDS
 
 FINAL_QUERY = ("SELECT iteration, round(return_mean, 2) AS return_mean, round(success_rate, 2) AS success, "
                "round(entropy, 3) AS entropy, round(steps_per_s) AS steps_per_s FROM train_iterations "
@@ -18,8 +19,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("demo", help="record -> index -> train -> eval -> view -> sql on embedded defaults",
                        description=run.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scenario", default="urban", help="scenario (default urban)")
-    p.add_argument("--episodes", type=int, default=2, help="episodes to record (default 2)")
-    p.add_argument("--seed", type=int, default=7, help="seed (default 7)")
+    p.add_argument("--episodes", type=EPISODES_PER_RUN, default=2, help="episodes to record (default 2)")
+    p.add_argument("--seed", type=RUN_SEEDS, default=7, help="seed (default 7)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     add_home(p)
     p.set_defaults(func=run)

@@ -9,6 +9,7 @@ from typing import Any
 
 from drivelog.cli import add_home, resolve_home
 from drivelog.commands._flags import add_fields, add_session_fields, build, build_session
+from drivelog.commands._ranges import episode_list
 from drivelog.errors import UsageError
 from drivelog.train.evaluation.evaluate import BUILTIN_DRIVERS, EvalConfig
 
@@ -36,6 +37,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     replay.add_argument("--replay", metavar="RUN", default=None,
                         help="re-simulate this run's episodes (run id or .mcap) with the checkpoint, side by side")
     replay.add_argument("--episodes-of-run", dest="replay_episodes", default=None, metavar="K,K|A-B",
+                        type=episode_list,
                         help="with --replay: which recorded episodes (default the first)")
     replay.add_argument("--out", type=Path, default=None, metavar="FILE.rrd",
                         help="with --replay: the side-by-side rerun view (default <home>/rerun/<run>+<resim>.rrd)")

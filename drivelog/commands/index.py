@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any, Self
 
 from drivelog.cli import add_home, resolve_home
+from drivelog.commands._ranges import Range
 
 DEMO_QUERY = ("SELECT episode, outcome, steps, min_ttc_s, ttc_class, emergency_brakes, "
               "round(mean_abs_jerk_mps3, 2) AS mean_abs_jerk, round(reward_sum, 1) AS reward "
@@ -22,7 +23,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("paths", nargs="*", type=Path,
                    help="run files or folders of them (default: every recording in the data home's runs/)")
     p.add_argument("--force", action="store_true", help="re-read every file, even unchanged ones")
-    p.add_argument("--jobs", type=int, default=1,
+    p.add_argument("--jobs", type=Range(1, 64), default=1,
                    help="worker processes reading files in parallel (default 1)")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no per-file lines")
     add_home(p)

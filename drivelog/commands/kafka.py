@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from drivelog.cli import add_home, resolve_home
+from drivelog.commands._ranges import PORTS, real
 
 DEFAULT_PORT = 19092
 
@@ -21,13 +22,13 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     )
     actions = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
     up = actions.add_parser("up", help="start the broker (idempotent) and wait until it answers")
-    up.add_argument("--port", type=int, default=DEFAULT_PORT,
+    up.add_argument("--port", type=PORTS, default=DEFAULT_PORT,
                     help=f"client port on 127.0.0.1 (default {DEFAULT_PORT})")
-    up.add_argument("--controller-port", type=int, default=None,
+    up.add_argument("--controller-port", type=PORTS, default=None,
                     help="KRaft controller port on 127.0.0.1 (default: --port + 1; fixed once formatted)")
     up.add_argument("--cache-dir", type=Path, default=None,
                     help="jar cache root (default ~/.cache/drivelog/kafka)")
-    up.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for readiness (default 60)")
+    up.add_argument("--timeout", type=real(0, 3600, lo_open=True), default=60.0, help="seconds to wait for readiness (default 60)")
     down = actions.add_parser("down", help="stop the broker (SIGTERM, then SIGKILL); idempotent")
     state = actions.add_parser("status", help="say whether the broker runs; exit 1 when it does not")
     for action in (up, down, state):

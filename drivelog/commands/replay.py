@@ -7,6 +7,7 @@ import sys
 from typing import Any
 
 from drivelog.cli import add_home, resolve_home
+from drivelog.commands._ranges import REPLAY_RATES, SIM_SECONDS, Range, episode_list, or_word
 
 SINKS = ("stdout", "null", "kafka")
 KAFKA_ENV = "DRIVELOG_KAFKA"
@@ -17,15 +18,15 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                        description=run.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("run", metavar="RUN|FILE", help="run id (see drivelog runs) or path of an .mcap file")
     p.add_argument("--to", required=True, choices=SINKS, help="where the records go")
-    p.add_argument("--rate", default="1.0",
+    p.add_argument("--rate", default="1.0", type=or_word("max", REPLAY_RATES, "max"),
                    help="speed over real time: 1.0 = 20 Hz ticks, 2 = twice as fast, max = unpaced (default 1.0)")
-    p.add_argument("--start", type=float, default=None, metavar="S",
+    p.add_argument("--start", type=SIM_SECONDS, default=None, metavar="S",
                    help="start at S seconds of sim time after the run start (default: the start)")
-    p.add_argument("--end", type=float, default=None, metavar="S",
+    p.add_argument("--end", type=SIM_SECONDS, default=None, metavar="S",
                    help="stop before S seconds of sim time after the run start (default: the end)")
     p.add_argument("--channels", default=None, help="comma list of ego,actors,tls,events (default all)")
-    p.add_argument("--episodes", default=None, help="episodes, e.g. 0,3 or 0-2 (default all)")
-    p.add_argument("--loop", type=int, default=1, metavar="N",
+    p.add_argument("--episodes", default=None, type=episode_list, help="episodes, e.g. 0,3 or 0-2 (default all)")
+    p.add_argument("--loop", type=Range(1, 10_000), default=1, metavar="N",
                    help="replay the selection N times; replayed time keeps moving forward (default 1)")
     _add_kafka_args(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -60,8 +61,9 @@ def run(args: argparse.Namespace) -> int:
     selection = Selection(channels=parse_channels(args.channels), episodes=parse_episodes(args.episodes),
                           start_s=args.start, end_s=args.end, loop=args.loop)
     pacer = Pacer(PacerConfig(rate=rate))
+    kafka = _kafka_config(args) if args.to == "kafka" else None  # its settings checked before any work
     with RunSource(resolve_run(args.run, Home(resolve_home(args.home))), selection) as source:
-        sink = _make_sink(args, source)
+        sink = _make_sink(args, source, kafka)
         try:
             sent = _pump(source, pacer, sink, args.quiet)
         finally:
@@ -83,7 +85,7 @@ def _kafka_config(args: argparse.Namespace) -> Any:
     return kafka_config(args, use_env=True)
 
 
-def _make_sink(args: argparse.Namespace, source: Any) -> Any:
+def _make_sink(args: argparse.Namespace, source: Any, config: Any) -> Any:
     from drivelog.errors import UsageError
     from drivelog.replay import KafkaReplaySink, NullSink, StdoutSink
 
@@ -91,7 +93,6 @@ def _make_sink(args: argparse.Namespace, source: Any) -> Any:
         return StdoutSink(sys.stdout)
     if args.to == "null":
         return NullSink()
-    config = _kafka_config(args)
     if config is None:
         raise UsageError(f"--to kafka needs --kafka HOST:PORT (or ${KAFKA_ENV})", flag="--kafka")
     from drivelog.ingest.kafka.sink import KafkaPublisher

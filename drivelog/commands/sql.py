@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from drivelog.cli import add_home, resolve_home
+from drivelog.commands._ranges import MAX_ROWS
 from drivelog.commands._values import cell, json_line, text
 from drivelog.commands._values import rows as values_of
 from drivelog.errors import UsageError
@@ -39,7 +40,7 @@ def add_output(p: argparse.ArgumentParser) -> None:
                    help="table (default), csv, json (one object per line) or parquet (needs --out); "
                         "default from the --out suffix")
     p.add_argument("--out", type=Path, default=None, help="write the result to this file instead of stdout")
-    p.add_argument("--max-rows", type=int, default=100, help="rows a table shows (default 100; 0: all)")
+    p.add_argument("--max-rows", type=MAX_ROWS, default=100, help="rows a table shows (default 100; 0: all)")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING, Any
 from drivelog.cli import add_home, resolve_home
 from drivelog.commands._flags import add_fields, add_session_fields, build, build_session
 from drivelog.commands._kafka_args import add_kafka_args, kafka_config
+from drivelog.commands._ranges import FIELD_RANGES, or_word
 from drivelog.train.core.config import ALGOS, PPO_PRESETS, LevyConfig, PPOConfig, levy_flag, ppo_flag
 from drivelog.train.offline.config import BCConfig
 from drivelog.train.run_config import TRAIN_SESSION, TRAIN_SESSION_FIELDS, TrainConfig, check_source_spec
@@ -21,22 +22,12 @@ if TYPE_CHECKING:
     from drivelog.train.trainer import Trainer, TrainResult  # torch: imported in run, after the flags
 
 
-def _rate(text: str) -> float | None:
-    """``--replay-rate``: a number > 0, or ``max`` (None)."""
-    if text.strip().lower() == "max":
-        return None
-    try:
-        return float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number or 'max': {text!r}") from None
-
-
 _TRAIN_OVERRIDES: dict[str, dict[str, Any]] = {
     "algo": {"choices": [*ALGOS, "bc"]},
     "source": {"metavar": "sim|kafka|replay:RUN"},
     "scenario": {"metavar": "NAME"},
     "run_name": {"metavar": "NAME"},
-    "replay_rate": {"type": _rate, "metavar": "RATE|max"},
+    "replay_rate": {"type": or_word("max", FIELD_RANGES["TrainConfig"]["replay_rate"]), "metavar": "RATE|max"},
     "idle_timeout_s": {"flags": ("--idle-timeout",), "metavar": "S"},
 }
 

@@ -7,6 +7,7 @@ import argparse
 from pathlib import Path
 
 from drivelog.cli import add_home, resolve_home
+from drivelog.commands._ranges import episode_list
 from drivelog.store.home import Home
 
 
@@ -14,7 +15,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("view", help="write a rerun .rrd of runs (or open the viewer)",
                        description=run.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("runs", nargs="+", metavar="RUN", help="run ids (see drivelog runs) or .mcap paths")
-    p.add_argument("--episodes", default=None, help="episodes to show, e.g. 0,3 or 0-2 (default all)")
+    p.add_argument("--episodes", default=None, type=episode_list, help="episodes to show, e.g. 0,3 or 0-2 (default all)")
     where = p.add_mutually_exclusive_group()
     where.add_argument("--out", type=Path, default=None, metavar="FILE.rrd",
                        help="where to write the recording (default <home>/rerun/<run>[+<run2>...].rrd)")

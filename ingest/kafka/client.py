@@ -142,6 +142,18 @@ def translate_error(exc: KafkaException, what: str) -> KafkaError:
     return KafkaError(f"{what}: {detail}")
 
 
+def check_options(options: Mapping[str, str], *, flag: str) -> None:
+    """Refuse pass-through options librdkafka refuses (an unknown property, a bad value, an incomplete SASL
+    setup) with a ``ConfigError`` naming ``flag``, before any work. A client is built from ``options`` alone:
+    without bootstrap servers it connects to nothing."""
+    try:
+        AdminClient({**options, "logger": _CLIENT_LOG})
+    except KafkaException as exc:
+        err = exc.args[0] if exc.args else None
+        detail = err.str() if isinstance(err, _RdKafkaError) else str(exc)
+        raise ConfigError(f"Kafka client setting refused: {detail}", flag=flag) from exc
+
+
 def check_reachable(config: KafkaConfig) -> int:
     """Ask the cluster for metadata within ``connect_timeout_s``; return its broker count.
 
