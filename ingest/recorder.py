@@ -20,7 +20,7 @@ from typing import Any, Protocol
 
 from drivelog.errors import ConfigError, KafkaError
 from drivelog.ingest.sim.drivers import Driver, car_follow_model
-from drivelog.ingest.sim.scenarios import episode_seed, get_scenario
+from drivelog.ingest.sim.scenarios import MAX_RUN_SEED, episode_seed, get_scenario
 from drivelog.ingest.sim.session import RawTick, Session, SessionConfig, Tick
 from drivelog.ingest.sim.sumo import sumo_version
 from drivelog.ingest.writer_thread import WriterThread, uses_writer_thread, writer_thread_off
@@ -86,8 +86,9 @@ class RunConfig:
                                    or not all(0 <= k <= 998 for k in self.only_episodes)):
             raise ConfigError(f"episode numbers {list(self.only_episodes)} must be {self.episodes} numbers in "
                               "0-998", flag="--episodes")
-        if self.seed < 0:
-            raise ConfigError("seed must be non-negative", flag="--seed")
+        if not 0 <= self.seed <= MAX_RUN_SEED:  # before SUMO, whose own refusal takes three lines
+            raise ConfigError(f"seed must be in [0, {MAX_RUN_SEED}] (episode seeds seed × 1000 + k must fit "
+                              f"SUMO's), got {self.seed}", flag="--seed")
 
     def episode_numbers(self) -> list[int]:
         """The episode numbers this run plays, in order."""
@@ -171,12 +172,23 @@ class Recorder:
                 self._emit(codec.Event(numbers[-1], 0, session.sim_time_ns, "run_end", detail_json=json.dumps(
                     {"episodes": len(episodes), "outcomes": dict(sorted(outcomes.items()))}, sort_keys=True)))
                 self._end_sinks(run_id)
-            finally:
-                if self._writer:
-                    self._writer.close()
+            except BaseException:
+                self._close_writer(discard=not self._counts["ticks"])
+                raise
+            self._close_writer()
         return RunSummary(run_id, path, episodes, self._counts["ticks"], self._counts["messages"],
                           self._counts["actor_states"], time.perf_counter() - started,
                           writer_thread_off(session.releases_gil))
+
+    def _close_writer(self, *, discard: bool = False) -> None:
+        """Finish the run file; ``discard``: a run that failed before its first tick (SUMO would not start)
+        leaves no file behind, as if it had never begun (a 0-tick file without an end record would make every
+        later ``drivelog index`` fail)."""
+        if self._writer is None:
+            return
+        self._writer.close()
+        if discard:
+            self._writer.path.unlink(missing_ok=True)
 
     def _end_sinks(self, run_id: str) -> None:
         """End the run on every sink; a Kafka failure is noted in the file (which is complete), then raised."""

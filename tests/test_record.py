@@ -269,3 +269,29 @@ def test_a_session_handed_over_is_closed_when_the_run_refuses_it(tmp_path: Path)
         Recorder(home, config, make_driver("idm"), session=given).record()
     summary = Recorder(home, config, make_driver("idm")).record()  # the slot is free again: a session opens
     assert summary.episodes and summary.ticks > 0
+
+
+def test_a_run_sumo_refuses_leaves_no_file_and_index_still_works(tmp_path: Path) -> None:
+    """Issue 33: a recorder that fails at SUMO start (an episode seed past 2**31) removed nothing, leaving a 0-tick
+    file without an end record that made every later ``drivelog index`` exit 1. Now it leaves no file; and the
+    config refuses such a seed up front, naming --seed and its range."""
+    import pytest
+
+    from drivelog.cli import main
+    from drivelog.errors import ConfigError, SimulationError
+    from drivelog.ingest.recorder import Recorder, RunConfig
+    from drivelog.ingest.sim.drivers import make_driver
+    from drivelog.ingest.sim.scenarios import MAX_RUN_SEED
+    from drivelog.ingest.sim.session import SessionConfig
+    from drivelog.store.home import Home
+    from drivelog.train.seeds import MAX_RUN_SEED as TRAIN_MAX_RUN_SEED
+
+    assert MAX_RUN_SEED == TRAIN_MAX_RUN_SEED
+    with pytest.raises(ConfigError, match=r"\[0, 2147482\].*check --seed"):
+        RunConfig(scenario="urban", driver="idm", seed=MAX_RUN_SEED + 1)
+    config = RunConfig(scenario="urban", driver="idm", seed=1, run_id="refused", session=SessionConfig(max_steps=20))
+    object.__setattr__(config, "seed", MAX_RUN_SEED + 2)  # past the check: SUMO itself refuses the episode seed
+    with pytest.raises(SimulationError):
+        Recorder(Home(tmp_path), config, make_driver("idm")).record()
+    assert not (tmp_path / "runs" / "refused.mcap").exists()
+    assert main(["index", "--home", str(tmp_path), "--quiet"]) == 0

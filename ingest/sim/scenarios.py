@@ -73,6 +73,10 @@ def get_scenario(name: str) -> Scenario:
                             flag="--scenario") from None
 
 
+MAX_RUN_SEED = (2**31 - 1 - 999) // 1000
+"""Largest run seed whose 1,000 episode seeds all fit SUMO's 32-bit ``--seed`` (2,147,482)."""
+
+
 def episode_seed(run_seed: int, episode: int) -> int:
     """The seed of one episode: distinct for every (run seed, episode < 1000)."""
     return run_seed * 1000 + episode
