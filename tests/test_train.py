@@ -311,3 +311,24 @@ def test_a_rollout_prepared_during_the_update_gives_the_same_batches_and_files(t
             assert torch.equal(getattr(a.batch, name), getattr(f.batch, name)), name
             assert torch.equal(getattr(y.batch, name), getattr(f.batch, name)), name
         assert _messages(a.run_paths[0]) == _messages(f.run_paths[0]) == _messages(y.run_paths[0])
+
+
+def test_init_refuses_a_checkpoint_of_another_action_set(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Issue 33: an ``accel`` checkpoint loaded into a ``skills`` run silently (both have 8 outputs, meaning other
+    actions). Now one line naming --init, exit 2, nothing trained; the same set is taken."""
+    from drivelog.cli import main
+    from drivelog.ingest.sim.shaping import N_ACTIONS
+    from drivelog.train.core.policy import save_checkpoint
+    from drivelog.train.offline.lineage import load_init
+
+    ckpt = tmp_path / "accel.pt"
+    save_checkpoint(ckpt, ActorCritic(OBS_DIM, N_ACTIONS, 16, seed=1),
+                    {"algo": "ppo", "decision_ticks": 10, "action_set": "accel"}, {"train_run": "old"})
+    home = tmp_path / "home"
+    capsys.readouterr()
+    code = main(["train", "--init", str(ckpt), "--iterations", "1", "--episodes-per-iteration", "1", "--envs", "1",
+                 "--max-steps", "20", "--run-name", "mixed", "--quiet", "--home", str(home)])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and "--init" in err and "'accel'" in err, err
+    assert not (home / "checkpoints" / "mixed").exists()
+    assert load_init(ckpt, action_set="accel").hidden == 16  # the checkpoint's own set: taken

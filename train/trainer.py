@@ -81,7 +81,8 @@ class Trainer:
             config = replace(TrainConfig.from_dict(payload["config"]), iterations=config.iterations,
                              index_after=config.index_after, threads=config.threads)
         # --init: start from another run's weights (BC or any checkpoint); its width wins over --hidden
-        start = offline_lineage.load_init(init) if init is not None and payload is None else None
+        start = (offline_lineage.load_init(init, action_set=config.session.action_set)
+                 if init is not None and payload is None else None)
         if start is not None:
             config = replace(config, ppo=replace(config.ppo, hidden=start.hidden))
         torch.set_num_threads(config.threads)

@@ -51,11 +51,14 @@ class InitPoint:
     value_head: str
 
 
-def load_init(path: Path) -> InitPoint:
+def load_init(path: Path, *, action_set: str | None = None) -> InitPoint:
     """The checkpoint ``--init CKPT`` names (NotFoundError / FormatError naming --init), with its lineage
-    extended by itself: the run started from it records the dataset it came from and the checkpoint."""
-    from drivelog.errors import FormatError, NotFoundError
+    extended by itself: the run started from it records the dataset it came from and the checkpoint.
+    ``action_set``: the run's; a checkpoint whose outputs mean another set's actions (``accel`` and ``skills``
+    both have 8) is refused with a ConfigError naming --init."""
+    from drivelog.errors import ConfigError, FormatError, NotFoundError
     from drivelog.train.core.policy_driver import hidden_of, resolve_policy
+    from drivelog.train.core.session_hints import policy_session
 
     resolved = resolve_policy(path)
     try:
@@ -64,6 +67,11 @@ def load_init(path: Path) -> InitPoint:
         raise NotFoundError(f"no checkpoint at {resolved}", flag="--init") from exc
     except FormatError as exc:
         raise FormatError(f"--init: {exc}") from exc
+    trained_in = policy_session(dict(payload.get("config") or {}))["action_set"]
+    if action_set is not None and trained_in != action_set:
+        raise ConfigError(f"{resolved.name} chooses {trained_in!r} actions, this run {action_set!r} ones (the same "
+                          f"outputs mean other actions): give --action-set {trained_in}, or another checkpoint",
+                          flag="--init")
     state = payload["model"]
     earlier = dict(payload.get("lineage") or {})
     value_head = str(payload.get("value_head", "ppo"))
