@@ -108,3 +108,13 @@ def test_a_full_disk_is_one_line_and_exit_1(monkeypatch: pytest.MonkeyPatch, cap
     assert cli.main(["doctor", str(tmp_path / "x.mcap")]) == 1
     err = capsys.readouterr().err
     assert err == "drivelog doctor: error: No space left on device\n"
+
+
+def test_scenarios_takes_home_like_every_command(tmp_path: Path, capsys) -> None:
+    """README: every command takes --home. ``scenarios`` refused it (exit 2); it lists the same scenarios."""
+    from drivelog.cli import main
+
+    assert main(["scenarios", "--home", str(tmp_path / "home")]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("urban") and "suburban" in out
+    assert not (tmp_path / "home").exists()  # nothing to write: the scenarios are built in

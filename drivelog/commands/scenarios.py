@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import argparse
 
+from drivelog.cli import add_home
+
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("scenarios", help="list the built-in SUMO scenarios",
                        description="List the built-in scenarios.\n\n  drivelog scenarios",
                        formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_home(p)  # every command takes --home; the scenarios are built in, so it changes nothing here
     p.set_defaults(func=run)
 
 
