@@ -191,7 +191,7 @@ class ViewSpec:
 
 _DUCK_TYPES = {"string": "VARCHAR", "large_string": "VARCHAR", "int32": "INTEGER", "int64": "BIGINT",
                "float": "FLOAT", "double": "DOUBLE", "bool": "BOOLEAN", "timestamp[us]": "TIMESTAMP",
-               "list<item: float>": "FLOAT[]"}
+               "list<item: float>": "FLOAT[]", "list<item: string>": "VARCHAR[]"}
 
 
 def _duck_type(kind: pa.DataType) -> str:

@@ -397,3 +397,26 @@ def test_another_index_of_the_same_home_waits(tmp_path: Path) -> None:
     proc.stdin.write("go\n")
     proc.stdin.close()
     proc.wait()
+
+
+def test_every_view_has_its_columns_before_any_data(indexed_home: Home, tmp_path: Path, capsys) -> None:
+    """Issue 33: before the first eval the ``evaluations`` view had four stand-in columns, so
+    ``SELECT eval_id FROM evaluations`` failed in a fresh home. Every view of an empty store now has the columns
+    its writer writes: the indexer's (compared with an indexed home) and train's (their schemas)."""
+    from drivelog.train.evaluation.evaluate import SCHEMA as EVALUATIONS
+    from drivelog.train.offline.lineage import SCHEMA as TRAIN_ITERATIONS
+
+    fresh = Home(tmp_path / "fresh")
+    fresh.root.mkdir()
+    written = {"evaluations": EVALUATIONS, "train_iterations": TRAIN_ITERATIONS}
+    with open_store(fresh) as empty, open_store(indexed_home) as full:
+        for view in VIEWS:
+            table = empty.table(view)
+            assert table.num_rows == 0
+            if view in written:
+                assert table.schema.names == written[view].names, view
+                assert [f.type for f in table.schema] == [f.type for f in written[view]], view
+            else:
+                assert table.schema.names == full.table(view).schema.names, view
+    assert main(["sql", "SELECT eval_id, split_part(train_run, '-', 1) FROM evaluations", "--home", str(fresh.root)]) == 0
+    assert "(0 rows)" in capsys.readouterr().out
