@@ -228,14 +228,6 @@ RANGE_CASES: dict[str, tuple[list[str], str]] = {
 """The hostile sweep's numeric and Kafka-setting cases (issue 33): argv, and the flag the one line must name."""
 
 
-def _main_exit(argv: list[str]) -> int:
-    """``main``'s exit code, also when argparse refuses the command line (SystemExit)."""
-    try:
-        return main(argv)
-    except SystemExit as exc:
-        return int(exc.code or 0)
-
-
 @pytest.mark.parametrize("case", list(RANGE_CASES))
 def test_a_value_out_of_range_gives_one_line_naming_its_flag(case: str, store_home: Path, tmp_path: Path,
                                                              capsys: pytest.CaptureFixture[str]) -> None:
@@ -245,7 +237,7 @@ def test_a_value_out_of_range_gives_one_line_naming_its_flag(case: str, store_ho
     props.write_text("security.protocol=bogus\n")
     args, flag = RANGE_CASES[case]
     capsys.readouterr()
-    code = _main_exit([a.replace("{props}", str(props)) for a in args] + ["--home", str(home)])
+    code = main([a.replace("{props}", str(props)) for a in args] + ["--home", str(home)])
     err = capsys.readouterr().err.strip()
     assert code == 2, err
     assert "Traceback" not in err and len(err.splitlines()) == 1, err
