@@ -76,14 +76,15 @@ def test_record_refuses_a_run_id_that_is_a_path(tmp_path: Path, capsys: pytest.C
 def test_train_compare_and_eval_check_their_names(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     home = ["--home", str(tmp_path)]
     long = "a" * (NAME_MAX_CHARS + 1)  # letters only: the configs' own patterns accept it, the length does not
-    # each also carries a second bad flag the config would name first: the name is checked before anything
-    _one_line(capsys, main(["train", "--run-name", long, "--iterations", "0", *home]), "--run-name")
-    _one_line(capsys, main(["train", "--run-name", "../x", "--iterations", "0", *home]), "--run-name")
-    _one_line(capsys, main(["compare", "--name", long, "--seeds", "0", *home]), "--name")
-    _one_line(capsys, main(["eval", "--driver", "idm", "--eval-id", "../../x", "--episodes", "0", *home]),
-              "--eval-id")
-    _one_line(capsys, main(["eval", "--driver", "idm", "--eval-id", "/tmp/x", "--episodes", "0", *home]),
-              "--eval-id")
+    # each also carries a bad pair of flags (each in its range) the config would name first: the name is checked
+    # before anything but the command line's own ranges
+    envs = ["--episodes-per-iteration", "1", "--envs", "2"]
+    seeds = ["--seed-base", "1147482", "--episodes", "2000"]  # its second run seed is past SUMO's largest
+    _one_line(capsys, main(["train", "--run-name", long, *envs, *home]), "--run-name")
+    _one_line(capsys, main(["train", "--run-name", "../x", *envs, *home]), "--run-name")
+    _one_line(capsys, main(["compare", "--name", long, "--seeds", "1", "--sweep-seeds", "2", *home]), "--name")
+    _one_line(capsys, main(["eval", "--driver", "idm", "--eval-id", "../../x", *seeds, *home]), "--eval-id")
+    _one_line(capsys, main(["eval", "--driver", "idm", "--eval-id", "/tmp/x", *seeds, *home]), "--eval-id")
 
 
 def test_view_default_file_stays_in_the_home(tmp_path: Path) -> None:
