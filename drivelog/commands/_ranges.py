@@ -18,7 +18,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from drivelog.train.core.config import MANTEGNA_LAMBDA_MAX, MANTEGNA_LAMBDA_MIN
-from drivelog.train.seeds import EVAL_RUN_SEED_BASE, MAX_ENVS, MAX_RUN_SEED, TRAIN_RUN_SEEDS
+from drivelog.train.run_config import MAX_TICKS as MAX_BUDGET_TICKS
+from drivelog.train.seeds import MAX_ENVS, MAX_RUN_SEED, SPLITS, TRAIN_RUN_SEEDS
 
 
 def _number(value: float) -> str:
@@ -110,8 +111,9 @@ def range_of(kind: Any) -> Range | None:
     return kind if isinstance(kind, Range) else getattr(kind, "range", None)
 
 
-EVAL_SEED_BASES = Range(0, MAX_RUN_SEED - EVAL_RUN_SEED_BASE)
-"""Offsets of held-out run seeds above 1,000,000 (``--seed-base``); ``EvalConfig`` checks them with --episodes."""
+EVAL_SEED_BASES = Range(0, max(end - first for first, end in SPLITS.values()) - 1)
+"""Offsets of held-out run seeds within a split (``--seed-base``); ``EvalConfig`` checks them with --split and
+--episodes."""
 MAX_TICKS = 100_000
 """Longest episode a flag may ask for: 100,000 ticks (5,000 s of sim time)."""
 MAX_THREADS = 128
@@ -151,9 +153,10 @@ FIELD_RANGES: dict[str, dict[str, Range]] = {
     "SessionConfig": _SESSION,
     "RunConfig": {"seed": RUN_SEEDS, "episodes": EPISODES_PER_RUN},
     "WriterConfig": {"chunk_size": Range(1024, 1 << 30)},
-    "TrainConfig": {"iterations": COUNT, "minutes": real(0, 1e7), "seed": TRAIN_SEEDS, "envs": Range(1, MAX_ENVS),
-                    "episodes_per_iteration": Range(1, 999 * MAX_ENVS), "assist": real(0, 1),
-                    "assist_iterations": Range(0, 1_000_000), "threads": THREADS, "max_policy_lag": Range(0, 1000),
+    "TrainConfig": {"ticks": Range(1, MAX_BUDGET_TICKS), "iterations": COUNT, "minutes": real(0, 1e7), "seed": TRAIN_SEEDS,
+                    "envs": Range(1, MAX_ENVS), "episodes_per_iteration": Range(1, 999 * MAX_ENVS),
+                    "assist": real(0, 1), "assist_until": real(0, 1), "curve_episodes": Range(0, 999),
+                    "curve_every": real(0, 1, lo_open=True), "threads": THREADS, "max_policy_lag": Range(0, 1000),
                     "replay_rate": real(0, 1000, lo_open=True), "idle_timeout_s": SECONDS},
     "PPOConfig": _PPO,
     "LevyConfig": _LEVY,
