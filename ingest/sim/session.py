@@ -7,6 +7,7 @@ Its data types (settings, episode state, raw and assembled ticks) live in :mod:`
 
 from __future__ import annotations
 
+import atexit
 import gc
 import json
 import math
@@ -49,6 +50,20 @@ __all__ = ["FOE_LOOKAHEAD_M", "SPEED_MODE_ASSISTED", "SPEED_MODE_CONTROLLED", "R
            "Tick", "assisted", "sumo_args"]
 
 
+def _freeze_heap() -> None:
+    """Move everything alive now (the parsed network, libsumo's wrappers, numpy, torch...) out of the collector's
+    generations for the session's life, so its full collections, which otherwise traverse those ~200k objects for
+    ~90 ms every few seconds of stepping, no longer do (tests/test_env.py).
+
+    Frozen objects are never collected, not even by the collection the interpreter runs as it shuts down, so they
+    go back to the collector when the session closes and, for one never closed, before the interpreter finalises
+    (atexit). Otherwise the cycles among triton's modules (torch imports triton with its optimisers) outlive the
+    interpreter and nanobind prints ~40 lines of "leaked instances" at every exit (tests/test_clean_exit.py)."""
+    gc.freeze()
+    atexit.unregister(gc.unfreeze)  # registered once however many sessions a process opens
+    atexit.register(gc.unfreeze)
+
+
 class Session:
     """Runs episodes of ``scenario`` on ``network``. Context manager around the one libsumo simulation."""
 
@@ -63,7 +78,7 @@ class Session:
         self._rules: RuleConfig | None = None  # the tick rules' inputs, once the network is loaded
         self._actions = ACTION_SETS[self.config.action_set]
         self._turns = self._sim.turn_foes()
-        self._entered = False
+        self._entered = self._frozen = False
         self._prepared: tuple[tuple[int, int, bool, str | None], RawTick] | None = None
 
     def _route_lengths(self, a: str, b: str) -> float:
@@ -83,10 +98,8 @@ class Session:
         except BaseException:
             self._sim.close()
             raise
-        # Everything alive now (the parsed network, libsumo's wrappers, numpy, torch...) lives as long as the
-        # session: moved out of the collector's generations, so its full collections, which otherwise traverse
-        # those ~200k objects for ~90 ms every few seconds of stepping, no longer do (tests/test_env.py).
-        gc.freeze()
+        _freeze_heap()
+        self._frozen = True
         return self
 
     def hold_yielding(self, release: Callable[[], None] | None) -> None:
@@ -110,6 +123,9 @@ class Session:
         self._sim.close()
         self._prepared = None
         self._tmp.cleanup()
+        if self._frozen:
+            gc.unfreeze()  # see _freeze_heap
+            self._frozen = False
 
     @property
     def releases_gil(self) -> bool:
