@@ -152,7 +152,7 @@ class Recorder:
             raise
         started = time.perf_counter()
         episodes: list[EpisodeSummary] = []
-        with given or Session(scenario, network, cfg.session) as session:
+        with given or Session(scenario, network, cfg.session, scratch_root=home.session_tmp) as session:
             run_start = self._run_config(network.sha256, network.build_command, network.path.name)
             info = self._provenance(run_id, run_start)
             self._writer = RunWriter(path, cfg.writer) if path else None

@@ -40,7 +40,8 @@ def fresh_name(*parts: object) -> str:
 @dataclass(frozen=True)
 class Home:
     """``root/runs/*.mcap``, ``catalog.duckdb``, ``tables/<channel>/``, ``rerun/``, ``checkpoints/``,
-    ``reports/``, ``networks/`` (built SUMO networks, a cache), ``.sql-tmp/`` (DuckDB's spill files)."""
+    ``reports/``, ``networks/`` (built SUMO networks, a cache), ``.sql-tmp/`` (DuckDB's spill files),
+    ``.session-tmp/`` (simulation sessions' scratch folders)."""
 
     root: Path
 
@@ -60,6 +61,12 @@ class Home:
     def sql_tmp(self) -> Path:
         """DuckDB's ``temp_directory`` for queries (spills of big sorts and joins; created when needed)."""
         return self.root / ".sql-tmp"
+
+    @property
+    def session_tmp(self) -> Path:
+        """Where sessions recording into this home keep their scratch folders (``drivelog.ingest.sim.scratch``:
+        removed at close, those of killed processes swept by the next session)."""
+        return self.root / ".session-tmp"
 
     @property
     def rerun(self) -> Path:

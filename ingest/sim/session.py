@@ -11,7 +11,6 @@ import atexit
 import gc
 import json
 import math
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from types import TracebackType
@@ -22,6 +21,7 @@ from drivelog.errors import ConfigError, SimulationError
 from drivelog.ingest.sim.networks import NetworkFiles
 from drivelog.ingest.sim.roadnet import RoadNet
 from drivelog.ingest.sim.scenarios import EGO_ID, EpisodePlan, Scenario, plan_episode
+from drivelog.ingest.sim.scratch import ScratchDir
 from drivelog.ingest.sim.session_types import (
     FOE_LOOKAHEAD_M,
     IDLE_CLEAR_LEADER_M,
@@ -67,11 +67,16 @@ def _freeze_heap() -> None:
 class Session:
     """Runs episodes of ``scenario`` on ``network``. Context manager around the one libsumo simulation."""
 
-    def __init__(self, scenario: Scenario, network: NetworkFiles, config: SessionConfig | None = None) -> None:
+    def __init__(self, scenario: Scenario, network: NetworkFiles, config: SessionConfig | None = None, *,
+                 scratch_root: Path | None = None) -> None:
+        """``scratch_root``: where the session's scratch folder (the running episode's route file) goes, e.g. the
+        data home's ``tmp/``; default the system temp dir. Removed at close; one left by a killed process is
+        swept by the next session made there (:mod:`.scratch`)."""
         self.scenario, self.network, self.config = scenario, network, config or SessionConfig()
         self.roadnet = RoadNet.cached(network.path, network.sha256)
         self._sim = SumoSim()
-        self._tmp = tempfile.TemporaryDirectory(prefix="drivelog-session-")
+        self._tmp = ScratchDir(scratch_root)
+        self._routes: Path | None = None  # the running episode's route file, removed when the episode ends
         self._tick = 0  # run-wide tick counter: sim_time_ns = tick * TICK_NS, never goes back
         self._ep: EpisodeState | None = None
         self._route_cache: dict[tuple[str, str], float] = {}
@@ -122,10 +127,16 @@ class Session:
     def close(self) -> None:
         self._sim.close()
         self._prepared = None
-        self._tmp.cleanup()
+        self._routes = None
+        self._tmp.close()
         if self._frozen:
             gc.unfreeze()  # see _freeze_heap
             self._frozen = False
+
+    def _drop_routes(self) -> None:
+        if self._routes is not None:
+            self._routes.unlink(missing_ok=True)
+            self._routes = None
 
     @property
     def releases_gil(self) -> bool:
@@ -180,7 +191,8 @@ class Session:
                 raise SimulationError(f"episode {prepared[0][:2]} was prepared, not {(episode, seed)}")
             return prepared[1]
         plan = plan_episode(self.scenario, self.roadnet, seed, self._route_lengths)
-        routes = Path(self._tmp.name) / f"episode-{episode:04d}.rou.xml"
+        self._drop_routes()  # an episode left before its end
+        routes = self._routes = self._tmp.path / f"episode-{episode:04d}.rou.xml"
         routes.write_text(plan.routes_xml)
         self._sim.load(sumo_args(str(self.network.path), str(routes), seed, car_follow_model))
         if self._ep is not None:
@@ -272,6 +284,8 @@ class Session:
         r, actors = ep.ticks.first(ep.step) if first else ep.ticks.advance(ep.step, action, decision, observe, lean)
         outcome = OUTCOMES[r[13]]
         ep.over = outcome is not None
+        if ep.over:
+            self._drop_routes()  # SUMO reads no more of it: the episode steps no further
         turn = r[19]  # the compiled path's, with its observation (r[18]); else the turn's foes for one here
         if turn is None:
             turn = self._turns(EGO_ID, r[6][0]) if r[3] is not None and (observe or ep.over) else NO_TURN

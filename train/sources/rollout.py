@@ -244,7 +244,8 @@ def open_prepared(task: RolloutTask, on_open: Callable[[Session], None]) -> Sess
     (``Session.prepare_episode``): what :func:`run_rollout` would do first, done ahead. ``on_open`` gets the
     session before it starts the simulation (to mark it as held ahead)."""
     scenario = get_scenario(task.scenario)
-    session = Session(scenario, scenario.network(Home(task.home).networks), task.session)
+    home = Home(task.home)
+    session = Session(scenario, scenario.network(home.networks), task.session, scratch_root=home.session_tmp)
     on_open(session)
     try:
         session.__enter__()
