@@ -18,6 +18,7 @@ from __future__ import annotations
 import os
 import re
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Self
@@ -213,6 +214,12 @@ def _view_sql(name: str, spec: ViewSpec) -> str:
     return f"CREATE VIEW {name} AS SELECT * FROM read_parquet({files}, union_by_name = true)"
 
 
+_STREAM_KINDS: dict[str, type[duckdb.Error]] = {
+    "Catalog Error": duckdb.CatalogException, "IO Error": duckdb.IOException,
+    "Permission Error": duckdb.PermissionException}
+"""DuckDB's error kinds by the prefix of their message (a streamed result's errors arrive as Arrow's OSError)."""
+
+
 class QueryConnection:
     """An in-memory DuckDB with one view per :class:`ViewSpec`, sandboxed by DuckDB (:func:`_sandbox`): it
     reads files only below ``tables``, spills only to ``temp_dir``, and cannot write the catalog."""
@@ -248,14 +255,36 @@ class QueryConnection:
         """Run one (already checked) statement; the result as an Arrow table."""
         try:
             return self._con.sql(sql, params=params).to_arrow_table()
-        except duckdb.CatalogException as exc:
-            raise self._unknown(exc) from exc
-        except duckdb.IOException as exc:
-            raise StaleError(_first_line(exc)) from exc
-        except duckdb.PermissionException as exc:
-            raise SandboxError(f"not allowed: {_detail(exc)} (SQL reads only the store's views)") from exc
         except duckdb.Error as exc:
-            raise UsageError(_first_line(exc)) from exc
+            raise self._translate(type(exc), _first_line(exc)) from exc
+
+    def stream(self, sql: str, params: list[Any] | None = None, *, batch_rows: int) -> pa.RecordBatchReader:
+        """Run one (already checked) statement; its rows as Arrow record batches of up to ``batch_rows``,
+        produced as they are read (DuckDB's streaming result), so memory holds a batch, not the result. Errors
+        met while reading are translated as :meth:`query`'s; a closed connection ends the reader."""
+        try:
+            reader = self._con.sql(sql, params=params).to_arrow_reader(batch_rows)
+        except duckdb.Error as exc:
+            raise self._translate(type(exc), _first_line(exc)) from exc
+
+        def batches() -> Iterator[pa.RecordBatch]:
+            try:
+                yield from reader
+            except (OSError, pa.ArrowException) as exc:  # DuckDB's errors, as Arrow's stream hands them on
+                message = _first_line(exc)
+                raise self._translate(_STREAM_KINDS.get(message.split(":", 1)[0], duckdb.Error), message) from exc
+
+        return pa.RecordBatchReader.from_batches(reader.schema, batches())
+
+    def _translate(self, kind: type[duckdb.Error], message: str) -> Exception:
+        """Our error for DuckDB's error ``kind`` with first line ``message``."""
+        if issubclass(kind, duckdb.CatalogException):
+            return self._unknown(message)
+        if issubclass(kind, duckdb.IOException):
+            return StaleError(message)
+        if issubclass(kind, duckdb.PermissionException):
+            return SandboxError(f"not allowed: {message.split(': ', 1)[-1]} (SQL reads only the store's views)")
+        return UsageError(message)
 
     def relation(self, view: str) -> duckdb.DuckDBPyRelation:
         """A lazy DuckDB relation over one view."""
@@ -263,8 +292,7 @@ class QueryConnection:
             raise NotFoundError(f"no view named {view}; views are: {', '.join(self.views)}")
         return self._con.table(view)
 
-    def _unknown(self, exc: duckdb.Error) -> Exception:
-        message = _first_line(exc)
+    def _unknown(self, message: str) -> Exception:
         match = re.search(r"Table with name (\S+) does not exist", message)
         if match:
             return NotFoundError(f"no view named {match.group(1)}; views are: {', '.join(self.views)}")

@@ -6,6 +6,8 @@
 
     with open_store("drivelog-data") as store:
         table = store.sql("SELECT outcome, count(*) AS n FROM episodes GROUP BY outcome")  # pyarrow.Table
+        for batch in store.stream("SELECT * FROM actors"):  # pyarrow.RecordBatch after batch, bounded memory
+            ...
         ego = store.table("ego")                       # a whole view as Arrow
         rel = store.relation("actors")                 # a lazy DuckDB relation (.filter(), .aggregate())
 
@@ -44,6 +46,8 @@ VIEWS: tuple[str, ...] = (*CATALOG_VIEWS, *(c.table for c in ALL_CHANNELS), *EXT
 """Every view a :class:`Store` offers, in this order."""
 ALLOWED_STATEMENTS = ("SELECT", "WITH", "EXPLAIN", "DESCRIBE", "SHOW", "SUMMARIZE")
 _RETRIES = 3
+STREAM_BATCH_ROWS = 16_384
+"""Rows per record batch of :meth:`Store.stream` (``drivelog sql`` turns them into text 4,096 rows at a time)."""
 
 
 def check_read_only(con: QueryConnection, sql: str) -> str:
@@ -144,6 +148,23 @@ class Store(Closing):
             try:
                 return self.con.query(query, params)
             except StaleError:  # the index replaced files under this generation: read the newer one
+                if attempt == _RETRIES - 1:
+                    raise
+                self.refresh()
+        raise AssertionError("unreachable")
+
+    def stream(self, query: str, params: list[Any] | None = None, *,
+               batch_rows: int = STREAM_BATCH_ROWS) -> pa.RecordBatchReader:
+        """:meth:`sql` as Arrow record batches of up to ``batch_rows`` rows, read from DuckDB as they are
+        consumed: memory holds a few batches and DuckDB's own buffers, whatever the result's size (10M rows in
+        ``drivelog sql`` took 1.5-3 GB materialised). Read it before the store closes.
+        Raises as :meth:`sql` does, when it starts or while it is read (an index replacing files meanwhile:
+        :class:`StaleError`; only the start is retried, as nothing was handed out yet)."""
+        check_read_only(self.con, query)
+        for attempt in range(_RETRIES):
+            try:
+                return self.con.stream(query, params, batch_rows=batch_rows)
+            except StaleError:
                 if attempt == _RETRIES - 1:
                     raise
                 self.refresh()

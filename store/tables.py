@@ -39,6 +39,8 @@ TMP_SUFFIX = ".tmp"
 ROW_GROUP_ROWS = 131_072
 """Rows per Parquet row group (a run with fewer rows has one group; see docs/store.md for the measurement)."""
 COMPRESSION = "zstd"
+STREAM_GROUP_BYTES = 32 << 20
+"""Arrow bytes at most per row group of a streamed file (:func:`write_batches`; ``drivelog sql --out``)."""
 WRITE_BATCH_ROWS = 32_768
 """Values the Parquet writer encodes per call (Arrow's default: 1,024). Not part of the data: the same values,
 row groups and encodings, pages cut at the same size; ~10% less CPU writing the parts (fewer statistics and
@@ -153,6 +155,33 @@ def write_table(table: pa.Table, path: Path) -> int:
         tmp.unlink(missing_ok=True)
         raise StoreError(f"cannot write {path}: {exc}") from exc
     return path.stat().st_size
+
+
+def write_batches(schema: pa.Schema, batches: Iterable[pa.RecordBatch], path: Path) -> int:
+    """Write record batches to one Parquet file as they come, atomically as :func:`write_table`; returns the
+    rows. Memory holds one row group: :data:`ROW_GROUP_ROWS` rows, fewer where they pass
+    :data:`STREAM_GROUP_BYTES` (wide rows), not the file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = tmp_name(path)
+    rows, buffer, buffered, buffered_bytes = 0, [], 0, 0
+    try:
+        with pq.ParquetWriter(tmp, schema, **_options(schema)) as writer:
+            for batch in batches:
+                buffer.append(batch)
+                buffered += batch.num_rows
+                buffered_bytes += batch.nbytes
+                rows += batch.num_rows
+                if buffered >= ROW_GROUP_ROWS or buffered_bytes >= STREAM_GROUP_BYTES:
+                    writer.write_table(pa.Table.from_batches(buffer, schema), row_group_size=ROW_GROUP_ROWS)
+                    buffer, buffered, buffered_bytes = [], 0, 0
+            if buffer or not rows:
+                writer.write_table(pa.Table.from_batches(buffer, schema), row_group_size=ROW_GROUP_ROWS)
+        os.replace(tmp, path)
+    except (OSError, pa.ArrowException) as exc:
+        raise StoreError(f"cannot write {path}: {exc}") from exc
+    finally:
+        tmp.unlink(missing_ok=True)
+    return rows
 
 
 def write_json(data: dict[str, Any], path: Path) -> None:

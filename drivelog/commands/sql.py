@@ -6,8 +6,12 @@ Also the output helpers that ``drivelog runs`` and ``drivelog episodes`` share.
 from __future__ import annotations
 
 import argparse
+import csv
+import json
 import os
 import sys
+import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -19,6 +23,8 @@ from drivelog.errors import UsageError
 __all__ = ["add_output", "cell", "emit", "output_format", "register", "render_table", "run"]
 
 FORMATS = ("table", "csv", "json", "parquet")
+ROWS_PER_CHUNK = 4_096
+"""Rows turned into Python values at a time while writing text (bounded memory for any result)."""
 _SUFFIXES = {".csv": "csv", ".json": "json", ".jsonl": "json", ".ndjson": "json", ".parquet": "parquet",
              ".txt": "table"}
 
@@ -62,8 +68,7 @@ def run(args: argparse.Namespace) -> int:
     query = sys.stdin.read() if args.query == "-" else args.query
     fmt = output_format(args)
     with open_store(Home(resolve_home(args.home))) as store:
-        table = store.sql(query)
-    emit(table, fmt, args.out, args.max_rows)
+        emit(store.stream(query), fmt, args.out, args.max_rows)  # batch by batch: memory holds one, not all
     return 0
 
 
@@ -77,66 +82,117 @@ def output_format(args: argparse.Namespace) -> str:
     return fmt
 
 
-def emit(table: Any, fmt: str, out: Path | None, max_rows: int = 100) -> None:
-    """Write an Arrow table in ``fmt`` to ``out`` (or stdout). A file is written under a temporary name in
-    its folder and renamed into place: an interrupted or failed write never leaves half a file at ``out``."""
-    from drivelog.store.tables import tmp_name, write_table
+def emit(result: Any, fmt: str, out: Path | None, max_rows: int = 100) -> None:
+    """Write a result (an Arrow table, or a record batch reader, written batch by batch as it is read) in
+    ``fmt`` to ``out`` (or stdout). A file is written under a temporary name in its folder and renamed into
+    place: an interrupted or failed write never leaves half a file at ``out``."""
+    from drivelog.store.tables import tmp_name, write_batches
 
+    result = _reader(result)
     if fmt == "parquet":
         assert out is not None
-        write_table(table, out)  # itself temp name, then rename
-        print(f"{table.num_rows} rows -> {out}", file=sys.stderr)
+        count = write_batches(result.schema, result, out)  # itself temp name, then rename
+        print(f"{count} rows -> {out}", file=sys.stderr)
         return
     if out is None:
-        _write(table, fmt, sys.stdout, max_rows)
+        _write(result, fmt, sys.stdout, max_rows)
         return
     tmp = tmp_name(out)
     try:
         with open(tmp, "w", newline="", encoding="utf-8") as stream:
-            _write(table, fmt, stream, 0)
+            count = _write(result, fmt, stream, 0)
         os.replace(tmp, out)
     except OSError as exc:
         raise UsageError(f"cannot write {out}: {exc.strerror or exc}", flag="--out") from exc
     finally:
         tmp.unlink(missing_ok=True)
-    print(f"{table.num_rows} rows -> {out}", file=sys.stderr)
+    print(f"{count} rows -> {out}", file=sys.stderr)
 
 
-def _write(table: Any, fmt: str, stream: TextIO, max_rows: int) -> None:
-    if fmt == "csv":
-        _csv(table, stream)
-    elif fmt == "json":
-        names = table.column_names
-        stream.writelines(json_line(names, row) + "\n" for row in values_of(table))
-    else:
-        stream.writelines(line + "\n" for line in render_table(table, max_rows=max_rows))
+def _reader(result: Any) -> Any:
+    """``result`` as a record batch reader (a table's own batches)."""
+    import pyarrow as pa
+
+    if isinstance(result, pa.Table):
+        return pa.RecordBatchReader.from_batches(result.schema, result.to_batches())
+    return result
 
 
-def _csv(table: Any, stream: TextIO) -> None:
-    """RFC 4180 fields, lines ending in ``\\n``; NULL is an empty field, nested values JSON."""
-    import csv
+def _row_chunks(batches: Any) -> Iterator[list[list[Any]]]:
+    """The rows of record batches as Python values, :data:`ROWS_PER_CHUNK` at a time (Python objects for a
+    whole Arrow batch of a wide view would be hundreds of MB)."""
+    for batch in batches:
+        for start in range(0, batch.num_rows, ROWS_PER_CHUNK):
+            yield values_of(batch.slice(start, ROWS_PER_CHUNK))
 
-    writer = csv.writer(stream, lineterminator="\n")
-    writer.writerow(table.column_names)
-    writer.writerows([text(v) for v in row] for row in values_of(table))
+
+def _write(reader: Any, fmt: str, stream: TextIO, max_rows: int) -> int:
+    """Write the reader's rows to ``stream`` as they are read; returns how many there were."""
+    names = reader.schema.names
+    if fmt == "csv":  # RFC 4180 fields, lines ending in \n; NULL is an empty field, nested values JSON
+        writer = csv.writer(stream, lineterminator="\n")
+        writer.writerow(names)
+        count = 0
+        for chunk in _row_chunks(reader):
+            writer.writerows([text(v) for v in row] for row in chunk)
+            count += len(chunk)
+        return count
+    if fmt == "json":
+        count = 0
+        for chunk in _row_chunks(reader):
+            stream.writelines(json_line(names, row) + "\n" for row in chunk)
+            count += len(chunk)
+        return count
+    lines, count = _table_lines(reader, max_rows=max_rows)
+    stream.writelines(line + "\n" for line in lines)
+    return count
 
 
 def render_table(table: Any, *, max_rows: int = 100, max_width: int = 40) -> list[str]:
     """An aligned text table: numbers right-aligned, wide cells cut with an ellipsis, a row count footer."""
-    names = table.column_names
-    rows = [[cell(v) for v in row] for row in values_of(table, max_rows)]
-    numeric = [_is_numeric(f.type) for f in table.schema]
-    rows = [[c if len(c) <= max_width else c[:max_width - 1] + "…" for c in row] for row in rows]
-    widths = [max([len(n)] + [len(r[i]) for r in rows]) for i, n in enumerate(names)]
+    lines, _count = _table_lines(_reader(table), max_rows=max_rows, max_width=max_width)
+    return list(lines)
+
+
+def _table_lines(reader: Any, *, max_rows: int, max_width: int = 40) -> tuple[Iterator[str], int]:
+    """:func:`render_table`'s lines, reading ``reader`` once and keeping only the rows shown: the first
+    ``max_rows`` in memory, or with ``max_rows`` 0 every row's cells spooled to an unlinked temporary file
+    (a column's width is known only after its last row); and the row count."""
+    names = reader.schema.names
+    numeric = [_is_numeric(f.type) for f in reader.schema]
+    widths = [len(n) for n in names]
+    kept: list[list[str]] = []
+    spool = None if max_rows else tempfile.TemporaryFile("w+", encoding="utf-8")
+    total = 0
+    for batch in reader:
+        shown = batch if spool is not None else batch.slice(0, max(0, max_rows - len(kept)))
+        total += batch.num_rows
+        for chunk in _row_chunks([shown]):
+            for row in chunk:
+                cells = [c if len(c) <= max_width else c[:max_width - 1] + "…" for c in map(cell, row)]
+                widths = [max(w, len(c)) for w, c in zip(widths, cells)]
+                if spool is None:
+                    kept.append(cells)
+                else:
+                    spool.write(json.dumps(cells) + "\n")
 
     def line(cells: list[str]) -> str:
         return "  ".join(c.rjust(w) if num else c.ljust(w)
                          for c, w, num in zip(cells, widths, numeric)).rstrip()
 
-    out = [line(names), "  ".join("-" * w for w in widths)] + [line(r) for r in rows]
-    more = f" (showing {len(rows)}; --max-rows 0 shows all)" if len(rows) < table.num_rows else ""
-    out.append(f"({table.num_rows} row{'s' if table.num_rows != 1 else ''}){more}")
-    return out
+    def lines() -> Iterator[str]:
+        yield line(names)
+        yield "  ".join("-" * w for w in widths)
+        if spool is None:
+            yield from (line(r) for r in kept)
+        else:
+            with spool:
+                spool.seek(0)
+                yield from (line(json.loads(r)) for r in spool)
+        more = f" (showing {len(kept)}; --max-rows 0 shows all)" if spool is None and len(kept) < total else ""
+        yield f"({total} row{'s' if total != 1 else ''}){more}"
+
+    return lines(), total
 
 
 def _is_numeric(kind: Any) -> bool:
