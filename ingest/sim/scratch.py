@@ -48,7 +48,7 @@ class ScratchDir:
 
 def sweep(root: Path) -> list[Path]:
     """Remove the scratch folders under ``root`` that no live process holds; returns those removed."""
-    removed = []
+    removed: list[Path] = []
     try:
         candidates = [p for p in root.iterdir() if p.name.startswith(PREFIX)]
     except OSError:
