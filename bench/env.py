@@ -177,6 +177,7 @@ def policy_env(home: Home, scenario: str, played: Played) -> tuple[float, list[i
                           mode="sample", sample_seed=task.sample_seed, version=snap.version)
     elapsed, ticks = 0.0, []
     with DriveEnv(EnvConfig(scenario=scenario, session=task.session), networks_dir=home.networks) as env:
+        env._require_session()  # SUMO starts here, outside the timings (a DriveEnv starts it at its first reset)
         for seed, _ in played.episodes:
             begun = time.perf_counter()
             env.reset(seed=seed)

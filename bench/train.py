@@ -68,6 +68,7 @@ def bare_env(home: Home, scenario: str, seed: int, episodes: int, max_steps: int
     rng = np.random.default_rng(seed)
     steps, elapsed = 0, 0.0
     with DriveEnv(EnvConfig.of(scenario, max_steps=max_steps), networks_dir=home.networks) as env:
+        env._require_session()  # SUMO starts here, outside the timings (a DriveEnv starts it at its first reset)
         run_seed = rollout_run_seed(seed, 0, 0)
         for k in range(episodes):
             started = time.perf_counter()

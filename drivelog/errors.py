@@ -57,6 +57,10 @@ class SimulationError(DrivelogError):
     """SUMO refused a command or failed."""
 
 
+class SimulationBusyError(SimulationError):
+    """A simulation was started while another is open in the same process (libsumo runs one per process)."""
+
+
 class StoreError(DrivelogError):
     """The DuckDB catalog or the Parquet tables failed."""
 

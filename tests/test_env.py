@@ -36,7 +36,7 @@ def test_passes_gymnasiums_checker(env: DriveEnv) -> None:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         check_env(env)
-    # the only warning: no registered spec, so the checker cannot re-make the env (one SUMO per process)
+    # the only warning: no registered spec (made without gymnasium.make), so the checker cannot re-make the env
     assert [str(w.message) for w in caught if "spec" not in str(w.message)] == []
     assert env.observation_space.shape == (OBS_DIM,) and env.observation_space.dtype == np.float32
     assert env.action_space.n == N_ACTIONS

@@ -179,8 +179,7 @@ def test_envs_by_id_pass_the_checker() -> None:
             assert env.unwrapped.config.session.decision_ticks == 5  # type: ignore[attr-defined]
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                # skip_close_check: it makes a second env, and libsumo runs one simulation per process
-                check_env(env.unwrapped, skip_render_check=True, skip_close_check=True)
+                check_env(env.unwrapped, skip_render_check=True)  # its close check makes a second env
         finally:
             env.close()
             env.close()  # closing twice is safe

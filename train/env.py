@@ -1,4 +1,10 @@
-"""``DriveEnv``: the gymnasium API over one scenario session (one SUMO simulation, so one env per process).
+"""``DriveEnv``: the gymnasium API over one scenario session (one SUMO simulation).
+
+libsumo runs one simulation per process: an env starts its simulation at its first :meth:`DriveEnv.reset` (not
+when made) and ends it at :meth:`DriveEnv.close`, so any number of envs may be made in a process (gymnasium's
+``check_env`` makes a second one), but only one at a time may be reset and not yet closed; resetting another
+raises :class:`~drivelog.errors.SimulationBusyError`. Several envs stepping together need one process each:
+``gymnasium.make_vec(..., vectorization_mode="async")``.
 
 Observation: ``Box(float32, [51])``, the normalised vector of ``drivelog.ingest.sim.shaping.OBS_FIELDS`` (the
 recorder logs exactly this vector as ``ego.obs``). Actions: ``Discrete(8)``, indices into the session's action
@@ -29,7 +35,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from drivelog.errors import ConfigError, SimulationError
+from drivelog.errors import ConfigError, SimulationBusyError, SimulationError
 from drivelog.ingest.sim.scenarios import get_scenario
 from drivelog.ingest.sim.session import Session, SessionConfig, Tick
 from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM, OBS_FIELDS
@@ -103,9 +109,9 @@ class DriveEnv(gym.Env[np.ndarray, np.int64]):
         self.config = config
         self.observation_space = spaces.Box(*obs_bounds(), shape=(OBS_DIM,), dtype=np.float32)
         self.action_space = spaces.Discrete(N_ACTIONS)
-        scenario = get_scenario(config.scenario)
-        cache = networks_dir or Path(tempfile.gettempdir()) / "drivelog-networks"
-        self._session: Session | None = Session(scenario, scenario.network(cache), config.session).__enter__()
+        self._networks_dir = networks_dir or Path(tempfile.gettempdir()) / "drivelog-networks"
+        self._session: Session | None = None  # the simulation, started by the first reset
+        self._closed = False
         self._episode = -1
         self._episode_seed = -1
         self.last_tick: Tick | None = None
@@ -151,7 +157,8 @@ class DriveEnv(gym.Env[np.ndarray, np.int64]):
         return self._obs(tick), reward, bool(ego.terminated), bool(ego.truncated), self._info(tick)
 
     def close(self) -> None:
-        """End the simulation; safe to call twice."""
+        """End the simulation (frees the process's one slot for another env); safe to call twice."""
+        self._closed = True
         if self._session is not None:
             self._session.close()
             self._session = None
@@ -164,8 +171,23 @@ class DriveEnv(gym.Env[np.ndarray, np.int64]):
         return False
 
     def _require_session(self) -> Session:
-        if self._session is None:
+        """The env's session, its simulation started on first use (the first :meth:`reset`)."""
+        if self._closed:
             raise SimulationError("the environment is closed")
+        if self._session is None:
+            scenario = get_scenario(self.config.scenario)
+            session = Session(scenario, scenario.network(self._networks_dir), self.config.session)
+            try:
+                session.__enter__()
+            except BaseException as exc:
+                session.close()
+                if isinstance(exc, SimulationBusyError):
+                    raise SimulationBusyError(
+                        "another drivelog env or session is running a simulation in this process and libsumo "
+                        "runs one per process: close the other env first, or give each env its own process "
+                        "(gymnasium.make_vec(..., vectorization_mode=\"async\"))") from exc
+                raise
+            self._session = session
         return self._session
 
     @staticmethod

@@ -13,7 +13,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
-from drivelog.errors import SimulationError
+from drivelog.errors import SimulationBusyError, SimulationError
 from drivelog.ingest.sim.capture import (
     CaptureSpec,
     Collision,
@@ -93,7 +93,8 @@ class SumoSim:
         _yield_slot()
         with _SLOT:
             if _ACTIVE is not None:
-                raise SimulationError("libsumo allows one simulation per process; close the other session first")
+                raise SimulationBusyError("libsumo runs one simulation per process and another is open in this "
+                                          "one: close it first, or run each simulation in its own process")
             _ACTIVE = self
         return self
 
