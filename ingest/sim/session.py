@@ -7,10 +7,10 @@ Its data types (settings, episode state, raw and assembled ticks) live in :mod:`
 
 from __future__ import annotations
 
+import atexit
 import gc
 import json
 import math
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from types import TracebackType
@@ -21,6 +21,7 @@ from drivelog.errors import ConfigError, SimulationError
 from drivelog.ingest.sim.networks import NetworkFiles
 from drivelog.ingest.sim.roadnet import RoadNet
 from drivelog.ingest.sim.scenarios import EGO_ID, EpisodePlan, Scenario, plan_episode
+from drivelog.ingest.sim.scratch import ScratchDir
 from drivelog.ingest.sim.session_types import (
     FOE_LOOKAHEAD_M,
     IDLE_CLEAR_LEADER_M,
@@ -49,21 +50,40 @@ __all__ = ["FOE_LOOKAHEAD_M", "SPEED_MODE_ASSISTED", "SPEED_MODE_CONTROLLED", "R
            "Tick", "assisted", "sumo_args"]
 
 
+def _freeze_heap() -> None:
+    """Move everything alive now (the parsed network, libsumo's wrappers, numpy, torch...) out of the collector's
+    generations for the session's life, so its full collections, which otherwise traverse those ~200k objects for
+    ~90 ms every few seconds of stepping, no longer do (tests/test_env.py).
+
+    Frozen objects are never collected, not even by the collection the interpreter runs as it shuts down, so they
+    go back to the collector when the session closes and, for one never closed, before the interpreter finalises
+    (atexit). Otherwise the cycles among triton's modules (torch imports triton with its optimisers) outlive the
+    interpreter and nanobind prints ~40 lines of "leaked instances" at every exit (tests/test_clean_exit.py)."""
+    gc.freeze()
+    atexit.unregister(gc.unfreeze)  # registered once however many sessions a process opens
+    atexit.register(gc.unfreeze)
+
+
 class Session:
     """Runs episodes of ``scenario`` on ``network``. Context manager around the one libsumo simulation."""
 
-    def __init__(self, scenario: Scenario, network: NetworkFiles, config: SessionConfig | None = None) -> None:
+    def __init__(self, scenario: Scenario, network: NetworkFiles, config: SessionConfig | None = None, *,
+                 scratch_root: Path | None = None) -> None:
+        """``scratch_root``: where the session's scratch folder (the running episode's route file) goes, e.g. the
+        data home's ``tmp/``; default the system temp dir. Removed at close; one left by a killed process is
+        swept by the next session made there (:mod:`.scratch`)."""
         self.scenario, self.network, self.config = scenario, network, config or SessionConfig()
         self.roadnet = RoadNet.cached(network.path, network.sha256)
         self._sim = SumoSim()
-        self._tmp = tempfile.TemporaryDirectory(prefix="drivelog-session-")
+        self._tmp = ScratchDir(scratch_root)
+        self._routes: Path | None = None  # the running episode's route file, removed when the episode ends
         self._tick = 0  # run-wide tick counter: sim_time_ns = tick * TICK_NS, never goes back
         self._ep: EpisodeState | None = None
         self._route_cache: dict[tuple[str, str], float] = {}
         self._rules: RuleConfig | None = None  # the tick rules' inputs, once the network is loaded
         self._actions = ACTION_SETS[self.config.action_set]
         self._turns = self._sim.turn_foes()
-        self._entered = False
+        self._entered = self._frozen = False
         self._prepared: tuple[tuple[int, int, bool, str | None], RawTick] | None = None
 
     def _route_lengths(self, a: str, b: str) -> float:
@@ -83,10 +103,8 @@ class Session:
         except BaseException:
             self._sim.close()
             raise
-        # Everything alive now (the parsed network, libsumo's wrappers, numpy, torch...) lives as long as the
-        # session: moved out of the collector's generations, so its full collections, which otherwise traverse
-        # those ~200k objects for ~90 ms every few seconds of stepping, no longer do (tests/test_env.py).
-        gc.freeze()
+        _freeze_heap()
+        self._frozen = True
         return self
 
     def hold_yielding(self, release: Callable[[], None] | None) -> None:
@@ -109,7 +127,16 @@ class Session:
     def close(self) -> None:
         self._sim.close()
         self._prepared = None
-        self._tmp.cleanup()
+        self._routes = None
+        self._tmp.close()
+        if self._frozen:
+            gc.unfreeze()  # see _freeze_heap
+            self._frozen = False
+
+    def _drop_routes(self) -> None:
+        if self._routes is not None:
+            self._routes.unlink(missing_ok=True)
+            self._routes = None
 
     @property
     def releases_gil(self) -> bool:
@@ -164,7 +191,8 @@ class Session:
                 raise SimulationError(f"episode {prepared[0][:2]} was prepared, not {(episode, seed)}")
             return prepared[1]
         plan = plan_episode(self.scenario, self.roadnet, seed, self._route_lengths)
-        routes = Path(self._tmp.name) / f"episode-{episode:04d}.rou.xml"
+        self._drop_routes()  # an episode left before its end
+        routes = self._routes = self._tmp.path / f"episode-{episode:04d}.rou.xml"
         routes.write_text(plan.routes_xml)
         self._sim.load(sumo_args(str(self.network.path), str(routes), seed, car_follow_model))
         if self._ep is not None:
@@ -256,6 +284,8 @@ class Session:
         r, actors = ep.ticks.first(ep.step) if first else ep.ticks.advance(ep.step, action, decision, observe, lean)
         outcome = OUTCOMES[r[13]]
         ep.over = outcome is not None
+        if ep.over:
+            self._drop_routes()  # SUMO reads no more of it: the episode steps no further
         turn = r[19]  # the compiled path's, with its observation (r[18]); else the turn's foes for one here
         if turn is None:
             turn = self._turns(EGO_ID, r[6][0]) if r[3] is not None and (observe or ep.over) else NO_TURN
