@@ -33,7 +33,7 @@ from drivelog.errors import ConfigError, SimulationError
 from drivelog.ingest.sim.scenarios import get_scenario
 from drivelog.ingest.sim.session import Session, SessionConfig, Tick
 from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM, OBS_FIELDS
-from drivelog.train.run_config import TRAIN_SESSION, session_from_dict
+from drivelog.train.run_config import TRAIN_SESSION, train_session
 from drivelog.train.seeds import MAX_EPISODE_SEED, TRAIN_RUN_SEEDS
 
 _OBS_BOUNDS: dict[str, tuple[float, float]] = {
@@ -80,7 +80,7 @@ class EnvConfig:
         """An env config from ``SessionConfig`` field values (``reward`` may be a preset name), the rest
         ``TRAIN_SESSION``'s: ``EnvConfig.of("urban", max_steps=600, decision_ticks=5)``; what
         ``gymnasium.make``'s keyword arguments go through."""
-        return cls(scenario=scenario, session=session_from_dict(session, TRAIN_SESSION))
+        return cls(scenario=scenario, session=train_session(**session))
 
     def __post_init__(self) -> None:
         get_scenario(self.scenario)  # NotFoundError naming --scenario

@@ -13,14 +13,15 @@ import math
 import os
 import re
 import socket
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 from drivelog.errors import ConfigError
 from drivelog.ingest.sim.scenarios import get_scenario
 from drivelog.ingest.sim.session import SessionConfig
-from drivelog.ingest.sim.shaping import preset_name, reward_of, reward_preset
+from drivelog.ingest.sim.session_types import FLAT_KEYS
+from drivelog.ingest.sim.shaping import reward_of, reward_preset
 from drivelog.store.home import fresh_name
 from drivelog.train.core.config import ALGOS, LevyConfig, PPOConfig
 from drivelog.train.seeds import MAX_ENVS, TRAIN_RUN_SEEDS
@@ -159,29 +160,12 @@ class StreamConfig:
     """The learner's episode settings; the Kafka source publishes them with the weights for its actors."""
 
 
-_SESSION_KEYS = tuple(f.name for f in fields(SessionConfig) if f.name != "assist")
-"""The session fields a checkpoint's config carries flat (``assist`` is the curriculum's, a run field)."""
-
-
-def session_to_dict(session: SessionConfig) -> dict[str, Any]:
-    """A session's fields as plain data, ``assist`` left out and ``reward`` a preset name where it is one."""
-    values = {f: getattr(session, f) for f in _SESSION_KEYS}
-    values["reward"] = preset_name(session.reward) or asdict(session.reward)
-    return values
-
-
 def train_session(**fields: Any) -> SessionConfig:
-    """:data:`TRAIN_SESSION` with ``fields`` (``reward`` may be a preset name): ``train_session(max_steps=60)``."""
-    return session_from_dict(fields, TRAIN_SESSION)
-
-
-def session_from_dict(values: dict[str, Any], base: SessionConfig) -> SessionConfig:
-    """The inverse of :func:`session_to_dict`, missing keys from ``base``; ``reward`` may be a preset name, a
-    dict of weights or a ``RewardConfig``."""
-    given = dict(values)
-    if "reward" in given:
-        given["reward"] = reward_of(given["reward"])
-    return replace(base, **given)
+    """:data:`TRAIN_SESSION` with ``fields`` (``reward`` may be a preset name or a dict of weights):
+    ``train_session(max_steps=60)``."""
+    if "reward" in fields:
+        fields["reward"] = reward_of(fields["reward"])
+    return replace(TRAIN_SESSION, **fields)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -303,10 +287,11 @@ class TrainConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain data (what checkpoints store as ``config``): the session's fields sit flat beside the run's,
-        as in every checkpoint so far, with ``reward`` a preset name (its weights when they are no preset's)."""
+        as in every checkpoint so far (``SessionConfig.to_flat``: with ``session_format``, ``reward`` a preset
+        name where it is one; ``assist`` is the run's, the curriculum's)."""
         values = asdict(self)
         del values["session"]
-        return {**values, **session_to_dict(self.session)}
+        return {**values, **self.session.to_flat()}
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
@@ -317,8 +302,8 @@ class TrainConfig:
             values["assist_until"] = min(1.0, legacy_assist / values["iterations"]) if values.get("iterations") else 0.0
         values["ppo"] = PPOConfig(**values.get("ppo", {}))
         values["levy"] = LevyConfig(**values.get("levy", {}))
-        session = {f: values.pop(f) for f in _SESSION_KEYS if f in values}
-        return cls(**values, session=session_from_dict(session, TRAIN_SESSION))
+        session = SessionConfig.from_flat(values)  # older checkpoints' keys mean what their format meant
+        return cls(**{k: v for k, v in values.items() if k not in FLAT_KEYS}, session=session)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -11,14 +11,23 @@ from __future__ import annotations
 import json
 import math
 import threading
-from dataclasses import dataclass, field
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 import numpy as np
 
-from drivelog.errors import ConfigError
+from drivelog.errors import ConfigError, FormatError
 from drivelog.ingest.sim.scenarios import EpisodePlan
-from drivelog.ingest.sim.shaping import ACTION_SETS, NO_FOE, REWARD_TERMS, Foe, RewardConfig
+from drivelog.ingest.sim.shaping import (
+    ACTION_SETS,
+    NO_FOE,
+    REWARD_TERMS,
+    Foe,
+    RewardConfig,
+    preset_name,
+    reward_of,
+)
 from drivelog.ingest.sim.sumo import Collision
 from drivelog.ingest.sim.tickrules import SERIES, CompiledTicks, PythonTicks
 from drivelog.ingest.sim.turnfoe import NO_TURN
@@ -39,6 +48,27 @@ FOE_LOOKAHEAD_M = 60.0
 """How far ahead (m of the ego's route) SUMO's junction foes are looked for (:attr:`RawTick.foe`)."""
 LANE_CHANGE_MODE_CONTROLLED = 257
 """Strategic changes to stay on the route (bits 0–1 = 1) and collision-free TraCI lane requests (bits 8–9 = 1)."""
+
+SESSION_FORMAT = 2
+"""The shape :meth:`SessionConfig.to_dict` writes, named by its :data:`FORMAT_KEY`. Session data without that key
+is older: format 1 when it has ``decision_ticks`` (everything written since decision intervals: checkpoint
+configs, recordings' ``run_start``, the policy topic's ``session`` header, dataset manifests), else format 0
+(before them)."""
+FORMAT_KEY = "session_format"
+FORMAT_DEFAULTS: dict[int, dict[str, Any]] = {
+    0: {"decision_ticks": 1, "action_set": "accel", "reward": "legacy"},
+    1: {"reward": "progress"},
+    2: {},
+}
+"""What a key absent from session data meant, by format; a key absent here too means :class:`SessionConfig`'s
+default. Format 0 decided every tick in the ``accel`` set with ``legacy`` rewards; format 1 data without
+``reward`` (behaviour-cloning checkpoints) acted in the ``progress`` rewards. The one place these live."""
+DROPPED_KEYS = frozenset({"leader_lookahead_m"})
+"""Keys that data of formats before :data:`SESSION_FORMAT` may carry and no setting reads any more."""
+POLICY_FIELDS = ("decision_ticks", "action_set", "idle_ticks", "reward")
+"""The settings a policy acts in, which travel with it (a checkpoint's, a learner's weights): what its actions
+mean (decision interval, action set) and what its rewards meant (stall rule, reward weights). The rest (episode
+length, recorded radius, insertion wait, assistance) are the episodes' own."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -87,6 +117,59 @@ class SessionConfig:
     def is_decision(self, step: int) -> bool:
         """Whether a controlling driver chooses a new action at episode tick ``step``."""
         return step % self.decision_ticks == 0
+
+    def policy_fields(self) -> dict[str, Any]:
+        """The :data:`POLICY_FIELDS` values, for ``replace(other, **config.policy_fields())``."""
+        return {name: getattr(self, name) for name in POLICY_FIELDS}
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data (JSON-able) of format :data:`SESSION_FORMAT`: every field, ``reward`` a preset name where
+        it is one (its weights otherwise), and ``session_format``. :meth:`from_dict` reads it back."""
+        values: dict[str, Any] = {FORMAT_KEY: SESSION_FORMAT}
+        values.update((f.name, getattr(self, f.name)) for f in fields(self))
+        values["reward"] = preset_name(self.reward) or asdict(self.reward)
+        return values
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> SessionConfig:
+        """Session data of any format (:data:`SESSION_FORMAT` and older; a key it lacks means what
+        :data:`FORMAT_DEFAULTS` says); ``reward`` a preset name, a dict of weights or a ``RewardConfig``.
+        FormatError for data no format has: another format, an unknown key, a value out of range."""
+        if not isinstance(data, Mapping):
+            raise FormatError(f"session settings must be a mapping of names to values, not {type(data).__name__}")
+        values = dict(data)
+        version = values.pop(FORMAT_KEY, 1 if "decision_ticks" in values else 0)
+        if type(version) is not int or version not in FORMAT_DEFAULTS:
+            raise FormatError(f"session settings of format {version!r}; this drivelog reads formats 0 to "
+                              f"{SESSION_FORMAT}")
+        dropped = DROPPED_KEYS if version < SESSION_FORMAT else frozenset()
+        unknown = sorted(set(values) - {f.name for f in fields(cls)} - dropped)
+        if unknown:
+            raise FormatError(f"unknown session setting(s) {', '.join(map(repr, unknown))} (format {version})")
+        given = {**FORMAT_DEFAULTS[version], **{k: v for k, v in values.items() if k not in dropped}}
+        try:
+            if "reward" in given:
+                given["reward"] = reward_of(given["reward"])
+            return cls(**given)
+        except (ConfigError, TypeError, ValueError) as exc:
+            raise FormatError(f"bad session settings (format {version}): {exc}") from None
+
+    def to_flat(self) -> dict[str, Any]:
+        """:meth:`to_dict` without ``assist``, for a config that carries the session's keys flat beside its own
+        and whose ``assist`` is its own (a checkpoint's: the training curriculum's)."""
+        values = self.to_dict()
+        del values["assist"]
+        return values
+
+    @classmethod
+    def from_flat(cls, data: Mapping[str, Any]) -> SessionConfig:
+        """The session in a config of :meth:`to_flat`'s keys and others (a checkpoint's ``config``): the
+        session's keys read by :meth:`from_dict`, the rest (``assist`` among them) left alone."""
+        return cls.from_dict({k: v for k, v in data.items() if k in FLAT_KEYS})
+
+
+FLAT_KEYS = frozenset({FORMAT_KEY} | {f.name for f in fields(SessionConfig)} - {"assist"})
+"""The keys :meth:`SessionConfig.to_flat` writes."""
 
 
 @dataclass(slots=True)

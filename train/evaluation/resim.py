@@ -27,7 +27,6 @@ from drivelog.errors import FormatError, UsageError
 from drivelog.ingest.recorder import Recorder, RunConfig
 from drivelog.ingest.sim.scenarios import episode_seed
 from drivelog.ingest.sim.session import SessionConfig
-from drivelog.ingest.sim.shaping import RewardConfig
 from drivelog.replay.source import RunSource, Selection, resolve_run
 from drivelog.store.channels import Channel
 from drivelog.store.codec import Event
@@ -75,11 +74,9 @@ def read_recorded(path: Path) -> Recorded:
 
 
 def session_of(run_start: dict[str, Any]) -> SessionConfig:
-    """The recorded run's session config (timeout, stall rule, actor radius, reward weights)."""
-    values = dict(run_start.get("session", {}))
-    known = {f.name for f in dataclasses.fields(SessionConfig)}
-    reward = RewardConfig(**values.pop("reward", {}))
-    return SessionConfig(**{k: v for k, v in values.items() if k in known and k != "reward"}, reward=reward)
+    """The recorded run's session config (timeout, stall rule, actor radius, reward weights), of any session
+    format (``SessionConfig.from_dict``)."""
+    return SessionConfig.from_dict(run_start.get("session", {}))
 
 
 @dataclass(frozen=True)

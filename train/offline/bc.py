@@ -92,8 +92,8 @@ def train_bc(home: Home, config: BCConfig, on_epoch: Callable[[dict[str, Any]], 
     generator = torch.Generator().manual_seed(derive_seed(config.seed, SHUFFLE_STREAM))
     m = ds.manifest
     scenario = m["scenarios"][0] if len(m["scenarios"]) == 1 else "urban"
-    ckpt_config = {"algo": "bc", "scenario": scenario, "seed": config.seed,
-                   "decision_ticks": int(m["decision_ticks"]), "action_set": str(m["action_set"]),
+    # the session it acts in, as a training run's checkpoint carries it: the dataset's interval, set and reward
+    ckpt_config = {"algo": "bc", "scenario": scenario, "seed": config.seed, **ds.session.to_flat(),
                    **{k: v for k, v in asdict(config).items() if k not in ("ppo", "seed")},
                    "ppo": asdict(config.ppo)}
     lineage = {"dataset": ds.name, "dataset_sha256": m["files"]["transitions"]["sha256"],

@@ -15,7 +15,7 @@ from __future__ import annotations
 import json
 from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -116,7 +116,10 @@ def _runs(store: Store, home: Home, run_ids: Sequence[str]) -> list[dict[str, An
         "r.path, r.info_json, f.sha256 FROM runs r LEFT JOIN files f ON f.path = r.path "
         "WHERE r.run_id IN (SELECT unnest(?)) ORDER BY r.run_id", [list(run_ids)]).to_pylist()
     for row in rows:
-        row["session"] = json.loads(row.pop("info_json") or "{}").get("session", {})
+        try:  # the session the run was recorded with (recordings of every format)
+            row["session"] = SessionConfig.from_dict(json.loads(row.pop("info_json") or "{}").get("session", {}))
+        except FormatError as exc:
+            raise FormatError(f"run {row['run_id']}: {exc}") from None
         path = Path(row["path"])
         try:
             row["path"] = str(path.relative_to(home.root.resolve()))
@@ -126,8 +129,9 @@ def _runs(store: Store, home: Home, run_ids: Sequence[str]) -> list[dict[str, An
 
 
 def _common_reward(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """The reward weights every selected run was recorded with; ConfigError when they differ."""
-    rewards = {json.dumps(r["session"].get("reward", {}), sort_keys=True): r["run_id"] for r in runs}
+    """The reward weights every selected run was recorded with (as the manifest keeps them: the weights);
+    ConfigError when they differ."""
+    rewards = {json.dumps(asdict(r["session"].reward), sort_keys=True): r["run_id"] for r in runs}
     if len(rewards) > 1:
         raise ConfigError(f"the selected runs were recorded with {len(rewards)} different reward weights (e.g. "
                           f"{', '.join(sorted(rewards.values())[:2])}); select runs of one", flag="--where")
@@ -135,8 +139,8 @@ def _common_reward(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
 
 
 def _check_decided_run(run: dict[str, Any], config: BuildConfig) -> None:
-    session = run["session"]
-    ticks, actions = int(session.get("decision_ticks", 1)), str(session.get("action_set", "accel"))
+    session: SessionConfig = run["session"]
+    ticks, actions = session.decision_ticks, session.action_set
     if ticks != config.decision_ticks or actions != config.action_set:
         raise ConfigError(f"run {run['run_id']}'s driver decided every {ticks} ticks in the {actions!r} action "
                           f"set; this dataset is every {config.decision_ticks} in {config.action_set!r}",

@@ -24,7 +24,7 @@ from drivelog.ingest.sim.shaping import OBS_FIELDS
 from drivelog.store.home import Home
 from drivelog.store.tables import write_table
 
-from .layout import Dataset, minari_id, minari_root, read_dataset
+from .layout import Dataset, manifest_session, minari_id, minari_root, read_dataset
 
 EXPORT_FORMATS = ("minari", "parquet")
 
@@ -112,20 +112,21 @@ def _env_spec(manifest: dict[str, Any]) -> Any:
 
     register()
     spec = gym.spec(ids[0])
-    return dataclasses.replace(spec, kwargs={**spec.kwargs, "decision_ticks": int(manifest["decision_ticks"]),
-                                             "action_set": str(manifest["action_set"])})
+    session = manifest_session(manifest)
+    return dataclasses.replace(spec, kwargs={**spec.kwargs, "decision_ticks": session.decision_ticks,
+                                             "action_set": session.action_set})
 
 
 def _metadata(dataset: Dataset, dataset_id: str) -> dict[str, Any]:
     import minari
 
-    m = dataset.manifest
+    m, session = dataset.manifest, dataset.session
     return {"dataset_id": dataset_id, "minari_version": minari.__version__,
             "algorithm_name": f"drivelog dataset {m['name']} (drivers: "
                               f"{', '.join(sorted({r['driver'] for r in m['runs']}))})",
             "author": {"drivelog"}, "code_permalink": "drivelog (train/offline/export.py)",
             "description": (f"drivelog dataset {m['name']!r}: episodes where {m['query']}; decisions every "
-                            f"{m['decision_ticks']} ticks, {m['action_set']} actions; inferred actions by rule "
+                            f"{session.decision_ticks} ticks, {session.action_set} actions; inferred actions by rule "
                             f"{m['action_inference']['rule']} v{m['action_inference']['version']}. "
                             f"drivelog format {m['format_version']}, telemetry "
                             f"{m['data_contract']['telemetry_format_version']}."),

@@ -23,6 +23,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from drivelog.errors import FormatError, NotFoundError
+from drivelog.ingest.sim.session_types import SessionConfig
 from drivelog.ingest.sim.shaping import OBS_DIM
 from drivelog.store.home import Home, check_name
 
@@ -70,6 +71,17 @@ def minari_id(name: str) -> str:
     return f"{MINARI_NAMESPACE}/{name.replace('.', '_')}-v0"
 
 
+MANIFEST_SESSION_KEYS = ("decision_ticks", "action_set", "reward")
+"""The manifest's session keys (top level, as in every manifest of format 1): its decision interval, action set
+and the reward weights of its runs (a dict of weights, not a preset name)."""
+
+
+def manifest_session(manifest: dict[str, Any]) -> SessionConfig:
+    """The dataset's decision interval, action set and reward weights as a session (read by
+    ``SessionConfig.from_dict``; the other fields are defaults, not the dataset's)."""
+    return SessionConfig.from_dict({k: manifest[k] for k in MANIFEST_SESSION_KEYS if k in manifest})
+
+
 @dataclass(frozen=True)
 class Dataset:
     """A built dataset read back: its manifest and its transitions as numpy arrays (rows in file order)."""
@@ -78,6 +90,11 @@ class Dataset:
     path: Path
     manifest: dict[str, Any]
     table: pa.Table
+
+    @property
+    def session(self) -> SessionConfig:
+        """The settings the dataset's transitions mean: :func:`manifest_session`."""
+        return manifest_session(self.manifest)
 
     def array(self, column: str) -> np.ndarray:
         """One column as numpy; ``obs`` and ``next_obs`` as [n, OBS_DIM] float32."""

@@ -22,7 +22,7 @@ import logging
 import time
 import uuid
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 
 import torch
 
@@ -31,7 +31,7 @@ from drivelog.errors import FormatError
 from drivelog.ingest.kafka.client import KafkaConfig, Producer, ensure_topics
 from drivelog.ingest.kafka.consumer import Consumer
 from drivelog.ingest.sim.session import SessionConfig
-from drivelog.ingest.sim.shaping import RewardConfig
+from drivelog.ingest.sim.session_types import POLICY_FIELDS
 from drivelog.train.core.policy import state_hash
 from drivelog.train.sources.rollout import PolicySnapshot
 
@@ -44,28 +44,31 @@ PART_BYTES = 512 * 1024
 H_KIND, H_TRAIN_RUN, H_VERSION, H_HASH, H_CHECKPOINT, H_PART, H_PARTS = (
     "kind", "train_run", "policy_version", "hash", "checkpoint", "part", "parts")
 H_SESSION = "session"
-"""Header of every weights message: the learner's episode settings (decision interval, action set, stall rule,
-reward weights) as JSON, so its actors record the episodes it learns from (absent: the actor's defaults)."""
+"""Header of every weights message: the learner's episode settings (``SessionConfig.to_dict`` as JSON), so its
+actors record the episodes it learns from with its decision interval, action set, stall rule and reward weights
+(absent: the actor's defaults)."""
 KIND_WEIGHTS, KIND_FINAL = "weights", "final"
 
 
 def session_header(session: SessionConfig) -> bytes:
-    """The :data:`H_SESSION` value for a learner's session settings."""
-    return json.dumps({"decision_ticks": session.decision_ticks, "action_set": session.action_set,
-                       "idle_ticks": session.idle_ticks, "reward": asdict(session.reward)},
-                      sort_keys=True).encode()
+    """The :data:`H_SESSION` value for a learner's session settings: ``SessionConfig.to_dict`` as JSON."""
+    return json.dumps(session.to_dict(), sort_keys=True).encode()
 
 
 def adopt_session(base: SessionConfig, header: bytes) -> SessionConfig:
-    """``base`` (an actor's own settings: episode length, actor radius) with the learner's from ``header``."""
+    """``base`` (an actor's own settings: episode length, actor radius) with the learner's ``POLICY_FIELDS``
+    from ``header`` (any session format; learners before the format key sent those four keys alone)."""
     if not header:
         return base
     try:
         wanted = json.loads(header)
-        return replace(base, decision_ticks=int(wanted["decision_ticks"]), action_set=str(wanted["action_set"]),
-                       idle_ticks=int(wanted["idle_ticks"]), reward=RewardConfig(**wanted["reward"]))
-    except (ValueError, KeyError, TypeError) as exc:
+        missing = [k for k in POLICY_FIELDS if k not in wanted] if isinstance(wanted, dict) else ["a mapping"]
+        if missing:
+            raise FormatError(f"no {', '.join(missing)}")
+        learner = SessionConfig.from_dict(wanted)
+    except (ValueError, FormatError) as exc:
         raise FormatError(f"a learner published session settings this actor cannot use: {exc}") from None
+    return replace(base, **learner.policy_fields())
 
 
 def policy_topic(kafka: KafkaConfig) -> str:
