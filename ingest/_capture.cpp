@@ -11,7 +11,7 @@
 // plain function pointers). The structs libsumo returns by value are mirrored below member for member (the
 // build needs no SUMO headers); the mangled names pin the C++11 std::string ABI libsumo's wheels use, and any
 // symbol that is missing makes bind() return False, so drivelog falls back to the pure-Python capture
-// (drivelog.ingest.capture), which produces the same values bit for bit.
+// (drivelog.ingest.sim.capture), which produces the same values bit for bit.
 //
 // Values are exactly what the Python path computes: every getter's double is kept as a double until the one
 // rounding to float32 the recorded columns have; the ego-distance column is hypot() of double differences
@@ -19,13 +19,18 @@
 // float32 (numpy 2 casts the Python float to the array's dtype), the nearest actors are ordered by
 // (float32 distance, index) as the Python selection's sort is, and the junction foe's time is
 // foeDist / max(speed, 0.5) in double with Python's max() on NaN. The observation's nearest-actor features
-// (drivelog.ingest.shaping.near_features) are float32 offsets (float32 column minus the ego's coordinate
+// (drivelog.ingest.sim.shaping.near_features) are float32 offsets (float32 column minus the ego's coordinate
 // rounded to float32, as numpy 2 computes array - Python float) rotated in double with libm's sin and cos of
 // angle * (pi / 180) (math.radians); the build keeps sin and cos separate calls (-fno-builtin-sin/cos: no
 // sincos fusion) and multiply-adds unfused (-ffp-contract=off), so each value is the Python expression's.
 //
 // Callers must not call libsumo from another thread while tick() runs (drivelog calls libsumo only from the
 // thread that owns the session).
+//
+// The parts, each a self-contained header in namespace drivelog::capture: _capture_api.h (the libsumo mirrors
+// and getter table), _capture_state.h (Rules, Ruled, Capture), _capture_gather.h (one tick's state),
+// _capture_turn.h (the minor turn's foes), _capture_rules.h (the tick rules and the observation),
+// _capture_results.h (the Python objects returned). This file binds libsumo and defines the module's functions.
 
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -33,100 +38,22 @@
 #include <dlfcn.h>
 
 #include <algorithm>
-#include <cctype>
 #include <cmath>
-#include <exception>
 #include <string>
-#include <unordered_map>
 #include <utility>
-#include <vector>
 
-#include "_nogil.h"
+#include "_capture_api.h"
+#include "_capture_gather.h"
+#include "_capture_results.h"
+#include "_capture_rules.h"
+#include "_capture_state.h"
+#include "_capture_turn.h"
 
 namespace {
 
-// Mirrors of the libsumo structs returned by value (libsumo/TraCIDefs.h, SUMO 1.28).
-struct Position {  // libsumo::TraCIPosition: TraCIResult's vtable pointer, then x, y, z
-    void* vtable;
-    double x, y, z;
-    ~Position() {}  // non-trivial, as the original, so it is returned through memory the caller owns
-};
-
-struct NextTLS {  // libsumo::TraCINextTLSData
-    std::string id;
-    int tlIndex;
-    double dist;
-    char state;
-};
-
-struct CollisionData {  // libsumo::TraCICollision
-    std::string collider, victim, colliderType, victimType;
-    double colliderSpeed, victimSpeed;
-    std::string type, lane;
-    double pos;
-};
-
-struct JunctionFoe {  // libsumo::TraCIJunctionFoe
-    std::string foeId;
-    double egoDist, foeDist, egoExitDist, foeExitDist;
-    std::string egoLane, foeLane;
-    bool egoResponse, foeResponse;
-};
-
-struct Connection {  // libsumo::TraCIConnection (no base class, no virtual members)
-    std::string approachedLane;
-    bool hasPrio, isOpen, hasFoe;
-    std::string approachedInternal, state, direction;
-    double length;
-};
-
-using Str = const std::string&;
-using IdListFn = std::vector<std::string> (*)();
-using PositionFn = Position (*)(Str);
-using DoubleFn = double (*)(Str);
-using IntFn = int (*)(Str);
-using StringFn = std::string (*)(Str);
-using LeaderFn = std::pair<std::string, double> (*)(Str, double);
-using NextTLSFn = std::vector<NextTLS> (*)(Str);
-using FoesFn = std::vector<JunctionFoe> (*)(Str, double);
-using DrivingDistanceFn = double (*)(Str, Str, double, int);
-using TimeFn = double (*)();
-using CollisionsFn = std::vector<CollisionData> (*)();
-using LinksFn = std::vector<Connection> (*)(Str);
-using IdsOfFn = std::vector<std::string> (*)(Str);
-using StepFn = void (*)(double);
-using SetAccelFn = void (*)(Str, double, double);
-using ChangeLaneFn = void (*)(Str, int, double);
+using namespace drivelog::capture;
 
 #define STR_ARG "ERKNSt7__cxx1112basic_stringIcSt11char_traitsIcESaIcEEE"
-
-struct Api {
-    IdListFn vehicle_ids;
-    PositionFn position3d;
-    DoubleFn speed, accel, angle, min_gap, distance, allowed_speed;
-    LeaderFn leader;
-    NextTLSFn next_tls;
-    FoesFn junction_foes;
-    StringFn lane_id, road_id, tls_state;
-    IntFn lane_index, tls_phase;
-    DrivingDistanceFn driving_distance;
-    DoubleFn tls_next_switch;
-    TimeFn time;
-    CollisionsFn collisions;
-    IdListFn arrived, teleporting;
-    // the minor turn's foes (turn())
-    DoubleFn lane_position, lane_length;
-    LinksFn next_links, lane_links;
-    IdsOfFn internal_foes, lane_vehicles;
-    IdListFn lane_ids;
-    // advance(): the ego's acceleration for the tick, and the step itself
-    SetAccelFn set_accel;
-    ChangeLaneFn change_lane;
-    StepFn sim_step;
-};
-
-Api g_api;
-bool g_bound = false;
 
 template <typename Fn>
 bool find(void* handle, const char* symbol, Fn& out) {
@@ -180,126 +107,6 @@ PyObject* bind(PyObject*, PyObject* arg) {
     Py_RETURN_TRUE;
 }
 
-// The tick rules' inputs and state (functions in _capture_rules.h).
-struct Rules {  // a session's fixed inputs: SessionConfig's limits and the network's lanes and programs
-    long stall_ticks = 0, idle_ticks = 0, max_steps = 0;
-    double clear_tls_m = 0, clear_leader_m = 0, tick_s = 0;
-    std::unordered_map<std::string, long> lane_counts;  // edge id -> its lane count
-    std::unordered_map<std::string, std::vector<std::pair<double, std::string>>> programs;  // (duration, state)
-    // the reward's weights (shaping.RewardConfig, in rules_new()'s order) and red_approach_yellow
-    double progress_per_m = 0, time_per_tick = 0, idle_per_tick = 0, jerk = 0, ttc_margin_s = 0, ttc = 0;
-    double red_margin_mps2 = 0, red_approach = 0, overspeed = 0, emergency_brake = 0;
-    double success = 0, collision = 0, red_light = 0, stalled = 0;
-    bool red_approach_yellow = false;
-    // a controlled ego's action set (tickrules.drive_accel) and the controllers' limits (shaping's constants)
-    struct Action {
-        double accel, target;  // target NaN: no target speed
-        bool follows_leader;
-        long lane_change, skill;  // skill 0 none, 1 line, 2 follow
-    };
-    std::vector<Action> actions;
-    double max_accel = 0, max_brake = 0, speed_gain = 0, idm_gap = 0, idm_headway = 0, idm_comfort = 0;
-};
-
-constexpr int kTerms = 9;  // shaping.REWARD_TERMS
-
-// Outcome codes, as drivelog.ingest.sim.tickrules.OUTCOMES orders them.
-enum Outcome { kNone = 0, kCollision, kRedLight, kSuccess, kStalled, kTimeout };
-
-// One episode's rule state and the tick's results (kept in the Capture, which is made per episode).
-struct Ruled {
-    // state across ticks (the session's EpisodeState simulation-side fields)
-    long stopped = 0, idle = 0;
-    double last_speed = 0, last_remaining = INFINITY, last_limit = 0, last_gap = INFINITY, last_leader_speed = 0;
-    double last_tls_m = INFINITY;
-    bool has_prev_tls = false;
-    NextTLS prev_tls{};
-    std::string prev_lane;
-    // this tick
-    char tls_char = 0;  // 0: no light ahead
-    double tls_dist = INFINITY, signal_change = INFINITY, remaining = 0, speed = 0;
-    long lane_count = 1;
-    bool red = false, idle_free = false;
-    int outcome = kNone;
-    // the ego record's values (tickrules.RECORD_FIELDS): the last ego tick's, and the state they follow from
-    bool has_last_ego = false;
-    double prev_accel = 0, prev_distance = 0;
-    struct {
-        double accel, jerk, progress, ttc, speed, limit, tls_dist, distance;
-        char tls_char;
-    } last_ego{};
-    bool brake = false, has_terms = false;
-    double ttc_after = 0, reward = 0, terms[kTerms] = {};
-};
-
-struct TurnNet;  // the minor turn's caches (_capture_turn.h)
-
-// What the observation needs beyond the tick's state (attach_observe()): the network's bounds, the episode's
-// route length, the minor turn's caches.
-struct Observing {
-    TurnNet* turn = nullptr;
-    PyObject* turn_owner = nullptr;  // the TurnNet capsule, kept alive while this capture uses it
-    double xmin = 0, ymin = 0, xmax = 0, ymax = 0, route_total = 1;
-};
-
-constexpr int kRows = 7;  // x y z speed accel angle distance
-
-// One episode's fixed inputs and the buffers reused tick after tick.
-struct Capture {
-    std::string ego_id, to_edge;
-    double to_pos = 0, leader_lookahead = 0, foe_lookahead = 0;
-    bool has_radius = false;
-    float radius = 0;
-    size_t nearest = 0;
-    double near_scale = 1, speed_scale = 1;
-    std::vector<std::string> tls_ids;
-    std::vector<PyObject*> tls_state_objs;  // last tick's state strings, reused while unchanged
-    std::vector<std::string> tls_state_strs;
-    std::vector<std::string> id_keys;  // the last tick's kept actor ids and their Python strings (ids_list)
-    std::vector<PyObject*> id_objs;
-    // per tick
-    std::vector<std::string> ids;
-    std::vector<double> x, y, z, speed, accel, angle;
-    std::vector<float> block;     // kRows x m, row-major
-    std::vector<size_t> kept;     // index into ids of each actor column
-    std::vector<size_t> near;     // column indices, nearest first
-    std::vector<double> features;  // 3 per nearest actor, padded to 3 * nearest
-    bool has_ego = false;
-    double ego_state[6] = {0, 0, 0, 0, 0, 0};
-    bool has_leader = false;
-    std::string leader_id;
-    double leader_gap = 0, leader_speed = 0;
-    bool has_tls = false;
-    NextTLS tls{};
-    double next_switch = 0, now = 0;
-    int phase = 0;
-    bool has_foe = false;
-    double foe_ego_dist = 0, foe_time = 0, foe_ego_exit = 0, foe_clear = 0;
-    bool foe_yield = false;
-    std::string lane, road;
-    int lane_index = 0;
-    double driving_distance = 0, distance = 0, allowed_speed = 0;
-    std::vector<std::string> tls_states;
-    std::vector<CollisionData> hits;
-    bool arrived = false, teleporting = false;
-    // the tick rules (advance/collect), once attach_rules() gave them
-    const Rules* rules = nullptr;
-    PyObject* rules_owner = nullptr;  // the Rules capsule, kept alive while this capture uses it
-    Ruled ruled;
-    // the observation (advance/collect with observe), once attach_observe() gave its inputs
-    Observing observing;
-    bool has_obs = false;
-    std::vector<double> obs;
-    double turn[3] = {1, 0, 1};
-
-    ~Capture() {
-        for (PyObject* o : tls_state_objs) Py_XDECREF(o);
-        for (PyObject* o : id_objs) Py_DECREF(o);
-        Py_XDECREF(rules_owner);
-        Py_XDECREF(observing.turn_owner);
-    }
-};
-
 const char kCapsule[] = "drivelog.ingest._capture.Capture";
 
 void destroy(PyObject* capsule) {
@@ -341,183 +148,8 @@ PyObject* make(PyObject*, PyObject* args) {
     return capsule;
 }
 
-double clip1(double v) { return v < -1.0 ? -1.0 : (1.0 < v ? 1.0 : v); }  // Python's min(v, 1.0) on NaN
-
-// shaping.near_features from the columns of the last tick (m actors) and the ego's state.
-void near_features(Capture& c, size_t m) {
-    c.features.clear();
-    const float* b = c.block.data();
-    const float ex = static_cast<float>(c.ego_state[0]), ey = static_cast<float>(c.ego_state[1]);
-    const double head = c.ego_state[5] * (M_PI / 180.0);
-    const double sin_h = std::sin(head), cos_h = std::cos(head);
-    for (size_t j : c.near) {
-        const double dx = static_cast<float>(b[j] - ex), dy = static_cast<float>(b[m + j] - ey);
-        const double speed = b[3 * m + j];
-        c.features.push_back(clip1((dx * sin_h + dy * cos_h) / c.near_scale));
-        c.features.push_back(clip1((dy * sin_h - dx * cos_h) / c.near_scale));
-        c.features.push_back((speed - c.ego_state[3]) / c.speed_scale);
-    }
-    for (size_t j = c.near.size(); j < c.nearest; ++j) {
-        c.features.push_back(1.0);
-        c.features.push_back(1.0);
-        c.features.push_back(0.0);
-    }
-}
-
-bool contains(const std::vector<std::string>& ids, const std::string& id) {
-    return std::find(ids.begin(), ids.end(), id) != ids.end();
-}
-
-// The libsumo calls; no Python objects are touched here (the GIL is released).
-// Every vehicle's position, speed, acceleration and angle (``whole``), or only the ego's (a lean tick: the
-// same getters on the ego alone); the ego's index in ``c.ids`` (``c.ids.size()`` if it is not in the network).
-size_t read_vehicles(Capture& c, bool whole) {
-    const Api& a = g_api;
-    c.ids = a.vehicle_ids();
-    const size_t n = c.ids.size();
-    const size_t k = static_cast<size_t>(std::find(c.ids.begin(), c.ids.end(), c.ego_id) - c.ids.begin());
-    if (!whole) {
-        if (k < n) {
-            const Position p = a.position3d(c.ego_id);
-            c.ego_state[0] = p.x, c.ego_state[1] = p.y, c.ego_state[2] = p.z;
-            c.ego_state[3] = a.speed(c.ego_id), c.ego_state[4] = a.accel(c.ego_id), c.ego_state[5] = a.angle(c.ego_id);
-        }
-        return k;
-    }
-    for (auto* v : {&c.x, &c.y, &c.z, &c.speed, &c.accel, &c.angle}) v->resize(n);
-    for (size_t i = 0; i < n; ++i) {
-        const std::string& id = c.ids[i];
-        Position p = a.position3d(id);
-        c.x[i] = p.x, c.y[i] = p.y, c.z[i] = p.z;
-        c.speed[i] = a.speed(id);
-        c.accel[i] = a.accel(id);
-        c.angle[i] = a.angle(id);
-    }
-    if (k < n) {
-        c.ego_state[0] = c.x[k], c.ego_state[1] = c.y[k], c.ego_state[2] = c.z[k];
-        c.ego_state[3] = c.speed[k], c.ego_state[4] = c.accel[k], c.ego_state[5] = c.angle[k];
-    }
-    return k;
-}
-
-// The actor columns of every vehicle but the ego (``k``) within the radius, and the nearest ones' features.
-void actor_block(Capture& c, size_t k) {
-    const size_t n = c.ids.size();
-    const double ex = c.ego_state[0], ey = c.ego_state[1];
-    std::vector<float> dist;
-    dist.reserve(n);
-    for (size_t i = 0; i < n; ++i) {
-        if (i == k) continue;
-        const float d = static_cast<float>(std::hypot(c.x[i] - ex, c.y[i] - ey));
-        if (c.has_radius && !(d <= c.radius)) continue;
-        c.kept.push_back(i);
-        dist.push_back(d);
-    }
-    const size_t m = c.kept.size();
-    c.block.resize(kRows * m);
-    float* b = c.block.data();
-    for (size_t j = 0; j < m; ++j) {
-        const size_t i = c.kept[j];
-        b[j] = static_cast<float>(c.x[i]);
-        b[m + j] = static_cast<float>(c.y[i]);
-        b[2 * m + j] = static_cast<float>(c.z[i]);
-        b[3 * m + j] = static_cast<float>(c.speed[i]);
-        b[4 * m + j] = static_cast<float>(c.accel[i]);
-        b[5 * m + j] = static_cast<float>(c.angle[i]);
-        b[6 * m + j] = dist[j];
-    }
-    const size_t take = std::min(c.nearest, m);
-    if (take) {
-        c.near.resize(m);
-        for (size_t j = 0; j < m; ++j) c.near[j] = j;
-        auto closer = [&dist](size_t p, size_t q) { return dist[p] < dist[q] || (dist[p] == dist[q] && p < q); };
-        std::partial_sort(c.near.begin(), c.near.begin() + take, c.near.end(), closer);
-        c.near.resize(take);
-    }
-    near_features(c, m);
-}
-
-// The tick's state. ``whole``: every vehicle, the actor columns, the junction foes and every light's state; a lean
-// tick (a held tick nobody observes or builds records of) reads only what the tick rules use: the ego's own
-// values, its leader, next light and lane, the collisions, arrivals and teleports (the same values either way).
-void gather(Capture& c, bool whole = true) {
-    const Api& a = g_api;
-    const size_t k = read_vehicles(c, whole);
-    const size_t n = c.ids.size();
-    c.has_ego = k < n;
-    c.kept.clear();
-    c.near.clear();
-    c.block.clear();
-    c.has_leader = c.has_tls = c.has_foe = false;
-    if (c.has_ego) {
-        if (whole) actor_block(c, k);
-        const std::string& ego = c.ego_id;
-        std::pair<std::string, double> leader = a.leader(ego, c.leader_lookahead);
-        if (!leader.first.empty()) {
-            // getLeader returns the next vehicle on the ego's own lane however far: one beyond the lookahead
-            // is no leader (the Python path's `gap <= leader_lookahead_m`, false for NaN as here)
-            const double gap = leader.second + a.min_gap(ego);
-            if (gap <= c.leader_lookahead) {
-                c.has_leader = true;
-                c.leader_gap = gap;
-                c.leader_speed = a.speed(leader.first);
-                c.leader_id = std::move(leader.first);
-            }
-        }
-        std::vector<NextTLS> ahead = a.next_tls(ego);
-        if (!ahead.empty()) {
-            c.has_tls = true;
-            c.tls = ahead[0];
-            c.next_switch = a.tls_next_switch(c.tls.id);
-            c.phase = a.tls_phase(c.tls.id);
-            c.now = a.time();
-        }
-        std::vector<JunctionFoe> foes = whole ? a.junction_foes(ego, c.foe_lookahead) : std::vector<JunctionFoe>();
-        double best = INFINITY;
-        for (const JunctionFoe& f : foes) {
-            double s = 0.0;
-            for (size_t i = 0; i < n; ++i) {
-                if (c.ids[i] == f.foeId) {
-                    s = c.speed[i];
-                    break;
-                }
-            }
-            const double v = s < 0.5 ? 0.5 : s;  // Python's max(s, 0.5), NaN included
-            const double t = f.foeDist / v;
-            if (t < best) {
-                best = t;
-                c.has_foe = true;
-                c.foe_ego_dist = f.egoDist, c.foe_time = t, c.foe_yield = f.egoResponse;
-                c.foe_ego_exit = f.egoExitDist, c.foe_clear = f.foeExitDist / v;
-            }
-        }
-        c.lane = a.lane_id(ego);
-        c.road = a.road_id(ego);
-        c.lane_index = a.lane_index(ego);
-        c.driving_distance = a.driving_distance(ego, c.to_edge, c.to_pos, 0);
-        c.distance = a.distance(ego);
-        c.allowed_speed = a.allowed_speed(ego);
-    }
-    c.tls_states.resize(whole ? c.tls_ids.size() : 0);  // lean: crossed_red reads the one light it needs
-    for (size_t i = 0; i < c.tls_states.size(); ++i) c.tls_states[i] = a.tls_state(c.tls_ids[i]);
-    c.hits.clear();
-    for (CollisionData& h : a.collisions())
-        if (h.collider == c.ego_id || h.victim == c.ego_id) c.hits.push_back(std::move(h));
-    c.arrived = contains(a.arrived(), c.ego_id);
-    c.teleporting = contains(a.teleporting(), c.ego_id);
-}
-
-#include "_capture_results.h"
-
 Capture* get(PyObject* capsule) {
     return static_cast<Capture*>(PyCapsule_GetPointer(capsule, kCapsule));
-}
-
-// Runs body() (libsumo calls only, no Python objects) with the GIL released; a C++ exception from a getter
-// becomes a RuntimeError and false.
-template <typename Body>
-bool released(Body&& body) {
-    return call_nogil(std::forward<Body>(body), "unknown C++ exception in a libsumo getter");
 }
 
 PyObject* tick(PyObject*, PyObject* capsule) {
@@ -550,9 +182,161 @@ PyObject* columns(PyObject*, PyObject* args) {
     Py_RETURN_NONE;
 }
 
-#include "_capture_turn.h"
+// The extension's functions: a session's rules (rules_new), attached to an episode's capture (attach_rules),
+// applied each tick (advance, collect).
 
-#include "_capture_rules.h"
+const char kRulesCapsule[] = "drivelog.ingest._capture.Rules";
+
+void destroy_rules(PyObject* capsule) {
+    delete static_cast<Rules*>(PyCapsule_GetPointer(capsule, kRulesCapsule));
+}
+
+// programs: {tls id: [(duration, state), ...]}; lane_counts: {edge id: lanes}.
+bool read_rules(Rules& r, PyObject* lane_counts, PyObject* programs) {
+    PyObject *key, *value;
+    Py_ssize_t pos = 0;
+    while (PyDict_Next(lane_counts, &pos, &key, &value)) {
+        const char* id = PyUnicode_AsUTF8(key);
+        const long n = PyLong_AsLong(value);
+        if (id == nullptr || (n == -1 && PyErr_Occurred())) return false;
+        r.lane_counts[id] = n;
+    }
+    pos = 0;
+    while (PyDict_Next(programs, &pos, &key, &value)) {
+        const char* id = PyUnicode_AsUTF8(key);
+        if (id == nullptr || !PyList_Check(value)) {
+            if (!PyErr_Occurred()) PyErr_SetString(PyExc_TypeError, "rules_new(): a program must be a list");
+            return false;
+        }
+        auto& phases = r.programs[id];
+        for (Py_ssize_t i = 0; i < PyList_GET_SIZE(value); ++i) {
+            double duration;
+            const char* state;
+            if (!PyArg_ParseTuple(PyList_GET_ITEM(value, i), "ds", &duration, &state)) return false;
+            phases.emplace_back(duration, state);
+        }
+    }
+    return true;
+}
+
+// actions: [(accel, target speed or NaN, follows leader, lane change, skill code), ...].
+bool read_actions(Rules& r, PyObject* actions) {
+    for (Py_ssize_t i = 0; i < PyList_GET_SIZE(actions); ++i) {
+        Rules::Action a{};
+        int follows = 0;
+        if (!PyArg_ParseTuple(PyList_GET_ITEM(actions, i), "ddpll", &a.accel, &a.target, &follows, &a.lane_change,
+                              &a.skill))
+            return false;
+        a.follows_leader = follows != 0;
+        r.actions.push_back(a);
+    }
+    return true;
+}
+
+PyObject* rules_new(PyObject*, PyObject* args) {
+    auto* r = new Rules();
+    PyObject *lane_counts, *programs;
+    PyObject* actions;
+    int yellow = 0;
+    if (!PyArg_ParseTuple(args, "llldddO!O!(dddddddddddddd)pO!(dddddd)", &r->stall_ticks, &r->idle_ticks,
+                          &r->max_steps, &r->clear_tls_m, &r->clear_leader_m, &r->tick_s, &PyDict_Type, &lane_counts,
+                          &PyDict_Type, &programs, &r->progress_per_m, &r->time_per_tick, &r->idle_per_tick,
+                          &r->jerk, &r->ttc_margin_s, &r->ttc, &r->red_margin_mps2, &r->red_approach, &r->overspeed,
+                          &r->emergency_brake, &r->success, &r->collision, &r->red_light, &r->stalled, &yellow,
+                          &PyList_Type, &actions, &r->max_accel, &r->max_brake, &r->speed_gain, &r->idm_gap,
+                          &r->idm_headway, &r->idm_comfort)
+        || !read_rules(*r, lane_counts, programs) || !read_actions(*r, actions)) {
+        delete r;
+        return nullptr;
+    }
+    r->red_approach_yellow = yellow != 0;
+    PyObject* capsule = PyCapsule_New(r, kRulesCapsule, destroy_rules);
+    if (capsule == nullptr) delete r;
+    return capsule;
+}
+
+PyObject* attach_rules(PyObject*, PyObject* args) {
+    PyObject *capsule, *rules;
+    if (!PyArg_ParseTuple(args, "OO", &capsule, &rules)) return nullptr;
+    Capture* c = get(capsule);
+    auto* r = static_cast<Rules*>(PyCapsule_GetPointer(rules, kRulesCapsule));
+    if (c == nullptr || r == nullptr) return nullptr;
+    Py_INCREF(rules);
+    Py_XDECREF(c->rules_owner);
+    c->rules_owner = rules;
+    c->rules = r;
+    c->ruled = Ruled();
+    Py_RETURN_NONE;
+}
+
+Capture* ruled_capture(PyObject* capsule) {
+    if (!g_bound) {
+        PyErr_SetString(PyExc_RuntimeError, "_capture.bind() has not found libsumo");
+        return nullptr;
+    }
+    Capture* c = get(capsule);
+    if (c != nullptr && c->rules == nullptr) {
+        PyErr_SetString(PyExc_RuntimeError, "attach_rules() has not been called on this capture");
+        return nullptr;
+    }
+    return c;
+}
+
+// The ego's action for the coming tick (-1: none, SUMO drives; a lane change only on a decision tick), one
+// simulation step, then the tick's state, rules and observation, all with the GIL released; ``lean``: the result
+// without the actors and lights (ruled_result) unless the tick ends the episode.
+PyObject* advance(PyObject*, PyObject* args) {
+    PyObject* capsule;
+    long step, action;
+    int decision, observe, lean = 0;
+    if (!PyArg_ParseTuple(args, "Ollpp|p", &capsule, &step, &action, &decision, &observe, &lean)) return nullptr;
+    Capture* c = ruled_capture(capsule);
+    if (c == nullptr) return nullptr;
+    if (action >= static_cast<long>(c->rules->actions.size())) {
+        PyErr_SetString(PyExc_IndexError, "advance(): action out of the rules' action set");
+        return nullptr;
+    }
+    if (!released([c, step, action, decision, observe, lean] {
+            if (action >= 0) {
+                const Rules::Action& a = c->rules->actions[action];
+                if (a.lane_change != 0 && decision) change_lane(*c->rules, *c, a.lane_change);
+                g_api.set_accel(c->ego_id, drive_accel(*c->rules, a, c->ruled), c->rules->tick_s);
+            }
+            g_api.sim_step(0.0);
+            ruled_tick(*c, step, -1, observe != 0, lean != 0);
+        }))
+        return nullptr;
+    return ruled_result(*c, lean != 0);
+}
+
+// The tick's state, rules and observation without a step (an episode's first tick: arrived 0).
+PyObject* collect(PyObject*, PyObject* args) {
+    PyObject* capsule;
+    long step;
+    int arrived;
+    if (!PyArg_ParseTuple(args, "Oli", &capsule, &step, &arrived)) return nullptr;
+    Capture* c = ruled_capture(capsule);
+    if (c == nullptr) return nullptr;
+    if (!released([c, step, arrived] { ruled_tick(*c, step, arrived, true); })) return nullptr;
+    return ruled_result(*c);
+}
+
+// The observation's inputs beyond the tick's state: the minor turn's caches, the network's bounds, the
+// episode's route length (as Session.assemble normalises progress by it).
+PyObject* attach_observe(PyObject*, PyObject* args) {
+    PyObject *capsule, *turn;
+    Observing o;
+    if (!PyArg_ParseTuple(args, "OOddddd", &capsule, &turn, &o.xmin, &o.ymin, &o.xmax, &o.ymax, &o.route_total))
+        return nullptr;
+    Capture* c = get(capsule);
+    o.turn = static_cast<TurnNet*>(PyCapsule_GetPointer(turn, kTurnCapsule));
+    if (c == nullptr || o.turn == nullptr) return nullptr;
+    Py_INCREF(turn);
+    o.turn_owner = turn;
+    Py_XDECREF(c->observing.turn_owner);
+    c->observing = o;
+    Py_RETURN_NONE;
+}
 
 PyMethodDef methods[] = {
     {"bind", bind, METH_O, "bind(path) -> bool: find the libsumo getters in the loaded _libsumo at path."},

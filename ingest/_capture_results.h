@@ -2,20 +2,36 @@
 // (drivelog/ingest/sim/capture.py, CompiledCapture) and advance()/collect()'s ruled tuple
 // (drivelog/ingest/sim/tickrules.py, RULED_FIELDS).
 //
-// Included by _capture.cpp inside its anonymous namespace, after gather(). Every function returns a new
-// reference, or nullptr with a Python error set and nothing leaked.
+// Every function returns a new reference, or nullptr with a Python error set and nothing leaked.
 
-PyObject* str(const std::string& s) {
+#ifndef DRIVELOG_INGEST_CAPTURE_RESULTS_H
+#define DRIVELOG_INGEST_CAPTURE_RESULTS_H
+
+#ifndef PY_SSIZE_T_CLEAN
+#define PY_SSIZE_T_CLEAN
+#endif
+#include <Python.h>
+
+#include <algorithm>
+#include <cmath>
+#include <string>
+#include <vector>
+
+#include "_capture_state.h"
+
+namespace drivelog::capture {
+
+inline PyObject* str(const std::string& s) {
     return PyUnicode_DecodeUTF8(s.data(), static_cast<Py_ssize_t>(s.size()), "surrogateescape");
 }
 
-PyObject* py_bool(bool b) {
+inline PyObject* py_bool(bool b) {
     PyObject* o = b ? Py_True : Py_False;
     Py_INCREF(o);
     return o;
 }
 
-PyObject* none() {
+inline PyObject* none() {
     Py_INCREF(Py_None);
     return Py_None;
 }
@@ -23,7 +39,7 @@ PyObject* none() {
 // The kept actors' ids. The last tick's string objects are reused for the ids it had (vehicles stay for many
 // ticks, listed in the same order: one forward pass, looking a few places ahead, finds them), so a tick makes
 // strings for new ids only.
-PyObject* ids_list(Capture& c) {
+inline PyObject* ids_list(Capture& c) {
     const size_t m = c.kept.size();
     PyObject* ids = PyList_New(static_cast<Py_ssize_t>(m));
     if (ids == nullptr) return nullptr;
@@ -62,7 +78,7 @@ PyObject* ids_list(Capture& c) {
 }
 
 // A list of floats.
-PyObject* doubles(const std::vector<double>& values) {
+inline PyObject* doubles(const std::vector<double>& values) {
     PyObject* out = PyList_New(static_cast<Py_ssize_t>(values.size()));
     if (out == nullptr) return nullptr;
     for (size_t j = 0; j < values.size(); ++j) {
@@ -77,10 +93,10 @@ PyObject* doubles(const std::vector<double>& values) {
 }
 
 // The nearest-actor features (None without an ego).
-PyObject* near_list(const Capture& c) { return c.has_ego ? doubles(c.features) : none(); }
+inline PyObject* near_list(const Capture& c) { return c.has_ego ? doubles(c.features) : none(); }
 
 // Every light's state string, each reused from the last tick while unchanged.
-PyObject* states_list(Capture& c) {
+inline PyObject* states_list(Capture& c) {
     PyObject* states = PyList_New(static_cast<Py_ssize_t>(c.tls_ids.size()));
     if (states == nullptr) return nullptr;
     for (size_t i = 0; i < c.tls_ids.size(); ++i) {
@@ -101,7 +117,7 @@ PyObject* states_list(Capture& c) {
 }
 
 // The ego's collisions as (collider, victim, type).
-PyObject* hits_list(const Capture& c) {
+inline PyObject* hits_list(const Capture& c) {
     PyObject* hits = PyList_New(0);
     if (hits == nullptr) return nullptr;
     for (const CollisionData& h : c.hits) {
@@ -118,7 +134,7 @@ PyObject* hits_list(const Capture& c) {
 
 // The four lists every result starts from; false (and nothing owned) on failure. ``lean``: no actor ids, nearest
 // actors' features or light states (empty lists, None), the ego's collisions only.
-bool lists(Capture& c, PyObject* out[4], bool lean = false) {
+inline bool lists(Capture& c, PyObject* out[4], bool lean = false) {
     out[0] = lean ? PyList_New(0) : ids_list(c);
     out[1] = out[0] ? (lean ? none() : near_list(c)) : nullptr;
     out[2] = out[1] ? (lean ? PyList_New(0) : states_list(c)) : nullptr;
@@ -128,14 +144,14 @@ bool lists(Capture& c, PyObject* out[4], bool lean = false) {
     return false;
 }
 
-PyObject* foe_tuple(const Capture& c) {
+inline PyObject* foe_tuple(const Capture& c) {
     return c.has_foe ? Py_BuildValue("(ddNdd)", c.foe_ego_dist, c.foe_time, py_bool(c.foe_yield), c.foe_ego_exit,
                                      c.foe_clear)
                      : none();
 }
 
 // The tick's Python objects (see drivelog/ingest/capture.py, CompiledCapture, for the layout).
-PyObject* result(Capture& c) {
+inline PyObject* result(Capture& c) {
     PyObject* l[4];
     if (!lists(c, l)) return nullptr;
     PyObject *ego, *leader, *tls, *signal, *foe, *lane, *driving, *distance, *allowed;
@@ -167,7 +183,7 @@ PyObject* result(Capture& c) {
 }
 
 // The ruled tick's record (see drivelog/ingest/sim/tickrules.py, RECORD_FIELDS); None before the ego's first tick.
-PyObject* record_tuple(const Capture& c) {
+inline PyObject* record_tuple(const Capture& c) {
     const Ruled& e = c.ruled;
     if (!e.has_last_ego) return none();
     const auto& l = e.last_ego;
@@ -184,7 +200,7 @@ PyObject* record_tuple(const Capture& c) {
 
 // The raw tick after the rules (see drivelog/ingest/sim/tickrules.py, RULED_FIELDS, for the layout); ``lean``
 // (a tick whose records nobody builds) leaves the actors and lights out unless the tick ends the episode.
-PyObject* ruled_result(Capture& c, bool lean = false) {
+inline PyObject* ruled_result(Capture& c, bool lean = false) {
     const Ruled& e = c.ruled;
     lean = lean && e.outcome == kNone;
     PyObject* l[4];
@@ -217,3 +233,7 @@ PyObject* ruled_result(Capture& c, bool lean = false) {
                          py_bool(e.idle_free), e.signal_change, c.has_ego ? foe_tuple(c) : none(), e.last_speed,
                          e.last_limit, e.last_gap, e.last_leader_speed, e.last_tls_m, obs, turn, record_tuple(c));
 }
+
+}  // namespace drivelog::capture
+
+#endif  // DRIVELOG_INGEST_CAPTURE_RESULTS_H

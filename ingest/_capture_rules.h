@@ -1,17 +1,30 @@
 // The tick rules of drivelog.ingest._capture: what the session's raw tick says, from the gathered state.
 //
-// Included by _capture.cpp inside its anonymous namespace, after gather(); its state (Rules, Ruled) is declared
-// there, before Capture, which holds an episode's Ruled. It is
 // drivelog.ingest.sim.tickrules.PythonRules.apply, comparison for comparison, so both paths give the same raw
 // tick bit for bit (tests/test_tickrules.py runs both on every tick of whole episodes): the leader, the next
 // light's state, distance and countdown over its fixed program, the lane and its edge's lane count, the route
 // left, a red-light crossing, the stopped and idle counters, and the outcome. Python's min()/max() return
 // their first argument unless the second compares greater/less, NaN included, and are written out as such.
+// Its state (Rules, Ruled) is in _capture_state.h; the Python functions that make and apply it in _capture.cpp.
 
-double min_py(double a, double b) { return b < a ? b : a; }  // Python's min(a, b)
-double max_py(double a, double b) { return b > a ? b : a; }  // Python's max(a, b)
+#ifndef DRIVELOG_INGEST_CAPTURE_RULES_H
+#define DRIVELOG_INGEST_CAPTURE_RULES_H
 
-double signal_change_s(const Rules& r, const std::string& tls, long link, char state, double phase_left,
+#include <cctype>
+#include <cmath>
+#include <string>
+
+#include "_capture_api.h"
+#include "_capture_gather.h"
+#include "_capture_state.h"
+#include "_capture_turn.h"
+
+namespace drivelog::capture {
+
+inline double min_py(double a, double b) { return b < a ? b : a; }  // Python's min(a, b)
+inline double max_py(double a, double b) { return b > a ? b : a; }  // Python's max(a, b)
+
+inline double signal_change_s(const Rules& r, const std::string& tls, long link, char state, double phase_left,
                        long phase) {
     double left = 0.0 > phase_left ? 0.0 : phase_left;
     auto found = r.programs.find(tls);
@@ -31,11 +44,11 @@ double signal_change_s(const Rules& r, const std::string& tls, long link, char s
     return 60.0 < left ? 60.0 : left;
 }
 
-bool red_char(char c) { return c == 'r' || c == 'R'; }
+inline bool red_char(char c) { return c == 'r' || c == 'R'; }
 
 // Session's crossing rule: entering a junction (normal lane -> internal lane) through a link whose light was
 // red on the tick before and is red now.
-bool crossed_red(Capture& c, Ruled& e) {
+inline bool crossed_red(Capture& c, Ruled& e) {
     const bool had = e.has_prev_tls;
     const NextTLS prev = e.prev_tls;
     const std::string prev_lane = e.prev_lane;
@@ -52,7 +65,7 @@ bool crossed_red(Capture& c, Ruled& e) {
         && red_char(state[prev.tlIndex]);
 }
 
-int outcome_of(const Rules& r, const Capture& c, const Ruled& e, bool reached, long step) {
+inline int outcome_of(const Rules& r, const Capture& c, const Ruled& e, bool reached, long step) {
     if (!c.hits.empty()) return kCollision;
     if (e.red) return kRedLight;
     if (reached) return kSuccess;
@@ -62,14 +75,14 @@ int outcome_of(const Rules& r, const Capture& c, const Ruled& e, bool reached, l
 }
 
 // shaping.red_ahead_m: the next light's distance where red_approach applies, else inf.
-double red_ahead(const Rules& r, char state, double tls_m, double speed, double signal_change) {
+inline double red_ahead(const Rules& r, char state, double tls_m, double speed, double signal_change) {
     if (state == 'r' || state == 'R') return tls_m;
     if (r.red_approach_yellow && (state == 'y' || state == 'Y') && speed * signal_change < tls_m) return tls_m;
     return INFINITY;
 }
 
 // shaping.RewardConfig.term_values, term for term.
-void reward_terms(const Rules& r, Ruled& e, double progress_m, double jerk, double ttc, double speed, double limit,
+inline void reward_terms(const Rules& r, Ruled& e, double progress_m, double jerk, double ttc, double speed, double limit,
                   bool brake, double red_m) {
     const double need = std::isfinite(red_m) ? speed * speed / (2.0 * max_py(red_m, 0.5)) : 0.0;
     const double over = min_py(max_py(need - r.red_margin_mps2, 0.0), 5.0);
@@ -89,7 +102,7 @@ void reward_terms(const Rules& r, Ruled& e, double progress_m, double jerk, doub
 }
 
 // tickrules.PythonRules._record: the ego record's values of the tick (without an ego, its last tick's).
-void record_tick(const Rules& r, const Capture& c, Ruled& e, long step, double limit, double gap, double lspeed) {
+inline void record_tick(const Rules& r, const Capture& c, Ruled& e, long step, double limit, double gap, double lspeed) {
     auto& l = e.last_ego;
     const bool had_ego = e.has_last_ego;  // an earlier tick's record, so prev_accel is its acceleration
     if (c.has_ego) {
@@ -121,9 +134,9 @@ void record_tick(const Rules& r, const Capture& c, Ruled& e, long step, double l
 // drivelog.ingest.sim.tickrules.drive_accel and shaping's controllers (idm_accel, skill_accel, speed_control),
 // operation for operation: Python's x ** n on floats is libm's pow(), its min()/max() are min_py()/max_py().
 
-double clamp_accel(const Rules& r, double a) { return min_py(max_py(a, -r.max_brake), r.max_accel); }
+inline double clamp_accel(const Rules& r, double a) { return min_py(max_py(a, -r.max_brake), r.max_accel); }
 
-double idm(const Rules& r, double speed, double limit, double gap, double obstacle) {
+inline double idm(const Rules& r, double speed, double limit, double gap, double obstacle) {
     const double v0 = max_py(limit, 0.1);
     const double free = 1.0 - std::pow(speed / v0, 4.0);
     if (!std::isfinite(gap)) return clamp_accel(r, r.max_accel * free);
@@ -133,14 +146,14 @@ double idm(const Rules& r, double speed, double limit, double gap, double obstac
     return clamp_accel(r, r.max_accel * (free - std::pow(wanted / max_py(gap, 0.1), 2.0)));
 }
 
-double speed_control(const Rules& r, double target, double speed) {
+inline double speed_control(const Rules& r, double target, double speed) {
     const double error = target - speed, dt = r.tick_s;
     if (std::fabs(error) <= r.max_accel * dt) return error > 0 ? error / dt : max_py(error / dt, -r.max_brake);
     return clamp_accel(r, r.speed_gain * error);
 }
 
 // The action's acceleration from the last tick's values (the ruled tick's drive).
-double drive_accel(const Rules& r, const Rules::Action& a, const Ruled& e) {
+inline double drive_accel(const Rules& r, const Rules::Action& a, const Ruled& e) {
     const double speed = e.last_speed, limit = e.last_limit, gap = e.last_gap, lspeed = e.last_leader_speed;
     double accel;
     if (a.skill != 0) {
@@ -157,7 +170,7 @@ double drive_accel(const Rules& r, const Rules::Action& a, const Ruled& e) {
 }
 
 // tickrules.change_lane from the last tick's lane (the ego has not moved since).
-void change_lane(const Rules& r, const Capture& c, long delta) {
+inline void change_lane(const Rules& r, const Capture& c, long delta) {
     auto lanes = r.lane_counts.find(c.road);
     const long target = c.lane_index + delta;
     if (lanes != r.lane_counts.end() && !(!c.lane.empty() && c.lane[0] == ':') && 0 <= target
@@ -166,7 +179,7 @@ void change_lane(const Rules& r, const Capture& c, long delta) {
 }
 
 // arrived: -1 as SUMO reports it, 0/1 as given (the episode's first tick says 0).
-void apply_rules(const Rules& r, Capture& c, Ruled& e, long step, int arrived_flag) {
+inline void apply_rules(const Rules& r, Capture& c, Ruled& e, long step, int arrived_flag) {
     const bool arrived = arrived_flag < 0 ? c.arrived : arrived_flag != 0;
     double limit = 0.0, leader_gap = INFINITY, leader_speed = 0.0;
     e.tls_char = 0, e.tls_dist = INFINITY, e.signal_change = INFINITY, e.lane_count = 1, e.red = false;
@@ -206,9 +219,9 @@ void apply_rules(const Rules& r, Capture& c, Ruled& e, long step, int arrived_fl
 // values as Session.assemble sets them: TTC as drivelog.store.metrics.ttc_s, route progress over the episode's
 // route length); tests/test_capture.py compares whole recordings with the Python path byte for byte.
 
-double foe_time(double t) { return min_py(t, 10.0) / 10.0; }  // shaping.FOE_TIME_CAP_S
+inline double foe_time(double t) { return min_py(t, 10.0) / 10.0; }  // shaping.FOE_TIME_CAP_S
 
-void observe_tick(Capture& c) {
+inline void observe_tick(Capture& c) {
     const Ruled& e = c.ruled;
     const Observing& o = c.observing;
     c.turn[0] = 1.0, c.turn[1] = 0.0, c.turn[2] = 1.0;  // turnfoe.NO_TURN
@@ -248,110 +261,11 @@ void observe_tick(Capture& c) {
     c.obs.insert(c.obs.end(), c.features.begin(), c.features.end());
 }
 
-// The extension's functions: a session's rules (rules_new), attached to an episode's capture (attach_rules),
-// applied each tick (advance, collect).
-
-const char kRulesCapsule[] = "drivelog.ingest._capture.Rules";
-
-void destroy_rules(PyObject* capsule) {
-    delete static_cast<Rules*>(PyCapsule_GetPointer(capsule, kRulesCapsule));
-}
-
-// programs: {tls id: [(duration, state), ...]}; lane_counts: {edge id: lanes}.
-bool read_rules(Rules& r, PyObject* lane_counts, PyObject* programs) {
-    PyObject *key, *value;
-    Py_ssize_t pos = 0;
-    while (PyDict_Next(lane_counts, &pos, &key, &value)) {
-        const char* id = PyUnicode_AsUTF8(key);
-        const long n = PyLong_AsLong(value);
-        if (id == nullptr || (n == -1 && PyErr_Occurred())) return false;
-        r.lane_counts[id] = n;
-    }
-    pos = 0;
-    while (PyDict_Next(programs, &pos, &key, &value)) {
-        const char* id = PyUnicode_AsUTF8(key);
-        if (id == nullptr || !PyList_Check(value)) {
-            if (!PyErr_Occurred()) PyErr_SetString(PyExc_TypeError, "rules_new(): a program must be a list");
-            return false;
-        }
-        auto& phases = r.programs[id];
-        for (Py_ssize_t i = 0; i < PyList_GET_SIZE(value); ++i) {
-            double duration;
-            const char* state;
-            if (!PyArg_ParseTuple(PyList_GET_ITEM(value, i), "ds", &duration, &state)) return false;
-            phases.emplace_back(duration, state);
-        }
-    }
-    return true;
-}
-
-// actions: [(accel, target speed or NaN, follows leader, lane change, skill code), ...].
-bool read_actions(Rules& r, PyObject* actions) {
-    for (Py_ssize_t i = 0; i < PyList_GET_SIZE(actions); ++i) {
-        Rules::Action a{};
-        int follows = 0;
-        if (!PyArg_ParseTuple(PyList_GET_ITEM(actions, i), "ddpll", &a.accel, &a.target, &follows, &a.lane_change,
-                              &a.skill))
-            return false;
-        a.follows_leader = follows != 0;
-        r.actions.push_back(a);
-    }
-    return true;
-}
-
-PyObject* rules_new(PyObject*, PyObject* args) {
-    auto* r = new Rules();
-    PyObject *lane_counts, *programs;
-    PyObject* actions;
-    int yellow = 0;
-    if (!PyArg_ParseTuple(args, "llldddO!O!(dddddddddddddd)pO!(dddddd)", &r->stall_ticks, &r->idle_ticks,
-                          &r->max_steps, &r->clear_tls_m, &r->clear_leader_m, &r->tick_s, &PyDict_Type, &lane_counts,
-                          &PyDict_Type, &programs, &r->progress_per_m, &r->time_per_tick, &r->idle_per_tick,
-                          &r->jerk, &r->ttc_margin_s, &r->ttc, &r->red_margin_mps2, &r->red_approach, &r->overspeed,
-                          &r->emergency_brake, &r->success, &r->collision, &r->red_light, &r->stalled, &yellow,
-                          &PyList_Type, &actions, &r->max_accel, &r->max_brake, &r->speed_gain, &r->idm_gap,
-                          &r->idm_headway, &r->idm_comfort)
-        || !read_rules(*r, lane_counts, programs) || !read_actions(*r, actions)) {
-        delete r;
-        return nullptr;
-    }
-    r->red_approach_yellow = yellow != 0;
-    PyObject* capsule = PyCapsule_New(r, kRulesCapsule, destroy_rules);
-    if (capsule == nullptr) delete r;
-    return capsule;
-}
-
-PyObject* attach_rules(PyObject*, PyObject* args) {
-    PyObject *capsule, *rules;
-    if (!PyArg_ParseTuple(args, "OO", &capsule, &rules)) return nullptr;
-    Capture* c = get(capsule);
-    auto* r = static_cast<Rules*>(PyCapsule_GetPointer(rules, kRulesCapsule));
-    if (c == nullptr || r == nullptr) return nullptr;
-    Py_INCREF(rules);
-    Py_XDECREF(c->rules_owner);
-    c->rules_owner = rules;
-    c->rules = r;
-    c->ruled = Ruled();
-    Py_RETURN_NONE;
-}
-
-Capture* ruled_capture(PyObject* capsule) {
-    if (!g_bound) {
-        PyErr_SetString(PyExc_RuntimeError, "_capture.bind() has not found libsumo");
-        return nullptr;
-    }
-    Capture* c = get(capsule);
-    if (c != nullptr && c->rules == nullptr) {
-        PyErr_SetString(PyExc_RuntimeError, "attach_rules() has not been called on this capture");
-        return nullptr;
-    }
-    return c;
-}
 
 // The tick's state and rules; with the observation when asked for (observe) or on the episode's last tick.
 // ``lean`` (and not observed): the rules' inputs only (gather); a lean tick that ends the episode is read again
 // whole after the rules (SUMO has not stepped: the same state), so the episode's last tick is always whole.
-void ruled_tick(Capture& c, long step, int arrived_flag, bool observe, bool lean = false) {
+inline void ruled_tick(Capture& c, long step, int arrived_flag, bool observe, bool lean = false) {
     const bool whole = !lean || observe;
     gather(c, whole);
     apply_rules(*c.rules, c, c.ruled, step, arrived_flag);
@@ -360,58 +274,6 @@ void ruled_tick(Capture& c, long step, int arrived_flag, bool observe, bool lean
     if (c.has_obs) observe_tick(c);
 }
 
-// The ego's action for the coming tick (-1: none, SUMO drives; a lane change only on a decision tick), one
-// simulation step, then the tick's state, rules and observation, all with the GIL released; ``lean``: the result
-// without the actors and lights (ruled_result) unless the tick ends the episode.
-PyObject* advance(PyObject*, PyObject* args) {
-    PyObject* capsule;
-    long step, action;
-    int decision, observe, lean = 0;
-    if (!PyArg_ParseTuple(args, "Ollpp|p", &capsule, &step, &action, &decision, &observe, &lean)) return nullptr;
-    Capture* c = ruled_capture(capsule);
-    if (c == nullptr) return nullptr;
-    if (action >= static_cast<long>(c->rules->actions.size())) {
-        PyErr_SetString(PyExc_IndexError, "advance(): action out of the rules' action set");
-        return nullptr;
-    }
-    if (!released([c, step, action, decision, observe, lean] {
-            if (action >= 0) {
-                const Rules::Action& a = c->rules->actions[action];
-                if (a.lane_change != 0 && decision) change_lane(*c->rules, *c, a.lane_change);
-                g_api.set_accel(c->ego_id, drive_accel(*c->rules, a, c->ruled), c->rules->tick_s);
-            }
-            g_api.sim_step(0.0);
-            ruled_tick(*c, step, -1, observe != 0, lean != 0);
-        }))
-        return nullptr;
-    return ruled_result(*c, lean != 0);
-}
+}  // namespace drivelog::capture
 
-// The tick's state, rules and observation without a step (an episode's first tick: arrived 0).
-PyObject* collect(PyObject*, PyObject* args) {
-    PyObject* capsule;
-    long step;
-    int arrived;
-    if (!PyArg_ParseTuple(args, "Oli", &capsule, &step, &arrived)) return nullptr;
-    Capture* c = ruled_capture(capsule);
-    if (c == nullptr) return nullptr;
-    if (!released([c, step, arrived] { ruled_tick(*c, step, arrived, true); })) return nullptr;
-    return ruled_result(*c);
-}
-
-// The observation's inputs beyond the tick's state: the minor turn's caches, the network's bounds, the
-// episode's route length (as Session.assemble normalises progress by it).
-PyObject* attach_observe(PyObject*, PyObject* args) {
-    PyObject *capsule, *turn;
-    Observing o;
-    if (!PyArg_ParseTuple(args, "OOddddd", &capsule, &turn, &o.xmin, &o.ymin, &o.xmax, &o.ymax, &o.route_total))
-        return nullptr;
-    Capture* c = get(capsule);
-    o.turn = static_cast<TurnNet*>(PyCapsule_GetPointer(turn, kTurnCapsule));
-    if (c == nullptr || o.turn == nullptr) return nullptr;
-    Py_INCREF(turn);
-    o.turn_owner = turn;
-    Py_XDECREF(c->observing.turn_owner);
-    c->observing = o;
-    Py_RETURN_NONE;
-}
+#endif  // DRIVELOG_INGEST_CAPTURE_RULES_H

@@ -1,7 +1,22 @@
-// The minor turn's features of drivelog.ingest._capture (turn_new, turn).
-//
-// Included by _capture.cpp inside its anonymous namespace, after released(); it uses the libsumo symbol table
-// (g_api) and the Connection mirror declared there.
+// The minor turn's features of drivelog.ingest._capture (turn_new, turn): the per-network caches (TurnNet) and
+// observe_turn(), through the libsumo getters of g_api.
+
+#ifndef DRIVELOG_INGEST_CAPTURE_TURN_H
+#define DRIVELOG_INGEST_CAPTURE_TURN_H
+
+#ifndef PY_SSIZE_T_CLEAN
+#define PY_SSIZE_T_CLEAN
+#endif
+#include <Python.h>
+
+#include <algorithm>
+#include <string>
+#include <unordered_map>
+#include <vector>
+
+#include "_capture_api.h"
+
+namespace drivelog::capture {
 
 // drivelog.ingest.sim.turnfoe.TurnFoes.observe, call for call and comparison for comparison: the same libsumo
 // getters in the same order, the same per-network caches (lane lengths, each turn's conflict lanes, which
@@ -16,13 +31,13 @@ struct TurnNet {
     std::unordered_map<std::string, double> lengths;
 };
 
-const char kTurnCapsule[] = "drivelog.ingest._capture.TurnNet";
+inline constexpr char kTurnCapsule[] = "drivelog.ingest._capture.TurnNet";
 
-void destroy_turn(PyObject* capsule) {
+inline void destroy_turn(PyObject* capsule) {
     delete static_cast<TurnNet*>(PyCapsule_GetPointer(capsule, kTurnCapsule));
 }
 
-PyObject* turn_new(PyObject*, PyObject* args) {
+inline PyObject* turn_new(PyObject*, PyObject* args) {
     auto* net = new TurnNet();
     if (!PyArg_ParseTuple(args, "ddl", &net->lookahead, &net->time_cap, &net->foes_cap)) {
         delete net;
@@ -33,13 +48,13 @@ PyObject* turn_new(PyObject*, PyObject* args) {
     return capsule;
 }
 
-double lane_length(TurnNet& net, const std::string& lane) {
+inline double lane_length(TurnNet& net, const std::string& lane) {
     auto it = net.lengths.find(lane);
     if (it != net.lengths.end()) return it->second;
     return net.lengths[lane] = g_api.lane_length(lane);
 }
 
-const std::vector<std::string>& conflicts(TurnNet& net, const std::string& via) {
+inline const std::vector<std::string>& conflicts(TurnNet& net, const std::string& via) {
     auto it = net.foes.find(via);
     if (it != net.foes.end()) return it->second;
     std::vector<std::string> chain{via};
@@ -64,7 +79,7 @@ const std::vector<std::string>& conflicts(TurnNet& net, const std::string& via) 
     return net.foes[via] = std::move(found);
 }
 
-void feed(TurnNet& net) {
+inline void feed(TurnNet& net) {
     if (net.fed) return;
     for (const std::string& lane : g_api.lane_ids()) {
         if (!lane.empty() && lane[0] == ':') continue;
@@ -75,7 +90,7 @@ void feed(TurnNet& net) {
 }
 
 // (turn_foe_time, turn_foes, turn_distance); has_turn false: TurnFoes' NO_TURN.
-bool observe_turn(TurnNet& net, const std::string& ego, const std::string& lane_id, double out[3]) {
+inline bool observe_turn(TurnNet& net, const std::string& ego, const std::string& lane_id, double out[3]) {
     const Api& a = g_api;
     const double left = lane_length(net, lane_id) - a.lane_position(ego);
     if (left > net.lookahead) return false;
@@ -121,7 +136,7 @@ bool observe_turn(TurnNet& net, const std::string& ego, const std::string& lane_
     return true;
 }
 
-PyObject* turn(PyObject*, PyObject* args) {
+inline PyObject* turn(PyObject*, PyObject* args) {
     PyObject* capsule;
     const char *ego, *lane;
     if (!PyArg_ParseTuple(args, "Oss", &capsule, &ego, &lane)) return nullptr;
@@ -138,3 +153,7 @@ PyObject* turn(PyObject*, PyObject* args) {
     if (!found) Py_RETURN_NONE;
     return Py_BuildValue("(ddd)", out[0], out[1], out[2]);
 }
+
+}  // namespace drivelog::capture
+
+#endif  // DRIVELOG_INGEST_CAPTURE_TURN_H

@@ -1,7 +1,12 @@
 // Shared by drivelog's libsumo extensions (ingest/_sumostep.cpp, ingest/_capture.cpp): run C++ that calls
 // libsumo with Python's GIL released, and turn any C++ exception it throws into a Python RuntimeError.
-// Include after <Python.h>.
-#pragma once
+#ifndef DRIVELOG_INGEST_NOGIL_H
+#define DRIVELOG_INGEST_NOGIL_H
+
+#ifndef PY_SSIZE_T_CLEAN
+#define PY_SSIZE_T_CLEAN
+#endif
+#include <Python.h>
 
 #include <exception>
 #include <string>
@@ -26,3 +31,5 @@ bool call_nogil(Fn&& fn, const char* unknown) {
     if (failed) PyErr_SetString(PyExc_RuntimeError, error.c_str());
     return !failed;
 }
+
+#endif  // DRIVELOG_INGEST_NOGIL_H
