@@ -233,19 +233,62 @@ bool read_actions(Rules& r, PyObject* actions) {
     return true;
 }
 
+// A Rules member read by name from a set-up dict (rules_new()'s weights and constants).
+struct Named {
+    const char* name;
+    double Rules::*member;
+};
+
+// The reward's weights: shaping.RewardConfig's float fields.
+const Named kWeights[] = {
+    {"progress_per_m", &Rules::progress_per_m}, {"time_per_tick", &Rules::time_per_tick},
+    {"idle_per_tick", &Rules::idle_per_tick}, {"jerk", &Rules::jerk}, {"ttc_margin_s", &Rules::ttc_margin_s},
+    {"ttc", &Rules::ttc}, {"red_margin_mps2", &Rules::red_margin_mps2}, {"red_approach", &Rules::red_approach},
+    {"overspeed", &Rules::overspeed}, {"emergency_brake", &Rules::emergency_brake}, {"success", &Rules::success},
+    {"collision", &Rules::collision}, {"red_light", &Rules::red_light}, {"stalled", &Rules::stalled},
+};
+
+// The Python constants the rules use (drivelog.ingest.sim.tickrules.RULE_CONSTANTS), none restated here.
+const Named kConstants[] = {
+    {"max_accel", &Rules::max_accel}, {"max_brake", &Rules::max_brake}, {"speed_gain", &Rules::speed_gain},
+    {"idm_gap_m", &Rules::idm_gap}, {"idm_headway_s", &Rules::idm_headway},
+    {"idm_comfort_decel", &Rules::idm_comfort}, {"emergency_brake_mps2", &Rules::emergency_brake_mps2},
+    {"leader_lookahead_m", &Rules::leader_lookahead_m}, {"foe_time_cap_s", &Rules::foe_time_cap_s},
+    {"tls_eta_cap_s", &Rules::tls_eta_cap_s}, {"stop_decel_cap", &Rules::stop_decel_cap},
+    {"ttc_cap_s", &Rules::ttc_cap_s},
+};
+
+// Every name of ``table`` from dict ``values`` (floats), and no other key: a KeyError names what is missing or
+// extra, so the Python and C++ lists cannot drift apart silently.
+template <size_t N>
+bool read_named(Rules& r, PyObject* values, const Named (&table)[N], const char* what) {
+    for (const Named& n : table) {
+        PyObject* v = PyDict_GetItemString(values, n.name);
+        if (v == nullptr) {
+            PyErr_Format(PyExc_KeyError, "rules_new(): %s has no %s", what, n.name);
+            return false;
+        }
+        const double d = PyFloat_AsDouble(v);
+        if (d == -1.0 && PyErr_Occurred()) return false;
+        r.*n.member = d;
+    }
+    if (PyDict_Size(values) != static_cast<Py_ssize_t>(N)) {
+        PyErr_Format(PyExc_KeyError, "rules_new(): %s has %zd entries, the rules read %zu", what,
+                     PyDict_Size(values), N);
+        return false;
+    }
+    return true;
+}
+
 PyObject* rules_new(PyObject*, PyObject* args) {
     auto* r = new Rules();
-    PyObject *lane_counts, *programs;
-    PyObject* actions;
+    PyObject *lane_counts, *programs, *actions, *weights, *constants;
     int yellow = 0;
-    if (!PyArg_ParseTuple(args, "llldddO!O!(dddddddddddddd)pO!(dddddd)", &r->stall_ticks, &r->idle_ticks,
-                          &r->max_steps, &r->clear_tls_m, &r->clear_leader_m, &r->tick_s, &PyDict_Type, &lane_counts,
-                          &PyDict_Type, &programs, &r->progress_per_m, &r->time_per_tick, &r->idle_per_tick,
-                          &r->jerk, &r->ttc_margin_s, &r->ttc, &r->red_margin_mps2, &r->red_approach, &r->overspeed,
-                          &r->emergency_brake, &r->success, &r->collision, &r->red_light, &r->stalled, &yellow,
-                          &PyList_Type, &actions, &r->max_accel, &r->max_brake, &r->speed_gain, &r->idm_gap,
-                          &r->idm_headway, &r->idm_comfort)
-        || !read_rules(*r, lane_counts, programs) || !read_actions(*r, actions)) {
+    if (!PyArg_ParseTuple(args, "llldddO!O!O!pO!O!", &r->stall_ticks, &r->idle_ticks, &r->max_steps, &r->clear_tls_m,
+                          &r->clear_leader_m, &r->tick_s, &PyDict_Type, &lane_counts, &PyDict_Type, &programs,
+                          &PyDict_Type, &weights, &yellow, &PyList_Type, &actions, &PyDict_Type, &constants)
+        || !read_rules(*r, lane_counts, programs) || !read_actions(*r, actions)
+        || !read_named(*r, weights, kWeights, "weights") || !read_named(*r, constants, kConstants, "constants")) {
         delete r;
         return nullptr;
     }
@@ -347,7 +390,8 @@ PyMethodDef methods[] = {
     {"columns", columns, METH_VARARGS, "columns(capture, out): copy the last tick's (7, m) float32 columns."},
     {"rules_new", rules_new, METH_VARARGS,
      "rules_new(stall_ticks, idle_ticks, max_steps, clear_tls_m, clear_leader_m, tick_s, lane_counts, programs, "
-     "weights, red_approach_yellow, actions, limits) -> capsule: a session's tick rules, reward and actions."},
+     "weights, red_approach_yellow, actions, constants) -> capsule: a session's tick rules, reward and actions "
+     "(weights: RewardConfig's floats by name; constants: tickrules.RULE_CONSTANTS)."},
     {"attach_rules", attach_rules, METH_VARARGS, "attach_rules(capture, rules): the rules advance/collect apply."},
     {"advance", advance, METH_VARARGS,
      "advance(capture, step, action, decision, observe, lean=False) -> tuple: apply the ego's action (-1: none), "

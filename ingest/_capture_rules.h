@@ -81,6 +81,12 @@ inline double red_ahead(const Rules& r, char state, double tls_m, double speed, 
     return INFINITY;
 }
 
+// metrics.ttc_s: the time to collision with a leader ``gap`` ahead; inf when not closing or beyond the lookahead.
+inline double ttc_s(const Rules& r, double gap, double speed, double leader_speed) {
+    const double closing = speed - leader_speed;
+    return (!(gap <= r.leader_lookahead_m) || closing <= 0.0) ? INFINITY : max_py(gap, 0.0) / closing;
+}
+
 // shaping.RewardConfig.term_values, term for term.
 inline void reward_terms(const Rules& r, Ruled& e, double progress_m, double jerk, double ttc, double speed, double limit,
                   bool brake, double red_m) {
@@ -107,18 +113,17 @@ inline void record_tick(const Rules& r, const Capture& c, Ruled& e, long step, d
     const bool had_ego = e.has_last_ego;  // an earlier tick's record, so prev_accel is its acceleration
     if (c.has_ego) {
         const double accel = c.ego_state[4], speed = e.speed, rem = e.remaining;
-        const double closing = speed - lspeed;
         l.accel = accel;
         l.jerk = had_ego ? (accel - e.prev_accel) / r.tick_s : 0.0;  // metrics.jerk_mps3
         l.progress = std::isfinite(rem) ? min_py(1.0, max_py(0.0, 1.0 - rem / c.observing.route_total)) : 0.0;
-        l.ttc = (!(gap <= 100.0) || closing <= 0.0) ? INFINITY : max_py(gap, 0.0) / closing;  // metrics.ttc_s
+        l.ttc = ttc_s(r, gap, speed, lspeed);
         l.speed = speed, l.limit = limit, l.tls_char = e.tls_char, l.tls_dist = e.tls_dist, l.distance = c.distance;
         e.has_last_ego = true;
     }
     if (!e.has_last_ego) return;
     const bool hit = !c.hits.empty();
     const double prev = c.has_ego ? (had_ego ? e.prev_accel : 0.0) : l.accel;
-    e.brake = l.accel < -4.0 && -4.0 <= prev;  // metrics.emergency_brake_edge
+    e.brake = l.accel < r.emergency_brake_mps2 && r.emergency_brake_mps2 <= prev;  // metrics.emergency_brake_edge
     e.ttc_after = hit ? 0.0 : l.ttc;
     e.has_terms = step != 0 || e.outcome != kNone;
     e.reward = 0.0;
@@ -219,18 +224,18 @@ inline void apply_rules(const Rules& r, Capture& c, Ruled& e, long step, int arr
 // values as Session.assemble sets them: TTC as drivelog.store.metrics.ttc_s, route progress over the episode's
 // route length); tests/test_capture.py compares whole recordings with the Python path byte for byte.
 
-inline double foe_time(double t) { return min_py(t, 10.0) / 10.0; }  // shaping.FOE_TIME_CAP_S
+inline double foe_time(const Rules& r, double t) { return min_py(t, r.foe_time_cap_s) / r.foe_time_cap_s; }  // shaping._foe_time
 
 inline void observe_tick(Capture& c) {
+    const Rules& r = *c.rules;
     const Ruled& e = c.ruled;
     const Observing& o = c.observing;
     c.turn[0] = 1.0, c.turn[1] = 0.0, c.turn[2] = 1.0;  // turnfoe.NO_TURN
     if (o.turn != nullptr) observe_turn(*o.turn, c.ego_id, c.lane, c.turn);
     const double speed = c.ego_state[3], rem = e.remaining;
     const double gap = c.has_leader ? c.leader_gap : INFINITY, lspeed = c.has_leader ? c.leader_speed : 0.0;
-    const bool leader = gap <= 100.0;  // metrics.LEADER_LOOKAHEAD_M
-    const double closing = speed - lspeed;
-    const double ttc = (!(gap <= 100.0) || closing <= 0.0) ? INFINITY : max_py(gap, 0.0) / closing;
+    const bool leader = gap <= r.leader_lookahead_m;
+    const double ttc = ttc_s(r, gap, speed, lspeed);
     const char tls = c.has_tls ? static_cast<char>(std::tolower(static_cast<unsigned char>(c.tls.state))) : 0;
     const double d = e.tls_dist, head = c.ego_state[5] * (M_PI / 180.0);
     const double foe_dist = c.has_foe ? c.foe_ego_dist : INFINITY, foe_t = c.has_foe ? c.foe_time : INFINITY;
@@ -238,8 +243,8 @@ inline void observe_tick(Capture& c) {
     double eta = 1.0, need = 0.0;  // shaping.signal_reach
     if (std::isfinite(d)) {
         const double dd = max_py(d, 0.0);
-        eta = min_py(speed > 0.01 ? dd / speed : INFINITY, 30.0) / 30.0;
-        need = min_py(speed * speed / (2.0 * max_py(dd, 0.5)), 12.0) / 12.0;
+        eta = min_py(speed > 0.01 ? dd / speed : INFINITY, r.tls_eta_cap_s) / r.tls_eta_cap_s;
+        need = min_py(speed * speed / (2.0 * max_py(dd, 0.5)), r.stop_decel_cap) / r.stop_decel_cap;
     }
     const double v = max_py(speed, 0.5);  // shaping._foe_window
     c.obs.assign({
@@ -247,15 +252,15 @@ inline void observe_tick(Capture& c) {
         std::isfinite(rem) ? min_py(1.0, max_py(0.0, 1.0 - rem / o.route_total)) : 0.0,
         min_py(rem, 1000.0) / 1000.0, c.lane_index / 3.0,
         double(c.lane_index + 1 < e.lane_count), double(c.lane_index > 0),
-        double(leader), leader ? gap / 100.0 : 1.0, leader ? (speed - lspeed) / 20.0 : 0.0,
-        leader ? min_py(ttc, 10.0) / 10.0 : 1.0,
+        double(leader), leader ? gap / r.leader_lookahead_m : 1.0, leader ? (speed - lspeed) / 20.0 : 0.0,
+        leader ? min_py(ttc, r.ttc_cap_s) / r.ttc_cap_s : 1.0,
         min_py(d, 200.0) / 200.0, double(tls == 'r'), double(tls == 'y'), double(tls == 'g'), double(tls == 0),
         2.0 * (c.ego_state[0] - o.xmin) / max_py(o.xmax - o.xmin, 1.0) - 1.0,
         2.0 * (c.ego_state[1] - o.ymin) / max_py(o.ymax - o.ymin, 1.0) - 1.0,
         std::sin(head), std::cos(head),
-        min_py(e.signal_change, 30.0) / 30.0, double(c.has_foe && c.foe_yield), min_py(foe_dist, 60.0) / 60.0,
-        foe_time(foe_t), eta, need,
-        max_py(foe_time(foe_clear), -1.0), max_py(foe_time(foe_dist / v), -1.0), max_py(foe_time(foe_exit / v), -1.0),
+        min_py(e.signal_change, r.tls_eta_cap_s) / r.tls_eta_cap_s, double(c.has_foe && c.foe_yield), min_py(foe_dist, 60.0) / 60.0,
+        foe_time(r, foe_t), eta, need,
+        max_py(foe_time(r, foe_clear), -1.0), max_py(foe_time(r, foe_dist / v), -1.0), max_py(foe_time(r, foe_exit / v), -1.0),
         c.turn[0], c.turn[1], c.turn[2],
     });
     c.obs.insert(c.obs.end(), c.features.begin(), c.features.end());

@@ -27,12 +27,13 @@ struct Rules {  // a session's fixed inputs: SessionConfig's limits and the netw
     double clear_tls_m = 0, clear_leader_m = 0, tick_s = 0;
     std::unordered_map<std::string, long> lane_counts;  // edge id -> its lane count
     std::unordered_map<std::string, std::vector<std::pair<double, std::string>>> programs;  // (duration, state)
-    // the reward's weights (shaping.RewardConfig, in rules_new()'s order) and red_approach_yellow
+    // the reward's weights (shaping.RewardConfig's fields, by name) and red_approach_yellow
     double progress_per_m = 0, time_per_tick = 0, idle_per_tick = 0, jerk = 0, ttc_margin_s = 0, ttc = 0;
     double red_margin_mps2 = 0, red_approach = 0, overspeed = 0, emergency_brake = 0;
     double success = 0, collision = 0, red_light = 0, stalled = 0;
     bool red_approach_yellow = false;
-    // a controlled ego's action set (tickrules.drive_accel) and the controllers' limits (shaping's constants)
+    // a controlled ego's action set (tickrules.drive_accel) and the controllers' limits (shaping's constants, by
+    // name in tickrules.RULE_CONSTANTS)
     struct Action {
         double accel, target;  // target NaN: no target speed
         bool follows_leader;
@@ -40,6 +41,9 @@ struct Rules {  // a session's fixed inputs: SessionConfig's limits and the netw
     };
     std::vector<Action> actions;
     double max_accel = 0, max_brake = 0, speed_gain = 0, idm_gap = 0, idm_headway = 0, idm_comfort = 0;
+    // the metrics' and the observation's constants (tickrules.RULE_CONSTANTS: each the Python constant's value)
+    double emergency_brake_mps2 = 0, leader_lookahead_m = 0, foe_time_cap_s = 0, tls_eta_cap_s = 0;
+    double stop_decel_cap = 0, ttc_cap_s = 0;
 };
 
 constexpr int kTerms = 9;  // shaping.REWARD_TERMS

@@ -160,6 +160,8 @@ Foe = tuple[float, float, bool, float, float]
 NO_FOE: Foe = (math.inf, math.inf, False, math.inf, math.inf)
 FOE_TIME_CAP_S = 10.0
 """The junction-foe times (``foe_time``, ``foe_clear``, ``ego_reach``, ``ego_clear``) are min(s, this) / this."""
+TTC_CAP_S = 10.0
+"""The observation's ``ttc`` is min(TTC, this) / this (1 with no leader)."""
 
 
 def observe(ego: Ego, lane_count: int, bounds: tuple[float, float, float, float], actor_x: np.ndarray,
@@ -187,12 +189,12 @@ def observe(ego: Ego, lane_count: int, bounds: tuple[float, float, float, float]
         float(ego.lane_index + 1 < lane_count), float(ego.lane_index > 0),
         float(has_leader), ego.leader_gap_m / LEADER_LOOKAHEAD_M if has_leader else 1.0,
         (ego.speed_mps - ego.leader_speed_mps) / 20.0 if has_leader else 0.0,
-        min(ego.ttc_s, 10.0) / 10.0 if has_leader else 1.0,
+        min(ego.ttc_s, TTC_CAP_S) / TTC_CAP_S if has_leader else 1.0,
         min(ego.tls_distance_m, 200.0) / 200.0, float(tls == "r"), float(tls == "y"), float(tls == "g"),
         float(tls == ""),
         2.0 * (ego.x_m - xmin) / max(xmax - xmin, 1.0) - 1.0, 2.0 * (ego.y_m - ymin) / max(ymax - ymin, 1.0) - 1.0,
         math.sin(head), math.cos(head),
-        min(signal_change_s, 30.0) / 30.0, float(foe[2]), min(foe[0], 60.0) / 60.0, _foe_time(foe[1]),
+        min(signal_change_s, TLS_ETA_CAP_S) / TLS_ETA_CAP_S, float(foe[2]), min(foe[0], 60.0) / 60.0, _foe_time(foe[1]),
         *signal_reach(ego.speed_mps, ego.tls_distance_m),
         *_foe_window(foe, ego.speed_mps), *turn,
     ]

@@ -17,7 +17,8 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
@@ -25,12 +26,16 @@ import numpy as np
 from drivelog.errors import SimulationError
 from drivelog.ingest.sim.capture import Collision, TickState
 from drivelog.ingest.sim.shaping import (
+    FOE_TIME_CAP_S,
     IDM_COMFORT_DECEL,
     IDM_GAP_M,
     IDM_HEADWAY_S,
     MAX_ACCEL,
     MAX_BRAKE,
     SPEED_GAIN,
+    STOP_DECEL_CAP,
+    TLS_ETA_CAP_S,
+    TTC_CAP_S,
     Action,
     RewardConfig,
     idm_accel,
@@ -64,6 +69,15 @@ episode's metrics. Without an ego (it left the network) they are its last tick's
 repeats its last record; None if it left before its first tick."""
 SERIES = ("accel", "ttc", "speed", "distance", "progress", "reward", "collision", "red_light")
 """The per-tick values an episode's metrics are computed from (``EpisodeState.series``)."""
+RULE_CONSTANTS: Mapping[str, float] = MappingProxyType({
+    "max_accel": MAX_ACCEL, "max_brake": MAX_BRAKE, "speed_gain": SPEED_GAIN, "idm_gap_m": IDM_GAP_M,
+    "idm_headway_s": IDM_HEADWAY_S, "idm_comfort_decel": IDM_COMFORT_DECEL,
+    "emergency_brake_mps2": metrics.EMERGENCY_BRAKE_MPS2, "leader_lookahead_m": metrics.LEADER_LOOKAHEAD_M,
+    "foe_time_cap_s": FOE_TIME_CAP_S, "tls_eta_cap_s": TLS_ETA_CAP_S, "stop_decel_cap": STOP_DECEL_CAP,
+    "ttc_cap_s": TTC_CAP_S,
+})
+"""The named constants the compiled rules use, handed to them at set-up (:func:`compiled_rules`): the C++ states
+none of these values itself, so changing one here changes both paths."""
 NO_LEADER = ("", math.inf, 0.0)
 _NO_ACTORS = np.empty((7, 0), dtype=np.float32)  # no elements, so nothing to share
 
@@ -326,16 +340,15 @@ class CompiledTicks:
 
 
 def compiled_rules(module: Any, config: RuleConfig) -> Any:
-    """``config`` as the extension's rules capsule (made once per session; every episode's capture uses it)."""
+    """``config`` as the extension's rules capsule (made once per session; every episode's capture uses it).
+    The weights and :data:`RULE_CONSTANTS` go by name; the extension requires each name it reads, and no other."""
     w = config.reward
-    weights = (w.progress_per_m, w.time_per_tick, w.idle_per_tick, w.jerk, w.ttc_margin_s, w.ttc, w.red_margin_mps2,
-               w.red_approach, w.overspeed, w.emergency_brake, w.success, w.collision, w.red_light, w.stalled)
+    weights = {f.name: float(getattr(w, f.name)) for f in fields(w) if f.name != "red_approach_yellow"}
     actions = [(float(a.accel_mps2), math.nan if a.target_speed is None else float(a.target_speed),
                 a.follows_leader, a.lane_change, 1 if a.skill == "line" else 2 if a.skill else 0)
                for a in config.actions]
-    limits = (MAX_ACCEL, MAX_BRAKE, SPEED_GAIN, IDM_GAP_M, IDM_HEADWAY_S, IDM_COMFORT_DECEL)
     return module.rules_new(config.stall_ticks, config.idle_ticks, config.max_steps, config.clear_tls_m,
                             config.clear_leader_m, config.tick_s, dict(config.lane_counts),
                             {k: [(float(d), s) for d, s in v] for k, v in config.programs.items()},
-                            tuple(float(v) for v in weights), w.red_approach_yellow, actions,
-                            tuple(float(v) for v in limits))
+                            weights, w.red_approach_yellow, actions,
+                            {k: float(v) for k, v in RULE_CONSTANTS.items()})
