@@ -27,7 +27,7 @@ setup(ext_modules=[
     Extension("drivelog.ingest._capture", sources=["ingest/_capture.cpp"], language="c++",
               depends=["ingest/_nogil.h", "ingest/_capture_api.h", "ingest/_capture_state.h",
                        "ingest/_capture_gather.h", "ingest/_capture_turn.h", "ingest/_capture_rules.h",
-                       "ingest/_capture_results.h"],
+                       "ingest/_capture_results.h", "ingest/_capture_fields.h"],
               extra_compile_args=_FLAGS, optional=True),
     Extension("drivelog.store._chunkwalk", sources=["store/_chunkwalk.cpp"], language="c++",
               extra_compile_args=["-O2", "-std=c++17"], optional=True),

@@ -30,7 +30,8 @@
 // The parts, each a self-contained header in namespace drivelog::capture: _capture_api.h (the libsumo mirrors
 // and getter table), _capture_state.h (Rules, Ruled, Capture), _capture_gather.h (one tick's state),
 // _capture_turn.h (the minor turn's foes), _capture_rules.h (the tick rules and the observation),
-// _capture_results.h (the Python objects returned). This file binds libsumo and defines the module's functions.
+// _capture_results.h and _capture_fields.h (the named records returned, classes of
+// drivelog.ingest.sim.tick_records). This file binds libsumo and defines the module's functions.
 
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -43,6 +44,7 @@
 #include <utility>
 
 #include "_capture_api.h"
+#include "_capture_fields.h"
 #include "_capture_gather.h"
 #include "_capture_results.h"
 #include "_capture_rules.h"
@@ -386,7 +388,7 @@ PyMethodDef methods[] = {
     {"new", make, METH_VARARGS,
      "new(ego, to_edge, to_pos, leader_lookahead, foe_lookahead, radius, nearest, near_scale, speed_scale, "
      "tls_ids) -> capsule: an episode's capture (radius NaN: every vehicle)."},
-    {"tick", tick, METH_O, "tick(capture) -> tuple: gather this tick's state with the GIL released."},
+    {"tick", tick, METH_O, "tick(capture) -> CapturedTick: gather this tick's state with the GIL released."},
     {"columns", columns, METH_VARARGS, "columns(capture, out): copy the last tick's (7, m) float32 columns."},
     {"rules_new", rules_new, METH_VARARGS,
      "rules_new(stall_ticks, idle_ticks, max_steps, clear_tls_m, clear_leader_m, tick_s, lane_counts, programs, "
@@ -394,12 +396,12 @@ PyMethodDef methods[] = {
      "(weights: RewardConfig's floats by name; constants: tickrules.RULE_CONSTANTS)."},
     {"attach_rules", attach_rules, METH_VARARGS, "attach_rules(capture, rules): the rules advance/collect apply."},
     {"advance", advance, METH_VARARGS,
-     "advance(capture, step, action, decision, observe, lean=False) -> tuple: apply the ego's action (-1: none), "
+     "advance(capture, step, action, decision, observe, lean=False) -> RuledTick: apply the ego's action (-1: none), "
      "step SUMO, gather, apply the rules, observe when asked or on the last tick; lean (not observed): only "
      "the rules' inputs read (the ego's own values, no other vehicle, light or junction foe), no actors, lights "
      "or foe in the result, unless the tick ends the episode (then read whole)."},
     {"collect", collect, METH_VARARGS,
-     "collect(capture, step, arrived) -> tuple: gather, apply the rules, observe."},
+     "collect(capture, step, arrived) -> RuledTick: gather, apply the rules, observe."},
     {"attach_observe", attach_observe, METH_VARARGS,
      "attach_observe(capture, turn_net, xmin, ymin, xmax, ymax, route_total_m): the observation's inputs."},
     {"turn_new", turn_new, METH_VARARGS,
@@ -413,4 +415,8 @@ PyModuleDef module = {PyModuleDef_HEAD_INIT, "_capture", "One tick of SUMO state
 
 }  // namespace
 
-PyMODINIT_FUNC PyInit__capture(void) { return PyModule_Create(&module); }
+// The module, once the records' classes are loaded (load_records(): an ImportError if they and the C++ disagree).
+PyMODINIT_FUNC PyInit__capture(void) {
+    if (!drivelog::capture::load_records()) return nullptr;
+    return PyModule_Create(&module);
+}

@@ -1,6 +1,6 @@
-// The Python objects drivelog.ingest._capture returns for a gathered tick: tick()'s TickState layout
-// (drivelog/ingest/sim/capture.py, CompiledCapture) and advance()/collect()'s ruled tuple
-// (drivelog/ingest/sim/tickrules.py, RULED_FIELDS).
+// The Python objects drivelog.ingest._capture returns for a gathered tick: tick()'s CapturedTick and
+// advance()/collect()'s RuledTick, with its Record and Series, instances of the NamedTuple classes of
+// drivelog.ingest.sim.tick_records (their fields' one definition; see _capture_fields.h).
 //
 // Every function returns a new reference, or nullptr with a Python error set and nothing leaked.
 
@@ -14,12 +14,50 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstddef>
+#include <iterator>
 #include <string>
 #include <vector>
 
+#include "_capture_fields.h"
 #include "_capture_state.h"
 
 namespace drivelog::capture {
+
+// The records' classes (drivelog.ingest.sim.tick_records) and the fields each builder below fills, by name.
+inline constexpr const char* kCapturedNames[] = {
+    "actor_ids", "actor_count", "near", "ego", "leader", "next_tls", "signal", "foe", "lane", "driving_distance_m",
+    "distance_m", "allowed_speed_mps", "tls_states", "hits", "arrived", "teleporting"};
+inline constexpr const char* kRuledNames[] = {
+    "actor_ids", "actor_count", "near", "ego", "leader", "next_tls", "lane", "remaining_m", "distance_m",
+    "speed_limit_mps", "tls_states", "hits", "red_light", "outcome", "idle_free", "signal_change_s", "foe", "drive",
+    "obs", "turn", "record"};
+inline constexpr const char* kRecordNames[] = {
+    "jerk_mps3", "route_progress", "ttc_s", "emergency_brake", "reward", "terms", "series"};
+inline constexpr const char* kSeriesNames[] = {
+    "accel", "ttc", "speed", "distance", "progress", "reward", "collision", "red_light"};
+
+inline Fields<std::size(kCapturedNames)> g_captured;
+inline Fields<std::size(kRuledNames)> g_ruled;
+inline Fields<std::size(kRecordNames)> g_record;
+inline Fields<std::size(kSeriesNames)> g_series;
+inline PyObject* g_collision = nullptr;  // tick_records.Collision
+
+// Called once, at the module's import; false with ImportError set if a class and the names above disagree.
+inline bool load_records() {
+    PyObject* m = PyImport_ImportModule(kRecordsModule);
+    if (m == nullptr) return false;
+    bool ok = load_fields(m, "CapturedTick", kCapturedNames, g_captured)
+        && load_fields(m, "RuledTick", kRuledNames, g_ruled) && load_fields(m, "Record", kRecordNames, g_record)
+        && load_fields(m, "Series", kSeriesNames, g_series);
+    if (ok) {
+        Py_XDECREF(g_collision);
+        g_collision = PyObject_GetAttrString(m, "Collision");
+        ok = g_collision != nullptr;
+    }
+    Py_DECREF(m);
+    return ok;
+}
 
 inline PyObject* str(const std::string& s) {
     return PyUnicode_DecodeUTF8(s.data(), static_cast<Py_ssize_t>(s.size()), "surrogateescape");
@@ -116,12 +154,12 @@ inline PyObject* states_list(Capture& c) {
     return states;
 }
 
-// The ego's collisions as (collider, victim, type).
+// The ego's collisions as tick_records.Collision(collider, victim, kind).
 inline PyObject* hits_list(const Capture& c) {
     PyObject* hits = PyList_New(0);
     if (hits == nullptr) return nullptr;
     for (const CollisionData& h : c.hits) {
-        PyObject* t = Py_BuildValue("(NNN)", str(h.collider), str(h.victim), str(h.type));
+        PyObject* t = PyObject_CallFunction(g_collision, "NNN", str(h.collider), str(h.victim), str(h.type));
         if (t == nullptr || PyList_Append(hits, t) < 0) {
             Py_XDECREF(t);
             Py_DECREF(hits);
@@ -150,7 +188,7 @@ inline PyObject* foe_tuple(const Capture& c) {
                      : none();
 }
 
-// The tick's Python objects (see drivelog/ingest/capture.py, CompiledCapture, for the layout).
+// tick()'s result: a tick_records.CapturedTick.
 inline PyObject* result(Capture& c) {
     PyObject* l[4];
     if (!lists(c, l)) return nullptr;
@@ -176,13 +214,12 @@ inline PyObject* result(Capture& c) {
         ego = none(), leader = none(), tls = none(), signal = none(), foe = none(), lane = none();
         driving = none(), distance = none(), allowed = none();
     }
-    // "N" steals each reference; Py_BuildValue fails (and releases them) if any is NULL
-    return Py_BuildValue("(NnNNNNNNNNNNNNNN)", l[0], static_cast<Py_ssize_t>(c.kept.size()), l[1], ego, leader,
-                         tls, signal, foe, lane, driving, distance, allowed, l[2], l[3], py_bool(c.arrived),
-                         py_bool(c.teleporting));
+    // in kCapturedNames' order; build() steals each reference (and releases them all if one is nullptr)
+    return build(g_captured, {l[0], PyLong_FromSize_t(c.kept.size()), l[1], ego, leader, tls, signal, foe, lane,
+                              driving, distance, allowed, l[2], l[3], py_bool(c.arrived), py_bool(c.teleporting)});
 }
 
-// The ruled tick's record (see drivelog/ingest/sim/tickrules.py, RECORD_FIELDS); None before the ego's first tick.
+// The ruled tick's tick_records.Record; None before the ego's first tick.
 inline PyObject* record_tuple(const Capture& c) {
     const Ruled& e = c.ruled;
     if (!e.has_last_ego) return none();
@@ -193,12 +230,15 @@ inline PyObject* record_tuple(const Capture& c) {
         const double* t = e.terms;
         terms = Py_BuildValue("(ddddddddd)", t[0], t[1], t[2], t[3], t[4], t[5], t[6], t[7], t[8]);
     }
-    return Py_BuildValue("(dddNdN(dddddd" "NN))", l.jerk, l.progress, l.ttc, py_bool(e.brake), e.reward, terms,
-                         l.accel, e.ttc_after, l.speed, l.distance, l.progress, e.reward, py_bool(!c.hits.empty()),
-                         py_bool(e.red));
+    PyObject* series = build(g_series, {PyFloat_FromDouble(l.accel), PyFloat_FromDouble(e.ttc_after),
+                                        PyFloat_FromDouble(l.speed), PyFloat_FromDouble(l.distance),
+                                        PyFloat_FromDouble(l.progress), PyFloat_FromDouble(e.reward),
+                                        py_bool(!c.hits.empty()), py_bool(e.red)});
+    return build(g_record, {PyFloat_FromDouble(l.jerk), PyFloat_FromDouble(l.progress), PyFloat_FromDouble(l.ttc),
+                            py_bool(e.brake), PyFloat_FromDouble(e.reward), terms, series});
 }
 
-// The raw tick after the rules (see drivelog/ingest/sim/tickrules.py, RULED_FIELDS, for the layout); ``lean``
+// advance()/collect()'s result, a tick_records.RuledTick: the raw tick after the rules; ``lean``
 // (a tick whose records nobody builds) leaves the actors and lights out unless the tick ends the episode.
 inline PyObject* ruled_result(Capture& c, bool lean = false) {
     const Ruled& e = c.ruled;
@@ -228,10 +268,14 @@ inline PyObject* ruled_result(Capture& c, bool lean = false) {
         obs = doubles(c.obs);
         turn = Py_BuildValue("(ddd)", c.turn[0], c.turn[1], c.turn[2]);
     }
-    const Py_ssize_t count = lean ? 0 : static_cast<Py_ssize_t>(c.kept.size());
-    return Py_BuildValue("(NnNNNNNdddNNNiNdN(dd(dd)d)NNN)", l[0], count, l[1], ego, leader, tls, lane, e.remaining, distance, limit, l[2], l[3], py_bool(e.red), e.outcome,
-                         py_bool(e.idle_free), e.signal_change, c.has_ego ? foe_tuple(c) : none(), e.last_speed,
-                         e.last_limit, e.last_gap, e.last_leader_speed, e.last_tls_m, obs, turn, record_tuple(c));
+    const size_t count = lean ? 0 : c.kept.size();
+    PyObject* drive = Py_BuildValue("(dd(dd)d)", e.last_speed, e.last_limit, e.last_gap, e.last_leader_speed,
+                                    e.last_tls_m);
+    // in kRuledNames' order; build() steals each reference (and releases them all if one is nullptr)
+    return build(g_ruled, {l[0], PyLong_FromSize_t(count), l[1], ego, leader, tls, lane, PyFloat_FromDouble(e.remaining),
+                           PyFloat_FromDouble(distance), PyFloat_FromDouble(limit), l[2], l[3], py_bool(e.red),
+                           PyLong_FromLong(e.outcome), py_bool(e.idle_free), PyFloat_FromDouble(e.signal_change),
+                           c.has_ego ? foe_tuple(c) : none(), drive, obs, turn, record_tuple(c)});
 }
 
 }  // namespace drivelog::capture

@@ -136,7 +136,7 @@ class DriveEnv(gym.Env[np.ndarray, np.int64]):
         tick, held, last = self.last_tick, None, self.config.session.decision_ticks - 1
         for k in range(last + 1):
             raw = session.step_raw(act, observe=k == last, lean=k < last)  # held ticks' records go unread
-            reward += raw.record[4] if raw.record is not None else 0.0  # the tick's reward (assemble's ego.reward)
+            reward += raw.record.reward if raw.record is not None else 0.0  # the tick's reward (assemble's ego.reward)
             if k < last and raw.outcome is None:
                 held = raw  # not built
                 continue

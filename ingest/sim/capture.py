@@ -20,16 +20,13 @@ from typing import Any
 import numpy as np
 
 from drivelog.ingest.sim.shaping import NEAR_SCALE_M, NEAREST_ACTORS, REL_SPEED_SCALE_MPS, Foe, near_features
+from drivelog.ingest.sim.tick_records import CapturedTick, Collision
+
+__all__ = ["ACTOR_ROWS", "CaptureSpec", "Collision", "CompiledCapture", "TickState", "capture_python",
+           "compiled_module"]
 
 ACTOR_ROWS = ("x_m", "y_m", "z_m", "speed_mps", "accel_mps2", "angle_deg", "distance_m")
 """The rows of :attr:`TickState.actors`, in order (``distance_m``: to the ego, m)."""
-
-
-@dataclass(frozen=True, slots=True)
-class Collision:
-    collider: str
-    victim: str
-    kind: str
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -113,22 +110,24 @@ class CompiledCapture:
         """The extension's capsule of this episode's capture (``tickrules.CompiledTicks`` steps through it)."""
 
     def __call__(self) -> TickState:
-        # r: TickState's fields in order, the actor count in place of the columns (copied out next) and the
-        # hits as (collider, victim, type). A libsumo exception is a RuntimeError; SumoSim translates it.
-        r = self._m.tick(self.handle)
-        actors = np.empty((7, r[1]), dtype=np.float32)
+        # TickState's fields by name, the actor count in place of the columns (copied out next). A libsumo
+        # exception is a RuntimeError; SumoSim translates it.
+        r: CapturedTick = self._m.tick(self.handle)
+        actors = np.empty((7, r.actor_count), dtype=np.float32)
         self._m.columns(self.handle, actors)
-        hits = [Collision(*h) for h in r[13]] if r[13] else []
-        return TickState(r[0], actors, r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9], r[10], r[11], r[12], hits,
-                         r[14], r[15])
+        return TickState(
+            actor_ids=r.actor_ids, actors=actors, near=r.near, ego=r.ego, leader=r.leader, next_tls=r.next_tls,
+            signal=r.signal, foe=r.foe, lane=r.lane, driving_distance_m=r.driving_distance_m,
+            distance_m=r.distance_m, allowed_speed_mps=r.allowed_speed_mps, tls_states=r.tls_states, hits=r.hits,
+            arrived=r.arrived, teleporting=r.teleporting)
 
 
 def compiled_module(libsumo: Any) -> Any | None:
     """``drivelog.ingest._capture`` bound to the loaded ``libsumo``, or None when the extension is missing or
     does not find every getter it calls (then use :func:`capture_python`)."""
     try:
-        from drivelog.ingest import _capture  # type: ignore[attr-defined]
-    except ImportError:
+        from drivelog.ingest import _capture
+    except ImportError:  # not built, or built against other record classes (tick_records)
         return None
     try:
         found = _capture.bind(libsumo._libsumo.__file__)

@@ -254,19 +254,23 @@ class Session:
         ep = self._ep
         assert ep is not None and ep.ticks is not None
         r, actors = ep.ticks.first(ep.step) if first else ep.ticks.advance(ep.step, action, decision, observe, lean)
-        outcome = OUTCOMES[r[13]]
+        outcome = OUTCOMES[r.outcome]
         ep.over = outcome is not None
-        turn = r[19]  # the compiled path's, with its observation (r[18]); else the turn's foes for one here
+        turn = r.turn  # the compiled path's, with its observation; else the turn's foes for one here
         if turn is None:
-            turn = self._turns(EGO_ID, r[6][0]) if r[3] is not None and (observe or ep.over) else NO_TURN
-        record = r[20]
+            turn = self._turns(EGO_ID, r.lane[0]) if r.ego is not None and (observe or ep.over) else NO_TURN
+        record = r.record
         if record is not None:  # the episode's metrics and reward terms, in tick order on this side
-            ep.series.append(record[6])
-            if record[5] is not None:
-                ep.term_rows.append(record[5])
-        return RawTick(ep, ep.step, self.sim_time_ns, events, r[3], r[0], actors, r[2], r[4], r[5], r[6], r[7],
-                       r[8], r[9], r[10], r[11], r[12], outcome, r[14], r[15], NO_FOE if r[16] is None else r[16],
-                       turn, r[18], record)
+            ep.series.append(record.series)
+            if record.terms is not None:
+                ep.term_rows.append(record.terms)
+        return RawTick(
+            ep=ep, step=ep.step, sim_time_ns=self.sim_time_ns, events=events, ego_state=r.ego,
+            actor_ids=r.actor_ids, actors=actors, near=r.near, leader=r.leader, next_tls=r.next_tls, lane=r.lane,
+            remaining_m=r.remaining_m, distance_m=r.distance_m, speed_limit_mps=r.speed_limit_mps,
+            tls_states=r.tls_states, hits=r.hits, red_light=r.red_light, outcome=outcome, idle_free=r.idle_free,
+            signal_change_s=r.signal_change_s, foe=NO_FOE if r.foe is None else r.foe, turn=turn, obs=r.obs,
+            record=record)
 
     # The record side: no libsumo calls and no state of its own, so ticks may be built on any thread, in any
     # order, or not at all; an episode's last tick after the others (see assemble).
@@ -287,9 +291,9 @@ class Session:
         ego = Ego(
             episode=ep.index, step=raw.step, sim_time_ns=raw.sim_time_ns,
             x_m=x, y_m=y, z_m=z, heading_deg=ego_angle, speed_mps=ego_speed, accel_mps2=ego_accel,
-            jerk_mps3=record[0], lane_id=lane_id, lane_index=lane_index, route_progress=record[1],
+            jerk_mps3=record.jerk_mps3, lane_id=lane_id, lane_index=lane_index, route_progress=record.route_progress,
             distance_m=raw.distance_m, route_remaining_m=raw.remaining_m,
-            leader_id=leader_id, leader_gap_m=gap, leader_speed_mps=leader_speed, ttc_s=record[2],
+            leader_id=leader_id, leader_gap_m=gap, leader_speed_mps=leader_speed, ttc_s=record.ttc_s,
             tls_state=raw.next_tls[0], tls_distance_m=raw.next_tls[1], speed_limit_mps=raw.speed_limit_mps,
         )
         ego.red_light = raw.red_light
@@ -310,13 +314,13 @@ class Session:
             other = hits[0].victim if hits[0].collider == EGO_ID else hits[0].collider
             events.append(Event(ep.index, raw.step, ego.sim_time_ns, "collision", other_id=other,
                                 detail_json=json.dumps({"type": hits[0].kind}, sort_keys=True)))
-        ego.emergency_brake = record[3]
+        ego.emergency_brake = record.emergency_brake
         if ego.emergency_brake:
             events.append(Event(ep.index, raw.step, ego.sim_time_ns, "emergency_brake",
                                 detail_json=json.dumps({"accel_mps2": round(ego.accel_mps2, 3)})))
         if ego.red_light:
             events.append(Event(ep.index, raw.step, ego.sim_time_ns, "red_light"))
-        ego.reward = record[4]
+        ego.reward = record.reward
         ego.terminated = outcome not in (None, Outcome.TIMEOUT)
         ego.truncated = outcome == Outcome.TIMEOUT
         tick = Tick(ego, actors, tls, events)

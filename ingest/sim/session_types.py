@@ -12,7 +12,6 @@ import json
 import math
 import threading
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 
@@ -20,6 +19,7 @@ from drivelog.errors import ConfigError
 from drivelog.ingest.sim.scenarios import EpisodePlan
 from drivelog.ingest.sim.shaping import ACTION_SETS, NO_FOE, REWARD_TERMS, Foe, RewardConfig
 from drivelog.ingest.sim.sumo import Collision
+from drivelog.ingest.sim.tick_records import Record, Series
 from drivelog.ingest.sim.tickrules import SERIES, CompiledTicks, PythonTicks
 from drivelog.ingest.sim.turnfoe import NO_TURN
 from drivelog.store import metrics
@@ -130,8 +130,8 @@ class EpisodeState:
     term_names: tuple[str, ...] = REWARD_TERMS
     term_rows: list[tuple[float, ...]] = field(default_factory=list)
     """Each rewarded tick's reward terms (``RewardConfig.term_values``, in ``term_names`` order); summed at the end."""
-    series: list[tuple[float, ...]] = field(default_factory=list)
-    """Per tick: the :data:`SERIES` values, for the episode's metrics (the tick rules' ``record``)."""
+    series: list[Series] = field(default_factory=list)
+    """Per tick: the :data:`SERIES` values, for the episode's metrics (the tick rules' ``record.series``)."""
     # record side
     last: Tick | None = None
     """The latest tick assembled (under ``lock``)."""
@@ -208,8 +208,8 @@ class RawTick:
     obs: list[float] | None = None
     """The tick's observation when the compiled capture built it (``shaping.observe``'s values); None: the
     session builds it when it is wanted."""
-    record: tuple[Any, ...] | None = None
-    """The ego record's values beyond its state, from the tick rules (``tickrules.RECORD_FIELDS``)."""
+    record: Record | None = None
+    """The ego record's values beyond its state, from the tick rules."""
 
 
 

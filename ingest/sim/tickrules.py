@@ -5,7 +5,8 @@ and that link's countdown over the light's fixed program, the lane with its edge
 whether the ego crossed a red light, the stopped and idle counters, the episode's outcome, and the ego record's
 values beyond its state (jerk, route progress, TTC, the emergency-brake edge, the reward's terms and the
 metrics' row); and before the step, the ego's action for the tick (:func:`drive_accel`). The result is a
-plain tuple (:data:`RULED_FIELDS`), the same from both paths, bit for bit (tests/test_tickrules.py):
+:class:`~drivelog.ingest.sim.tick_records.RuledTick`, the same from both paths, bit for bit
+(tests/test_tickrules.py):
 
 * :class:`CompiledTicks`: ``drivelog.ingest._capture`` steps SUMO, gathers the state and applies the rules in
   one call with the GIL released (ingest/_capture_rules.h);
@@ -24,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from drivelog.errors import SimulationError
-from drivelog.ingest.sim.capture import Collision, TickState
+from drivelog.ingest.sim.capture import TickState
 from drivelog.ingest.sim.shaping import (
     FOE_TIME_CAP_S,
     IDM_COMFORT_DECEL,
@@ -43,32 +44,19 @@ from drivelog.ingest.sim.shaping import (
     skill_accel,
     speed_control,
 )
+from drivelog.ingest.sim.tick_records import Record, RuledTick, Series
 from drivelog.store import metrics
 from drivelog.store.metrics import Outcome
 
 OUTCOMES: tuple[str | None, ...] = (None, Outcome.COLLISION, Outcome.RED_LIGHT, Outcome.SUCCESS, Outcome.STALLED,
                                     Outcome.TIMEOUT)
-"""Outcome by its code in :data:`RULED_FIELDS` ``outcome`` (0: the episode goes on)."""
-
-RULED_FIELDS = ("actor_ids", "actor_count", "near", "ego", "leader", "next_tls", "lane", "remaining_m",
-                "distance_m", "speed_limit_mps", "tls_states", "hits", "red_light", "outcome", "idle_free",
-                "signal_change_s", "foe", "drive", "obs", "turn", "record")
-"""The ruled tick's tuple, in order. ``leader`` ("" , inf, 0.0 for none), ``next_tls`` (state, distance; "", inf
-for none) and ``lane`` (id, index, lane count; "", 0, 1 without an ego) as :class:`RawTick` holds them;
-``hits``: :class:`Collision` list; ``outcome``: a code into :data:`OUTCOMES`; ``foe``: None for none; ``drive``:
-(speed, speed limit, (leader gap, leader speed), next light's distance), the last known values the next
-tick's action is computed from; ``obs`` and ``turn``: the tick's observation (``shaping.observe``) and its
-minor-turn features, when the compiled path built them (asked to observe, or the episode's last tick), else
-None (the session builds them); ``record``: what the ego record and the episode's metrics take from the tick
-beyond its state (:data:`RECORD_FIELDS`)."""
-RECORD_FIELDS = ("jerk_mps3", "route_progress", "ttc_s", "emergency_brake", "reward", "terms", "series")
-"""The ruled tick's ``record``, in order: the ego record's jerk, route progress and TTC (before a collision sets
-it to 0), the emergency-brake edge and the reward (the sum of ``terms``, :meth:`RewardConfig.term_values`,
-None on an episode's first tick unless it ends it: reward 0), and the tick's :data:`SERIES` row for the
-episode's metrics. Without an ego (it left the network) they are its last tick's values, as the session
-repeats its last record; None if it left before its first tick."""
-SERIES = ("accel", "ttc", "speed", "distance", "progress", "reward", "collision", "red_light")
-"""The per-tick values an episode's metrics are computed from (``EpisodeState.series``)."""
+"""Outcome by its code in :attr:`RuledTick.outcome` (0: the episode goes on)."""
+RULED_FIELDS = RuledTick._fields
+"""The ruled tick's fields, in order (:class:`~drivelog.ingest.sim.tick_records.RuledTick`)."""
+RECORD_FIELDS = Record._fields
+"""The ruled tick's ``record``'s fields (:class:`~drivelog.ingest.sim.tick_records.Record`)."""
+SERIES = Series._fields
+"""The per-tick values an episode's metrics are computed from (``EpisodeState.series``, :class:`Series`)."""
 RULE_CONSTANTS: Mapping[str, float] = MappingProxyType({
     "max_accel": MAX_ACCEL, "max_brake": MAX_BRAKE, "speed_gain": SPEED_GAIN, "idm_gap_m": IDM_GAP_M,
     "idm_headway_s": IDM_HEADWAY_S, "idm_comfort_decel": IDM_COMFORT_DECEL,
@@ -133,7 +121,8 @@ def drive_accel(spec: Action, speed: float, limit: float, leader: tuple[float, f
         accel = spec.accel_mps2
     else:
         accel = speed_control(spec.target_speed * limit, speed, tick_s)
-        if spec.follows_leader and math.isfinite(leader[0]):
+        gap, _leader_speed = leader
+        if spec.follows_leader and math.isfinite(gap):
             accel = min(accel, idm_accel(speed, limit, *leader))
     return max(accel, -MAX_BRAKE)
 
@@ -169,8 +158,12 @@ class PythonRules:
         """The last ego tick's (accel, jerk, progress, ttc, speed, limit, tls state, tls distance, distance)."""
 
     def apply(self, s: TickState, step: int, arrived: bool | None = None) -> tuple[Any, ...]:
-        """The ruled tick (:data:`RULED_FIELDS`) of state ``s`` at episode tick ``step``; ``arrived`` None: as
-        SUMO reports it."""
+        """:meth:`rule`'s values as a plain tuple (:data:`RULED_FIELDS` order): what tests/test_tickrules.py
+        compares, type for type, with the session's raw tick."""
+        return tuple(self.rule(s, step, arrived))
+
+    def rule(self, s: TickState, step: int, arrived: bool | None = None) -> RuledTick:
+        """The ruled tick of state ``s`` at episode tick ``step``; ``arrived`` None: as SUMO reports it."""
         c = self.config
         arrived = s.arrived if arrived is None else arrived
         leader, next_tls, lane = NO_LEADER, ("", math.inf), ("", 0, 1)
@@ -194,8 +187,9 @@ class PythonRules:
             distance, speed_limit, speed = s.distance_m, s.allowed_speed_mps, s.ego[3]
             red = self._crossed_red(lane_id, s.next_tls, s.tls_states)
         stopped = speed < 0.1
+        _leader_id, leader_gap, leader_speed = leader
         waiting = (next_tls[0] in ("r", "R", "y", "Y") and next_tls[1] < c.clear_tls_m) or \
-            leader[1] < c.clear_leader_m
+            leader_gap < c.clear_leader_m
         idle_free = stopped and not waiting and s.ego is not None
         self.stopped = self.stopped + 1 if stopped else 0
         self.idle = 0 if not stopped else self.idle + int(idle_free)
@@ -208,17 +202,19 @@ class PythonRules:
             accel = s.ego[4]
             self.last_ego = (accel, metrics.jerk_mps3(accel, self.prev_accel),
                              min(1.0, max(0.0, 1.0 - remaining / self.route_m)) if math.isfinite(remaining) else 0.0,
-                             metrics.ttc_s(leader[1], speed, leader[2]), speed, speed_limit, *next_tls, distance)
+                             metrics.ttc_s(leader_gap, speed, leader_speed), speed, speed_limit, *next_tls, distance)
         record = None if self.last_ego is None else self._record(
             step, bool(s.hits), red, OUTCOMES[outcome], idle_free, signal_change, s.ego is not None)
-        self.drive = (speed, self.last_limit, (leader[1], leader[2]), next_tls[1])
-        return (s.actor_ids, len(s.actor_ids), s.near, s.ego, leader, next_tls, lane, remaining, distance,
-                speed_limit, s.tls_states, s.hits, red, outcome, idle_free, signal_change, s.foe, self.drive, None,
-                None, record)
+        self.drive = (speed, self.last_limit, (leader_gap, leader_speed), next_tls[1])
+        return RuledTick(
+            actor_ids=s.actor_ids, actor_count=len(s.actor_ids), near=s.near, ego=s.ego, leader=leader,
+            next_tls=next_tls, lane=lane, remaining_m=remaining, distance_m=distance, speed_limit_mps=speed_limit,
+            tls_states=s.tls_states, hits=s.hits, red_light=red, outcome=outcome, idle_free=idle_free,
+            signal_change_s=signal_change, foe=s.foe, drive=self.drive, obs=None, turn=None, record=record)
 
     def _record(self, step: int, hit: bool, red: bool, outcome: str | None, idle_free: bool, signal_change: float,
-                has_ego: bool) -> tuple[Any, ...]:
-        """The tick's ``record`` (:data:`RECORD_FIELDS`) from :attr:`last_ego` (this tick's, or without an ego
+                has_ego: bool) -> Record:
+        """The tick's ``record`` from :attr:`last_ego` (this tick's, or without an ego
         the last one's: its jerk and TTC stand, it made no progress, and its brake edge is not a new one)."""
         assert self.last_ego is not None
         accel, jerk, progress, ttc, speed, limit, tls_state, tls_m, distance = self.last_ego
@@ -236,8 +232,9 @@ class PythonRules:
             for value in terms:  # in order from 0.0, as sum() adds floats up to Python 3.11 (and the C++ rules)
                 reward += value
         self.prev_accel, self.prev_distance = accel, distance
-        return (jerk, progress, ttc, brake, reward, terms,
-                (accel, after, speed, distance, progress, reward, hit, red))
+        return Record(jerk_mps3=jerk, route_progress=progress, ttc_s=ttc, emergency_brake=brake, reward=reward,
+                      terms=terms, series=Series(accel=accel, ttc=after, speed=speed, distance=distance,
+                                                 progress=progress, reward=reward, collision=hit, red_light=red))
 
     def _crossed_red(self, lane_id: str, next_tls: tuple[str, int, float, str] | None,
                      tls_states: list[str]) -> bool:
@@ -278,15 +275,15 @@ class PythonTicks:
         self._step, self._capture, self.rules = step, capture, rules
         self._set_accel, self._lane_change = set_accel, lane_change
 
-    def first(self, step: int) -> tuple[tuple[Any, ...], np.ndarray]:
-        """The episode's first tick (no simulation step; the ego has not arrived): ruled tuple, actor columns."""
+    def first(self, step: int) -> tuple[RuledTick, np.ndarray]:
+        """The episode's first tick (no simulation step; the ego has not arrived): ruled tick, actor columns."""
         s = self._capture()
-        return self.rules.apply(s, step, False), s.actors
+        return self.rules.rule(s, step, False), s.actors
 
     def advance(self, step: int, action: int | None = None, decision: bool = False, observe: bool = True,
-                lean: bool = False) -> tuple[tuple[Any, ...], np.ndarray]:
+                lean: bool = False) -> tuple[RuledTick, np.ndarray]:
         """The ego's ``action`` for the coming tick (an index into the rules' action set, None: SUMO drives; a
-        lane change only on a ``decision`` tick), one simulation step, then tick ``step``'s ruled tuple and
+        lane change only on a ``decision`` tick), one simulation step, then tick ``step``'s ruled tick and
         actor columns (``observe`` and ``lean`` are the compiled path's: here the session observes, and every
         tick is whole)."""
         if action is not None:
@@ -297,7 +294,7 @@ class PythonTicks:
             self._set_accel(drive_accel(spec, *self.rules.drive, c.tick_s))
         self._step()
         s = self._capture()
-        return self.rules.apply(s, step), s.actors
+        return self.rules.rule(s, step), s.actors
 
 
 class CompiledTicks:
@@ -310,7 +307,7 @@ class CompiledTicks:
         module.attach_rules(handle, rules)
         module.attach_observe(handle, *observing)
 
-    def first(self, step: int) -> tuple[tuple[Any, ...], np.ndarray]:
+    def first(self, step: int) -> tuple[RuledTick, np.ndarray]:
         try:
             r = self._m.collect(self._h, step, 0)
         except RuntimeError as exc:  # a libsumo getter's C++ exception
@@ -318,7 +315,7 @@ class CompiledTicks:
         return self._out(r)
 
     def advance(self, step: int, action: int | None = None, decision: bool = False, observe: bool = True,
-                lean: bool = False) -> tuple[tuple[Any, ...], np.ndarray]:
+                lean: bool = False) -> tuple[RuledTick, np.ndarray]:
         """``lean``: a tick whose records nobody builds (not observed): SUMO is asked only for what the tick
         rules use (the ego's own values, its leader, next light and lane; no other vehicle, light state or
         junction foe), so no actors, nearest-actor features, light states or foe (empty) unless the tick ends
@@ -329,13 +326,11 @@ class CompiledTicks:
             raise SimulationError(f"SUMO simulationStep failed: {exc}") from exc
         return self._out(r)
 
-    def _out(self, r: tuple[Any, ...]) -> tuple[tuple[Any, ...], np.ndarray]:
+    def _out(self, r: RuledTick) -> tuple[RuledTick, np.ndarray]:
         actors = _NO_ACTORS
-        if r[1]:
-            actors = np.empty((7, r[1]), dtype=np.float32)
+        if r.actor_count:
+            actors = np.empty((7, r.actor_count), dtype=np.float32)
             self._m.columns(self._h, actors)
-        if r[11]:
-            r = (*r[:11], [Collision(*h) for h in r[11]], *r[12:])
         return r, actors
 
 
