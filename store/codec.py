@@ -216,7 +216,7 @@ def encode(record: Record) -> bytes:
     the same bytes."""
     if _ENCODER is not None:
         try:
-            return _ENCODER.encode(record, _SPECS[_CHANNEL_OF[type(record)]])  # type: ignore[no-any-return]
+            return _ENCODER.encode(record, _SPECS[_CHANNEL_OF[type(record)]])
         except (TypeError, ValueError, OverflowError):
             pass  # a value it does not take (a numpy integer, say): protobuf's and numpy's conversions decide
     return encode_python(record)
@@ -233,9 +233,9 @@ def encode_python(record: Record) -> bytes:
 
 
 try:
-    from drivelog.store import _encode as _ENCODER  # type: ignore[attr-defined]
+    from drivelog.store import _encode as _ENCODER
 except ImportError:  # not built (no C++ compiler at install)
-    _ENCODER = None
+    _ENCODER = None  # type: ignore[assignment]  # typed as the module (store/_encode.pyi), so its call is checked
 _WIRE_KINDS = {"uint32": 0, "uint64": 1, "int32": 2, "int64": 3, "double": 4, "bool": 5, "string": 6,
                "repeated float": 7, "repeated string": 8}  # store/_encode.cpp's Kind
 

@@ -247,7 +247,7 @@ def _nogil_step(libsumo: Any) -> Callable[[float], None] | None:
     It calls ``libsumo::Simulation::step`` as libsumo's ``simulationStep`` does, without the Python-side step
     listeners and tracing that drivelog never installs."""
     try:
-        from drivelog.ingest import _sumostep  # type: ignore[attr-defined]
+        from drivelog.ingest import _sumostep
     except ImportError:
         return None
     try:
@@ -259,7 +259,7 @@ def _nogil_step(libsumo: Any) -> Callable[[float], None] | None:
 
 def _nogil_load() -> Callable[[list[str]], None] | None:
     """``_sumostep.load`` (after :func:`_nogil_step` bound the extension), or None when it lacks the symbol."""
-    from drivelog.ingest import _sumostep  # type: ignore[attr-defined]
+    from drivelog.ingest import _sumostep
 
     can_load = getattr(_sumostep, "can_load", None)  # an extension built before load() was added has neither
     return _sumostep.load if can_load is not None and can_load() else None
