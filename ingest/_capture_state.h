@@ -66,7 +66,7 @@ struct Ruled {
     long lane_count = 1;
     bool red = false, idle_free = false;
     int outcome = kNone;
-    // the ego record's values (tickrules.RECORD_FIELDS): the last ego tick's, and the state they follow from
+    // the ego record's values (tick_records.Record): the last ego tick's, and the state they follow from
     bool has_last_ego = false;
     double prev_accel = 0, prev_distance = 0;
     struct {

@@ -6,6 +6,7 @@ A header that needs to be pasted into another file's namespace, after that file'
 
 from __future__ import annotations
 
+import re
 import shutil
 import subprocess
 import sysconfig
@@ -45,3 +46,35 @@ def test_setup_lists_every_header_an_extension_includes() -> None:
     setup = (ROOT / "setup.py").read_text()
     for header in HEADERS:
         assert f'"{header}"' in setup, f"{header} is not in setup.py's depends"
+
+
+def _names_a_module_that_exists(name: str) -> bool:
+    """Whether dotted ``name`` (``drivelog.ingest.sim.shaping.near_features``) names a module of the tree, and
+    then something that module defines (an extension's capsule names aside)."""
+    parts = name.split(".")[1:]
+    where = ROOT / {"ingest": "ingest", "store": "store", "replay": "replay", "train": "train"}.get(parts[0], "drivelog")
+    rest = parts[1:] if where.name != "drivelog" else parts
+    for i, part in enumerate(rest):
+        if (where / f"{part}.py").is_file():
+            source = (where / f"{part}.py").read_text()
+            attr = rest[i + 1] if i + 1 < len(rest) else None
+            return attr is None or re.search(rf"^\s*(def |class )?{attr}\b", source, re.M) is not None
+        if (where / f"{part}.cpp").is_file() or (where / f"{part}.pyi").is_file():
+            return True
+        if not (where / part).is_dir():
+            return False
+        where = where / part
+    return True
+
+
+def test_the_compiled_sources_name_modules_that_exist() -> None:
+    """The C++ comments point the reader at the Python twin of each part (``drivelog.ingest.sim.tickrules``...):
+    a module that moved leaves a name that leads nowhere."""
+    stale = []
+    for path in sorted([*ROOT.glob("ingest/*.[ch]*"), *ROOT.glob("store/*.[ch]*")]):
+        if path.suffix not in (".cpp", ".h"):
+            continue
+        for name in set(re.findall(r"drivelog(?:\.[A-Za-z_]\w*)+", path.read_text())):
+            if not _names_a_module_that_exists(name):
+                stale.append(f"{path.relative_to(ROOT)}: {name}")
+    assert not stale, stale
