@@ -8,10 +8,10 @@
 //
 // Like _sumostep, we do not link against libsumo: bind() looks the already-loaded _libsumo extension up with
 // dlopen(RTLD_NOLOAD) and takes the addresses of the libsumo C++ getters we call (static member functions, so
-// plain function pointers). The structs libsumo returns by value are mirrored below member for member (the
-// build needs no SUMO headers); the mangled names pin the C++11 std::string ABI libsumo's wheels use, and any
-// symbol that is missing makes bind() return False, so drivelog falls back to the pure-Python capture
-// (drivelog.ingest.sim.capture), which produces the same values bit for bit.
+// plain function pointers). The structs libsumo returns by value are mirrored member for member in
+// _capture_api.h (the build needs no SUMO headers); the mangled names pin the C++11 std::string ABI libsumo's
+// wheels use, and any symbol that is missing makes bind() return False, so drivelog falls back to the
+// pure-Python capture (drivelog.ingest.sim.capture), which produces the same values bit for bit.
 //
 // Values are exactly what the Python path computes: every getter's double is kept as a double until the one
 // rounding to float32 the recorded columns have; the ego-distance column is hypot() of double differences
