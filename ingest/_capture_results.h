@@ -1,21 +1,75 @@
-// The Python objects drivelog.ingest._capture returns for a gathered tick: tick()'s TickState layout
-// (drivelog/ingest/sim/capture.py, CompiledCapture) and advance()/collect()'s ruled tuple
-// (drivelog/ingest/sim/tickrules.py, RULED_FIELDS).
+// The Python objects drivelog.ingest._capture returns for a gathered tick: tick()'s CapturedTick and
+// advance()/collect()'s RuledTick, with its Record and Series, instances of the NamedTuple classes of
+// drivelog.ingest.sim.tick_records (their fields' one definition; see _capture_fields.h).
 //
-// Included by _capture.cpp inside its anonymous namespace, after gather(). Every function returns a new
-// reference, or nullptr with a Python error set and nothing leaked.
+// Every function returns a new reference, or nullptr with a Python error set and nothing leaked.
 
-PyObject* str(const std::string& s) {
+#ifndef DRIVELOG_INGEST_CAPTURE_RESULTS_H
+#define DRIVELOG_INGEST_CAPTURE_RESULTS_H
+
+#ifndef PY_SSIZE_T_CLEAN
+#define PY_SSIZE_T_CLEAN
+#endif
+#include <Python.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstddef>
+#include <iterator>
+#include <string>
+#include <vector>
+
+#include "_capture_fields.h"
+#include "_capture_state.h"
+
+namespace drivelog::capture {
+
+// The records' classes (drivelog.ingest.sim.tick_records) and the fields each builder below fills, by name.
+inline constexpr const char* kCapturedNames[] = {
+    "actor_ids", "actor_count", "near", "ego", "leader", "next_tls", "signal", "foe", "lane", "driving_distance_m",
+    "distance_m", "allowed_speed_mps", "tls_states", "hits", "arrived", "teleporting"};
+inline constexpr const char* kRuledNames[] = {
+    "actor_ids", "actor_count", "near", "ego", "leader", "next_tls", "lane", "remaining_m", "distance_m",
+    "speed_limit_mps", "tls_states", "hits", "red_light", "outcome", "idle_free", "signal_change_s", "foe", "drive",
+    "obs", "turn", "record"};
+inline constexpr const char* kRecordNames[] = {
+    "jerk_mps3", "route_progress", "ttc_s", "emergency_brake", "reward", "terms", "series"};
+inline constexpr const char* kSeriesNames[] = {
+    "accel", "ttc", "speed", "distance", "progress", "reward", "collision", "red_light"};
+
+inline Fields<std::size(kCapturedNames)> g_captured;
+inline Fields<std::size(kRuledNames)> g_ruled;
+inline Fields<std::size(kRecordNames)> g_record;
+inline Fields<std::size(kSeriesNames)> g_series;
+inline PyObject* g_collision = nullptr;  // tick_records.Collision
+
+// Called once, at the module's import; false with ImportError set if a class and the names above disagree.
+inline bool load_records() {
+    PyObject* m = PyImport_ImportModule(kRecordsModule);
+    if (m == nullptr) return false;
+    bool ok = load_fields(m, "CapturedTick", kCapturedNames, g_captured)
+        && load_fields(m, "RuledTick", kRuledNames, g_ruled) && load_fields(m, "Record", kRecordNames, g_record)
+        && load_fields(m, "Series", kSeriesNames, g_series);
+    if (ok) {
+        Py_XDECREF(g_collision);
+        g_collision = PyObject_GetAttrString(m, "Collision");
+        ok = g_collision != nullptr;
+    }
+    Py_DECREF(m);
+    return ok;
+}
+
+inline PyObject* str(const std::string& s) {
     return PyUnicode_DecodeUTF8(s.data(), static_cast<Py_ssize_t>(s.size()), "surrogateescape");
 }
 
-PyObject* py_bool(bool b) {
+inline PyObject* py_bool(bool b) {
     PyObject* o = b ? Py_True : Py_False;
     Py_INCREF(o);
     return o;
 }
 
-PyObject* none() {
+inline PyObject* none() {
     Py_INCREF(Py_None);
     return Py_None;
 }
@@ -23,7 +77,7 @@ PyObject* none() {
 // The kept actors' ids. The last tick's string objects are reused for the ids it had (vehicles stay for many
 // ticks, listed in the same order: one forward pass, looking a few places ahead, finds them), so a tick makes
 // strings for new ids only.
-PyObject* ids_list(Capture& c) {
+inline PyObject* ids_list(Capture& c) {
     const size_t m = c.kept.size();
     PyObject* ids = PyList_New(static_cast<Py_ssize_t>(m));
     if (ids == nullptr) return nullptr;
@@ -62,7 +116,7 @@ PyObject* ids_list(Capture& c) {
 }
 
 // A list of floats.
-PyObject* doubles(const std::vector<double>& values) {
+inline PyObject* doubles(const std::vector<double>& values) {
     PyObject* out = PyList_New(static_cast<Py_ssize_t>(values.size()));
     if (out == nullptr) return nullptr;
     for (size_t j = 0; j < values.size(); ++j) {
@@ -77,10 +131,10 @@ PyObject* doubles(const std::vector<double>& values) {
 }
 
 // The nearest-actor features (None without an ego).
-PyObject* near_list(const Capture& c) { return c.has_ego ? doubles(c.features) : none(); }
+inline PyObject* near_list(const Capture& c) { return c.has_ego ? doubles(c.features) : none(); }
 
 // Every light's state string, each reused from the last tick while unchanged.
-PyObject* states_list(Capture& c) {
+inline PyObject* states_list(Capture& c) {
     PyObject* states = PyList_New(static_cast<Py_ssize_t>(c.tls_ids.size()));
     if (states == nullptr) return nullptr;
     for (size_t i = 0; i < c.tls_ids.size(); ++i) {
@@ -100,12 +154,12 @@ PyObject* states_list(Capture& c) {
     return states;
 }
 
-// The ego's collisions as (collider, victim, type).
-PyObject* hits_list(const Capture& c) {
+// The ego's collisions as tick_records.Collision(collider, victim, kind).
+inline PyObject* hits_list(const Capture& c) {
     PyObject* hits = PyList_New(0);
     if (hits == nullptr) return nullptr;
     for (const CollisionData& h : c.hits) {
-        PyObject* t = Py_BuildValue("(NNN)", str(h.collider), str(h.victim), str(h.type));
+        PyObject* t = PyObject_CallFunction(g_collision, "NNN", str(h.collider), str(h.victim), str(h.type));
         if (t == nullptr || PyList_Append(hits, t) < 0) {
             Py_XDECREF(t);
             Py_DECREF(hits);
@@ -118,7 +172,7 @@ PyObject* hits_list(const Capture& c) {
 
 // The four lists every result starts from; false (and nothing owned) on failure. ``lean``: no actor ids, nearest
 // actors' features or light states (empty lists, None), the ego's collisions only.
-bool lists(Capture& c, PyObject* out[4], bool lean = false) {
+inline bool lists(Capture& c, PyObject* out[4], bool lean = false) {
     out[0] = lean ? PyList_New(0) : ids_list(c);
     out[1] = out[0] ? (lean ? none() : near_list(c)) : nullptr;
     out[2] = out[1] ? (lean ? PyList_New(0) : states_list(c)) : nullptr;
@@ -128,14 +182,14 @@ bool lists(Capture& c, PyObject* out[4], bool lean = false) {
     return false;
 }
 
-PyObject* foe_tuple(const Capture& c) {
+inline PyObject* foe_tuple(const Capture& c) {
     return c.has_foe ? Py_BuildValue("(ddNdd)", c.foe_ego_dist, c.foe_time, py_bool(c.foe_yield), c.foe_ego_exit,
                                      c.foe_clear)
                      : none();
 }
 
-// The tick's Python objects (see drivelog/ingest/capture.py, CompiledCapture, for the layout).
-PyObject* result(Capture& c) {
+// tick()'s result: a tick_records.CapturedTick.
+inline PyObject* result(Capture& c) {
     PyObject* l[4];
     if (!lists(c, l)) return nullptr;
     PyObject *ego, *leader, *tls, *signal, *foe, *lane, *driving, *distance, *allowed;
@@ -160,14 +214,13 @@ PyObject* result(Capture& c) {
         ego = none(), leader = none(), tls = none(), signal = none(), foe = none(), lane = none();
         driving = none(), distance = none(), allowed = none();
     }
-    // "N" steals each reference; Py_BuildValue fails (and releases them) if any is NULL
-    return Py_BuildValue("(NnNNNNNNNNNNNNNN)", l[0], static_cast<Py_ssize_t>(c.kept.size()), l[1], ego, leader,
-                         tls, signal, foe, lane, driving, distance, allowed, l[2], l[3], py_bool(c.arrived),
-                         py_bool(c.teleporting));
+    // in kCapturedNames' order; build() steals each reference (and releases them all if one is nullptr)
+    return build(g_captured, {l[0], PyLong_FromSize_t(c.kept.size()), l[1], ego, leader, tls, signal, foe, lane,
+                              driving, distance, allowed, l[2], l[3], py_bool(c.arrived), py_bool(c.teleporting)});
 }
 
-// The ruled tick's record (see drivelog/ingest/sim/tickrules.py, RECORD_FIELDS); None before the ego's first tick.
-PyObject* record_tuple(const Capture& c) {
+// The ruled tick's tick_records.Record; None before the ego's first tick.
+inline PyObject* record_tuple(const Capture& c) {
     const Ruled& e = c.ruled;
     if (!e.has_last_ego) return none();
     const auto& l = e.last_ego;
@@ -177,14 +230,17 @@ PyObject* record_tuple(const Capture& c) {
         const double* t = e.terms;
         terms = Py_BuildValue("(ddddddddd)", t[0], t[1], t[2], t[3], t[4], t[5], t[6], t[7], t[8]);
     }
-    return Py_BuildValue("(dddNdN(dddddd" "NN))", l.jerk, l.progress, l.ttc, py_bool(e.brake), e.reward, terms,
-                         l.accel, e.ttc_after, l.speed, l.distance, l.progress, e.reward, py_bool(!c.hits.empty()),
-                         py_bool(e.red));
+    PyObject* series = build(g_series, {PyFloat_FromDouble(l.accel), PyFloat_FromDouble(e.ttc_after),
+                                        PyFloat_FromDouble(l.speed), PyFloat_FromDouble(l.distance),
+                                        PyFloat_FromDouble(l.progress), PyFloat_FromDouble(e.reward),
+                                        py_bool(!c.hits.empty()), py_bool(e.red)});
+    return build(g_record, {PyFloat_FromDouble(l.jerk), PyFloat_FromDouble(l.progress), PyFloat_FromDouble(l.ttc),
+                            py_bool(e.brake), PyFloat_FromDouble(e.reward), terms, series});
 }
 
-// The raw tick after the rules (see drivelog/ingest/sim/tickrules.py, RULED_FIELDS, for the layout); ``lean``
+// advance()/collect()'s result, a tick_records.RuledTick: the raw tick after the rules; ``lean``
 // (a tick whose records nobody builds) leaves the actors and lights out unless the tick ends the episode.
-PyObject* ruled_result(Capture& c, bool lean = false) {
+inline PyObject* ruled_result(Capture& c, bool lean = false) {
     const Ruled& e = c.ruled;
     lean = lean && e.outcome == kNone;
     PyObject* l[4];
@@ -212,8 +268,16 @@ PyObject* ruled_result(Capture& c, bool lean = false) {
         obs = doubles(c.obs);
         turn = Py_BuildValue("(ddd)", c.turn[0], c.turn[1], c.turn[2]);
     }
-    const Py_ssize_t count = lean ? 0 : static_cast<Py_ssize_t>(c.kept.size());
-    return Py_BuildValue("(NnNNNNNdddNNNiNdN(dd(dd)d)NNN)", l[0], count, l[1], ego, leader, tls, lane, e.remaining, distance, limit, l[2], l[3], py_bool(e.red), e.outcome,
-                         py_bool(e.idle_free), e.signal_change, c.has_ego ? foe_tuple(c) : none(), e.last_speed,
-                         e.last_limit, e.last_gap, e.last_leader_speed, e.last_tls_m, obs, turn, record_tuple(c));
+    const size_t count = lean ? 0 : c.kept.size();
+    PyObject* drive = Py_BuildValue("(dd(dd)d)", e.last_speed, e.last_limit, e.last_gap, e.last_leader_speed,
+                                    e.last_tls_m);
+    // in kRuledNames' order; build() steals each reference (and releases them all if one is nullptr)
+    return build(g_ruled, {l[0], PyLong_FromSize_t(count), l[1], ego, leader, tls, lane, PyFloat_FromDouble(e.remaining),
+                           PyFloat_FromDouble(distance), PyFloat_FromDouble(limit), l[2], l[3], py_bool(e.red),
+                           PyLong_FromLong(e.outcome), py_bool(e.idle_free), PyFloat_FromDouble(e.signal_change),
+                           c.has_ego ? foe_tuple(c) : none(), drive, obs, turn, record_tuple(c)});
 }
+
+}  // namespace drivelog::capture
+
+#endif  // DRIVELOG_INGEST_CAPTURE_RESULTS_H
