@@ -77,6 +77,8 @@ class RunConfig:
     only_episodes: tuple[int, ...] = ()
     """Play these episode numbers, in order (a re-simulation of a recording's episodes: each keeps its seed,
     seed × 1000 + k); () plays 0 … episodes − 1. Given, ``episodes`` must be its length."""
+    overwrite: bool = False
+    """Replace ``runs/<run id>.mcap`` when it exists (default: refuse; a run file is never silently replaced)."""
 
     def __post_init__(self) -> None:
         get_scenario(self.scenario)
@@ -155,7 +157,7 @@ class Recorder:
         with given or Session(scenario, network, cfg.session) as session:
             run_start = self._run_config(network.sha256, network.build_command, network.path.name)
             info = self._provenance(run_id, run_start)
-            self._writer = RunWriter(path, cfg.writer) if path else None
+            self._writer = RunWriter(path, cfg.writer, overwrite=cfg.overwrite) if path else None
             try:
                 if self._writer:
                     self._writer.open()

@@ -11,6 +11,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import IO
 
 from drivelog.errors import ConfigError, NotFoundError, StoreError, UsageError
 
@@ -18,6 +19,8 @@ LAYOUT_VERSION = "1"
 NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
 """What a user-supplied name that becomes a file or folder name may be: a run id, a run name, an eval id."""
 NAME_MAX_CHARS = 128
+STORE_DIRS = ("runs", "tables", "checkpoints", "consumed", "datasets", "archive", "networks")
+"""The home's folders of stored data (``consumed`` and ``datasets`` are named by ``drivelog.train``)."""
 
 
 def check_name(value: str, *, flag: str, what: str = "name") -> str:
@@ -80,6 +83,20 @@ class Home:
     def run_file(self, run_id: str) -> Path:
         return self.runs / f"{run_id}.mcap"
 
+    @property
+    def locks(self) -> Path:
+        """``.locks/<name>.lock``: one per training run or evaluation being written (:func:`hold_lock`)."""
+        return self.root / ".locks"
+
+    def owns(self, path: Path) -> bool:
+        """Whether ``path`` is one of the store's own files: the catalog (and its WAL), a dot-file at the root
+        (locks, spill files), or anything under :data:`STORE_DIRS`. ``--out`` never writes there."""
+        root, target = self.root.resolve(), path.resolve()
+        if not target.is_relative_to(root) or target == root:
+            return False
+        first = target.relative_to(root).parts[0]
+        return first in STORE_DIRS or first.startswith((".", self.catalog.name))
+
     def ensure_writable(self) -> Home:
         """Create the home and check it is writable; raises :class:`UsageError` naming ``--home``."""
         try:
@@ -129,6 +146,39 @@ def index_lock(home: Home, timeout_s: float) -> Iterator[None]:
             yield
         finally:
             fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
+
+class NameLock:
+    """An exclusive ``flock`` on ``<home>/.locks/<name>.lock`` held until :meth:`release` (or until the process
+    ends: the kernel drops it with the file). Not blocking: a second holder is refused at once."""
+
+    def __init__(self, home: Home, name: str, *, busy: str, flag: str) -> None:
+        check_name(name, flag=flag)
+        try:
+            home.locks.mkdir(parents=True, exist_ok=True)
+            self._file: IO[str] | None = open(home.locks / f"{name}.lock", "a+")
+        except OSError as exc:
+            raise unwritable(home, exc) from exc
+        try:
+            fcntl.flock(self._file.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self._file.close()
+            self._file = None
+            raise UsageError(f"{busy} is being written by another drivelog process; wait for it to end",
+                             flag=flag) from None
+
+    def release(self) -> None:
+        """Give the lock up (idempotent)."""
+        if self._file is not None:
+            fcntl.flock(self._file.fileno(), fcntl.LOCK_UN)  # also for forked children sharing the file
+            self._file.close()
+            self._file = None
+
+    def __enter__(self) -> NameLock:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
 
 
 def unwritable(home: Home, exc: OSError) -> UsageError:

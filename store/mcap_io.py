@@ -58,8 +58,8 @@ class _DurableFile:
     """Unbuffered file for the MCAP writer: every record the writer emits reaches the OS at once, so a killed
     recorder leaves every finished chunk on disk (the writer keeps the unfinished chunk in memory)."""
 
-    def __init__(self, path: Path) -> None:
-        self._raw = io.FileIO(path, "wb")
+    def __init__(self, path: Path, *, overwrite: bool = False) -> None:
+        self._raw = io.FileIO(path, "wb" if overwrite else "xb")  # "xb": O_EXCL, never over another run
         self._pos = 0
 
     def write(self, data: bytes | bytearray | memoryview) -> int:
@@ -103,11 +103,15 @@ class WriterConfig:
 
 
 class RunWriter:
-    """Writes one run's MCAP file. Use as a context manager; :meth:`close` writes the summary and indexes."""
+    """Writes one run's MCAP file. Use as a context manager; :meth:`close` writes the summary and indexes.
 
-    def __init__(self, path: Path, config: WriterConfig = WriterConfig()) -> None:
+    A file that exists at ``path`` is never replaced unless ``overwrite`` (:class:`UsageError` naming
+    ``--run-id``): the check and the creation are one ``O_EXCL`` open, so two writers cannot both win."""
+
+    def __init__(self, path: Path, config: WriterConfig = WriterConfig(), *, overwrite: bool = False) -> None:
         self.path = Path(path)
         self._config = config
+        self._overwrite = overwrite
         self._file: _DurableFile | None = None
         self._writer: FastWriter | None = None
         self._channel_ids: dict[Channel, int] = {}
@@ -127,7 +131,10 @@ class RunWriter:
 
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._file = _DurableFile(self.path)
+            self._file = _DurableFile(self.path, overwrite=self._overwrite)
+        except FileExistsError:
+            raise UsageError(f"run {self.path.stem} is already recorded at {self.path}; a recording is never "
+                             "replaced: choose another --run-id", flag="--run-id") from None
         except OSError as exc:
             raise UsageError(f"cannot write {self.path}: {exc.strerror}", flag="--home") from exc
         self._writer = FastWriter(self._file, chunk_size=self._config.chunk_size,

@@ -1,5 +1,8 @@
 """Where a training run's checkpoints live, and which one ``--resume`` means (paths only: no torch here).
 
+A training run owns its name in the home while it runs (:func:`claim_run`): a new run never takes the name of
+one that exists, and two processes never write one run at once.
+
 Layout: ``<home>/checkpoints/<train_run>/iter-<k>.pt``, k = PPO updates done (``iter-0000.pt`` is the initial
 policy). The file format is :mod:`drivelog.train.core.policy` (``save_checkpoint``/``load_checkpoint``).
 """
@@ -9,8 +12,8 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from drivelog.errors import NotFoundError
-from drivelog.store.home import Home
+from drivelog.errors import ConfigError, NotFoundError
+from drivelog.store.home import Home, NameLock
 from drivelog.train.run_config import TrainConfig
 
 _CHECKPOINT = re.compile(r"iter-(\d{4,})\.pt$")
@@ -46,3 +49,38 @@ def resolve_resume(home: Home, spec: str, config: TrainConfig) -> Path:
     if found is None:
         raise NotFoundError(f"no checkpoints of training run {spec!r} in {home.checkpoints}", flag="--resume")
     return found
+
+
+def run_files(home: Home, train_run: str) -> list[Path]:
+    """What training run ``train_run`` has left in ``home``: its checkpoints, its ``train_iterations`` rows, its
+    rollout runs (``<run>-i<k>-e<e>``, actors' ``<run>+<actor>-r<n>``) and consumed streams."""
+    from drivelog.train.iterations import table_path
+    from drivelog.train.sources.consumed_stream import CONSUMED_DIR
+
+    run_dir, consumed = home.checkpoints / train_run, home.root / CONSUMED_DIR
+    return [*sorted(run_dir.glob("*.pt")), *[p for p in (table_path(home, train_run),) if p.exists()],
+            *sorted(home.runs.glob(f"{train_run}-i[0-9][0-9][0-9][0-9]*-e[0-9][0-9]*.mcap")),
+            *sorted(home.runs.glob(f"{train_run}+*-r[0-9][0-9][0-9][0-9]*.mcap")),
+            *sorted(consumed.glob(f"{train_run}.mcap")), *sorted(consumed.glob(f"{train_run}-i[0-9]*.mcap"))]
+
+
+def claim_run(home: Home, train_run: str, *, new: bool, overwrite: bool = False) -> NameLock:
+    """Hold ``train_run`` for this process until the lock is released (a second process is refused at once).
+
+    A ``new`` run whose name has files (:func:`run_files`) is refused, naming ``--run-name``, unless
+    ``overwrite``: then those files are removed first, so no checkpoint or row of the old run survives to be
+    resumed or read as the new one's. Raises :class:`ConfigError`; nothing is written before the check."""
+    flag = "--run-name" if new else "--resume"
+    lock = NameLock(home, f"train-{train_run}", busy=f"training run {train_run!r}", flag=flag)
+    try:
+        found = run_files(home, train_run) if new else []
+        if found and not overwrite:
+            raise ConfigError(f"training run {train_run!r} exists ({found[0].relative_to(home.root)}); choose "
+                              f"another --run-name, --resume {train_run} to continue it or --overwrite to "
+                              "replace it", flag=flag)
+        for path in found:
+            path.unlink(missing_ok=True)
+    except BaseException:
+        lock.release()
+        raise
+    return lock

@@ -29,7 +29,7 @@ import torch
 from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM
 from drivelog.store.home import Home
 from drivelog.train import iterations
-from drivelog.train.checkpoints import checkpoint_path
+from drivelog.train.checkpoints import checkpoint_path, claim_run
 from drivelog.train.core.config import Algo
 from drivelog.train.core.policy import ActorCritic, load_checkpoint, save_checkpoint, state_hash
 from drivelog.train.core.policy_driver import VERSION_DIGITS
@@ -66,12 +66,14 @@ class Trainer:
     """Trains one run into ``home``: new, or resumed from a checkpoint of the run (``resume``).
 
     A resumed trainer takes its config from the checkpoint; only ``iterations`` (the new total),
-    ``index_after`` and ``threads`` come from ``config``.
+    ``index_after`` and ``threads`` come from ``config``. The trainer holds its run's name from before its first
+    write until :meth:`run` ends (:func:`~drivelog.train.checkpoints.claim_run`): a new run with the name of
+    one that exists is refused unless ``overwrite``, and a second process on the same run is refused.
     """
 
     def __init__(self, home: Home, config: TrainConfig, *, resume: Path | None = None,
                  indexer: RunIndexer | None = None, source: Source | None = None,
-                 kafka: KafkaConfig | None = None, init: Path | None = None) -> None:
+                 kafka: KafkaConfig | None = None, init: Path | None = None, overwrite: bool = False) -> None:
         if source is None:
             check_source_spec(config.source)  # before anything is written
         self.home = home.ensure_writable()
@@ -100,11 +102,18 @@ class Trainer:
             self.model.load_state_dict(payload["model"])
             self.learner.load_state_dict(payload["learner"])
             self.iteration, self.rows = int(payload["iteration"]), list(payload["history"])
-        else:
-            self._save(0)
-        self.source = source or make_source(config.source, config.sim_config(self.home.root, self.train_run),
-                                            start_iteration=self.iteration, kafka=kafka,
-                                            stream=config.stream_config(self.home.root, self.train_run))
+        self._claim = claim_run(self.home, self.train_run, new=payload is None, overwrite=overwrite)
+        try:
+            if payload is None:
+                self._save(0)
+            # a resumed run re-records the rollouts of the iterations after its checkpoint, if it had begun them
+            self.source = source or make_source(config.source, config.sim_config(self.home.root, self.train_run),
+                                                start_iteration=self.iteration, kafka=kafka,
+                                                stream=config.stream_config(self.home.root, self.train_run),
+                                                replace_runs=payload is not None)
+        except BaseException:
+            self._claim.release()
+            raise
 
     def checkpoint_path(self, iteration: int) -> Path:
         """``<home>/checkpoints/<train_run>/iter-<iteration>.pt``."""
@@ -127,9 +136,16 @@ class Trainer:
                 if on_iteration is not None:
                     on_iteration(row)
         finally:
-            self.source.close()
+            self.close()
         return TrainResult(self.train_run, self.checkpoint_path(self.iteration), state_hash(self.model),
                            self.iteration, list(self.rows))
+
+    def close(self) -> None:
+        """Close the source and give the run's name up (:meth:`run` does this when it ends)."""
+        try:
+            self.source.close()
+        finally:
+            self._claim.release()
 
     def iterate(self) -> dict[str, Any]:
         """One iteration: rollout with the current weights, update, checkpoint, metrics row, index."""

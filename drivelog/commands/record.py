@@ -38,7 +38,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser(
         "record", help="record SUMO episodes to MCAP (and Kafka)",
         description=run.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_fields(p, RunConfig, skip=("session", "writer", "only_episodes"), overrides=_RUN_OVERRIDES)
+    add_fields(p, RunConfig, skip=("session", "writer", "only_episodes", "overwrite"), overrides=_RUN_OVERRIDES)
     add_session_fields(p, SessionConfig(), _SESSION_FIELDS, overrides=_SESSION_OVERRIDES)
     add_fields(p, WriterConfig, skip=("chunk_size",),
                overrides={"compression": {"choices": [c.value for c in Compression], "default": "zstd"}})
@@ -79,8 +79,8 @@ def run(args: argparse.Namespace) -> int:
     if args.no_mcap and kafka is None:
         raise UsageError("--no-mcap records to Kafka only: give --kafka HOST:PORT too", flag="--kafka")
     session = build_session(args, SessionConfig(), ("max_steps", "actor_radius_m"))
-    config = build(RunConfig, args, skip=("only_episodes",), session=session, writer=build(WriterConfig, args,
-                                                                                          skip=("chunk_size",)))
+    config = build(RunConfig, args, skip=("only_episodes",), session=session, overwrite=args.overwrite,
+                   writer=build(WriterConfig, args, skip=("chunk_size",)))
     home = Home(resolve_home(args.home)).ensure_writable()
     if args.run_id is not None:  # before Kafka and SUMO: a re-used id fails at once
         _check_new(home, args.run_id, args)

@@ -56,6 +56,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--resume", nargs="?", const="latest", default=None, metavar="RUN|CHECKPOINT",
                    help="continue a training run: its name, one of its .pt checkpoints, or nothing for the "
                         "latest run of this scenario, algo and seed (its config comes from the checkpoint)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the training run --run-name names when it exists: its checkpoints, rows, rollout "
+                        "runs and consumed stream are removed first (default: refuse)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_kafka_args(p.add_argument_group("--source kafka"),  # type: ignore[arg-type]
                    bootstrap_help="the cluster the actors publish to (needed by --source kafka)")
@@ -77,6 +80,7 @@ def run(args: argparse.Namespace) -> int:
       drivelog train --algo lfppo --scenario urban --source sim --iterations 50 --seed 1
       drivelog train --algo ppo --iterations 5 --episodes-per-iteration 4 --max-steps 300 --lr 3e-4 --envs 2
       drivelog train --algo ppo --iterations 10 --seed 1 --resume          # continue the latest run
+      drivelog train --run-name r1 --iterations 5 --overwrite   # replace run r1 (an existing name is refused)
       drivelog record --driver policy:drivelog-data/checkpoints/<run>/iter-0050.pt   # drive a checkpoint
       drivelog actor --kafka 127.0.0.1:19092 --max-steps 300 &               # actors (one SUMO each), then
       drivelog train --source kafka --kafka 127.0.0.1:19092 --run-name k1 --iterations 10 --lr 3e-4
@@ -96,13 +100,11 @@ def run(args: argparse.Namespace) -> int:
 
     if args.run_name is not None:  # it names checkpoints/<run>/ and the recorded run ids
         check_name(args.run_name, flag="--run-name", what="run name")
+    if args.overwrite and args.resume is not None:
+        raise UsageError("--overwrite replaces a run, --resume continues one: give one of them", flag="--overwrite")
     if args.algo == "bc":
         return _run_bc(args)
-    if getattr(args, "bc.dataset") is not None:
-        raise UsageError("--dataset is for --algo bc; to fine-tune a BC checkpoint give --init CKPT",
-                         flag="--dataset")
-    if args.init is not None and args.resume is not None:
-        raise UsageError("--init starts a new run, --resume continues one: give one of them", flag="--init")
+    _check_ppo_flags(args)
     config = build(TrainConfig, args, skip=("ppo", "levy"), ppo=ppo_config(args),
                    levy=build(LevyConfig, args, prefix="levy."),
                    session=build_session(args, TRAIN_SESSION, TRAIN_SESSION_FIELDS))
@@ -122,13 +124,24 @@ def run(args: argparse.Namespace) -> int:
     from drivelog.train.trainer import Trainer  # torch loads here, after the flags were checked
 
     trainer = Trainer(home, config, resume=resume, indexer=run_indexer(), kafka=kafka,
-                      init=Path(args.init) if args.init is not None else None)
+                      init=Path(args.init) if args.init is not None else None, overwrite=args.overwrite)
     _announce(trainer, resume)
     cfg = trainer.config
     with _progress(cfg.iterations, trainer.iteration, f"train {cfg.scenario}/{cfg.algo}", args.quiet) as bar:
         result = trainer.run(bar)
     _summarize(trainer, result)
     return 0
+
+
+def _check_ppo_flags(args: argparse.Namespace) -> None:
+    """ppo/lfppo: no --dataset (that is --algo bc's), and one of --init and --resume."""
+    from drivelog.errors import UsageError
+
+    if getattr(args, "bc.dataset") is not None:
+        raise UsageError("--dataset is for --algo bc; to fine-tune a BC checkpoint give --init CKPT",
+                         flag="--dataset")
+    if args.init is not None and args.resume is not None:
+        raise UsageError("--init starts a new run, --resume continues one: give one of them", flag="--init")
 
 
 def _announce(trainer: Trainer, resume: Path | None) -> None:
@@ -178,7 +191,7 @@ def _run_bc(args: argparse.Namespace) -> int:
                   f"{row['train_accuracy']:.3f} (validation {row['val_accuracy']:.3f}), value loss "
                   f"{row['value_loss']:.3f}", file=sys.stderr)
 
-    result = train_bc(home, config, on_epoch=line)
+    result = train_bc(home, config, on_epoch=line, overwrite=args.overwrite)
     last = result.rows[-1]
     print(f"train run {result.train_run}: behaviour cloning on dataset {config.dataset}, {result.epochs} epochs, "
           f"seed {config.seed}")

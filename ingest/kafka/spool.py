@@ -258,7 +258,7 @@ def assemble(run_dir: Path, out: Path, writer: WriterConfig, archive_meta: dict[
     seen_keys: set[tuple[object, ...]] = set()
     seen_seqs: set[int] = set()
     written = 0
-    with RunWriter(tmp, writer) as w:
+    with RunWriter(tmp, writer, overwrite=True) as w:  # our own temporary name (a stale one is replaced)
         w.add_metadata(RUN_METADATA, info or {})
         _attach(w, by_after.pop(0, []))
         for entry in messages:

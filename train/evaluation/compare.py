@@ -75,7 +75,7 @@ def _clone(home: Home, config: CompareConfig, seed: int, progress: Progress) -> 
     final = final_checkpoint(home, config, Job("bc", seed, TABLE1_LR))
     if not final.is_file():
         started = time.perf_counter()
-        result = train_bc(home, config.bc_config(seed))
+        result = train_bc(home, config.bc_config(seed), overwrite=True)  # a clone cut short is trained again
         progress(f"cloned {result.train_run} in {time.perf_counter() - started:.0f} s: validation accuracy "
                  f"{result.rows[-1]['val_accuracy']:.3f}")
     return final

@@ -31,7 +31,7 @@ from drivelog.errors import ConfigError, UsageError
 from drivelog.ingest.recorder import EpisodeSummary, Recorder, RunConfig
 from drivelog.ingest.sim import drivers
 from drivelog.ingest.sim.session import SessionConfig
-from drivelog.store.home import Home
+from drivelog.store.home import Home, NameLock
 from drivelog.store.metrics import TTC_CLASSES
 from drivelog.store.tables import write_table
 from drivelog.train.core.session_hints import policy_session
@@ -186,8 +186,9 @@ def evaluate(home: Home, config: EvalConfig, *, indexer: RunIndexer | None = Non
     """Drive ``config.checkpoint`` on the held-out episodes; record, tabulate and (with ``indexer``) index them.
 
     Deterministic: the same checkpoint, seeds and mode give the same rows (greedy needs no random draws;
-    ``sample`` reseeds per episode from the seed base and the episode seed). Re-running an evaluation with the
-    same id replaces its runs and rows.
+    ``sample`` reseeds per episode from the seed base and the episode seed). An evaluation id that exists is
+    refused unless ``config.overwrite`` (then its runs and rows are replaced), and one id is written by one
+    process at a time.
     """
     from drivelog.ingest.sim.drivers import Driver, make_driver
     from drivelog.train.core.policy_driver import load_policy_driver, resolve_policy
@@ -205,27 +206,30 @@ def evaluate(home: Home, config: EvalConfig, *, indexer: RunIndexer | None = Non
         driver = load_policy_driver(checkpoint, mode=config.mode, sample_seed=config.seed_base)
     scenario = config.scenario or ident["scenario"]
     eval_id = config.eval_id or default_eval_id(ident, config, scenario)
-    if not config.overwrite:
-        refuse_existing(home, eval_id)
-    # the real task: no curriculum assistance (SessionConfig.assist is 0), the checkpoint's own action meaning
-    session = replace(config.session, **ident["session"])
-    base = {"eval_id": eval_id, "group": config.group, "checkpoint": str(config.checkpoint or ""),
-            "scenario": scenario, "mode": config.mode if config.driver is None else config.driver,
-            "max_steps": session.max_steps,
-            **{k: ident[k] for k in ("checkpoint_hash", "train_run", "algo", "train_seed", "iteration", "lr")}}
-    rows: list[dict[str, Any]] = []
-    paths: list[Path] = []
-    for j, (run_seed, episodes) in enumerate(episode_plan(config)):
-        run = RunConfig(scenario=scenario, driver=spec, seed=run_seed,
-                        episodes=episodes, session=session, run_id=f"{eval_id}-r{j}")
-        summary = Recorder(home, run, driver, on_episode=on_episode).record()
-        if summary.path is not None:
-            paths.append(summary.path)
-        rows += [episode_row(base, summary.run_id, run_seed, ep) for ep in summary.episodes]
-    table = write_rows(home, eval_id, rows)
-    if indexer is not None:
-        indexer(home, paths)
-    return EvalResult(eval_id, rows, table, paths, time.perf_counter() - started)
+    # held while it runs: a second evaluation of this id is refused at once, and the check below is not raced
+    with NameLock(home, f"eval-{eval_id}", busy=f"evaluation {eval_id!r}", flag="--eval-id"):
+        if not config.overwrite:
+            refuse_existing(home, eval_id)
+        # the real task: no curriculum assistance (SessionConfig.assist is 0), the checkpoint's own action meaning
+        session = replace(config.session, **ident["session"])
+        base = {"eval_id": eval_id, "group": config.group, "checkpoint": str(config.checkpoint or ""),
+                "scenario": scenario, "mode": config.mode if config.driver is None else config.driver,
+                "max_steps": session.max_steps,
+                **{k: ident[k] for k in ("checkpoint_hash", "train_run", "algo", "train_seed", "iteration", "lr")}}
+        rows: list[dict[str, Any]] = []
+        paths: list[Path] = []
+        for j, (run_seed, episodes) in enumerate(episode_plan(config)):
+            run = RunConfig(scenario=scenario, driver=spec, seed=run_seed,
+                            episodes=episodes, session=session, run_id=f"{eval_id}-r{j}",
+                            overwrite=config.overwrite)
+            summary = Recorder(home, run, driver, on_episode=on_episode).record()
+            if summary.path is not None:
+                paths.append(summary.path)
+            rows += [episode_row(base, summary.run_id, run_seed, ep) for ep in summary.episodes]
+        table = write_rows(home, eval_id, rows)
+        if indexer is not None:
+            indexer(home, paths)
+        return EvalResult(eval_id, rows, table, paths, time.perf_counter() - started)
 
 
 def episode_row(base: dict[str, Any], run_id: str, run_seed: int, ep: EpisodeSummary) -> dict[str, Any]:

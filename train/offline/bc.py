@@ -30,7 +30,7 @@ import torch.nn.functional as F
 from drivelog.errors import FormatError
 from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM
 from drivelog.store.home import Home
-from drivelog.train.checkpoints import checkpoint_path
+from drivelog.train.checkpoints import checkpoint_path, claim_run
 from drivelog.train.core.policy import ActorCritic, save_checkpoint, state_hash
 from drivelog.train.core.ppo import derive_seed
 
@@ -78,13 +78,21 @@ class _Data:
         self.episodes, self.val_episodes = len(episodes), n_val
 
 
-def train_bc(home: Home, config: BCConfig, on_epoch: Callable[[dict[str, Any]], None] | None = None) -> BCResult:
-    """Clone the dataset's actions into a new run's checkpoints (module docstring)."""
+def train_bc(home: Home, config: BCConfig, on_epoch: Callable[[dict[str, Any]], None] | None = None, *,
+             overwrite: bool = False) -> BCResult:
+    """Clone the dataset's actions into a new run's checkpoints (module docstring); a run name that exists is
+    refused unless ``overwrite`` (``claim_run``), and the name is held until the run ends."""
     ds = read_dataset(home, config.dataset, flag="--dataset")
     data = _Data(ds, config)
     home.ensure_writable()
     torch.set_num_threads(config.threads)
     run = config.make_run_name()
+    with claim_run(home, run, new=True, overwrite=overwrite):
+        return _clone(home, config, ds, data, run, on_epoch)
+
+
+def _clone(home: Home, config: BCConfig, ds: Dataset, data: _Data, run: str,
+           on_epoch: Callable[[dict[str, Any]], None] | None) -> BCResult:
     model = ActorCritic(OBS_DIM, N_ACTIONS, config.ppo.hidden, seed=derive_seed(config.seed, INIT_STREAM))
     params = list(model.actor.parameters()) + (list(model.critic.parameters()) if config.fit_value else [])
     optimizer = torch.optim.Adam(params, lr=config.ppo.lr, eps=config.ppo.adam_eps,

@@ -73,7 +73,7 @@ class ConsumedWriter(Closing):
 
     def __init__(self, path: Path, *, train_run: str, info: dict[str, Any]) -> None:
         self.path = path
-        self._writer = RunWriter(path)
+        self._writer = RunWriter(path, overwrite=True)  # a new run's is refused by the trainer first
         self._writer.open()
         try:
             header = {"format": FORMAT, "format_version": FORMAT_VERSION, "train_run": train_run, **info}

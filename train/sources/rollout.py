@@ -69,6 +69,8 @@ class RolloutTask:
     """Base seed of the per-episode action-sampling generators (see ``policy_driver``)."""
     threads: int = 1
     """torch threads for the policy's forward passes in this process."""
+    overwrite: bool = False
+    """Record over ``runs/<run_id>.mcap`` when it exists (a resumed run's own rollout); else refuse."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -265,7 +267,7 @@ def run_rollout(task: RolloutTask, session: Session | None = None) -> RolloutPar
                           sample_seed=task.sample_seed, version=snap.version)
     collector = TransitionCollector(driver.value_of)
     config = RunConfig(scenario=task.scenario, driver=snap.driver_spec, seed=task.run_seed,
-                       episodes=task.episodes, session=task.session, run_id=task.run_id)
+                       episodes=task.episodes, session=task.session, run_id=task.run_id, overwrite=task.overwrite)
     summary = Recorder(Home(task.home), config, driver, on_tick=collector.on_tick, session=session).record()
     return RolloutPart(run_id=summary.run_id, path=summary.path, **collector.arrays(),
                        episodes=[_stats(summary.run_id, e) for e in summary.episodes],

@@ -47,9 +47,12 @@ class SimSource(Closing):
 
     name = "sim"
 
-    def __init__(self, config: SimConfig, *, start_iteration: int = 0) -> None:
+    def __init__(self, config: SimConfig, *, start_iteration: int = 0, replace_runs: bool = False) -> None:
+        """``replace_runs``: record over rollout run files that exist (a resumed run's own, of iterations after
+        its checkpoint); else such a file is refused (a run file is never silently replaced)."""
         self.config = config
         self.iteration = start_iteration
+        self.replace_runs = replace_runs
         self.sample_seed = derive_seed(config.seed, _SAMPLE_STREAM)
         """Base seed of the rollout policies' action sampling."""
         self._pool: ProcessPoolExecutor | None = None
@@ -61,7 +64,7 @@ class SimSource(Closing):
         return [RolloutTask(home=cfg.home, scenario=cfg.scenario, run_id=f"{cfg.train_run}-i{iteration:04d}-e{e:02d}",
                             run_seed=rollout_run_seed(cfg.seed, iteration, e), episodes=n,
                             session=cfg.session_at(iteration), policy=policy, sample_seed=self.sample_seed,
-                            threads=cfg.threads)
+                            threads=cfg.threads, overwrite=self.replace_runs)
                 for e, n in enumerate(cfg.env_episodes)]
 
     def next_batch(self, policy: PolicySnapshot) -> Rollout:

@@ -38,15 +38,16 @@ class Source(Protocol):
 
 
 def make_source(spec: str, sim: SimConfig, *, start_iteration: int = 0, stream: StreamConfig | None = None,
-                kafka: KafkaConfig | None = None) -> Source:
+                kafka: KafkaConfig | None = None, replace_runs: bool = False) -> Source:
     """The source a ``--source`` value names, positioned at ``start_iteration``.
 
     ``kafka`` and ``replay:<run>`` take ``stream`` (default: built from ``sim`` with the default lag limit and
-    no pacing); ``kafka`` needs the cluster (``kafka``), else a UsageError naming ``--kafka``.
+    no pacing); ``kafka`` needs the cluster (``kafka``), else a UsageError naming ``--kafka``. ``replace_runs``:
+    the sim source may replace rollout run files of its own ids (a resumed run's), else it refuses to.
     """
     check_source_spec(spec)
     if spec == "sim":
-        return SimSource(sim, start_iteration=start_iteration)
+        return SimSource(sim, start_iteration=start_iteration, replace_runs=replace_runs)
     stream = stream or StreamConfig(home=sim.home, train_run=sim.train_run, episodes=sim.episodes)
     if spec == "kafka":
         if kafka is None:
