@@ -28,7 +28,6 @@ recording. Analytics: the caller's environment decides (``RERUN_ANALYTICS=false`
 from __future__ import annotations
 
 import dataclasses
-import os
 import re
 import uuid
 from collections.abc import Sequence
@@ -63,9 +62,10 @@ from drivelog.replay.view_style import (
     tls_class,
 )
 from drivelog.store.channels import Channel
+from drivelog.store.output import OutFile, out_file
 
 __all__ = ["APP_ID", "EPISODE_TIMELINE", "RUN_COLORS", "TIMELINE", "TLS_COLORS", "TTC_PLOT_MAX_S", "blueprint",
-           "check_out", "entity_prefixes", "event_level", "new_stream", "tls_class", "write_view"]
+           "entity_prefixes", "event_level", "new_stream", "tls_class", "write_view"]
 
 APP_ID = "drivelog"
 MAP_SHARE = 0.65
@@ -167,21 +167,31 @@ def _distinct_labels(runs: Sequence[RunSeries]) -> list[RunSeries]:
     return [dataclasses.replace(r, label=r.run_id) for r in runs]
 
 
-def write_view(runs: Sequence[RunSeries], *, out: Path | None = None, spawn: bool = False) -> list[str]:
+def write_view(runs: Sequence[RunSeries], *, out: Path | OutFile | None = None, spawn: bool = False) -> list[str]:
     """Log ``runs`` into one recording, saved to ``out`` or streamed to a spawned viewer; returns the prefixes.
 
-    A saved ``.rrd`` is complete (footer written) when this returns.
+    A saved ``.rrd`` is complete (footer written) when this returns; it is written whole under a temporary
+    name first (``drivelog.store.output``: a plain path is replaced, an :class:`OutFile` follows its checks).
     """
     if (out is None) == (not spawn):
         raise ValueError("write_view needs exactly one of out= and spawn=True")
+    if out is None:
+        rec = new_stream([r.run_id for r in runs])
+        rec.spawn(default_blueprint=blueprint(entity_prefixes([r.run_id for r in runs])))
+        return _log_runs(rec, runs)
+    target = out if isinstance(out, OutFile) else out_file(out, home=None, overwrite=True)
+    with target.writing() as tmp:
+        rec = new_stream([r.run_id for r in runs])
+        rec.save(tmp, default_blueprint=blueprint(entity_prefixes([r.run_id for r in runs])))
+        prefixes = _log_runs(rec, runs)
+        if not tmp.is_file() or not tmp.stat().st_size:
+            raise UsageError(f"rerun could not write {target.given}", flag=target.flag)
+    return prefixes
+
+
+def _log_runs(rec: rr.RecordingStream, runs: Sequence[RunSeries]) -> list[str]:
+    """Log every run under its prefix, then flush and disconnect the stream."""
     prefixes = entity_prefixes([r.run_id for r in runs])
-    rec = new_stream([r.run_id for r in runs])
-    layout = blueprint(prefixes)
-    if out is not None:
-        check_out(out)
-        rec.save(out, default_blueprint=layout)
-    else:
-        rec.spawn(default_blueprint=layout)
     rec.send_recording_name(" vs ".join(r.run_id for r in runs))
     runs = _distinct_labels(runs)
     for k, (prefix, run) in enumerate(zip(prefixes, runs, strict=True)):
@@ -192,18 +202,4 @@ def write_view(runs: Sequence[RunSeries], *, out: Path | None = None, spawn: boo
     log_references(rec, runs)
     rec.flush()
     rec.disconnect()
-    if out is not None and not out.is_file():
-        raise UsageError(f"rerun could not write {out}", flag="--out")
     return prefixes
-
-
-def check_out(out: Path) -> None:
-    """Fail before any work when ``out`` cannot be written (one clear line naming ``--out``)."""
-    if out.is_dir():
-        raise UsageError(f"{out} is a directory; give a file name ending in .rrd", flag="--out")
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UsageError(f"cannot create {out.parent}: {exc.strerror}", flag="--out") from exc
-    if not os.access(out.parent, os.W_OK):
-        raise UsageError(f"{out.parent} is not writable", flag="--out")

@@ -134,11 +134,12 @@ def test_sql_out_is_replaced_whole_or_not_at_all(tmp_path: Path, monkeypatch: py
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(sql, "_write", torn)
-    _one_line(capsys, main(["sql", "SELECT 1 AS x", "--out", str(out), "--home", str(tmp_path)]), "--out")
+    argv = ["sql", "SELECT 1 AS x", "--out", str(out), "--overwrite", "--home", str(tmp_path)]
+    _one_line(capsys, main(argv), "--out")
     assert out.read_text() == "previous result\n"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["result.csv"]  # no temporary file left
     monkeypatch.undo()
-    assert main(["sql", "SELECT 1 AS x", "--out", str(out), "--home", str(tmp_path)]) == 0
+    assert main(argv) == 0
     assert out.read_bytes() == b"x\n1\n"
 
 

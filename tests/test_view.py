@@ -167,3 +167,16 @@ def test_view_says_so_when_rerun_is_switched_off(home: Path, tmp_path: Path, mon
 
 def test_entity_prefixes_are_path_safe_and_unique() -> None:
     assert entity_prefixes(["a b/c", "a b/c", "ok-1.2"]) == ["a_b_c", "a_b_c_2", "ok-1.2"]
+
+
+def test_view_out_never_replaces_a_file_unasked_nor_writes_into_the_store(
+        home: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "kept.rrd"
+    out.write_bytes(b"an earlier view")
+    for target in (out, home / "runs" / f"{RUNS[1]}.mcap", home / "tables" / "x.rrd"):
+        assert main(["view", RUNS[0], "--home", str(home), "--out", str(target)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and "--out" in err, err
+    assert out.read_bytes() == b"an earlier view" and not (home / "tables" / "x.rrd").exists()
+    assert main(["view", RUNS[0], "--home", str(home), "--out", str(out), "--overwrite"]) == 0
+    _verify(out)

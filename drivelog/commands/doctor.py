@@ -59,40 +59,40 @@ def run(args: argparse.Namespace) -> int:
         if args.recover:
             print("nothing to recover: the file is complete")
         return 0 if report.ok else 1
-    return _recover(path, args.out)
+    return _recover(path, args.out, Home(resolve_home(args.home)))
 
 
-def _recover(path: Path, out: Path | None) -> int:
+def _recover(path: Path, out: Path | None, home: Any) -> int:
     """Recover a torn recording: into ``out``, or in place with the original kept as ``<file>.crashed``
-    (never replacing a file; on a write failure the original goes back where it was)."""
+    (never replacing a file; on a write failure the original goes back where it was). ``out`` follows
+    ``drivelog.store.output`` and is never a file that exists, nor one of the data home's own."""
     from drivelog.errors import ConfigError
     from drivelog.store.mcap_io import recover
+    from drivelog.store.output import out_file
 
-    src = path
-    if out is None:
-        crashed = src.with_name(src.name + ".crashed")
-        if crashed.exists():  # an earlier recovery's original: never replaced
-            raise ConfigError(f"{crashed} exists (an earlier recovery's original); move it away or pass --out",
-                              flag="--recover")
-        try:
-            src.replace(crashed)
-        except OSError as exc:
-            raise ConfigError(f"cannot recover {path} in place: {(exc.strerror or str(exc)).lower()} in {path.parent}; "
-                              "pass --out FILE", flag="--recover") from exc
-        src, dst = crashed, path
-    else:
-        dst = out
-        if dst.exists():
-            raise ConfigError(f"{dst} exists; recovery never replaces a file: choose another --out", flag="--out")
+    if out is not None:
+        target = out_file(out, home=home, overwrite=False, hint="recovery never replaces a file: choose another --out")
+        with target.writing() as tmp:
+            found = recover(path, tmp)
+        print(f"recovered {len(found.messages)} messages into {out}")
+        return 0
+    src, dst = path.with_name(path.name + ".crashed"), path
+    if src.exists():  # an earlier recovery's original: never replaced
+        raise ConfigError(f"{src} exists (an earlier recovery's original); move it away or pass --out",
+                          flag="--recover")
+    try:
+        path.replace(src)
+    except OSError as exc:
+        raise ConfigError(f"cannot recover {path} in place: {(exc.strerror or str(exc)).lower()} in {path.parent}; "
+                          "pass --out FILE", flag="--recover") from exc
     try:
         found = recover(src, dst)
     except OSError as exc:
-        if out is None and not dst.exists():
+        if not dst.exists():
             src.replace(dst)  # the crashed file goes back where it was: nothing recorded is lost
         raise ConfigError(f"cannot write {dst}: {exc.strerror.lower() if exc.strerror else exc}",
-                          flag="--out" if out is not None else "--recover") from exc
-    print(f"recovered {len(found.messages)} messages into {dst}" + (f" (original kept as {src})"
-                                                                     if out is None else ""))
+                          flag="--recover") from exc
+    print(f"recovered {len(found.messages)} messages into {dst} (original kept as {src})")
     return 0
 
 

@@ -35,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
       drivelog episodes --where "outcome = 'collision' OR emergency_brakes > 0"
       drivelog episodes --where "ttc_class = 'near_miss'" --format csv --out near_misses.csv
     """
-    from drivelog.commands.sql import emit, output_format
+    from drivelog.commands.sql import emit, out_target, output_format
     from drivelog.errors import NotFoundError
     from drivelog.store.home import Home
     from drivelog.store.query import open_store
@@ -48,10 +48,12 @@ def run(args: argparse.Namespace) -> int:
     if args.where:
         conditions.append(f"({args.where})")
     where = f"WHERE {' AND '.join(conditions)}" if conditions else ""
-    with open_store(Home(resolve_home(args.home))) as store:
+    home = Home(resolve_home(args.home))
+    out = out_target(args, home)
+    with open_store(home) as store:
         known = "SELECT count(*) AS n FROM runs WHERE run_id = ? OR starts_with(run_id, ?)"
         if args.run and not store.sql(known, [args.run, args.run]).column(0)[0].as_py():
             raise NotFoundError(f"no indexed run {args.run!r} (see drivelog runs)", flag="--run")
         table = store.sql(f"SELECT {COLUMNS} FROM episodes {where} ORDER BY run_id, episode", params or None)
-    emit(table, fmt, args.out, args.max_rows)
+    emit(table, fmt, out, args.max_rows)
     return 0

@@ -38,7 +38,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     replay.add_argument("--episodes-of-run", dest="replay_episodes", default=None, metavar="K,K|A-B",
                         help="with --replay: which recorded episodes (default the first)")
     replay.add_argument("--out", type=Path, default=None, metavar="FILE.rrd",
-                        help="with --replay: the side-by-side rerun view (default <home>/rerun/<run>+<resim>.rrd)")
+                        help="with --replay: the side-by-side rerun view (default <home>/rerun/<run>+<resim>.rrd); "
+                             "an existing file only with --overwrite")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_home(p)
     p.set_defaults(func=run)
@@ -91,23 +92,22 @@ def run(args: argparse.Namespace) -> int:
 def _replay(home: object, args: argparse.Namespace) -> int:
     from drivelog.commands._wiring import run_indexer
     from drivelog.replay import parse_episodes
-    from drivelog.replay.rerun_view import check_out
     from drivelog.store.home import Home
+    from drivelog.store.output import out_file
     from drivelog.train.evaluation.resim import resimulate, side_by_side, write_side_by_side_view
 
     assert isinstance(home, Home)
-    if args.out is not None:
-        check_out(args.out)
+    out = None if args.out is None else out_file(args.out, home=home, overwrite=args.overwrite)
     episodes = parse_episodes(args.replay_episodes)
     resim = resimulate(home, args.checkpoint, args.replay, episodes=episodes, sample=args.sample,
-                       indexer=run_indexer())
+                       indexer=run_indexer(), overwrite=args.overwrite)
     print(f"re-simulated {resim.original.run_id} episode(s) {', '.join(map(str, resim.episodes))} "
           f"as run {resim.new_run_id}")
     print("same seeds, routes and background traffic: " + ("yes (route files and network identical)"
                                                            if resim.same_traffic else "NO (files differ)"))
     for line in side_by_side(resim):
         print(line)
-    out, prefixes = write_side_by_side_view(home, resim, args.out)
-    print(f"wrote {out} (runs under {', '.join('/' + p for p in prefixes)})")
-    print(f"open it with: rerun {out}")
+    written, prefixes = write_side_by_side_view(home, resim, out)
+    print(f"wrote {written} (runs under {', '.join('/' + p for p in prefixes)})")
+    print(f"open it with: rerun {written}")
     return 0

@@ -37,16 +37,17 @@ def run(args: argparse.Namespace) -> int:
       drivelog runs --home /tmp/dl --out runs.csv
     Shows what `drivelog index` has indexed; index new recordings first.
     """
-    from drivelog.commands.sql import emit, output_format
+    from drivelog.commands.sql import emit, out_target, output_format
     from drivelog.store.home import Home
     from drivelog.store.query import open_store
 
     fmt = output_format(args)
     home = Home(resolve_home(args.home))
+    out = out_target(args, home)
     with open_store(home) as store:
         table = store.sql(RUNS_QUERY)
         indexed = store.indexed
     if not indexed:
         print(f"no runs indexed in {home.root} (run: drivelog index)", file=sys.stderr)
-    emit(table, fmt, args.out, args.max_rows)
+    emit(table, fmt, out, args.max_rows)
     return 0

@@ -6,17 +6,19 @@ Also the output helpers that ``drivelog runs`` and ``drivelog episodes`` share.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
 from drivelog.cli import add_home, resolve_home
 from drivelog.commands._values import cell, json_line, text
 from drivelog.commands._values import rows as values_of
 from drivelog.errors import UsageError
 
-__all__ = ["add_output", "cell", "emit", "output_format", "register", "render_table", "run"]
+if TYPE_CHECKING:
+    from drivelog.store.output import OutFile
+
+__all__ = ["add_output", "cell", "emit", "out_target", "output_format", "register", "render_table", "run"]
 
 FORMATS = ("table", "csv", "json", "parquet")
 _SUFFIXES = {".csv": "csv", ".json": "json", ".jsonl": "json", ".ndjson": "json", ".parquet": "parquet",
@@ -38,7 +40,9 @@ def add_output(p: argparse.ArgumentParser) -> None:
     p.add_argument("--format", choices=FORMATS, default=None,
                    help="table (default), csv, json (one object per line) or parquet (needs --out); "
                         "default from the --out suffix")
-    p.add_argument("--out", type=Path, default=None, help="write the result to this file instead of stdout")
+    p.add_argument("--out", type=Path, default=None,
+                   help="write the result to this file instead of stdout (never into the data home's own files)")
+    p.add_argument("--overwrite", action="store_true", help="replace the --out file when it exists (default: refuse)")
     p.add_argument("--max-rows", type=int, default=100, help="rows a table shows (default 100; 0: all)")
 
 
@@ -61,10 +65,19 @@ def run(args: argparse.Namespace) -> int:
 
     query = sys.stdin.read() if args.query == "-" else args.query
     fmt = output_format(args)
-    with open_store(Home(resolve_home(args.home))) as store:
+    home = Home(resolve_home(args.home))
+    out = out_target(args, home)
+    with open_store(home) as store:
         table = store.sql(query)
-    emit(table, fmt, args.out, args.max_rows)
+    emit(table, fmt, out, args.max_rows)
     return 0
+
+
+def out_target(args: argparse.Namespace, home: Any) -> OutFile | None:
+    """``--out`` checked before the query runs (``drivelog.store.output``), or None for stdout."""
+    from drivelog.store.output import out_file
+
+    return None if args.out is None else out_file(args.out, home=home, overwrite=args.overwrite)
 
 
 def output_format(args: argparse.Namespace) -> str:
@@ -77,29 +90,21 @@ def output_format(args: argparse.Namespace) -> str:
     return fmt
 
 
-def emit(table: Any, fmt: str, out: Path | None, max_rows: int = 100) -> None:
-    """Write an Arrow table in ``fmt`` to ``out`` (or stdout). A file is written under a temporary name in
-    its folder and renamed into place: an interrupted or failed write never leaves half a file at ``out``."""
-    from drivelog.store.tables import tmp_name, write_table
+def emit(table: Any, fmt: str, out: OutFile | None, max_rows: int = 100) -> None:
+    """Write an Arrow table in ``fmt`` to ``out`` (or stdout). A file is written whole under a temporary name and
+    then published (``OutFile.writing``): an interrupted or failed write never leaves half a file at ``out``."""
+    from drivelog.store.tables import write_table
 
-    if fmt == "parquet":
-        assert out is not None
-        write_table(table, out)  # itself temp name, then rename
-        print(f"{table.num_rows} rows -> {out}", file=sys.stderr)
-        return
     if out is None:
         _write(table, fmt, sys.stdout, max_rows)
         return
-    tmp = tmp_name(out)
-    try:
-        with open(tmp, "w", newline="", encoding="utf-8") as stream:
-            _write(table, fmt, stream, 0)
-        os.replace(tmp, out)
-    except OSError as exc:
-        raise UsageError(f"cannot write {out}: {exc.strerror or exc}", flag="--out") from exc
-    finally:
-        tmp.unlink(missing_ok=True)
-    print(f"{table.num_rows} rows -> {out}", file=sys.stderr)
+    with out.writing() as tmp:
+        if fmt == "parquet":
+            write_table(table, tmp)
+        else:
+            with open(tmp, "w", newline="", encoding="utf-8") as stream:
+                _write(table, fmt, stream, 0)
+    print(f"{table.num_rows} rows -> {out.given}", file=sys.stderr)
 
 
 def _write(table: Any, fmt: str, stream: TextIO, max_rows: int) -> None:

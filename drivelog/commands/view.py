@@ -19,6 +19,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     where.add_argument("--out", type=Path, default=None, metavar="FILE.rrd",
                        help="where to write the recording (default <home>/rerun/<run>[+<run2>...].rrd)")
     where.add_argument("--spawn", action="store_true", help="stream to a new rerun viewer instead of a file")
+    p.add_argument("--overwrite", action="store_true", help="replace the --out file when it exists (default: refuse)")
     add_home(p)
     p.set_defaults(func=run)
 
@@ -34,7 +35,8 @@ def run(args: argparse.Namespace) -> int:
       rerun drivelog-data/rerun/urban-idm-s7-20261213T003000-ab12.rrd
     """
     home = Home(resolve_home(args.home))
-    out, prefixes = write_rrd(home, args.runs, episodes=args.episodes, out=args.out, spawn=args.spawn)
+    out, prefixes = write_rrd(home, args.runs, episodes=args.episodes, out=args.out, spawn=args.spawn,
+                              overwrite=args.overwrite)
     print(f"runs under {', '.join('/' + p for p in prefixes)}")
     if out is not None:
         print(f"wrote {out}")
@@ -62,23 +64,24 @@ def default_out(home: Home, run_ids: list[str]) -> Path:
 
 
 def write_rrd(home: Home, runs: list[str], *, episodes: str | None = None, out: Path | None = None,
-              spawn: bool = False) -> tuple[Path | None, list[str]]:
+              spawn: bool = False, overwrite: bool = False) -> tuple[Path | None, list[str]]:
     """Collect each run (all channels, unpaced) and write the view; returns the file (None when spawned) and
-    the entity prefixes."""
+    the entity prefixes. ``out`` follows ``drivelog.store.output`` (an existing file only with ``overwrite``);
+    the default file in ``<home>/rerun/`` is replaced."""
     from drivelog.replay import RunSource, Selection, parse_episodes, resolve_run
-    from drivelog.replay.rerun_view import check_out, write_view
+    from drivelog.replay.rerun_view import write_view
     from drivelog.replay.view_data import collect
+    from drivelog.store.output import out_file
 
     selection = Selection(episodes=parse_episodes(episodes))
     paths = [resolve_run(r, home) for r in runs]  # every input is checked before any work
-    target = None if spawn else (out or default_out(home, runs))
-    if target is not None:
-        check_out(target)
+    target = None if spawn else out_file(out or default_out(home, runs), home=home,
+                                         overwrite=overwrite or out is None)
     series = []
     for path in paths:
         with RunSource(path, selection) as source:
             series.append(collect(source.run_id, source, source.attachments()))
-    return target, write_view(series, out=target, spawn=spawn)
+    return None if target is None else target.given, write_view(series, out=target, spawn=spawn)
 
 
 def demo_view(home: Home, run_id: str) -> list[str]:

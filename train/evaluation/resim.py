@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from drivelog.errors import FormatError, UsageError
+from drivelog.errors import ConfigError, FormatError, UsageError
 from drivelog.ingest.recorder import Recorder, RunConfig
 from drivelog.ingest.sim.scenarios import episode_seed
 from drivelog.ingest.sim.session import SessionConfig
@@ -33,6 +33,7 @@ from drivelog.store.channels import Channel
 from drivelog.store.codec import Event
 from drivelog.store.home import Home
 from drivelog.store.metrics import EpisodeMetrics
+from drivelog.store.output import OutFile, out_file
 from drivelog.train.evaluation.evaluate import RunIndexer
 
 
@@ -96,8 +97,9 @@ class Resim:
 
 
 def resimulate(home: Home, checkpoint: Path, run: str, *, episodes: Sequence[int] | None = None,
-               sample: bool = False, indexer: RunIndexer | None = None) -> Resim:
-    """Drive ``checkpoint`` through episodes of the recorded ``run`` (default: its first episode)."""
+               sample: bool = False, indexer: RunIndexer | None = None, overwrite: bool = False) -> Resim:
+    """Drive ``checkpoint`` through episodes of the recorded ``run`` (default: its first episode) into run
+    ``resim-<run>-<policy>``; when that run exists it is refused (naming ``--overwrite``) unless ``overwrite``."""
     from drivelog.train.core.policy_driver import load_policy_driver
 
     original = read_recorded(resolve_run(run, home))
@@ -113,9 +115,12 @@ def resimulate(home: Home, checkpoint: Path, run: str, *, episodes: Sequence[int
                               f"{episode_seed(run_seed, k)}: it cannot be re-simulated by seed")
     driver = load_policy_driver(checkpoint, mode="sample" if sample else "greedy")
     new_id = f"resim-{original.run_id}-{driver.version[:8]}"
+    if home.run_file(new_id).exists() and not overwrite:
+        raise ConfigError(f"re-simulation run {new_id} exists in {home.runs}; pass --overwrite to replace it",
+                          flag="--overwrite")
     config = RunConfig(scenario=str(original.run_start["scenario"]), driver=f"policy:{checkpoint}", seed=run_seed,
                        episodes=len(chosen), session=session_of(original.run_start), run_id=new_id,
-                       only_episodes=tuple(chosen))
+                       only_episodes=tuple(chosen), overwrite=overwrite)
     summary = Recorder(home.ensure_writable(), config, driver).record()
     assert summary.path is not None
     new = read_recorded(summary.path)
@@ -148,18 +153,19 @@ def side_by_side(resim: Resim) -> list[str]:
     return lines
 
 
-def write_side_by_side_view(home: Home, resim: Resim, out: Path | None = None) -> tuple[Path, list[str]]:
-    """A two-run rerun view of the compared episodes, each run shifted to start at 0 s; returns (file, prefixes)."""
-    from drivelog.replay.rerun_view import check_out, write_view
+def write_side_by_side_view(home: Home, resim: Resim, out: OutFile | None = None) -> tuple[Path, list[str]]:
+    """A two-run rerun view of the compared episodes, each run shifted to start at 0 s; returns (file, prefixes).
+    ``out``: a checked ``--out`` (``drivelog.store.output``); default ``<home>/rerun/<run>+<resim>.rrd``."""
+    from drivelog.replay.rerun_view import write_view
     from drivelog.replay.view_data import RunSeries, collect
 
-    target = out or home.rerun / f"{resim.original.run_id}+{resim.new_run_id}.rrd"
-    check_out(target)
+    target = out or out_file(home.rerun / f"{resim.original.run_id}+{resim.new_run_id}.rrd", home=home,
+                             overwrite=True)
     series: list[RunSeries] = []
     for path in (resim.original.path, resim.new_path):
         with RunSource(path, Selection(episodes=tuple(resim.episodes))) as source:
             series.append(shift_to_zero(collect(source.run_id, source, source.attachments())))
-    return target, write_view(series, out=target)
+    return target.given, write_view(series, out=target)
 
 
 def shift_to_zero(run: Any) -> Any:

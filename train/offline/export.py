@@ -22,6 +22,7 @@ import pyarrow as pa
 from drivelog.errors import FormatError, UsageError
 from drivelog.ingest.sim.shaping import OBS_FIELDS
 from drivelog.store.home import Home
+from drivelog.store.output import out_file, refuse_store
 from drivelog.store.tables import write_table
 
 from .layout import Dataset, minari_id, minari_root, read_dataset
@@ -29,12 +30,14 @@ from .layout import Dataset, minari_id, minari_root, read_dataset
 EXPORT_FORMATS = ("minari", "parquet")
 
 
-def export_parquet(dataset: Dataset, out: Path | None = None, *, overwrite: bool = False) -> Path:
+def export_parquet(dataset: Dataset, out: Path | None = None, *, overwrite: bool = False,
+                   home: Home | None = None) -> Path:
     """The transitions with ``obs`` and ``next_obs`` as one FLOAT column per field (``obs_<field>``,
     ``next_obs_<field>``, in ``OBS_FIELDS`` order): a flat table any engine reads. Default
-    ``datasets/<name>/<name>.parquet``."""
-    path = out or dataset.path / f"{dataset.name}.parquet"
-    _refuse_existing(path, overwrite)
+    ``datasets/<name>/<name>.parquet``; ``out`` follows ``drivelog.store.output`` (never into ``home``'s own
+    files, an existing file only with ``overwrite``)."""
+    target = out_file(out or dataset.path / f"{dataset.name}.parquet", home=home if out else None,
+                      overwrite=overwrite)
     table = dataset.table
     columns: dict[str, Any] = {}
     for name in table.column_names:
@@ -44,8 +47,9 @@ def export_parquet(dataset: Dataset, out: Path | None = None, *, overwrite: bool
                 columns[f"{name}_{field}"] = pa.array(values[:, j])
         else:
             columns[name] = table.column(name)
-    write_table(pa.table(columns), path)
-    return path
+    with target.writing() as tmp:
+        write_table(pa.table(columns), tmp)
+    return target.given
 
 
 def export_minari(home: Home, dataset: Dataset, root: Path | None = None, *, overwrite: bool = False) -> Path:
@@ -54,6 +58,8 @@ def export_minari(home: Home, dataset: Dataset, root: Path | None = None, *, ove
     from minari.dataset.minari_storage import MinariStorage
 
     dataset_id = minari_id(dataset.name)
+    if root is not None:
+        refuse_store(root, home)
     folder = (root or minari_root(home)) / dataset_id
     if folder.exists():
         _refuse_existing(folder, overwrite)
@@ -76,7 +82,7 @@ def export(home: Home, name: str, fmt: str, out: Path | None = None, *, overwrit
         raise UsageError(f"unknown format {fmt!r}; choose one of: {', '.join(EXPORT_FORMATS)}", flag="--format")
     dataset = read_dataset(home, name)
     if fmt == "parquet":
-        return export_parquet(dataset, out, overwrite=overwrite)
+        return export_parquet(dataset, out, overwrite=overwrite, home=home)
     return export_minari(home, dataset, out, overwrite=overwrite)
 
 
