@@ -8,12 +8,11 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import os
 import sys
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
 from drivelog.cli import add_home, resolve_home
 from drivelog.commands._ranges import MAX_ROWS
@@ -21,7 +20,10 @@ from drivelog.commands._values import cell, json_line, text
 from drivelog.commands._values import rows as values_of
 from drivelog.errors import UsageError
 
-__all__ = ["add_output", "cell", "emit", "output_format", "register", "render_table", "run"]
+if TYPE_CHECKING:
+    from drivelog.store.output import OutFile
+
+__all__ = ["add_output", "cell", "emit", "out_target", "output_format", "register", "render_table", "run"]
 
 FORMATS = ("table", "csv", "json", "parquet")
 ROWS_PER_CHUNK = 4_096
@@ -45,7 +47,9 @@ def add_output(p: argparse.ArgumentParser) -> None:
     p.add_argument("--format", choices=FORMATS, default=None,
                    help="table (default), csv, json (one object per line) or parquet (needs --out); "
                         "default from the --out suffix")
-    p.add_argument("--out", type=Path, default=None, help="write the result to this file instead of stdout")
+    p.add_argument("--out", type=Path, default=None,
+                   help="write the result to this file instead of stdout (never into the data home's own files)")
+    p.add_argument("--overwrite", action="store_true", help="replace the --out file when it exists (default: refuse)")
     p.add_argument("--max-rows", type=MAX_ROWS, default=100, help="rows a table shows (default 100; 0: all)")
 
 
@@ -68,9 +72,18 @@ def run(args: argparse.Namespace) -> int:
 
     query = sys.stdin.read() if args.query == "-" else args.query
     fmt = output_format(args)
-    with open_store(Home(resolve_home(args.home))) as store:
-        emit(store.stream(query), fmt, args.out, args.max_rows)  # batch by batch: memory holds one, not all
+    home = Home(resolve_home(args.home))
+    out = out_target(args, home)
+    with open_store(home) as store:
+        emit(store.stream(query), fmt, out, args.max_rows)  # batch by batch: memory holds one, not all
     return 0
+
+
+def out_target(args: argparse.Namespace, home: Any) -> OutFile | None:
+    """``--out`` checked before the query runs (``drivelog.store.output``), or None for stdout."""
+    from drivelog.store.output import out_file
+
+    return None if args.out is None else out_file(args.out, home=home, overwrite=args.overwrite)
 
 
 def output_format(args: argparse.Namespace) -> str:
@@ -83,31 +96,23 @@ def output_format(args: argparse.Namespace) -> str:
     return fmt
 
 
-def emit(result: Any, fmt: str, out: Path | None, max_rows: int = 100) -> None:
+def emit(result: Any, fmt: str, out: OutFile | None, max_rows: int = 100) -> None:
     """Write a result (an Arrow table, or a record batch reader, written batch by batch as it is read) in
-    ``fmt`` to ``out`` (or stdout). A file is written under a temporary name in its folder and renamed into
-    place: an interrupted or failed write never leaves half a file at ``out``."""
-    from drivelog.store.tables import tmp_name, write_batches
+    ``fmt`` to ``out`` (or stdout). A file is written under a temporary name and then published
+    (``OutFile.writing``): an interrupted or failed write never leaves half a file at ``out``."""
+    from drivelog.store.tables import write_batches
 
     result = _reader(result)
-    if fmt == "parquet":
-        assert out is not None
-        count = write_batches(result.schema, result, out)  # itself temp name, then rename
-        print(f"{count} rows -> {out}", file=sys.stderr)
-        return
     if out is None:
         _write(result, fmt, sys.stdout, max_rows)
         return
-    tmp = tmp_name(out)
-    try:
-        with open(tmp, "w", newline="", encoding="utf-8") as stream:
-            count = _write(result, fmt, stream, 0)
-        os.replace(tmp, out)
-    except OSError as exc:
-        raise UsageError(f"cannot write {out}: {exc.strerror or exc}", flag="--out") from exc
-    finally:
-        tmp.unlink(missing_ok=True)
-    print(f"{count} rows -> {out}", file=sys.stderr)
+    with out.writing() as tmp:
+        if fmt == "parquet":
+            count = write_batches(result.schema, result, tmp)
+        else:
+            with open(tmp, "w", newline="", encoding="utf-8") as stream:
+                count = _write(result, fmt, stream, 0)
+    print(f"{count} rows -> {out.given}", file=sys.stderr)
 
 
 def _reader(result: Any) -> Any:

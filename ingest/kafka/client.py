@@ -147,7 +147,8 @@ def check_options(options: Mapping[str, str], *, flag: str) -> None:
     setup) with a ``ConfigError`` naming ``flag``, before any work. A client is built from ``options`` alone:
     without bootstrap servers it connects to nothing."""
     try:
-        AdminClient({**options, "logger": _CLIENT_LOG})
+        settings: dict[str, Any] = {**options, "logger": _CLIENT_LOG}
+        AdminClient(settings)
     except KafkaException as exc:
         err = exc.args[0] if exc.args else None
         detail = err.str() if isinstance(err, _RdKafkaError) else str(exc)
