@@ -13,6 +13,7 @@ import json
 import os
 import struct
 import time
+import zlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -266,10 +267,19 @@ class RunFile(Closing):
         return decode_metadata(raw)
 
     def attachments(self) -> dict[str, bytes]:
+        """Every attachment by name, each checked against its CRC (the ``mcap`` reader skips it)."""
         try:
-            return {a.name: a.data for a in self._reader.iter_attachments()}
+            found = {a.name: a.data for a in self._reader.iter_attachments()}
+            for index in self.summary.attachment_indexes if self.summary else ():
+                self._f.seek(index.offset)
+                record = self._f.read(index.length)
+                stored = int.from_bytes(record[-4:], "little")
+                if stored and stored != zlib.crc32(memoryview(record)[9:-4]):
+                    raise FormatError(f"{self.path} is corrupt: attachment {index.name!r} does not match its CRC; "
+                                      f"run: drivelog doctor {self.path}")
         except _UNREADABLE as exc:
             raise FormatError(f"{self.path} is corrupt: its attachments cannot be read ({exc})") from exc
+        return found
 
     def message_counts(self) -> dict[Channel, int]:
         stats = self.summary.statistics if self.summary else None

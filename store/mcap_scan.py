@@ -14,6 +14,10 @@ specification (https://mcap.dev/spec), which the ``mcap`` library writes and rea
 (store/_chunkwalk.cpp) when it is installed, so a batch decoder does no Python per message; without it, or for
 a chunk it does not walk (channel records inside it, a damaged record), the messages come one by one from the
 Python walk, as :func:`scan_messages` gives them.
+
+:func:`crc_problems` checks every CRC the format has (each chunk's, each attachment's, the data section's and
+the summary section's): the ``mcap`` reader checks only chunks and the data section, and only when it streams
+the file, so ``drivelog doctor`` walks the records here.
 """
 
 from __future__ import annotations
@@ -31,10 +35,12 @@ from drivelog.errors import FormatError
 
 MAGIC = b"\x89MCAP0\r\n"
 _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_DATA_END, _OP_FOOTER = 0x04, 0x05, 0x06, 0x0F, 0x02
+_OP_ATTACHMENT = 0x09
 _RECORD = struct.Struct("<BQ")  # opcode, record length
 _MESSAGE = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 _CHUNK = struct.Struct("<QQQII")  # start, end time, uncompressed size and crc, compression name length
-_U16, _U32 = struct.Struct("<H"), struct.Struct("<I")
+_U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
+_FOOTER = struct.Struct("<BQQQI")  # opcode, record length, summary start, summary offset start, summary crc
 
 
 def _decompress(compression: str, data: bytes, size: int) -> bytes:
@@ -173,3 +179,83 @@ def _scan(f: BinaryIO, topics: dict[int, str], walk: Callable[[bytes], Any] | No
         else:
             channel_id, _seq, log_time, _pub = _MESSAGE.unpack_from(body, 0)
             yield topics[channel_id], log_time, body[22:]
+
+
+def crc_problems(path: Path) -> list[str]:
+    """One line per CRC of ``path`` that does not match (a CRC stored as 0 means "not computed" and is skipped):
+    each chunk's (of its decompressed records), each attachment's, the data section's and the summary
+    section's. A file cut off before its data end gets one line saying so; the caller opens it first."""
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        magic = f.read(len(MAGIC))
+        if magic != MAGIC:
+            return [f"{path} is not an MCAP file"]
+        problems, data_ok = _data_section_crcs(f, size, zlib.crc32(magic))
+        if data_ok:
+            problems += _summary_crc(f, size)
+    return problems
+
+
+def _data_section_crcs(f: BinaryIO, size: int, crc: int) -> tuple[list[str], bool]:
+    """The chunk, attachment and data section CRCs; ``crc`` is the running CRC of what was read. Returns the
+    problems and whether the walk reached the data end record."""
+    problems: list[str] = []
+    chunks = 0
+    while True:
+        head = f.read(9)
+        if len(head) < 9:
+            return problems + ["the data section ends without a data end record"], False
+        opcode, length = _RECORD.unpack(head)
+        if length > size - f.tell():
+            return problems + [f"a record (opcode {opcode:#04x}) runs past the end of the file"], False
+        body = f.read(length)
+        if opcode == _OP_DATA_END:
+            stored = _U32.unpack_from(body, 0)[0] if length >= 4 else 0
+            if stored and stored != crc:
+                problems.append("the data section's CRC does not match its bytes")
+            return problems, True
+        crc = zlib.crc32(body, zlib.crc32(head, crc))
+        if opcode == _OP_CHUNK:
+            chunks += 1
+            try:
+                _chunk_records(body)
+            except (FormatError, struct.error, zlib.error, ValueError, RuntimeError) as exc:
+                problems.append(f"chunk {chunks}: {exc}")
+            except Exception as exc:  # zstandard.ZstdError (imported lazily)
+                problems.append(f"chunk {chunks} cannot be decompressed: {exc}")
+        elif opcode == _OP_ATTACHMENT:
+            problems += _attachment_crc(body)
+
+
+def _attachment_crc(body: bytes) -> list[str]:
+    try:
+        name_len = _U32.unpack_from(body, 16)[0]  # after log time and create time
+        name = body[20:20 + name_len].decode(errors="replace")
+        stored = _U32.unpack_from(body, len(body) - 4)[0]
+    except struct.error:
+        return ["an attachment record is too short to hold its fields"]
+    if stored and stored != zlib.crc32(memoryview(body)[:-4]):
+        return [f"attachment {name!r}: its CRC does not match its bytes"]
+    return []
+
+
+def _summary_crc(f: BinaryIO, size: int) -> list[str]:
+    """The footer's CRC, over the summary section and the footer's fields before it."""
+    footer_at = size - len(MAGIC) - _FOOTER.size
+    if footer_at < len(MAGIC):
+        return ["the file has no footer"]
+    f.seek(footer_at)
+    footer = f.read(_FOOTER.size)
+    opcode, _length, summary_start, _offsets, stored = _FOOTER.unpack(footer)
+    if opcode != _OP_FOOTER or f.read(len(MAGIC)) != MAGIC:
+        return ["the file has no footer"]
+    start = summary_start or footer_at
+    if not stored:
+        return []
+    if not len(MAGIC) <= start <= footer_at:
+        return ["the footer's summary offset points outside the file"]
+    f.seek(start)
+    crc = zlib.crc32(f.read(footer_at - start))
+    if zlib.crc32(footer[:-4], crc) != stored:
+        return ["the summary section's CRC does not match its bytes (its indexes and statistics may be wrong)"]
+    return []

@@ -76,6 +76,12 @@ class FastWriter:
         self._chunk_indexes: list[ChunkIndex] = []
         self._attachment_indexes: list[AttachmentIndex] = []
         self._metadata_indexes: list[MetadataIndex] = []
+        self._data_crc = 0
+        """CRC-32 of every byte written so far (the magic included): the data end record's data section CRC."""
+
+    def _write(self, data: bytes | bytearray | memoryview) -> None:
+        self._data_crc = zlib.crc32(data, self._data_crc)
+        self._out.write(data)
 
     def _emit(self, *records: object) -> tuple[int, int]:
         """Write records outside chunks; returns (offset, length)."""
@@ -84,11 +90,11 @@ class FastWriter:
             record.write(builder)  # type: ignore[attr-defined]
         data = builder.end()
         offset = self._out.tell()
-        self._out.write(data)
+        self._write(data)
         return offset, len(data)
 
     def start(self, profile: str, library: str) -> None:
-        self._out.write(MAGIC)
+        self._write(MAGIC)
         self._emit(Header(profile=profile, library=library))
 
     def register_schema(self, name: str, encoding: str, data: bytes) -> int:
@@ -169,7 +175,7 @@ class FastWriter:
             stats.channel_message_counts[channel_id] += len(entries) // 2
             stats.message_count += len(entries) // 2
         index_data = b"".join(parts)
-        self._out.write(index_data)
+        self._write(index_data)
         self._chunk_indexes.append(ChunkIndex(
             message_start_time=chunk.message_start_time, message_end_time=chunk.message_end_time,
             chunk_start_offset=chunk_offset, chunk_length=chunk_length, message_index_offsets=offsets,
@@ -186,7 +192,7 @@ class FastWriter:
     def finish(self) -> None:
         """Write the last chunk, the summary section (with offsets and CRC) and the footer."""
         self.flush()
-        self._emit(DataEnd(data_section_crc=0))
+        self._emit(DataEnd(data_section_crc=self._data_crc))
         summary_start = self._out.tell()
         builder = RecordBuilder()
         offsets: list[SummaryOffset] = []

@@ -29,7 +29,9 @@ def run(args: argparse.Namespace) -> int:
       drivelog doctor drivelog-data/runs/urban-idm-s7-....mcap
       drivelog doctor --recover drivelog-data/runs/urban-idm-s7-....mcap
       drivelog doctor urban-idm-s7-20261213T003000-ab12 --home /tmp/dl      # a run id, found in the home
-    Exit code 0 when healthy (or recovered), 1 when problems were found, 2 for a file that is not MCAP.
+    Every CRC the file has is checked (each chunk's, each attachment's, the data section's, the summary's).
+    Exit code 0 when healthy (or recovered), 1 when problems were found (a CRC that does not match
+    included), 2 for a file that is not MCAP or not a drivelog recording.
     A run recorded with --kafka whose Kafka copy is incomplete (delivery failed) gets a "kafka copy
     incomplete" line, with how many messages did not arrive; the file itself is still judged on its own.
     """
@@ -97,12 +99,17 @@ def _recover(path: Path, out: Path | None) -> int:
 
 
 def _kafka_copy(path: Path) -> dict[str, Any] | None:
-    """The file's Kafka delivery record (written by the recorder when delivery failed), or None."""
+    """The file's Kafka delivery record (written by the recorder when delivery failed), or None (also for
+    metadata that damage makes unreadable: the check has reported the damage)."""
+    from drivelog.errors import FormatError
     from drivelog.ingest.recorder import KAFKA_METADATA
     from drivelog.store.mcap_io import RunFile, decode_metadata
 
-    with RunFile(path) as run_file:
-        raw = run_file.metadata().get(KAFKA_METADATA)
+    try:
+        with RunFile(path) as run_file:
+            raw = run_file.metadata().get(KAFKA_METADATA)
+    except FormatError:
+        return None
     return None if raw is None else decode_metadata(raw)
 
 

@@ -1,0 +1,82 @@
+"""The store keeps its promises (issue 33): doctor checks every CRC the MCAP format has, one bad recording
+does not stop the index, a copied home indexes in place, ``--max-steps`` takes only what the store holds."""
+
+from __future__ import annotations
+
+import io
+import struct
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+from mcap.records import DataEnd
+from mcap.stream_reader import StreamReader
+
+from drivelog.cli import main
+from drivelog.errors import FormatError
+from drivelog.store.mcap_io import RUN_METADATA, RunFile, RunWriter, WriterConfig
+
+from .test_hardening import synthetic_run
+
+NETWORK = b"<net>" + bytes(range(256)) * 8 + b"</net>"
+
+
+def _run_with_attachment(path: Path) -> bytes:
+    """A synthetic run with an attachment (as the recorder attaches the network); its bytes."""
+    synthetic_run(path)
+    with RunFile(path) as run:
+        records = list(run.messages())
+    with RunWriter(path, WriterConfig(chunk_size=1024)) as out:
+        out.add_metadata(RUN_METADATA, {"run_id": "syn", "scenario": "urban", "seed": 0})
+        out.add_attachment("urban.net.xml", NETWORK, create_time_ns=1)
+        for m in records:
+            out.copy_message(m.channel.topic, m.log_time_ns, m.data, m.publish_time_ns, m.sequence)
+    return path.read_bytes()
+
+
+def _damaged(whole: bytes, at: int) -> bytes:
+    return whole[:at] + bytes([whole[at] ^ 0xFF]) + whole[at + 1:]
+
+
+def _where(whole: bytes) -> dict[str, tuple[int, str]]:
+    """Byte offsets to damage -> the words doctor's problem line has for each."""
+    summary_start = struct.unpack_from("<Q", whole, len(whole) - 8 - 20)[0]  # the footer's first field
+    summary = make_reader(io.BytesIO(whole)).get_summary()
+    assert summary is not None
+    chunk = summary.chunk_indexes[0]
+    return {"attachment": (whole.index(NETWORK) + 100, "attachment 'urban.net.xml'"),
+            "summary": (summary_start + 200, "summary section's CRC"),  # in a schema's bytes
+            "chunk": (chunk.chunk_start_offset + chunk.chunk_length - 20, "chunk 1"),
+            "metadata": (whole.index(b"scenario"), "data section's CRC")}
+
+
+def test_new_files_carry_a_data_section_crc_the_mcap_library_accepts(tmp_path: Path) -> None:
+    path = tmp_path / "a.mcap"
+    _run_with_attachment(path)
+    with open(path, "rb") as f:
+        ends = [r for r in StreamReader(f, validate_crcs=True).records if isinstance(r, DataEnd)]
+    assert len(ends) == 1 and ends[0].data_section_crc != 0
+
+
+@pytest.mark.parametrize("part", ["attachment", "summary", "chunk", "metadata"])
+def test_doctor_finds_every_damaged_crc(tmp_path: Path, capsys: pytest.CaptureFixture[str], part: str) -> None:
+    whole = _run_with_attachment(tmp_path / "whole.mcap")
+    assert main(["doctor", str(tmp_path / "whole.mcap")]) == 0
+    assert ": ok;" in capsys.readouterr().out
+    at, words = _where(whole)[part]
+    path = tmp_path / f"{part}.mcap"
+    path.write_bytes(_damaged(whole, at))
+    assert main(["doctor", str(path)]) == 1
+    out, err = capsys.readouterr()
+    assert out.startswith(f"{path}: problems;") and words in out and err == "", (out, err)
+    assert "Traceback" not in out
+
+
+def test_a_damaged_attachment_is_our_error_for_its_readers(tmp_path: Path) -> None:
+    whole = _run_with_attachment(tmp_path / "whole.mcap")
+    with RunFile(tmp_path / "whole.mcap") as run:
+        assert run.attachments() == {"urban.net.xml": NETWORK}
+    path = tmp_path / "bad.mcap"
+    path.write_bytes(_damaged(whole, _where(whole)["attachment"][0]))
+    with RunFile(path) as run, pytest.raises(FormatError, match="attachment 'urban.net.xml' does not match its CRC"):
+        run.attachments()
