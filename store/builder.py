@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from drivelog.errors import FormatError
+from drivelog.errors import FormatError, StoreError
 from drivelog.store import codec
 from drivelog.store.actor_columns import ActorColumns
 from drivelog.store.channels import ALL_CHANNELS, TICK_S, Channel
@@ -163,23 +163,27 @@ class RunBuilder:
         starts = {e.episode: e for e in events.records if e.kind == "episode_start"}
         keep = sorted(ep for ep in series if ep in ends)
         dropped = sorted(set(series) - set(keep))
-        parts = []
-        for channel, writer in self.writers.items():
+        for writer in self.writers.values():
             writer.finish()
             if dropped or not writer.sorted:
                 writer.rewrite(set(keep) if dropped else None)
-            size = writer.commit()
-            parts.append({"run_id": self.run_id, "channel": channel.value,
-                          "path": writer.path.relative_to(self.tables).as_posix(), "rows": writer.rows,
-                          "bytes": size})
         rows = [self._episode_row(ep, series[ep], starts.get(ep), ends[ep]) for ep in keep]
         run_end = any(e.kind == "run_end" for e in events.records)
         complete = complete_file and run_end and not dropped
         ticks = sum(len(series[ep]["step"]) for ep in keep)
         actor_states = self.writers[Channel.ACTORS].rows
         run = self._run_row(len(rows), complete, recovered, ticks, actor_states)
-        return BuiltRun(self.run_id, parts, rows_table(RUNS_SCHEMA, [run]), rows_table(EPISODES_SCHEMA, rows),
-                        ticks, actor_states, complete, dropped)
+        try:  # the rows before the parts: a run the catalog cannot hold leaves no part behind
+            runs, episodes = rows_table(RUNS_SCHEMA, [run]), rows_table(EPISODES_SCHEMA, rows)
+        except StoreError as exc:
+            raise StoreError(f"run {self.run_id} cannot be indexed: {exc}") from exc
+        parts = []
+        for channel, writer in self.writers.items():
+            size = writer.commit()
+            parts.append({"run_id": self.run_id, "channel": channel.value,
+                          "path": writer.path.relative_to(self.tables).as_posix(), "rows": writer.rows,
+                          "bytes": size})
+        return BuiltRun(self.run_id, parts, runs, episodes, ticks, actor_states, complete, dropped)
 
     def _episode_row(self, episode: int, s: dict[str, np.ndarray], start: codec.Event | None,
                      end: codec.Event) -> dict[str, Any]:

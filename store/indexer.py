@@ -96,6 +96,9 @@ class FileResult:
     size_bytes: int = 0
     wall_s: float = 0.0
     message: str = ""
+    exit_code: int = 0
+    """For a failed file: 2 when the file is bad (missing, unreadable, not MCAP, not a drivelog recording,
+    damaged), 1 when it is a recording the store cannot hold (a value past its column's range)."""
 
 
 @dataclass
@@ -115,9 +118,11 @@ class IndexReport:
 
     @property
     def exit_code(self) -> int:
-        """2 when a file was not a drivelog recording, 1 when one was incomplete or a duplicate, else 0."""
-        if self.count(FileStatus.FAILED):
-            return 2
+        """2 when a file was bad (not a drivelog recording, damaged), 1 when one failed otherwise (one the store
+        cannot hold), was incomplete or a duplicate, else 0."""
+        failed = max((r.exit_code for r in self.results if r.status == FileStatus.FAILED), default=0)
+        if failed:
+            return failed
         return 1 if self.count(FileStatus.INCOMPLETE) or self.count(FileStatus.DUPLICATE) else 0
 
 
@@ -281,6 +286,8 @@ class _Read:
     built: BuiltRun | None
     error: str
     wall_s: float
+    exit_code: int = 0
+    """The error's exit code (:attr:`FileResult.exit_code`)."""
 
 
 def _examine(path: Path, state: _State, config: IndexConfig) -> _Look:
@@ -288,11 +295,14 @@ def _examine(path: Path, state: _State, config: IndexConfig) -> _Look:
     try:
         stat = path.stat()
     except FileNotFoundError:
-        return _Look(FileResult(path=path, status=FileStatus.FAILED, message=f"no such file: {path}"))
+        return _Look(FileResult(path=path, status=FileStatus.FAILED, message=f"no such file: {path}",
+                                exit_code=2))
     except OSError as exc:
-        return _Look(FileResult(path=path, status=FileStatus.FAILED, message=f"cannot read {path}: {exc.strerror}"))
+        return _Look(FileResult(path=path, status=FileStatus.FAILED, message=f"cannot read {path}: {exc.strerror}",
+                                exit_code=2))
     if not path.is_file():
-        return _Look(FileResult(path=path, status=FileStatus.FAILED, message=f"{path} is not a file"))
+        return _Look(FileResult(path=path, status=FileStatus.FAILED, message=f"{path} is not a file",
+                                exit_code=2))
     known = state.files.get(key)
     same_stat = known and (known["size_bytes"], known["mtime_ns"]) == (stat.st_size, stat.st_mtime_ns)
     if known and same_stat and not config.force:
@@ -307,9 +317,9 @@ def _read(home: Home, path: Path, known_sha: str | None, config: IndexConfig) ->
         sha = _sha256(path)
         built = None if sha == known_sha else _build(home, path, sha, config)
     except DrivelogError as exc:
-        return _Read("", None, str(exc), time.perf_counter() - started)
+        return _Read("", None, str(exc), time.perf_counter() - started, exc.exit_code)
     except OSError as exc:
-        return _Read("", None, f"cannot read {path}: {exc.strerror}", time.perf_counter() - started)
+        return _Read("", None, f"cannot read {path}: {exc.strerror}", time.perf_counter() - started, 2)
     return _Read(sha, built, "", time.perf_counter() - started)
 
 
@@ -318,7 +328,8 @@ def _settle(home: Home, path: Path, look: _Look, read: _Read, state: _State) -> 
     assert look.stat is not None
     stat, known, key, built = look.stat, look.known, look.key, read.built
     if read.error:
-        return FileResult(path=path, status=FileStatus.FAILED, size_bytes=stat.st_size, message=read.error)
+        return FileResult(path=path, status=FileStatus.FAILED, size_bytes=stat.st_size, message=read.error,
+                          exit_code=read.exit_code)
     if built is None:  # touched, not changed
         assert known is not None
         state.pending.append((None, {**known, "mtime_ns": stat.st_mtime_ns}, None))

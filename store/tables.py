@@ -33,6 +33,9 @@ from drivelog.store.channels import Channel
 
 STORE_VERSION = "1.1"
 """Store schema and layout version; bump the minor for added columns, the major for anything else."""
+MAX_STEPS_LIMIT = 2**31 - 1
+"""The most ticks an episode may be given (``--max-steps``): ``runs.max_steps`` and ``episodes.steps`` are
+INTEGER (int32), and a run the catalog cannot hold is not indexed."""
 CATALOG_DIR = "_catalog"
 MANIFEST = "manifest.json"
 TMP_SUFFIX = ".tmp"
@@ -167,8 +170,29 @@ def write_json(data: dict[str, Any], path: Path) -> None:
 
 
 def rows_table(schema: pa.Schema, rows: Iterable[dict[str, Any]]) -> pa.Table:
-    """A table of ``schema`` from row dicts (catalog rows: a few per run)."""
-    return pa.Table.from_pylist(list(rows), schema=schema)
+    """A table of ``schema`` from row dicts (catalog rows: a few per run). A value its column cannot hold (an
+    integer past INTEGER's range, text where a number belongs) raises :class:`StoreError` naming the column."""
+    rows = list(rows)
+    try:
+        return pa.Table.from_pylist(rows, schema=schema)
+    except (pa.ArrowInvalid, pa.ArrowTypeError, OverflowError) as exc:
+        for field in schema:  # which column: the first whose values Arrow refuses
+            values = [row.get(field.name) for row in rows]
+            try:
+                pa.array(values, type=field.type)
+            except (pa.ArrowInvalid, pa.ArrowTypeError, OverflowError):
+                bad = next(v for v in values if not _fits(v, field.type))
+                raise StoreError(f"{field.name} = {str(bad)[:80]} does not fit the store's {field.type} "
+                                 "column") from exc
+        raise StoreError(f"rows the store cannot hold: {exc}") from exc
+
+
+def _fits(value: Any, kind: pa.DataType) -> bool:
+    try:
+        pa.array([value], type=kind)
+    except (pa.ArrowInvalid, pa.ArrowTypeError, OverflowError):
+        return False
+    return True
 
 
 def constant_strings(value: str, n: int) -> pa.Array:

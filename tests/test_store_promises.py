@@ -13,7 +13,9 @@ from mcap.records import DataEnd
 from mcap.stream_reader import StreamReader
 
 from drivelog.cli import main
-from drivelog.errors import FormatError
+from drivelog.errors import ConfigError, FormatError
+from drivelog.ingest.sim.session import SessionConfig
+from drivelog.store.home import Home
 from drivelog.store.mcap_io import RUN_METADATA, RunFile, RunWriter, WriterConfig
 
 from .test_hardening import synthetic_run
@@ -80,3 +82,71 @@ def test_a_damaged_attachment_is_our_error_for_its_readers(tmp_path: Path) -> No
     path.write_bytes(_damaged(whole, _where(whole)["attachment"][0]))
     with RunFile(path) as run, pytest.raises(FormatError, match="attachment 'urban.net.xml' does not match its CRC"):
         run.attachments()
+
+
+# ------------------------------------------------------------ 2. one bad recording does not stop the index
+def _run_the_store_cannot_hold(path: Path, run_id: str) -> None:
+    """A recording whose session says ``max_steps`` 2**31 (what ``--max-steps 2147483648`` wrote)."""
+    synthetic_run(path, run_id=run_id)
+    with RunFile(path) as run:
+        records = list(run.messages())
+    with RunWriter(path, WriterConfig(chunk_size=1024)) as out:
+        out.add_metadata(RUN_METADATA, {"run_id": run_id, "scenario": "urban", "seed": 0,
+                                        "session": {"max_steps": 2**31}})
+        for m in records:
+            out.copy_message(m.channel.topic, m.log_time_ns, m.data, m.publish_time_ns, m.sequence)
+
+
+def test_index_goes_on_past_a_run_the_store_cannot_hold(tmp_path: Path,
+                                                        capsys: pytest.CaptureFixture[str]) -> None:
+    home = Home(tmp_path / "home")
+    synthetic_run(home.run_file("good-a"), run_id="good-a")
+    _run_the_store_cannot_hold(home.run_file("big"), "big")
+    synthetic_run(home.run_file("good-b"), run_id="good-b")
+    assert main(["index", "--home", str(home.root), "--quiet"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    lines = [line for line in err if line.startswith("drivelog index: error:")]
+    assert len(lines) == 1 and "run big" in lines[0] and "max_steps = 2147483648" in lines[0], err
+    assert "Traceback" not in "\n".join(err)
+    assert main(["sql", "SELECT run_id FROM runs ORDER BY run_id", "--format", "csv",
+                 "--home", str(home.root)]) == 0
+    assert capsys.readouterr().out.split() == ["run_id", "good-a", "good-b"]
+    assert not [p for p in home.tables.rglob("big-*")]  # no part of it left behind
+    assert main(["index", "--home", str(home.root), "--quiet"]) == 1  # and again: the same one line
+    assert sum("run big" in line for line in capsys.readouterr().err.splitlines()) == 1
+
+
+def test_the_index_of_a_bad_file_still_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    home = Home(tmp_path / "home")
+    _run_the_store_cannot_hold(home.run_file("big"), "big")
+    home.run_file("junk").write_bytes(b"not a recording")
+    assert main(["index", "--home", str(home.root), "--quiet"]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 2
+
+
+MAX_STEPS_VERBS = {
+    "record": ["record", "--episodes", "1", "--max-steps", "2147483648"],
+    "eval": ["eval", "--driver", "idm", "--episodes", "1", "--max-steps", "2147483648"],
+    "actor": ["actor", "--kafka", "127.0.0.1:9", "--max-steps", "2147483648"],
+    "train": ["train", "--iterations", "1", "--max-steps", "2147483648"],
+    "compare": ["compare", "--max-steps", "2147483648"],
+    "compare-eval": ["compare", "--eval-max-steps", "2147483648"],
+    "compare-protocol": ["compare", "--protocol", "paper", "--max-steps", "2147483648"],
+}
+
+
+@pytest.mark.parametrize("verb", sorted(MAX_STEPS_VERBS))
+def test_max_steps_past_what_the_store_holds_is_refused_at_the_flag(
+        verb: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    home = tmp_path / "home"
+    assert main([*MAX_STEPS_VERBS[verb], "--home", str(home)]) == 2
+    err = capsys.readouterr().err.strip()
+    flag = "--eval-max-steps" if verb == "compare-eval" else "--max-steps"
+    assert len(err.splitlines()) == 1 and f"(check {flag})" in err and "[1, 2147483647]" in err, err
+    assert not home.exists()
+
+
+def test_max_steps_the_store_holds_is_taken() -> None:
+    assert SessionConfig(max_steps=2**31 - 1).max_steps == 2**31 - 1
+    with pytest.raises(ConfigError, match=r"\[1, 2147483647\]"):
+        SessionConfig(max_steps=2**31)

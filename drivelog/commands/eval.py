@@ -65,6 +65,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.eval_id is not None:  # it names files: tables/evaluations/<id>.parquet, runs/<id>-r<j>.mcap
         check_name(args.eval_id, flag="--eval-id", what="eval id")
+    session = build_session(args, EvalConfig.session, _SESSION_FIELDS)  # checks --max-steps before the home
     home = Home(resolve_home(args.home)).ensure_writable()
     if args.replay is not None:
         if args.checkpoint is None:
@@ -72,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
         return _replay(home, args)
     if args.replay_episodes is not None or args.out is not None:
         raise UsageError("--episodes-of-run and --out go with --replay", flag="--replay")
-    config = build(EvalConfig, args, session=build_session(args, EvalConfig.session, _SESSION_FIELDS))
+    config = build(EvalConfig, args, session=session)
     from drivelog.train.evaluation.evaluate import evaluate, summary_lines
 
     what = config.checkpoint.name if config.checkpoint is not None else config.driver

@@ -25,6 +25,7 @@ from drivelog.ingest.sim.turnfoe import NO_TURN
 from drivelog.store import metrics
 from drivelog.store.channels import TICK_S
 from drivelog.store.codec import Actors, Ego, Event, Tls
+from drivelog.store.tables import MAX_STEPS_LIMIT
 
 SPEED_MODE_CONTROLLED = 32
 """Only bit 5 set: no safe-speed, accel/decel-limit, right-of-way or red-light checks (collisions possible)."""
@@ -69,8 +70,9 @@ class SessionConfig:
     reward: RewardConfig = field(default_factory=RewardConfig)
 
     def __post_init__(self) -> None:
-        if self.max_steps < 1:
-            raise ConfigError("max steps must be at least 1", flag="--max-steps")
+        if not 1 <= self.max_steps <= MAX_STEPS_LIMIT:
+            raise ConfigError(f"max steps must be in [1, {MAX_STEPS_LIMIT}] (what the store holds), got "
+                              f"{self.max_steps}", flag="--max-steps")
         if self.actor_radius_m is not None and self.actor_radius_m <= 0:
             raise ConfigError("actor radius must be positive", flag="--actor-radius")
         if not 1 <= self.decision_ticks <= 200:

@@ -14,6 +14,7 @@ from drivelog.errors import ConfigError
 from drivelog.ingest.sim.scenarios import get_scenario
 from drivelog.ingest.sim.session import SessionConfig
 from drivelog.store.metrics import MAX_EPISODE_TICKS
+from drivelog.store.tables import MAX_STEPS_LIMIT
 from drivelog.train.core.config import ALGOS, PPOConfig
 from drivelog.train.evaluation.evaluate import held_out_run_seeds
 from drivelog.train.offline.config import BCConfig
@@ -93,6 +94,9 @@ class CompareConfig:
             raise ConfigError("learning rates must be > 0", flag="--sweep-lr")
         if self.name is not None and not _NAME.fullmatch(self.name):
             raise ConfigError(f"name {self.name!r} must be letters, digits, '.', '_' or '-'", flag="--name")
+        if not 1 <= self.eval_max_steps <= MAX_STEPS_LIMIT:
+            raise ConfigError(f"must be in [1, {MAX_STEPS_LIMIT}] (what the store holds), got {self.eval_max_steps}",
+                              flag="--eval-max-steps")
         held_out_run_seeds(self.seed_base, self.episodes)
         self.train_config("ppo", 1, TABLE1_LR)  # validates --max-steps, --envs, --episodes-per-iteration
 

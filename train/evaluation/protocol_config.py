@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 from drivelog.errors import ConfigError
 from drivelog.ingest.sim.scenarios import get_scenario
+from drivelog.store.tables import MAX_STEPS_LIMIT
 from drivelog.train.core.config import ALGOS
 from drivelog.train.evaluation.compare_config import CompareConfig
 
@@ -62,6 +63,9 @@ class ProtocolConfig:
                             ("--eval-episodes", self.eval_episodes), ("--max-steps", self.max_steps)):
             if value < 1:
                 raise ConfigError(f"must be >= 1, got {value}", flag=flag)
+        if self.max_steps > MAX_STEPS_LIMIT:
+            raise ConfigError(f"must be in [1, {MAX_STEPS_LIMIT}] (what the store holds), got {self.max_steps}",
+                              flag="--max-steps")
         if not self.scenarios or len(set(self.scenarios)) != len(self.scenarios):
             raise ConfigError("give each scenario once", flag="--scenario")
         for scenario in self.scenarios:
