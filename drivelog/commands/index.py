@@ -41,7 +41,8 @@ def run(args: argparse.Namespace) -> int:
       drivelog index --force --home /tmp/dl
       drivelog index --jobs 2
     Exit code 0 when every file was indexed or unchanged, 1 when one was incomplete (its complete episodes
-    are indexed) or a duplicate of an indexed run, 2 when one is not a drivelog recording.
+    are indexed), a duplicate of an indexed run or a run the store cannot hold (a value past its column's
+    range; the other files are indexed), 2 when one is not a drivelog recording.
     """
     from drivelog.errors import ConfigError, NotFoundError
     from drivelog.store.home import Home
