@@ -53,8 +53,9 @@ class BuiltRun:
 class RunBuilder:
     """Feeds one run's messages into its parts; :meth:`finish` commits them and returns the rows."""
 
-    def __init__(self, tables: Path, info: dict[str, Any], *, source: Path, tag: str,
+    def __init__(self, tables: Path, info: dict[str, Any], *, source: str, tag: str,
                  batch_ticks: int = 2048) -> None:
+        """``source`` is the run file as the catalog names it (``runs.path``: :meth:`Home.catalog_path`)."""
         self.run_id = str(info["run_id"])
         self.source = source
         self.info = info
@@ -236,7 +237,7 @@ class RunBuilder:
             "sumo_version": _text(info.get("sumo_version")),
             "drivelog_version": _text(info.get("drivelog_version")),
             "format_version": _text(info.get("format_version")), "network_sha256": network.get("sha256"),
-            "path": str(self.source), "info_json": json.dumps(_finite(info), sort_keys=True, default=str),
+            "path": self.source, "info_json": json.dumps(_finite(info), sort_keys=True, default=str),
         }
 
 

@@ -126,6 +126,25 @@ class CatalogWriter:
             raise StoreError(f"cannot update {self.path}: {_first_line(exc)}") from exc
         return generation
 
+    def rename_paths(self, renames: dict[str, str]) -> int:
+        """Give the ``files`` and ``runs`` rows of each path in ``renames`` its new path, in one transaction with a
+        new generation (catalogs before store 1.2 held absolute paths; :func:`~drivelog.store.home.relocated`).
+        Returns the number of paths renamed."""
+        if not renames:
+            return 0
+        con = self.con
+        try:
+            _exec(con, "BEGIN TRANSACTION")
+            for name in ("files", "runs"):
+                for old, new in renames.items():
+                    _exec(con, f"UPDATE {name} SET path = ? WHERE path = ?", [new, old])
+            _exec(con, "INSERT OR REPLACE INTO meta VALUES ('generation', ?)", [str(self.generation() + 1)])
+            _exec(con, "COMMIT")
+        except duckdb.Error as exc:
+            _exec(con, "ROLLBACK")
+            raise StoreError(f"cannot update {self.path}: {_first_line(exc)}") from exc
+        return len(renames)
+
     def reset(self) -> None:
         """Drop every catalog row (a store written by another major version is rebuilt from the runs)."""
         for name in CATALOG_SCHEMAS:

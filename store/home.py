@@ -11,6 +11,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from drivelog.errors import ConfigError, NotFoundError, StoreError, UsageError
 
@@ -77,6 +78,19 @@ class Home:
     def networks(self) -> Path:
         return self.root / "networks"
 
+    def catalog_path(self, path: Path) -> str:
+        """How the catalog (``files.path``, ``runs.path``) names a run file: relative to the home, POSIX, when it
+        lies inside it (so a copied or moved home keeps its catalog), else its absolute path."""
+        resolved = Path(path).resolve()
+        try:
+            return resolved.relative_to(self.root.resolve()).as_posix()
+        except ValueError:
+            return str(resolved)
+
+    def catalog_file(self, name: str) -> Path:
+        """The file a catalog path names (:meth:`catalog_path`'s inverse; an absolute one as it is)."""
+        return Path(name) if Path(name).is_absolute() else self.root / name
+
     def run_file(self, run_id: str) -> Path:
         return self.runs / f"{run_id}.mcap"
 
@@ -89,6 +103,37 @@ class Home:
         if not os.access(self.runs, os.W_OK):
             raise UsageError(f"data home {self.root} is not writable", flag="--home")
         return self
+
+
+def relocated(home: Home, files: list[dict[str, Any]]) -> dict[str, str]:
+    """The absolute ``files`` paths of a catalog written before store 1.2, each to the path it has relative to
+    ``home``: a path under the home; and, for a copied or moved home, ``<old home>/runs/<name>`` when this home's
+    ``runs/<name>`` has the row's size (its hash is checked when it is indexed). A path none of these fit, or
+    one whose new path another row holds, keeps its absolute path."""
+    root = home.root.resolve()
+    taken = {row["path"] for row in files}
+    renames: dict[str, str] = {}
+    for row in files:
+        old = Path(row["path"])
+        if not old.is_absolute():
+            continue
+        if old.is_relative_to(root):
+            new = old.relative_to(root).as_posix()
+        elif old.parent.name == home.runs.name and _size(home.runs / old.name) == row["size_bytes"]:
+            new = f"{home.runs.name}/{old.name}"
+        else:
+            continue
+        if new not in taken:
+            renames[row["path"]] = new
+            taken.add(new)
+    return renames
+
+
+def _size(path: Path) -> int | None:
+    try:
+        return path.stat().st_size if path.is_file() else None
+    except OSError:
+        return None
 
 
 def resolve_run(source: str | Path, home: Home | None = None) -> Path:

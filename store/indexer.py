@@ -29,7 +29,7 @@ import pyarrow as pa
 from drivelog.errors import DrivelogError, FormatError, TruncatedError
 from drivelog.store.builder import BuiltRun, RunBuilder, now_us
 from drivelog.store.catalog import CatalogWriter
-from drivelog.store.home import Home, index_lock, unwritable
+from drivelog.store.home import Home, index_lock, relocated, unwritable
 from drivelog.store.mcap_io import RECOVERED_METADATA, RUN_METADATA, RunFile, decode_metadata, salvage
 from drivelog.store.mcap_scan import compiled, scan_chunks, scan_messages
 from drivelog.store.tables import (
@@ -191,7 +191,9 @@ def _reader(jobs: int, files: int) -> Iterator[Callable[[list[tuple[Any, ...]]],
 class _State:
     """The catalog as the indexer knows it, plus what waits for the next commit."""
 
+    home: Home
     files: dict[str, dict[str, Any]]
+    """``files`` rows by path (:meth:`Home.catalog_path`)."""
     run_paths: dict[str, str]
     generation: int
     manifest: Manifest | None
@@ -207,9 +209,10 @@ class _State:
             version = cat.meta("store_version")
             if version and version.split(".")[0] != STORE_VERSION.split(".")[0]:
                 cat.reset()  # another major version: rebuild from the run files
+            cat.rename_paths(relocated(home, cat.rows("files")))  # absolute paths of a catalog before 1.2
             files = {row["path"]: row for row in cat.rows("files")}
             run_paths = {row["run_id"]: row["path"] for row in cat.rows("runs")}
-            state = cls(files, run_paths, cat.generation(), manifest)
+            state = cls(home, files, run_paths, cat.generation(), manifest)
             if manifest is None or manifest.generation != state.generation:
                 state._publish(home, cat)  # a crash between commit and publish, or a fresh home
         return state
@@ -291,7 +294,7 @@ class _Read:
 
 
 def _examine(path: Path, state: _State, config: IndexConfig) -> _Look:
-    key = str(path.resolve())
+    key = state.home.catalog_path(path)
     try:
         stat = path.stat()
     except FileNotFoundError:
@@ -335,11 +338,12 @@ def _settle(home: Home, path: Path, look: _Look, read: _Read, state: _State) -> 
         state.pending.append((None, {**known, "mtime_ns": stat.st_mtime_ns}, None))
         return _unchanged(path, known, stat)
     owner = state.run_paths.get(built.run_id)
-    if owner and owner != key and Path(owner).exists():
+    if owner and owner != key and home.catalog_file(owner).exists():
         for part in built.parts:
             (home.tables / part["path"]).unlink(missing_ok=True)
         return FileResult(path=path, status=FileStatus.DUPLICATE, run_id=built.run_id, size_bytes=stat.st_size,
-                          message=f"run {built.run_id} is already indexed from {owner}; skipped")
+                          message=f"run {built.run_id} is already indexed from {home.catalog_file(owner)}; "
+                                  "skipped")
     status = FileStatus.INDEXED if built.complete else FileStatus.INCOMPLETE
     message = "" if built.complete else _incomplete_message(built)
     row = _file_row(key, stat, read.sha, built.run_id, status, message, read.wall_s)
@@ -379,9 +383,9 @@ def _build(home: Home, path: Path, sha: str, config: IndexConfig) -> BuiltRun:
         complete_file, kernels = False, None
     if "run_id" not in info:
         raise FormatError(f"{path}: {RUN_METADATA} metadata has no run_id")
-    source = path.resolve()
-    tag = hashlib.sha256(f"{source}\0{sha}".encode()).hexdigest()  # place and content: copies get own parts
-    builder = RunBuilder(home.tables, info, source=source, tag=tag, batch_ticks=config.batch_ticks)
+    tag = hashlib.sha256(f"{path.resolve()}\0{sha}".encode()).hexdigest()  # place and content: copies get own parts
+    builder = RunBuilder(home.tables, info, source=home.catalog_path(path), tag=tag,
+                         batch_ticks=config.batch_ticks)
     try:
         if kernels:
             builder.feed_chunks(messages, kernels)

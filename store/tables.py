@@ -31,7 +31,7 @@ import pyarrow.parquet as pq
 from drivelog.errors import StoreError
 from drivelog.store.channels import Channel
 
-STORE_VERSION = "1.1"
+STORE_VERSION = "1.2"
 """Store schema and layout version; bump the minor for added columns, the major for anything else."""
 MAX_STEPS_LIMIT = 2**31 - 1
 """The most ticks an episode may be given (``--max-steps``): ``runs.max_steps`` and ``episodes.steps`` are

@@ -4,6 +4,7 @@ does not stop the index, a copied home indexes in place, ``--max-steps`` takes o
 from __future__ import annotations
 
 import io
+import shutil
 import struct
 from pathlib import Path
 
@@ -15,6 +16,7 @@ from mcap.stream_reader import StreamReader
 from drivelog.cli import main
 from drivelog.errors import ConfigError, FormatError
 from drivelog.ingest.sim.session import SessionConfig
+from drivelog.store.catalog import CatalogWriter
 from drivelog.store.home import Home
 from drivelog.store.mcap_io import RUN_METADATA, RunFile, RunWriter, WriterConfig
 
@@ -150,3 +152,54 @@ def test_max_steps_the_store_holds_is_taken() -> None:
     assert SessionConfig(max_steps=2**31 - 1).max_steps == 2**31 - 1
     with pytest.raises(ConfigError, match=r"\[1, 2147483647\]"):
         SessionConfig(max_steps=2**31)
+
+
+# ------------------------------------------------------------------------ 3. a copied home indexes in place
+def _catalog_paths(home: Path) -> list[tuple[str, str]]:
+    with CatalogWriter(home / "catalog.duckdb") as cat:
+        runs = {row["run_id"]: row["path"] for row in cat.rows("runs")}
+        return sorted((row["path"], runs[row["run_id"]]) for row in cat.rows("files"))
+
+
+def _index_copy(src: Path, dst: Path, capsys: pytest.CaptureFixture[str]) -> str:
+    shutil.copytree(src, dst)  # as cp -r: new mtimes, same bytes
+    capsys.readouterr()
+    assert main(["index", "--home", str(dst)]) == 0
+    out, err = capsys.readouterr()
+    assert "already indexed" not in err and f"{src}/" not in out + err, (out, err)
+    assert _catalog_paths(dst) == [("runs/a.mcap", "runs/a.mcap"), ("runs/b.mcap", "runs/b.mcap")]
+    assert main(["sql", "SELECT count(*) AS n FROM episodes", "--format", "csv", "--home", str(dst)]) == 0
+    assert capsys.readouterr().out.split() == ["n", "2"]
+    return out
+
+
+def _two_runs(home: Path) -> None:
+    synthetic_run(home / "runs" / "a.mcap", run_id="a")
+    synthetic_run(home / "runs" / "b.mcap", run_id="b")
+    assert main(["index", "--home", str(home), "--quiet"]) == 0
+
+
+def test_a_copied_home_indexes_without_warnings(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    _two_runs(tmp_path / "H")
+    assert _catalog_paths(tmp_path / "H") == [("runs/a.mcap", "runs/a.mcap"), ("runs/b.mcap", "runs/b.mcap")]
+    out = _index_copy(tmp_path / "H", tmp_path / "H2", capsys)
+    assert "2 file(s): 2 unchanged" in out  # same bytes: nothing re-read
+
+
+def test_a_catalog_with_absolute_paths_is_read_and_made_relative(tmp_path: Path,
+                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    home = tmp_path / "H"
+    _two_runs(home)
+    with CatalogWriter(home / "catalog.duckdb") as cat:  # what store 1.1 wrote: absolute paths
+        for table in ("files", "runs"):
+            cat.con.execute(f"UPDATE {table} SET path = ? || '/' || path", [str(home.resolve())])
+    _index_copy(home, tmp_path / "H2", capsys)  # a copy of the old catalog
+    assert main(["index", "--home", str(home)]) == 0  # and the old catalog in place
+    assert "unchanged" in capsys.readouterr().out
+    assert _catalog_paths(home) == [("runs/a.mcap", "runs/a.mcap"), ("runs/b.mcap", "runs/b.mcap")]
+
+
+def test_a_file_outside_the_home_keeps_its_absolute_path(tmp_path: Path) -> None:
+    outside = synthetic_run(tmp_path / "elsewhere" / "c.mcap", run_id="c")
+    assert main(["index", str(outside), "--home", str(tmp_path / "H"), "--quiet"]) == 0
+    assert _catalog_paths(tmp_path / "H") == [(str(outside.resolve()), str(outside.resolve()))]
