@@ -12,6 +12,7 @@ a broker of their own (other ports, in a temporary directory), never CI's.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -19,27 +20,31 @@ import re
 import shutil
 import threading
 import time
+from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
 from drivelog.ingest.kafka import broker
+from drivelog.ingest.kafka.archiver import PAST_END, ArchiverConfig
 from drivelog.ingest.kafka.broker import BrokerConfig
 from drivelog.ingest.kafka.client import KafkaConfig, KafkaDeliveryError, Producer, ensure_topics
+from drivelog.ingest.kafka.consumer import Received
 from drivelog.ingest.kafka.retention import enforce_spool_bound
 from drivelog.ingest.kafka.sink import KafkaPublisher, KafkaRunSink, publish_run_file, topics
-from drivelog.ingest.kafka.spool import ATTACHMENT, INFO, MESSAGE, Entry, Spool, read_entries
+from drivelog.ingest.kafka.spool import ATTACHMENT, END, INFO, MESSAGE, Entry, Spool, assemble, read_entries
 from drivelog.ingest.recorder import KAFKA_METADATA, Recorder, RunConfig, RunSummary
 from drivelog.ingest.sim.drivers import make_driver
 from drivelog.ingest.sim.session import SessionConfig, Tick
 from drivelog.store import codec
+from drivelog.store.channels import TICK_NS, Channel
 from drivelog.store.checks import check_run
 from drivelog.store.home import Home
-from drivelog.store.mcap_io import RUN_METADATA, RunFile, decode_metadata
+from drivelog.store.mcap_io import RUN_METADATA, RunFile, WriterConfig, decode_metadata
 
 from .support import run_cli
-from .support.kafka import assert_same_run, ci_kafka, unique, wait_for
+from .support.kafka import ArchiverThread, assert_same_run, ci_kafka, unique, wait_for
 
 HOUR_S = 3600.0
 
@@ -477,3 +482,95 @@ def test_archiver_expires_stalled_runs_and_keeps_its_spool_under_the_bound(tmp_p
     assert (lake / "runs" / "stalled-run.mcap").exists()
     spooled = sum(p.stat().st_size for p in (lake / "archive" / "spool").rglob("*") if p.is_file())
     assert spooled <= bound
+
+
+# ------------------------------------------------------------- a forged message past the run's end (issue 33)
+def _forged_tick(source: Path) -> tuple[codec.Record, bytes, int]:
+    """An ego record one tick after the run's last, its payload, and the run's message count N: with seq N+1
+    every header of it is right, and no recorder ever sends it."""
+    with RunFile(source) as run_file:
+        messages = list(run_file.messages())
+    last = next(m for m in reversed(sorted(messages, key=lambda m: m.sequence)) if m.channel is Channel.EGO)
+    record = codec.decode(Channel.EGO, last.data)
+    forged = dataclasses.replace(record, step=record.step + 1, sim_time_ns=record.sim_time_ns + TICK_NS)
+    return forged, codec.encode(forged), len(messages)
+
+
+def test_assembly_drops_messages_past_the_end_records_count(tmp_path: Path, make_run) -> None:
+    source = make_run(episodes=1, max_steps=30)
+    spool = Spool(tmp_path / "lake" / "archive", "test")
+    n = _spool_run(spool, "r", source.path, messages=None)
+    forged, payload, total = _forged_tick(source.path)
+    assert n == total
+    writer = spool.part_writer("r")
+    writer.append(Entry(MESSAGE, Channel.EGO, n + 1, forged.sim_time_ns, 0, forged.episode, forged.step,
+                        data=payload))
+    writer.append(Entry(END, meta={"messages": n, "attachments": 2}))
+    writer.close()
+    done = assemble(spool.run_dir("r"), tmp_path / "r.mcap", WriterConfig(), {})
+    assert (done.messages, done.past_end, done.duplicates) == (n, 1, 0)
+    with RunFile(tmp_path / "r.mcap") as out:
+        assert sum(out.message_counts().values()) == n
+        assert out.metadata()["drivelog.archive"]["past_end_dropped"] == "1"
+
+
+@pytest.mark.kafka
+def test_archiver_drops_a_forged_message_past_the_runs_end(tmp_path: Path, kafka: KafkaConfig, make_run,
+                                                           monkeypatch: pytest.MonkeyPatch) -> None:
+    source = make_run(episodes=1, max_steps=30)
+    forged, payload, n = _forged_tick(source.path)
+    ensure_topics(kafka, topics(kafka))
+    seen: list[Received] = []
+    with KafkaPublisher(kafka) as publisher:
+        ends: list[dict[str, int]] = []
+        monkeypatch.setattr(publisher, "publish_end", lambda rid, **counts: ends.append(counts))
+        publish_run_file(publisher, source.path)  # everything but the end record, which waits below
+        publisher.publish_record(source.run_id, forged, payload, sequence=n + 1)
+        publisher.flush()
+        worker = ArchiverThread(tmp_path / "lake", ArchiverConfig(kafka=kafka, group=unique("g-")))
+        worker.archiver.on_receive = seen.extend
+        archived = tmp_path / "lake" / "runs" / f"{source.run_id}.mcap"
+        try:  # the forged message is spooled before the end record is even sent: assembly must drop it
+            wait_for(lambda: any(m.headers.get("seq") == b"%d" % (n + 1) for m in seen), 60, "the forged message")
+            KafkaPublisher.publish_end(publisher, source.run_id, **ends[0])
+            publisher.flush()
+            wait_for(archived.exists, 60, "the archived file")
+        finally:
+            stats = worker.stop()
+    assert ends == [{"messages": n, "attachments": 2}]
+    assert stats.skipped == Counter({PAST_END: 1}) and stats.runs[0].messages == n
+    assert_same_run(source.path, archived)
+    assert check_run(archived).ok
+
+
+@pytest.mark.kafka
+def test_the_kafka_timestamp_is_the_wall_time_header(tmp_path: Path, kafka: KafkaConfig, make_run) -> None:
+    """Even when produce() is called late (another thread held the GIL, a full queue): the timestamp is the
+    header's clock reading, not the moment librdkafka was handed the message."""
+    source = make_run(episodes=1, max_steps=20)
+    ensure_topics(kafka, topics(kafka))
+    with KafkaPublisher(kafka) as publisher:
+        real = publisher._producer.produce
+
+        def late(*args: object, **kwargs: object) -> None:
+            time.sleep(0.003)
+            real(*args, **kwargs)  # type: ignore[arg-type]
+
+        publisher._producer.produce = late  # type: ignore[method-assign]
+        sink = KafkaRunSink(publisher)  # the recorder's path
+        with RunFile(source.path) as run_file:
+            sink.start_run("live", run_file.run_info())
+            for msg in sorted(run_file.messages(), key=lambda m: m.sequence)[:20]:
+                sink.send(msg.channel, codec.decode(msg.channel, msg.data), msg.data)
+        publisher.publish_record("republished", codec.decode(msg.channel, msg.data), msg.data, sequence=1)
+        publisher.flush()
+    seen: list[Received] = []
+    worker = ArchiverThread(tmp_path / "lake", ArchiverConfig(kafka=kafka, group=unique("g-")))
+    worker.archiver.on_receive = seen.extend
+    try:
+        wait_for(lambda: sum("wall_time_ns" in m.headers for m in seen) >= 21, 60, "the messages")
+    finally:
+        worker.stop()
+    stamped = [(m.timestamp_ms, int(m.headers["wall_time_ns"]) // 1_000_000) for m in seen
+               if "wall_time_ns" in m.headers]
+    assert len(stamped) == 21 and all(kafka_ms == wall_ms for kafka_ms, wall_ms in stamped), stamped

@@ -9,8 +9,8 @@ on run, channel, episode, step; events add the run's seq). A run's file is assem
 metadata, every message seq 1..N and every attachment part are spooled — by whichever archiver of the group
 (sharing the data home) sees the last piece, under a file lock — sorted into the recorder's write order, and
 renamed into ``<home>/runs/<run_id>.mcap``. Messages that break the contract are skipped, counted and logged once
-per reason. Runs that stay incomplete can be expired, and the spool has a size bound
-(:mod:`drivelog.ingest.kafka.retention`).
+per reason (one whose seq is past the end record's count when the run is assembled). Runs that stay incomplete
+can be expired, and the spool has a size bound (:mod:`drivelog.ingest.kafka.retention`).
 """
 
 from __future__ import annotations
@@ -66,6 +66,8 @@ log = logging.getLogger(__name__)
 DEFAULT_GROUP = "drivelog-archiver"
 EXPIRED_KEPT = 1000
 """How many expired runs :class:`ArchiveStats` keeps by name."""
+PAST_END = "seq past the run's end"
+"""Skip reason of a message whose seq is past the count of its run's end record (found at assembly)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -380,6 +382,11 @@ class Archiver:
             run = ArchivedRun(run_id, str(done.path), done.messages, done.duplicates, done.attachments)
             self._finish_spool(run_id, {"path": run.path, "messages": run.messages,
                                         "duplicates": run.duplicates, "attachments": run.attachments})
+        if done.past_end:  # junk like any other skipped message, found once the run's end count is known
+            if not self.stats.skipped[PAST_END]:
+                log.warning("skipping %d message(s) of %s: %s (further ones are only counted)", done.past_end,
+                            run_id, PAST_END)
+            self.stats.skipped[PAST_END] += done.past_end
         self.stats.runs.append(run)
         log.info("archived %s: %d messages (%d duplicates dropped)", run_id, run.messages, run.duplicates)
         if self.on_run:

@@ -4,7 +4,8 @@ Contract (``docs/kafka.md`` is the user-facing copy):
 
 - Channel messages go to ``<prefix><channel>`` (``drivelog.ego``, ``drivelog.actors``, ``drivelog.tls``,
   ``drivelog.events``), value = the exact protobuf payload the MCAP file holds, key ``<run_id>/<episode>`` (an
-  episode stays ordered on one partition), Kafka timestamp = wall clock (ms).
+  episode stays ordered on one partition), Kafka timestamp = ``wall_time_ns // 1_000_000`` (ms, the same clock
+  reading as the header, never librdkafka's own at ``produce()``).
 - Headers (UTF-8 text, integers in decimal): ``run_id``, ``episode``, ``step``, ``sim_time_ns`` (the MCAP log
   time), ``wall_time_ns`` (the MCAP publish time), ``schema`` (``drivelog.v1.Ego`` ...), ``encoding``
   (``protobuf``), ``format`` (telemetry format version), ``seq`` (the run's MCAP write order, 1-based, across
@@ -124,7 +125,7 @@ class KafkaPublisher:
         if event:
             headers.append((H_EVENT, event.encode()))
         self._producer.produce(self._topics[channel], payload, b"%s/%d" % (rid, episode), headers,
-                               0 if wall_time_ns is None else wall_time_ns // 1_000_000)
+                               wall // 1_000_000)  # the Kafka timestamp is wall_time_ns, not the moment of produce
 
     def _meta(self, run_id: str, kind: str, value: bytes, extra: Iterable[tuple[str, bytes]] = ()) -> None:
         headers = [(H_RUN, run_id.encode()), (H_META, kind.encode()), *extra]
@@ -211,13 +212,14 @@ class KafkaRunSink:
             self._tick_headers = ((H_STEP, b"%d" % record.step), (H_SIM_TIME, b"%d" % record.sim_time_ns))
         topic, schema, encoding, version = self._channels[channel]
         step, sim_time = self._tick_headers
+        wall = time.time_ns()
         headers = [self._run_header, self._episode_header, step, sim_time,
-                   (H_WALL_TIME, b"%d" % time.time_ns()), schema, encoding, version,
+                   (H_WALL_TIME, b"%d" % wall), schema, encoding, version,
                    (H_SEQ, b"%d" % self._sequence)]
         if channel is Channel.EVENTS:
             headers.append((H_EVENT, record.kind.encode()))  # type: ignore[union-attr]
         try:
-            self._produce(topic, payload, self._key, headers)
+            self._produce(topic, payload, self._key, headers, wall // 1_000_000)  # as _send: the same clock
         except KafkaError as exc:
             self._refuse(exc)
 

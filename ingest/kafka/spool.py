@@ -213,12 +213,14 @@ class RunIndex:
 
 @dataclass(frozen=True)
 class Assembled:
-    """A run's finished file: messages written, duplicates dropped, attachments."""
+    """A run's finished file: messages written, duplicates dropped, attachments, and messages dropped for a seq
+    past the count the run's end record gives (forged or stray: the recorder wrote seqs 1..N)."""
 
     path: Path
     messages: int
     duplicates: int
     attachments: int
+    past_end: int = 0
 
 
 def _dedup_key(entry: Entry) -> tuple[object, ...]:
@@ -230,8 +232,10 @@ def _dedup_key(entry: Entry) -> tuple[object, ...]:
 
 def assemble(run_dir: Path, out: Path, writer: WriterConfig, archive_meta: dict[str, Any]) -> Assembled:
     """Write the run's MCAP file from every part file of ``run_dir``: metadata, attachments in place,
-    messages in seq order, deduplicated on (channel, episode, step). Atomic: tmp file, fsync, rename."""
+    messages in seq order, deduplicated on (channel, episode, step), none past the end record's count.
+    Atomic: tmp file, fsync, rename."""
     info: dict[str, Any] | None = None
+    end: int | None = None
     attachments: dict[int, list[Entry]] = {}
     messages: list[Entry] = []
     for path in sorted(run_dir.glob("part-*.spool")):
@@ -243,7 +247,12 @@ def assemble(run_dir: Path, out: Path, writer: WriterConfig, archive_meta: dict[
                     info = json.loads(entry.data)
                 elif entry.kind == ATTACHMENT:
                     attachments.setdefault(int(entry.meta["index"]), []).append(entry)
+                elif entry.kind == END:
+                    end = int(entry.meta["messages"])
     messages.sort(key=lambda e: e.seq)
+    past_end = 0 if end is None else sum(e.seq > end for e in messages)
+    if past_end:
+        messages = messages[:len(messages) - past_end]  # sorted by seq: the ones past the end are last
     by_after: dict[int, list[tuple[int, bytes, Entry]]] = {}
     kept = 0
     for index, chunks in sorted(attachments.items()):
@@ -273,10 +282,11 @@ def assemble(run_dir: Path, out: Path, writer: WriterConfig, archive_meta: dict[
             _attach(w, by_after.pop(entry.seq, []))
         for rest in by_after.values():
             _attach(w, rest)
-        w.add_metadata(ARCHIVE_METADATA, {**archive_meta, "duplicates_dropped": len(messages) - written})
+        w.add_metadata(ARCHIVE_METADATA, {**archive_meta, "duplicates_dropped": len(messages) - written,
+                                          **({"past_end_dropped": past_end} if past_end else {})})
     os.replace(tmp, out)
     _fsync_dir(out.parent)
-    return Assembled(out, written, len(messages) - written, kept)
+    return Assembled(out, written, len(messages) - written, kept, past_end)
 
 
 def _attach(w: RunWriter, items: list[tuple[int, bytes, Entry]]) -> None:
