@@ -74,9 +74,11 @@ def _check_messages(run: RunFile, report: CheckReport) -> None:
     counts: Counter[str] = Counter()
     expected_ns = None
     run_end = False
+    run_end_seq, sequences = 0, []  # the recorder writes run_end last: nothing may follow it in write order
     try:
         for msg in run.messages():
             counts[msg.channel.value] += 1
+            sequences.append(msg.sequence)
             report.last_sim_time_ns = max(report.last_sim_time_ns, msg.log_time_ns)
             if msg.channel is Channel.EGO:
                 ego = codec.decode(Channel.EGO, msg.data)
@@ -92,11 +94,14 @@ def _check_messages(run: RunFile, report: CheckReport) -> None:
                 assert isinstance(event, codec.Event)
                 report.episodes_started += event.kind == "episode_start"
                 report.episodes_ended += event.kind == "episode_end"
-                run_end |= event.kind == "run_end"
+                if event.kind == "run_end":
+                    run_end, run_end_seq = True, msg.sequence
     finally:
         report.messages = dict(counts)
     if not run_end:
         report.problems.append("no run_end event (recording did not finish)")
+    elif after := sum(seq > run_end_seq for seq in sequences):
+        report.problems.append(f"{after} message(s) written after the run_end event (a recording ends with it)")
     if report.episodes_started != report.episodes_ended:
         report.problems.append(f"{report.episodes_started - report.episodes_ended} episode(s) without an end")
 

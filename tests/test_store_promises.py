@@ -16,7 +16,9 @@ from mcap.stream_reader import StreamReader
 from drivelog.cli import main
 from drivelog.errors import ConfigError, FormatError
 from drivelog.ingest.sim.session import SessionConfig
+from drivelog.store import codec
 from drivelog.store.catalog import CatalogWriter
+from drivelog.store.channels import TICK_NS, Channel
 from drivelog.store.home import Home
 from drivelog.store.mcap_io import RUN_METADATA, RunFile, RunWriter, WriterConfig
 
@@ -84,6 +86,23 @@ def test_a_damaged_attachment_is_our_error_for_its_readers(tmp_path: Path) -> No
     path.write_bytes(_damaged(whole, _where(whole)["attachment"][0]))
     with RunFile(path) as run, pytest.raises(FormatError, match="attachment 'urban.net.xml' does not match its CRC"):
         run.attachments()
+
+
+def test_doctor_finds_a_message_written_after_run_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """What an archive held when it took a forged message past the run's end (seq N+1, every header right)."""
+    path = tmp_path / "forged.mcap"
+    synthetic_run(path)
+    with RunFile(path) as run:
+        records = sorted(run.messages(), key=lambda m: m.sequence)
+    last = codec.decode(Channel.EGO, next(m.data for m in reversed(records) if m.channel is Channel.EGO))
+    forged = codec.Ego(episode=last.episode, step=last.step + 1, sim_time_ns=last.sim_time_ns + TICK_NS)
+    with RunWriter(path, WriterConfig(chunk_size=1024)) as out:
+        out.add_metadata(RUN_METADATA, {"run_id": "syn", "scenario": "urban", "seed": 0})
+        for m in records:
+            out.copy_message(m.channel.topic, m.log_time_ns, m.data, m.publish_time_ns, m.sequence)
+        out.copy_message(Channel.EGO.topic, forged.sim_time_ns, codec.encode(forged), 0, len(records) + 1)
+    assert main(["doctor", str(path)]) == 1
+    assert "1 message(s) written after the run_end event" in capsys.readouterr().out
 
 
 # ------------------------------------------------------------ 2. one bad recording does not stop the index
