@@ -47,15 +47,7 @@ from drivelog.ingest.kafka.retention import (
     format_age,
     format_size,
 )
-from drivelog.ingest.kafka.spool import (
-    END,
-    INFO,
-    MESSAGE,
-    PartWriter,
-    RunIndex,
-    Spool,
-    assemble,
-)
+from drivelog.ingest.kafka.spool import END, INFO, MESSAGE, PartWriter, RunIndex, Spool, assemble
 from drivelog.ingest.kafka.syncer import Syncer
 from drivelog.store.channels import ALL_CHANNELS
 from drivelog.store.home import Home
