@@ -29,7 +29,7 @@ import pyarrow as pa
 from drivelog.errors import DrivelogError, FormatError, TruncatedError
 from drivelog.store.builder import BuiltRun, RunBuilder, now_us
 from drivelog.store.catalog import CatalogWriter
-from drivelog.store.home import Home, index_lock, unwritable
+from drivelog.store.home import Home, index_lock, relocated, unwritable
 from drivelog.store.mcap_io import RECOVERED_METADATA, RUN_METADATA, RunFile, decode_metadata, salvage
 from drivelog.store.mcap_scan import compiled, scan_chunks, scan_messages
 from drivelog.store.tables import (
@@ -96,6 +96,9 @@ class FileResult:
     size_bytes: int = 0
     wall_s: float = 0.0
     message: str = ""
+    exit_code: int = 0
+    """For a failed file: 2 when the file is bad (missing, unreadable, not MCAP, not a drivelog recording,
+    damaged), 1 when it is a recording the store cannot hold (a value past its column's range)."""
 
 
 @dataclass
@@ -115,9 +118,11 @@ class IndexReport:
 
     @property
     def exit_code(self) -> int:
-        """2 when a file was not a drivelog recording, 1 when one was incomplete or a duplicate, else 0."""
-        if self.count(FileStatus.FAILED):
-            return 2
+        """2 when a file was bad (not a drivelog recording, damaged), 1 when one failed otherwise (one the store
+        cannot hold), was incomplete or a duplicate, else 0."""
+        failed = max((r.exit_code for r in self.results if r.status == FileStatus.FAILED), default=0)
+        if failed:
+            return failed
         return 1 if self.count(FileStatus.INCOMPLETE) or self.count(FileStatus.DUPLICATE) else 0
 
 
@@ -186,7 +191,9 @@ def _reader(jobs: int, files: int) -> Iterator[Callable[[list[tuple[Any, ...]]],
 class _State:
     """The catalog as the indexer knows it, plus what waits for the next commit."""
 
+    home: Home
     files: dict[str, dict[str, Any]]
+    """``files`` rows by path (:meth:`Home.catalog_path`)."""
     run_paths: dict[str, str]
     generation: int
     manifest: Manifest | None
@@ -202,9 +209,10 @@ class _State:
             version = cat.meta("store_version")
             if version and version.split(".")[0] != STORE_VERSION.split(".")[0]:
                 cat.reset()  # another major version: rebuild from the run files
+            cat.rename_paths(relocated(home, cat.rows("files")))  # absolute paths of a catalog before 1.2
             files = {row["path"]: row for row in cat.rows("files")}
             run_paths = {row["run_id"]: row["path"] for row in cat.rows("runs")}
-            state = cls(files, run_paths, cat.generation(), manifest)
+            state = cls(home, files, run_paths, cat.generation(), manifest)
             if manifest is None or manifest.generation != state.generation:
                 state._publish(home, cat)  # a crash between commit and publish, or a fresh home
         return state
@@ -281,18 +289,23 @@ class _Read:
     built: BuiltRun | None
     error: str
     wall_s: float
+    exit_code: int = 0
+    """The error's exit code (:attr:`FileResult.exit_code`)."""
 
 
 def _examine(path: Path, state: _State, config: IndexConfig) -> _Look:
-    key = str(path.resolve())
+    key = state.home.catalog_path(path)
     try:
         stat = path.stat()
     except FileNotFoundError:
-        return _Look(FileResult(path=path, status=FileStatus.FAILED, message=f"no such file: {path}"))
+        return _Look(FileResult(path=path, status=FileStatus.FAILED, message=f"no such file: {path}",
+                                exit_code=2))
     except OSError as exc:
-        return _Look(FileResult(path=path, status=FileStatus.FAILED, message=f"cannot read {path}: {exc.strerror}"))
+        return _Look(FileResult(path=path, status=FileStatus.FAILED, message=f"cannot read {path}: {exc.strerror}",
+                                exit_code=2))
     if not path.is_file():
-        return _Look(FileResult(path=path, status=FileStatus.FAILED, message=f"{path} is not a file"))
+        return _Look(FileResult(path=path, status=FileStatus.FAILED, message=f"{path} is not a file",
+                                exit_code=2))
     known = state.files.get(key)
     same_stat = known and (known["size_bytes"], known["mtime_ns"]) == (stat.st_size, stat.st_mtime_ns)
     if known and same_stat and not config.force:
@@ -307,9 +320,9 @@ def _read(home: Home, path: Path, known_sha: str | None, config: IndexConfig) ->
         sha = _sha256(path)
         built = None if sha == known_sha else _build(home, path, sha, config)
     except DrivelogError as exc:
-        return _Read("", None, str(exc), time.perf_counter() - started)
+        return _Read("", None, str(exc), time.perf_counter() - started, exc.exit_code)
     except OSError as exc:
-        return _Read("", None, f"cannot read {path}: {exc.strerror}", time.perf_counter() - started)
+        return _Read("", None, f"cannot read {path}: {exc.strerror}", time.perf_counter() - started, 2)
     return _Read(sha, built, "", time.perf_counter() - started)
 
 
@@ -318,17 +331,19 @@ def _settle(home: Home, path: Path, look: _Look, read: _Read, state: _State) -> 
     assert look.stat is not None
     stat, known, key, built = look.stat, look.known, look.key, read.built
     if read.error:
-        return FileResult(path=path, status=FileStatus.FAILED, size_bytes=stat.st_size, message=read.error)
+        return FileResult(path=path, status=FileStatus.FAILED, size_bytes=stat.st_size, message=read.error,
+                          exit_code=read.exit_code)
     if built is None:  # touched, not changed
         assert known is not None
         state.pending.append((None, {**known, "mtime_ns": stat.st_mtime_ns}, None))
         return _unchanged(path, known, stat)
     owner = state.run_paths.get(built.run_id)
-    if owner and owner != key and Path(owner).exists():
+    if owner and owner != key and home.catalog_file(owner).exists():
         for part in built.parts:
             (home.tables / part["path"]).unlink(missing_ok=True)
         return FileResult(path=path, status=FileStatus.DUPLICATE, run_id=built.run_id, size_bytes=stat.st_size,
-                          message=f"run {built.run_id} is already indexed from {owner}; skipped")
+                          message=f"run {built.run_id} is already indexed from {home.catalog_file(owner)}; "
+                                  "skipped")
     status = FileStatus.INDEXED if built.complete else FileStatus.INCOMPLETE
     message = "" if built.complete else _incomplete_message(built)
     row = _file_row(key, stat, read.sha, built.run_id, status, message, read.wall_s)
@@ -368,9 +383,9 @@ def _build(home: Home, path: Path, sha: str, config: IndexConfig) -> BuiltRun:
         complete_file, kernels = False, None
     if "run_id" not in info:
         raise FormatError(f"{path}: {RUN_METADATA} metadata has no run_id")
-    source = path.resolve()
-    tag = hashlib.sha256(f"{source}\0{sha}".encode()).hexdigest()  # place and content: copies get own parts
-    builder = RunBuilder(home.tables, info, source=source, tag=tag, batch_ticks=config.batch_ticks)
+    tag = hashlib.sha256(f"{path.resolve()}\0{sha}".encode()).hexdigest()  # place and content: copies get own parts
+    builder = RunBuilder(home.tables, info, source=home.catalog_path(path), tag=tag,
+                         batch_ticks=config.batch_ticks)
     try:
         if kernels:
             builder.feed_chunks(messages, kernels)
