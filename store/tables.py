@@ -8,6 +8,7 @@ Layout (``STORE_VERSION``; see ``docs/store.md``)::
     tables/_catalog/manifest.json                                     what readers see: the generation, its
                                                                       snapshots and every current part
     tables/train_iterations/*.parquet, tables/evaluations/*.parquet   written by trainers and evaluators
+    tables/dataset_checks/*.parquet                                   written by ``drivelog dataset check``
 
 Every file is written under a ``.tmp`` name and renamed into place, so a reader never sees half a file; a part
 becomes visible only when a manifest naming it is published (one rename), so a re-indexed run switches from
@@ -45,7 +46,7 @@ WRITE_BATCH_ROWS = 32_768
 """Values the Parquet writer encodes per call (Arrow's default: 1,024). Not part of the data: the same values,
 row groups and encodings, pages cut at the same size; ~10% less CPU writing the parts (fewer statistics and
 dictionary-index updates per row group, measured on the bench store's actors)."""
-EXTERNAL_VIEWS = ("train_iterations", "evaluations")
+EXTERNAL_VIEWS = ("train_iterations", "evaluations", "dataset_checks")
 """Views over Parquet files that other components write under ``tables/<view>/``."""
 
 _F64, _F32, _I32, _I64 = pa.float64(), pa.float32(), pa.int32(), pa.int64()
@@ -134,10 +135,18 @@ EXTERNAL_SCHEMAS: dict[str, pa.Schema] = {
         ("mean_abs_jerk_mps3", _F64), ("p95_abs_jerk_mps3", _F64), ("min_abs_jerk_mps3", _F64),
         ("max_abs_jerk_mps3", _F64), ("mean_speed_mps", _F64), ("distance_m", _F64), ("route_completion", _F64),
         ("reward_sum", _F64), ("created_at", _TS)]),
+    "dataset_checks": pa.schema([
+        ("dataset", _STR), ("dataset_sha256", _STR), ("run_id", _STR), ("episode", _I64), ("seed", _I64),
+        ("actions", _STR), ("decisions", _I64), ("missing_actions", _I64), ("recorded_outcome", _STR),
+        ("resim_outcome", _STR), ("recorded_steps", _I64), ("resim_steps", _I64), ("max_distance_m", _F64),
+        ("threshold_m", _F64), ("reproduced", _BOOL), ("diverged_step", _I64), ("diverged_distance_m", _F64),
+        ("departed_step", _I64), ("departed_action", _STR), ("departed_speed_mps", _F64),
+        ("departed_tls_distance_m", _F64)]),
 }
 """Columns of the external views, also while no file exists yet: what their writers write (``train_iterations``:
 ``drivelog.train.iterations.SCHEMA`` with the lineage columns of ``drivelog.train.offline.lineage.SCHEMA``;
-``evaluations``: ``drivelog.train.evaluation.evaluate.SCHEMA``). The store cannot import those (layering);
+``evaluations``: ``drivelog.train.evaluation.evaluate.SCHEMA``; ``dataset_checks``:
+``drivelog.train.offline.checker.SCHEMA``). The store cannot import those (layering);
 tests/test_store.py fails when a writer's columns differ from these."""
 
 

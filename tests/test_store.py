@@ -404,11 +404,12 @@ def test_every_view_has_its_columns_before_any_data(indexed_home: Home, tmp_path
     ``SELECT eval_id FROM evaluations`` failed in a fresh home. Every view of an empty store now has the columns
     its writer writes: the indexer's (compared with an indexed home) and train's (their schemas)."""
     from drivelog.train.evaluation.evaluate import SCHEMA as EVALUATIONS
+    from drivelog.train.offline.checker import SCHEMA as DATASET_CHECKS
     from drivelog.train.offline.lineage import SCHEMA as TRAIN_ITERATIONS
 
     fresh = Home(tmp_path / "fresh")
     fresh.root.mkdir()
-    written = {"evaluations": EVALUATIONS, "train_iterations": TRAIN_ITERATIONS}
+    written = {"evaluations": EVALUATIONS, "train_iterations": TRAIN_ITERATIONS, "dataset_checks": DATASET_CHECKS}
     with open_store(fresh) as empty, open_store(indexed_home) as full:
         for view in VIEWS:
             table = empty.table(view)

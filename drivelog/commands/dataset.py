@@ -1,4 +1,4 @@
-"""``drivelog dataset build|export|show``: offline datasets from the store (``drivelog.train.offline``)."""
+"""``drivelog dataset build|check|export|show``: offline datasets from the store (``drivelog.train.offline``)."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import json
 from pathlib import Path
 
 from drivelog.cli import add_home, resolve_home
-from drivelog.commands._ranges import FIELD_RANGES
+from drivelog.commands._ranges import FIELD_RANGES, Range, real
 
-_ACTIONS = ("build", "export", "show")
+_ACTIONS = ("build", "check", "export", "show")
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -27,6 +27,13 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     build.add_argument("--action-set", default="skills", choices=["skills", "speed", "accel"],
                        help="the dataset's actions; inferred in this set for drivers that chose none "
                             "(default skills)")
+    check = actions.add_parser("check", help="re-simulate each episode with the dataset's actions; label fidelity")
+    check.add_argument("name", metavar="NAME")
+    check.add_argument("--max-distance", type=real(0, 1e6, lo_open=True), default=5.0, metavar="M", dest="max_distance_m",
+                       help="largest distance (m) between the recorded and re-simulated ego at the same tick "
+                            "for an episode to count as reproduced (default 5)")
+    check.add_argument("--worst", type=Range(0, 1000), default=5, metavar="N",
+                       help="episodes to list, farthest from their recording first (default 5)")
     export = actions.add_parser("export", help="write a dataset as Minari (minari.load_dataset) or flat Parquet")
     export.add_argument("name", metavar="NAME")
     export.add_argument("--format", required=True, choices=["minari", "parquet"], dest="fmt")
@@ -35,9 +42,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                              "(default datasets/NAME/NAME.parquet)")
     show = actions.add_parser("show", help="print a dataset's manifest (JSON)")
     show.add_argument("name", metavar="NAME")
-    for action in (build, export):
+    for action in (build, check, export):
         action.add_argument("--overwrite", action="store_true", help="replace what exists (default: refuse)")
-    for action in (build, export, show):
+    for action in (build, check, export, show):
         add_home(action)
     parser.set_defaults(func=run)
 
@@ -49,6 +56,7 @@ def run(args: argparse.Namespace) -> int:
       drivelog record --scenario urban --driver idm --episodes 20 --seed 11 && drivelog index
       drivelog dataset build idm-urban --where "driver = 'idm' AND success AND scenario = 'urban'"
       drivelog dataset show idm-urban                            # the manifest: query, runs, counts, rule
+      drivelog dataset check idm-urban     # label fidelity: its actions re-simulated vs the recordings
       drivelog dataset export idm-urban --format minari          # -> <home>/minari/drivelog/idm-urban-v0
       MINARI_DATASETS_PATH=drivelog-data/minari python -c \\
           "import minari; print(minari.load_dataset('drivelog/idm-urban-v0').total_episodes)"
@@ -58,12 +66,17 @@ def run(args: argparse.Namespace) -> int:
     Rows are decisions every --decision-ticks ticks (the learner's transitions). SUMO's driver chooses no
     action, so its episodes' actions are inferred from the recorded dynamics (docs/datasets.md); the
     manifest names the rule and its version. The same query over the same runs writes the same bytes.
+    check drives each episode's actions back through SUMO from its recorded seed and settings and counts the
+    episodes that end as recorded with the ego within --max-distance of its recorded path (label fidelity);
+    rows in tables/dataset_checks/NAME.parquet (view dataset_checks). Exit 0: the check ran, whatever it found.
     """
     from drivelog.store.home import Home
 
     home = Home(resolve_home(args.home))
     if args.action == "build":
         return _build(home, args)
+    if args.action == "check":
+        return _check(home, args)
     if args.action == "export":
         from drivelog.train.offline.export import export
 
@@ -94,4 +107,17 @@ def _build(home: object, args: argparse.Namespace) -> int:
           f"({c['decided']} decided, {c['inferred']} inferred), {c['ticks']} ticks")
     print("actions " + ", ".join(f"{k} {v}" for k, v in c["actions"].items()))
     print(f"wrote {result.path}")
+    return 0
+
+
+def _check(home: object, args: argparse.Namespace) -> int:
+    from drivelog.store.home import Home
+    from drivelog.train.offline.checker import CheckConfig, check_dataset, report_lines
+
+    assert isinstance(home, Home)
+    config = CheckConfig(name=args.name, max_distance_m=args.max_distance_m, overwrite=args.overwrite)
+    result = check_dataset(home, config)
+    for line in report_lines(result, args.worst):
+        print(line)
+    print(f"wrote {result.path} (view dataset_checks)")
     return 0

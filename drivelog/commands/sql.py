@@ -56,7 +56,8 @@ def add_output(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run one read-only statement (SELECT, WITH, EXPLAIN, DESCRIBE, SHOW, SUMMARIZE) over the store.
 
-    Views: runs, episodes, files, ego, actors, tls, events, train_iterations, evaluations (docs/store.md).
+    Views: runs, episodes, files, ego, actors, tls, events, train_iterations, evaluations, dataset_checks
+    (docs/store.md).
     DuckDB's sandbox lets a statement read only the store's files under the home's tables/ (no read_csv of
     other files, COPY, ATTACH, INSTALL or SET): anything else is refused with exit code 2.
 

@@ -4,6 +4,7 @@
 Krauss, SUMO's default and the background traffic's model (``sumo``), for car following and LC2013 for lane
 changes. ``random``: uniform random actions through the same interface a policy uses. ``policy:<checkpoint>``: a trained policy; the loader is provided by a
 higher layer (``drivelog.train``) through :class:`PolicyLoader`, since ``ingest`` must not import ``train``.
+:class:`ReplayDriver` plays given action sequences back (a dataset's, to check its labels).
 """
 
 from __future__ import annotations
@@ -92,6 +93,40 @@ class RandomDriver:
 
     def act(self, ego: Ego) -> Decision:
         return Decision(int(self._rng.integers(N_ACTIONS)), logprob=-math.log(N_ACTIONS))
+
+
+class ReplayDriver:
+    """Plays given action sequences back: at each decision tick the action recorded (or labelled) for that
+    episode tick. For re-simulating a dataset's episodes (``drivelog dataset check``), never from the command line.
+
+    ``actions``: episode seed -> {decision tick (``ego.step``) -> action index}. A decision tick the sequence
+    has no action for (the re-simulated episode outlasts the recorded one) holds the last action given and is
+    counted in :attr:`missing`.
+    """
+
+    name, controls = "replay", True
+    session_hints: dict[str, object] = {}  # noqa: RUF012 - read-only
+
+    def __init__(self, actions: dict[int, dict[int, int]], *, version: str = "1") -> None:
+        self.actions, self.version = actions, version
+        self.missing: dict[int, int] = {}
+        """episode seed -> decision ticks played without an action of their own."""
+        self._episode: dict[int, int] = {}
+        self._seed, self._last = -1, 0
+
+    def reset(self, episode_seed: int) -> None:
+        if episode_seed not in self.actions:
+            raise UsageError(f"no actions to replay for episode seed {episode_seed}")
+        self._episode, self._seed, self._last = self.actions[episode_seed], episode_seed, 0
+        self.missing[episode_seed] = 0
+
+    def act(self, ego: Ego) -> Decision:
+        action = self._episode.get(ego.step)
+        if action is None:
+            self.missing[self._seed] += 1
+            action = self._last
+        self._last = action
+        return Decision(action, logprob=0.0)
 
 
 PolicyLoader = Callable[[Path], Driver]
