@@ -141,7 +141,7 @@ EXTERNAL_SCHEMAS: dict[str, pa.Schema] = {
         ("resim_outcome", _STR), ("recorded_steps", _I64), ("resim_steps", _I64), ("max_distance_m", _F64),
         ("threshold_m", _F64), ("reproduced", _BOOL), ("diverged_step", _I64), ("diverged_distance_m", _F64),
         ("departed_step", _I64), ("departed_action", _STR), ("departed_speed_mps", _F64),
-        ("departed_tls_distance_m", _F64)]),
+        ("departed_tls_distance_m", _F64), ("departed_tls_state", _STR), ("departed_error_mps2", _F64)]),
 }
 """Columns of the external views, also while no file exists yet: what their writers write (``train_iterations``:
 ``drivelog.train.iterations.SCHEMA`` with the lineage columns of ``drivelog.train.offline.lineage.SCHEMA``;

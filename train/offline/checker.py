@@ -58,14 +58,17 @@ SCHEMA = pa.schema([
     ("resim_steps", pa.int64()), ("max_distance_m", pa.float64()), ("threshold_m", pa.float64()),
     ("reproduced", pa.bool_()), ("diverged_step", pa.int64()), ("diverged_distance_m", pa.float64()),
     ("departed_step", pa.int64()), ("departed_action", pa.string()), ("departed_speed_mps", pa.float64()),
-    ("departed_tls_distance_m", pa.float64()),
+    ("departed_tls_distance_m", pa.float64()), ("departed_tls_state", pa.string()),
+    ("departed_error_mps2", pa.float64()),
 ])
 """Columns of ``tables/dataset_checks/<name>.parquet`` (the store's ``dataset_checks`` view), one row per episode.
 ``actions``: ``recorded`` (the driver's own) or ``inferred`` (labels); ``missing_actions``: decision ticks the
 re-simulation reached beyond the dataset's (the last action held); ``diverged_step``: the first tick farther than
 ``threshold_m`` apart, or where the earlier of the two drives ended when only the outcome differs (null when
 reproduced); ``departed_*``: the first tick more than :data:`DEPART_M` apart, the dataset's action in effect
-there (by name) and the recorded speed and stop-line distance at that decision's tick (null when never)."""
+there (by name), the recorded speed, stop-line distance and light state (``r``, ``y``, ``G``...; empty: none
+ahead) at that decision's tick and the inference rule's residual there (``infer_error_mps2``, NaN for a
+driver's own action); all null when never."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -109,6 +112,8 @@ class EpisodeCheck:
     departed_action: str | None
     departed_speed_mps: float | None
     departed_tls_distance_m: float | None
+    departed_tls_state: str | None
+    departed_error_mps2: float | None
 
 
 @dataclass(frozen=True)
@@ -143,6 +148,7 @@ class _Recorded:
     """[ticks, 2] ego x_m, y_m by episode tick (NaN where a tick is missing)."""
     speed_mps: np.ndarray
     tls_distance_m: np.ndarray
+    tls_state: list[str]
 
 
 def check_dataset(home: Home, config: CheckConfig) -> CheckResult:
@@ -194,7 +200,7 @@ def _recorded(store: Store, run_id: str, episodes: Sequence[int]) -> dict[int, _
     ends = {r["episode"]: r for r in store.sql(
         "SELECT episode, outcome, steps FROM episodes WHERE run_id = ? AND episode IN (SELECT unnest(?))",
         [run_id, list(episodes)]).to_pylist()}
-    ego = store.sql("SELECT episode, step, x_m, y_m, speed_mps, tls_distance_m FROM ego WHERE run_id = ? AND "
+    ego = store.sql("SELECT episode, step, x_m, y_m, speed_mps, tls_distance_m, tls_state FROM ego WHERE run_id = ? AND "
                     "episode IN (SELECT unnest(?)) ORDER BY episode, step", [run_id, list(episodes)]).to_pydict()
     out: dict[int, _Recorded] = {}
     eps, steps = np.asarray(ego["episode"], np.int64), np.asarray(ego["step"], np.int64)
@@ -209,7 +215,10 @@ def _recorded(store: Store, run_id: str, episodes: Sequence[int]) -> dict[int, _
         speed, tls = np.full(n, np.nan), np.full(n, np.nan)
         speed[steps[mine]] = np.asarray(ego["speed_mps"], float)[mine]
         tls[steps[mine]] = np.asarray(ego["tls_distance_m"], float)[mine]
-        out[k] = _Recorded(str(ends[k]["outcome"]), int(ends[k]["steps"]), xy, speed, tls)
+        state = [""] * n
+        for s, light in zip(steps[mine].tolist(), np.asarray(ego["tls_state"], object)[mine].tolist()):
+            state[s] = str(light or "")
+        out[k] = _Recorded(str(ends[k]["outcome"]), int(ends[k]["steps"]), xy, speed, tls, state)
     return out
 
 
@@ -264,15 +273,17 @@ def compare(run_id: str, episode: int, ds: Dataset, rows: slice, recorded: _Reco
     diverged = None if reproduced else int(over[0]) if len(over) else min(recorded.steps, resim.steps)
     departed = np.flatnonzero(both & (dist > DEPART_M))
     steps, actions = ds.array("step")[rows], ds.array("action")[rows]
-    dep: dict[str, Any] = {"departed_step": None, "departed_action": None, "departed_speed_mps": None,
-                           "departed_tls_distance_m": None}
+    dep: dict[str, Any] = dict.fromkeys(("departed_step", "departed_action", "departed_speed_mps",
+                                         "departed_tls_distance_m", "departed_tls_state", "departed_error_mps2"))
     if len(departed):
         at = int(departed[0])
         i = max(int(np.searchsorted(steps, at, side="right")) - 1, 0)  # the decision in effect at that tick
         t = int(steps[i])
         dep = {"departed_step": at, "departed_action": names[int(actions[i])],
                "departed_speed_mps": _finite(recorded.speed_mps, t),
-               "departed_tls_distance_m": _finite(recorded.tls_distance_m, t)}
+               "departed_tls_distance_m": _finite(recorded.tls_distance_m, t),
+               "departed_tls_state": recorded.tls_state[t] if t < len(recorded.tls_state) else None,
+               "departed_error_mps2": _finite(ds.array("infer_error_mps2")[rows].astype(float), i)}
     decided = ds.array("decided")[rows]
     return EpisodeCheck(
         run_id=run_id, episode=episode, seed=int(ds.array("seed")[rows][0]),
@@ -307,7 +318,8 @@ def report_lines(result: CheckResult, worst: int = 5) -> list[str]:
             f" ({e.diverged_distance_m:.1f} m)" if e.diverged_distance_m is not None else "")
         dep = "" if e.departed_step is None else (
             f"; departed at tick {e.departed_step} under {e.departed_action!r} (recorded "
-            f"{_num(e.departed_speed_mps)} m/s, stop line {_num(e.departed_tls_distance_m)} m)")
+            f"{_num(e.departed_speed_mps)} m/s, light {e.departed_tls_state or 'none'} "
+            f"{_num(e.departed_tls_distance_m)} m ahead, rule residual {_num(e.departed_error_mps2)} m/s2)")
         lines.append(f"  {e.run_id} episode {e.episode}: {e.recorded_outcome} -> {e.resim_outcome}, {where}, max "
                      f"{e.max_distance_m:.1f} m{dep}")
     return lines
