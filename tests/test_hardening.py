@@ -79,7 +79,7 @@ def test_train_compare_and_eval_check_their_names(tmp_path: Path, capsys: pytest
     # each also carries a bad pair of flags (each in its range) the config would name first: the name is checked
     # before anything but the command line's own ranges
     envs = ["--episodes-per-iteration", "1", "--envs", "2"]
-    seeds = ["--seed-base", "1147482", "--episodes", "2000"]  # its second run seed is past SUMO's largest
+    seeds = ["--seed-base", "599999", "--episodes", "2000"]  # its second run seed is past the val split's end
     _one_line(capsys, main(["train", "--run-name", long, *envs, *home]), "--run-name")
     _one_line(capsys, main(["train", "--run-name", "../x", *envs, *home]), "--run-name")
     _one_line(capsys, main(["compare", "--name", long, "--seeds", "1", "--sweep-seeds", "2", *home]), "--name")

@@ -34,7 +34,7 @@ from drivelog.cli import main
 home, mode, *argv = sys.argv[1:]
 def peak_mb():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
-main(["sql", "SELECT 42 AS warm", "--out", home + "/warm.csv", "--home", home])  # imports, DuckDB, writing
+main(["sql", "SELECT 42 AS warm", "--out", home + "/warm.csv", "--overwrite", "--home", home])  # imports, DuckDB, writing
 before = peak_mb()
 if mode == "cli":
     code = main(argv)
