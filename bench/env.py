@@ -53,10 +53,10 @@ from drivelog.ingest.sim.scenarios import EGO_ID
 from drivelog.ingest.sim.session import sumo_args
 from drivelog.ingest.sim.sumo import SumoSim
 from drivelog.store.home import Home
+from drivelog.train.base.run_config import TrainConfig, train_session
+from drivelog.train.base.seeds import rollout_run_seed
 from drivelog.train.core.policy_driver import PolicyDriver, hidden_of, model_from_state
 from drivelog.train.env import DriveEnv, EnvConfig
-from drivelog.train.run_config import TrainConfig, train_session
-from drivelog.train.seeds import rollout_run_seed
 from drivelog.train.sources.rollout import PolicySnapshot, RolloutTask
 from drivelog.train.sources.sim import SimSource
 from drivelog.train.trainer import Trainer

@@ -36,15 +36,15 @@ from typing import Any
 import pyarrow.parquet as pq
 
 from drivelog.store.home import Home
+from drivelog.train.base.run_config import TrainConfig, train_session
 from drivelog.train.evaluation.curve import curve_points, time_to
 from drivelog.train.evaluation.stats import wilson
-from drivelog.train.run_config import TrainConfig, train_session
 from drivelog.train.trainer import Trainer
 
 
 def train(home: Home, config: TrainConfig) -> tuple[Path, list[dict[str, Any]]]:
     """Train until the budget is spent (``drivelog train``'s loop); resumes ``config.run_name`` if present."""
-    from drivelog.train.checkpoints import latest_checkpoint
+    from drivelog.train.base.checkpoints import latest_checkpoint
 
     resume = None
     if config.run_name and (home.root / "checkpoints" / config.run_name).is_dir():

@@ -36,8 +36,8 @@ from typing import Any
 import pyarrow.parquet as pq
 
 from drivelog.store.home import Home
+from drivelog.train.base.seeds import SPLITS
 from drivelog.train.evaluation.curve import CURVE_SEED_BASE, TARGET_GAP, CurvePoint, expert_success, time_to
-from drivelog.train.seeds import SPLITS
 
 ARMS = ("drivelog", "sb3", "sb3-ours")
 OURS = {"learning_rate": 3e-4, "n_steps": 1024, "batch_size": 128, "n_epochs": 10, "gamma": 0.99,

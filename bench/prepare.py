@@ -25,8 +25,8 @@ from pathlib import Path
 from typing import Any
 
 from drivelog.store.home import Home
+from drivelog.train.base.run_config import TrainConfig, train_session
 from drivelog.train.core import policy_driver
-from drivelog.train.run_config import TrainConfig, train_session
 from drivelog.train.sources import sim
 from drivelog.train.trainer import Trainer
 

@@ -27,8 +27,8 @@ from drivelog.ingest.sim.drivers import Driver, make_driver
 from drivelog.ingest.sim.session import SessionConfig, Tick
 from drivelog.ingest.sim.shaping import REWARD_TERMS, reward_preset
 from drivelog.store.home import Home
+from drivelog.train.base.seeds import EVAL_RUN_SEED_BASE
 from drivelog.train.core.policy_driver import load_policy_driver, resolve_policy
-from drivelog.train.seeds import EVAL_RUN_SEED_BASE
 
 
 def terms_of(home: Home, driver: Driver, spec: str, session: SessionConfig, episodes: int, seed_base: int

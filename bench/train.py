@@ -51,12 +51,12 @@ from drivelog.ingest.kafka.sink import topics
 from drivelog.ingest.sim.session import SessionConfig
 from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM
 from drivelog.store.home import Home
+from drivelog.train.base.run_config import SimConfig, TrainConfig, train_session
+from drivelog.train.base.seeds import rollout_run_seed
 from drivelog.train.core.config import PPOConfig
 from drivelog.train.core.policy import ActorCritic, state_hash
 from drivelog.train.core.ppo import Batch, make_learner
 from drivelog.train.env import DriveEnv, EnvConfig
-from drivelog.train.run_config import SimConfig, TrainConfig, train_session
-from drivelog.train.seeds import rollout_run_seed
 from drivelog.train.sources.policy_bus import policy_topic
 from drivelog.train.sources.rollout import PolicySnapshot
 from drivelog.train.sources.sim import SimSource

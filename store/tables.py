@@ -136,7 +136,7 @@ EXTERNAL_SCHEMAS: dict[str, pa.Schema] = {
         ("reward_sum", _F64), ("created_at", _TS)]),
 }
 """Columns of the external views, also while no file exists yet: what their writers write (``train_iterations``:
-``drivelog.train.iterations.SCHEMA`` with the lineage columns of ``drivelog.train.offline.lineage.SCHEMA``;
+``drivelog.train.base.iterations.SCHEMA`` with the lineage columns of ``drivelog.train.offline.lineage.SCHEMA``;
 ``evaluations``: ``drivelog.train.evaluation.evaluate.SCHEMA``). The store cannot import those (layering);
 tests/test_store.py fails when a writer's columns differ from these."""
 

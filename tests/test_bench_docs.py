@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from drivelog.ingest.sim.shaping import preset_name
-from drivelog.train.run_config import TRAIN_SESSION, TrainConfig
+from drivelog.train.base.run_config import TRAIN_SESSION, TrainConfig
 
 BENCH = Path(__file__).resolve().parent.parent / "bench"
 TRAINS_WITH_DEFAULTS = ("learn.py", "train.py", "offline.py")

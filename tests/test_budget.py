@@ -10,8 +10,8 @@ from pathlib import Path
 import pyarrow.parquet as pq
 
 from drivelog.store.home import Home
+from drivelog.train.base.run_config import TrainConfig, train_session
 from drivelog.train.evaluation.curve import curve_due, curve_points, time_to
-from drivelog.train.run_config import TrainConfig, train_session
 from drivelog.train.trainer import Trainer
 from tests.support import run_cli
 
@@ -49,7 +49,7 @@ def test_a_budget_flag_is_never_capped_by_a_default(tmp_path: Path) -> None:
     refused (one line, exit 2)."""
     from drivelog.cli import build_parser
     from drivelog.commands._flags import build
-    from drivelog.train.run_config import DEFAULT_TICKS
+    from drivelog.train.base.run_config import DEFAULT_TICKS
 
     parser = build_parser()
     for argv, ticks in ((["train", "--ticks", "50000000"], 50_000_000), (["train", "--minutes", "90"], DEFAULT_TICKS)):

@@ -11,7 +11,7 @@ import pytest
 
 from drivelog.errors import UsageError
 from drivelog.store.home import Home
-from drivelog.train import iterations
+from drivelog.train.base import iterations
 from drivelog.train.evaluation.compare import run_compare
 from drivelog.train.evaluation.compare_config import TABLE1_LR, CompareConfig
 from drivelog.train.evaluation.evaluate import write_rows

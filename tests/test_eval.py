@@ -13,10 +13,10 @@ from drivelog.store.channels import Channel
 from drivelog.store.home import Home
 from drivelog.store.indexer import index_runs
 from drivelog.store.query import open_store
+from drivelog.train.base.run_config import train_session
+from drivelog.train.base.seeds import EVAL_RUN_SEED_BASE, TRAIN_RUN_SEEDS, is_training_run_seed
 from drivelog.train.core.config import PPOConfig
 from drivelog.train.evaluation.evaluate import EvalConfig, evaluate, held_out_run_seeds, read_rows, summarize
-from drivelog.train.run_config import train_session
-from drivelog.train.seeds import EVAL_RUN_SEED_BASE, TRAIN_RUN_SEEDS, is_training_run_seed
 from drivelog.train.trainer import TrainConfig, Trainer
 from tests.support import record_run, run_cli
 
@@ -48,7 +48,7 @@ def test_held_out_range_refuses_training_seeds() -> None:
 def test_the_splits_never_overlap_each_other_or_training() -> None:
     """val and test are disjoint ranges above every training run seed; an evaluation stays inside its split,
     and every episode seed of both fits SUMO's 32-bit seed."""
-    from drivelog.train.seeds import MAX_EPISODE_SEED, SPLITS, split_of
+    from drivelog.train.base.seeds import MAX_EPISODE_SEED, SPLITS, split_of
 
     (v0, v1), (t0, t1) = SPLITS["val"], SPLITS["test"]
     assert TRAIN_RUN_SEEDS <= v0 < v1 <= t0 < t1 and (t1 - 1) * 1000 + 999 <= MAX_EPISODE_SEED
@@ -106,7 +106,7 @@ def test_eval_cli_prints_intervals(trained: tuple[Home, Path]) -> None:
 
 
 def test_eval_on_the_test_split_stores_the_split_and_counts_the_looks(trained: tuple[Home, Path]) -> None:
-    from drivelog.train.seeds import SPLITS
+    from drivelog.train.base.seeds import SPLITS
 
     home, ckpt = trained
     args = ("eval", "--home", str(home.root), "--checkpoint", str(ckpt), "--episodes", "1", "--max-steps", str(TICKS),

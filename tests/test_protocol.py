@@ -11,7 +11,7 @@ import pytest
 from drivelog.errors import UsageError
 from drivelog.store.home import Home
 from drivelog.store.metrics import TTC_CLASSES
-from drivelog.train import iterations
+from drivelog.train.base import iterations
 from drivelog.train.evaluation.compare_config import TABLE1_LR
 from drivelog.train.evaluation.evaluate import write_rows
 from drivelog.train.evaluation.paper_report import write_paper_report

@@ -284,7 +284,7 @@ def test_a_run_sumo_refuses_leaves_no_file_and_index_still_works(tmp_path: Path)
     from drivelog.ingest.sim.scenarios import MAX_RUN_SEED
     from drivelog.ingest.sim.session import SessionConfig
     from drivelog.store.home import Home
-    from drivelog.train.seeds import MAX_RUN_SEED as TRAIN_MAX_RUN_SEED
+    from drivelog.train.base.seeds import MAX_RUN_SEED as TRAIN_MAX_RUN_SEED
 
     assert MAX_RUN_SEED == TRAIN_MAX_RUN_SEED
     with pytest.raises(ConfigError, match=r"\[0, 2147482\].*check --seed"):

@@ -11,9 +11,9 @@ from drivelog import cli
 from drivelog.errors import ConfigError
 from drivelog.ingest.sim.session import SessionConfig
 from drivelog.ingest.sim.shaping import REWARD_PRESETS
+from drivelog.train.base.run_config import TRAIN_SESSION, TrainConfig, train_session
 from drivelog.train.core.session_hints import policy_session
 from drivelog.train.env import EnvConfig
-from drivelog.train.run_config import TRAIN_SESSION, TrainConfig, train_session
 
 
 def test_a_checkpoint_config_round_trips_with_flat_session_keys() -> None:

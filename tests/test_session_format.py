@@ -14,10 +14,10 @@ import torch
 from drivelog.errors import FormatError
 from drivelog.ingest.sim.session_types import SESSION_FORMAT, SessionConfig
 from drivelog.ingest.sim.shaping import REWARD_PRESETS
+from drivelog.train.base.run_config import TRAIN_SESSION, TrainConfig, train_session
 from drivelog.train.core.session_hints import policy_session
 from drivelog.train.evaluation.resim import session_of
 from drivelog.train.offline.layout import manifest_session
-from drivelog.train.run_config import TRAIN_SESSION, TrainConfig, train_session
 from drivelog.train.sources.policy_bus import adopt_session, session_header
 
 POLICIES = Path(__file__).resolve().parents[1] / "train" / "policies"

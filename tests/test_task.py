@@ -34,9 +34,9 @@ from drivelog.store.channels import Channel
 from drivelog.store.home import Home
 from drivelog.store.mcap_io import RunFile
 from drivelog.train import registration
+from drivelog.train.base.run_config import TrainConfig, assist_at, train_session
 from drivelog.train.core.ppo import compute_gae
 from drivelog.train.env import DriveEnv, EnvConfig
-from drivelog.train.run_config import TrainConfig, assist_at, train_session
 from drivelog.train.sources.rollout import TransitionCollector
 from drivelog.train.trainer import Trainer
 
@@ -156,8 +156,8 @@ def test_assisted_training_episodes_let_sumo_enforce_lights(monkeypatch: pytest.
 
 
 def test_the_curriculum_never_applies_during_evaluation(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    from drivelog.train.base.run_config import TrainConfig
     from drivelog.train.evaluation.evaluate import EvalConfig, evaluate
-    from drivelog.train.run_config import TrainConfig
     from drivelog.train.trainer import Trainer
 
     home = Home(tmp_path)
@@ -285,7 +285,7 @@ def test_a_tick_budget_ends_the_run_at_the_first_iteration_past_it(tmp_path: Pat
 
 
 def test_one_budget_at_a_time_and_the_default_is_ticks() -> None:
-    from drivelog.train.run_config import DEFAULT_TICKS
+    from drivelog.train.base.run_config import DEFAULT_TICKS
 
     assert TrainConfig().budget.ticks == DEFAULT_TICKS and TrainConfig(iterations=5).budget.iterations == 5
     with pytest.raises(ConfigError, match="one budget") as err:

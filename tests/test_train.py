@@ -19,14 +19,14 @@ from drivelog.store import codec
 from drivelog.store.channels import Channel
 from drivelog.store.home import Home
 from drivelog.store.mcap_io import RunFile
-from drivelog.train.checkpoints import resolve_resume
+from drivelog.train.base.checkpoints import resolve_resume
+from drivelog.train.base.iterations import COLUMNS, TABLE
+from drivelog.train.base.run_config import SimConfig, TrainConfig, train_session
+from drivelog.train.base.seeds import EVAL_RUN_SEED_BASE, TRAIN_RUN_SEEDS, rollout_run_seed
 from drivelog.train.core.config import PPOConfig
 from drivelog.train.core.policy import ActorCritic, load_checkpoint, state_hash
 from drivelog.train.core.policy_driver import PolicyDriver, load_policy_driver
 from drivelog.train.demo import demo_train
-from drivelog.train.iterations import COLUMNS, TABLE
-from drivelog.train.run_config import SimConfig, TrainConfig, train_session
-from drivelog.train.seeds import EVAL_RUN_SEED_BASE, TRAIN_RUN_SEEDS, rollout_run_seed
 from drivelog.train.sources.rollout import PolicySnapshot, RolloutPart, TransitionCollector, to_batch
 from drivelog.train.sources.sim import SimSource
 from drivelog.train.trainer import Trainer, TrainResult

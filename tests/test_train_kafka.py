@@ -28,9 +28,9 @@ from drivelog.store import codec
 from drivelog.store.channels import Channel
 from drivelog.store.home import Home
 from drivelog.store.mcap_io import RunFile
+from drivelog.train.base.run_config import ActorConfig, SimConfig, StreamConfig, TrainConfig, train_session
 from drivelog.train.core.config import PPOConfig
 from drivelog.train.core.policy import ActorCritic, state_hash
-from drivelog.train.run_config import ActorConfig, SimConfig, StreamConfig, TrainConfig, train_session
 from drivelog.train.sources.assembler import EpisodeBatcher, outcome_of
 from drivelog.train.sources.consumed_stream import (
     BatchMark,

@@ -3,13 +3,14 @@ their evaluation.
 
 - :mod:`drivelog.train.core`: the learning core (PPO, LFPPO and its Lévy flights, their config, the
   actor-critic and its checkpoints, the policy as an ego driver);
+- :mod:`drivelog.train.base`: the ground floor (a training run's config, seeds, checkpoints and
+  iterations table);
 - :mod:`drivelog.train.sources`: experience (sim rollouts, the Kafka actor-learner and its policy bus, replay
   of a recording, the episode batcher, the consumed-stream format);
 - :mod:`drivelog.train.evaluation`: held-out evaluation, re-simulation, statistics, comparisons and reports;
 - :mod:`drivelog.train.offline`: datasets from the store and learning from them;
-- here: the gymnasium env (:mod:`.env`, :mod:`.registration`), a training run's config and loop
-  (:mod:`.run_config`, :mod:`.trainer`, :mod:`.checkpoints`, :mod:`.iterations`, :mod:`.seeds`), the demo and
-  the bundled policy (:mod:`.demo`, :mod:`.bundle`).
+- here: the gymnasium env (:mod:`.env`, :mod:`.registration`), the training loop (:mod:`.trainer`), the demo
+  and the bundled policy (:mod:`.demo`, :mod:`.bundle`).
 
 ``core`` imports nothing else of ``train``; ``sources`` and ``evaluation`` do not import each other.
 Public names are imported lazily (PEP 562), so ``import drivelog.train.core.config`` (what ``drivelog --help``
@@ -28,9 +29,10 @@ from drivelog.lazy import exports
 _EXPORTS = {
     "DriveEnv": "env", "EnvConfig": "env",
     "PPOConfig": "core.config", "LevyConfig": "core.config", "ALGOS": "core.config",
-    "TrainConfig": "run_config", "SimConfig": "run_config",
+    "TrainConfig": "base.run_config", "SimConfig": "base.run_config",
     "Trainer": "trainer", "TrainResult": "trainer",
-    "resolve_resume": "checkpoints", "latest_checkpoint": "checkpoints", "checkpoint_path": "checkpoints",
+    "resolve_resume": "base.checkpoints", "latest_checkpoint": "base.checkpoints",
+    "checkpoint_path": "base.checkpoints",
     "Source": "sources.source", "make_source": "sources.source", "SimSource": "sources.sim",
     "Rollout": "sources.rollout", "PolicySnapshot": "sources.rollout", "EpisodeStats": "sources.rollout",
     "PolicyDriver": "core.policy_driver", "load_policy_driver": "core.policy_driver",

@@ -5,8 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from drivelog.store.home import Home
+from drivelog.train.base.run_config import train_session
 from drivelog.train.core.config import PPOConfig
-from drivelog.train.run_config import train_session
 from drivelog.train.trainer import RunIndexer, TrainConfig, Trainer
 
 DEMO_ITERATIONS = 3

@@ -20,7 +20,7 @@ observation repeats the decision tick's (held ticks are not observed), so it alw
 Seeds: ``reset(seed=s)`` plays SUMO episode seed ``s`` (the recorder's run seed r, episode k is
 ``s = r * 1000 + k``), so an env episode and a recorded episode with the same seed are the same traffic.
 ``reset()`` without a seed draws the next episode seed from ``self.np_random`` inside the training range
-(see ``drivelog.train.seeds``).
+(see ``drivelog.train.base.seeds``).
 """
 
 from __future__ import annotations
@@ -39,8 +39,8 @@ from drivelog.errors import ConfigError, SimulationBusyError, SimulationError
 from drivelog.ingest.sim.scenarios import get_scenario
 from drivelog.ingest.sim.session import Session, SessionConfig, Tick
 from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM, OBS_FIELDS
-from drivelog.train.run_config import TRAIN_SESSION, train_session
-from drivelog.train.seeds import MAX_EPISODE_SEED, TRAIN_RUN_SEEDS
+from drivelog.train.base.run_config import TRAIN_SESSION, train_session
+from drivelog.train.base.seeds import MAX_EPISODE_SEED, TRAIN_RUN_SEEDS
 
 _OBS_BOUNDS: dict[str, tuple[float, float]] = {
     "speed": (0.0, 2.5), "accel": (-10.0, 10.0), "speed_limit": (0.0, 2.5), "route_progress": (0.0, 1.0),

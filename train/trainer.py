@@ -10,7 +10,7 @@ Per iteration i (0-based; ``policy_version`` i = updates behind the acting weigh
   4. the run's ``train_iterations`` Parquet file is rewritten with one more row; the rollout runs are indexed.
 
 Determinism: the weights' init, the learner's shuffles and jumps, the rollouts' SUMO seeds and action sampling
-all derive from ``seed`` and the iteration (``drivelog.train.seeds``); nothing reads the global RNG. So the
+all derive from ``seed`` and the iteration (``drivelog.train.base.seeds``); nothing reads the global RNG. So the
 same config gives bit-identical weights, and a run resumed from ``iter-<k>.pt`` ends where the uninterrupted
 run ends (same ``threads`` and the same machine: float reductions depend on both).
 """
@@ -28,15 +28,15 @@ import torch
 
 from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM
 from drivelog.store.home import Home
-from drivelog.train import iterations
-from drivelog.train.checkpoints import checkpoint_path, claim_run
+from drivelog.train.base import iterations
+from drivelog.train.base.checkpoints import checkpoint_path, claim_run
+from drivelog.train.base.run_config import TrainConfig, check_source_spec
 from drivelog.train.core.config import Algo
 from drivelog.train.core.policy import ActorCritic, load_checkpoint, save_checkpoint, state_hash
 from drivelog.train.core.policy_driver import VERSION_DIGITS
 from drivelog.train.core.ppo import PPO, derive_seed, make_learner
 from drivelog.train.evaluation.curve import curve_due
 from drivelog.train.offline import lineage as offline_lineage
-from drivelog.train.run_config import TrainConfig, check_source_spec
 from drivelog.train.sources.rollout import PolicySnapshot, Rollout
 from drivelog.train.sources.source import Source, make_source
 
@@ -69,7 +69,7 @@ class Trainer:
 
     A resumed trainer takes its config from the checkpoint; only ``iterations`` (the new total),
     ``index_after`` and ``threads`` come from ``config``. The trainer holds its run's name from before its first
-    write until :meth:`run` ends (:func:`~drivelog.train.checkpoints.claim_run`): a new run with the name of
+    write until :meth:`run` ends (:func:`~drivelog.train.base.checkpoints.claim_run`): a new run with the name of
     one that exists is refused unless ``overwrite``, and a second process on the same run is refused.
     """
 

@@ -17,9 +17,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+from drivelog.train.base.run_config import MAX_TICKS as MAX_BUDGET_TICKS
+from drivelog.train.base.seeds import MAX_ENVS, MAX_RUN_SEED, SPLITS, TRAIN_RUN_SEEDS
 from drivelog.train.core.config import MANTEGNA_LAMBDA_MAX, MANTEGNA_LAMBDA_MIN
-from drivelog.train.run_config import MAX_TICKS as MAX_BUDGET_TICKS
-from drivelog.train.seeds import MAX_ENVS, MAX_RUN_SEED, SPLITS, TRAIN_RUN_SEEDS
 
 
 def _number(value: float) -> str:

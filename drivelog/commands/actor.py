@@ -12,7 +12,7 @@ from typing import Any
 from drivelog.cli import add_home, resolve_home
 from drivelog.commands._flags import add_fields, add_session_fields, build, build_session
 from drivelog.commands._kafka_args import KAFKA_ENV, add_kafka_args, kafka_config
-from drivelog.train.run_config import ActorConfig
+from drivelog.train.base.run_config import ActorConfig
 
 _SESSION_FIELDS = ("max_steps", "actor_radius_m")
 """The actor's own session flags; the learner's weights message sets the rest."""

@@ -14,9 +14,9 @@ from drivelog.cli import add_home, resolve_home
 from drivelog.commands._flags import add_fields, add_session_fields, build, build_session
 from drivelog.commands._kafka_args import add_kafka_args, kafka_config
 from drivelog.commands._ranges import FIELD_RANGES, or_word
+from drivelog.train.base.run_config import TRAIN_SESSION, TRAIN_SESSION_FIELDS, TrainConfig, check_source_spec
 from drivelog.train.core.config import ALGOS, PPO_PRESETS, LevyConfig, PPOConfig, levy_flag, ppo_flag
 from drivelog.train.offline.config import BCConfig
-from drivelog.train.run_config import TRAIN_SESSION, TRAIN_SESSION_FIELDS, TrainConfig, check_source_spec
 
 if TYPE_CHECKING:
     from drivelog.train.trainer import Trainer, TrainResult  # torch: imported in run, after the flags
@@ -87,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
     """
     from drivelog.errors import UsageError
     from drivelog.store.home import Home, check_name
-    from drivelog.train.checkpoints import resolve_resume
+    from drivelog.train.base.checkpoints import resolve_resume
 
     if args.run_name is not None:  # it names checkpoints/<run>/ and the recorded run ids
         check_name(args.run_name, flag="--run-name", what="run name")

@@ -62,7 +62,7 @@ def plan_jobs(config: CompareConfig, lrs: Sequence[float], seeds: Sequence[int])
 
 
 def final_checkpoint(home: Home, config: CompareConfig, job: Job) -> Path:
-    from drivelog.train.checkpoints import checkpoint_path
+    from drivelog.train.base.checkpoints import checkpoint_path
 
     done = config.bc_epochs if job.algo == "bc" else config.iterations
     return checkpoint_path(home, config.run_name(job.algo, job.seed, job.lr), done)
@@ -83,7 +83,7 @@ def _clone(home: Home, config: CompareConfig, seed: int, progress: Progress) -> 
 
 def run_job(home: Home, config: CompareConfig, job: Job, *, indexer: Any, progress: Progress) -> bool:
     """Train (or resume, or skip) one run, then evaluate it unless its evaluation exists; True when trained."""
-    from drivelog.train.checkpoints import latest_checkpoint
+    from drivelog.train.base.checkpoints import latest_checkpoint
     from drivelog.train.trainer import Trainer
 
     name = config.run_name(job.algo, job.seed, job.lr)

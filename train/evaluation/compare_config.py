@@ -14,10 +14,10 @@ from drivelog.errors import ConfigError
 from drivelog.ingest.sim.scenarios import get_scenario
 from drivelog.ingest.sim.session import SessionConfig
 from drivelog.store.metrics import MAX_EPISODE_TICKS
+from drivelog.train.base.run_config import TrainConfig, train_session
 from drivelog.train.core.config import ALGOS, PPOConfig
 from drivelog.train.evaluation.evaluate import held_out_run_seeds
 from drivelog.train.offline.config import BCConfig
-from drivelog.train.run_config import TrainConfig, train_session
 
 TABLE1_LR = 3e-5
 """The paper's Table 1 learning rate: every comparison's first setting (the sweep adds others)."""

@@ -4,7 +4,7 @@ Reading order: :class:`EvalConfig` (each field is a ``drivelog eval`` flag), :fu
 guard that keeps evaluation off the training seeds), :func:`evaluate` (record -> rows -> Parquet -> index),
 :func:`summarize` (the paper's Table 2 and 4 quantities with confidence intervals).
 
-Seeds: an evaluation drives one of two held-out splits (:data:`drivelog.train.seeds.SPLITS`): ``val`` for every
+Seeds: an evaluation drives one of two held-out splits (:data:`drivelog.train.base.seeds.SPLITS`): ``val`` for every
 design and tuning choice (the default), ``test`` for the release's figures. Its run ``j`` uses run seed
 ``first + seed_base + j`` (``first``: the split's first run seed) and its episode ``k`` the SUMO seed
 ``run_seed * 1000 + k`` (the recorder's rule). Training rollouts use run seeds below both splits, so no
@@ -35,9 +35,9 @@ from drivelog.ingest.sim.session import SessionConfig
 from drivelog.store.home import Home, NameLock
 from drivelog.store.metrics import TTC_CLASSES
 from drivelog.store.tables import write_table
+from drivelog.train.base.seeds import SPLITS, is_training_run_seed
 from drivelog.train.core.session_hints import policy_session
 from drivelog.train.evaluation.stats import MEAN_CI, RATE_CI, Interval, mean_ci, wilson
-from drivelog.train.seeds import SPLITS, is_training_run_seed
 
 TABLE = "evaluations"
 BUILTIN_DRIVERS = drivers.BUILTIN_DRIVERS

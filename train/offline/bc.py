@@ -30,7 +30,7 @@ import torch.nn.functional as F
 from drivelog.errors import FormatError
 from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM
 from drivelog.store.home import Home
-from drivelog.train.checkpoints import checkpoint_path, claim_run
+from drivelog.train.base.checkpoints import checkpoint_path, claim_run
 from drivelog.train.core.policy import ActorCritic, save_checkpoint, state_hash
 from drivelog.train.core.ppo import derive_seed
 

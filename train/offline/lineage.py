@@ -27,7 +27,7 @@ import torch
 
 from drivelog.store.home import Home
 from drivelog.store.tables import write_table
-from drivelog.train import iterations
+from drivelog.train.base import iterations
 from drivelog.train.core.policy import ActorCritic, load_checkpoint
 
 LINEAGE_FIELDS: tuple[tuple[str, pa.DataType], ...] = (

@@ -31,10 +31,10 @@ from drivelog.ingest.recorder import Recorder, RunConfig, RunSummary
 from drivelog.ingest.sim.drivers import Decision
 from drivelog.store.codec import Ego
 from drivelog.store.home import Home
+from drivelog.train.base.run_config import ActorConfig
+from drivelog.train.base.seeds import TRAIN_RUN_SEEDS, rollout_run_seed
 from drivelog.train.core.policy_driver import PolicyDriver, hidden_of, model_from_state
 from drivelog.train.core.ppo import derive_seed
-from drivelog.train.run_config import ActorConfig
-from drivelog.train.seeds import TRAIN_RUN_SEEDS, rollout_run_seed
 from drivelog.train.sources.policy_bus import PolicyFollower, PublishedPolicy, adopt_session
 
 _SAMPLE_STREAM = 2

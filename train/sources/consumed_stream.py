@@ -35,8 +35,8 @@ from drivelog.store import codec
 from drivelog.store.channels import TICK_NS, Channel
 from drivelog.store.home import Home
 from drivelog.store.mcap_io import RUN_METADATA, RunWriter
+from drivelog.train.base.checkpoints import CONSUMED_DIR
 
-CONSUMED_DIR = "consumed"
 CONSUMED_METADATA = "drivelog.consumed"
 FORMAT = "drivelog.consumed"
 FORMAT_VERSION = 1

@@ -31,7 +31,7 @@ from drivelog.ingest.kafka.sink import H_RUN
 from drivelog.store import codec
 from drivelog.store.channels import Channel
 from drivelog.store.home import Home
-from drivelog.train.run_config import StreamConfig
+from drivelog.train.base.run_config import StreamConfig
 from drivelog.train.sources.actor import RUN_SEPARATOR
 from drivelog.train.sources.assembler import EpisodeBatcher, StreamStats
 from drivelog.train.sources.consumed_stream import BatchMark, ConsumedWriter, consumed_path

@@ -31,7 +31,7 @@ from drivelog.errors import FormatError, NotFoundError, TrainError
 from drivelog.replay import open_replay, resolve_run
 from drivelog.store.channels import Channel
 from drivelog.store.home import Home
-from drivelog.train.run_config import StreamConfig
+from drivelog.train.base.run_config import StreamConfig
 from drivelog.train.sources.assembler import EpisodeBatcher, StreamStats
 from drivelog.train.sources.consumed_stream import (
     CONSUMED_DIR,

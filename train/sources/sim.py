@@ -25,9 +25,9 @@ import torch
 from drivelog.closing import Closing
 from drivelog.errors import TrainError
 from drivelog.ingest.sim.session import Session
+from drivelog.train.base.run_config import SimConfig
+from drivelog.train.base.seeds import rollout_run_seed
 from drivelog.train.core.ppo import derive_seed
-from drivelog.train.run_config import SimConfig
-from drivelog.train.seeds import rollout_run_seed
 from drivelog.train.sources.rollout import (
     PolicySnapshot,
     Rollout,

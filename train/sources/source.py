@@ -19,7 +19,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Protocol
 
 from drivelog.errors import UsageError
-from drivelog.train.run_config import SimConfig, StreamConfig, check_source_spec
+from drivelog.train.base.run_config import SimConfig, StreamConfig, check_source_spec
 from drivelog.train.sources.rollout import PolicySnapshot, Rollout
 from drivelog.train.sources.sim import SimSource
 

@@ -14,7 +14,10 @@ from pathlib import Path
 
 from drivelog.errors import ConfigError, NotFoundError
 from drivelog.store.home import Home, NameLock
-from drivelog.train.run_config import TrainConfig
+from drivelog.train.base.run_config import TrainConfig
+
+CONSUMED_DIR = "consumed"
+"""``<home>/consumed/``: the streams training runs consumed (their format: :mod:`drivelog.train.sources.consumed_stream`)."""
 
 _CHECKPOINT = re.compile(r"iter-(\d{4,})\.pt$")
 
@@ -54,8 +57,7 @@ def resolve_resume(home: Home, spec: str, config: TrainConfig) -> Path:
 def run_files(home: Home, train_run: str) -> list[Path]:
     """What training run ``train_run`` has left in ``home``: its checkpoints, its ``train_iterations`` rows, its
     rollout runs (``<run>-i<k>-e<e>``, actors' ``<run>+<actor>-r<n>``) and consumed streams."""
-    from drivelog.train.iterations import table_path
-    from drivelog.train.sources.consumed_stream import CONSUMED_DIR
+    from drivelog.train.base.iterations import table_path
 
     run_dir, consumed = home.checkpoints / train_run, home.root / CONSUMED_DIR
     return [*sorted(run_dir.glob("*.pt")), *[p for p in (table_path(home, train_run),) if p.exists()],

@@ -23,8 +23,8 @@ from drivelog.ingest.sim.session import SessionConfig
 from drivelog.ingest.sim.session_types import FLAT_KEYS
 from drivelog.ingest.sim.shaping import reward_of, reward_preset
 from drivelog.store.home import fresh_name
+from drivelog.train.base.seeds import MAX_ENVS, TRAIN_RUN_SEEDS
 from drivelog.train.core.config import ALGOS, LevyConfig, PPOConfig
-from drivelog.train.seeds import MAX_ENVS, TRAIN_RUN_SEEDS
 
 SOURCE_KINDS = ("sim", "kafka", "replay:<run>")
 TRAIN_SESSION = SessionConfig(reward=reward_preset("signal"))
@@ -95,7 +95,7 @@ class SimConfig:
     train_run: str
     """Training run name; rollout run ids are ``<train_run>-i<iteration>-e<env>``."""
     seed: int
-    """Training seed: run seeds and sampling seeds derive from it (``drivelog.train.seeds``)."""
+    """Training seed: run seeds and sampling seeds derive from it (``drivelog.train.base.seeds``)."""
     session: SessionConfig
     """Session of every rollout episode; its ``assist`` is replaced per iteration by the curriculum."""
     assist: float = 0.0
