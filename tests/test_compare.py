@@ -12,11 +12,11 @@ import pytest
 from drivelog.errors import UsageError
 from drivelog.store.home import Home
 from drivelog.train.base import iterations
-from drivelog.train.evaluation.compare import run_compare
-from drivelog.train.evaluation.compare_config import TABLE1_LR, CompareConfig
 from drivelog.train.evaluation.evaluate import write_rows
-from drivelog.train.evaluation.report import write_report
-from drivelog.train.evaluation.sweep import choose_lr
+from drivelog.train.research.compare import run_compare
+from drivelog.train.research.compare_config import TABLE1_LR, CompareConfig
+from drivelog.train.research.report import write_report
+from drivelog.train.research.sweep import choose_lr
 from tests.support import run_cli
 
 FIGURES = ("training", "ttc-distribution", "ttc-episode", "jerk-training", "success-vs-ttc")

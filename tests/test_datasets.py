@@ -25,9 +25,9 @@ from drivelog.store.home import Home
 from drivelog.store.query import open_store
 from drivelog.train.core.policy import load_checkpoint
 from drivelog.train.env import obs_bounds
-from drivelog.train.evaluation.compare_config import CompareConfig
 from drivelog.train.offline import inference, read_dataset
 from drivelog.train.offline.bc import BCConfig, train_bc
+from drivelog.train.research.compare_config import CompareConfig
 from tests.support import run_cli
 
 TICKS = 120

@@ -10,7 +10,8 @@ import sys
 import pytest
 
 PACKAGES = ("drivelog.store", "drivelog.ingest", "drivelog.ingest.sim", "drivelog.ingest.kafka", "drivelog.train",
-            "drivelog.train.core", "drivelog.train.sources", "drivelog.train.evaluation", "drivelog.train.offline")
+            "drivelog.train.core", "drivelog.train.sources", "drivelog.train.evaluation", "drivelog.train.offline",
+            "drivelog.train.research")
 
 
 @pytest.mark.parametrize("package", PACKAGES)

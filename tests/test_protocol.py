@@ -12,12 +12,12 @@ from drivelog.errors import UsageError
 from drivelog.store.home import Home
 from drivelog.store.metrics import TTC_CLASSES
 from drivelog.train.base import iterations
-from drivelog.train.evaluation.compare_config import TABLE1_LR
 from drivelog.train.evaluation.evaluate import write_rows
-from drivelog.train.evaluation.paper_report import write_paper_report
-from drivelog.train.evaluation.paper_summary import write_summary
-from drivelog.train.evaluation.protocol import run_protocol
-from drivelog.train.evaluation.protocol_config import ProtocolConfig, reference_eval_id, split_episodes
+from drivelog.train.research.compare_config import TABLE1_LR
+from drivelog.train.research.paper_report import write_paper_report
+from drivelog.train.research.paper_summary import write_summary
+from drivelog.train.research.protocol import run_protocol
+from drivelog.train.research.protocol_config import ProtocolConfig, reference_eval_id, split_episodes
 from tests.support import run_cli
 from tests.test_compare import _eval_row, _iteration_row
 

@@ -7,7 +7,8 @@ their evaluation.
   iterations table);
 - :mod:`drivelog.train.sources`: experience (sim rollouts, the Kafka actor-learner and its policy bus, replay
   of a recording, the episode batcher, the consumed-stream format);
-- :mod:`drivelog.train.evaluation`: held-out evaluation, re-simulation, statistics, comparisons and reports;
+- :mod:`drivelog.train.evaluation`: held-out evaluation, re-simulation, the learning curve, statistics;
+- :mod:`drivelog.train.research`: comparisons of learners and the paper's protocol, with their reports;
 - :mod:`drivelog.train.offline`: datasets from the store and learning from them;
 - here: the gymnasium env (:mod:`.env`, :mod:`.registration`), the training loop (:mod:`.trainer`), the demo
   and the bundled policy (:mod:`.demo`, :mod:`.bundle`).

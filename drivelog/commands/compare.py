@@ -13,8 +13,8 @@ from drivelog.cli import add_home, resolve_home
 from drivelog.commands._flags import add_fields, build
 from drivelog.errors import ConfigError, UsageError
 from drivelog.store.metrics import MAX_EPISODE_TICKS
-from drivelog.train.evaluation.compare_config import CompareConfig
-from drivelog.train.evaluation.protocol_config import PAPER_SCENARIOS, PROTOCOLS, ProtocolConfig
+from drivelog.train.research.compare_config import CompareConfig
+from drivelog.train.research.protocol_config import PAPER_SCENARIOS, PROTOCOLS, ProtocolConfig
 
 
 def _algos(text: str) -> tuple[str, ...]:
@@ -87,12 +87,12 @@ def run(args: argparse.Namespace) -> int:
     config = build(CompareConfig, args, algos=_algos(args.algos), sweep_lr=_lrs(args.sweep_lr),
                    scenario=args.scenario or "urban",
                    eval_max_steps=MAX_EPISODE_TICKS if args.eval_max_steps is None else args.eval_max_steps)
-    from drivelog.train.evaluation.compare import run_compare
+    from drivelog.train.research.compare import run_compare
 
     home = Home(resolve_home(args.home)).ensure_writable()
     if args.report_only:
-        from drivelog.train.evaluation.report import write_report
-        from drivelog.train.evaluation.sweep import choose_lr
+        from drivelog.train.research.report import write_report
+        from drivelog.train.research.sweep import choose_lr
 
         out = write_report(home, config, tuned_lr=choose_lr(home, config))
         print(f"report {out}")
@@ -130,17 +130,17 @@ def _protocol(args: argparse.Namespace) -> ProtocolConfig:
 
 def _run_protocol(args: argparse.Namespace, protocol: ProtocolConfig) -> int:
     from drivelog.store.home import Home
-    from drivelog.train.evaluation.protocol import run_protocol
+    from drivelog.train.research.protocol import run_protocol
 
     home = Home(resolve_home(args.home)).ensure_writable()
     if args.report_only:
-        from drivelog.train.evaluation.paper_report import write_paper_report
-        from drivelog.train.evaluation.sweep import choose_lr
+        from drivelog.train.research.paper_report import write_paper_report
+        from drivelog.train.research.sweep import choose_lr
 
         for scenario in protocol.scenarios:
             config = protocol.compare_config(scenario)
             print(f"report {write_paper_report(home, protocol, config, tuned_lr=choose_lr(home, config))}")
-        from drivelog.train.evaluation.paper_summary import write_summary
+        from drivelog.train.research.paper_summary import write_summary
 
         summary = write_summary(home, protocol)
         if summary is not None:

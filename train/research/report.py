@@ -24,11 +24,11 @@ from typing import Any
 from drivelog.store.home import Home
 from drivelog.store.metrics import TTC_CLASSES
 from drivelog.store.query import Store, open_store
-from drivelog.train.evaluation import report_figures as figs
-from drivelog.train.evaluation.compare_config import TABLE1_LR, CompareConfig
 from drivelog.train.evaluation.evaluate import summarize
 from drivelog.train.evaluation.stats import MEAN_CI, RATE_CI, Interval, bootstrap_ci, mean_ci
-from drivelog.train.evaluation.sweep import sweep_scores
+from drivelog.train.research import report_figures as figs
+from drivelog.train.research.compare_config import TABLE1_LR, CompareConfig
+from drivelog.train.research.sweep import sweep_scores
 
 PAPER = {"success": {"ppo": 0.81, "lfppo": 0.99}, "train_s": {"ppo": 726.76, "lfppo": 3242.54}}
 """The paper's CARLA Town 10 figures (Sensors 2025, 25(6):1941): success rate and training time (s)."""

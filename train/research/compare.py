@@ -1,6 +1,6 @@
 """Compare learners: train every arm over the same training seeds, evaluate on the same held-out seeds, report.
 
-Reading order: :class:`~drivelog.train.evaluation.compare_config.CompareConfig` (each field is a ``drivelog
+Reading order: :class:`~drivelog.train.research.compare_config.CompareConfig` (each field is a ``drivelog
 compare`` flag), :func:`plan_jobs`, :func:`run_compare` (sweep -> choose the tuned setting -> train and
 evaluate -> report).
 
@@ -28,9 +28,9 @@ from pathlib import Path
 from typing import Any
 
 from drivelog.store.home import Home
-from drivelog.train.evaluation.compare_config import TABLE1_LR, CompareConfig
 from drivelog.train.evaluation.evaluate import EvalConfig, evaluate, read_rows
-from drivelog.train.evaluation.sweep import choose_lr
+from drivelog.train.research.compare_config import TABLE1_LR, CompareConfig
+from drivelog.train.research.sweep import choose_lr
 
 Progress = Callable[[str], None]
 
@@ -130,7 +130,7 @@ def run_compare(home: Home, config: CompareConfig, *, indexer: Any = None,
          else result.skipped).append(config.run_name(job.algo, job.seed, job.lr))
     result.wall_s = time.perf_counter() - started
     if report:
-        from drivelog.train.evaluation.report import (
+        from drivelog.train.research.report import (
             write_report,  # matplotlib loads only when a report is written
         )
 

@@ -1,17 +1,17 @@
 """The paper's protocol as a comparison: ``drivelog compare --protocol paper``.
 
 Sensors 2025, 25(6):1941 trains each arm in **10 independent runs x 100 episodes of at most 2,000 steps**, in an
-urban and a suburban town. :class:`~drivelog.train.evaluation.protocol_config.ProtocolConfig` is that budget
+urban and a suburban town. :class:`~drivelog.train.research.protocol_config.ProtocolConfig` is that budget
 (each field a ``drivelog compare`` flag: ``--runs``, ``--episodes-per-run``, ``--eval-episodes``,
-``--max-steps``); :meth:`~drivelog.train.evaluation.protocol_config.ProtocolConfig.compare_config` turns it
-into one :class:`~drivelog.train.evaluation.compare_config.CompareConfig` per scenario, so the training, the
+``--max-steps``); :meth:`~drivelog.train.research.protocol_config.ProtocolConfig.compare_config` turns it
+into one :class:`~drivelog.train.research.compare_config.CompareConfig` per scenario, so the training, the
 shared training seeds 1..runs, the held-out episodes and the resumption are compare's own. A run's 100
 episodes are ``iterations x episodes_per_iteration``
-(:func:`~drivelog.train.evaluation.protocol_config.split_episodes`: 10 x 10), so the budget is exact and only
+(:func:`~drivelog.train.research.protocol_config.split_episodes`: 10 x 10), so the budget is exact and only
 TrainConfig fields change. Every run's final policy is evaluated greedily on the same ``eval_episodes``
 held-out episodes, and SUMO's own driver (``eval --driver sumo``, Krauss) drives them too
 (:func:`run_reference`): its figures stand in every table of the report
-(:mod:`drivelog.train.evaluation.paper_report`).
+(:mod:`drivelog.train.research.paper_report`).
 
 Resumable at run granularity: a run whose final checkpoint exists is not trained again (a cut-short one resumes
 from its latest checkpoint), an evaluation or reference whose rows exist is not driven again.
@@ -26,10 +26,10 @@ from pathlib import Path
 from typing import Any
 
 from drivelog.store.home import Home
-from drivelog.train.evaluation.compare import CompareResult, run_compare
-from drivelog.train.evaluation.compare_config import CompareConfig
 from drivelog.train.evaluation.evaluate import EvalConfig, evaluate, read_rows
-from drivelog.train.evaluation.protocol_config import REFERENCE, ProtocolConfig, reference_eval_id
+from drivelog.train.research.compare import CompareResult, run_compare
+from drivelog.train.research.compare_config import CompareConfig
+from drivelog.train.research.protocol_config import REFERENCE, ProtocolConfig, reference_eval_id
 
 Progress = Callable[[str], None]
 
@@ -70,7 +70,7 @@ class ProtocolRun:
 def run_protocol(home: Home, protocol: ProtocolConfig, *, indexer: Any = None,
                  progress: Progress = lambda line: None, report: bool = True) -> ProtocolRun:
     """Every scenario in turn: SUMO's driver on the held-out episodes, then compare's runs, then the report."""
-    from drivelog.train.evaluation.paper_report import write_paper_report
+    from drivelog.train.research.paper_report import write_paper_report
 
     started = time.perf_counter()
     home.ensure_writable()
@@ -84,7 +84,7 @@ def run_protocol(home: Home, protocol: ProtocolConfig, *, indexer: Any = None,
                 if report else None)
         out.results.append(ProtocolResult(scenario, result, driven, path))
     if report:
-        from drivelog.train.evaluation.paper_summary import write_summary
+        from drivelog.train.research.paper_summary import write_summary
 
         out.summary = write_summary(home, protocol)
     out.wall_s = time.perf_counter() - started

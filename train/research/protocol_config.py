@@ -1,8 +1,8 @@
 """The paper's protocol as a budget: :class:`ProtocolConfig` (each field a ``drivelog compare`` flag), the
 paper's figures, and the reference driver every table compares against.
 
-:mod:`drivelog.train.evaluation.protocol` runs it, :mod:`drivelog.train.evaluation.paper_report` and
-:mod:`drivelog.train.evaluation.paper_summary` report it; all three read the protocol from here.
+:mod:`drivelog.train.research.protocol` runs it, :mod:`drivelog.train.research.paper_report` and
+:mod:`drivelog.train.research.paper_summary` report it; all three read the protocol from here.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from drivelog.errors import ConfigError
 from drivelog.ingest.sim.scenarios import get_scenario
 from drivelog.train.core.config import ALGOS
-from drivelog.train.evaluation.compare_config import CompareConfig
+from drivelog.train.research.compare_config import CompareConfig
 
 PROTOCOLS = ("paper",)
 """Named protocols of ``drivelog compare --protocol``."""

@@ -1,6 +1,6 @@
 """The comparison report's PNG figures (matplotlib, Agg backend): plain data in, one small PNG per figure out.
 
-Every function takes series already queried from the store (see :mod:`drivelog.train.evaluation.report`) and
+Every function takes series already queried from the store (see :mod:`drivelog.train.research.report`) and
 writes one file; none queries anything itself. Figures are 80 dpi so the committed report stays small.
 """
 

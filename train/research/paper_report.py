@@ -2,9 +2,9 @@
 
 ``<home>/reports/<label>/report.md`` per scenario, with per setting ``<tag>-table2.csv``, ``<tag>-table3.csv``,
 ``<tag>-table4.csv``, ``<tag>-stats.csv`` (long format: one row per table, metric and arm; :data:`FIELDS`) and
-the five PNG figures of :func:`drivelog.train.evaluation.report.figures`. Every number is SQL over the store
+the five PNG figures of :func:`drivelog.train.research.report.figures`. Every number is SQL over the store
 (views ``train_iterations``, ``evaluations``, ``episodes``, ``ego``), as in
-:mod:`drivelog.train.evaluation.report`.
+:mod:`drivelog.train.research.report`.
 
 Reading order: :func:`write_paper_report`, :func:`gather` (rows by arm, SUMO's driver as the arm ``sumo``), one
 ``table*_rows`` per table, :func:`comparisons` and :func:`conclusion` (the statistics and the sentences they
@@ -28,9 +28,6 @@ import numpy as np
 from drivelog.store.home import Home
 from drivelog.store.metrics import TTC_CLASSES
 from drivelog.store.query import Store, open_store
-from drivelog.train.evaluation.compare_config import CompareConfig
-from drivelog.train.evaluation.protocol_config import REFERENCE, ProtocolConfig, reference_eval_id
-from drivelog.train.evaluation.report import arms_of, eval_ids, figures, query, run_names, settings
 from drivelog.train.evaluation.stats import (
     MEAN_CI,
     Difference,
@@ -42,6 +39,9 @@ from drivelog.train.evaluation.stats import (
     success_difference,
     wilson,
 )
+from drivelog.train.research.compare_config import CompareConfig
+from drivelog.train.research.protocol_config import REFERENCE, ProtocolConfig, reference_eval_id
+from drivelog.train.research.report import arms_of, eval_ids, figures, query, run_names, settings
 
 PAPER: dict[str, dict[str, dict[str, float]]] = {
     "urban": {"success": {"ppo": 0.81, "lfppo": 0.99}, "collision": {"ppo": 0.19, "lfppo": 0.01},

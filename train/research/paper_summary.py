@@ -13,10 +13,10 @@ from pathlib import Path
 
 from drivelog.store.home import Home
 from drivelog.store.query import open_store
-from drivelog.train.evaluation.compare_config import TABLE1_LR
-from drivelog.train.evaluation.paper_report import PAIRS, Row, gather, table_row, write_csv
-from drivelog.train.evaluation.protocol_config import ProtocolConfig
 from drivelog.train.evaluation.stats import improvement_ci, iqm_ci
+from drivelog.train.research.compare_config import TABLE1_LR
+from drivelog.train.research.paper_report import PAIRS, Row, gather, table_row, write_csv
+from drivelog.train.research.protocol_config import ProtocolConfig
 
 
 def summary_rows(home: Home, protocol: ProtocolConfig) -> list[Row]:

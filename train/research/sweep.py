@@ -1,8 +1,8 @@
 """The learning-rate sweep of a comparison: the scores of its training runs, and the lr it chooses.
 
 Chosen on training rollouts only (SQL over ``train_iterations``), never on held-out episodes; the comparison
-(:mod:`drivelog.train.evaluation.compare`) applies the choice, the report
-(:mod:`drivelog.train.evaluation.report`) shows the scores.
+(:mod:`drivelog.train.research.compare`) applies the choice, the report
+(:mod:`drivelog.train.research.report`) shows the scores.
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 
 from drivelog.store.home import Home
-from drivelog.train.evaluation.compare_config import CompareConfig
+from drivelog.train.research.compare_config import CompareConfig
 
 
 def sweep_scores(home: Home, config: CompareConfig) -> dict[float, tuple[float, float]]:

@@ -1,7 +1,7 @@
 """What a comparison is: :class:`CompareConfig` (arms x training seeds x settings; each field a ``drivelog
 compare`` flag), its arms, and the names of its training runs and evaluations.
 
-:mod:`drivelog.train.evaluation.compare` runs a comparison, :mod:`drivelog.train.evaluation.report` writes its
+:mod:`drivelog.train.research.compare` runs a comparison, :mod:`drivelog.train.research.report` writes its
 report; both read the comparison from here.
 """
 
