@@ -11,7 +11,6 @@ from drivelog.ingest.sim.session import SessionConfig
 from drivelog.replay.source import RunSource, Selection
 from drivelog.store.channels import Channel
 from drivelog.store.home import Home
-from drivelog.store.indexer import index_runs
 from drivelog.store.query import open_store
 from drivelog.train.base.run_config import train_session
 from drivelog.train.base.seeds import EVAL_RUN_SEED_BASE, TRAIN_RUN_SEEDS, is_training_run_seed
@@ -29,7 +28,7 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Home, Path]:
     home = Home(tmp_path_factory.mktemp("eval") / "home")
     config = TrainConfig(algo="lfppo", iterations=1, episodes_per_iteration=2, session=train_session(max_steps=TICKS), seed=3,
                          run_name="tiny-lfppo", ppo=PPOConfig(lr=1e-3))
-    result = Trainer(home, config, indexer=index_runs).run()
+    result = Trainer(home, config, index=True).run()
     return home, result.checkpoint
 
 
@@ -71,7 +70,7 @@ def test_the_splits_never_overlap_each_other_or_training() -> None:
 def test_evaluation_never_uses_a_training_seed(trained: tuple[Home, Path]) -> None:
     home, ckpt = trained
     result = evaluate(home, EvalConfig(checkpoint=ckpt, episodes=2, session=SessionConfig(max_steps=TICKS), seed_base=7),
-                      indexer=index_runs)
+                      index=True)
     assert len(result.rows) == 2 and read_rows(home, result.eval_id) == result.rows
     with open_store(home) as store:
         train_seeds = set(store.sql("SELECT seed FROM episodes WHERE run_id LIKE 'tiny-lfppo-%'").column(0).to_pylist())
@@ -134,7 +133,7 @@ def test_replay_resimulates_the_same_traffic(trained: tuple[Home, Path], monkeyp
 
     home, ckpt = trained
     recorded = record_run(home.root, driver="idm", seed=11, episodes=2, max_steps=TICKS, run_id="idm-run")
-    resim = resimulate(home, ckpt, "idm-run", episodes=[1], indexer=index_runs)
+    resim = resimulate(home, ckpt, "idm-run", episodes=[1], index=True)
     assert resim.same_traffic and resim.episodes == [1]
     new = read_recorded(resim.new_path)
     assert new.starts[1]["seed"] == recorded.episodes[1].seed == 11_001

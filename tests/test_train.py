@@ -53,7 +53,9 @@ def fake_indexer(home: Home, paths: object) -> None:
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory: pytest.TempPathFactory) -> tuple[Home, TrainResult]:
     home = Home(tmp_path_factory.mktemp("tiny"))
-    return home, Trainer(home, TINY, indexer=fake_indexer).run()
+    with pytest.MonkeyPatch.context() as patch:  # the trainer imports the indexer where it indexes
+        patch.setattr("drivelog.store.indexer.index_runs", fake_indexer)
+        return home, Trainer(home, TINY, index=True).run()
 
 
 def snapshot_of(seed: int = 0) -> PolicySnapshot:
@@ -137,6 +139,15 @@ def test_every_iteration_is_a_row_of_train_iterations(tiny) -> None:
     assert rows[1]["levy_beta"] == pytest.approx(rows[0]["levy_beta"] * 0.95)
     assert rows[-1]["state_hash"] == result.state_hash
     assert INDEXED == [(home.root, [home.run_file(run)]) for run in runs]  # each iteration's runs, once
+
+
+def test_index_after_off_keeps_an_indexing_trainer_from_indexing(tmp_path: Path,
+                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    called: list[object] = []
+    monkeypatch.setattr("drivelog.store.indexer.index_runs", lambda *a: called.append(a))
+    config = replace(TINY, iterations=1, episodes_per_iteration=1, index_after=False)
+    Trainer(Home(tmp_path), config, index=True).run()
+    assert called == [] and len(list(Home(tmp_path).runs.glob("*.mcap"))) == 1
 
 
 def test_the_batch_is_exactly_what_the_rollout_recorded(tmp_path: Path) -> None:
@@ -226,10 +237,10 @@ def test_demo_hook_trains_a_few_lfppo_iterations(tmp_path: Path) -> None:
 
 
 def test_rollouts_are_indexed_and_rows_reach_the_sql_view(tmp_path: Path) -> None:
-    from drivelog.store import indexer, query
+    from drivelog.store import query
 
     home = Home(tmp_path)
-    result = Trainer(home, replace(TINY, iterations=1), indexer=indexer.index_runs).run()
+    result = Trainer(home, replace(TINY, iterations=1), index=True).run()
     with query.open_store(home) as store:
         rows = store.sql("SELECT iteration, rollout_run_ids, policy_hash FROM train_iterations").to_pylist()
         runs = store.sql("SELECT run_id, driver_version FROM runs").to_pylist()

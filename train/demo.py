@@ -7,7 +7,7 @@ from pathlib import Path
 from drivelog.store.home import Home
 from drivelog.train.base.run_config import train_session
 from drivelog.train.core.config import PPOConfig
-from drivelog.train.trainer import RunIndexer, TrainConfig, Trainer
+from drivelog.train.trainer import TrainConfig, Trainer
 
 DEMO_ITERATIONS = 3
 DEMO_EPISODES = 2
@@ -24,13 +24,13 @@ def demo_config(scenario: str, seed: int) -> TrainConfig:
                        ppo=PPOConfig(lr=DEMO_LR))
 
 
-def demo_train(home: Home, scenario: str, seed: int, *, indexer: RunIndexer | None = None
+def demo_train(home: Home, scenario: str, seed: int, *, index: bool = False
                ) -> tuple[Path, list[str]]:
     """Train the demo's LFPPO run into ``home``; returns the last checkpoint and lines for the user.
 
     Takes about 15-30 s on two cores; the checkpoint drives ``drivelog record --driver policy:<path>``.
     """
-    trainer = Trainer(home, demo_config(scenario, seed), indexer=indexer)
+    trainer = Trainer(home, demo_config(scenario, seed), index=index)
     lines: list[str] = []
 
     def line(row: dict[str, object]) -> None:
@@ -51,7 +51,7 @@ BUNDLED_EPISODES = 2
 """Held-out urban episodes the demo drives with the shipped policy and with SUMO's driver."""
 
 
-def demo_bundled(home: Home, *, indexer: RunIndexer | None = None) -> tuple[list[str], list[str]]:
+def demo_bundled(home: Home, *, index: bool = False) -> tuple[list[str], list[str]]:
     """For ``drivelog demo``: the policy shipped with drivelog (``policy:urban-ppo``) and SUMO's own driver on
     the same held-out urban episodes (full length, the real task); returns the two runs' ids and lines."""
     from drivelog.train.core.policy_driver import resolve_policy
@@ -66,7 +66,7 @@ def demo_bundled(home: Home, *, indexer: RunIndexer | None = None) -> tuple[list
                                                     eval_id="demo-urban-ppo", overwrite=True)),
             ("SUMO's driver", EvalConfig(driver="sumo", scenario="urban", episodes=BUNDLED_EPISODES, group="demo",
                                          eval_id="demo-sumo", overwrite=True))):
-        result = evaluate(home, config, indexer=indexer)
+        result = evaluate(home, config, index=index)
         runs += [p.stem for p in result.run_paths]
         outcomes = ", ".join(f"{r['outcome']} in {r['steps'] * 0.05:.0f} s" for r in result.rows)
         lines.append(f"   {label:<26} {outcomes}")

@@ -18,7 +18,7 @@ run ends (same ``threads`` and the same machine: float reductions depend on both
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -48,7 +48,6 @@ _INIT_STREAM = 3
 """``derive_seed`` stream of the weights' initialisation (0-2: shuffles, jumps, rollout sampling)."""
 _VALUE_STREAM = 8
 """``derive_seed`` stream of the value warm-up's shuffles (a run started from a value-less ``--init``)."""
-RunIndexer = Callable[[Home, Sequence[Path]], object]
 """Indexes recorded runs into the store (filled by the CLI from ``drivelog.store``)."""
 IterationCallback = Callable[[dict[str, Any]], None]
 
@@ -70,16 +69,18 @@ class Trainer:
     A resumed trainer takes its config from the checkpoint; only ``iterations`` (the new total),
     ``index_after`` and ``threads`` come from ``config``. The trainer holds its run's name from before its first
     write until :meth:`run` ends (:func:`~drivelog.train.base.checkpoints.claim_run`): a new run with the name of
-    one that exists is refused unless ``overwrite``, and a second process on the same run is refused.
+    one that exists is refused unless ``overwrite``, and a second process on the same run is refused. With
+    ``index`` (as ``drivelog train`` runs it) each iteration's rollout runs go into the store's catalog while
+    ``config.index_after`` holds.
     """
 
     def __init__(self, home: Home, config: TrainConfig, *, resume: Path | None = None,
-                 indexer: RunIndexer | None = None, source: Source | None = None,
+                 index: bool = False, source: Source | None = None,
                  kafka: KafkaConfig | None = None, init: Path | None = None, overwrite: bool = False) -> None:
         if source is None:
             check_source_spec(config.source)  # before anything is written
         self.home = home.ensure_writable()
-        self.indexer = indexer
+        self.index = index
         payload = load_checkpoint(resume) if resume is not None else None
         if payload is not None:  # the run's own config; a budget given now replaces its budget
             given = config.ticks is not None or config.iterations is not None
@@ -191,8 +192,10 @@ class Trainer:
             iterations.write_rows(self.home, self.train_run, self.rows)
         else:
             offline_lineage.write_rows(self.home, self.train_run, self.rows, self.lineage)
-        if self.config.index_after and self.indexer is not None and rollout.run_paths:
-            self.indexer(self.home, rollout.run_paths)
+        if self.index and self.config.index_after and rollout.run_paths:
+            from drivelog.store.indexer import index_runs  # DuckDB loads only for a run that indexes
+
+            index_runs(self.home, rollout.run_paths)
         return row
 
     def _row(self, rollout: Rollout, metrics: dict[str, float], acted: PolicySnapshot, update_s: float,

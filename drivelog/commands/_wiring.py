@@ -18,13 +18,6 @@ def policy_loader() -> PolicyLoader:
     return load_policy_driver
 
 
-def run_indexer() -> Any:
-    """The store's run indexer (``drivelog.store.indexer.index_runs``), imported when a verb needs it."""
-    from drivelog.store.indexer import index_runs
-
-    return index_runs
-
-
 def fmt_ttc(value: float | None) -> str:
     return "inf" if value is None or not math.isfinite(value) else f"{value:.2f} s"
 

@@ -97,9 +97,8 @@ def run(args: argparse.Namespace) -> int:
         out = write_report(home, config, tuned_lr=choose_lr(home, config))
         print(f"report {out}")
         return 0
-    from drivelog.commands._wiring import run_indexer
 
-    result = run_compare(home, config, indexer=run_indexer(), progress=_progress(args.quiet))
+    result = run_compare(home, config, index=True, progress=_progress(args.quiet))
     print(f"compare {config.label}: {len(result.trained)} runs trained, {len(result.skipped)} already done, "
           f"tuned lr {result.tuned_lr:g}, {result.wall_s:.0f} s")
     print(f"report {result.report}")
@@ -146,9 +145,8 @@ def _run_protocol(args: argparse.Namespace, protocol: ProtocolConfig) -> int:
         if summary is not None:
             print(f"summary {summary}")
         return 0
-    from drivelog.commands._wiring import run_indexer
 
-    done = run_protocol(home, protocol, indexer=run_indexer(), progress=_progress(args.quiet))
+    done = run_protocol(home, protocol, index=True, progress=_progress(args.quiet))
     for r in done.results:
         print(f"compare {r.compare.config.label}: {len(r.compare.trained)} runs trained, "
               f"{len(r.compare.skipped)} already done, SUMO's driver {'driven' if r.reference_driven else 'reused'}, "

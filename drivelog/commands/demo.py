@@ -41,7 +41,6 @@ def run(args: argparse.Namespace) -> int:
     from drivelog.ingest.recorder import Recorder, RunConfig
     from drivelog.ingest.sim.drivers import make_driver
     from drivelog.store.home import Home
-    from drivelog.store.indexer import index_runs
 
     started = time.perf_counter()
     home = Home(resolve_home(args.home)).ensure_writable()
@@ -55,11 +54,11 @@ def run(args: argparse.Namespace) -> int:
     for ep in summary.episodes:
         print(f"   {episode_line(ep)}")
     _show(demo_index_and_query(home, summary.run_id))
-    checkpoint = _train(home, args, index_runs)
+    checkpoint = _train(home, args)
     _evaluate(home, checkpoint, args.scenario)
     _show([f"5. {line}" if i == 0 else f"   {line}" for i, line in enumerate(demo_view(home, summary.run_id))])
     _final_sql(home, checkpoint.parent.name)  # checkpoints/<train_run>/iter-<k>.pt
-    _bundled(home, index_runs)
+    _bundled(home)
     print(f"done in {time.perf_counter() - started:.0f} s. Explore: drivelog runs --home {home.root}")
     return 0
 
@@ -69,10 +68,10 @@ def _show(lines: list[str]) -> None:
         print(line)
 
 
-def _train(home: object, args: argparse.Namespace, indexer: object) -> Path:
+def _train(home: object, args: argparse.Namespace) -> Path:
     from drivelog.train.demo import demo_train
 
-    checkpoint, lines = demo_train(home, args.scenario, args.seed, indexer=indexer)  # type: ignore[arg-type]
+    checkpoint, lines = demo_train(home, args.scenario, args.seed, index=True)  # type: ignore[arg-type]
     _show([f"3. {line}" if i == 0 else line for i, line in enumerate(lines)])
     return checkpoint
 
@@ -84,12 +83,12 @@ def _evaluate(home: object, checkpoint: object, scenario: str) -> None:
     _show([f"4. {line}" if i == 0 else f"   {line}" for i, line in enumerate(lines)])
 
 
-def _bundled(home: object, indexer: object) -> None:
+def _bundled(home: object) -> None:
     """7. The shipped policy beside SUMO's driver on the same held-out episodes, both in one rerun view."""
     from drivelog.commands.view import write_rrd
     from drivelog.train.demo import demo_bundled
 
-    runs, lines = demo_bundled(home, indexer=indexer)  # type: ignore[arg-type]
+    runs, lines = demo_bundled(home, index=True)  # type: ignore[arg-type]
     _show([f"7. {line}" if i == 0 else line for i, line in enumerate(lines)])
     if runs:
         out, _ = write_rrd(home, runs)  # type: ignore[arg-type]

@@ -68,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
       drivelog eval --checkpoint ckpt.pt --replay run.mcap --episodes-of-run 0-2 --out /tmp/vs.rrd
       drivelog sql "SELECT algo, avg(success::INT) FROM evaluations GROUP BY algo"
     """
-    from drivelog.commands._wiring import progress, run_indexer
+    from drivelog.commands._wiring import progress
     from drivelog.store.home import Home, check_name
 
     if args.eval_id is not None:  # it names files: tables/evaluations/<id>.parquet, runs/<id>-r<j>.mcap
@@ -85,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
 
     what = config.checkpoint.name if config.checkpoint is not None else config.driver
     with progress(config.episodes, f"eval {what}", args.quiet) as bar:
-        result = evaluate(home, config, indexer=run_indexer(), on_episode=bar.on_episode)
+        result = evaluate(home, config, index=True, on_episode=bar.on_episode)
     mode = f"{config.mode} policy" if config.driver is None else f"driver {config.driver}"
     print(f"evaluation {result.eval_id}: {mode} on {config.episodes} held-out {config.split} episodes "
           f"(run seeds {', '.join(str(s) for s in config.run_seeds)}), {result.wall_s:.0f} s")
@@ -113,7 +113,6 @@ def _count_test_looks(home: Any, rows: list[dict[str, Any]]) -> None:
 
 
 def _replay(home: object, args: argparse.Namespace) -> int:
-    from drivelog.commands._wiring import run_indexer
     from drivelog.replay import parse_episodes
     from drivelog.store.home import Home
     from drivelog.store.output import out_file
@@ -123,7 +122,7 @@ def _replay(home: object, args: argparse.Namespace) -> int:
     out = None if args.out is None else out_file(args.out, home=home, overwrite=args.overwrite)
     episodes = parse_episodes(args.replay_episodes)
     resim = resimulate(home, args.checkpoint, args.replay, episodes=episodes, sample=args.sample,
-                       indexer=run_indexer(), overwrite=args.overwrite)
+                       index=True, overwrite=args.overwrite)
     print(f"re-simulated {resim.original.run_id} episode(s) {', '.join(map(str, resim.episodes))} "
           f"as run {resim.new_run_id}")
     print("same seeds, routes and background traffic: " + ("yes (route files and network identical)"

@@ -111,10 +111,9 @@ def run(args: argparse.Namespace) -> int:
 
         with open_replay(resolve_replay(home, config.source), channels=["ego"]):
             pass  # a finished drivelog recording (FormatError/TruncatedError otherwise), before anything is written
-    from drivelog.commands._wiring import run_indexer
     from drivelog.train.trainer import Trainer  # torch loads here, after the flags were checked
 
-    trainer = Trainer(home, config, resume=resume, indexer=run_indexer(), kafka=kafka,
+    trainer = Trainer(home, config, resume=resume, index=True, kafka=kafka,
                       init=Path(args.init) if args.init is not None else None, overwrite=args.overwrite)
     _announce(trainer, resume)
     with _progress(trainer, args.quiet) as bar:

@@ -13,7 +13,7 @@ same episodes. :func:`time_to` finds the first curve point that reaches a bar, i
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -57,9 +57,9 @@ class CurveProbe:
     """Evaluates a run's checkpoints on the curve's episodes (``evaluate`` in this process, greedy)."""
 
     def __init__(self, home: Home, train_run: str, scenario: str, episodes: int, max_steps: int,
-                 indexer: Callable[[Home, Sequence[Path]], object] | None = None) -> None:
+                 index: bool = False) -> None:
         self.home, self.train_run, self.scenario = home, train_run, scenario
-        self.episodes, self.max_steps, self.indexer = episodes, max_steps, indexer
+        self.episodes, self.max_steps, self.index = episodes, max_steps, index
         self._expert: float | None = None
 
     def __call__(self, checkpoint: Path, iteration: int) -> dict[str, Any]:
@@ -72,7 +72,7 @@ class CurveProbe:
                                                 seed_base=CURVE_SEED_BASE, episodes=self.episodes,
                                                 session=SessionConfig(max_steps=self.max_steps), eval_id=eval_id,
                                                 group=f"curve:{self.train_run}", overwrite=True),
-                          indexer=self.indexer)
+                          index=self.index)
         success = sum(bool(r["success"]) for r in result.rows) / len(result.rows)
         return {"val_success": success, "val_expert_success": self._expert, "val_eval_id": eval_id,
                 "val_s": result.wall_s}

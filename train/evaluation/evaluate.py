@@ -44,7 +44,6 @@ BUILTIN_DRIVERS = drivers.BUILTIN_DRIVERS
 """Drivers ``eval --driver`` evaluates like a checkpoint (the expert's figure beside every policy's)."""
 EPISODES_PER_RUN = 999
 """Most episodes one evaluation run records (the recorder's limit); more use consecutive run seeds."""
-RunIndexer = Callable[[Home, Sequence[Path]], object]
 EpisodeCallback = Callable[[EpisodeSummary], None]
 
 SCHEMA = pa.schema([
@@ -192,9 +191,9 @@ def default_eval_id(ident: dict[str, Any], config: EvalConfig, scenario: str) ->
             f"{config.mode}-n{config.episodes}")
 
 
-def evaluate(home: Home, config: EvalConfig, *, indexer: RunIndexer | None = None,
+def evaluate(home: Home, config: EvalConfig, *, index: bool = False,
              on_episode: EpisodeCallback | None = None) -> EvalResult:
-    """Drive ``config.checkpoint`` on the held-out episodes; record, tabulate and (with ``indexer``) index them.
+    """Drive ``config.checkpoint`` on the held-out episodes; record, tabulate and (with ``index``) index them.
 
     Deterministic: the same checkpoint, seeds and mode give the same rows (greedy needs no random draws;
     ``sample`` reseeds per episode from the seed base and the episode seed). An evaluation id that exists is
@@ -239,8 +238,10 @@ def evaluate(home: Home, config: EvalConfig, *, indexer: RunIndexer | None = Non
                 paths.append(summary.path)
             rows += [episode_row(base, summary.run_id, run_seed, ep) for ep in summary.episodes]
         table = write_rows(home, eval_id, rows)
-        if indexer is not None:
-            indexer(home, paths)
+        if index:
+            from drivelog.store.indexer import index_runs
+
+            index_runs(home, paths)
         return EvalResult(eval_id, rows, table, paths, time.perf_counter() - started)
 
 
@@ -375,12 +376,12 @@ DEMO_EPISODES = 3
 DEMO_MAX_STEPS = 300
 
 
-def demo_eval(home: Home, checkpoint: Path, scenario: str, *, indexer: RunIndexer | None = None) -> list[str]:
+def demo_eval(home: Home, checkpoint: Path, scenario: str, *, index: bool = False) -> list[str]:
     """For ``drivelog demo``: a small held-out evaluation (3 episodes of up to 300 ticks) of ``checkpoint``,
     its summary written to ``<home>/reports/demo/eval.md``; returns lines for the user (takes ~5-15 s)."""
     config = EvalConfig(checkpoint=checkpoint, scenario=scenario, episodes=DEMO_EPISODES,
                         session=SessionConfig(max_steps=DEMO_MAX_STEPS), group="demo", overwrite=True)
-    result = evaluate(home, config, indexer=indexer)
+    result = evaluate(home, config, index=index)
     body = summary_lines(result.summary)
     report = home.reports / "demo" / "eval.md"
     report.parent.mkdir(parents=True, exist_ok=True)

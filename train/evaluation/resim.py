@@ -33,7 +33,6 @@ from drivelog.store.codec import Event
 from drivelog.store.home import Home
 from drivelog.store.metrics import EpisodeMetrics
 from drivelog.store.output import OutFile, out_file
-from drivelog.train.evaluation.evaluate import RunIndexer
 
 
 @dataclass(frozen=True)
@@ -94,7 +93,7 @@ class Resim:
 
 
 def resimulate(home: Home, checkpoint: Path, run: str, *, episodes: Sequence[int] | None = None,
-               sample: bool = False, indexer: RunIndexer | None = None, overwrite: bool = False) -> Resim:
+               sample: bool = False, index: bool = False, overwrite: bool = False) -> Resim:
     """Drive ``checkpoint`` through episodes of the recorded ``run`` (default: its first episode) into run
     ``resim-<run>-<policy>``; when that run exists it is refused (naming ``--overwrite``) unless ``overwrite``."""
     from drivelog.train.core.policy_driver import load_policy_driver
@@ -123,8 +122,10 @@ def resimulate(home: Home, checkpoint: Path, run: str, *, episodes: Sequence[int
     new = read_recorded(summary.path)
     same = new.network_sha256 == original.network_sha256 and all(
         k in original.routes and new.routes.get(k) == original.routes[k] for k in chosen)
-    if indexer is not None:
-        indexer(home, [summary.path])
+    if index:
+        from drivelog.store.indexer import index_runs
+
+        index_runs(home, [summary.path])
     return Resim(original, new_id, summary.path, chosen, {e.episode: e.metrics for e in summary.episodes}, same,
                  f"policy {driver.version}")
 

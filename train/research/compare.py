@@ -25,7 +25,6 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from drivelog.store.home import Home
 from drivelog.train.evaluation.evaluate import EvalConfig, evaluate, read_rows
@@ -81,7 +80,7 @@ def _clone(home: Home, config: CompareConfig, seed: int, progress: Progress) -> 
     return final
 
 
-def run_job(home: Home, config: CompareConfig, job: Job, *, indexer: Any, progress: Progress) -> bool:
+def run_job(home: Home, config: CompareConfig, job: Job, *, index: bool, progress: Progress) -> bool:
     """Train (or resume, or skip) one run, then evaluate it unless its evaluation exists; True when trained."""
     from drivelog.train.base.checkpoints import latest_checkpoint
     from drivelog.train.trainer import Trainer
@@ -95,7 +94,7 @@ def run_job(home: Home, config: CompareConfig, job: Job, *, indexer: Any, progre
     elif not final.is_file():
         resume = latest_checkpoint(home.checkpoints / name)
         init = _clone(home, config, job.seed, progress) if job.algo == "bc+ppo" and resume is None else None
-        trainer = Trainer(home, config.train_config(job.algo, job.seed, job.lr), resume=resume, indexer=indexer,
+        trainer = Trainer(home, config.train_config(job.algo, job.seed, job.lr), resume=resume, index=index,
                           init=init)
         started = time.perf_counter()
         trainer.run(lambda row: progress(f"  {name} iteration {row['iteration']}/{config.iterations}: "
@@ -106,13 +105,13 @@ def run_job(home: Home, config: CompareConfig, job: Job, *, indexer: Any, progre
     if trained or not read_rows(home, eval_id):
         result = evaluate(home, EvalConfig(checkpoint=final, episodes=config.episodes, seed_base=config.seed_base,
                                            sample=config.sample, session=config.eval_session, eval_id=eval_id,
-                                           group=f"{config.label}/lr{job.lr:g}", overwrite=True), indexer=indexer)
+                                           group=f"{config.label}/lr{job.lr:g}", overwrite=True), index=index)
         progress(f"evaluated {name}: success {result.summary.success.fmt(pct=True)} (Wilson 95%) "
                  f"on {config.episodes} held-out episodes in {result.wall_s:.0f} s")
     return trained
 
 
-def run_compare(home: Home, config: CompareConfig, *, indexer: Any = None,
+def run_compare(home: Home, config: CompareConfig, *, index: bool = False,
                 progress: Progress = lambda line: None, report: bool = True) -> CompareResult:
     """Sweep (every arm, sweep seeds), choose the tuned lr, train and evaluate the rest, write the report."""
     started = time.perf_counter()
@@ -120,13 +119,13 @@ def run_compare(home: Home, config: CompareConfig, *, indexer: Any = None,
     result = CompareResult(config, TABLE1_LR)
     sweep_seeds = range(1, config.sweep_seeds + 1)
     for job in plan_jobs(config, config.lrs, sweep_seeds):
-        (result.trained if run_job(home, config, job, indexer=indexer, progress=progress)
+        (result.trained if run_job(home, config, job, index=index, progress=progress)
          else result.skipped).append(config.run_name(job.algo, job.seed, job.lr))
     result.tuned_lr = choose_lr(home, config)
     progress(f"sweep over lr {', '.join(f'{lr:g}' for lr in config.lrs)}: tuned lr {result.tuned_lr:g}")
     lrs = sorted({TABLE1_LR, result.tuned_lr}, key=lambda lr: lr != TABLE1_LR)
     for job in plan_jobs(config, lrs, range(config.sweep_seeds + 1, config.seeds + 1)):
-        (result.trained if run_job(home, config, job, indexer=indexer, progress=progress)
+        (result.trained if run_job(home, config, job, index=index, progress=progress)
          else result.skipped).append(config.run_name(job.algo, job.seed, job.lr))
     result.wall_s = time.perf_counter() - started
     if report:

@@ -23,7 +23,6 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from drivelog.store.home import Home
 from drivelog.train.evaluation.evaluate import EvalConfig, evaluate, read_rows
@@ -34,7 +33,7 @@ from drivelog.train.research.protocol_config import REFERENCE, ProtocolConfig, r
 Progress = Callable[[str], None]
 
 
-def run_reference(home: Home, config: CompareConfig, *, indexer: Any = None,
+def run_reference(home: Home, config: CompareConfig, *, index: bool = False,
                   progress: Progress = lambda line: None) -> bool:
     """Drive the held-out episodes with SUMO's driver unless its rows exist; True when it drove them."""
     eval_id = reference_eval_id(config)
@@ -42,7 +41,7 @@ def run_reference(home: Home, config: CompareConfig, *, indexer: Any = None,
         return False
     result = evaluate(home, EvalConfig(driver=REFERENCE, scenario=config.scenario, episodes=config.episodes,
                                        seed_base=config.seed_base, session=config.eval_session,
-                                       eval_id=eval_id, group=f"{config.label}/{REFERENCE}"), indexer=indexer)
+                                       eval_id=eval_id, group=f"{config.label}/{REFERENCE}"), index=index)
     progress(f"evaluated SUMO's driver: success {result.summary.success.fmt(pct=True)} (Wilson 95%) on {config.episodes} "
              f"held-out {config.scenario} episodes in {result.wall_s:.0f} s")
     return True
@@ -67,7 +66,7 @@ class ProtocolRun:
     wall_s: float = 0.0
 
 
-def run_protocol(home: Home, protocol: ProtocolConfig, *, indexer: Any = None,
+def run_protocol(home: Home, protocol: ProtocolConfig, *, index: bool = False,
                  progress: Progress = lambda line: None, report: bool = True) -> ProtocolRun:
     """Every scenario in turn: SUMO's driver on the held-out episodes, then compare's runs, then the report."""
     from drivelog.train.research.paper_report import write_paper_report
@@ -78,8 +77,8 @@ def run_protocol(home: Home, protocol: ProtocolConfig, *, indexer: Any = None,
     for scenario in protocol.scenarios:
         config = protocol.compare_config(scenario)
         progress(f"protocol paper, {scenario}: {config.label}")
-        driven = run_reference(home, config, indexer=indexer, progress=progress)
-        result = run_compare(home, config, indexer=indexer, progress=progress, report=False)
+        driven = run_reference(home, config, index=index, progress=progress)
+        result = run_compare(home, config, index=index, progress=progress, report=False)
         path = (write_paper_report(home, protocol, config, tuned_lr=result.tuned_lr, compare_wall_s=result.wall_s)
                 if report else None)
         out.results.append(ProtocolResult(scenario, result, driven, path))
