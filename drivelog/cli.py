@@ -1,18 +1,18 @@
 """The ``drivelog`` command line: one verb per module under ``drivelog.commands``.
 
-Each command module exposes ``register(subparsers)`` which adds its parser and sets ``func`` to a function
-``run(args) -> int``. Heavy libraries are imported inside ``run`` so that ``drivelog --help`` stays instant.
-Errors from drivelog become one line on stderr and an exit code (2 for bad input, 1 otherwise).
+This module only builds the parser and maps errors: each command module exposes ``register(subparsers)``,
+which adds its parser and sets ``func`` to ``run(args) -> int`` (heavy libraries are imported inside ``run``,
+so ``drivelog --help`` stays instant); what commands share lives in ``drivelog.commands._*`` (``--home`` in
+``_home``), never here. Errors from drivelog become one line on stderr and an exit code (2 for bad input, 1
+otherwise).
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
-import os
 import sys
 from collections.abc import Sequence
-from pathlib import Path
 from typing import NoReturn
 
 from drivelog.errors import DrivelogError
@@ -49,23 +49,6 @@ EPILOG = """examples:
   drivelog view RUN_ID
 
 every command takes --home DIR (else $DRIVELOG_HOME, else ./drivelog-data); 'drivelog COMMAND -h' for more."""
-
-HOME_ENV = "DRIVELOG_HOME"
-DEFAULT_HOME = "drivelog-data"
-
-
-def resolve_home(value: str | None) -> Path:
-    """``--home`` wins, then ``$DRIVELOG_HOME``, then ``./drivelog-data``."""
-    return Path(value or os.environ.get(HOME_ENV) or DEFAULT_HOME)
-
-
-def add_home(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--home",
-        default=None,
-        help=f"data home (default: ${HOME_ENV}, else ./{DEFAULT_HOME})",
-    )
-
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> NoReturn:  # one line, exit 2, like every other bad input

@@ -204,3 +204,14 @@ def test_modules_and_functions_stay_short() -> None:
                     if lines > MAX_FUNCTION_LINES:
                         too_long.append(f"{name}:{node.lineno} {node.name}: {lines} lines")
     assert not too_long, "over the limits: " + "; ".join(too_long)
+
+
+def test_commands_never_import_the_cli() -> None:
+    """``drivelog.cli`` builds the parser and maps errors; what commands share lives in ``drivelog.commands``
+    (``_home``, ``_flags``, ...), so no command imports the module that loads it."""
+    modules = _modules()
+    inside = [name for name in modules if name.startswith("drivelog.commands.")]
+    assert len(inside) > 10
+    for name in inside:
+        bad = sorted(e for e in _module_edges(modules[name], modules) if e == "drivelog.cli")
+        assert not bad, f"{modules[name].relative_to(ROOT)} imports {bad}"

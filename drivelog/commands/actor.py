@@ -9,8 +9,8 @@ import sys
 import threading
 from typing import Any
 
-from drivelog.cli import add_home, resolve_home
 from drivelog.commands._flags import add_fields, add_session_fields, build, build_session
+from drivelog.commands._home import add_home, resolve_home
 from drivelog.commands._kafka_args import KAFKA_ENV, add_kafka_args, kafka_config
 from drivelog.train.base.run_config import ActorConfig
 

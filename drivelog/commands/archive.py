@@ -11,7 +11,7 @@ import sys
 import threading
 from typing import TYPE_CHECKING, Any
 
-from drivelog.cli import add_home, resolve_home
+from drivelog.commands._home import add_home, resolve_home
 from drivelog.commands._kafka_args import KAFKA_ENV, add_kafka_args, kafka_config
 from drivelog.commands._ranges import SECONDS, Range
 

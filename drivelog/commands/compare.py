@@ -9,8 +9,8 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
-from drivelog.cli import add_home, resolve_home
 from drivelog.commands._flags import add_fields, build
+from drivelog.commands._home import add_home, resolve_home
 from drivelog.errors import ConfigError, UsageError
 from drivelog.store.metrics import MAX_EPISODE_TICKS
 from drivelog.train.research.compare_config import CompareConfig

@@ -7,7 +7,7 @@ import inspect
 import json
 from pathlib import Path
 
-from drivelog.cli import add_home, resolve_home
+from drivelog.commands._home import add_home, resolve_home
 from drivelog.commands._ranges import FIELD_RANGES
 
 _ACTIONS = ("build", "export", "show")

@@ -6,7 +6,7 @@ import argparse
 import time
 from pathlib import Path
 
-from drivelog.cli import add_home, resolve_home
+from drivelog.commands._home import add_home, resolve_home
 from drivelog.commands._ranges import EPISODES_PER_RUN, RUN_SEEDS
 
 FINAL_QUERY = ("SELECT iteration, round(return_mean, 2) AS return_mean, round(success_rate, 2) AS success, "

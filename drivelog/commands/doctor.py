@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from drivelog.cli import add_home, resolve_home
+from drivelog.commands._home import add_home, resolve_home
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]

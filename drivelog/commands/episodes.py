@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from drivelog.cli import add_home, resolve_home
+from drivelog.commands._home import add_home, resolve_home
 
 COLUMNS = ("run_id, episode, seed, outcome, steps, round(distance_m, 1) AS distance_m, "
            "round(route_completion, 3) AS route_completion, round(mean_speed_mps, 2) AS mean_speed_mps, "

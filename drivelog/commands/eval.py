@@ -7,8 +7,8 @@ import inspect
 from pathlib import Path
 from typing import Any
 
-from drivelog.cli import add_home, resolve_home
 from drivelog.commands._flags import add_fields, add_session_fields, build, build_session
+from drivelog.commands._home import add_home, resolve_home
 from drivelog.commands._ranges import episode_list
 from drivelog.errors import UsageError
 from drivelog.train.evaluation.evaluate import BUILTIN_DRIVERS, EvalConfig

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 from typing import Any, Self
 
-from drivelog.cli import add_home, resolve_home
+from drivelog.commands._home import add_home, resolve_home
 from drivelog.commands._ranges import Range
 
 DEMO_QUERY = ("SELECT episode, outcome, steps, min_ttc_s, ttc_class, emergency_brakes, "

@@ -7,7 +7,7 @@ import inspect
 import sys
 from pathlib import Path
 
-from drivelog.cli import add_home, resolve_home
+from drivelog.commands._home import add_home, resolve_home
 from drivelog.commands._ranges import PORTS, real
 
 DEFAULT_PORT = 19092

@@ -10,8 +10,8 @@ from contextlib import ExitStack, contextmanager
 from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
-from drivelog.cli import add_home, resolve_home
 from drivelog.commands._flags import SESSION_PREFIX, add_fields, add_session_fields, build, build_session
+from drivelog.commands._home import add_home, resolve_home
 from drivelog.commands._kafka_args import add_kafka_args, kafka_config
 from drivelog.ingest.recorder import RunConfig
 from drivelog.ingest.sim.session import SessionConfig

@@ -6,7 +6,7 @@ import argparse
 import sys
 from typing import Any
 
-from drivelog.cli import add_home, resolve_home
+from drivelog.commands._home import add_home, resolve_home
 from drivelog.commands._ranges import REPLAY_RATES, SIM_SECONDS, Range, episode_list, or_word
 
 SINKS = ("stdout", "null", "kafka")

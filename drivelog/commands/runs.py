@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from drivelog.cli import add_home, resolve_home
+from drivelog.commands._home import add_home, resolve_home
 
 RUNS_QUERY = """
 SELECT r.run_id, r.scenario, r.driver_name AS driver, r.seed, r.episodes, r.complete, r.ticks, r.actor_states,

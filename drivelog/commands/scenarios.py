@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from drivelog.cli import add_home
+from drivelog.commands._home import add_home
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]

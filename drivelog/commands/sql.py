@@ -14,7 +14,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
 
-from drivelog.cli import add_home, resolve_home
+from drivelog.commands._home import add_home, resolve_home
 from drivelog.commands._ranges import MAX_ROWS
 from drivelog.commands._values import cell, json_line, text
 from drivelog.commands._values import rows as values_of

@@ -10,8 +10,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from drivelog.cli import add_home, resolve_home
 from drivelog.commands._flags import add_fields, add_session_fields, build, build_session
+from drivelog.commands._home import add_home, resolve_home
 from drivelog.commands._kafka_args import add_kafka_args, kafka_config
 from drivelog.commands._ranges import FIELD_RANGES, or_word
 from drivelog.train.base.run_config import TRAIN_SESSION, TRAIN_SESSION_FIELDS, TrainConfig, check_source_spec

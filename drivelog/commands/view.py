@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from drivelog.cli import add_home, resolve_home
+from drivelog.commands._home import add_home, resolve_home
 from drivelog.commands._ranges import episode_list
 from drivelog.store.home import Home
 
