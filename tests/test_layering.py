@@ -1,6 +1,8 @@
 """Imports point one way: store <- ingest <- replay <- train; the CLI (drivelog/) may import everything, and
-nothing in the four packages imports the CLI; and no module imports itself back through others (no import
-cycles). Relative and function-level imports count as what they resolve to."""
+nothing in the four packages imports the CLI, and no command imports ``drivelog.cli``; inside ``train``, each
+part stands on the floors below it (:data:`TRAIN_FLOORS`: ``core``, then ``base``, then experience, evaluation
+and offline, then the roof) and ``train.research`` is imported by the CLI only; and no module imports itself
+back through others (no import cycles). Relative and function-level imports count as what they resolve to."""
 
 from __future__ import annotations
 
@@ -27,6 +29,20 @@ recorder imports ``sim``; a Kafka sink reaches it as a parameter), and neither i
 experience and evaluation share the core below them, never each other."""
 CORE = "drivelog.train.core"
 """The learning core imports nothing of ``drivelog.train`` but itself."""
+TRAIN_FLOORS = {
+    "core": set(),
+    "base": {"core"},
+    "sources": {"core", "base"},
+    "evaluation": {"core", "base"},
+    "offline": {"core", "base", "sources", "env", "registration"},
+    "env": {"base"},
+    "registration": {"env"},
+}
+"""What each part of ``drivelog.train`` may import of ``train`` besides itself: ``base`` (a run's config, seeds,
+checkpoints, iterations table) is the ground floor, on ``core`` only; experience, evaluation and the offline
+datasets stand on it; the roof (``trainer``, ``demo``, ``bundle``, ``research``) is what no floor imports."""
+RESEARCH = "drivelog.train.research"
+"""Comparisons and the paper's protocol: imported by nothing but the command line."""
 CLI = {"cli", "commands", "__main__"}
 """Modules of the thin ``drivelog`` package that belong to the command line."""
 
@@ -215,3 +231,38 @@ def test_commands_never_import_the_cli() -> None:
     for name in inside:
         bad = sorted(e for e in _module_edges(modules[name], modules) if e == "drivelog.cli")
         assert not bad, f"{modules[name].relative_to(ROOT)} imports {bad}"
+
+
+def _train_part(name: str) -> str | None:
+    """``drivelog.train.sources.kafka`` -> ``sources``; ``drivelog.train.trainer`` -> ``trainer``."""
+    parts = name.split(".")
+    return parts[2] if parts[:2] == ["drivelog", "train"] and len(parts) > 2 else None
+
+
+def train_graph() -> dict[str, set[str]]:
+    """The parts of ``drivelog.train`` (sub-packages and top-level modules) and the parts each imports."""
+    modules = _modules()
+    graph: dict[str, set[str]] = {}
+    for name, path in modules.items():
+        if (part := _train_part(name)) is not None:
+            reached = {_train_part(e) for e in _module_edges(path, modules)}
+            graph.setdefault(part, set()).update(p for p in reached if p is not None and p != part)
+    return graph
+
+
+def test_train_stands_on_its_floors() -> None:
+    graph = train_graph()
+    assert set(TRAIN_FLOORS) <= set(graph)
+    for part, allowed in TRAIN_FLOORS.items():
+        assert graph[part] <= allowed, f"train/{part} imports {sorted(graph[part] - allowed)}"
+
+
+def test_research_is_imported_by_the_cli_only() -> None:
+    modules = _modules()
+    inside = [name for name in modules if name.startswith(RESEARCH + ".")]
+    assert len(inside) > 5
+    for name, path in modules.items():
+        if name.startswith(("drivelog.commands", "drivelog.cli", RESEARCH)):
+            continue
+        bad = sorted(e for e in _module_edges(path, modules) if e == RESEARCH or e.startswith(RESEARCH + "."))
+        assert not bad, f"{path.relative_to(ROOT)} imports {bad}"

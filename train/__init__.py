@@ -13,7 +13,8 @@ their evaluation.
 - here: the gymnasium env (:mod:`.env`, :mod:`.registration`), the training loop (:mod:`.trainer`), the demo
   and the bundled policy (:mod:`.demo`, :mod:`.bundle`).
 
-``core`` imports nothing else of ``train``; ``sources`` and ``evaluation`` do not import each other.
+Floors: ``core`` <- ``base`` <- ``sources``, ``evaluation``, ``offline`` <- the trainer <- ``research``
+(tests/test_layering.py).
 Public names are imported lazily (PEP 562), so ``import drivelog.train.core.config`` (what ``drivelog --help``
 needs) does not load torch or libsumo::
 
