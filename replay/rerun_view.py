@@ -1,29 +1,11 @@
 """The rerun view of runs. With :mod:`.rerun_world` and :mod:`.rerun_plots` (split by role to stay small), the
 only modules of drivelog that import rerun.
 
-Layout of one recording (application ``drivelog``), every run under its own prefix ``<p>`` (the run id, made
-path-safe), on two timelines: ``sim_time`` (duration since the run start) and ``episode_time`` (since the
-start of the tick's episode, so episodes of several runs line up):
-
-- ``<p>/world`` the key (``AnnotationContext``: ego in the run's colour, vehicle, signal green/yellow/red/off,
-  collision, red-light violation); ``world/north_up`` and ``world/follow`` the frames the two map views look
-  from (the whole network, and a 100 m window that follows the ego);
-- ``<p>/world/map`` static lane strips; ``world/ego`` the ego's outline per tick, labelled with its run and
-  next signal (``idm s7 · red in 23 m``), ``world/ego/heading`` an arrow, ``world/ego/marker`` a ring scaled
-  to the network (whole-network view only); ``world/ego_trail`` one point per tick, shown up to the cursor;
-  ``world/ego_route`` each episode's whole path, faint;
-- ``<p>/world/actors`` every other vehicle's outline per tick; ``world/tls`` one point per controlled link per
-  tick at its stop line, classed by the link's own state char; ``world/events`` collisions and red-light
-  violations where they happened;
-- ``<p>/plots/speed_mps``, ``accel_mps2``, ``jerk_mps3``, ``ttc_s`` one scalar per tick (TTC clipped to
-  0–:data:`TTC_PLOT_MAX_S` on a −0.5–10.5 s axis, a gap with no leader); ``<p>/plots/events/<plot>`` event markers;
-  ``reference/<plot>/<k>`` threshold lines shared by all runs;
-- ``<p>/events`` episode and run events as text log lines, message first, naming the run.
-
-Bulk series go through ``send_columns`` (one call per entity); the blueprint is declared in :func:`blueprint`,
-apart from logging. Functions take a caller-owned ``rr.RecordingStream``; nothing here touches rerun's global
-recording. Analytics: the caller's environment decides (``RERUN_ANALYTICS=false``).
-"""
+Every run is logged under its own prefix on two timelines, ``sim_time`` and ``episode_time``; the entity paths,
+maps, plots and event log are described in docs/view.md. Bulk series go through ``send_columns`` (one call per
+entity); the blueprint is declared in :func:`blueprint`, apart from logging. Functions take a caller-owned
+``rr.RecordingStream``; nothing here touches rerun's global recording. Analytics: the caller's environment
+decides (``RERUN_ANALYTICS=false``)."""
 
 from __future__ import annotations
 

@@ -204,6 +204,8 @@ def test_cycles_are_seen() -> None:
 MAX_MODULE_LINES = 400
 MAX_FUNCTION_LINES = 60
 """The house limits (issue 13): a module a reader can hold, a function that fits a screen (docstring included)."""
+MAX_MODULE_DOC_LINES = 24
+"""A module docstring says what the module is for and points to docs/ for the essay (issue 32)."""
 
 
 def test_modules_and_functions_stay_short() -> None:
@@ -214,6 +216,9 @@ def test_modules_and_functions_stay_short() -> None:
             name = path.relative_to(ROOT)
             if source.count("\n") > MAX_MODULE_LINES:
                 too_long.append(f"{name}: {source.count(chr(10))} lines")
+            doc = ast.get_docstring(ast.parse(source), clean=False) or ""
+            if doc.count("\n") + 1 > MAX_MODULE_DOC_LINES:
+                too_long.append(f"{name}: a {doc.count(chr(10)) + 1}-line module docstring")
             for node in ast.walk(ast.parse(source)):
                 if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
                     lines = (node.end_lineno or node.lineno) - node.lineno + 1

@@ -1,28 +1,18 @@
-"""drivelog.train: reinforcement learning on recorded driving: the env, the learners, their experience, and
-their evaluation.
+"""drivelog.train: reinforcement learning on recorded driving, in floors (tests/test_layering.py):
 
-- :mod:`drivelog.train.core`: the learning core (PPO, LFPPO and its Lévy flights, their config, the
-  actor-critic and its checkpoints, the policy as an ego driver);
-- :mod:`drivelog.train.base`: the ground floor (a training run's config, seeds, checkpoints and
-  iterations table);
-- :mod:`drivelog.train.sources`: experience (sim rollouts, the Kafka actor-learner and its policy bus, replay
-  of a recording, the episode batcher, the consumed-stream format);
-- :mod:`drivelog.train.evaluation`: held-out evaluation, re-simulation, the learning curve, statistics;
-- :mod:`drivelog.train.research`: comparisons of learners and the paper's protocol, with their reports;
-- :mod:`drivelog.train.offline`: datasets from the store and learning from them;
+- :mod:`drivelog.train.core`: PPO, LFPPO and its Lévy flights, their config, the actor-critic, the policy driver;
+- :mod:`drivelog.train.base`: a training run's config, seeds, checkpoints and iterations table (on ``core``);
+- :mod:`drivelog.train.sources`, :mod:`drivelog.train.evaluation`, :mod:`drivelog.train.offline`: experience,
+  held-out evaluation and statistics, datasets and BC (on ``base``);
 - here: the gymnasium env (:mod:`.env`, :mod:`.registration`), the training loop (:mod:`.trainer`), the demo
-  and the bundled policy (:mod:`.demo`, :mod:`.bundle`).
+  and the bundled policy (:mod:`.demo`, :mod:`.bundle`); above them :mod:`drivelog.train.research` (comparisons
+  and the paper's protocol, imported by the CLI only).
 
-Floors: ``core`` <- ``base`` <- ``sources``, ``evaluation``, ``offline`` <- the trainer <- ``research``
-(tests/test_layering.py).
 Public names are imported lazily (PEP 562), so ``import drivelog.train.core.config`` (what ``drivelog --help``
-needs) does not load torch or libsumo::
+needs) loads neither torch nor libsumo; importing this package registers the gymnasium ids
+``drivelog/Urban-v0`` and ``drivelog/Suburban-v0`` (:mod:`.registration`)::
 
-    from drivelog.train import DriveEnv, TrainConfig, Trainer
-
-Importing it registers the gymnasium ids ``drivelog/Urban-v0`` and ``drivelog/Suburban-v0``
-(:mod:`drivelog.train.registration`).
-"""
+    from drivelog.train import DriveEnv, TrainConfig, Trainer"""
 
 from __future__ import annotations
 

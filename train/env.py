@@ -1,27 +1,12 @@
 """``DriveEnv``: the gymnasium API over one scenario session (one SUMO simulation).
 
-libsumo runs one simulation per process: an env starts its simulation at its first :meth:`DriveEnv.reset` (not
-when made) and ends it at :meth:`DriveEnv.close`, so any number of envs may be made in a process (gymnasium's
-``check_env`` makes a second one), but only one at a time may be reset and not yet closed; resetting another
-raises :class:`~drivelog.errors.SimulationBusyError`. Several envs stepping together need one process each:
-``gymnasium.make_vec(..., vectorization_mode="async")``.
-
-Observation: ``Box(float32, [51])``, the normalised vector of ``drivelog.ingest.sim.shaping.OBS_FIELDS`` (the
-recorder logs exactly this vector as ``ego.obs``). Actions: ``Discrete(8)``, indices into the session's action
-set (``speed``: stop, crawl, slow, medium, fast, limit, lane_left, lane_right; ``shaping.ACTION_SETS``). One
-:meth:`DriveEnv.step` is one decision: the action is held for ``decision_ticks`` ticks (10 = 0.5 s) and the
-reward is the sum of the session's per-tick rewards over them (``shaping.RewardConfig``, docs/training.md).
-``terminated`` is a real end (success, collision, red light, stalled); ``truncated`` is the time limit
-(``max_steps`` ticks). With ``decision_ticks=1`` the values :meth:`DriveEnv.step` returns for step k are the ones a
-recording holds on ego message k + 1 (docs/telemetry.md, "ego: one transition step"). When SUMO takes the
-ego out of the network on a held tick (it arrived, or was teleported), the episode ends there and the final
-observation repeats the decision tick's (held ticks are not observed), so it always has the Box's shape.
-
-Seeds: ``reset(seed=s)`` plays SUMO episode seed ``s`` (the recorder's run seed r, episode k is
-``s = r * 1000 + k``), so an env episode and a recorded episode with the same seed are the same traffic.
-``reset()`` without a seed draws the next episode seed from ``self.np_random`` inside the training range
-(see ``drivelog.train.base.seeds``).
-"""
+An env starts its simulation at its first :meth:`DriveEnv.reset` and ends it at :meth:`DriveEnv.close`; libsumo
+runs one per process, so resetting a second env while one is open raises
+:class:`~drivelog.errors.SimulationBusyError` (use ``gymnasium.make_vec(..., vectorization_mode="async")``). One
+:meth:`DriveEnv.step` is one decision held for ``decision_ticks`` ticks; observations are what the recorder logs
+as ``ego.obs``, and ``reset(seed=s)`` plays SUMO episode seed ``s``. When SUMO takes the ego out on a held tick,
+the episode ends there and the final observation repeats the decision tick's. In full: docs/training.md ("The
+environment")."""
 
 from __future__ import annotations
 

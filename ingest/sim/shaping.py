@@ -1,32 +1,9 @@
 """Actions, observations and rewards: the interface between a driver (or policy) and the simulated ego.
 
 Defined here, below ``train``, because the recorder logs observations, actions and rewards in every tick, and
-the training environment must see exactly what was recorded.
-
-Actions (:data:`ACTION_SETS`). ``skills`` (the default): "stop", "line" (come to a stop at the next signal's
-stop line, behind the leader), "follow" (drive at the limit behind the leader) — both the Intelligent Driver
-Model over the ego's own leader and stop line, :func:`skill_accel` — and five target speeds (20 ... 100% of the
-limit, each capped by IDM behind the leader). Nothing in a skill looks at a light's colour or at crossing
-traffic: choosing when to stop, and not hitting anyone at a junction, is the policy's job. ``speed``: eight target speeds, 0, 15, 30, ... 90, 100% of the
-lane's speed limit, reached by a proportional controller (:func:`speed_control`) within the ego's limits (3 m/s²
-up, 6 m/s² down); lane changes are left to SUMO's strategic lane-change model. A uniform-random policy's mean
-target is 52% of the limit, so exploration moves; "v000" brakes at up to 6 m/s², enough to stop for a light
-from the limit (about 20 m from 50 km/h). ``accel``: the original eight accelerations and lane changes (mean
-−0.81 m/s²), kept so old checkpoints and runs mean what they meant.
-
-Rewards (:data:`REWARD_PRESETS`, per tick, for arriving at a state; a decision's reward is the sum over the
-ticks it was held). ``progress`` (the default, CaRL-style: progress dominates, infractions end the episode):
-  +0.01 per metre of route progress (a whole route is worth ~3-6), −0.002 per tick stopped while the way
-  is free (no red/yellow light within 40 m, no leader within 15 m), −0.0001·|jerk|, −0.01·(3 − TTC) when
-  TTC < 3 s, −0.01·(a_stop − 2.5) (at most −0.05) when the next light is red and stopping before it would need
-  a_stop = v²/2d above 2.5 m/s², −0.01·(v − limit) over the limit, −0.1 on an emergency-brake edge;
-  terminal: +5 success, −5 collision, −5 red light, −2 stalled.
-``legacy`` (the weights every run before decision intervals used):
-  +0.1 per metre of route progress, −0.01 per tick (time cost),
-  −0.002·|jerk| (comfort), −0.05·(3 − TTC) when TTC < 3 s (safety margin),
-  −0.05·(v − limit) when over the speed limit (m/s), −1 on an emergency-brake edge;
-  terminal: +20 success, −30 collision, −20 red-light violation, −10 stalled (a timeout is a truncation: 0).
-"""
+the training environment must see exactly what was recorded. The action sets (:data:`ACTION_SETS`: ``skills``,
+``speed``, ``accel``), the observation (:data:`OBS_FIELDS`) and the reward presets (:data:`REWARD_PRESETS`, per
+tick; a decision's reward is the sum over its ticks) are explained in docs/training.md ("The task")."""
 
 from __future__ import annotations
 

@@ -1,27 +1,9 @@
 """Action inference: which discrete action a driver that chose none (SUMO's ``idm``) was in effect taking.
 
-Rule ``nearest-rollout``, version 1 (:data:`RULE`, stored in every dataset manifest). For a decision that starts
-at recorded tick t and is held for n ticks (until the next decision tick, or the episode's last tick):
-
-1. the *recorded* mean acceleration of the interval is (v[t + n] − v[t]) / (n · 0.05 s), from the recorded
-   ego speeds (m/s);
-2. each action of the action set is rolled forward n ticks from the recorded state at t with the session's
-   own controllers (``tickrules.drive_accel``, as a session applies an action): speed v, the lane's limit, the
-   leader's bumper gap and speed (held constant: its future is not the ego's to choose), the distance to the
-   next stop line; each tick applies the controller's acceleration
-   (clipped at −``MAX_BRAKE``), v ← max(0, v + a · dt), and the gap and stop-line distance shrink by v · dt;
-3. the label is the action whose rolled-forward mean acceleration (v_n − v) / (n · dt) is nearest the recorded
-   one (absolute difference, m/s²); actions within :data:`TIE_MPS2` of the nearest count as tied, and a tie
-   goes to the first of :data:`PREFERENCE` (then the lowest index). Ties are common: from a standstill every
-   target speed above the reached speed saturates at 3 m/s², at the limit ``follow`` and ``v100`` both hold,
-   waiting at a red light ``stop`` and ``line`` both stay at 0. The preference names what SUMO's driver does
-   (follow the road at the limit behind its leader, stop at lines), so target speeds are labels only where
-   they explain the interval better. The rule is a pure function of the recorded ticks.
-
-The residual (the best action's difference, m/s²) is kept per transition (``infer_error_mps2``) so a dataset
-shows how well the action set explains the driver. Lane changes are SUMO's in every set (the ``accel`` set's
-lane actions predict the same acceleration as ``keep`` and lose the tie).
-"""
+Rule ``nearest-rollout``, version 1 (:data:`RULE`, stored in every dataset manifest): each action is rolled
+forward over the decision's interval with the session's own controllers, and the label is the one whose mean
+acceleration is nearest the recorded one (ties within :data:`TIE_MPS2` go to :data:`PREFERENCE`); the residual
+is kept as ``infer_error_mps2``. A pure function of the recorded ticks; the rule in full: docs/datasets.md."""
 
 from __future__ import annotations
 

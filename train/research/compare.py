@@ -2,22 +2,9 @@
 
 Reading order: :class:`~drivelog.train.research.compare_config.CompareConfig` (each field is a ``drivelog
 compare`` flag), :func:`plan_jobs`, :func:`run_compare` (sweep -> choose the tuned setting -> train and
-evaluate -> report).
-
-Arms are algorithms (``ppo``, ``lfppo``, ``ppo_gauss``: PPO with Gaussian jumps on LFPPO's schedule and
-scale, which separates "heavy tails" from "any noise"), and the offline arms over ``--dataset``: ``bc``
-(behaviour cloning for ``bc_epochs`` epochs; no online budget, one run per seed whatever the lr) and
-``bc+ppo`` (that checkpoint fine-tuned by PPO for the same ``iterations`` x ``episodes_per_iteration`` as the
-online arms, so RL from scratch and imitation-then-RL get the same simulator budget). Settings are learning rates over the paper's Table 1:
-``table1`` is Table 1 as it is (lr 3e-5); the ``tuned`` setting is the lr of ``sweep_lr`` whose training
-rollouts did best (success, then return, over the last quarter of the iterations), pooled over **every** arm
-and the sweep's seeds — one sweep applied equally to every arm, never one arm alone, and chosen on training
-metrics only, never on the held-out seeds. Both settings are reported.
-
-Runs are named ``<name>-lr<lr>-<algo>-s<seed>`` (a run is keyed by its lr, so the sweep's runs are the tuned
-setting's runs of the same seeds; ``bc+ppo`` is spelt ``bc-ppo``, and BC runs are ``<name>-bc-s<seed>``). Resumable: a run whose final checkpoint exists is not trained again, one
-with fewer checkpoints resumes from its latest, and an evaluation whose table exists is not driven again.
-"""
+evaluate -> report). Resumable: a run whose final checkpoint exists is not trained again, one with fewer
+checkpoints resumes from its latest, and an evaluation whose table exists is not driven again. The arms, the
+``table1`` and ``tuned`` settings and the run names: docs/compare.md."""
 
 from __future__ import annotations
 

@@ -1,21 +1,11 @@
 """The paper's protocol as a comparison: ``drivelog compare --protocol paper``.
 
-Sensors 2025, 25(6):1941 trains each arm in **10 independent runs x 100 episodes of at most 2,000 steps**, in an
-urban and a suburban town. :class:`~drivelog.train.research.protocol_config.ProtocolConfig` is that budget
-(each field a ``drivelog compare`` flag: ``--runs``, ``--episodes-per-run``, ``--eval-episodes``,
-``--max-steps``); :meth:`~drivelog.train.research.protocol_config.ProtocolConfig.compare_config` turns it
-into one :class:`~drivelog.train.research.compare_config.CompareConfig` per scenario, so the training, the
-shared training seeds 1..runs, the held-out episodes and the resumption are compare's own. A run's 100
-episodes are ``iterations x episodes_per_iteration``
-(:func:`~drivelog.train.research.protocol_config.split_episodes`: 10 x 10), so the budget is exact and only
-TrainConfig fields change. Every run's final policy is evaluated greedily on the same ``eval_episodes``
-held-out episodes, and SUMO's own driver (``eval --driver sumo``, Krauss) drives them too
-(:func:`run_reference`): its figures stand in every table of the report
-(:mod:`drivelog.train.research.paper_report`).
-
-Resumable at run granularity: a run whose final checkpoint exists is not trained again (a cut-short one resumes
-from its latest checkpoint), an evaluation or reference whose rows exist is not driven again.
-"""
+:class:`~drivelog.train.research.protocol_config.ProtocolConfig` is the paper's budget (10 runs x 100 episodes
+of at most 2,000 steps, urban and suburban); it becomes one
+:class:`~drivelog.train.research.compare_config.CompareConfig` per scenario, so training, seeds, held-out
+episodes and resumption are compare's own. SUMO's driver drives the same held-out episodes
+(:func:`run_reference`) as every table's reference (:mod:`drivelog.train.research.paper_report`). The protocol
+in full: docs/compare.md ("The paper's protocol")."""
 
 from __future__ import annotations
 

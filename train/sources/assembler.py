@@ -1,31 +1,10 @@
 """Batches of whole episodes from a stream of ego ticks of many runs: the core the Kafka and replay sources share.
 
-Input is ``(run id, ego record)`` in consumption order: the ticks of several actor runs interleaved, each
-episode's ticks in step order (Kafka keys keep an episode on one partition; a recording is in order anyway).
-:class:`EpisodeBatcher` keeps one :class:`~drivelog.train.sources.rollout.TransitionCollector` per open
-``(run, episode)``, so step k's obs/action/log-prob/value pairs with step k + 1's reward/terminated/truncated
-exactly as for the sim source. An episode is finished by its terminal tick (``terminated`` or ``truncated``);
-a batch is the **first** ``episodes`` finished episodes that pass the checks below, in the order they
-finished, and the tick that finishes the last of them ends the batch (what follows it belongs to the next).
-
-Checks, in this order, counted in :class:`StreamStats` (nothing here raises on bad data):
-
-- a tick of an episode already finished, or a step below the next expected one: a **duplicate** (Kafka is
-  at-least-once), ignored;
-- an episode that does not start at step 0 or skips a step is **partial** (a learner that joined mid-episode,
-  a lost message) and is dropped when it ends; so is one with a tick that has no policy action (**invalid**);
-- lag = the learner's ``policy_version`` minus the episode's (logged on its ticks; actors change weights only
-  between episodes). ``0 <= lag <= max_policy_lag`` keeps the episode, and the logged behaviour log-probs
-  correct the off-policy ratio (PPO clips it at ``off_policy_clip``); a larger lag, or a version the learner
-  never had (negative lag, -1), drops it as **stale**. ``max_policy_lag=None`` keeps every episode whatever
-  its version (a replay of a plain recorded run, whose versions belong to another training run, or of a
-  ``random`` driver's run, version -1).
-
-Everything is a function of the input order and of the learner's weights at each batch (the truncation
-bootstrap V(s_T) uses the critic of the weights passed to :meth:`EpisodeBatcher.begin`), so the same stream
-into a learner with the same seed gives the same batches: that is what makes a replay of a Kafka session's
-consumed stream bit-identical.
-"""
+Input is ``(run id, ego record)`` in consumption order, each episode's ticks in step order. :class:`EpisodeBatcher`
+pairs them per ``(run, episode)`` exactly as the sim source does, and a batch is the **first** ``episodes``
+finished episodes that pass the checks (duplicate, partial, invalid, stale: counted in :class:`StreamStats`,
+never raised), in the order they finished. The same stream into a learner with the same seed gives the same
+batches. The rules: docs/training.md ("Sources")."""
 
 from __future__ import annotations
 

@@ -1,23 +1,10 @@
 """The consumed stream: what a Kafka learner consumed, in the order it consumed it, as one MCAP file.
 
-Format ``drivelog.consumed`` version 1 (``docs/training.md``, "The consumed stream"):
-
-- ``<home>/consumed/<train_run>.mcap`` (``<train_run>-i<k>.mcap`` for a learner resumed at iteration k). It is
-  kept out of ``runs/``: it interleaves many runs, so it is not one run for the indexer.
-- Metadata ``drivelog.run`` (run id ``<train_run>-consumed``, so every drivelog reader opens it) and
-  ``drivelog.consumed``: format and version, train run, start iteration, Kafka bootstrap/topic/group, the
-  training config.
-- ``ego``: every tick of this training run's actors the learner processed (duplicates included), payload bytes
-  exactly as consumed; MCAP ``log_time`` = n x 50 ms for the n-th tick (the *consumption clock*: a replay at
-  rate 1.0 feeds 20 ticks/s), ``publish_time`` = the learner's receipt wall clock (ns).
-- ``events`` of two kinds of our own, which carry what the payloads do not:
-  ``source_run`` (``other_id`` = run id) right before a tick whose run differs from the previous tick's, at
-  log time n x 50 ms - 1 ns; and ``batch`` right after the tick that completed a batch, at n x 50 ms + 1 ns,
-  ``detail_json`` = ``{"iteration", "env_steps", "episodes": [[run_id, episode], ...]}`` (a check for the replay).
-
-:func:`read_stream` turns such a file (or any ordinary run file, whose ticks all belong to its one run) back
-into ``(run id, ego)`` items and batch markers, in file order.
-"""
+Format ``drivelog.consumed`` version 1, at ``<home>/consumed/<train_run>.mcap`` (``-i<k>`` for a learner
+resumed at iteration k), kept out of ``runs/`` because it interleaves many runs: the ``ego`` payloads exactly
+as consumed on a 50 ms consumption clock, plus ``source_run`` and ``batch`` events. The records in full:
+docs/training.md ("The consumed stream"). :func:`read_stream` turns such a file (or any ordinary run file) back
+into ``(run id, ego)`` items and batch markers, in file order."""
 
 from __future__ import annotations
 

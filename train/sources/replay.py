@@ -1,24 +1,11 @@
 """The ``replay:<run>`` source: a recording fed to the learner as a stream, paced at 20 Hz x rate or as fast as
 possible.
 
-``<run>`` is a consumed stream (``<home>/consumed/<name>.mcap``, what a Kafka learner recorded), a run id in
-the home's ``runs/``, or the path of an MCAP file of either kind. The ticks go through the same
-:class:`~drivelog.train.sources.assembler.EpisodeBatcher` as the Kafka source's, in file order, so:
-
-- a **consumed stream** yields exactly the batches the live learner trained on (same episodes, same order, same
-  lag decisions with the same ``max_policy_lag``, same truncation bootstraps given the same weights): a fresh
-  learner with the same seed and config ends with bit-identical weights. Each batch is checked against the
-  ``batch`` mark the live learner wrote after it, and a mismatch (another ``--episodes-per-iteration`` or
-  ``--max-policy-lag``) fails with a message saying so;
-- an **ordinary run** (a sim rollout, an archived actor run) is one run's episodes in order; every episode is
-  used whatever its policy version (it comes from another training run, so "lag" means nothing there), and
-  the logged behaviour log-probs correct the ratio, truncated at ``off_policy_clip``.
-
-A resumed learner (``start_iteration`` k) gets batch k: the source first assembles the batches before it
-from the file (checked against the marks, then discarded), which rebuilds the state of the episodes that
-were open at that point exactly. A consumed stream of a Kafka learner resumed at s holds batches s, s + 1, ...
-The recording must hold enough episodes for the iterations asked; running out is a ``TrainError``.
-"""
+``<run>`` is a consumed stream, a run id in ``runs/`` or an MCAP path of either kind; its ticks go through the
+same :class:`~drivelog.train.sources.assembler.EpisodeBatcher` as the Kafka source's, in file order. A consumed
+stream yields exactly the live learner's batches (each checked against its ``batch`` mark), so a fresh learner
+with the same seed and config ends bit-identical; a resumed learner rebuilds batches before its start from the
+file. Running out of episodes is a ``TrainError``. In full: docs/training.md ("Replay source")."""
 
 from __future__ import annotations
 
