@@ -147,7 +147,7 @@ EXTERNAL_SCHEMAS: dict[str, pa.Schema] = {
         ("departed_tls_distance_m", _F64), ("departed_tls_state", _STR), ("departed_error_mps2", _F64)]),
 }
 """Columns of the external views, also while no file exists yet: what their writers write (``train_iterations``:
-``drivelog.train.iterations.SCHEMA`` with the lineage columns of ``drivelog.train.offline.lineage.SCHEMA``;
+``drivelog.train.base.iterations.SCHEMA`` with the lineage columns of ``drivelog.train.offline.lineage.SCHEMA``;
 ``evaluations``: ``drivelog.train.evaluation.evaluate.SCHEMA``; ``dataset_checks``:
 ``drivelog.train.offline.checker.SCHEMA``). The store cannot import those (layering);
 tests/test_store.py fails when a writer's columns differ from these."""

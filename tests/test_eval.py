@@ -11,12 +11,11 @@ from drivelog.ingest.sim.session import SessionConfig
 from drivelog.replay.source import RunSource, Selection
 from drivelog.store.channels import Channel
 from drivelog.store.home import Home
-from drivelog.store.indexer import index_runs
 from drivelog.store.query import open_store
+from drivelog.train.base.run_config import train_session
+from drivelog.train.base.seeds import EVAL_RUN_SEED_BASE, TRAIN_RUN_SEEDS, is_training_run_seed
 from drivelog.train.core.config import PPOConfig
 from drivelog.train.evaluation.evaluate import EvalConfig, evaluate, held_out_run_seeds, read_rows, summarize
-from drivelog.train.run_config import train_session
-from drivelog.train.seeds import EVAL_RUN_SEED_BASE, TRAIN_RUN_SEEDS, is_training_run_seed
 from drivelog.train.trainer import TrainConfig, Trainer
 from tests.support import record_run, run_cli
 
@@ -29,7 +28,7 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Home, Path]:
     home = Home(tmp_path_factory.mktemp("eval") / "home")
     config = TrainConfig(algo="lfppo", iterations=1, episodes_per_iteration=2, session=train_session(max_steps=TICKS), seed=3,
                          run_name="tiny-lfppo", ppo=PPOConfig(lr=1e-3))
-    result = Trainer(home, config, indexer=index_runs).run()
+    result = Trainer(home, config, index=True).run()
     return home, result.checkpoint
 
 
@@ -48,7 +47,7 @@ def test_held_out_range_refuses_training_seeds() -> None:
 def test_the_splits_never_overlap_each_other_or_training() -> None:
     """val and test are disjoint ranges above every training run seed; an evaluation stays inside its split,
     and every episode seed of both fits SUMO's 32-bit seed."""
-    from drivelog.train.seeds import MAX_EPISODE_SEED, SPLITS, split_of
+    from drivelog.train.base.seeds import MAX_EPISODE_SEED, SPLITS, split_of
 
     (v0, v1), (t0, t1) = SPLITS["val"], SPLITS["test"]
     assert TRAIN_RUN_SEEDS <= v0 < v1 <= t0 < t1 and (t1 - 1) * 1000 + 999 <= MAX_EPISODE_SEED
@@ -71,7 +70,7 @@ def test_the_splits_never_overlap_each_other_or_training() -> None:
 def test_evaluation_never_uses_a_training_seed(trained: tuple[Home, Path]) -> None:
     home, ckpt = trained
     result = evaluate(home, EvalConfig(checkpoint=ckpt, episodes=2, session=SessionConfig(max_steps=TICKS), seed_base=7),
-                      indexer=index_runs)
+                      index=True)
     assert len(result.rows) == 2 and read_rows(home, result.eval_id) == result.rows
     with open_store(home) as store:
         train_seeds = set(store.sql("SELECT seed FROM episodes WHERE run_id LIKE 'tiny-lfppo-%'").column(0).to_pylist())
@@ -106,7 +105,7 @@ def test_eval_cli_prints_intervals(trained: tuple[Home, Path]) -> None:
 
 
 def test_eval_on_the_test_split_stores_the_split_and_counts_the_looks(trained: tuple[Home, Path]) -> None:
-    from drivelog.train.seeds import SPLITS
+    from drivelog.train.base.seeds import SPLITS
 
     home, ckpt = trained
     args = ("eval", "--home", str(home.root), "--checkpoint", str(ckpt), "--episodes", "1", "--max-steps", str(TICKS),
@@ -134,7 +133,7 @@ def test_replay_resimulates_the_same_traffic(trained: tuple[Home, Path], monkeyp
 
     home, ckpt = trained
     recorded = record_run(home.root, driver="idm", seed=11, episodes=2, max_steps=TICKS, run_id="idm-run")
-    resim = resimulate(home, ckpt, "idm-run", episodes=[1], indexer=index_runs)
+    resim = resimulate(home, ckpt, "idm-run", episodes=[1], index=True)
     assert resim.same_traffic and resim.episodes == [1]
     new = read_recorded(resim.new_path)
     assert new.starts[1]["seed"] == recorded.episodes[1].seed == 11_001

@@ -1,6 +1,8 @@
 """Imports point one way: store <- ingest <- replay <- train; the CLI (drivelog/) may import everything, and
-nothing in the four packages imports the CLI; and no module imports itself back through others (no import
-cycles). Relative and function-level imports count as what they resolve to."""
+nothing in the four packages imports the CLI, and no command imports ``drivelog.cli``; inside ``train``, each
+part stands on the floors below it (:data:`TRAIN_FLOORS`: ``core``, then ``base``, then experience, evaluation
+and offline, then the roof) and ``train.research`` is imported by the CLI only; and no module imports itself
+back through others (no import cycles). Relative and function-level imports count as what they resolve to."""
 
 from __future__ import annotations
 
@@ -27,6 +29,20 @@ recorder imports ``sim``; a Kafka sink reaches it as a parameter), and neither i
 experience and evaluation share the core below them, never each other."""
 CORE = "drivelog.train.core"
 """The learning core imports nothing of ``drivelog.train`` but itself."""
+TRAIN_FLOORS = {
+    "core": set(),
+    "base": {"core"},
+    "sources": {"core", "base"},
+    "evaluation": {"core", "base"},
+    "offline": {"core", "base", "sources", "env", "registration"},
+    "env": {"base"},
+    "registration": {"env"},
+}
+"""What each part of ``drivelog.train`` may import of ``train`` besides itself: ``base`` (a run's config, seeds,
+checkpoints, iterations table) is the ground floor, on ``core`` only; experience, evaluation and the offline
+datasets stand on it; the roof (``trainer``, ``demo``, ``bundle``, ``research``) is what no floor imports."""
+RESEARCH = "drivelog.train.research"
+"""Comparisons and the paper's protocol: imported by nothing but the command line."""
 CLI = {"cli", "commands", "__main__"}
 """Modules of the thin ``drivelog`` package that belong to the command line."""
 
@@ -188,6 +204,8 @@ def test_cycles_are_seen() -> None:
 MAX_MODULE_LINES = 400
 MAX_FUNCTION_LINES = 60
 """The house limits (issue 13): a module a reader can hold, a function that fits a screen (docstring included)."""
+MAX_MODULE_DOC_LINES = 24
+"""A module docstring says what the module is for and points to docs/ for the essay (issue 32)."""
 
 
 def test_modules_and_functions_stay_short() -> None:
@@ -198,9 +216,58 @@ def test_modules_and_functions_stay_short() -> None:
             name = path.relative_to(ROOT)
             if source.count("\n") > MAX_MODULE_LINES:
                 too_long.append(f"{name}: {source.count(chr(10))} lines")
+            doc = ast.get_docstring(ast.parse(source), clean=False) or ""
+            if doc.count("\n") + 1 > MAX_MODULE_DOC_LINES:
+                too_long.append(f"{name}: a {doc.count(chr(10)) + 1}-line module docstring")
             for node in ast.walk(ast.parse(source)):
                 if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
                     lines = (node.end_lineno or node.lineno) - node.lineno + 1
                     if lines > MAX_FUNCTION_LINES:
                         too_long.append(f"{name}:{node.lineno} {node.name}: {lines} lines")
     assert not too_long, "over the limits: " + "; ".join(too_long)
+
+
+def test_commands_never_import_the_cli() -> None:
+    """``drivelog.cli`` builds the parser and maps errors; what commands share lives in ``drivelog.commands``
+    (``_home``, ``_flags``, ...), so no command imports the module that loads it."""
+    modules = _modules()
+    inside = [name for name in modules if name.startswith("drivelog.commands.")]
+    assert len(inside) > 10
+    for name in inside:
+        bad = sorted(e for e in _module_edges(modules[name], modules) if e == "drivelog.cli")
+        assert not bad, f"{modules[name].relative_to(ROOT)} imports {bad}"
+
+
+def _train_part(name: str) -> str | None:
+    """``drivelog.train.sources.kafka`` -> ``sources``; ``drivelog.train.trainer`` -> ``trainer``."""
+    parts = name.split(".")
+    return parts[2] if parts[:2] == ["drivelog", "train"] and len(parts) > 2 else None
+
+
+def train_graph() -> dict[str, set[str]]:
+    """The parts of ``drivelog.train`` (sub-packages and top-level modules) and the parts each imports."""
+    modules = _modules()
+    graph: dict[str, set[str]] = {}
+    for name, path in modules.items():
+        if (part := _train_part(name)) is not None:
+            reached = {_train_part(e) for e in _module_edges(path, modules)}
+            graph.setdefault(part, set()).update(p for p in reached if p is not None and p != part)
+    return graph
+
+
+def test_train_stands_on_its_floors() -> None:
+    graph = train_graph()
+    assert set(TRAIN_FLOORS) <= set(graph)
+    for part, allowed in TRAIN_FLOORS.items():
+        assert graph[part] <= allowed, f"train/{part} imports {sorted(graph[part] - allowed)}"
+
+
+def test_research_is_imported_by_the_cli_only() -> None:
+    modules = _modules()
+    inside = [name for name in modules if name.startswith(RESEARCH + ".")]
+    assert len(inside) > 5
+    for name, path in modules.items():
+        if name.startswith(("drivelog.commands", "drivelog.cli", RESEARCH)):
+            continue
+        bad = sorted(e for e in _module_edges(path, modules) if e == RESEARCH or e.startswith(RESEARCH + "."))
+        assert not bad, f"{path.relative_to(ROOT)} imports {bad}"

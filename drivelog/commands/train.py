@@ -10,13 +10,13 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from drivelog.cli import add_home, resolve_home
 from drivelog.commands._flags import add_fields, add_session_fields, build, build_session
+from drivelog.commands._home import add_home, resolve_home
 from drivelog.commands._kafka_args import add_kafka_args, kafka_config
 from drivelog.commands._ranges import FIELD_RANGES, or_word
+from drivelog.train.base.run_config import TRAIN_SESSION, TRAIN_SESSION_FIELDS, TrainConfig, check_source_spec
 from drivelog.train.core.config import ALGOS, PPO_PRESETS, LevyConfig, PPOConfig, levy_flag, ppo_flag
 from drivelog.train.offline.config import BCConfig
-from drivelog.train.run_config import TRAIN_SESSION, TRAIN_SESSION_FIELDS, TrainConfig, check_source_spec
 
 if TYPE_CHECKING:
     from drivelog.train.trainer import Trainer, TrainResult  # torch: imported in run, after the flags
@@ -87,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
     """
     from drivelog.errors import UsageError
     from drivelog.store.home import Home, check_name
-    from drivelog.train.checkpoints import resolve_resume
+    from drivelog.train.base.checkpoints import resolve_resume
 
     if args.run_name is not None:  # it names checkpoints/<run>/ and the recorded run ids
         check_name(args.run_name, flag="--run-name", what="run name")
@@ -111,10 +111,9 @@ def run(args: argparse.Namespace) -> int:
 
         with open_replay(resolve_replay(home, config.source), channels=["ego"]):
             pass  # a finished drivelog recording (FormatError/TruncatedError otherwise), before anything is written
-    from drivelog.commands._wiring import run_indexer
     from drivelog.train.trainer import Trainer  # torch loads here, after the flags were checked
 
-    trainer = Trainer(home, config, resume=resume, indexer=run_indexer(), kafka=kafka,
+    trainer = Trainer(home, config, resume=resume, index=True, kafka=kafka,
                       init=Path(args.init) if args.init is not None else None, overwrite=args.overwrite)
     _announce(trainer, resume)
     with _progress(trainer, args.quiet) as bar:

@@ -1,21 +1,11 @@
 """The paper's protocol as a comparison: ``drivelog compare --protocol paper``.
 
-Sensors 2025, 25(6):1941 trains each arm in **10 independent runs x 100 episodes of at most 2,000 steps**, in an
-urban and a suburban town. :class:`~drivelog.train.evaluation.protocol_config.ProtocolConfig` is that budget
-(each field a ``drivelog compare`` flag: ``--runs``, ``--episodes-per-run``, ``--eval-episodes``,
-``--max-steps``); :meth:`~drivelog.train.evaluation.protocol_config.ProtocolConfig.compare_config` turns it
-into one :class:`~drivelog.train.evaluation.compare_config.CompareConfig` per scenario, so the training, the
-shared training seeds 1..runs, the held-out episodes and the resumption are compare's own. A run's 100
-episodes are ``iterations x episodes_per_iteration``
-(:func:`~drivelog.train.evaluation.protocol_config.split_episodes`: 10 x 10), so the budget is exact and only
-TrainConfig fields change. Every run's final policy is evaluated greedily on the same ``eval_episodes``
-held-out episodes, and SUMO's own driver (``eval --driver sumo``, Krauss) drives them too
-(:func:`run_reference`): its figures stand in every table of the report
-(:mod:`drivelog.train.evaluation.paper_report`).
-
-Resumable at run granularity: a run whose final checkpoint exists is not trained again (a cut-short one resumes
-from its latest checkpoint), an evaluation or reference whose rows exist is not driven again.
-"""
+:class:`~drivelog.train.research.protocol_config.ProtocolConfig` is the paper's budget (10 runs x 100 episodes
+of at most 2,000 steps, urban and suburban); it becomes one
+:class:`~drivelog.train.research.compare_config.CompareConfig` per scenario, so training, seeds, held-out
+episodes and resumption are compare's own. SUMO's driver drives the same held-out episodes
+(:func:`run_reference`) as every table's reference (:mod:`drivelog.train.research.paper_report`). The protocol
+in full: docs/compare.md ("The paper's protocol")."""
 
 from __future__ import annotations
 
@@ -23,18 +13,17 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from drivelog.store.home import Home
-from drivelog.train.evaluation.compare import CompareResult, run_compare
-from drivelog.train.evaluation.compare_config import CompareConfig
 from drivelog.train.evaluation.evaluate import EvalConfig, evaluate, read_rows
-from drivelog.train.evaluation.protocol_config import REFERENCE, ProtocolConfig, reference_eval_id
+from drivelog.train.research.compare import CompareResult, run_compare
+from drivelog.train.research.compare_config import CompareConfig
+from drivelog.train.research.protocol_config import REFERENCE, ProtocolConfig, reference_eval_id
 
 Progress = Callable[[str], None]
 
 
-def run_reference(home: Home, config: CompareConfig, *, indexer: Any = None,
+def run_reference(home: Home, config: CompareConfig, *, index: bool = False,
                   progress: Progress = lambda line: None) -> bool:
     """Drive the held-out episodes with SUMO's driver unless its rows exist; True when it drove them."""
     eval_id = reference_eval_id(config)
@@ -42,7 +31,7 @@ def run_reference(home: Home, config: CompareConfig, *, indexer: Any = None,
         return False
     result = evaluate(home, EvalConfig(driver=REFERENCE, scenario=config.scenario, episodes=config.episodes,
                                        seed_base=config.seed_base, session=config.eval_session,
-                                       eval_id=eval_id, group=f"{config.label}/{REFERENCE}"), indexer=indexer)
+                                       eval_id=eval_id, group=f"{config.label}/{REFERENCE}"), index=index)
     progress(f"evaluated SUMO's driver: success {result.summary.success.fmt(pct=True)} (Wilson 95%) on {config.episodes} "
              f"held-out {config.scenario} episodes in {result.wall_s:.0f} s")
     return True
@@ -67,10 +56,10 @@ class ProtocolRun:
     wall_s: float = 0.0
 
 
-def run_protocol(home: Home, protocol: ProtocolConfig, *, indexer: Any = None,
+def run_protocol(home: Home, protocol: ProtocolConfig, *, index: bool = False,
                  progress: Progress = lambda line: None, report: bool = True) -> ProtocolRun:
     """Every scenario in turn: SUMO's driver on the held-out episodes, then compare's runs, then the report."""
-    from drivelog.train.evaluation.paper_report import write_paper_report
+    from drivelog.train.research.paper_report import write_paper_report
 
     started = time.perf_counter()
     home.ensure_writable()
@@ -78,13 +67,13 @@ def run_protocol(home: Home, protocol: ProtocolConfig, *, indexer: Any = None,
     for scenario in protocol.scenarios:
         config = protocol.compare_config(scenario)
         progress(f"protocol paper, {scenario}: {config.label}")
-        driven = run_reference(home, config, indexer=indexer, progress=progress)
-        result = run_compare(home, config, indexer=indexer, progress=progress, report=False)
+        driven = run_reference(home, config, index=index, progress=progress)
+        result = run_compare(home, config, index=index, progress=progress, report=False)
         path = (write_paper_report(home, protocol, config, tuned_lr=result.tuned_lr, compare_wall_s=result.wall_s)
                 if report else None)
         out.results.append(ProtocolResult(scenario, result, driven, path))
     if report:
-        from drivelog.train.evaluation.paper_summary import write_summary
+        from drivelog.train.research.paper_summary import write_summary
 
         out.summary = write_summary(home, protocol)
     out.wall_s = time.perf_counter() - started

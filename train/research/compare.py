@@ -1,23 +1,10 @@
 """Compare learners: train every arm over the same training seeds, evaluate on the same held-out seeds, report.
 
-Reading order: :class:`~drivelog.train.evaluation.compare_config.CompareConfig` (each field is a ``drivelog
+Reading order: :class:`~drivelog.train.research.compare_config.CompareConfig` (each field is a ``drivelog
 compare`` flag), :func:`plan_jobs`, :func:`run_compare` (sweep -> choose the tuned setting -> train and
-evaluate -> report).
-
-Arms are algorithms (``ppo``, ``lfppo``, ``ppo_gauss``: PPO with Gaussian jumps on LFPPO's schedule and
-scale, which separates "heavy tails" from "any noise"), and the offline arms over ``--dataset``: ``bc``
-(behaviour cloning for ``bc_epochs`` epochs; no online budget, one run per seed whatever the lr) and
-``bc+ppo`` (that checkpoint fine-tuned by PPO for the same ``iterations`` x ``episodes_per_iteration`` as the
-online arms, so RL from scratch and imitation-then-RL get the same simulator budget). Settings are learning rates over the paper's Table 1:
-``table1`` is Table 1 as it is (lr 3e-5); the ``tuned`` setting is the lr of ``sweep_lr`` whose training
-rollouts did best (success, then return, over the last quarter of the iterations), pooled over **every** arm
-and the sweep's seeds — one sweep applied equally to every arm, never one arm alone, and chosen on training
-metrics only, never on the held-out seeds. Both settings are reported.
-
-Runs are named ``<name>-lr<lr>-<algo>-s<seed>`` (a run is keyed by its lr, so the sweep's runs are the tuned
-setting's runs of the same seeds; ``bc+ppo`` is spelt ``bc-ppo``, and BC runs are ``<name>-bc-s<seed>``). Resumable: a run whose final checkpoint exists is not trained again, one
-with fewer checkpoints resumes from its latest, and an evaluation whose table exists is not driven again.
-"""
+evaluate -> report). Resumable: a run whose final checkpoint exists is not trained again, one with fewer
+checkpoints resumes from its latest, and an evaluation whose table exists is not driven again. The arms, the
+``table1`` and ``tuned`` settings and the run names: docs/compare.md."""
 
 from __future__ import annotations
 
@@ -25,12 +12,11 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from drivelog.store.home import Home
-from drivelog.train.evaluation.compare_config import TABLE1_LR, CompareConfig
 from drivelog.train.evaluation.evaluate import EvalConfig, evaluate, read_rows
-from drivelog.train.evaluation.sweep import choose_lr
+from drivelog.train.research.compare_config import TABLE1_LR, CompareConfig
+from drivelog.train.research.sweep import choose_lr
 
 Progress = Callable[[str], None]
 
@@ -62,7 +48,7 @@ def plan_jobs(config: CompareConfig, lrs: Sequence[float], seeds: Sequence[int])
 
 
 def final_checkpoint(home: Home, config: CompareConfig, job: Job) -> Path:
-    from drivelog.train.checkpoints import checkpoint_path
+    from drivelog.train.base.checkpoints import checkpoint_path
 
     done = config.bc_epochs if job.algo == "bc" else config.iterations
     return checkpoint_path(home, config.run_name(job.algo, job.seed, job.lr), done)
@@ -81,9 +67,9 @@ def _clone(home: Home, config: CompareConfig, seed: int, progress: Progress) -> 
     return final
 
 
-def run_job(home: Home, config: CompareConfig, job: Job, *, indexer: Any, progress: Progress) -> bool:
+def run_job(home: Home, config: CompareConfig, job: Job, *, index: bool, progress: Progress) -> bool:
     """Train (or resume, or skip) one run, then evaluate it unless its evaluation exists; True when trained."""
-    from drivelog.train.checkpoints import latest_checkpoint
+    from drivelog.train.base.checkpoints import latest_checkpoint
     from drivelog.train.trainer import Trainer
 
     name = config.run_name(job.algo, job.seed, job.lr)
@@ -95,7 +81,7 @@ def run_job(home: Home, config: CompareConfig, job: Job, *, indexer: Any, progre
     elif not final.is_file():
         resume = latest_checkpoint(home.checkpoints / name)
         init = _clone(home, config, job.seed, progress) if job.algo == "bc+ppo" and resume is None else None
-        trainer = Trainer(home, config.train_config(job.algo, job.seed, job.lr), resume=resume, indexer=indexer,
+        trainer = Trainer(home, config.train_config(job.algo, job.seed, job.lr), resume=resume, index=index,
                           init=init)
         started = time.perf_counter()
         trainer.run(lambda row: progress(f"  {name} iteration {row['iteration']}/{config.iterations}: "
@@ -106,13 +92,13 @@ def run_job(home: Home, config: CompareConfig, job: Job, *, indexer: Any, progre
     if trained or not read_rows(home, eval_id):
         result = evaluate(home, EvalConfig(checkpoint=final, episodes=config.episodes, seed_base=config.seed_base,
                                            sample=config.sample, session=config.eval_session, eval_id=eval_id,
-                                           group=f"{config.label}/lr{job.lr:g}", overwrite=True), indexer=indexer)
+                                           group=f"{config.label}/lr{job.lr:g}", overwrite=True), index=index)
         progress(f"evaluated {name}: success {result.summary.success.fmt(pct=True)} (Wilson 95%) "
                  f"on {config.episodes} held-out episodes in {result.wall_s:.0f} s")
     return trained
 
 
-def run_compare(home: Home, config: CompareConfig, *, indexer: Any = None,
+def run_compare(home: Home, config: CompareConfig, *, index: bool = False,
                 progress: Progress = lambda line: None, report: bool = True) -> CompareResult:
     """Sweep (every arm, sweep seeds), choose the tuned lr, train and evaluate the rest, write the report."""
     started = time.perf_counter()
@@ -120,17 +106,17 @@ def run_compare(home: Home, config: CompareConfig, *, indexer: Any = None,
     result = CompareResult(config, TABLE1_LR)
     sweep_seeds = range(1, config.sweep_seeds + 1)
     for job in plan_jobs(config, config.lrs, sweep_seeds):
-        (result.trained if run_job(home, config, job, indexer=indexer, progress=progress)
+        (result.trained if run_job(home, config, job, index=index, progress=progress)
          else result.skipped).append(config.run_name(job.algo, job.seed, job.lr))
     result.tuned_lr = choose_lr(home, config)
     progress(f"sweep over lr {', '.join(f'{lr:g}' for lr in config.lrs)}: tuned lr {result.tuned_lr:g}")
     lrs = sorted({TABLE1_LR, result.tuned_lr}, key=lambda lr: lr != TABLE1_LR)
     for job in plan_jobs(config, lrs, range(config.sweep_seeds + 1, config.seeds + 1)):
-        (result.trained if run_job(home, config, job, indexer=indexer, progress=progress)
+        (result.trained if run_job(home, config, job, index=index, progress=progress)
          else result.skipped).append(config.run_name(job.algo, job.seed, job.lr))
     result.wall_s = time.perf_counter() - started
     if report:
-        from drivelog.train.evaluation.report import (
+        from drivelog.train.research.report import (
             write_report,  # matplotlib loads only when a report is written
         )
 

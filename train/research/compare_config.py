@@ -1,7 +1,7 @@
 """What a comparison is: :class:`CompareConfig` (arms x training seeds x settings; each field a ``drivelog
 compare`` flag), its arms, and the names of its training runs and evaluations.
 
-:mod:`drivelog.train.evaluation.compare` runs a comparison, :mod:`drivelog.train.evaluation.report` writes its
+:mod:`drivelog.train.research.compare` runs a comparison, :mod:`drivelog.train.research.report` writes its
 report; both read the comparison from here.
 """
 
@@ -15,10 +15,10 @@ from drivelog.ingest.sim.scenarios import get_scenario
 from drivelog.ingest.sim.session import SessionConfig
 from drivelog.store.metrics import MAX_EPISODE_TICKS
 from drivelog.store.tables import MAX_STEPS_LIMIT
+from drivelog.train.base.run_config import TrainConfig, train_session
 from drivelog.train.core.config import ALGOS, PPOConfig
 from drivelog.train.evaluation.evaluate import held_out_run_seeds
 from drivelog.train.offline.config import BCConfig
-from drivelog.train.run_config import TrainConfig, train_session
 
 TABLE1_LR = 3e-5
 """The paper's Table 1 learning rate: every comparison's first setting (the sweep adds others)."""
