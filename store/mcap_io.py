@@ -1,8 +1,7 @@
 """MCAP files of runs: writing (durable, chunked, compressed, indexed), reading, checking and recovering.
 
-The only module that imports ``mcap``. One file per run; every channel of :mod:`drivelog.store.channels` has a
-protobuf schema registered; ``log_time`` is the record's ``sim_time_ns`` (integer nanoseconds since the run
-started) and ``publish_time`` the wall clock in integer nanoseconds.
+The only module that imports ``mcap``. One file per run, a protobuf schema per channel; ``log_time`` is the
+record's ``sim_time_ns`` and ``publish_time`` the wall clock, both integer nanoseconds (docs/telemetry.md).
 """
 
 from __future__ import annotations

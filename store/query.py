@@ -30,11 +30,11 @@ from drivelog.closing import Closing
 from drivelog.errors import NotFoundError, StoreError, UsageError
 from drivelog.store.catalog import QueryConnection, SandboxError, StaleError, ViewSpec
 from drivelog.store.channels import ALL_CHANNELS
+from drivelog.store.external_views import EXTERNAL_SCHEMAS
 from drivelog.store.home import Home
 from drivelog.store.tables import (
     CATALOG_SCHEMAS,
     CHANNEL_SCHEMAS,
-    EXTERNAL_SCHEMAS,
     EXTERNAL_VIEWS,
     STORE_VERSION,
     TMP_SUFFIX,

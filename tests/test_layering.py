@@ -34,7 +34,7 @@ TRAIN_FLOORS = {
     "base": {"core"},
     "sources": {"core", "base"},
     "evaluation": {"core", "base"},
-    "offline": {"core", "base", "sources", "env", "registration"},
+    "offline": {"core", "base", "sources", "evaluation", "env", "registration"},
     "env": {"base"},
     "registration": {"env"},
 }
