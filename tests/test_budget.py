@@ -86,3 +86,21 @@ def test_time_to_target_is_the_first_point_within_five_points_of_the_expert() ->
     assert hit is not None and hit.iteration == 4 and hit.ticks == 4000 and hit.minutes == 4.0
     assert time_to(points, bar=0.99) is None
     assert curve_due(0.05, 0.12, 0.1) and not curve_due(0.12, 0.18, 0.1) and curve_due(0.95, 1.0, 0.1)
+
+
+def test_a_tick_budget_run_resumed_midway_ends_where_the_uninterrupted_one_ends(tmp_path: Path) -> None:
+    """The schedules' position is the ticks already recorded: a run stopped after two iterations and resumed
+    (the budget taken from its checkpoint) ends with the uninterrupted run's weights and rows."""
+    full = Trainer(Home(tmp_path / "full"), _tiny("whole", assist=1.0, assist_until=0.5)).run()
+    home = Home(tmp_path / "part")
+    first = Trainer(home, _tiny("whole", assist=1.0, assist_until=0.5))
+    try:
+        first.iterate()
+        first.iterate()
+    finally:
+        first.close()
+    checkpoint = home.root / "checkpoints" / "whole" / "iter-0002.pt"
+    resumed = Trainer(home, TrainConfig(envs=1, index_after=False), resume=checkpoint).run()
+    assert resumed.state_hash == full.state_hash and resumed.iterations == full.iterations > 2
+    assert [(r["total_ticks"], r["assist"]) for r in resumed.rows] == [(r["total_ticks"], r["assist"])
+                                                                      for r in full.rows]

@@ -1,8 +1,9 @@
 """``drivelog sql`` streams: every format, to stdout and to --out, holds a batch of rows, not the result.
 
-The memory cases run the CLI in a subprocess and measure how far its peak RSS (``ru_maxrss``) rises over what it
-was after a warm-up query, against a bound that the same query fully materialised (``Store.sql`` and its rows as
-Python values, what ``sql`` did before) passes: checked in the same way, so the bound means something.
+The memory cases run the CLI in a subprocess and measure how far its peak RSS (``VmHWM``, reset after a warm-up
+query through ``/proc/self/clear_refs``) rises over its RSS then, against a bound that the same query fully
+materialised (``Store.sql`` and its rows as Python values, what ``sql`` did before) passes: checked in the same
+way, so the bound means something.
 """
 
 from __future__ import annotations
@@ -28,14 +29,17 @@ NARROW = f"SELECT * FROM range({NARROW_ROWS})"  # 8 MB of Arrow, ~100 MB as Pyth
 BOUNDS_MB = {WIDE: 320, NARROW: 60}  # DuckDB's own buffers: ~130 MB for the wide rows, ~10 MB for the narrow
 
 CHILD = """
-import json, resource, sys
+import json, sys
 from drivelog.cli import main
 
 home, mode, *argv = sys.argv[1:]
-def peak_mb():
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
-main(["sql", "SELECT 42 AS warm", "--out", home + "/warm.csv", "--overwrite", "--home", home])  # imports, DuckDB, writing
-before = peak_mb()
+def status_mb(key):
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith(key + ":")) / 1024  # kB
+main(["sql", "SELECT 42 AS warm", "--out", home + "/warm.csv", "--overwrite", "--home", home])  # imports, DuckDB
+with open("/proc/self/clear_refs", "w") as f:
+    f.write("5")  # the peak (VmHWM) starts again from here: what the warm-up reached does not hide the query's
+before = status_mb("VmRSS")
 if mode == "cli":
     code = main(argv)
 else:  # the fully materialised result, for comparison
@@ -43,9 +47,8 @@ else:  # the fully materialised result, for comparison
     from drivelog.store.query import open_store
     with open_store(home) as store:
         code = 0 if len(rows(store.sql(argv[1]))) else 1
-print(json.dumps({"code": code, "rise_mb": peak_mb() - before}), file=sys.stderr)
+print(json.dumps({"code": code, "rise_mb": status_mb("VmHWM") - before}), file=sys.stderr)
 """
-
 
 def _rise_mb(home: Path, mode: str, *argv: str) -> float:
     done = subprocess.run([sys.executable, "-c", CHILD, str(home), mode, *argv], capture_output=True, text=True,

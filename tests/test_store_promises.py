@@ -32,7 +32,7 @@ def _run_with_attachment(path: Path) -> bytes:
     synthetic_run(path)
     with RunFile(path) as run:
         records = list(run.messages())
-    with RunWriter(path, WriterConfig(chunk_size=1024)) as out:
+    with RunWriter(path, WriterConfig(chunk_size=1024), overwrite=True) as out:  # rewrites the synthetic run
         out.add_metadata(RUN_METADATA, {"run_id": "syn", "scenario": "urban", "seed": 0})
         out.add_attachment("urban.net.xml", NETWORK, create_time_ns=1)
         for m in records:
@@ -96,7 +96,7 @@ def test_doctor_finds_a_message_written_after_run_end(tmp_path: Path, capsys: py
         records = sorted(run.messages(), key=lambda m: m.sequence)
     last = codec.decode(Channel.EGO, next(m.data for m in reversed(records) if m.channel is Channel.EGO))
     forged = codec.Ego(episode=last.episode, step=last.step + 1, sim_time_ns=last.sim_time_ns + TICK_NS)
-    with RunWriter(path, WriterConfig(chunk_size=1024)) as out:
+    with RunWriter(path, WriterConfig(chunk_size=1024), overwrite=True) as out:  # rewrites the synthetic run
         out.add_metadata(RUN_METADATA, {"run_id": "syn", "scenario": "urban", "seed": 0})
         for m in records:
             out.copy_message(m.channel.topic, m.log_time_ns, m.data, m.publish_time_ns, m.sequence)
@@ -111,7 +111,7 @@ def _run_the_store_cannot_hold(path: Path, run_id: str) -> None:
     synthetic_run(path, run_id=run_id)
     with RunFile(path) as run:
         records = list(run.messages())
-    with RunWriter(path, WriterConfig(chunk_size=1024)) as out:
+    with RunWriter(path, WriterConfig(chunk_size=1024), overwrite=True) as out:  # rewrites the synthetic run
         out.add_metadata(RUN_METADATA, {"run_id": run_id, "scenario": "urban", "seed": 0,
                                         "session": {"max_steps": 2**31}})
         for m in records:
@@ -163,7 +163,9 @@ def test_max_steps_past_what_the_store_holds_is_refused_at_the_flag(
     assert main([*MAX_STEPS_VERBS[verb], "--home", str(home)]) == 2
     err = capsys.readouterr().err.strip()
     flag = "--eval-max-steps" if verb == "compare-eval" else "--max-steps"
-    assert len(err.splitlines()) == 1 and f"(check {flag})" in err and "[1, 2147483647]" in err, err
+    # refused at parse time by the flag's own range (tighter than what the store holds: SessionConfig's check,
+    # [1, 2147483647], guards callers that are not the command line)
+    assert len(err.splitlines()) == 1 and f"argument {flag}: '2147483648' is not an integer in [1, " in err, err
     assert not home.exists()
 
 
