@@ -37,7 +37,15 @@ import pyarrow.parquet as pq
 
 from drivelog.store.home import Home
 from drivelog.train.base.seeds import SPLITS
-from drivelog.train.evaluation.curve import CURVE_SEED_BASE, TARGET_GAP, CurvePoint, expert_success, time_to
+from drivelog.train.evaluation.curve import (
+    CURVE_SEED_BASE,
+    TARGET_GAP,
+    CurvePoint,
+    curve_due,
+    curve_points,
+    expert_success,
+    time_to,
+)
 
 ARMS = ("drivelog", "sb3", "sb3-ours")
 OURS = {"learning_rate": 3e-4, "n_steps": 1024, "batch_size": 128, "n_epochs": 10, "gamma": 0.99,
@@ -62,13 +70,8 @@ def run_drivelog(home: Path, ticks: int, envs: int, seed: int, episodes: int, ma
     if done.returncode != 0:
         raise SystemExit(f"peer: drivelog train failed ({done.returncode}): {done.stderr.strip()[-400:]}")
     rows = pq.read_table(home / "tables" / "train_iterations" / f"{name}.parquet").to_pylist()
-    points, wall = [], 0.0
-    for r in rows:
-        wall += r["wall_s"]
-        if r["val_success"] is not None:
-            points.append(CurvePoint(r["iteration"], r["total_ticks"], wall / 60, r["val_success"],
-                                     r["val_expert_success"]))
-    return {"ticks": rows[-1]["total_ticks"], "train_minutes": wall / 60, "points": points}
+    return {"ticks": rows[-1]["total_ticks"], "train_minutes": sum(r["wall_s"] for r in rows) / 60,
+            "points": curve_points(rows)}
 
 
 def _make_env(max_steps: int) -> Any:
@@ -130,8 +133,7 @@ def run_sb3(arm: str, ticks: int, envs: int, seed: int, episodes: int, max_steps
             for i, (info, done) in enumerate(zip(self.locals["infos"], self.locals["dones"])):
                 self.ticks += int(info["step"]) - self.last[i]
                 self.last[i] = 0 if done else int(info["step"])
-            share_before, share = before / ticks, min(self.ticks / ticks, 1.0)
-            if int(share * 10 + 1e-9) > int(share_before * 10 + 1e-9) or share >= 1.0:
+            if curve_due(before / ticks, min(self.ticks / ticks, 1.0), 0.1):
                 minutes = (time.perf_counter() - self.started - self.eval_s) / 60
                 t0 = time.perf_counter()
                 success = greedy_success(self.model, seeds, max_steps)

@@ -14,9 +14,10 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import math
 from pathlib import Path
 from typing import Any
+
+from drivelog.train.evaluation.stats import wilson
 
 HERE = Path(__file__).resolve().parent
 EPISODE_COLUMNS = ("eval_id", "split", "arm", "seed", "episode_seed", "outcome", "success", "collisions",
@@ -26,25 +27,15 @@ RUNS = ("rel-ppo-s1", "rel-ppo-s2", "rel-ppo-s3")
 TARGET_GAP = 0.05
 
 
-def wilson(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float, float]:
-    """(share, low, high): the Wilson 95% interval of ``k`` successes in ``n``."""
-    p = k / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return p, max(0.0, centre - half), min(1.0, centre + half)
-
-
 def export(home: Path) -> None:
     """Write episodes.csv and curve.csv from the home's evaluations and train_iterations tables."""
     import pyarrow.parquet as pq
 
     rows = []
     for path in sorted((home / "tables" / "evaluations").glob("*.parquet")):
-        if path.stem.startswith(("curve-", "rel-ppo-s")) and "-curve-" in path.stem:
-            continue  # the curve's own evaluations are in curve.csv
         for r in pq.read_table(path).to_pylist():
             if r.get("group", "").startswith("curve"):
-                continue
+                continue  # the curve's own evaluations (groups curve, curve:<run>) are in curve.csv
             arm = "sumo" if r["algo"] == "sumo" else r["train_run"]
             rows.append({"eval_id": r["eval_id"], "split": r.get("split") or "val", "arm": arm,
                          "seed": r["train_seed"], "episode_seed": r["seed"], "outcome": r["outcome"],
@@ -88,7 +79,8 @@ def summarize() -> dict[str, Any]:
     evals: dict[str, Any] = {}
     for (split, arm, n), rows in sorted(groups.items()):
         k = sum(int(r["success"]) for r in rows)
-        share, low, high = wilson(k, len(rows))
+        interval = wilson(k, len(rows))
+        share, low, high = interval.value, interval.low, interval.high
         outcomes: dict[str, int] = {}
         for r in rows:
             outcomes[r["outcome"]] = outcomes.get(r["outcome"], 0) + 1
