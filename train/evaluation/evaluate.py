@@ -283,8 +283,10 @@ def split_evaluations(home: Home, checkpoint_hash: str, split: str = "test") -> 
     driver) on ``split``, oldest first: how often a release looked at the test split."""
     found: list[tuple[Any, str]] = []
     for path in sorted((home.tables / TABLE).glob("*.parquet")):
-        table = pq.read_table(path, columns=None)
-        if "split" not in table.column_names or table.num_rows == 0:
+        if "split" not in pq.read_schema(path).names:  # written before the splits
+            continue
+        table = pq.read_table(path, columns=["split", "checkpoint_hash", "algo", "created_at", "eval_id"])
+        if table.num_rows == 0:
             continue
         row = table.slice(0, 1).to_pylist()[0]
         who = row["checkpoint_hash"] or row["algo"]
