@@ -115,12 +115,14 @@ def test_eval_on_the_test_split_stores_the_split_and_counts_the_looks(trained: t
     assert "held-out test episodes" in first.stdout and "evaluation 1 of these weights on the test split" in first.stderr
     second = run_cli(*args, "--eval-id", "second-look")
     assert "evaluation 2 of these weights on the test split" in second.stderr
+    on_val = run_cli(*args[:-2], "--eval-id", "val-look")  # no --split: val, the default; not a test look
+    assert on_val.returncode == 0 and "test split" not in on_val.stderr, on_val.stderr
     with open_store(home) as store:
         rows = store.sql("SELECT eval_id, split, run_seed FROM evaluations WHERE split = 'test' "
                          "ORDER BY eval_id").to_pylist()
-        val = store.sql("SELECT count(*) FROM evaluations WHERE split = 'val'").column(0).to_pylist()[0]
+        val = store.sql("SELECT split, run_seed FROM evaluations WHERE eval_id = 'val-look'").to_pylist()
     assert [r["run_seed"] for r in rows] == [SPLITS["test"][0]] * 2 and "-test-b0-" in rows[0]["eval_id"]
-    assert val >= 2  # the evaluations above this one were on val, the default
+    assert val == [{"split": "val", "run_seed": SPLITS["val"][0]}]
 
 
 def test_replay_resimulates_the_same_traffic(trained: tuple[Home, Path], monkeypatch: pytest.MonkeyPatch) -> None:
