@@ -1,10 +1,11 @@
 """Learning: the release recipe, ``drivelog train``'s defaults for a tick budget, then held-out evaluation.
 
 1. trains one run (``Trainer`` with the default ``TrainConfig``: 2 envs, 16 episodes per iteration, a decision
-   every 10 ticks, the ``skills`` actions (stop, stop at the line, follow, target speeds), the ``signal``
+   every 10 ticks, the ``skills`` actions (stop, stop at the line, follow, target speeds) inside the ``sumo``
+   guard (SUMO's safety checks bound every action), the ``signal``
    reward (``progress`` with the yellow-light warning), the assist curriculum (0.5 at the start falling to 0
    at 5% of the budget), the learning rate annealed to 0 over the budget) for ``--ticks`` env ticks (default
-   3,000,000: ``drivelog train --ticks``; the same budget and seed give the same weights on any machine; an
+   1,000,000: ``drivelog train --ticks``; the same budget and seed give the same weights on any machine; an
    interrupted run resumes from its last checkpoint with ``--run-name``), with the learning curve on
    ``--curve-episodes`` fixed ``val`` episodes every 10% of the budget (``--curve-episodes``, off the clock);
 2. evaluates the final checkpoint greedily on ``--eval-episodes`` held-out episodes of the ``--split`` (default
@@ -17,7 +18,7 @@
    (Wilson 95%), ``expert_success``, ``expert_success_low``, ``wall_s``, ``ticks``, ``minutes_to_target``,
    ``ticks_to_target``.
 
-    python bench/learn.py --seed 1 --run-name rel-ppo-s1 --home H      # the release recipe, val (~45 min)
+    python bench/learn.py --seed 1 --run-name g-ppo-s1 --home H        # the release recipe, val (~20 min)
     python bench/learn.py --seed 1 --run-name rel-ppo-s1 --home H --split test --eval-episodes 1000
     python bench/learn.py --quick              # CI: 240 ticks of 2-episode iterations x 40 ticks, 2 eval episodes
 """
@@ -120,7 +121,7 @@ def plot(rows: list[dict[str, Any]], path: Path, title: str) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--ticks", type=int, default=3_000_000, help="training budget in env ticks (default 3M)")
+    parser.add_argument("--ticks", type=int, default=1_000_000, help="training budget in env ticks (default 1M)")
     parser.add_argument("--curve-episodes", type=int, default=50, help="val episodes of the learning curve")
     parser.add_argument("--split", choices=("val", "test"), default="val", help="held-out split to evaluate on")
     parser.add_argument("--eval-episodes", type=int, default=200)

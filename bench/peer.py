@@ -2,8 +2,8 @@
 
 Arms, run one after another on the same cores (``--envs`` processes each, one SUMO per process):
 
-- ``drivelog``: ``drivelog train --ticks B --envs E --curve-episodes N`` (every default: skills actions, the
-  signal reward, the assist curriculum, lr annealed over the ticks);
+- ``drivelog``: ``drivelog train --ticks B --envs E --curve-episodes N`` (every default: skills actions inside
+  the sumo guard, the signal reward, the assist curriculum, lr annealed over the ticks);
 - ``sb3``: ``PPO("MlpPolicy", env)`` with every SB3 default, ``env`` E copies of ``gymnasium.make(
   "drivelog/Urban-v0")`` (the same task and defaults, no curriculum) in a ``SubprocVecEnv``;
 - ``sb3-ours``: SB3 PPO with drivelog's hyper-parameters (lr 3e-4 annealed over the budget, 128-sample
@@ -17,8 +17,8 @@ rule). SUMO's driver on the same episodes sets the target: within 5 points of it
 curve, each arm's time to the target (training minutes and ticks), the ratio drivelog / SB3 of those times
 (issue target: <= 0.5), and a JSON last line.
 
-    python bench/peer.py                                   # 3M ticks an arm, 3 arms (~2.5 h on 2 cores)
-    python bench/peer.py --ticks 1000000 --arms drivelog,sb3
+    python bench/peer.py                                   # 1M ticks an arm, 3 arms
+    python bench/peer.py --ticks 300000 --arms drivelog,sb3
     python bench/peer.py --quick                           # CI: 400 ticks an arm, 2 episodes of 40 ticks
 """
 
@@ -152,7 +152,7 @@ def run_sb3(arm: str, ticks: int, envs: int, seed: int, episodes: int, max_steps
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--ticks", type=int, default=3_000_000, help="env ticks an arm (default 3,000,000)")
+    parser.add_argument("--ticks", type=int, default=1_000_000, help="env ticks an arm (default 1,000,000)")
     parser.add_argument("--arms", default=",".join(ARMS), help=f"comma-separated, of {', '.join(ARMS)}")
     parser.add_argument("--envs", type=int, default=2, help="env processes an arm (default 2: the machine's cores)")
     parser.add_argument("--seed", type=int, default=1)

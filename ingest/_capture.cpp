@@ -221,13 +221,13 @@ bool read_rules(Rules& r, PyObject* lane_counts, PyObject* programs) {
     return true;
 }
 
-// actions: [(accel, target speed or NaN, follows leader, lane change, skill code), ...].
+// actions: [(accel, target speed or NaN, follows leader, lane change, skill code, braking limit), ...].
 bool read_actions(Rules& r, PyObject* actions) {
     for (Py_ssize_t i = 0; i < PyList_GET_SIZE(actions); ++i) {
         Rules::Action a{};
         int follows = 0;
-        if (!PyArg_ParseTuple(PyList_GET_ITEM(actions, i), "ddpll", &a.accel, &a.target, &follows, &a.lane_change,
-                              &a.skill))
+        if (!PyArg_ParseTuple(PyList_GET_ITEM(actions, i), "ddplld", &a.accel, &a.target, &follows, &a.lane_change,
+                              &a.skill, &a.brake))
             return false;
         a.follows_leader = follows != 0;
         r.actions.push_back(a);

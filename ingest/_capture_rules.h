@@ -171,7 +171,7 @@ inline double drive_accel(const Rules& r, const Rules::Action& a, const Ruled& e
         accel = speed_control(r, a.target * limit, speed);
         if (a.follows_leader && std::isfinite(gap)) accel = min_py(accel, idm(r, speed, limit, gap, lspeed));
     }
-    return max_py(accel, -r.max_brake);
+    return max_py(accel, -a.brake);
 }
 
 // tickrules.change_lane from the last tick's lane (the ego has not moved since).

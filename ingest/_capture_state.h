@@ -38,6 +38,7 @@ struct Rules {  // a session's fixed inputs: SessionConfig's limits and the netw
         double accel, target;  // target NaN: no target speed
         bool follows_leader;
         long lane_change, skill;  // skill 0 none, 1 line, 2 follow
+        double brake;  // the hardest braking the action asks for (m/s², > 0)
     };
     std::vector<Action> actions;
     double max_accel = 0, max_brake = 0, speed_gain = 0, idm_gap = 0, idm_headway = 0, idm_comfort = 0;

@@ -1,7 +1,7 @@
 """Recordings are a contract: the same arguments give the same bytes, release after release.
 
-The digests below were taken from recordings made by the code before the sub-package restructure (issue 13);
-any change to what a recording holds (a message's bytes, its log time, the embedded network or routes) changes
+The digests below were retaken when session settings gained ``guard`` (session format 3: ``run_start`` names
+it, and the random driver's skills now drive inside SUMO's safety checks by default); any change to what a recording holds (a message's bytes, its log time, the embedded network or routes) changes
 them. When a change of format is meant, bump ``FORMAT_VERSION`` and retake them (``python -m
 tests.test_recording_digests`` prints the new ones), saying why in the commit."""
 
@@ -18,10 +18,10 @@ from mcap.reader import make_reader
 from .support import record_run
 
 CASES: dict[tuple[str, str], str] = {
-    ("urban", "idm"): "6a35420e62c3c1556cdc91860ca93b16cf8df605dbc0a194906b8a51170d7018",
-    ("urban", "random"): "08b1f104e2ad7bb3d175db2c2903bb95dc1c5ed66e0337ef6667773dac3cb754",
-    ("suburban", "idm"): "0a37ce2e9eb094df0287e34d510408b8f680c79f384164a2ea707cceab59bc33",
-    ("suburban", "random"): "0546af5523c1dda38c9a2b3807df11b0217b482f899d9d1211a38a78916b9ec2",
+    ("urban", "idm"): "7768e660da4af5e485d78fbd12a1993b7186d6c8eede814471de4701c6c9c109",
+    ("urban", "random"): "cbfe52d7db0c270f7ce4eac6695a3a9a5ae3f47fc54a288b38d3404dfc9f2b7a",
+    ("suburban", "idm"): "13f8faf82431be19ca18755a5fe4679606679d4e940bc0cb45524d4de9f8ac61",
+    ("suburban", "random"): "c61eba6dfa7142b889b30b9fcc5e640b277ba96e0b057371e5afe21ff30817c2",
 }
 """(scenario, driver) -> sha256 of a two-episode, 120-tick recording with seed 7 (see :func:`digest`)."""
 

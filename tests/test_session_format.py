@@ -33,7 +33,7 @@ CUSTOM = replace(SIGNAL, success=7.0)
 ])
 def test_to_dict_round_trips_through_json(config: SessionConfig) -> None:
     data = config.to_dict()
-    assert data["session_format"] == SESSION_FORMAT == 2
+    assert data["session_format"] == SESSION_FORMAT == 3
     assert data["reward"] == ("signal" if config.reward == SIGNAL else "progress" if config.reward == PROGRESS
                               else asdict(CUSTOM))  # a preset's name, else the weights
     assert SessionConfig.from_dict(json.loads(json.dumps(data))) == config
@@ -45,7 +45,7 @@ def test_to_dict_round_trips_through_json(config: SessionConfig) -> None:
 def test_checkpoints_keep_their_flat_keys_and_name_the_format() -> None:
     config = TrainConfig(seed=4, assist=0.2, session=train_session(max_steps=300, decision_ticks=5, reward=CUSTOM))
     data = config.to_dict()
-    assert data["session_format"] == 2 and data["max_steps"] == 300 and data["assist"] == 0.2
+    assert data["session_format"] == 3 and data["max_steps"] == 300 and data["assist"] == 0.2
     assert "session" not in data and TrainConfig.from_dict(json.loads(json.dumps(data))) == config
 
 
@@ -54,9 +54,9 @@ def test_the_shipped_policies_read_as_they_were_trained() -> None:
     for path in sorted(POLICIES.glob("*.pt")):
         cfg = torch.load(path, map_location="cpu", weights_only=False)["config"]
         assert "session_format" not in cfg and cfg["reward"] == "signal"
-        assert TrainConfig.from_dict(cfg).session == TRAIN_SESSION
-        assert policy_session(cfg) == {"decision_ticks": 10, "action_set": "skills", "idle_ticks": 300,
-                                       "reward": SIGNAL}
+        assert TrainConfig.from_dict(cfg).session == replace(TRAIN_SESSION, guard="none")  # before guards
+        assert policy_session(cfg) == {"decision_ticks": 10, "action_set": "skills", "guard": "none",
+                                       "idle_ticks": 300, "reward": SIGNAL}
 
 
 def test_checkpoint_configs_of_every_era() -> None:
@@ -64,15 +64,15 @@ def test_checkpoint_configs_of_every_era() -> None:
     era1 = {"algo": "ppo", "scenario": "urban", "max_steps": 900, "decision_ticks": 5, "idle_ticks": 120,
             "reward": "legacy", "action_set": "speed", "actor_radius_m": 50.0, "assist": 0.5}
     want = replace(TRAIN_SESSION, max_steps=900, decision_ticks=5, idle_ticks=120, reward=LEGACY,
-                   action_set="speed", actor_radius_m=50.0)
+                   action_set="speed", actor_radius_m=50.0, guard="none")
     assert TrainConfig.from_dict(era1).session == want
     assert policy_session(era1) == want.policy_fields()
     # before decision intervals: every tick, the accel set, legacy rewards (for the trainer too, which read
     # them as the skills set decided every 10 ticks before this format table)
     era0 = {"algo": "ppo", "scenario": "urban", "max_steps": 400, "actor_radius_m": None, "assist": 0.0}
-    old = replace(SessionConfig(), max_steps=400, decision_ticks=1, action_set="accel", reward=LEGACY)
+    old = replace(SessionConfig(), max_steps=400, decision_ticks=1, action_set="accel", reward=LEGACY, guard="none")
     assert TrainConfig.from_dict(era0).session == old
-    assert policy_session(era0) == {"decision_ticks": 1, "action_set": "accel", "idle_ticks": 300,
+    assert policy_session(era0) == {"decision_ticks": 1, "action_set": "accel", "guard": "none", "idle_ticks": 300,
                                     "reward": LEGACY}
 
 
@@ -80,8 +80,8 @@ def test_bc_checkpoints_before_the_format_key_act_in_progress_rewards() -> None:
     bc = {"algo": "bc", "scenario": "urban", "seed": 2, "decision_ticks": 10, "action_set": "skills",
           "dataset": "all", "epochs": 2, "val_fraction": 0.1, "fit_value": False, "threads": 1, "run_name": "b",
           "ppo": {"lr": 3e-4}}
-    assert policy_session(bc) == {"decision_ticks": 10, "action_set": "skills", "idle_ticks": 300,
-                                  "reward": PROGRESS}
+    assert policy_session(bc) == {"decision_ticks": 10, "action_set": "skills", "guard": "none",
+                                  "idle_ticks": 300, "reward": PROGRESS}
 
 
 def test_the_policy_topic_header_of_learners_before_the_format_key() -> None:
@@ -89,7 +89,7 @@ def test_the_policy_topic_header_of_learners_before_the_format_key() -> None:
                       "reward": asdict(LEGACY)}, sort_keys=True).encode()
     actor = SessionConfig(max_steps=300, actor_radius_m=80.0)
     want = replace(actor, decision_ticks=5, action_set="speed", idle_ticks=120, reward=LEGACY)
-    assert adopt_session(actor, old) == want
+    assert adopt_session(actor, old) == replace(want, guard="none")  # before guards
     learner = train_session(max_steps=999, decision_ticks=5, action_set="speed", idle_ticks=120, reward="legacy")
     assert json.loads(session_header(learner))["reward"] == "legacy"
     assert adopt_session(actor, session_header(learner)) == want  # the learner's length is not the actor's
@@ -114,11 +114,11 @@ def test_recordings_of_every_format() -> None:
 
 def test_dataset_manifests_read_their_session_keys() -> None:
     m = {"decision_ticks": 5, "action_set": "speed", "reward": asdict(LEGACY), "name": "d"}
-    assert manifest_session(m) == SessionConfig(decision_ticks=5, action_set="speed", reward=LEGACY)
+    assert manifest_session(m) == SessionConfig(decision_ticks=5, action_set="speed", reward=LEGACY, guard="none")
 
 
 @pytest.mark.parametrize(("data", "match"), [
-    ({"session_format": 3}, "format 3"),
+    ({"session_format": 4}, "format 4"),
     ({"session_format": "2"}, "format '2'"),
     ({"session_format": 2, "leader_lookahead_m": 1.0}, "leader_lookahead_m"),
     ({"decision_ticks": 10, "max_step": 5}, "max_step"),

@@ -20,19 +20,26 @@ from drivelog.ingest.sim.scenarios import EGO_ID
 from drivelog.ingest.sim.session import SPEED_MODE_ASSISTED, SPEED_MODE_CONTROLLED, Session, SessionConfig
 from drivelog.ingest.sim.shaping import (
     ACCEL_ACTIONS,
+    GUARDED_BRAKE,
+    GUARDS,
+    MAX_BRAKE,
     OBS_DIM,
     OBS_FIELDS,
     REWARD_PRESETS,
+    SKILL_ACTIONS,
     SPEED_ACTIONS,
     red_ahead_m,
     reward_preset,
+    session_actions,
     signal_reach,
     speed_control,
 )
+from drivelog.ingest.sim.tickrules import drive_accel
 from drivelog.store import codec
 from drivelog.store.channels import Channel
 from drivelog.store.home import Home
 from drivelog.store.mcap_io import RunFile
+from drivelog.store.metrics import EMERGENCY_BRAKE_MPS2
 from drivelog.train import registration
 from drivelog.train.base.run_config import TrainConfig, assist_at, train_session
 from drivelog.train.core.ppo import compute_gae
@@ -161,14 +168,54 @@ def test_the_curriculum_never_applies_during_evaluation(monkeypatch: pytest.Monk
     from drivelog.train.trainer import Trainer
 
     home = Home(tmp_path)
-    config = TrainConfig(iterations=1, episodes_per_iteration=1, envs=1, session=train_session(max_steps=30), assist=1.0,
-                         assist_until=1.0, index_after=False, run_name="assisted")
+    config = TrainConfig(iterations=1, episodes_per_iteration=1, envs=1, session=train_session(max_steps=30, guard="none"),
+                         assist=1.0, assist_until=1.0, index_after=False, run_name="assisted")
     modes = _speed_modes(monkeypatch)
     result = Trainer(home, config).run()
     assert modes == [SPEED_MODE_ASSISTED]  # the training rollout was assisted
     modes.clear()
     evaluate(home, EvalConfig(checkpoint=result.checkpoint, episodes=2, session=SessionConfig(max_steps=30)))
     assert modes == [SPEED_MODE_CONTROLLED, SPEED_MODE_CONTROLLED]  # evaluation: the real task
+
+
+def test_a_guarded_ego_drives_inside_sumos_checks_in_training_and_evaluation(monkeypatch: pytest.MonkeyPatch,
+                                                                           tmp_path: Path) -> None:
+    from drivelog.train.evaluation.evaluate import EvalConfig, evaluate
+    from drivelog.train.trainer import Trainer
+
+    home = Home(tmp_path)
+    config = TrainConfig(iterations=1, episodes_per_iteration=1, envs=1, session=train_session(max_steps=30),
+                         index_after=False, run_name="guarded")
+    assert config.session.guard == "sumo"  # the default task
+    modes = _speed_modes(monkeypatch)
+    result = Trainer(home, config).run()
+    evaluate(home, EvalConfig(checkpoint=result.checkpoint, episodes=1, session=SessionConfig(max_steps=30)))
+    assert modes == [SPEED_MODE_ASSISTED, SPEED_MODE_ASSISTED]  # the checkpoint carries its guard into evaluation
+
+
+def test_the_guard_stops_for_the_red_light_that_full_speed_runs() -> None:
+    outcomes = {}
+    for guard in GUARDS:  # the same episode, every decision v100 (full speed behind the leader)
+        env = gym.make("drivelog/Urban-v0", guard=guard, max_steps=1200)
+        env.reset(seed=0)
+        while True:
+            _obs, _reward, terminated, truncated, info = env.step([a.name for a in SKILL_ACTIONS].index("v100"))
+            if terminated or truncated:
+                break
+        env.close()
+        outcomes[guard] = info["outcome"]
+    assert outcomes == {"none": "red_light", "sumo": "success"}
+
+
+def test_a_guarded_action_brakes_comfortably_and_leaves_harder_braking_to_sumo() -> None:
+    stop = SKILL_ACTIONS[0]
+    free = (math.inf, 0.0)
+    assert drive_accel(stop, 15.0, 15.0, free, math.inf, 0.05) == -MAX_BRAKE
+    guarded = dict(zip(SKILL_ACTIONS, session_actions("skills", "sumo")))
+    assert drive_accel(guarded[stop], 15.0, 15.0, free, math.inf, 0.05) == -GUARDED_BRAKE > EMERGENCY_BRAKE_MPS2
+    assert session_actions("skills", "none") == SKILL_ACTIONS
+    with pytest.raises(ConfigError, match="unknown guard"):
+        SessionConfig(guard="rules")
 
 
 def test_envs_by_id_pass_the_checker() -> None:
@@ -185,7 +232,11 @@ def test_envs_by_id_pass_the_checker() -> None:
             env.close()  # closing twice is safe
 
 
-@pytest.mark.parametrize("name", ["urban-ppo", "urban-lfppo"])
+SHIPPED_GUARDS = {"urban-ppo": "none", "urban-lfppo": "none"}
+"""The guard each shipped policy was trained in (its checkpoint says; the policy driver drives it so)."""
+
+
+@pytest.mark.parametrize("name", sorted(SHIPPED_GUARDS))
 def test_the_shipped_policy_drives_by_name(tmp_path: Path, name: str) -> None:
     import json
 
@@ -198,8 +249,8 @@ def test_the_shipped_policy_drives_by_name(tmp_path: Path, name: str) -> None:
     assert info["held_out"]["episodes"] >= 100
     assert info["algo"] == name.removeprefix("urban-")
     driver = make_driver(f"policy:{name}", load_policy_driver)
-    assert driver.session_hints == {"decision_ticks": 10, "action_set": "skills", "idle_ticks": 300,
-                                    "reward": REWARD_PRESETS["signal"]}
+    assert driver.session_hints == {"decision_ticks": 10, "action_set": "skills", "guard": SHIPPED_GUARDS[name],
+                                    "idle_ticks": 300, "reward": REWARD_PRESETS["signal"]}
     config = RunConfig(scenario="urban", driver=f"policy:{name}", seed=3, episodes=1,
                        session=SessionConfig(max_steps=600, **driver.session_hints))  # type: ignore[arg-type]
     summary = Recorder(Home(tmp_path), config, driver).record()

@@ -52,11 +52,13 @@ def python_obs(session: Session, raw: RawTick, turns: TurnFoes) -> list[float]:
                    foe=raw.foe, turn=turns.observe(EGO_ID, raw.lane[0]), near=raw.near)
 
 
-@pytest.mark.parametrize(("scenario", "action_set", "controlled", "seed", "assist"), [
-    ("urban", "skills", True, 3, 0.0), ("urban", "accel", True, 5, 0.0), ("urban", "skills", False, 8, 0.0),
-    ("suburban", "speed", True, 2, 0.0), ("urban", "skills", True, 11, 1.0)])
+@pytest.mark.parametrize(("scenario", "action_set", "controlled", "seed", "assist", "guard"), [
+    ("urban", "skills", True, 3, 0.0, "none"), ("urban", "skills", True, 4, 0.0, "sumo"),
+    ("urban", "accel", True, 5, 0.0, "sumo"), ("urban", "skills", False, 8, 0.0, "sumo"),
+    ("suburban", "speed", True, 2, 0.0, "none"), ("urban", "skills", True, 11, 1.0, "none")])
 def test_compiled_and_python_rules_agree_on_every_tick(scenario: str, action_set: str, controlled: bool, seed: int,
-                                                      assist: float, monkeypatch: pytest.MonkeyPatch) -> None:
+                                                      assist: float, guard: str,
+                                                      monkeypatch: pytest.MonkeyPatch) -> None:
     drives: list[object] = []  # each compiled tick's drive values, as CompiledTicks receives them
     out = CompiledTicks._out
 
@@ -68,7 +70,7 @@ def test_compiled_and_python_rules_agree_on_every_tick(scenario: str, action_set
     sc = get_scenario(scenario)
     reward = reward_preset("signal" if assist else "progress")  # red_approach on yellow lights, and without
     config = SessionConfig(max_steps=500, action_set=action_set, assist=assist, idle_ticks=60, stall_ticks=120,
-                           reward=reward)
+                           reward=reward, guard=guard)
     rng = np.random.default_rng(seed)
     seen = {"tls": 0, "countdown": 0, "leader": 0, "stopped": 0, "idle_free": 0, "foe": 0, "observed": 0,
             "rewarded": 0, "jerk": 0}

@@ -27,10 +27,12 @@ _RUN_OVERRIDES: dict[str, dict[str, Any]] = {
     "driver": {"default": "idm", "metavar": "DRIVER"},
     "run_id": {"metavar": "ID"},
 }
-_SESSION_FIELDS = ("max_steps", "decision_ticks", "actor_radius_m")
+_SESSION_FIELDS = ("max_steps", "decision_ticks", "guard", "actor_radius_m")
 _SESSION_OVERRIDES: dict[str, dict[str, Any]] = {
     "decision_ticks": {"default": None, "help": "ticks each action of a random or policy driver is held "
                                                 "(default: the policy's own interval, 10 for random)"},
+    "guard": {"help": "what bounds a random driver's actions: sumo (SUMO's safety checks) or none (a policy "
+                      "driver acts in its own checkpoint's guard)"},
 }
 
 
@@ -78,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
     kafka = kafka_config(args, use_env=False)
     if args.no_mcap and kafka is None:
         raise UsageError("--no-mcap records to Kafka only: give --kafka HOST:PORT too", flag="--kafka")
-    session = build_session(args, SessionConfig(), ("max_steps", "actor_radius_m"))
+    session = build_session(args, SessionConfig(), ("max_steps", "guard", "actor_radius_m"))
     config = build(RunConfig, args, skip=("only_episodes",), session=session, overwrite=args.overwrite,
                    writer=build(WriterConfig, args, skip=("chunk_size",)))
     home = Home(resolve_home(args.home)).ensure_writable()

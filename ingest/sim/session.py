@@ -36,7 +36,7 @@ from drivelog.ingest.sim.session_types import (
     assisted,
     sumo_args,
 )
-from drivelog.ingest.sim.shaping import ACTION_SETS, NO_FOE
+from drivelog.ingest.sim.shaping import NO_FOE, session_actions
 from drivelog.ingest.sim.shaping import observe as observe_tick
 from drivelog.ingest.sim.sumo import CaptureSpec, SumoSim
 from drivelog.ingest.sim.tickrules import OUTCOMES, RuleConfig
@@ -81,7 +81,7 @@ class Session:
         self._ep: EpisodeState | None = None
         self._route_cache: dict[tuple[str, str], float] = {}
         self._rules: RuleConfig | None = None  # the tick rules' inputs, once the network is loaded
-        self._actions = ACTION_SETS[self.config.action_set]
+        self._actions = session_actions(self.config.action_set, self.config.guard)
         self._turns = self._sim.turn_foes()
         self._entered = self._frozen = False
         self._prepared: tuple[tuple[int, int, bool, str | None], RawTick] | None = None
@@ -209,7 +209,8 @@ class Session:
                 raise SimulationError(f"ego could not be inserted within {deadline:.0f} s (seed {seed})")
             self._sim.step()
         if controlled:
-            t.vehicle.setSpeedMode(EGO_ID, SPEED_MODE_ASSISTED if ep.assisted else SPEED_MODE_CONTROLLED)
+            guarded = ep.assisted or self.config.guard == "sumo"
+            t.vehicle.setSpeedMode(EGO_ID, SPEED_MODE_ASSISTED if guarded else SPEED_MODE_CONTROLLED)
             t.vehicle.setLaneChangeMode(EGO_ID, LANE_CHANGE_MODE_CONTROLLED)
         ep.tls_ids = self._sim.tls_ids()
         xy = np.array([self.roadnet.tls_position(i) for i in ep.tls_ids], dtype=np.float32).reshape(-1, 2)

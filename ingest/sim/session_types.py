@@ -21,6 +21,7 @@ from drivelog.errors import ConfigError, FormatError
 from drivelog.ingest.sim.scenarios import EpisodePlan
 from drivelog.ingest.sim.shaping import (
     ACTION_SETS,
+    GUARDS,
     NO_FOE,
     REWARD_TERMS,
     Foe,
@@ -40,8 +41,8 @@ from drivelog.store.tables import MAX_STEPS_LIMIT
 SPEED_MODE_CONTROLLED = 32
 """Only bit 5 set: no safe-speed, accel/decel-limit, right-of-way or red-light checks (collisions possible)."""
 SPEED_MODE_ASSISTED = 31
-"""SUMO's default: safe speed behind leaders, accel/decel limits, right of way, braking for red lights. The
-training curriculum's assisted episodes give the ego this mode; evaluation never does."""
+"""SUMO's default: safe speed behind leaders, accel/decel limits, right of way, braking for red lights. A guarded
+session's ego (``SessionConfig.guard`` sumo) and the curriculum's assisted episodes drive in this mode."""
 IDLE_CLEAR_TLS_M = 40.0
 """A red or yellow light closer than this (m) means the ego is waiting, not idling."""
 IDLE_CLEAR_LEADER_M = 15.0
@@ -51,25 +52,26 @@ FOE_LOOKAHEAD_M = 60.0
 LANE_CHANGE_MODE_CONTROLLED = 257
 """Strategic changes to stay on the route (bits 0–1 = 1) and collision-free TraCI lane requests (bits 8–9 = 1)."""
 
-SESSION_FORMAT = 2
+SESSION_FORMAT = 3
 """The shape :meth:`SessionConfig.to_dict` writes, named by its :data:`FORMAT_KEY`. Session data without that key
 is older: format 1 when it has ``decision_ticks`` (everything written since decision intervals: checkpoint
 configs, recordings' ``run_start``, the policy topic's ``session`` header, dataset manifests), else format 0
 (before them)."""
 FORMAT_KEY = "session_format"
 FORMAT_DEFAULTS: dict[int, dict[str, Any]] = {
-    0: {"decision_ticks": 1, "action_set": "accel", "reward": "legacy"},
-    1: {"reward": "progress"},
-    2: {},
+    0: {"decision_ticks": 1, "action_set": "accel", "reward": "legacy", "guard": "none"},
+    1: {"reward": "progress", "guard": "none"},
+    2: {"guard": "none"},
+    3: {},
 }
 """What a key absent from session data meant, by format; a key absent here too means :class:`SessionConfig`'s
 default. Format 0 decided every tick in the ``accel`` set with ``legacy`` rewards; format 1 data without
-``reward`` (behaviour-cloning checkpoints) acted in the ``progress`` rewards. The one place these live."""
+``reward`` (behaviour-cloning checkpoints) acted in the ``progress`` rewards; formats before 3 had no guard. The one place these live."""
 DROPPED_KEYS = frozenset({"leader_lookahead_m"})
-"""Keys that data of formats before :data:`SESSION_FORMAT` may carry and no setting reads any more."""
-POLICY_FIELDS = ("decision_ticks", "action_set", "idle_ticks", "reward")
+"""Keys that data of formats before 2 may carry and no setting reads any more."""
+POLICY_FIELDS = ("decision_ticks", "action_set", "guard", "idle_ticks", "reward")
 """The settings a policy acts in, which travel with it (a checkpoint's, a learner's weights): what its actions
-mean (decision interval, action set) and what its rewards meant (stall rule, reward weights). The rest (episode
+mean (decision interval, action set, guard) and what its rewards meant (stall rule, reward weights). The rest (episode
 length, recorded radius, insertion wait, assistance) are the episodes' own."""
 
 
@@ -90,6 +92,10 @@ class SessionConfig:
     action_set: str = "skills"
     """What action indices mean: skills (stop, stop at the line, follow, target speeds), speed (target
     speeds) or accel (the original accelerations and lane changes)."""
+    guard: str = "sumo"
+    """What bounds the ego's actions: sumo (SUMO's safety checks, speed mode 31: safe speed behind the leader,
+    right of way at junctions, stopping for red lights; the actions themselves brake at most 3.5 m/s²) or none
+    (the actions alone: collisions and red lights possible). Session data of formats before 3 means none."""
     assist: float = 0.0
     """Probability that an episode of a controlled ego is *assisted*: SUMO keeps the ego at a safe speed
     behind leaders and stops it for red lights (speed mode 31). The training curriculum's knob; evaluation
@@ -112,6 +118,8 @@ class SessionConfig:
         if self.action_set not in ACTION_SETS:
             raise ConfigError(f"unknown action set {self.action_set!r}; choose one of: {', '.join(ACTION_SETS)}",
                               flag="--action-set")
+        if self.guard not in GUARDS:
+            raise ConfigError(f"unknown guard {self.guard!r}; choose one of: {', '.join(GUARDS)}", flag="--guard")
         if not 0.0 <= self.assist <= 1.0:
             raise ConfigError(f"assist must be in [0, 1], got {self.assist}", flag="--assist")
         if self.stall_ticks < 1 or self.idle_ticks < 1:
@@ -145,7 +153,7 @@ class SessionConfig:
         if type(version) is not int or version not in FORMAT_DEFAULTS:
             raise FormatError(f"session settings of format {version!r}; this drivelog reads formats 0 to "
                               f"{SESSION_FORMAT}")
-        dropped = DROPPED_KEYS if version < SESSION_FORMAT else frozenset()
+        dropped = DROPPED_KEYS if version < 2 else frozenset()
         unknown = sorted(set(values) - {f.name for f in fields(cls)} - dropped)
         if unknown:
             raise FormatError(f"unknown session setting(s) {', '.join(map(repr, unknown))} (format {version})")

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -17,6 +17,13 @@ import numpy as np
 from drivelog.ingest.sim.turnfoe import NO_TURN
 from drivelog.store.codec import Ego
 from drivelog.store.metrics import LEADER_LOOKAHEAD_M, Outcome
+
+SPEED_GAIN = 3.0
+"""Proportional gain of the target-speed controller (1/s): 1 m/s of error asks for 3 m/s²."""
+MAX_ACCEL = 3.0
+"""The ego's acceleration limit (m/s², its vType's ``accel``)."""
+MAX_BRAKE = 6.0
+"""The ego's braking limit (m/s², its vType's ``decel``)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -32,6 +39,9 @@ class Action:
     follows_leader: bool = False
     """A target-speed action that also keeps IDM's distance to the ego's leader (an ACC-style controller: the
     lower of the two accelerations)."""
+    brake_mps2: float = MAX_BRAKE
+    """The hardest braking the action itself asks for (m/s²): ``MAX_BRAKE``, or ``GUARDED_BRAKE`` in a guarded
+    session (:func:`session_actions`), where SUMO's safety checks do any harder braking."""
 
 
 ACCEL_ACTIONS: tuple[Action, ...] = (
@@ -64,12 +74,22 @@ ACTIONS = SKILL_ACTIONS
 """The default action set (names for docs and views; a session uses its config's set)."""
 N_ACTIONS = len(ACTIONS)
 assert all(len(s) == N_ACTIONS for s in ACTION_SETS.values())  # one policy shape for every set
-SPEED_GAIN = 3.0
-"""Proportional gain of the target-speed controller (1/s): 1 m/s of error asks for 3 m/s²."""
-MAX_ACCEL = 3.0
-"""The ego's acceleration limit (m/s², its vType's ``accel``)."""
-MAX_BRAKE = 6.0
-"""The ego's braking limit (m/s², its vType's ``decel``)."""
+
+
+GUARDS = ("sumo", "none")
+"""``SessionConfig.guard``: sumo (SUMO's safety checks bound every action: safe speed behind the leader, right of
+way at junctions, stopping for red lights, speed mode 31; the actions brake at most ``GUARDED_BRAKE``, SUMO
+harder where safety needs it) or none (the actions alone drive the ego: collisions and red lights possible)."""
+GUARDED_BRAKE = 3.5
+"""The hardest braking an action asks for in a guarded session (m/s²; emergency braking starts at 4)."""
+
+
+def session_actions(action_set: str, guard: str) -> tuple[Action, ...]:
+    """What a session's action indices mean: the set's actions, braking at most ``GUARDED_BRAKE`` when guarded."""
+    actions = ACTION_SETS[action_set]
+    if guard == "none":
+        return actions
+    return tuple(replace(a, brake_mps2=GUARDED_BRAKE) for a in actions)
 
 
 IDM_GAP_M = 2.0

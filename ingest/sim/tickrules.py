@@ -114,7 +114,7 @@ def drive_accel(spec: Action, speed: float, limit: float, leader: tuple[float, f
                 tick_s: float) -> float:
     """Action ``spec``'s acceleration for the coming tick from the last tick's values (the ruled tick's
     ``drive``): a skill's IDM, a fixed acceleration, or the controller towards a target speed (behind the
-    leader when it follows one), braking at most ``MAX_BRAKE``."""
+    leader when it follows one), braking at most the action's ``brake_mps2``."""
     if spec.skill:
         accel = skill_accel(spec.skill, speed, limit, *leader, tls_m)
     elif spec.target_speed is None:
@@ -124,7 +124,7 @@ def drive_accel(spec: Action, speed: float, limit: float, leader: tuple[float, f
         gap, _leader_speed = leader
         if spec.follows_leader and math.isfinite(gap):
             accel = min(accel, idm_accel(speed, limit, *leader))
-    return max(accel, -MAX_BRAKE)
+    return max(accel, -spec.brake_mps2)
 
 
 def change_lane(vehicle: Any, ego_id: str, lane_counts: Mapping[str, int], delta: int) -> None:
@@ -340,7 +340,7 @@ def compiled_rules(module: Any, config: RuleConfig) -> Any:
     w = config.reward
     weights = {f.name: float(getattr(w, f.name)) for f in fields(w) if f.name != "red_approach_yellow"}
     actions = [(float(a.accel_mps2), math.nan if a.target_speed is None else float(a.target_speed),
-                a.follows_leader, a.lane_change, 1 if a.skill == "line" else 2 if a.skill else 0)
+                a.follows_leader, a.lane_change, 1 if a.skill == "line" else 2 if a.skill else 0, float(a.brake_mps2))
                for a in config.actions]
     return module.rules_new(config.stall_ticks, config.idle_ticks, config.max_steps, config.clear_tls_m,
                             config.clear_leader_m, config.tick_s, dict(config.lane_counts),

@@ -29,7 +29,8 @@ from drivelog.train.core.config import ALGOS, LevyConfig, PPOConfig
 SOURCE_KINDS = ("sim", "kafka", "replay:<run>")
 TRAIN_SESSION = SessionConfig(reward=reward_preset("signal"))
 """The rollout episodes' settings by default: every ``SessionConfig`` default but the ``signal`` reward."""
-TRAIN_SESSION_FIELDS = ("max_steps", "decision_ticks", "idle_ticks", "reward", "action_set", "actor_radius_m")
+TRAIN_SESSION_FIELDS = ("max_steps", "decision_ticks", "idle_ticks", "reward", "action_set", "guard",
+                        "actor_radius_m")
 """The session fields ``drivelog train`` has flags for."""
 _RUN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
 _ACTOR_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
@@ -42,9 +43,9 @@ def check_source_spec(spec: str) -> str:
     raise ConfigError(f"unknown source {spec!r}; choose one of: {', '.join(SOURCE_KINDS)}", flag="--source")
 
 
-DEFAULT_TICKS = 3_000_000
-"""The budget of a run that names none: env ticks (0.05 s each; 3M ticks take about 30 minutes of training on
-the 2-core machine of docs/results.md)."""
+DEFAULT_TICKS = 1_000_000
+"""The budget of a run that names none: env ticks (0.05 s each; 1M ticks took 11.6 minutes of training on the
+2-core machine of docs/results.md, beside a second run; release r2's recipe)."""
 MAX_TICKS = 10**12
 """Largest ``--ticks`` budget."""
 
@@ -181,7 +182,7 @@ class TrainConfig:
     ticks: int | None = None
     """Budget in env ticks (0.05 s each, every rollout tick counted): the learning rate and the curriculum run
     over it and the run ends at the first iteration boundary past it. The default budget when neither --ticks
-    nor --iterations is given: 3,000,000 ticks. A resumed run keeps its budget unless one is given."""
+    nor --iterations is given: 1,000,000 ticks. A resumed run keeps its budget unless one is given."""
     iterations: int | None = None
     """Budget in iterations (rollout + update) instead of ticks (small runs, tests, the paper's protocol)."""
     minutes: float = 0.0
