@@ -98,6 +98,7 @@ def test_dataset_equals_the_recorded_decision_ticks(home: Home) -> None:
                 assert got["decided"] and got["action"] == want["action"]
                 assert got["logprob"] == np.float32(want["logprob"]) == np.float32(-math.log(N_ACTIONS))
     m = ds.manifest
+    assert m["guard"] == "sumo" and ds.session.guard == "sumo"  # what the runs' actions (and labels) mean
     assert m["action_inference"]["rule"] == inference.RULE and m["action_inference"]["version"] == 1
     assert m["counts"]["episodes"] == 4 and m["counts"]["transitions"] == ds.table.num_rows
     assert m["counts"]["inferred"] == len(_recorded_decisions(home, "idm-r", decided=False))
@@ -194,6 +195,7 @@ def test_bc_checkpoint_drives_and_fine_tunes(home: Home) -> None:
     payload = load_checkpoint(ckpt)
     assert payload["algo"] == "bc" and payload["value_head"] == "none"
     assert payload["config"]["decision_ticks"] == 10 and payload["config"]["action_set"] == "skills"
+    assert payload["config"]["guard"] == "sumo"  # the dataset's: the clone acts in the task its labels mean
     assert payload["lineage"]["dataset"] == "all"
     again = train_bc(home, BCConfig(dataset="all", epochs=2, seed=2, run_name="bc-t2", fit_value=False))
     assert again.state_hash == payload["state_hash"]  # same dataset, seed and config: the same weights

@@ -170,7 +170,7 @@ def _print_curve(rows: list[dict[str, Any]]) -> None:
         f"{p.ticks:,} ticks {p.minutes:.1f} min {p.success:.0%}" for p in points)
         + f"; SUMO {points[-1].expert:.0%}")
     hit = time_to(points)
-    print(f"time to target (within {TARGET_GAP:.0%} of SUMO): "
+    print(f"time to target (within {100 * TARGET_GAP:.0f} points of SUMO's success): "
           + (f"{hit.minutes:.1f} min, {hit.ticks:,} ticks (iteration {hit.iteration})" if hit else "not reached"))
 
 

@@ -24,7 +24,7 @@ import pyarrow as pa
 
 from drivelog.errors import ConfigError, FormatError, NotFoundError, UsageError
 from drivelog.ingest.sim.session import SessionConfig
-from drivelog.ingest.sim.shaping import ACTION_SETS, N_ACTIONS, OBS_DIM, OBS_FIELDS
+from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM, OBS_FIELDS, session_actions
 from drivelog.store.codec import FORMAT_VERSION as TELEMETRY_VERSION
 from drivelog.store.codec import Ego
 from drivelog.store.home import Home, check_name
@@ -82,6 +82,7 @@ def build_dataset(home: Home, config: BuildConfig) -> BuildResult:
         episodes = _select(store, config.where)
         runs = _runs(store, home, sorted({e["run_id"] for e in episodes}))
         reward = _common_reward(runs)
+        guard = _common_guard(runs)
         parts, infos = [], []
         for run in runs:
             mine = [e for e in episodes if e["run_id"] == run["run_id"]]
@@ -95,6 +96,7 @@ def build_dataset(home: Home, config: BuildConfig) -> BuildResult:
     folder.mkdir(parents=True, exist_ok=True)
     size = write_table(table, folder / TRANSITIONS)
     manifest = _manifest(config, table, episodes, infos, reward, size, folder / TRANSITIONS)
+    manifest["guard"] = guard
     write_json(manifest, folder / MANIFEST)
     return BuildResult(folder, manifest)
 
@@ -138,6 +140,16 @@ def _common_reward(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
     return dict(json.loads(next(iter(rewards))))
 
 
+def _common_guard(runs: Sequence[dict[str, Any]]) -> str:
+    """The guard every selected run's actions mean (``SessionConfig.guard``; for SUMO's driver, the task its
+    labels are inferred in); ConfigError when they differ. An empty selection means the default."""
+    guards = {r["session"].guard: r["run_id"] for r in runs}
+    if len(guards) > 1:
+        raise ConfigError(f"the selected runs were recorded with different guards ({', '.join(sorted(guards))}); "
+                          "select runs of one", flag="--where")
+    return next(iter(guards), SessionConfig.guard)
+
+
 def _check_decided_run(run: dict[str, Any], config: BuildConfig) -> None:
     session: SessionConfig = run["session"]
     ticks, actions = session.decision_ticks, session.action_set
@@ -156,7 +168,8 @@ def run_transitions(run: dict[str, Any], ego: dict[str, list[Any]], seeds: dict[
     extra: dict[str, list[Any]] = {k: [] for k in ("episode", "step", "ticks", "next", "decided", "logprob",
                                                    "error")}
     starts = np.flatnonzero(np.r_[True, episodes[1:] != episodes[:-1]]).tolist() + [len(episodes)]
-    actions = ACTION_SETS[config.action_set]
+    # the actions as the run's session drives them (a guarded session's brake comfortably: session_actions)
+    actions = session_actions(config.action_set, run["session"].guard)
     for a, b in zip(starts[:-1], starts[1:]):
         ep = int(episodes[a])
         if len(ego["obs"][a]) != OBS_DIM:

@@ -71,9 +71,10 @@ def minari_id(name: str) -> str:
     return f"{MINARI_NAMESPACE}/{name.replace('.', '_')}-v0"
 
 
-MANIFEST_SESSION_KEYS = ("decision_ticks", "action_set", "reward")
-"""The manifest's session keys (top level, as in every manifest of format 1): its decision interval, action set
-and the reward weights of its runs (a dict of weights, not a preset name)."""
+MANIFEST_SESSION_KEYS = ("decision_ticks", "action_set", "guard", "reward")
+"""The manifest's session keys (top level, as in every manifest of format 1): its decision interval, action set,
+guard (written since session format 3; a manifest without it means none) and the reward weights of its runs (a
+dict of weights, not a preset name)."""
 
 
 def manifest_session(manifest: dict[str, Any]) -> SessionConfig:
