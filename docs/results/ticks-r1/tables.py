@@ -11,147 +11,21 @@ docs/results.md quotes; tests/test_results_r1.py recomputes it from the CSVs.
 
 from __future__ import annotations
 
-import argparse
-import csv
-import json
+import sys
 from pathlib import Path
 from typing import Any
 
-from drivelog.train.evaluation.stats import wilson
-
 HERE = Path(__file__).resolve().parent
-EPISODE_COLUMNS = ("eval_id", "split", "arm", "seed", "episode_seed", "outcome", "success", "collisions",
-                   "red_light_violations", "emergency_brakes", "mean_abs_jerk_mps3", "steps")
-CURVE_COLUMNS = ("train_run", "iteration", "ticks", "train_minutes", "val_success", "val_expert_success")
+sys.path.insert(0, str(HERE.parent))
+import release  # noqa: E402  (docs/results/release.py: the tables every release shares)
+
 RUNS = ("rel-ppo-s1", "rel-ppo-s2", "rel-ppo-s3")
-TARGET_GAP = 0.05
-
-
-def export(home: Path) -> None:
-    """Write episodes.csv and curve.csv from the home's evaluations and train_iterations tables."""
-    import pyarrow.parquet as pq
-
-    rows = []
-    for path in sorted((home / "tables" / "evaluations").glob("*.parquet")):
-        for r in pq.read_table(path).to_pylist():
-            if r.get("group", "").startswith("curve"):
-                continue  # the curve's own evaluations (groups curve, curve:<run>) are in curve.csv
-            arm = "sumo" if r["algo"] == "sumo" else r["train_run"]
-            rows.append({"eval_id": r["eval_id"], "split": r.get("split") or "val", "arm": arm,
-                         "seed": r["train_seed"], "episode_seed": r["seed"], "outcome": r["outcome"],
-                         "success": int(bool(r["success"])), "collisions": r["collisions"],
-                         "red_light_violations": r["red_light_violations"],
-                         "emergency_brakes": r["emergency_brakes"],
-                         "mean_abs_jerk_mps3": round(float(r["mean_abs_jerk_mps3"]), 6), "steps": r["steps"]})
-    with open(HERE / "episodes.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, EPISODE_COLUMNS)
-        writer.writeheader()
-        writer.writerows(rows)
-    points = []
-    for run in RUNS:
-        path = home / "tables" / "train_iterations" / f"{run}.parquet"
-        if not path.is_file():
-            continue
-        wall = 0.0
-        for r in pq.read_table(path).to_pylist():
-            wall += r["wall_s"]
-            if r["val_success"] is not None:
-                points.append({"train_run": run, "iteration": r["iteration"], "ticks": r["total_ticks"],
-                               "train_minutes": round(wall / 60, 2), "val_success": r["val_success"],
-                               "val_expert_success": r["val_expert_success"]})
-    with open(HERE / "curve.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, CURVE_COLUMNS)
-        writer.writeheader()
-        writer.writerows(points)
 
 
 def summarize() -> dict[str, Any]:
-    """Every arm's figures per evaluation (success with its Wilson interval, outcomes, collision and red-light
-    shares, e-brakes and |jerk| means and their ratio to SUMO's on the same episodes) and each run's curve."""
-    with open(HERE / "episodes.csv") as f:
-        episodes = list(csv.DictReader(f))
-    sizes: dict[str, int] = {}
-    for r in episodes:
-        sizes[r["eval_id"]] = sizes.get(r["eval_id"], 0) + 1
-    groups: dict[tuple[str, str, int], list[dict[str, str]]] = {}
-    for r in episodes:
-        groups.setdefault((r["split"], r["arm"], sizes[r["eval_id"]]), []).append(r)
-    evals: dict[str, Any] = {}
-    for (split, arm, n), rows in sorted(groups.items()):
-        k = sum(int(r["success"]) for r in rows)
-        interval = wilson(k, len(rows))
-        share, low, high = interval.value, interval.low, interval.high
-        outcomes: dict[str, int] = {}
-        for r in rows:
-            outcomes[r["outcome"]] = outcomes.get(r["outcome"], 0) + 1
-        evals[f"{split}/{arm}/n{n}"] = {
-            "episodes": len(rows), "success": round(share, 4), "low": round(low, 4), "high": round(high, 4),
-            "outcomes": dict(sorted(outcomes.items())),
-            "collision_share": round(sum(int(r["collisions"]) > 0 for r in rows) / len(rows), 4),
-            "red_light_share": round(sum(int(r["red_light_violations"]) > 0 for r in rows) / len(rows), 4),
-            "emergency_brakes": round(sum(float(r["emergency_brakes"]) for r in rows) / len(rows), 3),
-            "mean_abs_jerk_mps3": round(sum(float(r["mean_abs_jerk_mps3"]) for r in rows) / len(rows), 3)}
-    for key, e in evals.items():
-        split, arm, n = key.split("/")
-        expert = evals.get(f"{split}/sumo/{n}")
-        if expert and arm != "sumo":
-            e["vs_sumo_points"] = round(100 * (e["success"] - expert["success"]), 1)
-            e["brakes_ratio"] = round(e["emergency_brakes"] / expert["emergency_brakes"], 2)
-            e["jerk_ratio"] = round(e["mean_abs_jerk_mps3"] / expert["mean_abs_jerk_mps3"], 2)
-    with open(HERE / "curve.csv") as f:
-        points = list(csv.DictReader(f))
-    curves: dict[str, Any] = {}
-    for run in RUNS:
-        mine = [p for p in points if p["train_run"] == run]
-        if not mine:
-            continue
-        hit = next((p for p in mine if float(p["val_success"]) >= float(p["val_expert_success"]) - TARGET_GAP
-                    - 1e-12), None)
-        curves[run] = {"points": [[int(p["ticks"]), float(p["train_minutes"]), float(p["val_success"])] for p in mine],
-                       "expert": float(mine[-1]["val_expert_success"]),
-                       "best": max(float(p["val_success"]) for p in mine),
-                       "minutes_to_target": float(hit["train_minutes"]) if hit else None,
-                       "ticks_to_target": int(hit["ticks"]) if hit else None}
-    return {"evaluations": evals, "curves": curves}
-
-
-def _pct(e: dict[str, Any]) -> str:
-    return f"{e['success']:.1%} [{e['low']:.1%}, {e['high']:.1%}]"
-
-
-def markdown(summary: dict[str, Any]) -> list[str]:
-    """The release table of docs/results.md: one row per arm, val and test side by side, SUMO's row below."""
-    ev, curves = summary["evaluations"], summary["curves"]
-    arms = sorted({key.split("/")[1] for key in ev})
-    lines = ["| arm | val curve (50 ep.): best, final | time to target | val, 200 episodes | test, 1,000 episodes "
-             "| test vs SUMO | test collisions, red lights | test e-brakes, jerk vs SUMO |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
-    for arm in [a for a in arms if a != "sumo"] + ["sumo"]:
-        val, test = ev.get(f"val/{arm}/n200"), ev.get(f"test/{arm}/n1000")
-        curve = curves.get(arm)
-        shape = (f"{curve['best']:.0%}, {curve['points'][-1][2]:.0%} (SUMO {curve['expert']:.0%})" if curve else "-")
-        hit = ("not reached" if curve and curve["minutes_to_target"] is None else
-               f"{curve['minutes_to_target']:.1f} min" if curve else "-")
-        lines.append(" | ".join([
-            f"| {arm}", shape, hit, _pct(val) if val else "-", _pct(test) if test else "-",
-            f"{test['vs_sumo_points']:+.1f} points" if test and "vs_sumo_points" in test else "-",
-            f"{test['collision_share']:.1%}, {test['red_light_share']:.1%}" if test else "-",
-            (f"{test['brakes_ratio']:.2f}x, {test['jerk_ratio']:.2f}x" if test and "brakes_ratio" in test else
-             f"{test['emergency_brakes']:.2f} per ep., {test['mean_abs_jerk_mps3']:.2f} m/s3" if test else "-")])
-            + " |")
-    return lines
-
-
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--home", type=Path, default=None, help="export the CSVs from this data home first")
-    args = parser.parse_args()
-    if args.home is not None:
-        export(args.home)
-    summary = summarize()
-    (HERE / "summary.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
-    print("\n".join(markdown(summary)))
+    """summary.json's content, from the CSVs beside this file."""
+    return release.summarize(HERE, RUNS)
 
 
 if __name__ == "__main__":
-    main()
+    release.main(__doc__, HERE, RUNS)
