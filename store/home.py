@@ -201,9 +201,10 @@ def index_lock(home: Home, timeout_s: float) -> Iterator[None]:
 
 class NameLock:
     """An exclusive ``flock`` on ``<home>/.locks/<name>.lock`` held until :meth:`release` (or until the process
-    ends: the kernel drops it with the file). Not blocking: a second holder is refused at once."""
+    ends: the kernel drops it with the file). Not blocking: a second holder is refused at once, unless ``wait``
+    (then it waits for the first to let go: for work that any one of several processes may do for all)."""
 
-    def __init__(self, home: Home, name: str, *, busy: str, flag: str) -> None:
+    def __init__(self, home: Home, name: str, *, busy: str, flag: str, wait: bool = False) -> None:
         check_name(name, flag=flag)
         try:
             home.locks.mkdir(parents=True, exist_ok=True)
@@ -211,7 +212,7 @@ class NameLock:
         except OSError as exc:
             raise unwritable(home, exc) from exc
         try:
-            fcntl.flock(self._file.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(self._file.fileno(), fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
         except BlockingIOError:
             self._file.close()
             self._file = None

@@ -5,12 +5,16 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import threading
 from pathlib import Path
+from typing import Any
 
 import pyarrow.parquet as pq
+import pytest
 
 from drivelog.store.home import Home
 from drivelog.train.base.run_config import TrainConfig, train_session
+from drivelog.train.evaluation import curve
 from drivelog.train.evaluation.curve import curve_due, curve_points, time_to
 from drivelog.train.trainer import Trainer
 from tests.support import run_cli
@@ -75,6 +79,43 @@ def test_the_curve_evaluates_on_val_off_the_clock(tmp_path: Path) -> None:
     assert [r["val_success"] for r in table if r["val_success"] is not None] == [p.success for p in points]
     evals = {p.name for p in (home.tables / "evaluations").glob("*.parquet")}
     assert any(n.startswith("curve-sumo-val-") for n in evals) and len(evals) == 3  # the expert once
+
+
+def test_runs_started_together_share_one_expert_evaluation(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Two trainers that start at once in one home need SUMO's curve figure: the first evaluates it, the second
+    waits for it and reads its rows (it was refused, 'being written by another drivelog process', and its run
+    never started). The evaluation is a stand-in here that holds the first caller until the test lets go."""
+    written: dict[str, list[dict[str, Any]]] = {}
+    entered = [threading.Event(), threading.Event()]
+    let_go = threading.Event()
+
+    def fake_evaluate(home: Home, config: Any, **_: Any) -> Any:
+        calls = sum(e.is_set() for e in entered)
+        entered[min(calls, 1)].set()
+        let_go.wait(30)
+        written[config.eval_id] = [{"success": i % 2 == 0} for i in range(config.episodes)]
+        return type("Result", (), {"rows": written[config.eval_id]})()
+
+    monkeypatch.setattr(curve, "evaluate", fake_evaluate)
+    monkeypatch.setattr(curve, "read_rows", lambda home, eval_id: list(written.get(eval_id, [])))
+    home, got, errors = Home(tmp_path), [], []
+
+    def one_run() -> None:
+        try:
+            got.append(curve.expert_success(home, 4, 60))
+        except Exception as exc:  # noqa: BLE001  (the refusal the test rules out)
+            errors.append(exc)
+
+    first = threading.Thread(target=one_run)
+    first.start()
+    assert entered[0].wait(30)  # the first run is evaluating
+    second = threading.Thread(target=one_run)
+    second.start()
+    second_evaluated = entered[1].wait(2)  # it must not: it waits on the lock (the wait bounds a failing run)
+    let_go.set()
+    first.join(30)
+    second.join(30)
+    assert not errors and not second_evaluated and got == [0.5, 0.5]
 
 
 def test_time_to_target_is_the_first_point_within_five_points_of_the_expert() -> None:

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from drivelog.ingest.sim.session import SessionConfig
-from drivelog.store.home import Home
+from drivelog.store.home import Home, NameLock
 from drivelog.train.evaluation.evaluate import EvalConfig, evaluate, read_rows
 
 CURVE_SEED_BASE = 500
@@ -43,13 +43,17 @@ class CurvePoint:
 
 
 def expert_success(home: Home, episodes: int, max_steps: int) -> float:
-    """SUMO's success on the curve's episodes, evaluated once per home (``curve-sumo-...``) and read back after."""
+    """SUMO's success on the curve's episodes, evaluated once per home (``curve-sumo-...``) and read back after.
+
+    Training runs started together in one home share it: the first evaluates while the others wait on
+    ``.locks/expert-<eval_id>.lock``, then read its rows."""
     eval_id = f"curve-{EXPERT}-val-b{CURVE_SEED_BASE}-n{episodes}-t{max_steps}"
-    rows = read_rows(home, eval_id)
-    if len(rows) != episodes:
-        rows = evaluate(home, EvalConfig(driver=EXPERT, split="val", seed_base=CURVE_SEED_BASE, episodes=episodes,
-                                         session=SessionConfig(max_steps=max_steps), eval_id=eval_id,
-                                         group="curve", overwrite=True)).rows
+    with NameLock(home, f"expert-{eval_id}", busy=f"evaluation {eval_id!r}", flag="--curve-episodes", wait=True):
+        rows = read_rows(home, eval_id)
+        if len(rows) != episodes:
+            rows = evaluate(home, EvalConfig(driver=EXPERT, split="val", seed_base=CURVE_SEED_BASE,
+                                             episodes=episodes, session=SessionConfig(max_steps=max_steps),
+                                             eval_id=eval_id, group="curve", overwrite=True)).rows
     return sum(bool(r["success"]) for r in rows) / len(rows)
 
 
