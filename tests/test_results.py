@@ -49,3 +49,25 @@ def test_r2_pairs_ppo_and_lfppo_on_the_same_episodes() -> None:
             assert pair["ppo_only"] + pair["lfppo_only"] <= pair["episodes"], key
     for key, s in kept["seeds"].items():
         assert s["worst"] == min(s["seeds"].values()) and min(s["seeds"].values()) <= s["mean"], key
+
+
+RELEASE_DIRS = {"r1": "ticks-r1", "r2": "guard-r2"}
+
+
+def test_the_shipped_policies_provenance_quotes_its_release() -> None:
+    """Each release entry of a shipped policy (train/policies/*.json) carries the figures of its train run in that
+    release's summary.json, val and test, SUMO's beside them: what bundle --release writes."""
+    from drivelog.train.bundle import POLICIES, release_entry
+
+    checked = 0
+    for path in sorted(POLICIES.glob("*.json")):
+        info = json.loads(path.read_text())
+        for entry in info.get("releases", []):
+            kept = json.loads((RESULTS / RELEASE_DIRS[entry["release"]] / "summary.json").read_text())
+            want = release_entry(kept, info["train_run"], entry["release"], date=entry["date"])
+            for split in ("val", "test"):
+                got = {k: v for k, v in entry[split].items() if k != "eval_id"}
+                assert got == {k: v for k, v in want[split].items() if k != "eval_id"}, (path.name, split)
+            assert entry["chosen_on"] == "val" and entry["test_evaluations"] >= 1
+            checked += 1
+    assert checked >= 1

@@ -4,6 +4,10 @@
 ``train/policies/NAME.pt`` (the weights, the training config, train run, iteration and algorithm; no optimizer
 state, no history) and ``NAME.json`` (where it came from: the command, the commit, the budget, the held-out
 evaluation). ``policy:NAME`` then drives it (``policy_driver.BUNDLED_POLICIES`` lists the names).
+
+``--release r2 --release-summary docs/results/<release>/summary.json --arm ARM`` adds the release's entry to
+``releases``: the arm's ``val`` and ``test`` figures beside SUMO's on the same episodes, the split it was chosen on
+and how often ``test`` was looked at for it.
 """
 
 from __future__ import annotations
@@ -51,12 +55,38 @@ def _outcomes(rows: list[dict[str, Any]]) -> dict[str, int]:
     return dict(sorted(out.items()))
 
 
+SPLIT_SIZES = {"val": 200, "test": 1000}
+"""The episodes of a release's evaluations per split (docs/results.md)."""
+
+
+def release_entry(summary: dict[str, Any], arm: str, release: str, *, date: str, note: str = "",
+                  commands: list[str] | None = None, test_evaluations: int = 1) -> dict[str, Any]:
+    """The ``releases`` entry of ``arm`` from a release's ``summary.json`` (``docs/results/release.py``):
+    per split, its success, Wilson interval and outcomes beside SUMO's on the same episodes."""
+    evaluations = summary["evaluations"]
+    entry: dict[str, Any] = {"release": release, "date": date, "chosen_on": "val", "note": note,
+                             "commands": list(commands or []), "test_evaluations": test_evaluations}
+    for split, n in SPLIT_SIZES.items():
+        mine, sumo = evaluations.get(f"{split}/{arm}/n{n}"), evaluations.get(f"{split}/sumo/n{n}")
+        if mine is None or sumo is None:
+            raise ValueError(f"the release summary has no {split} evaluation of {n} episodes for {arm!r} and sumo")
+        entry[split] = {**_figures(mine), "eval_id": f"{arm}-{split}-n{n}", "sumo": _figures(sumo)}
+    return entry
+
+
+def _figures(e: dict[str, Any]) -> dict[str, Any]:
+    return {"episodes": e["episodes"], "success": e["success"], "wilson95": [e["low"], e["high"]],
+            "outcomes": e["outcomes"]}
+
+
 def bundle(checkpoint: Path, name: str, eval_table: Path | None, command: str, *, commit: str = "",
-           machine: str = "") -> Path:
+           machine: str = "", release: dict[str, Any] | None = None) -> Path:
     payload = load_checkpoint(checkpoint)
     model = model_from_state(payload["model"], hidden_of(payload["model"]))
     rows = pq.read_table(eval_table).to_pylist() if eval_table else []
     info = provenance(payload, rows, command, commit=commit, machine=machine)
+    if release is not None:
+        info["releases"] = [release]
     POLICIES.mkdir(exist_ok=True)
     out = POLICIES / f"{name}.pt"
     save_checkpoint(out, model, payload["config"], extra={
@@ -73,9 +103,21 @@ def main() -> None:
     parser.add_argument("--command", default="", help="the command that trained it")
     parser.add_argument("--commit", default="", help="the commit it trained on (default: HEAD)")
     parser.add_argument("--machine", default="", help="where it trained (free text)")
+    parser.add_argument("--release", default="", help="the release it ships in (with --release-summary, --arm)")
+    parser.add_argument("--release-summary", type=Path, default=None, help="the release's summary.json")
+    parser.add_argument("--arm", default="", help="the checkpoint's arm in the release summary (its train run)")
+    parser.add_argument("--release-date", default="", help="the release's date (YYYY-MM-DD)")
+    parser.add_argument("--note", default="", help="why this checkpoint ships (how it was chosen on val)")
+    parser.add_argument("--release-command", action="append", default=[], help="an evaluation's command (repeat)")
     args = parser.parse_args()
+    release = None
+    if args.release:
+        if args.release_summary is None or not args.arm or not args.release_date:
+            parser.error("--release needs --release-summary, --arm and --release-date")
+        release = release_entry(json.loads(args.release_summary.read_text()), args.arm, args.release,
+                                date=args.release_date, note=args.note, commands=args.release_command)
     print(bundle(args.checkpoint, args.name, args.eval_table, args.command, commit=args.commit,
-                 machine=args.machine))
+                 machine=args.machine, release=release))
 
 
 if __name__ == "__main__":
