@@ -22,7 +22,8 @@ EXTERNAL_SCHEMAS: dict[str, pa.Schema] = {
         ("policy_hash", _STR), ("state_hash", _STR), ("val_success", _F64), ("val_expert_success", _F64),
         ("val_eval_id", _STR), ("val_s", _F64), ("dataset", _STR), ("dataset_sha256", _STR),
         ("dataset_query", _STR), ("init_checkpoint", _STR), ("init_hash", _STR), ("init_train_run", _STR),
-        ("value_head", _STR), ("train_accuracy", _F64), ("val_accuracy", _F64)]),
+        ("value_head", _STR), ("train_accuracy", _F64), ("val_accuracy", _F64), ("td_loss", _F64),
+        ("cql_loss", _F64), ("q_data_mean", _F64)]),
     "evaluations": pa.schema([
         ("eval_id", _STR), ("group", _STR), ("split", _STR), ("run_id", _STR), ("checkpoint", _STR),
         ("checkpoint_hash", _STR),

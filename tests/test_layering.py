@@ -196,7 +196,7 @@ def test_cycles_are_seen() -> None:
     assert _cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == ["a", "b", "c", "a"]
     assert _cycle({"a": {"b", "c"}, "b": {"d"}, "c": {"d"}, "d": set()}) is None
     modules = _modules()
-    edges = _module_edges(ROOT / "train" / "offline" / "bc.py", modules)
+    edges = _module_edges(ROOT / "train" / "offline" / "learner.py", modules)
     assert "drivelog.train.offline.lineage" in edges  # ``from . import lineage``: the module, not the package
     assert "drivelog.train.offline" not in edges
 

@@ -16,14 +16,19 @@ from drivelog.commands._kafka_args import add_kafka_args, kafka_config
 from drivelog.commands._ranges import FIELD_RANGES, or_word
 from drivelog.train.base.run_config import TRAIN_SESSION, TRAIN_SESSION_FIELDS, TrainConfig, check_source_spec
 from drivelog.train.core.config import ALGOS, PPO_PRESETS, LevyConfig, PPOConfig, levy_flag, ppo_flag
-from drivelog.train.offline.config import BCConfig
+from drivelog.train.offline.config import BCConfig, CQLConfig
 
 if TYPE_CHECKING:
     from drivelog.train.trainer import Trainer, TrainResult  # torch: imported in run, after the flags
 
 
+OFFLINE_ALGOS = ("bc", "cql")
+"""The algos that learn from a dataset (--dataset) rather than from rollouts."""
+_CQL_SHARED = ("dataset", "epochs", "val_fraction", "seed", "threads", "run_name", "ppo")
+"""CQLConfig's fields set from other flags (--dataset, --epochs, --val-fraction: bc's; --seed ...; PPO's)."""
+
 _TRAIN_OVERRIDES: dict[str, dict[str, Any]] = {
-    "algo": {"choices": [*ALGOS, "bc"]},
+    "algo": {"choices": [*ALGOS, *OFFLINE_ALGOS]},
     "source": {"metavar": "sim|kafka|replay:RUN"},
     "scenario": {"metavar": "NAME"},
     "run_name": {"metavar": "NAME"},
@@ -38,11 +43,13 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     add_fields(p.add_argument_group("training"), TrainConfig, skip=("ppo", "levy", "session"),
                overrides=_TRAIN_OVERRIDES)
     add_session_fields(p.add_argument_group("rollout episodes"), TRAIN_SESSION, TRAIN_SESSION_FIELDS)
-    offline = p.add_argument_group("offline: behaviour cloning (--algo bc) and fine-tuning (--init)")
+    offline = p.add_argument_group("offline: behaviour cloning (--algo bc), conservative Q-learning (--algo cql) "
+                                   "and fine-tuning (--init)")
     add_fields(offline, BCConfig, prefix="bc.", skip=("seed", "threads", "run_name", "ppo"),
                overrides={"dataset": {"metavar": "NAME"}})
+    add_fields(offline, CQLConfig, prefix="cql.", skip=_CQL_SHARED, flag_of=lambda name: "--cql-" + name.replace("_", "-"))
     offline.add_argument("--init", default=None, metavar="CKPT",
-                         help="start ppo/lfppo from this checkpoint's weights (a BC checkpoint, any .pt, or "
+                         help="start ppo/lfppo from this checkpoint's weights (a BC or CQL checkpoint, any .pt, or "
                               "urban-ppo); a value head it never trained is fitted in the first iteration")
     p.add_argument("--resume", nargs="?", const="latest", default=None, metavar="RUN|CHECKPOINT",
                    help="continue a training run: its name, one of its .pt checkpoints, or nothing for the "
@@ -78,6 +85,7 @@ def run(args: argparse.Namespace) -> int:
       drivelog train --source replay:k1 --run-name k1-again --iterations 10 --lr 3e-4   # same weights
       drivelog train --source replay:drivelog-data/runs/<run>.mcap --replay-rate 1 --iterations 1  # 20 Hz
       drivelog train --algo bc --dataset idm-urban --epochs 50 --seed 1 --run-name bc1   # behaviour cloning
+      drivelog train --algo cql --dataset idm-urban --epochs 50 --seed 1 --run-name cql1 --cql-alpha 1  # CQL
       drivelog train --algo ppo --init drivelog-data/checkpoints/bc1/iter-0050.pt --iterations 20  # then PPO
 
     --source kafka learns from `drivelog actor` processes (weights go out on <prefix>policy, ticks come
@@ -93,8 +101,8 @@ def run(args: argparse.Namespace) -> int:
         check_name(args.run_name, flag="--run-name", what="run name")
     if args.overwrite and args.resume is not None:
         raise UsageError("--overwrite replaces a run, --resume continues one: give one of them", flag="--overwrite")
-    if args.algo == "bc":
-        return _run_bc(args)
+    if args.algo in OFFLINE_ALGOS:
+        return _run_offline(args)
     _check_ppo_flags(args)
     config = build(TrainConfig, args, skip=("ppo", "levy"), ppo=ppo_config(args),
                    levy=build(LevyConfig, args, prefix="levy."),
@@ -104,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
     home = Home(resolve_home(args.home)).ensure_writable()
     resume = resolve_resume(home, args.resume, config) if args.resume else None
     if resume is not None:
-        _refuse_bc_resume(resume)
+        _refuse_offline_resume(resume)
     if config.source.startswith("replay:") and resume is None:
         from drivelog.replay.replayer import open_replay
         from drivelog.train.sources.replay import resolve_replay
@@ -123,11 +131,11 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _check_ppo_flags(args: argparse.Namespace) -> None:
-    """ppo/lfppo: no --dataset (that is --algo bc's), and one of --init and --resume."""
+    """ppo/lfppo: no --dataset (that is --algo bc's and cql's), and one of --init and --resume."""
     from drivelog.errors import UsageError
 
     if getattr(args, "bc.dataset") is not None:
-        raise UsageError("--dataset is for --algo bc; to fine-tune a BC checkpoint give --init CKPT",
+        raise UsageError("--dataset is for --algo bc or cql; to fine-tune their checkpoint give --init CKPT",
                          flag="--dataset")
     if args.init is not None and args.resume is not None:
         raise UsageError("--init starts a new run, --resume continues one: give one of them", flag="--init")
@@ -174,17 +182,20 @@ def _print_curve(rows: list[dict[str, Any]]) -> None:
           + (f"{hit.minutes:.1f} min, {hit.ticks:,} ticks (iteration {hit.iteration})" if hit else "not reached"))
 
 
-def _run_bc(args: argparse.Namespace) -> int:
-    """``--algo bc``: behaviour cloning on ``--dataset`` (drivelog.train.offline.bc)."""
+def _run_offline(args: argparse.Namespace) -> int:
+    """``--algo bc`` / ``--algo cql``: behaviour cloning or conservative Q-learning on ``--dataset``
+    (drivelog.train.offline.bc, .cql)."""
     from drivelog.errors import UsageError
     from drivelog.store.home import Home
 
     if getattr(args, "bc.dataset") is None:
-        raise UsageError("--algo bc learns from a dataset: give --dataset NAME (drivelog dataset build)",
+        raise UsageError(f"--algo {args.algo} learns from a dataset: give --dataset NAME (drivelog dataset build)",
                          flag="--dataset")
     if args.init is not None or args.resume is not None:
-        raise UsageError("--algo bc starts from PPO's initial weights; --init and --resume are for ppo/lfppo",
-                         flag="--init" if args.init is not None else "--resume")
+        raise UsageError(f"--algo {args.algo} starts from PPO's initial weights; --init and --resume are for "
+                         "ppo/lfppo", flag="--init" if args.init is not None else "--resume")
+    if args.algo == "cql":
+        return _run_cql(args)
     config = build(BCConfig, args, prefix="bc.", skip=("seed", "threads", "run_name", "ppo"), seed=args.seed,
                    threads=args.threads, run_name=args.run_name, ppo=ppo_config(args))
     home = Home(resolve_home(args.home))
@@ -206,12 +217,41 @@ def _run_bc(args: argparse.Namespace) -> int:
     return 0
 
 
-def _refuse_bc_resume(checkpoint: Path) -> None:
+def _run_cql(args: argparse.Namespace) -> int:
+    """``--algo cql`` (drivelog.train.offline.cql); the dataset, epochs and hold-out flags are bc's."""
+    from drivelog.store.home import Home
+
+    config = build(CQLConfig, args, prefix="cql.", skip=_CQL_SHARED, dataset=getattr(args, "bc.dataset"),
+                   epochs=getattr(args, "bc.epochs"), val_fraction=getattr(args, "bc.val_fraction"),
+                   seed=args.seed, threads=args.threads, run_name=args.run_name, ppo=ppo_config(args))
+    home = Home(resolve_home(args.home))
+    from drivelog.train.offline.cql import train_cql  # torch loads here, after the flags were checked
+
+    def line(row: dict[str, Any]) -> None:
+        if not args.quiet:
+            print(f"epoch {row['iteration']}/{config.epochs}: TD loss {row['td_loss']:.4f}, CQL term "
+                  f"{row['cql_loss']:.4f}, mean Q(s, a_data) {row['q_data_mean']:.3f}, greedy = data "
+                  f"{row['train_accuracy']:.3f} (validation {row['val_accuracy']:.3f})", file=sys.stderr)
+
+    result = train_cql(home, config, on_epoch=line, overwrite=args.overwrite)
+    last = result.rows[-1]
+    print(f"train run {result.train_run}: conservative Q-learning on dataset {config.dataset}, {result.epochs} "
+          f"epochs, alpha {config.alpha}, seed {config.seed}")
+    print(f"last epoch: TD loss {last['td_loss']:.4f}, CQL term {last['cql_loss']:.4f}, mean Q(s, a_data) "
+          f"{last['q_data_mean']:.3f}, greedy = data {last['train_accuracy']:.3f} (validation "
+          f"{last['val_accuracy']:.3f})")
+    print(f"checkpoint {result.checkpoint}")
+    print(f"weights {result.state_hash}")
+    return 0
+
+
+def _refuse_offline_resume(checkpoint: Path) -> None:
     from drivelog.errors import UsageError
     from drivelog.train.core.policy import load_checkpoint
 
-    if load_checkpoint(checkpoint).get("algo") == "bc":
-        raise UsageError(f"{checkpoint} is a behaviour-cloning run: train it again with --algo bc, or "
+    algo = load_checkpoint(checkpoint).get("algo")
+    if algo in OFFLINE_ALGOS:
+        raise UsageError(f"{checkpoint} is an offline ({algo}) run: train it again with --algo {algo}, or "
                          "fine-tune it with --init", flag="--resume")
 
 

@@ -1,7 +1,9 @@
-"""Configuration of behaviour cloning (no torch here, so ``drivelog --help`` stays fast)."""
+"""Configuration of the offline learners, behaviour cloning and discrete CQL (no torch here, so ``drivelog --help``
+stays fast)."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 from drivelog.errors import ConfigError
@@ -46,3 +48,43 @@ class BCConfig:
 
     def make_run_name(self) -> str:
         return self.run_name or fresh_name(self.dataset, "bc", f"s{self.seed}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class CQLConfig:
+    """One discrete Conservative Q-Learning run (``drivelog train --algo cql``); the network's width, lr, gamma,
+    max_norm, adam_eps and weight_decay are ``ppo``'s."""
+
+    dataset: str
+    """Dataset name (datasets/<name>/, built by drivelog dataset build)."""
+    epochs: int = 50
+    """Passes over the training episodes' transitions (each pass: one gradient step per batch)."""
+    val_fraction: float = 0.1
+    """Share of the dataset's episodes held out to measure validation agreement (0: none)."""
+    alpha: float = 1.0
+    """Weight of the CQL(H) term, mean of logsumexp_a Q(s, a) - Q(s, a_data) (0: plain double DQN)."""
+    tau: float = 0.005
+    """Polyak rate of the target network, per gradient step."""
+    batch_size: int = 256
+    """Transitions per gradient step."""
+    seed: int = 1
+    """Seed of the weights' init, the validation split and the shuffles."""
+    threads: int = 1
+    """torch threads."""
+    run_name: str | None = None
+    """Run name (default <dataset>-cql-s<seed>-<UTC time>-<random>)."""
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    """Network width (hidden), lr, gamma, max_norm, adam_eps, weight_decay."""
+
+    def __post_init__(self) -> None:
+        BCConfig(dataset=self.dataset, epochs=self.epochs, val_fraction=self.val_fraction, seed=self.seed,
+                 threads=self.threads, run_name=self.run_name)  # the fields they share, checked alike
+        if not 0.0 <= self.alpha < math.inf:
+            raise ConfigError(f"cql alpha must be finite and >= 0, got {self.alpha}", flag="--cql-alpha")
+        if not 0.0 < self.tau <= 1.0:
+            raise ConfigError(f"cql tau must be in (0, 1], got {self.tau}", flag="--cql-tau")
+        if self.batch_size < 1:
+            raise ConfigError(f"cql batch size must be >= 1, got {self.batch_size}", flag="--cql-batch-size")
+
+    def make_run_name(self) -> str:
+        return self.run_name or fresh_name(self.dataset, "cql", f"s{self.seed}")

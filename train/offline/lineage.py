@@ -2,7 +2,7 @@
 
 Where lineage is recorded:
 
-- every checkpoint of a BC run and of a run started with ``--init`` carries ``lineage``: ``dataset``,
+- every checkpoint of a BC or CQL run and of a run started with ``--init`` carries ``lineage``: ``dataset``,
   ``dataset_sha256`` (of its ``transitions.parquet``), ``dataset_query``, ``init_checkpoint`` (path),
   ``init_hash`` (its weights' state hash), ``init_train_run``; and ``value_head`` (of the BC checkpoint, or of
   the ``--init`` checkpoint a run started from): ``returns`` (fitted on the dataset's discounted returns),
@@ -34,8 +34,10 @@ LINEAGE_FIELDS: tuple[tuple[str, pa.DataType], ...] = (
     ("dataset", pa.string()), ("dataset_sha256", pa.string()), ("dataset_query", pa.string()),
     ("init_checkpoint", pa.string()), ("init_hash", pa.string()), ("init_train_run", pa.string()),
     ("value_head", pa.string()), ("train_accuracy", pa.float64()), ("val_accuracy", pa.float64()),
+    ("td_loss", pa.float64()), ("cql_loss", pa.float64()), ("q_data_mean", pa.float64()),
 )
-"""Columns a lineage-carrying run adds to its ``train_iterations`` file (null where they do not apply)."""
+"""Columns a lineage-carrying run adds to its ``train_iterations`` file (null where they do not apply): the
+offline learners' figures among them (``train_accuracy``/``val_accuracy`` of BC and CQL, the rest CQL's)."""
 SCHEMA = pa.schema([*iterations.SCHEMA, *(pa.field(n, t) for n, t in LINEAGE_FIELDS)])
 VALUE_HEADS = ("ppo", "returns", "none")
 
