@@ -55,8 +55,6 @@ FOREIGN_FLAGS = {
     "--begin", "--collision", "--ignore-route-errors", "--no-step-log", "--no-warnings", "--step-length",
     "--time-to-teleport", "--default", "--edge-files", "--grid", "--no-turnarounds", "--node-files",
     "--output-file", "--roundabouts", "--tls", "--standalone",
-    # python -m drivelog.train.bundle's own parser
-    "--command", "--commit", "--eval-table", "--machine",
     # git's (train/bundle.py asks git rev-parse --short HEAD)
     "--short",
 }
@@ -69,6 +67,7 @@ def test_the_code_names_only_flags_that_exist() -> None:
     import re
 
     from drivelog import cli
+    from drivelog.train import bundle
 
     flags: set[str] = set()
 
@@ -80,6 +79,7 @@ def test_the_code_names_only_flags_that_exist() -> None:
                     walk(sub)
 
     walk(cli.build_parser())
+    walk(bundle.build_parser())  # python -m drivelog.train.bundle's own flags
     root = Path(__file__).resolve().parents[1]
     unknown: dict[str, str] = {}
     for package in ("drivelog", "store", "ingest", "replay", "train"):

@@ -95,7 +95,8 @@ def bundle(checkpoint: Path, name: str, eval_table: Path | None, command: str, *
     return out
 
 
-def main() -> None:
+def build_parser() -> argparse.ArgumentParser:
+    """``python -m drivelog.train.bundle``'s flags."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("checkpoint", type=Path)
     parser.add_argument("name")
@@ -109,6 +110,11 @@ def main() -> None:
     parser.add_argument("--release-date", default="", help="the release's date (YYYY-MM-DD)")
     parser.add_argument("--note", default="", help="why this checkpoint ships (how it was chosen on val)")
     parser.add_argument("--release-command", action="append", default=[], help="an evaluation's command (repeat)")
+    return parser
+
+
+def main() -> None:
+    parser = build_parser()
     args = parser.parse_args()
     release = None
     if args.release:

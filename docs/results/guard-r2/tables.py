@@ -7,7 +7,7 @@ The shared columns and figures are ``docs/results/release.py``'s. On top of them
 ``g-lfppo``) and split: every seed's success, their mean, worst and IQM (``scipy.stats.trim_mean`` at 25%), the
 distance of each from SUMO's success on the same episodes; and PPO against LFPPO paired by seed and episode (the
 episodes only one of the two completes, and the exact McNemar test on them, ``scipy.stats.binomtest``).
-tests/test_results_r2.py recomputes summary.json from the CSVs.
+tests/test_results.py recomputes summary.json from the CSVs.
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@
 ``episodes.csv``: one row per evaluated episode (eval_id, split, arm, seed, outcome, success, collisions,
 red_light_violations, emergency_brakes, mean_abs_jerk_mps3, steps); ``curve.csv``: every run's learning-curve
 points (train_run, iteration, ticks, train_minutes, val_success, val_expert_success). ``summary.json`` is what
-docs/results.md quotes; tests/test_results_r1.py recomputes it from the CSVs.
+docs/results.md quotes; tests/test_results.py recomputes it from the CSVs.
 """
 
 from __future__ import annotations
