@@ -139,9 +139,10 @@ def _play(env: DriveEnv, seed: int, choose: Callable[[int], int]) -> list[tuple[
 def test_lean_held_ticks_change_nothing_the_env_returns() -> None:
     """DriveEnv's held ticks read only the tick rules' inputs from SUMO (``lean``: the ego, its leader, next
     light and lane; no other vehicle, light state or junction foe). The same episodes with every tick read whole
-    return the same observations, rewards, ends and episode metrics, to the bit: the shipped policy's (a
-    success and a collision, following leaders through junctions) and random actions' (red lights)."""
-    driver = load_policy_driver("urban-ppo")
+    return the same observations, rewards, ends and episode metrics, to the bit: a shipped unguarded policy's
+    (urban-lfppo: a success and a collision, following leaders through junctions) and random actions' (red
+    lights)."""
+    driver = load_policy_driver("urban-lfppo")
     rng = np.random.default_rng(5)
     random_plans = {seed: rng.integers(N_ACTIONS, size=100).tolist() for seed in (7001, 7006)}
     with DriveEnv(EnvConfig.of(max_steps=2000, **driver.session_hints), networks_dir=SHARED_NETWORKS) as env:

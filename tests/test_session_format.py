@@ -49,14 +49,19 @@ def test_checkpoints_keep_their_flat_keys_and_name_the_format() -> None:
     assert "session" not in data and TrainConfig.from_dict(json.loads(json.dumps(data))) == config
 
 
-def test_the_shipped_policies_read_as_they_were_trained() -> None:
-    """The pinned ``train/policies/*.pt``: flat keys of ``run_config.session_to_dict`` (no format key)."""
-    for path in sorted(POLICIES.glob("*.pt")):
-        cfg = torch.load(path, map_location="cpu", weights_only=False)["config"]
-        assert "session_format" not in cfg and cfg["reward"] == "signal"
-        assert TrainConfig.from_dict(cfg).session == replace(TRAIN_SESSION, guard="none")  # before guards
-        assert policy_session(cfg) == {"decision_ticks": 10, "action_set": "skills", "guard": "none",
-                                       "idle_ticks": 300, "reward": SIGNAL}
+SHIPPED_FORMATS = {"urban-ppo": (SESSION_FORMAT, "sumo"), "urban-lfppo": (None, "none")}
+"""Each pinned ``train/policies/*.pt``: the session format its config names (None: flat keys from before the
+format key) and the guard that format means. urban-ppo is release r2's (guarded), urban-lfppo run lf2's."""
+
+
+@pytest.mark.parametrize("name", sorted(SHIPPED_FORMATS))
+def test_the_shipped_policies_read_as_they_were_trained(name: str) -> None:
+    fmt, guard = SHIPPED_FORMATS[name]
+    cfg = torch.load(POLICIES / f"{name}.pt", map_location="cpu", weights_only=False)["config"]
+    assert cfg.get("session_format") == fmt and cfg["reward"] == "signal"
+    assert TrainConfig.from_dict(cfg).session == replace(TRAIN_SESSION, guard=guard)
+    assert policy_session(cfg) == {"decision_ticks": 10, "action_set": "skills", "guard": guard,
+                                   "idle_ticks": 300, "reward": SIGNAL}
 
 
 def test_checkpoint_configs_of_every_era() -> None:

@@ -44,7 +44,8 @@ def provenance(payload: dict[str, Any], eval_rows: list[dict[str, Any]], command
                    "decisions": rows[-1].get("total_env_steps") if rows else None},
         "held_out": None if interval is None else {
             "episodes": len(eval_rows), "success": interval.value, "wilson95": [interval.low, interval.high],
-            "eval_id": eval_rows[0]["eval_id"], "outcomes": _outcomes(eval_rows)},
+            "eval_id": eval_rows[0]["eval_id"], "split": eval_rows[0].get("split") or "val",
+            "outcomes": _outcomes(eval_rows)},
     }
 
 
