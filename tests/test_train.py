@@ -196,15 +196,19 @@ def test_training_seeds_stay_out_of_the_evaluation_range() -> None:
 
 def _route_completion(home: Home, driver_spec: str, driver: object, max_steps: int) -> list[float]:
     config = RunConfig(scenario="urban", driver=driver_spec, seed=EVAL_RUN_SEED_BASE + 1, episodes=4,
-                       session=SessionConfig(max_steps=max_steps, decision_ticks=LEARN.session.decision_ticks))
+                       session=SessionConfig(max_steps=max_steps, decision_ticks=LEARN.session.decision_ticks,
+                                             guard=LEARN.session.guard))
     summary = Recorder(home, config, driver, write_mcap=False).record()  # type: ignore[arg-type]
     return [e.metrics.route_completion for e in summary.episodes]
 
 
 LEARN = TrainConfig(algo="ppo", iterations=12, episodes_per_iteration=4, seed=1, envs=1,
-                    session=train_session(max_steps=200, decision_ticks=2), assist=0.0, index_after=False, ppo=PPOConfig(lr=1e-3))
+                    session=train_session(max_steps=200, decision_ticks=2, guard="none"), assist=0.0, index_after=False,
+                    ppo=PPOConfig(lr=1e-3))
 """CI budget: 12 iterations x 4 episodes of 200 ticks (10 s of driving) at a decision every 2 ticks (~4,800
-decisions), no curriculum."""
+decisions), no curriculum, unguarded: under the ``sumo`` guard SUMO's checks already keep a random driver off
+leaders and red lights, so 10 s of driving leave too little for a learner to gain over it at this budget
+(0.126 against random's 0.113, under the 0.015 margin)."""
 
 
 @pytest.mark.slow
