@@ -16,28 +16,25 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import asdict
 from typing import Any
 
 import torch
 import torch.nn.functional as F
 
-from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM
 from drivelog.store.home import Home
 from drivelog.train.base.checkpoints import claim_run
 from drivelog.train.core.policy import ActorCritic
 from drivelog.train.core.ppo import derive_seed
 
 from .config import BCConfig
-from .layout import read_dataset
 from .learner import (
-    INIT_STREAM,
     SHUFFLE_STREAM,
     OfflineData,
     OfflineResult,
-    OfflineRun,
     agreement,
+    initial_model,
     run_epochs,
+    start_run,
 )
 
 BCResult = OfflineResult
@@ -47,16 +44,9 @@ def train_bc(home: Home, config: BCConfig, on_epoch: Callable[[dict[str, Any]], 
              overwrite: bool = False) -> BCResult:
     """Clone the dataset's actions into a new run's checkpoints (module docstring); a run name that exists is
     refused unless ``overwrite`` (``claim_run``), and the name is held until the run ends."""
-    ds = read_dataset(home, config.dataset, flag="--dataset")
-    data = OfflineData(ds, val_fraction=config.val_fraction, seed=config.seed, gamma=config.ppo.gamma)
-    home.ensure_writable()
-    torch.set_num_threads(config.threads)
-    run = OfflineRun(name=config.make_run_name(), algo="bc", seed=config.seed, epochs=config.epochs,
-                     config={**{k: v for k, v in asdict(config).items() if k not in ("ppo", "seed")},
-                             "ppo": asdict(config.ppo)},
-                     value_head="returns" if config.fit_value else "none")
+    ds, data, run = start_run(home, config, "bc", "returns" if config.fit_value else "none")
     with claim_run(home, run.name, new=True, overwrite=overwrite):
-        model = ActorCritic(OBS_DIM, N_ACTIONS, config.ppo.hidden, seed=derive_seed(config.seed, INIT_STREAM))
+        model = initial_model(config)
         params = list(model.actor.parameters()) + (list(model.critic.parameters()) if config.fit_value else [])
         optimizer = torch.optim.Adam(params, lr=config.ppo.lr, eps=config.ppo.adam_eps,
                                      weight_decay=config.ppo.weight_decay)

@@ -23,29 +23,26 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Callable
-from dataclasses import asdict
 from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM
 from drivelog.store.home import Home
 from drivelog.train.base.checkpoints import claim_run
 from drivelog.train.core.policy import ActorCritic
 from drivelog.train.core.ppo import derive_seed
 
 from .config import CQLConfig
-from .layout import read_dataset
 from .learner import (
-    INIT_STREAM,
     SHUFFLE_STREAM,
     OfflineData,
     OfflineResult,
-    OfflineRun,
     agreement,
+    initial_model,
     run_epochs,
+    start_run,
 )
 
 METRICS = ("td_loss", "cql_loss", "q_data_mean", "entropy", "grad_norm")
@@ -56,15 +53,9 @@ def train_cql(home: Home, config: CQLConfig, on_epoch: Callable[[dict[str, Any]]
               overwrite: bool = False) -> OfflineResult:
     """Learn Q from the dataset into a new run's checkpoints (module docstring); a run name that exists is
     refused unless ``overwrite`` (``claim_run``), and the name is held until the run ends."""
-    ds = read_dataset(home, config.dataset, flag="--dataset")
-    data = OfflineData(ds, val_fraction=config.val_fraction, seed=config.seed, gamma=config.ppo.gamma)
-    home.ensure_writable()
-    torch.set_num_threads(config.threads)
-    run = OfflineRun(name=config.make_run_name(), algo="cql", seed=config.seed, epochs=config.epochs,
-                     config={**{k: v for k, v in asdict(config).items() if k not in ("ppo", "seed")},
-                             "ppo": asdict(config.ppo)}, value_head="none")
+    ds, data, run = start_run(home, config, "cql", "none")
     with claim_run(home, run.name, new=True, overwrite=overwrite):
-        model = ActorCritic(OBS_DIM, N_ACTIONS, config.ppo.hidden, seed=derive_seed(config.seed, INIT_STREAM))
+        model = initial_model(config)
         learner = QLearner(model.actor, config)
         return run_epochs(home, run, ds, model, len(data.train), lambda: learner.epoch(data, model), on_epoch)
 

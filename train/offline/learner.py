@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +28,7 @@ from drivelog.train.core.policy import ActorCritic, save_checkpoint, state_hash
 from drivelog.train.core.ppo import derive_seed
 
 from . import lineage as lin
-from .layout import Dataset
+from .layout import Dataset, read_dataset
 
 INIT_STREAM = 3
 """The weights' init stream: PPO's (``trainer._INIT_STREAM``), so an offline learner and PPO of one seed start
@@ -90,6 +90,25 @@ class OfflineRun:
     seed: int
     epochs: int
     value_head: str
+
+
+def start_run(home: Home, config: Any, algo: str, value_head: str) -> tuple[Dataset, OfflineData, OfflineRun]:
+    """What a learner's run stands on, from its config (``BCConfig``, ``CQLConfig``: dataset, val_fraction, seed,
+    threads, epochs, ppo, make_run_name): the dataset, its tensors with the hold-out, and the run; the home
+    checked writable and torch's threads set."""
+    ds = read_dataset(home, config.dataset, flag="--dataset")
+    data = OfflineData(ds, val_fraction=config.val_fraction, seed=config.seed, gamma=config.ppo.gamma)
+    home.ensure_writable()
+    torch.set_num_threads(config.threads)
+    run = OfflineRun(name=config.make_run_name(), algo=algo, seed=config.seed, epochs=config.epochs,
+                     config={**{k: v for k, v in asdict(config).items() if k not in ("ppo", "seed")},
+                             "ppo": asdict(config.ppo)}, value_head=value_head)
+    return ds, data, run
+
+
+def initial_model(config: Any) -> ActorCritic:
+    """The network PPO starts from for ``config.seed`` (``config.ppo.hidden`` wide)."""
+    return ActorCritic(OBS_DIM, N_ACTIONS, config.ppo.hidden, seed=derive_seed(config.seed, INIT_STREAM))
 
 
 def run_epochs(home: Home, run: OfflineRun, ds: Dataset, model: ActorCritic, samples: int,
