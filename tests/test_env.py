@@ -88,13 +88,19 @@ def test_truncated_at_the_time_limit_terminated_at_a_real_end(env: DriveEnv) -> 
     assert len(last.actors) > 0 and len(last.tls.state) == len(last.tls.id) > 0 and len(last.ego.obs) == OBS_DIM
     with pytest.raises(SimulationError):
         env.step(STOP)
-    env.reset(seed=7006)  # full speed through the grid ends in a red light or a collision
-    for _ in range(12):
-        _obs, reward, terminated, truncated, info = env.step(FULL_SPEED)
-        if terminated or truncated:
-            break
+
+
+def test_unguarded_full_speed_terminates_at_a_red_light_or_a_collision() -> None:
+    """Without the guard (SUMO's safety checks, the default, would brake for both), full speed through the grid
+    ends the episode as terminated, not truncated, with the terminal penalty in the last step's reward."""
+    with DriveEnv(EnvConfig.of(max_steps=120, guard="none"), networks_dir=SHARED_NETWORKS) as env:
+        env.reset(seed=7006)
+        for _ in range(12):
+            _obs, reward, terminated, truncated, info = env.step(FULL_SPEED)
+            if terminated or truncated:
+                break
     assert (terminated, truncated) == (True, False) and info["outcome"] in ("red_light", "collision")
-    assert reward < -4.0  # the terminal penalty is in the last step's reward
+    assert reward < -4.0
 
 
 def test_an_ego_leaving_the_network_on_a_held_tick_ends_with_a_whole_observation(env: DriveEnv) -> None:

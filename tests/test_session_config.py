@@ -31,7 +31,8 @@ def test_an_old_checkpoint_config_still_reads() -> None:
     old = {"algo": "ppo", "scenario": "urban", "max_steps": 2000, "decision_ticks": 10, "idle_ticks": 300,
            "reward": "progress", "action_set": "skills", "actor_radius_m": None, "assist": 0.5}
     config = TrainConfig.from_dict(old)
-    assert config.session == replace(TRAIN_SESSION, reward=REWARD_PRESETS["progress"])
+    # a checkpoint from before the guard was trained unguarded, whatever today's default
+    assert config.session == replace(TRAIN_SESSION, reward=REWARD_PRESETS["progress"], guard="none")
     assert config.assist == 0.5 and config.session.assist == 0.0
 
 
