@@ -1,22 +1,28 @@
-"""Offline: behaviour cloning on SUMO's driver, then PPO from the clone, beside SUMO's driver on the same seeds.
+"""Offline: what SUMO's logs buy a learner (issue 31), side by side in one run on the same ``val`` episodes.
 
-1. records ``--episodes`` urban episodes of up to ``--max-steps`` ticks of SUMO's driver (``sumo``: Krauss; run
-   seed 11, not an evaluation seed) and indexes them;
-2. builds the dataset of its **successful** episodes (``drivelog dataset build --where "driver = 'sumo' AND
-   scenario = 'urban' AND success"``; every episode in ``--quick``; actions inferred by the documented rule);
-3. behaviour cloning (``train --algo bc``, ``--bc-epochs``) and a greedy evaluation on ``--eval-episodes``
-   held-out episodes, and SUMO's own driver (``eval --driver sumo``, Krauss) on the same episodes: the issue's
-   check is BC's success within 10 points of SUMO's;
-4. PPO fine-tuning from the BC checkpoint (``train --algo ppo --init``, ``drivelog train``'s defaults: 2 envs,
-   the ``skills`` actions, the ``signal`` reward, the assist curriculum) for ``--iterations`` of
-   ``--episodes-per-iteration`` episodes, evaluated on the same seeds: BC+PPO against BC by Newcombe's 95%
-   interval of the difference and Fisher's exact test;
-5. success (Wilson 95%), red-light violations, collisions and outcomes per arm (why BC misses, when it does),
-   and a JSON last line.
+Every step runs ``drivelog`` as a user would, in one data home, and is skipped when its output is already there
+(so an interrupted bench resumes, and a home made by the documented commands is read as it is):
 
-    python bench/offline.py                    # 100 sumo episodes, 100 held-out, 20 PPO iterations (hours)
-    python bench/offline.py --episodes 40 --eval-episodes 50 --iterations 10
-    python bench/offline.py --quick            # CI: 3 x 150 ticks, 2 BC epochs, 2 held-out, 1 iteration of 2
+1. **record** SUMO's driver (Krauss) on ``--episodes`` urban training episodes (run seed 5) and the random
+   driver on ``--random-episodes`` (run seed 6), then ``index``;
+2. **datasets**: ``sumo-urban`` (SUMO's successful episodes, actions inferred by the documented rule) and
+   ``mixr-urban`` (those plus the random driver's episodes);
+3. **label fidelity**: ``dataset check sumo-urban``, the share of episodes the inferred actions reproduce when
+   driven back through SUMO from the recording's seeds (Wilson 95%);
+4. **offline learners**: BC on ``sumo-urban`` (``--bc-epochs``) and CQL on ``mixr-urban`` (``--cql-epochs``);
+5. **greedy evaluation** on ``--eval-episodes`` ``val`` episodes: SUMO's driver, BC and CQL (Wilson 95%);
+6. **time to target**: PPO from scratch and PPO from the BC clone (``train --init``), started together so that
+   they share the cores alike, each with ``drivelog train``'s defaults (2 envs, the ``skills`` actions inside the
+   ``sumo`` guard, the ``signal`` reward, the assist curriculum, lr annealed over ``--ticks``) and its learning
+   curve (``--curve-episodes`` fixed ``val`` episodes every ``--curve-every`` of the budget, off the training
+   clock): the first curve point within 5 points of SUMO's success on the curve's episodes, in ticks and training
+   minutes; the ratio from-logs / from-scratch (issue target: <= 1/3). The logs' own cost (recording, dataset,
+   BC) is printed beside it, measured by this bench when it ran the step.
+
+Prints each figure and a JSON last line; per-step wall times are kept in ``<home>/bench-offline.json``.
+
+    python bench/offline.py --home /tmp/exp/offline     # 100 + 30 episodes, val 200, 1M ticks an arm (about 1.5 h)
+    python bench/offline.py --quick                     # CI: 3 + 1 episodes of 150 ticks, tiny learners
 """
 
 from __future__ import annotations
@@ -30,95 +36,194 @@ import time
 from pathlib import Path
 from typing import Any
 
+import pyarrow.parquet as pq
+
 from drivelog.store.home import Home
 from drivelog.store.query import open_store
-from drivelog.train.evaluation.stats import success_difference, wilson
+from drivelog.train.evaluation.curve import TARGET_GAP, curve_points, time_to
+from drivelog.train.evaluation.stats import wilson
 
 
 def drivelog(*args: str) -> str:
     """Run ``drivelog ARGS`` as a subprocess; its stdout (stderr passes through)."""
     out = subprocess.run([sys.executable, "-m", "drivelog", *args], stdout=subprocess.PIPE, text=True)
     if out.returncode != 0:
-        raise SystemExit(f"drivelog {' '.join(args)} failed with exit code {out.returncode}")
+        raise SystemExit(f"bench/offline: drivelog {' '.join(args)} failed with exit code {out.returncode}")
     return out.stdout
 
 
+class Steps:
+    """Wall seconds of the steps this bench ran, kept in the home so that a resumed bench still reports them."""
+
+    def __init__(self, root: Path) -> None:
+        self.path = root / "bench-offline.json"
+        self.walls: dict[str, float] = json.loads(self.path.read_text()) if self.path.exists() else {}
+
+    def run(self, name: str, done: bool, *commands: tuple[str, ...]) -> None:
+        if done:
+            print(f"-- {name}: already in the home, skipped", flush=True)
+            return
+        print(f"-- {name}", flush=True)
+        started = time.perf_counter()
+        for command in commands:
+            drivelog(*command)
+        self.walls[name] = round(time.perf_counter() - started, 1)
+        self.path.write_text(json.dumps(self.walls, indent=1, sort_keys=True) + "\n")
+
+
 def arm(home: Home, eval_id: str) -> dict[str, Any]:
-    """Success (Wilson 95%), outcomes and red-light violations of one evaluation, by SQL over the store."""
+    """Success (Wilson 95%) and outcomes of one evaluation, by SQL over the store."""
     with open_store(home) as store:
-        rows = store.sql("SELECT outcome, success, red_light_violations, collisions FROM evaluations "
-                         "WHERE eval_id = ?", [eval_id]).to_pylist()
+        rows = store.sql("SELECT outcome, success FROM evaluations WHERE eval_id = ?", [eval_id]).to_pylist()
     n, wins = len(rows), sum(bool(r["success"]) for r in rows)
     ci = wilson(wins, n)
     outcomes: dict[str, int] = {}
     for r in rows:
         outcomes[r["outcome"]] = outcomes.get(r["outcome"], 0) + 1
-    return {"eval_id": eval_id, "episodes": n, "success": ci.value, "low": ci.low, "high": ci.high,
-            "red_light_violations": sum(int(r["red_light_violations"]) for r in rows),
-            "collisions": sum(int(r["collisions"]) > 0 for r in rows), "outcomes": dict(sorted(outcomes.items()))}
+    return {"eval_id": eval_id, "episodes": n, "successes": wins, "success": ci.value, "low": ci.low,
+            "high": ci.high, "outcomes": dict(sorted(outcomes.items()))}
+
+
+def train_rows(root: Path, name: str) -> list[dict[str, Any]]:
+    path = root / "tables" / "train_iterations" / f"{name}.parquet"
+    return pq.read_table(path).to_pylist() if path.exists() else []
+
+
+def ppo_command(name: str, args: argparse.Namespace, h: list[str], init: Path | None) -> list[str]:
+    """The PPO arm's command: new, resumed from its last checkpoint, or empty when it is finished."""
+    rows = train_rows(Path(h[1]), name)
+    if rows and int(rows[-1]["total_ticks"]) >= args.ticks:
+        return []
+    base = [sys.executable, "-m", "drivelog", "train", "--algo", "ppo", "--quiet", *h]
+    if (Path(h[1]) / "checkpoints" / name).is_dir() and rows:
+        return [*base, "--resume", name]
+    command = [*base, "--seed", str(args.seed), "--ticks", str(args.ticks), "--curve-episodes",
+               str(args.curve_episodes), "--curve-every", str(args.curve_every), "--run-name", name]
+    if args.quick:
+        command += ["--max-steps", str(args.max_steps), "--episodes-per-iteration", "2"]
+    return [*command, "--init", str(init)] if init is not None else command
+
+
+def curve_of(root: Path, name: str) -> dict[str, Any]:
+    rows = train_rows(root, name)
+    points = curve_points(rows)
+    hit = time_to(points)
+    before = [p for p in points if hit is None or p.ticks < hit.ticks]
+    return {"run": name, "ticks": int(rows[-1]["total_ticks"]), "train_minutes": round(sum(r["wall_s"] for r in rows) / 60, 2),
+            "points": [{"ticks": p.ticks, "minutes": round(p.minutes, 2), "success": p.success} for p in points],
+            "expert": points[0].expert if points else None, "final_success": points[-1].success if points else None,
+            "ticks_to_target": hit.ticks if hit else None, "minutes_to_target": round(hit.minutes, 2) if hit else None,
+            "last_point_below": ({"ticks": before[-1].ticks, "minutes": round(before[-1].minutes, 2)} if before else None)}
+
+
+def show_curve(label: str, curve: dict[str, Any]) -> None:
+    print(f"{label}: {curve['ticks']:,} ticks, {curve['train_minutes']:.1f} training minutes")
+    for p in curve["points"]:
+        print(f"   {p['ticks']:>10,} ticks  {p['minutes']:6.1f} min  val success {p['success']:.0%}")
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--home", type=Path, default=None, help="data home (default: a temporary folder)")
-    parser.add_argument("--episodes", type=int, default=100, help="sumo (Krauss) episodes recorded for the dataset")
-    parser.add_argument("--max-steps", type=int, default=2000, help="ticks per recorded and evaluated episode")
-    parser.add_argument("--eval-episodes", type=int, default=100, help="held-out episodes per arm")
+    parser.add_argument("--episodes", type=int, default=100, help="SUMO-driver episodes recorded for the datasets")
+    parser.add_argument("--random-episodes", type=int, default=30, help="random-driver episodes in mixr-urban")
+    parser.add_argument("--eval-episodes", type=int, default=200, help="val episodes per evaluated arm")
     parser.add_argument("--bc-epochs", type=int, default=50)
-    parser.add_argument("--iterations", type=int, default=20, help="PPO fine-tuning iterations")
-    parser.add_argument("--episodes-per-iteration", type=int, default=16)
-    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--cql-epochs", type=int, default=200)
+    parser.add_argument("--ticks", type=int, default=1_000_000, help="tick budget of each PPO arm")
+    parser.add_argument("--curve-episodes", type=int, default=50)
+    parser.add_argument("--curve-every", type=float, default=0.1)
+    parser.add_argument("--seed", type=int, default=1, help="the learners' seed (BC, CQL, both PPO arms)")
     parser.add_argument("--quick", action="store_true", help="CI: a tiny size; asserts nothing on success")
     args = parser.parse_args()
+    args.max_steps = 2000
     if args.quick:
-        args.episodes, args.max_steps, args.eval_episodes, args.bc_epochs = 3, 150, 2, 2
-        args.iterations, args.episodes_per_iteration = 1, 2
+        args.episodes, args.random_episodes, args.eval_episodes, args.max_steps = 3, 1, 2, 150
+        args.bc_epochs, args.cql_epochs, args.ticks, args.curve_episodes, args.curve_every = 2, 2, 600, 2, 0.5
     root = args.home or Path(tempfile.mkdtemp(prefix="drivelog-bench-offline-"))
     home, h = Home(root), ["--home", str(root)]
-    started = time.perf_counter()
-    drivelog("record", "--driver", "sumo", "--scenario", "urban", "--episodes", str(args.episodes), "--seed", "11",
-             "--max-steps", str(args.max_steps), "--run-id", "bench-offline-sumo", "--quiet", "--overwrite", *h)
-    drivelog("index", *h)
-    where = "driver = 'sumo' AND scenario = 'urban'" + ("" if args.quick else " AND success")
-    drivelog("dataset", "build", "sumo-urban", "--where", where, "--overwrite", *h)
+    steps, short = Steps(root), (["--max-steps", str(args.max_steps)] if args.quick else [])
+    datasets = root / "datasets"
+    steps.run("record", (datasets / "sumo-urban").exists() and (datasets / "mixr-urban").exists(),
+              ("record", "--driver", "sumo", "--scenario", "urban", "--episodes", str(args.episodes), "--seed", "5",
+               "--quiet", *short, *h),
+              ("record", "--driver", "random", "--scenario", "urban", "--episodes", str(args.random_episodes),
+               "--seed", "6", "--quiet", *short, *h),
+              ("index", *h))
+    sumo_where = "driver = 'sumo' AND scenario = 'urban'" + ("" if args.quick else " AND success")
+    steps.run("dataset", (datasets / "sumo-urban").exists(), ("dataset", "build", "sumo-urban", "--where", sumo_where, *h))
+    steps.run("mixr-dataset", (datasets / "mixr-urban").exists(),
+              ("dataset", "build", "mixr-urban", "--where", f"({sumo_where} AND run_seed = 5) OR driver = 'random'", *h))
     manifest = json.loads(drivelog("dataset", "show", "sumo-urban", *h))
-    record_s = time.perf_counter() - started
-    bc_run, ft_run = f"bench-bc-s{args.seed}", f"bench-bc-ppo-s{args.seed}"
-    drivelog("train", "--algo", "bc", "--dataset", "sumo-urban", "--epochs", str(args.bc_epochs), "--seed",
-             str(args.seed), "--run-name", bc_run, "--quiet", *h)
-    bc_ckpt = root / "checkpoints" / bc_run / f"iter-{args.bc_epochs:04d}.pt"
-    common = ["--episodes", str(args.eval_episodes), "--max-steps", str(args.max_steps), "--quiet", *h]
-    drivelog("eval", "--driver", "sumo", "--eval-id", "bench-eval-sumo", *common)
-    drivelog("eval", "--checkpoint", str(bc_ckpt), "--eval-id", "bench-eval-bc", *common)
-    drivelog("train", "--algo", "ppo", "--init", str(bc_ckpt), "--iterations", str(args.iterations),
-             "--episodes-per-iteration", str(args.episodes_per_iteration), "--max-steps", str(args.max_steps),
-             "--seed", str(args.seed), "--run-name", ft_run, "--quiet", *h)
-    ft_ckpt = root / "checkpoints" / ft_run / f"iter-{args.iterations:04d}.pt"
-    drivelog("eval", "--checkpoint", str(ft_ckpt), "--eval-id", "bench-eval-bc-ppo", *common)
-    arms = {name: arm(home, f"bench-eval-{name}") for name in ("sumo", "bc", "bc-ppo")}
-    with open_store(home) as store:
-        accuracy = store.sql("SELECT val_accuracy FROM train_iterations WHERE train_run = ? ORDER BY iteration "
-                             "DESC LIMIT 1", [bc_run]).column(0).to_pylist()[0]
-    accuracy = None if accuracy is None or accuracy != accuracy else accuracy  # NaN: no validation episodes
-    print(f"dataset: {manifest['counts']['episodes']} sumo episodes, {manifest['counts']['transitions']} decisions, "
-          f"actions {manifest['counts']['actions']}, mean inference residual "
-          f"{manifest['counts']['mean_infer_error_mps2']} m/s2; BC validation accuracy {accuracy}")
+    check_table = root / "tables" / "dataset_checks" / "sumo-urban.parquet"
+    steps.run("check", check_table.exists(), ("dataset", "check", "sumo-urban", *h))
+    checks = pq.read_table(check_table).to_pylist()
+    reproduced = sum(bool(r["reproduced"]) for r in checks)
+    fidelity = wilson(reproduced, len(checks))
+    bc, cql = f"bc-s{args.seed}", f"cql-mixr-s{args.seed}"
+    bc_ckpt = root / "checkpoints" / bc / f"iter-{args.bc_epochs:04d}.pt"
+    cql_ckpt = root / "checkpoints" / cql / f"iter-{args.cql_epochs:04d}.pt"
+    steps.run("bc", bc_ckpt.exists(), ("train", "--algo", "bc", "--dataset", "sumo-urban", "--epochs",
+                                       str(args.bc_epochs), "--seed", str(args.seed), "--run-name", bc, "--quiet", *h))
+    steps.run("cql", cql_ckpt.exists(), ("train", "--algo", "cql", "--dataset", "mixr-urban", "--epochs",
+                                         str(args.cql_epochs), "--seed", str(args.seed), "--run-name", cql, "--quiet", *h))
+    n = args.eval_episodes
+    evals = {"sumo": ("--driver", "sumo"), "bc": ("--checkpoint", str(bc_ckpt)), "cql": ("--checkpoint", str(cql_ckpt))}
+    ids = {"sumo": f"sumo-val-n{n}", "bc": f"{bc}-val-n{n}", "cql": f"{cql}-val-n{n}"}
+    for name, driver in evals.items():
+        steps.run(f"eval-{name}", (root / "tables" / "evaluations" / f"{ids[name]}.parquet").exists(),
+                  ("eval", *driver, "--split", "val", "--episodes", str(n), "--eval-id", ids[name], "--quiet",
+                   *short, *h))
+    arms = {name: arm(home, eval_id) for name, eval_id in ids.items()}
+    # the two PPO arms start together: the cores are shared alike, as in release r2's runs
+    ppo_runs = {"scratch": (f"ppo-scratch-s{args.seed}", None), "logs": (f"bcppo-s{args.seed}", bc_ckpt)}
+    started, procs = time.perf_counter(), {}
+    for label, (name, init) in ppo_runs.items():
+        command = ppo_command(name, args, h, init)
+        if command:
+            print(f"-- ppo-{label}: {' '.join(command[2:])}", flush=True)
+            procs[label] = subprocess.Popen(command)
+        else:
+            print(f"-- ppo-{label}: already in the home, skipped", flush=True)
+    for label, proc in procs.items():
+        if proc.wait() != 0:
+            raise SystemExit(f"bench/offline: the ppo-{label} run failed with exit code {proc.returncode}")
+    if procs:
+        steps.walls["ppo-both"] = round(time.perf_counter() - started, 1)
+        steps.path.write_text(json.dumps(steps.walls, indent=1, sort_keys=True) + "\n")
+    curves = {label: curve_of(root, name) for label, (name, _) in ppo_runs.items()}
+
+    counts = manifest["counts"]
+    print(f"dataset sumo-urban: {counts['episodes']} SUMO episodes, {counts['transitions']:,} inferred decisions")
+    print(f"label fidelity {fidelity.value:.2f} [{fidelity.low:.2f}, {fidelity.high:.2f}] (Wilson 95%): "
+          f"{reproduced} of {len(checks)} episodes reproduced (issue target >= 0.95)")
     for name, a in arms.items():
-        print(f"{name:<7} success {a['success']:.0%} [{a['low']:.0%}, {a['high']:.0%}] on {a['episodes']} held-out "
-              f"episodes; red-light violations {a['red_light_violations']}, collisions {a['collisions']}; "
-              f"outcomes {a['outcomes']}")
-    gap = arms["bc"]["success"] - arms["sumo"]["success"]
-    wins = {name: round(a["success"] * a["episodes"]) for name, a in arms.items()}
-    lift = success_difference(wins["bc-ppo"], arms["bc-ppo"]["episodes"], wins["bc"], arms["bc"]["episodes"])
-    print(f"BC - SUMO: {100 * gap:+.0f} points ({'within' if abs(gap) <= 0.10 else 'outside'} 10); BC+PPO - BC: "
-          f"{100 * lift.diff.value:+.0f} points [{100 * lift.diff.low:+.0f}, {100 * lift.diff.high:+.0f}] (Newcombe "
-          f"95%), Fisher exact p = {lift.p_value:.2f}")
-    print(json.dumps({"bench": "offline", "quick": args.quick, "home": str(root), "record_s": round(record_s, 1),
-                      "wall_s": round(time.perf_counter() - started, 1), "val_accuracy": accuracy,
-                      "dataset_episodes": manifest["counts"]["episodes"], "arms": arms,
-                      "bc_minus_sumo_points": round(100 * gap, 1),
-                      "bc_ppo_minus_bc": {"points": round(100 * lift.diff.value, 1), "low": round(100 * lift.diff.low, 1),
-                                          "high": round(100 * lift.diff.high, 1), "fisher_p": round(lift.p_value, 4)}}))
+        share = f"{a['success'] / arms['sumo']['success']:.0%}" if arms["sumo"]["success"] else "n/a"
+        print(f"{name:<5} val success {a['success']:.1%} [{a['low']:.1%}, {a['high']:.1%}] on {a['episodes']} "
+              f"episodes ({share} of SUMO's); outcomes {a['outcomes']}")
+    for label, curve in curves.items():
+        show_curve(f"PPO from {label}", curve)
+    expert = curves["scratch"]["expert"]
+    if expert is not None:
+        print(f"SUMO's driver on the curve's {args.curve_episodes} val episodes: {expert:.0%}; "
+              f"target {expert - TARGET_GAP:.0%}")
+    scratch, logs = curves["scratch"], curves["logs"]
+    ratio = (round(logs["minutes_to_target"] / scratch["minutes_to_target"], 3)
+             if scratch["minutes_to_target"] and logs["minutes_to_target"] is not None else None)
+    tick_ratio = (round(logs["ticks_to_target"] / scratch["ticks_to_target"], 3)
+                  if scratch["ticks_to_target"] and logs["ticks_to_target"] is not None else None)
+    for label, curve in curves.items():
+        print(f"time to target from {label}: {curve['minutes_to_target']} training minutes, "
+              f"{curve['ticks_to_target']} ticks (last point below: {curve['last_point_below']})")
+    cost = {k: steps.walls.get(k) for k in ("record", "dataset", "bc")}
+    print(f"from logs / from scratch: {ratio} in minutes, {tick_ratio} in ticks (issue target <= 0.333); the logs' "
+          f"own cost in seconds (this bench's runs of the steps): {cost}")
+    print(json.dumps({"bench": "offline", "quick": args.quick, "home": str(root), "seed": args.seed,
+                      "dataset_episodes": counts["episodes"], "dataset_decisions": counts["transitions"],
+                      "fidelity": {"value": fidelity.value, "low": fidelity.low, "high": fidelity.high,
+                                   "reproduced": reproduced, "episodes": len(checks)},
+                      "arms": arms, "curves": curves, "ratio_minutes_to_target": ratio,
+                      "ratio_ticks_to_target": tick_ratio, "step_wall_s": steps.walls}))
     return 0
 
 
