@@ -11,6 +11,7 @@ from typing import Any
 
 import pyarrow.parquet as pq
 import pytest
+import torch
 
 from drivelog.store.home import Home
 from drivelog.train.base.run_config import TrainConfig, train_session
@@ -145,3 +146,36 @@ def test_a_tick_budget_run_resumed_midway_ends_where_the_uninterrupted_one_ends(
     assert resumed.state_hash == full.state_hash and resumed.iterations == full.iterations > 2
     assert [(r["total_ticks"], r["assist"]) for r in resumed.rows] == [(r["total_ticks"], r["assist"])
                                                                       for r in full.rows]
+
+
+def test_a_run_that_died_during_a_curve_evaluation_evaluates_that_point_when_resumed(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The checkpoint is saved before the curve evaluation it made due: a process killed during the evaluation
+    leaves a checkpoint without the point, and the resumed run evaluates it before its next iteration."""
+    calls: list[int] = []
+
+    def dies(checkpoint: Path, iteration: int) -> dict[str, object]:
+        raise KeyboardInterrupt  # the process killed while it evaluates
+
+    def probe(checkpoint: Path, iteration: int) -> dict[str, object]:
+        assert checkpoint.name == f"iter-{iteration:04d}.pt" and checkpoint.exists()
+        calls.append(iteration)
+        return {"val_success": 0.5, "val_expert_success": 0.9, "val_eval_id": f"c{iteration}", "val_s": 0.0}
+
+    home = Home(tmp_path)
+    config = _tiny("curved", curve_episodes=2, curve_every=0.5)  # 60 ticks an iteration: due at 2 (0.8) and 3
+    monkeypatch.setattr(Trainer, "_curve_probe", lambda self: dies)
+    first = Trainer(home, config)
+    try:
+        first.iterate()
+        with pytest.raises(KeyboardInterrupt):
+            first.iterate()
+    finally:
+        first.close()
+    checkpoint = home.root / "checkpoints" / "curved" / "iter-0002.pt"
+    assert checkpoint.exists() and "val_success" not in torch.load(checkpoint, weights_only=False)["history"][-1]
+    monkeypatch.setattr(Trainer, "_curve_probe", lambda self: probe)
+    resumed = Trainer(home, TrainConfig(envs=1, index_after=False), resume=checkpoint).run()
+    assert calls == [2, 3] and resumed.iterations == 3
+    assert [r.get("val_success") for r in resumed.rows] == [None, 0.5, 0.5]
+    assert [p.iteration for p in curve_points(resumed.rows)] == [2, 3]

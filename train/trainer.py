@@ -149,6 +149,7 @@ class Trainer:
         """Iterate until the budget is spent (or the ``--minutes`` stop is reached); ``on_iteration`` gets each
         new row."""
         try:
+            self._redo_missed_curve_point()
             while not self.done():
                 row = self.iterate()
                 if on_iteration is not None:
@@ -157,6 +158,19 @@ class Trainer:
             self.close()
         return TrainResult(self.train_run, self.checkpoint_path(self.iteration), state_hash(self.model),
                            self.iteration, list(self.rows))
+
+    def _redo_missed_curve_point(self) -> None:
+        """A run resumed from a checkpoint saved before its curve evaluation finished (the process died during
+        it) evaluates that point first: the curve keeps every point the budget made due."""
+        if not (self.config.curve_episodes and self.rows) or self.rows[-1].get("val_success") is not None:
+            return
+        before = self.config.budget.share(self.iteration - 1, int(self.rows[-2].get("total_ticks") or 0)
+                                          if len(self.rows) > 1 else 0)
+        if not curve_due(before, self.spent(), self.config.curve_every):
+            return
+        self.rows[-1].update(self._curve_probe()(self.checkpoint_path(self.iteration), self.iteration))
+        self._save(self.iteration)
+        self._write_rows()
 
     def close(self) -> None:
         """Close the source and give the run's name up (:meth:`run` does this when it ends)."""
@@ -188,10 +202,7 @@ class Trainer:
         if self.config.curve_episodes and curve_due(share, self.spent(), self.config.curve_every):
             row.update(self._curve_probe()(self.checkpoint_path(self.iteration), self.iteration))
             self._save(self.iteration)  # the history with the curve point, for a resumed run's curve
-        if self.lineage is None:
-            iterations.write_rows(self.home, self.train_run, self.rows)
-        else:
-            offline_lineage.write_rows(self.home, self.train_run, self.rows, self.lineage)
+        self._write_rows()
         if self.index and self.config.index_after and rollout.run_paths:
             from drivelog.store.indexer import index_runs  # DuckDB loads only for a run that indexes
 
@@ -228,6 +239,12 @@ class Trainer:
             "policy_version": acted.policy_version, "policy_hash": acted.version,
             "state_hash": state_hash(self.model),
         }
+
+    def _write_rows(self) -> None:
+        if self.lineage is None:
+            iterations.write_rows(self.home, self.train_run, self.rows)
+        else:
+            offline_lineage.write_rows(self.home, self.train_run, self.rows, self.lineage)
 
     def _curve_probe(self) -> CurveProbe:
         if self._probe is None:
