@@ -235,3 +235,24 @@ def test_compare_offline_arms_need_a_dataset() -> None:
     assert config.run_name("bc+ppo", 2, 3e-4) == "c-lr0.0003-bc-ppo-s2"
     assert config.train_config("bc+ppo", 1, 3e-5).algo == "ppo" and config.online_algos == ("bc+ppo", "ppo", "lfppo")
     assert json.loads(json.dumps(config.bc_config(3).ppo.__dict__))["hidden"] == 128
+
+
+def test_a_recording_with_train_s_reward_mixes_with_training_rollouts(tmp_path: Any) -> None:
+    """``record --reward signal`` records SUMO's driver with the weights training rollouts carry, so one dataset
+    holds both (expert and own rollouts); recorded with the default weights, the mix is refused with the flag."""
+    root, h = tmp_path / "home", ["--home", str(tmp_path / "home")]
+    _ok("train", "--ticks", "60", "--max-steps", "30", "--episodes-per-iteration", "2", "--envs", "1",
+        "--run-name", "own", "--quiet", *h)
+    for run_id, reward in (("sumo-signal", ["--reward", "signal"]), ("sumo-default", [])):
+        _ok("record", "--driver", "sumo", "--episodes", "1", "--max-steps", "60", "--seed", "9", "--run-id", run_id,
+            "--quiet", *reward, *h)
+    _ok("index", *h)
+    _ok("dataset", "build", "mixed", "--where", "run_id = 'sumo-signal' OR driver LIKE 'policy%'", *h)
+    manifest = json.loads((root / "datasets" / "mixed" / "manifest.json").read_text())
+    drivers = {r["driver"].split(":")[0] for r in manifest["runs"]}
+    assert drivers == {"sumo", "policy"} and manifest["reward"]["red_approach_yellow"] is True
+    assert {r["actions"] for r in manifest["runs"]} == {"recorded", "inferred"}
+    refused = run_cli("dataset", "build", "refused", "--where", "run_id = 'sumo-default' OR driver LIKE 'policy%'", *h)
+    assert refused.returncode == 2 and "--reward" in refused.stderr and "Traceback" not in refused.stderr
+    refused_flag = run_cli("record", "--driver", "sumo", "--reward", "nope", *h)
+    assert refused_flag.returncode == 2 and "--reward" in refused_flag.stderr

@@ -54,7 +54,7 @@ def test_env_config_of_takes_session_fields_and_a_preset_name() -> None:
     ("train", ("--max-steps", "--decision-ticks", "--idle-ticks", "--reward", "--action-set", "--actor-radius")),
     ("eval", ("--max-steps", "--actor-radius")),
     ("actor", ("--max-steps", "--actor-radius")),
-    ("record", ("--max-steps", "--decision-ticks", "--actor-radius")),
+    ("record", ("--max-steps", "--decision-ticks", "--reward", "--actor-radius")),
 ])
 def test_every_verb_s_session_flags_come_from_session_config(verb: str, flags: tuple[str, ...]) -> None:
     parser = cli.build_parser()

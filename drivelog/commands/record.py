@@ -27,10 +27,13 @@ _RUN_OVERRIDES: dict[str, dict[str, Any]] = {
     "driver": {"default": "idm", "metavar": "DRIVER"},
     "run_id": {"metavar": "ID"},
 }
-_SESSION_FIELDS = ("max_steps", "decision_ticks", "guard", "actor_radius_m")
+_SESSION_FIELDS = ("max_steps", "decision_ticks", "guard", "reward", "actor_radius_m")
 _SESSION_OVERRIDES: dict[str, dict[str, Any]] = {
     "decision_ticks": {"default": None, "help": "ticks each action of a random or policy driver is held "
                                                 "(default: the policy's own interval, 10 for random)"},
+    "reward": {"default": None, "help": "reward weights the ticks are recorded with (default: a policy driver's "
+                                        "own, progress for the others); give train's (signal) to mix the "
+                                        "recording with training rollouts in one dataset"},
     "guard": {"help": "what bounds a random driver's actions: sumo (SUMO's safety checks) or none (a policy "
                       "driver acts in its own checkpoint's guard)"},
 }
@@ -73,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
     from drivelog.errors import UsageError
     from drivelog.ingest.recorder import Recorder
     from drivelog.ingest.sim.drivers import make_driver
+    from drivelog.ingest.sim.shaping import reward_preset
     from drivelog.store.home import Home, check_name
 
     if args.run_id is not None:
@@ -93,6 +97,9 @@ def run(args: argparse.Namespace) -> int:
         decision_ticks = getattr(args, SESSION_PREFIX + "decision_ticks")
         if decision_ticks is not None:  # given: it overrides the driver's own
             hints["decision_ticks"] = decision_ticks
+        reward = getattr(args, SESSION_PREFIX + "reward")
+        if reward is not None:  # given: it overrides the driver's own too (it weighs, it does not drive)
+            hints["reward"] = reward_preset(reward)
         config = replace(config, session=replace(session, **hints), run_id=config.make_run_id(driver.name))
         assert config.run_id is not None
         _check_new(home, config.run_id, args)

@@ -136,7 +136,8 @@ def _common_reward(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
     rewards = {json.dumps(asdict(r["session"].reward), sort_keys=True): r["run_id"] for r in runs}
     if len(rewards) > 1:
         raise ConfigError(f"the selected runs were recorded with {len(rewards)} different reward weights (e.g. "
-                          f"{', '.join(sorted(rewards.values())[:2])}); select runs of one", flag="--where")
+                          f"{', '.join(sorted(rewards.values())[:2])}); select runs of one (drivelog record --reward NAME "
+                          "records with the weights you need)", flag="--where")
     return dict(json.loads(next(iter(rewards))))
 
 
