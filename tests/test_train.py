@@ -347,3 +347,31 @@ def test_init_refuses_a_checkpoint_of_another_action_set(tmp_path: Path, capsys:
     assert code == 2 and len(err.splitlines()) == 1 and "--init" in err and "'accel'" in err, err
     assert not (home / "checkpoints" / "mixed").exists()
     assert load_init(ckpt, action_set="accel").hidden == 16  # the checkpoint's own set: taken
+
+
+def test_init_temperature_keeps_the_greedy_actions_and_widens_the_sampling(tiny, tmp_path: Path) -> None:
+    """--init-temperature T divides the start checkpoint's logits by T: on any observation the argmax (every
+    greedy action) is the checkpoint's, the entropy grows with T; without --init it is refused."""
+    from drivelog.errors import ConfigError
+
+    _home, result = tiny
+    start = load_checkpoint(result.checkpoint)
+    source = ActorCritic(OBS_DIM, 8, TINY.ppo.hidden)
+    source.load_state_dict(start["model"])
+    obs = torch.randn(256, OBS_DIM, generator=torch.Generator().manual_seed(0))
+    entropies = {}
+    for t in (0.25, 1.0, 4.0):
+        home = Home(tmp_path / f"t{t}")
+        trainer = Trainer(home, replace(TINY, init_temperature=t, run_name="tempered"), init=result.checkpoint)
+        trainer.close()
+        model = ActorCritic(OBS_DIM, 8, TINY.ppo.hidden)
+        model.load_state_dict(load_checkpoint(home.root / "checkpoints" / "tempered" / "iter-0000.pt")["model"])
+        with torch.no_grad():
+            assert torch.equal(model.dist(obs).logits.argmax(-1), source.dist(obs).logits.argmax(-1))
+            assert torch.allclose(model.dist(obs).logits, torch.log_softmax(source.actor(obs) / t, -1), atol=1e-5)
+            entropies[t] = float(model.dist(obs).entropy().mean())
+    assert entropies[0.25] < entropies[1.0] < entropies[4.0]
+    with pytest.raises(ConfigError, match="--init"):
+        Trainer(Home(tmp_path / "none"), replace(TINY, init_temperature=2.0, run_name="untempered"))
+    with pytest.raises(ConfigError, match="init temperature"):
+        replace(TINY, init_temperature=0.0)

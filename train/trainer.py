@@ -63,6 +63,17 @@ class TrainResult:
     rows: list[dict[str, Any]]
 
 
+def temper_actor(model: ActorCritic, temperature: float) -> None:
+    """Divide ``model``'s action logits by ``temperature`` (its last actor layer's weights and bias scaled by
+    1/T, in place): the argmax, so every greedy action, is unchanged; the entropy rises for T > 1."""
+    if temperature == 1.0:
+        return
+    last = [m for m in model.actor.modules() if isinstance(m, torch.nn.Linear)][-1]
+    with torch.no_grad():
+        last.weight.div_(temperature)
+        last.bias.div_(temperature)
+
+
 class Trainer:
     """Trains one run into ``home``: new, or resumed from a checkpoint of the run (``resume``).
 
@@ -99,6 +110,12 @@ class Trainer:
         self.model = ActorCritic(OBS_DIM, N_ACTIONS, config.ppo.hidden, seed=derive_seed(config.seed, _INIT_STREAM))
         if start is not None:
             self.model.load_state_dict(dict(start.state))
+            temper_actor(self.model, config.init_temperature)
+        elif payload is None and config.init_temperature != 1.0:
+            from drivelog.errors import ConfigError
+
+            raise ConfigError("--init-temperature tempers an --init checkpoint: give --init CKPT too",
+                              flag="--init-temperature")
         self.lineage: dict[str, Any] | None = start.lineage if start else (payload or {}).get("lineage")
         """Where the initial weights came from (None for a run from scratch), see ``offline.lineage``."""
         self.value_head: str = start.value_head if start else str((payload or {}).get("value_head", "ppo"))

@@ -211,6 +211,10 @@ class TrainConfig:
     budget (0: none; 50 is the release recipe's)."""
     curve_every: float = 0.1
     """Share of the budget between two curve evaluations (the last one is at the budget's end)."""
+    init_temperature: float = 1.0
+    """--init: the start checkpoint's action logits divided by this (its last actor layer scaled by 1/T): the
+    same greedy actions, a policy that samples more widely. A behaviour clone is nearly deterministic (entropy
+    0.2 nats of ln 8 = 2.08), and PPO from it explores little; 1 keeps the weights as they are."""
     run_name: str | None = None
     """Training run name (default <scenario>-<algo>-s<seed>-<UTC time>-<random>)."""
     index_after: bool = True
@@ -250,6 +254,9 @@ class TrainConfig:
                               flag="--curve-episodes")
         if not 0.0 < self.curve_every <= 1.0:
             raise ConfigError(f"curve every must be in (0, 1], got {self.curve_every}", flag="--curve-every")
+        if not (math.isfinite(self.init_temperature) and 0.01 <= self.init_temperature <= 100.0):
+            raise ConfigError(f"init temperature must be in [0.01, 100], got {self.init_temperature}",
+                              flag="--init-temperature")
         self.sim_config(Path("."), "check")  # validates --max-steps, --actor-radius, --envs, --episodes-...
         if self.max_policy_lag < 0:
             raise ConfigError(f"max policy lag must be >= 0, got {self.max_policy_lag}", flag="--max-policy-lag")
