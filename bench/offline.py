@@ -11,7 +11,8 @@ Every step runs ``drivelog`` as a user would, in one data home, and is skipped w
    driven back through SUMO from the recording's seeds (Wilson 95%);
 4. **offline learners**: BC on ``sumo-urban`` (``--bc-epochs``) and CQL on ``mixr-urban`` (``--cql-epochs``);
 5. **greedy evaluation** on ``--eval-episodes`` ``val`` episodes: SUMO's driver, BC and CQL (Wilson 95%);
-6. **time to target**: PPO from scratch and PPO from the BC clone (``train --init``), started together so that
+6. **time to target**: PPO from scratch and PPO from the BC clone (``train --init``, its logits tempered by
+   ``--init-temperature``, default 2: the same greedy actions, wider sampling), started together so that
    they share the cores alike, each with ``drivelog train``'s defaults (2 envs, the ``skills`` actions inside the
    ``sumo`` guard, the ``signal`` reward, the assist curriculum, lr annealed over ``--ticks``) and its learning
    curve (``--curve-episodes`` fixed ``val`` episodes every ``--curve-every`` of the budget, off the training
@@ -101,7 +102,8 @@ def ppo_command(name: str, args: argparse.Namespace, h: list[str], init: Path | 
                str(args.curve_episodes), "--curve-every", str(args.curve_every), "--run-name", name]
     if args.quick:
         command += ["--max-steps", str(args.max_steps), "--episodes-per-iteration", "2"]
-    return [*command, "--init", str(init)] if init is not None else command
+    return ([*command, "--init", str(init), "--init-temperature", f"{args.init_temperature:g}"] if init is not None
+            else command)
 
 
 def curve_of(root: Path, name: str) -> dict[str, Any]:
@@ -134,6 +136,8 @@ def main() -> int:
     parser.add_argument("--curve-episodes", type=int, default=50)
     parser.add_argument("--curve-every", type=float, default=0.1)
     parser.add_argument("--seed", type=int, default=1, help="the learners' seed (BC, CQL, both PPO arms)")
+    parser.add_argument("--init-temperature", type=float, default=2.0,
+                        help="the clone's logits divided by this for PPO from the logs (1: as cloned)")
     parser.add_argument("--quick", action="store_true", help="CI: a tiny size; asserts nothing on success")
     args = parser.parse_args()
     args.max_steps = 2000
@@ -176,7 +180,8 @@ def main() -> int:
                    *short, *h))
     arms = {name: arm(home, eval_id) for name, eval_id in ids.items()}
     # the two PPO arms start together: the cores are shared alike, as in release r2's runs
-    ppo_runs = {"scratch": (f"ppo-scratch-s{args.seed}", None), "logs": (f"bcppo-s{args.seed}", bc_ckpt)}
+    logs_run = f"bcppo-s{args.seed}" if args.init_temperature == 1 else f"bcppo-t{args.init_temperature:g}-s{args.seed}"
+    ppo_runs = {"scratch": (f"ppo-scratch-s{args.seed}", None), "logs": (logs_run, bc_ckpt)}
     started, procs = time.perf_counter(), {}
     for label, (name, init) in ppo_runs.items():
         command = ppo_command(name, args, h, init)
@@ -219,6 +224,7 @@ def main() -> int:
     print(f"from logs / from scratch: {ratio} in minutes, {tick_ratio} in ticks (issue target <= 0.333); the logs' "
           f"own cost in seconds (this bench's runs of the steps): {cost}")
     print(json.dumps({"bench": "offline", "quick": args.quick, "home": str(root), "seed": args.seed,
+                      "init_temperature": args.init_temperature,
                       "dataset_episodes": counts["episodes"], "dataset_decisions": counts["transitions"],
                       "fidelity": {"value": fidelity.value, "low": fidelity.low, "high": fidelity.high,
                                    "reproduced": reproduced, "episodes": len(checks)},
