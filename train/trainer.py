@@ -26,7 +26,6 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
-from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM
 from drivelog.store.home import Home
 from drivelog.train.base import iterations
 from drivelog.train.base.checkpoints import checkpoint_path, claim_run
@@ -34,7 +33,7 @@ from drivelog.train.base.run_config import TrainConfig, check_source_spec
 from drivelog.train.core.config import Algo
 from drivelog.train.core.policy import ActorCritic, load_checkpoint, save_checkpoint, state_hash
 from drivelog.train.core.policy_driver import VERSION_DIGITS
-from drivelog.train.core.ppo import PPO, derive_seed, make_learner
+from drivelog.train.core.ppo import PPO, derive_seed, initial_model, make_learner
 from drivelog.train.evaluation.curve import curve_due
 from drivelog.train.offline import lineage as offline_lineage
 from drivelog.train.sources.rollout import PolicySnapshot, Rollout
@@ -44,8 +43,6 @@ if TYPE_CHECKING:
     from drivelog.ingest.kafka.client import KafkaConfig
     from drivelog.train.evaluation.curve import CurveProbe
 
-_INIT_STREAM = 3
-"""``derive_seed`` stream of the weights' initialisation (0-2: shuffles, jumps, rollout sampling)."""
 _VALUE_STREAM = 8
 """``derive_seed`` stream of the value warm-up's shuffles (a run started from a value-less ``--init``)."""
 """Indexes recorded runs into the store (filled by the CLI from ``drivelog.store``)."""
@@ -107,7 +104,7 @@ class Trainer:
         torch.set_num_threads(config.threads)
         self.train_run: str = payload["train_run"] if payload else config.make_run_name()
         self.config = replace(config, run_name=self.train_run)
-        self.model = ActorCritic(OBS_DIM, N_ACTIONS, config.ppo.hidden, seed=derive_seed(config.seed, _INIT_STREAM))
+        self.model = initial_model(config.seed, config.ppo.hidden)
         if start is not None:
             self.model.load_state_dict(dict(start.state))
             temper_actor(self.model, config.init_temperature)

@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 from drivelog.errors import ConfigError, FormatError, TrainError
+from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM
 from drivelog.train.core.config import ALGOS, Algo, LevyConfig, PPOConfig
 from drivelog.train.core.levy import gaussian_steps, mantegna_steps
 from drivelog.train.core.policy import ActorCritic
@@ -149,6 +150,16 @@ def derive_seed(seed: int, stream: int) -> int:
         raise ConfigError(f"seed must be >= 0, got {seed}", flag="--seed")
     high, low = np.random.SeedSequence([seed, stream]).generate_state(2, dtype=np.uint32)
     return (int(high) & 0x7FFF_FFFF) << 32 | int(low)
+
+
+INIT_STREAM = 3
+"""``derive_seed`` stream of the weights' initialisation (0-2: shuffles, jumps, rollout sampling): PPO's and every
+offline learner's, so that runs of one seed start from equal weights."""
+
+
+def initial_model(seed: int, hidden: int) -> ActorCritic:
+    """The network every learner of ``seed`` starts from (``hidden`` wide)."""
+    return ActorCritic(OBS_DIM, N_ACTIONS, hidden, seed=derive_seed(seed, INIT_STREAM))
 
 
 class PPO:

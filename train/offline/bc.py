@@ -24,7 +24,7 @@ import torch.nn.functional as F
 from drivelog.store.home import Home
 from drivelog.train.base.checkpoints import claim_run
 from drivelog.train.core.policy import ActorCritic
-from drivelog.train.core.ppo import derive_seed
+from drivelog.train.core.ppo import derive_seed, initial_model
 
 from .config import BCConfig
 from .learner import (
@@ -32,7 +32,6 @@ from .learner import (
     OfflineData,
     OfflineResult,
     agreement,
-    initial_model,
     run_epochs,
     start_run,
 )
@@ -46,7 +45,7 @@ def train_bc(home: Home, config: BCConfig, on_epoch: Callable[[dict[str, Any]], 
     refused unless ``overwrite`` (``claim_run``), and the name is held until the run ends."""
     ds, data, run = start_run(home, config, "bc", "returns" if config.fit_value else "none")
     with claim_run(home, run.name, new=True, overwrite=overwrite):
-        model = initial_model(config)
+        model = initial_model(config.seed, config.ppo.hidden)
         params = list(model.actor.parameters()) + (list(model.critic.parameters()) if config.fit_value else [])
         optimizer = torch.optim.Adam(params, lr=config.ppo.lr, eps=config.ppo.adam_eps,
                                      weight_decay=config.ppo.weight_decay)

@@ -32,7 +32,7 @@ from torch import nn
 from drivelog.store.home import Home
 from drivelog.train.base.checkpoints import claim_run
 from drivelog.train.core.policy import ActorCritic
-from drivelog.train.core.ppo import derive_seed
+from drivelog.train.core.ppo import derive_seed, initial_model
 
 from .config import CQLConfig
 from .learner import (
@@ -40,7 +40,6 @@ from .learner import (
     OfflineData,
     OfflineResult,
     agreement,
-    initial_model,
     run_epochs,
     start_run,
 )
@@ -55,7 +54,7 @@ def train_cql(home: Home, config: CQLConfig, on_epoch: Callable[[dict[str, Any]]
     refused unless ``overwrite`` (``claim_run``), and the name is held until the run ends."""
     ds, data, run = start_run(home, config, "cql", "none")
     with claim_run(home, run.name, new=True, overwrite=overwrite):
-        model = initial_model(config)
+        model = initial_model(config.seed, config.ppo.hidden)
         learner = QLearner(model.actor, config)
         return run_epochs(home, run, ds, model, len(data.train), lambda: learner.epoch(data, model), on_epoch)
 

@@ -30,9 +30,6 @@ from drivelog.train.core.ppo import derive_seed
 from . import lineage as lin
 from .layout import Dataset, read_dataset
 
-INIT_STREAM = 3
-"""The weights' init stream: PPO's (``trainer._INIT_STREAM``), so an offline learner and PPO of one seed start
-equal."""
 SHUFFLE_STREAM = 0
 SPLIT_STREAM = 7
 
@@ -104,11 +101,6 @@ def start_run(home: Home, config: Any, algo: str, value_head: str) -> tuple[Data
                      config={**{k: v for k, v in asdict(config).items() if k not in ("ppo", "seed")},
                              "ppo": asdict(config.ppo)}, value_head=value_head)
     return ds, data, run
-
-
-def initial_model(config: Any) -> ActorCritic:
-    """The network PPO starts from for ``config.seed`` (``config.ppo.hidden`` wide)."""
-    return ActorCritic(OBS_DIM, N_ACTIONS, config.ppo.hidden, seed=derive_seed(config.seed, INIT_STREAM))
 
 
 def run_epochs(home: Home, run: OfflineRun, ds: Dataset, model: ActorCritic, samples: int,
