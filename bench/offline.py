@@ -41,6 +41,8 @@ import pyarrow.parquet as pq
 
 from drivelog.store.home import Home
 from drivelog.store.query import open_store
+from drivelog.train.base import iterations
+from drivelog.train.evaluation import evaluate as evaluations
 from drivelog.train.evaluation.curve import TARGET_GAP, curve_points, time_to
 from drivelog.train.evaluation.stats import wilson
 
@@ -86,7 +88,7 @@ def arm(home: Home, eval_id: str) -> dict[str, Any]:
 
 
 def train_rows(root: Path, name: str) -> list[dict[str, Any]]:
-    path = root / "tables" / "train_iterations" / f"{name}.parquet"
+    path = iterations.table_path(Home(root), name)
     return pq.read_table(path).to_pylist() if path.exists() else []
 
 
@@ -175,7 +177,7 @@ def main() -> int:
     evals = {"sumo": ("--driver", "sumo"), "bc": ("--checkpoint", str(bc_ckpt)), "cql": ("--checkpoint", str(cql_ckpt))}
     ids = {"sumo": f"sumo-val-n{n}", "bc": f"{bc}-val-n{n}", "cql": f"{cql}-val-n{n}"}
     for name, driver in evals.items():
-        steps.run(f"eval-{name}", (root / "tables" / "evaluations" / f"{ids[name]}.parquet").exists(),
+        steps.run(f"eval-{name}", evaluations.table_path(home, ids[name]).exists(),
                   ("eval", *driver, "--split", "val", "--episodes", str(n), "--eval-id", ids[name], "--quiet",
                    *short, *h))
     arms = {name: arm(home, eval_id) for name, eval_id in ids.items()}

@@ -182,8 +182,7 @@ class Trainer:
                                           if len(self.rows) > 1 else 0)
         if not curve_due(before, self.spent(), self.config.curve_every):
             return
-        self.rows[-1].update(self._curve_probe()(self.checkpoint_path(self.iteration), self.iteration))
-        self._save(self.iteration)
+        self._curve_point(self.rows[-1])
         self._write_rows()
 
     def close(self) -> None:
@@ -214,8 +213,7 @@ class Trainer:
         self.rows.append(row)
         self._save(self.iteration)
         if self.config.curve_episodes and curve_due(share, self.spent(), self.config.curve_every):
-            row.update(self._curve_probe()(self.checkpoint_path(self.iteration), self.iteration))
-            self._save(self.iteration)  # the history with the curve point, for a resumed run's curve
+            self._curve_point(row)
         self._write_rows()
         if self.index and self.config.index_after and rollout.run_paths:
             from drivelog.store.indexer import index_runs  # DuckDB loads only for a run that indexes
@@ -253,6 +251,12 @@ class Trainer:
             "policy_version": acted.policy_version, "policy_hash": acted.version,
             "state_hash": state_hash(self.model),
         }
+
+    def _curve_point(self, row: dict[str, Any]) -> None:
+        """Evaluate the current checkpoint on the curve's episodes into ``row`` (the last one), and save the
+        history with it again, for a resumed run's curve."""
+        row.update(self._curve_probe()(self.checkpoint_path(self.iteration), self.iteration))
+        self._save(self.iteration)
 
     def _write_rows(self) -> None:
         if self.lineage is None:
