@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM
 from drivelog.store.home import Home
 from drivelog.train.base import iterations
 from drivelog.train.base.checkpoints import checkpoint_path, claim_run
@@ -104,7 +105,7 @@ class Trainer:
         torch.set_num_threads(config.threads)
         self.train_run: str = payload["train_run"] if payload else config.make_run_name()
         self.config = replace(config, run_name=self.train_run)
-        self.model = initial_model(config.seed, config.ppo.hidden)
+        self.model = initial_model(OBS_DIM, N_ACTIONS, config.ppo.hidden, config.seed)
         if start is not None:
             self.model.load_state_dict(dict(start.state))
             temper_actor(self.model, config.init_temperature)

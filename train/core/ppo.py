@@ -31,7 +31,6 @@ import numpy as np
 import torch
 
 from drivelog.errors import ConfigError, FormatError, TrainError
-from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM
 from drivelog.train.core.config import ALGOS, Algo, LevyConfig, PPOConfig
 from drivelog.train.core.levy import gaussian_steps, mantegna_steps
 from drivelog.train.core.policy import ActorCritic
@@ -157,9 +156,9 @@ INIT_STREAM = 3
 offline learner's, so that runs of one seed start from equal weights."""
 
 
-def initial_model(seed: int, hidden: int) -> ActorCritic:
+def initial_model(obs_dim: int, n_actions: int, hidden: int, seed: int) -> ActorCritic:
     """The network every learner of ``seed`` starts from (``hidden`` wide)."""
-    return ActorCritic(OBS_DIM, N_ACTIONS, hidden, seed=derive_seed(seed, INIT_STREAM))
+    return ActorCritic(obs_dim, n_actions, hidden, seed=derive_seed(seed, INIT_STREAM))
 
 
 class PPO:

@@ -21,6 +21,7 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
+from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM
 from drivelog.store.home import Home
 from drivelog.train.base.checkpoints import claim_run
 from drivelog.train.core.policy import ActorCritic
@@ -45,7 +46,7 @@ def train_bc(home: Home, config: BCConfig, on_epoch: Callable[[dict[str, Any]], 
     refused unless ``overwrite`` (``claim_run``), and the name is held until the run ends."""
     ds, data, run = start_run(home, config, "bc", "returns" if config.fit_value else "none")
     with claim_run(home, run.name, new=True, overwrite=overwrite):
-        model = initial_model(config.seed, config.ppo.hidden)
+        model = initial_model(OBS_DIM, N_ACTIONS, config.ppo.hidden, config.seed)
         params = list(model.actor.parameters()) + (list(model.critic.parameters()) if config.fit_value else [])
         optimizer = torch.optim.Adam(params, lr=config.ppo.lr, eps=config.ppo.adam_eps,
                                      weight_decay=config.ppo.weight_decay)

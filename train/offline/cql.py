@@ -29,6 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from drivelog.ingest.sim.shaping import N_ACTIONS, OBS_DIM
 from drivelog.store.home import Home
 from drivelog.train.base.checkpoints import claim_run
 from drivelog.train.core.policy import ActorCritic
@@ -54,7 +55,7 @@ def train_cql(home: Home, config: CQLConfig, on_epoch: Callable[[dict[str, Any]]
     refused unless ``overwrite`` (``claim_run``), and the name is held until the run ends."""
     ds, data, run = start_run(home, config, "cql", "none")
     with claim_run(home, run.name, new=True, overwrite=overwrite):
-        model = initial_model(config.seed, config.ppo.hidden)
+        model = initial_model(OBS_DIM, N_ACTIONS, config.ppo.hidden, config.seed)
         learner = QLearner(model.actor, config)
         return run_epochs(home, run, ds, model, len(data.train), lambda: learner.epoch(data, model), on_epoch)
 
