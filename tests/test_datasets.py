@@ -99,7 +99,7 @@ def test_dataset_equals_the_recorded_decision_ticks(home: Home) -> None:
                 assert got["logprob"] == np.float32(want["logprob"]) == np.float32(-math.log(N_ACTIONS))
     m = ds.manifest
     assert m["guard"] == "sumo" and ds.session.guard == "sumo"  # what the runs' actions (and labels) mean
-    assert m["action_inference"]["rule"] == inference.RULE and m["action_inference"]["version"] == 1
+    assert m["action_inference"]["rule"] == inference.RULE and m["action_inference"]["version"] == 2
     assert m["counts"]["episodes"] == 4 and m["counts"]["transitions"] == ds.table.num_rows
     assert m["counts"]["inferred"] == len(_recorded_decisions(home, "idm-r", decided=False))
     assert m["data_contract"]["telemetry_format_version"] == codec.FORMAT_VERSION
@@ -186,6 +186,28 @@ def test_inference_rule_on_known_states() -> None:
     assert names[inference.infer_action(line, 10.0 - 6.0 * 0.5, 10, SKILL_ACTIONS)[0]] == "stop"
 
 
+def test_guard_bound_labels_what_the_guard_holds() -> None:
+    """SUMO's own driver in a guarded session drives at the guard's bound: standing 1 m before a line, every
+    action that would move is held at 0 by the guard, so the label is the preferred ``follow`` (unbounded, the
+    rule says ``line``); where SUMO outpaces every action (+3 m/s² towards a stopped car 58 m ahead, IDM
+    eases), the bound does not change the nearest action."""
+    from drivelog.ingest.sim.shaping import SKILL_ACTIONS
+
+    names = [a.name for a in SKILL_ACTIONS]
+    standing = inference.State(speed_mps=0.0, limit_mps=13.9, leader_gap_m=math.inf, leader_speed_mps=0.0,
+                               tls_distance_m=1.0)
+    assert names[inference.infer_action(standing, 0.0, 10, SKILL_ACTIONS)[0]] == "line"
+    label, residual = inference.infer_action(standing, 0.0, 10, SKILL_ACTIONS, bound=[0.0] * 10)
+    assert names[label] == "follow" and residual == 0.0
+    krauss = [9.0 + 0.15 * (k + 1) for k in range(10)]
+    behind = inference.State(speed_mps=9.0, limit_mps=16.0, leader_gap_m=58.0, leader_speed_mps=0.0,
+                             tls_distance_m=70.0)
+    free, bounded = (inference.infer_action(behind, krauss[-1], 10, SKILL_ACTIONS, b) for b in (None, krauss))
+    assert free == bounded and bounded[1] > 0.5  # IDM brakes sooner than Krauss: no skill explains this
+    with pytest.raises(ValueError, match="bound"):
+        inference.rollout_accel(SKILL_ACTIONS[0], standing, 10, bound=[0.0] * 9)
+
+
 def test_bc_checkpoint_drives_and_fine_tunes(home: Home) -> None:
     root = str(home.root)
     out = _ok("train", "--algo", "bc", "--dataset", "all", "--epochs", "2", "--run-name", "bc-t", "--no-fit-value",
@@ -256,3 +278,73 @@ def test_a_recording_with_train_s_reward_mixes_with_training_rollouts(tmp_path: 
     assert refused.returncode == 2 and "--reward" in refused.stderr and "Traceback" not in refused.stderr
     refused_flag = run_cli("record", "--driver", "sumo", "--reward", "nope", *h)
     assert refused_flag.returncode == 2 and "--reward" in refused_flag.stderr
+
+
+
+@pytest.fixture(scope="module")
+def sumo_home(tmp_path_factory: pytest.TempPathFactory) -> Home:
+    """SUMO's driver on episodes 0-3 of run seed 5 (up to 400 ticks each), once in a guarded session (run
+    ``sumo-sumo``, the default) and once unguarded (``sumo-none``), indexed; dataset ``sumo``/``none`` of each."""
+    root = tmp_path_factory.mktemp("sumo-datasets") / "home"
+    h = ["--home", str(root)]
+    for guard in ("sumo", "none"):
+        _ok("record", "--driver", "sumo", "--episodes", "4", "--max-steps", "400", "--seed", "5", "--guard", guard,
+            "--run-id", f"sumo-{guard}", "--quiet", *h)
+    _ok("index", *h)
+    for guard in ("sumo", "none"):
+        _ok("dataset", "build", guard, "--where", f"run_id = 'sumo-{guard}'", *h)
+    return Home(root)
+
+
+def test_sumo_s_own_stands_are_labelled_as_the_guard_holds_them(sumo_home: Home) -> None:
+    """SUMO's driver in a guarded session stands at red lines: rule 2 labels every decision it stands through
+    ``follow`` (the guard holds a policy's ego there as it held SUMO's); recorded with ``--guard none`` the
+    recorded speeds bound nothing and the same stands are labelled a stop, as rule 1 did."""
+    labels: dict[str, set[str]] = {}
+    for guard in ("sumo", "none"):
+        ds = read_dataset(sumo_home, guard)
+        names = ds.manifest["actions"]
+        with open_store(sumo_home) as store:
+            speeds = {(r["episode"], r["step"]): r["speed_mps"] for r in store.sql(
+                f"SELECT episode, step, speed_mps FROM ego WHERE run_id = 'sumo-{guard}'").to_pylist()}
+        stands = [names[int(a)] for e, s, n, a in zip(*(ds.array(c) for c in ("episode", "step", "ticks", "action")))
+                  if all(speeds[(int(e), int(s) + k)] == 0.0 for k in range(int(n) + 1))]
+        assert len(stands) >= 5, "episodes 0-3 of run seed 5 stand at a red light"
+        labels[guard] = set(stands)
+    assert labels["sumo"] == {"follow"}
+    assert labels["none"] <= {"line", "stop"}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("lr", [1e-3, 1e-12])
+def test_bc_covers_more_route_than_random(sumo_home: Home, lr: float) -> None:
+    """Route completion in 10 s of held-out urban driving (the guarded task, actions sampled): a clone of the
+    four SUMO-driven episodes covers more of its route than a uniform-random driver by a margin; the same run
+    with a no-op learner (lr 1e-12: the PPO initialisation, nearly uniform) stays at the random level."""
+    from drivelog.ingest.recorder import Recorder, RunConfig
+    from drivelog.ingest.sim.drivers import make_driver
+    from drivelog.ingest.sim.session import SessionConfig
+    from drivelog.train.base.seeds import EVAL_RUN_SEED_BASE
+    from drivelog.train.core.config import PPOConfig
+    from drivelog.train.core.policy_driver import load_policy_driver
+
+    clone = train_bc(sumo_home, BCConfig(dataset="sumo", epochs=30, seed=1, val_fraction=0.0, fit_value=False,
+                                         run_name=f"clone-{lr:g}", ppo=PPOConfig(lr=lr)))
+
+    def completion(spec: str, driver: Any) -> float:
+        run = RunConfig(scenario="urban", driver=spec, seed=EVAL_RUN_SEED_BASE + 1, episodes=4,
+                        session=SessionConfig(max_steps=200))
+        summary = Recorder(sumo_home, run, driver, write_mcap=False).record()
+        return float(np.mean([e.metrics.route_completion for e in summary.episodes]))
+
+    learned = completion("policy", load_policy_driver(clone.checkpoint, mode="sample", sample_seed=1))
+    random = completion("random", make_driver("random"))
+    print(f"route completion: lr {lr:g} {learned:.4f}, random {random:.4f}")
+    if lr > 1e-6:
+        assert learned > random + BC_MARGIN, (learned, random)
+    else:
+        assert learned < random + BC_MARGIN, (learned, random)
+
+
+BC_MARGIN = 0.015
+"""Route completion (share of the route) the clone must gain over random: test_train's PPO margin."""

@@ -185,7 +185,7 @@ def run_transitions(run: dict[str, Any], ego: dict[str, list[Any]], seeds: dict[
             labels: list[tuple[int, float]] = []
         else:
             held = [int(s) % config.decision_ticks != 0 for s in steps[a:b]]
-            labels = _labels(ego, a, b, held, actions)
+            labels = _labels(ego, a, b, held, actions, _guard_bound(run))
         label = iter(labels)
         current = (-1, float("nan"))
         decisions = [k for k in range(a, b - 1) if not held[k - a]]
@@ -222,9 +222,15 @@ def run_transitions(run: dict[str, Any], ego: dict[str, list[Any]], seeds: dict[
     }, schema=SCHEMA)
 
 
-def _labels(ego: dict[str, list[Any]], a: int, b: int, held: list[bool],
-            actions: Sequence[Any]) -> list[tuple[int, float]]:
-    """The inferred (action, residual) of each decision of the episode in rows [a, b)."""
+def _guard_bound(run: dict[str, Any]) -> bool:
+    """Whether the run's recorded speeds are the guard's bound (rule 2): SUMO's own driver, guarded session."""
+    return run["driver_name"] in inference.GUARD_BOUND_DRIVERS and run["session"].guard != "none"
+
+
+def _labels(ego: dict[str, list[Any]], a: int, b: int, held: list[bool], actions: Sequence[Any],
+            bounded: bool) -> list[tuple[int, float]]:
+    """The inferred (action, residual) of each decision of the episode in rows [a, b); ``bounded``: the
+    recorded speeds are the guard's bound (``inference.GUARD_BOUND_DRIVERS``)."""
     out: list[tuple[int, float]] = []
     limit, j = 0.0, a
     decisions = [k for k in range(a, b - 1) if not held[k - a]]
@@ -236,8 +242,9 @@ def _labels(ego: dict[str, list[Any]], a: int, b: int, held: list[bool],
                                 leader_gap_m=float(ego["leader_gap_m"][k]),
                                 leader_speed_mps=float(ego["leader_speed_mps"][k]),
                                 tls_distance_m=float(ego["tls_distance_m"][k]))
-        out.append(inference.infer_action(state, float(ego["speed_mps"][end]), int(ego["step"][end]) -
-                                          int(ego["step"][k]), actions))
+        ticks = int(ego["step"][end]) - int(ego["step"][k])
+        bound = [float(v) for v in ego["speed_mps"][k + 1:end + 1]] if bounded and end - k == ticks else None
+        out.append(inference.infer_action(state, float(ego["speed_mps"][end]), ticks, actions, bound))
     return out
 
 
