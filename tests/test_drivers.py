@@ -87,3 +87,29 @@ def test_a_policy_of_the_45_field_observation_drives_on_todays_observation() -> 
         moved = obs.clone()
         moved[:, OBS_FIELDS.index("turn_foes")] += 5.0  # a field it never saw changes nothing
         assert torch.equal(widened.dist(moved).logits, widened.dist(obs).logits)
+
+
+def test_a_constant_action_drives_as_holding_it_in_the_gymnasium_env(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """``eval --driver action:follow`` (the trivial baseline beside a policy) drives its held-out episodes as
+    holding ``follow`` through ``DriveEnv`` does: same outcome, ticks and distance, episode by episode."""
+    from drivelog.ingest.sim.shaping import SKILL_ACTIONS
+    from drivelog.store.home import Home
+    from drivelog.train.env import DriveEnv, EnvConfig
+    from drivelog.train.evaluation.evaluate import EvalConfig, evaluate
+
+    result = evaluate(Home(tmp_path), EvalConfig(driver="action:follow", episodes=2,
+                                                 session=SessionConfig(max_steps=300)))
+    follow = [a.name for a in SKILL_ACTIONS].index("follow")
+    with DriveEnv(EnvConfig.of("urban", max_steps=300)) as env:
+        for row in result.rows:
+            env.reset(seed=row["seed"])
+            done, info = False, {}
+            while not done:
+                _obs, _r, terminated, truncated, info = env.step(follow)
+                done = terminated or truncated
+            metrics = info["metrics"]
+            assert (info["outcome"], metrics["steps"]) == (row["outcome"], row["steps"])
+            assert (metrics["distance_m"], metrics["emergency_brakes"]) == (row["distance_m"], row["emergency_brakes"])
+    assert {r["algo"] for r in result.rows} == {"action:follow"} and result.eval_id.startswith("eval-action-follow-")
+    with pytest.raises(UsageError, match="no action named"):
+        EvalConfig(driver="action:fly", episodes=1)

@@ -17,7 +17,7 @@ _SESSION_FIELDS = ("max_steps", "actor_radius_m")
 """Evaluation's session flags; what actions and rewards mean comes from the checkpoint or driver."""
 _OVERRIDES: dict[str, dict[str, Any]] = {
     "checkpoint": {"type": Path, "metavar": "CKPT"},
-    "driver": {"choices": list(BUILTIN_DRIVERS)},
+    "driver": {"metavar": "|".join((*BUILTIN_DRIVERS, "action:NAME"))},
     "scenario": {"metavar": "NAME"},
     "eval_id": {"metavar": "ID"},
     "group": {"metavar": "LABEL"},

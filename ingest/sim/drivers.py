@@ -2,7 +2,8 @@
 
 ``idm`` and ``sumo``: SUMO drives the ego itself (no actions), with the Intelligent Driver Model (``idm``) or
 Krauss, SUMO's default and the background traffic's model (``sumo``), for car following and LC2013 for lane
-changes. ``random``: uniform random actions through the same interface a policy uses. ``policy:<checkpoint>``: a trained policy; the loader is provided by a
+changes. ``random``: uniform random actions through the same interface a policy uses. ``action:<name>``: one action
+held for the whole episode (the trivial baseline beside a policy). ``policy:<checkpoint>``: a trained policy; the loader is provided by a
 higher layer (``drivelog.train``) through :class:`PolicyLoader`, since ``ingest`` must not import ``train``.
 :class:`ReplayDriver` plays given action sequences back (a dataset's, to check its labels).
 """
@@ -18,7 +19,7 @@ from typing import Protocol
 import numpy as np
 
 from drivelog.errors import UsageError
-from drivelog.ingest.sim.shaping import N_ACTIONS
+from drivelog.ingest.sim.shaping import ACTION_SETS, N_ACTIONS
 from drivelog.store.codec import Ego
 
 
@@ -132,19 +133,50 @@ class ReplayDriver:
 PolicyLoader = Callable[[Path], Driver]
 """Builds a driver from a checkpoint path (filled by ``drivelog.train``)."""
 
+class ConstantDriver:
+    """One action for the whole episode (``action:<name>``): the baseline a learned policy has to beat. The name
+    is an action of the ``skills`` set (``follow``, ``v100``...) or, failing that, of the first other set that
+    has it; the driver asks for that set (:attr:`session_hints`)."""
+
+    name, controls = "action", True
+
+    def __init__(self, action: str) -> None:
+        found = [(set_name, [a.name for a in actions].index(action))
+                 for set_name, actions in ACTION_SETS.items() if action in [a.name for a in actions]]
+        if not found:
+            names = sorted({a.name for actions in ACTION_SETS.values() for a in actions})
+            raise UsageError(f"no action named {action!r}; choose one of: {', '.join(names)}", flag="--driver")
+        self.version = action
+        self.action_set, self.index = found[0]
+        self.session_hints: dict[str, object] = {"action_set": self.action_set}
+
+    def reset(self, episode_seed: int) -> None:
+        pass
+
+    def act(self, ego: Ego) -> Decision:
+        return Decision(self.index, logprob=0.0)
+
+
 BUILTIN_DRIVERS = ("idm", "sumo", "random")
-"""Drivers that need no checkpoint."""
-DRIVER_SPECS = (*BUILTIN_DRIVERS, "policy:<checkpoint.pt>")
+"""Drivers that need no checkpoint (and ``action:<name>``)."""
+DRIVER_SPECS = (*BUILTIN_DRIVERS, "action:<name>", "policy:<checkpoint.pt>")
+
+
+def is_builtin(spec: str) -> bool:
+    """A driver spec that needs no checkpoint: a built-in driver or ``action:<name>``."""
+    return spec in BUILTIN_DRIVERS or spec.startswith("action:")
 
 
 def make_driver(spec: str, policy_loader: PolicyLoader | None = None) -> Driver:
-    """A driver from its command-line spec: ``idm``, ``sumo``, ``random`` or ``policy:<path>``."""
+    """A driver from its command-line spec: ``idm``, ``sumo``, ``random``, ``action:<name>`` or ``policy:<path>``."""
     if spec == "idm":
         return IdmDriver()
     if spec == "sumo":
         return SumoDriver()
     if spec == "random":
         return RandomDriver()
+    if spec.startswith("action:"):
+        return ConstantDriver(spec.removeprefix("action:"))
     if spec.startswith("policy:"):
         path = Path(spec.removeprefix("policy:"))
         if not str(path):

@@ -72,7 +72,7 @@ class EvalConfig:
     """The checkpoint (.pt, or a bundled policy's name such as urban-ppo) to drive."""
     driver: str | None = None
     """Instead of a checkpoint, a built-in driver: idm (SUMO drives the ego with IDM), sumo (with Krauss, SUMO's
-    default) or random; same seeds and rows."""
+    default), random, or action:NAME (one action held all episode, e.g. action:follow); same seeds and rows."""
     scenario: str | None = None
     """Scenario to evaluate in (default: the one the checkpoint was trained in; urban for a driver)."""
     episodes: int = 100
@@ -97,11 +97,13 @@ class EvalConfig:
 
     def __post_init__(self) -> None:
         if (self.checkpoint is None) == (self.driver is None):
-            raise UsageError(f"give one of --checkpoint CKPT or --driver {'|'.join(BUILTIN_DRIVERS)}",
+            raise UsageError(f"give one of --checkpoint CKPT or --driver {'|'.join(BUILTIN_DRIVERS)}|action:NAME",
                              flag="--checkpoint")
-        if self.driver is not None and self.driver not in BUILTIN_DRIVERS:
-            raise UsageError(f"--driver must be one of {', '.join(BUILTIN_DRIVERS)}, got {self.driver!r}",
-                             flag="--driver")
+        if self.driver is not None:
+            if not drivers.is_builtin(self.driver):
+                raise UsageError(f"--driver must be one of {', '.join(BUILTIN_DRIVERS)} or action:NAME, got "
+                                 f"{self.driver!r}", flag="--driver")
+            drivers.make_driver(self.driver)  # an unknown action name: refused before anything runs
         if self.episodes < 1:
             raise ConfigError(f"episodes must be >= 1, got {self.episodes}", flag="--episodes")
         if self.session.assist:
@@ -176,9 +178,10 @@ def checkpoint_identity(path: Path) -> dict[str, Any]:
 
 
 def driver_identity(driver: str) -> dict[str, Any]:
-    """The identity columns of a built-in driver's evaluation (no training run, no weights)."""
+    """The identity columns of a built-in driver's evaluation (no training run, no weights); ``session``: the
+    settings its actions assume (``action:<name>``'s action set)."""
     return {"train_run": "", "algo": driver, "scenario": "urban", "train_seed": -1, "iteration": 0,
-            "lr": math.nan, "checkpoint_hash": "", "session": {}}
+            "lr": math.nan, "checkpoint_hash": "", "session": dict(drivers.make_driver(driver).session_hints)}
 
 
 def default_eval_id(ident: dict[str, Any], config: EvalConfig, scenario: str) -> str:
@@ -186,7 +189,7 @@ def default_eval_id(ident: dict[str, Any], config: EvalConfig, scenario: str) ->
     default split, is not named: its ids are the ids of every evaluation before the split)."""
     split = "-test" if config.split == "test" else ""
     if config.driver is not None:
-        return f"eval-{config.driver}-{scenario}{split}-b{config.seed_base}-n{config.episodes}"
+        return f"eval-{config.driver.replace(':', '-')}-{scenario}{split}-b{config.seed_base}-n{config.episodes}"
     return (f"eval-{ident['train_run']}-i{ident['iteration']:04d}-{scenario}{split}-b{config.seed_base}-"
             f"{config.mode}-n{config.episodes}")
 
