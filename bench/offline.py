@@ -1,28 +1,35 @@
 """Offline: what SUMO's logs buy a learner (issue 31), side by side in one run on the same ``val`` episodes.
 
 Every step runs ``drivelog`` as a user would, in one data home, and is skipped when its output is already there
-(so an interrupted bench resumes, and a home made by the documented commands is read as it is):
+(so an interrupted bench resumes, and a home made by the documented commands is read as it is). Names carry the
+action-inference rule's version ``V`` (``inference.RULE_VERSION``), so a home holding an older rule's datasets
+and clones is extended, never mixed up:
 
-1. **record** SUMO's driver (Krauss) on ``--episodes`` urban training episodes (run seed 5) and the random
-   driver on ``--random-episodes`` (run seed 6), then ``index``;
-2. **datasets**: ``sumo-urban`` (SUMO's successful episodes, actions inferred by the documented rule) and
-   ``mixr-urban`` (those plus the random driver's episodes);
-3. **label fidelity**: ``dataset check sumo-urban``, the share of episodes the inferred actions reproduce when
+1. **record** SUMO's driver (Krauss) on ``--episodes`` urban training episodes (run ``bench-sumo-s5``) and the
+   random driver on ``--random-episodes`` (run ``bench-random-s6``), both with the ``signal`` reward weights
+   that training rollouts carry (so PPO's own rollouts may join them in one dataset), then ``index``;
+2. **datasets**: ``sumoV-urban`` (SUMO's successful episodes, actions inferred by the documented rule) and
+   ``mixrV-urban`` (those plus the random driver's episodes);
+3. **label fidelity**: ``dataset check sumoV-urban``, the share of episodes the inferred actions reproduce when
    driven back through SUMO from the recording's seeds (Wilson 95%);
-4. **offline learners**: BC on ``sumo-urban`` (``--bc-epochs``) and CQL on ``mixr-urban`` (``--cql-epochs``);
-5. **greedy evaluation** on ``--eval-episodes`` ``val`` episodes: SUMO's driver, BC and CQL (Wilson 95%);
+4. **offline learners**: BC on ``sumoV-urban`` (``--bc-epochs``) and CQL on ``mixrV-urban`` (``--cql-epochs``);
+5. **greedy evaluation** on ``--eval-episodes`` ``val`` episodes: SUMO's driver, the trivial baseline
+   ``action:follow`` (one action held all episode), BC and CQL (Wilson 95%);
 6. **time to target**: PPO from scratch and PPO from the BC clone (``train --init``, its logits tempered by
-   ``--init-temperature``, default 2: the same greedy actions, wider sampling), started together so that
-   they share the cores alike, each with ``drivelog train``'s defaults (2 envs, the ``skills`` actions inside the
-   ``sumo`` guard, the ``signal`` reward, the assist curriculum, lr annealed over ``--ticks``) and its learning
-   curve (``--curve-episodes`` fixed ``val`` episodes every ``--curve-every`` of the budget, off the training
-   clock): the first curve point within 5 points of SUMO's success on the curve's episodes, in ticks and training
-   minutes; the ratio from-logs / from-scratch (issue target: <= 1/3). The logs' own cost (recording, dataset,
-   BC) is printed beside it, measured by this bench when it ran the step.
+   ``--init-temperature``, default 1: as cloned), started together so that they share the cores alike, each
+   with ``drivelog train``'s defaults (2 envs, the ``skills`` actions inside the ``sumo`` guard, the ``signal``
+   reward, the assist curriculum, lr annealed over ``--ticks``) and its learning curve (``--curve-episodes``
+   fixed ``val`` episodes every ``--curve-every`` of the budget, off the training clock): the first curve point
+   within 5 points of SUMO's success on the curve's episodes, in ticks and training minutes; the ratio
+   from-logs / from-scratch (issue target: <= 1/3). The logs' own cost (recording, dataset, BC) is printed
+   beside it, measured by this bench when it ran the step;
+7. **the three-way mix**: ``mixallV-urban`` = SUMO's successes + the random driver + the from-scratch PPO run's
+   own rollouts of its last ``--rollout-share`` of iterations (actions decided, not inferred), CQL on it and its
+   ``val`` evaluation beside the others.
 
 Prints each figure and a JSON last line; per-step wall times are kept in ``<home>/bench-offline.json``.
 
-    python bench/offline.py --home /tmp/exp/offline     # 100 + 30 episodes, val 200, 1M ticks an arm (about 1.5 h)
+    python bench/offline.py --home /tmp/exp/offline     # 100 + 30 episodes, val 200, 1M ticks an arm (about 1 h)
     python bench/offline.py --quick                     # CI: 3 + 1 episodes of 150 ticks, tiny learners
 """
 
@@ -43,8 +50,12 @@ from drivelog.store.home import Home
 from drivelog.store.query import open_store
 from drivelog.train.base import iterations
 from drivelog.train.evaluation import evaluate as evaluations
-from drivelog.train.evaluation.curve import TARGET_GAP, curve_points, time_to
+from drivelog.train.evaluation.curve import CURVE_SEED_BASE, TARGET_GAP, curve_points, time_to
 from drivelog.train.evaluation.stats import wilson
+from drivelog.train.offline.inference import RULE_VERSION
+
+BASELINE = "action:follow"
+"""The trivial baseline: the ``skills`` set's ``follow`` held all episode, SUMO's guard bounding it."""
 
 
 def drivelog(*args: str) -> str:
@@ -126,6 +137,32 @@ def show_curve(label: str, curve: dict[str, Any]) -> None:
         print(f"   {p['ticks']:>10,} ticks  {p['minutes']:6.1f} min  val success {p['success']:.0%}")
 
 
+def mixall(args: argparse.Namespace, steps: Steps, home: Home, h: list[str], sources: tuple[str, str, str],
+         name: str) -> dict[str, Any]:
+    """Step 7: CQL on SUMO's successes + the random driver + the from-scratch run's own late rollouts; its arm."""
+    sumo_where, random_run, scratch = sources
+    rows = train_rows(home.root, scratch)
+    first = min(int(len(rows) * (1 - args.rollout_share)), len(rows) - 1)  # at least the last iteration's
+    rollouts = sorted({r for row in rows[first:] for r in (row["rollout_run_ids"] or [])})
+    if not (home.root / "datasets" / name).exists():
+        steps.run("index-rollouts", False, ("index", *h))
+    where = f"({sumo_where}) OR run_id = '{random_run}' OR run_id IN ({', '.join(repr(r) for r in rollouts)})"
+    steps.run("mixall-dataset", (home.root / "datasets" / name).exists(), ("dataset", "build", name, "--where", where, *h))
+    run = f"cql-mixall{RULE_VERSION}-s{args.seed}"
+    ckpt = home.root / "checkpoints" / run / f"iter-{args.cql_epochs:04d}.pt"
+    steps.run("cql-mixall", ckpt.exists(), ("train", "--algo", "cql", "--dataset", name, "--epochs", str(args.cql_epochs),
+                                          "--seed", str(args.seed), "--run-name", run, "--quiet", *h))
+    eval_id = f"{run}-val-n{args.eval_episodes}"
+    short = ["--max-steps", str(args.max_steps)] if args.quick else []
+    steps.run("eval-cql-mixall", evaluations.table_path(home, eval_id).exists(),
+              ("eval", "--checkpoint", str(ckpt), "--split", "val", "--episodes", str(args.eval_episodes),
+               "--eval-id", eval_id, "--quiet", *short, *h))
+    counts = json.loads(drivelog("dataset", "show", name, *h))["counts"]
+    print(f"dataset {name}: {counts['episodes']} episodes ({len(rollouts)} rollout runs of {scratch}), "
+          f"{counts['transitions']:,} decisions, {counts['decided']:,} of them decided")
+    return arm(home, eval_id)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--home", type=Path, default=None, help="data home (default: a temporary folder)")
@@ -138,7 +175,9 @@ def main() -> int:
     parser.add_argument("--curve-episodes", type=int, default=50)
     parser.add_argument("--curve-every", type=float, default=0.1)
     parser.add_argument("--seed", type=int, default=1, help="the learners' seed (BC, CQL, both PPO arms)")
-    parser.add_argument("--init-temperature", type=float, default=2.0,
+    parser.add_argument("--rollout-share", type=float, default=0.2,
+                        help="the last share of the from-scratch run's iterations whose rollouts join mixall")
+    parser.add_argument("--init-temperature", type=float, default=1.0,
                         help="the clone's logits divided by this for PPO from the logs (1: as cloned)")
     parser.add_argument("--quick", action="store_true", help="CI: a tiny size; asserts nothing on success")
     args = parser.parse_args()
@@ -149,40 +188,51 @@ def main() -> int:
     root = args.home or Path(tempfile.mkdtemp(prefix="drivelog-bench-offline-"))
     home, h = Home(root), ["--home", str(root)]
     steps, short = Steps(root), (["--max-steps", str(args.max_steps)] if args.quick else [])
-    datasets = root / "datasets"
-    steps.run("record", (datasets / "sumo-urban").exists() and (datasets / "mixr-urban").exists(),
+    datasets, v, signal = root / "datasets", RULE_VERSION, ("--reward", "signal")
+    sumo_ds, mixr_ds, mixall_ds = f"sumo{v}-urban", f"mixr{v}-urban", f"mixall{v}-urban"
+    sumo_run, random_run = "bench-sumo-s5", "bench-random-s6"
+    recorded = all(any(root.glob(f"runs/{run}.mcap")) for run in (sumo_run, random_run))
+    steps.run("record", recorded,
               ("record", "--driver", "sumo", "--scenario", "urban", "--episodes", str(args.episodes), "--seed", "5",
-               "--quiet", *short, *h),
+               "--run-id", sumo_run, *signal, "--quiet", *short, *h),
               ("record", "--driver", "random", "--scenario", "urban", "--episodes", str(args.random_episodes),
-               "--seed", "6", "--quiet", *short, *h),
+               "--seed", "6", "--run-id", random_run, *signal, "--quiet", *short, *h),
               ("index", *h))
-    sumo_where = "driver = 'sumo' AND scenario = 'urban'" + ("" if args.quick else " AND success")
-    steps.run("dataset", (datasets / "sumo-urban").exists(), ("dataset", "build", "sumo-urban", "--where", sumo_where, *h))
-    steps.run("mixr-dataset", (datasets / "mixr-urban").exists(),
-              ("dataset", "build", "mixr-urban", "--where", f"({sumo_where} AND run_seed = 5) OR driver = 'random'", *h))
-    manifest = json.loads(drivelog("dataset", "show", "sumo-urban", *h))
-    check_table = root / "tables" / "dataset_checks" / "sumo-urban.parquet"
-    steps.run("check", check_table.exists(), ("dataset", "check", "sumo-urban", *h))
+    sumo_where = f"run_id = '{sumo_run}'" + ("" if args.quick else " AND success")
+    steps.run("dataset", (datasets / sumo_ds).exists(), ("dataset", "build", sumo_ds, "--where", sumo_where, *h))
+    steps.run("mixr-dataset", (datasets / mixr_ds).exists(),
+              ("dataset", "build", mixr_ds, "--where", f"({sumo_where}) OR run_id = '{random_run}'", *h))
+    manifest = json.loads(drivelog("dataset", "show", sumo_ds, *h))
+    check_table = root / "tables" / "dataset_checks" / f"{sumo_ds}.parquet"
+    steps.run("check", check_table.exists(), ("dataset", "check", sumo_ds, *h))
     checks = pq.read_table(check_table).to_pylist()
     reproduced = sum(bool(r["reproduced"]) for r in checks)
     fidelity = wilson(reproduced, len(checks))
-    bc, cql = f"bc-s{args.seed}", f"cql-mixr-s{args.seed}"
+    bc, cql = f"bc{v}-s{args.seed}", f"cql-mixr{v}-s{args.seed}"
     bc_ckpt = root / "checkpoints" / bc / f"iter-{args.bc_epochs:04d}.pt"
     cql_ckpt = root / "checkpoints" / cql / f"iter-{args.cql_epochs:04d}.pt"
-    steps.run("bc", bc_ckpt.exists(), ("train", "--algo", "bc", "--dataset", "sumo-urban", "--epochs",
+    steps.run("bc", bc_ckpt.exists(), ("train", "--algo", "bc", "--dataset", sumo_ds, "--epochs",
                                        str(args.bc_epochs), "--seed", str(args.seed), "--run-name", bc, "--quiet", *h))
-    steps.run("cql", cql_ckpt.exists(), ("train", "--algo", "cql", "--dataset", "mixr-urban", "--epochs",
+    steps.run("cql", cql_ckpt.exists(), ("train", "--algo", "cql", "--dataset", mixr_ds, "--epochs",
                                          str(args.cql_epochs), "--seed", str(args.seed), "--run-name", cql, "--quiet", *h))
     n = args.eval_episodes
-    evals = {"sumo": ("--driver", "sumo"), "bc": ("--checkpoint", str(bc_ckpt)), "cql": ("--checkpoint", str(cql_ckpt))}
-    ids = {"sumo": f"sumo-val-n{n}", "bc": f"{bc}-val-n{n}", "cql": f"{cql}-val-n{n}"}
+    evals = {"sumo": ("--driver", "sumo"), "follow": ("--driver", BASELINE), "bc": ("--checkpoint", str(bc_ckpt)),
+             "cql": ("--checkpoint", str(cql_ckpt))}
+    ids = {"sumo": f"sumo-val-n{n}", "follow": f"follow-val-n{n}", "bc": f"{bc}-val-n{n}", "cql": f"{cql}-val-n{n}"}
     for name, driver in evals.items():
         steps.run(f"eval-{name}", evaluations.table_path(home, ids[name]).exists(),
                   ("eval", *driver, "--split", "val", "--episodes", str(n), "--eval-id", ids[name], "--quiet",
                    *short, *h))
     arms = {name: arm(home, eval_id) for name, eval_id in ids.items()}
+    # the clone before any PPO, on the learning curve's own episodes: the logs arm's point at 0 ticks
+    clone_curve = f"{bc}-curve-n{args.curve_episodes}"
+    steps.run("eval-bc-curve", evaluations.table_path(home, clone_curve).exists(),
+              ("eval", "--checkpoint", str(bc_ckpt), "--split", "val", "--seed-base", str(CURVE_SEED_BASE),
+               "--episodes", str(args.curve_episodes), "--eval-id", clone_curve, "--quiet", *short, *h))
+    clone_at_start = arm(home, clone_curve)
     # the two PPO arms start together: the cores are shared alike, as in release r2's runs
-    logs_run = f"bcppo-s{args.seed}" if args.init_temperature == 1 else f"bcppo-t{args.init_temperature:g}-s{args.seed}"
+    logs_run = (f"bc{v}ppo-s{args.seed}" if args.init_temperature == 1
+                else f"bc{v}ppo-t{args.init_temperature:g}-s{args.seed}")
     ppo_runs = {"scratch": (f"ppo-scratch-s{args.seed}", None), "logs": (logs_run, bc_ckpt)}
     started, procs = time.perf_counter(), {}
     for label, (name, init) in ppo_runs.items():
@@ -199,21 +249,24 @@ def main() -> int:
         steps.walls["ppo-both"] = round(time.perf_counter() - started, 1)
         steps.path.write_text(json.dumps(steps.walls, indent=1, sort_keys=True) + "\n")
     curves = {label: curve_of(root, name) for label, (name, _) in ppo_runs.items()}
+    arms["cql-mixall"] = mixall(args, steps, home, h, (sumo_where, random_run, ppo_runs["scratch"][0]), mixall_ds)
 
     counts = manifest["counts"]
-    print(f"dataset sumo-urban: {counts['episodes']} SUMO episodes, {counts['transitions']:,} inferred decisions")
+    print(f"dataset {sumo_ds}: {counts['episodes']} SUMO episodes, {counts['transitions']:,} inferred decisions "
+          f"(rule version {v}): {counts['actions']}")
     print(f"label fidelity {fidelity.value:.2f} [{fidelity.low:.2f}, {fidelity.high:.2f}] (Wilson 95%): "
           f"{reproduced} of {len(checks)} episodes reproduced (issue target >= 0.95)")
     for name, a in arms.items():
         share = f"{a['success'] / arms['sumo']['success']:.0%}" if arms["sumo"]["success"] else "n/a"
-        print(f"{name:<5} val success {a['success']:.1%} [{a['low']:.1%}, {a['high']:.1%}] on {a['episodes']} "
+        print(f"{name:<8} val success {a['success']:.1%} [{a['low']:.1%}, {a['high']:.1%}] on {a['episodes']} "
               f"episodes ({share} of SUMO's); outcomes {a['outcomes']}")
     for label, curve in curves.items():
         show_curve(f"PPO from {label}", curve)
     expert = curves["scratch"]["expert"]
     if expert is not None:
         print(f"SUMO's driver on the curve's {args.curve_episodes} val episodes: {expert:.0%}; "
-              f"target {expert - TARGET_GAP:.0%}")
+              f"target {expert - TARGET_GAP:.0%}; the clone before any PPO: {clone_at_start['success']:.0%} "
+              f"({'at' if clone_at_start['success'] >= expert - TARGET_GAP - 1e-12 else 'below'} the target)")
     scratch, logs = curves["scratch"], curves["logs"]
     ratio = (round(logs["minutes_to_target"] / scratch["minutes_to_target"], 3)
              if scratch["minutes_to_target"] and logs["minutes_to_target"] is not None else None)
@@ -226,11 +279,11 @@ def main() -> int:
     print(f"from logs / from scratch: {ratio} in minutes, {tick_ratio} in ticks (issue target <= 0.333); the logs' "
           f"own cost in seconds (this bench's runs of the steps): {cost}")
     print(json.dumps({"bench": "offline", "quick": args.quick, "home": str(root), "seed": args.seed,
-                      "init_temperature": args.init_temperature,
+                      "init_temperature": args.init_temperature, "rule_version": v,
                       "dataset_episodes": counts["episodes"], "dataset_decisions": counts["transitions"],
                       "fidelity": {"value": fidelity.value, "low": fidelity.low, "high": fidelity.high,
                                    "reproduced": reproduced, "episodes": len(checks)},
-                      "arms": arms, "curves": curves, "ratio_minutes_to_target": ratio,
+                      "arms": arms, "clone_on_curve_episodes": clone_at_start, "curves": curves, "ratio_minutes_to_target": ratio,
                       "ratio_ticks_to_target": tick_ratio, "step_wall_s": steps.walls}))
     return 0
 
