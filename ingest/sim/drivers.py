@@ -2,9 +2,10 @@
 
 ``idm`` and ``sumo``: SUMO drives the ego itself (no actions), with the Intelligent Driver Model (``idm``) or
 Krauss, SUMO's default and the background traffic's model (``sumo``), for car following and LC2013 for lane
-changes. ``random``: uniform random actions through the same interface a policy uses. ``action:<name>``: one action
-held for the whole episode (the trivial baseline beside a policy). ``policy:<checkpoint>``: a trained policy; the loader is provided by a
-higher layer (``drivelog.train``) through :class:`PolicyLoader`, since ``ingest`` must not import ``train``.
+changes. ``random``: uniform random actions through the same interface a policy uses. ``action:<name>``: one
+action held for the whole episode (the trivial baseline beside a policy). ``policy:<checkpoint>``: a trained
+policy; the loader is provided by a higher layer (``drivelog.train``) through :class:`PolicyLoader`, since
+``ingest`` must not import ``train``.
 :class:`ReplayDriver` plays given action sequences back (a dataset's, to check its labels).
 """
 
@@ -132,6 +133,7 @@ class ReplayDriver:
 
 PolicyLoader = Callable[[Path], Driver]
 """Builds a driver from a checkpoint path (filled by ``drivelog.train``)."""
+
 
 class ConstantDriver:
     """One action for the whole episode (``action:<name>``): the baseline a learned policy has to beat. The name
