@@ -11,7 +11,9 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "docs" / "results"
-RELEASES = ("ticks-r1", "guard-r2")
+RELEASES = ("ticks-r1", "guard-r2", "logs-rule2")
+DOCS = {"ticks-r1": "results.md", "guard-r2": "results.md", "logs-rule2": "datasets.md"}
+"""The doc that quotes each table set's figures."""
 
 
 def _tables(release: str) -> object:
@@ -35,10 +37,10 @@ def test_the_summary_is_what_the_episode_csvs_say(release: str) -> None:
 @pytest.mark.parametrize("release", RELEASES)
 def test_results_md_quotes_every_evaluation_of_the_release(release: str) -> None:
     kept = json.loads((RESULTS / release / "summary.json").read_text())
-    text = (ROOT / "docs" / "results.md").read_text()
+    text = (ROOT / "docs" / DOCS[release]).read_text()
     for key, e in kept["evaluations"].items():
         quoted = f"{e['success']:.1%} [{e['low']:.1%}, {e['high']:.1%}]"
-        assert quoted in text, f"docs/results.md does not quote {key}: {quoted}"
+        assert quoted in " ".join(text.split()), f"docs/{DOCS[release]} does not quote {key}: {quoted}"
 
 
 def test_r2_pairs_ppo_and_lfppo_on_the_same_episodes() -> None:

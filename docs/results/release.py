@@ -35,7 +35,7 @@ def export(home: Path, here: Path, runs: tuple[str, ...], eval_ids: tuple[str, .
                 continue  # the curve's own evaluations (groups curve, curve:<run>) are in curve.csv
             if eval_ids is not None and r["eval_id"] not in eval_ids:
                 continue
-            arm = "sumo" if r["algo"] == "sumo" else r["train_run"]
+            arm = r["train_run"] or r["algo"]  # a driver (sumo, action:follow) has no train run
             rows.append({"eval_id": r["eval_id"], "split": r.get("split") or "val", "arm": arm,
                          "seed": r["train_seed"], "episode_seed": r["seed"], "outcome": r["outcome"],
                          "success": int(bool(r["success"])), "collisions": r["collisions"],
