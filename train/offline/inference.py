@@ -1,4 +1,4 @@
-"""Action inference: which discrete action a driver that chose none (SUMO's ``idm``) was in effect taking.
+"""Action inference: which discrete action a driver that chose none (SUMO's ``idm`` and ``sumo``) was in effect taking.
 
 Rule ``nearest-rollout``, version 2 (:data:`RULE`, stored in every dataset manifest): each action is rolled
 forward over the decision's interval with the session's own controllers, and the label is the one whose mean
