@@ -28,7 +28,7 @@ from drivelog.train.env import obs_bounds
 from drivelog.train.offline import inference, read_dataset
 from drivelog.train.offline.bc import BCConfig, train_bc
 from drivelog.train.research.compare_config import CompareConfig
-from tests.support import run_cli
+from tests.support import assert_learned_beats_random, run_cli
 
 TICKS = 120
 RUNS = {"idm-r": ("idm", 5), "rnd-r": ("random", 6)}
@@ -321,30 +321,11 @@ def test_bc_covers_more_route_than_random(sumo_home: Home, lr: float) -> None:
     """Route completion in 10 s of held-out urban driving (the guarded task, actions sampled): a clone of the
     four SUMO-driven episodes covers more of its route than a uniform-random driver by a margin; the same run
     with a no-op learner (lr 1e-12: the PPO initialisation, nearly uniform) stays at the random level."""
-    from drivelog.ingest.recorder import Recorder, RunConfig
-    from drivelog.ingest.sim.drivers import make_driver
     from drivelog.ingest.sim.session import SessionConfig
-    from drivelog.train.base.seeds import EVAL_RUN_SEED_BASE
     from drivelog.train.core.config import PPOConfig
     from drivelog.train.core.policy_driver import load_policy_driver
 
     clone = train_bc(sumo_home, BCConfig(dataset="sumo", epochs=30, seed=1, val_fraction=0.0, fit_value=False,
                                          run_name=f"clone-{lr:g}", ppo=PPOConfig(lr=lr)))
-
-    def completion(spec: str, driver: Any) -> float:
-        run = RunConfig(scenario="urban", driver=spec, seed=EVAL_RUN_SEED_BASE + 1, episodes=4,
-                        session=SessionConfig(max_steps=200))
-        summary = Recorder(sumo_home, run, driver, write_mcap=False).record()
-        return float(np.mean([e.metrics.route_completion for e in summary.episodes]))
-
-    learned = completion("policy", load_policy_driver(clone.checkpoint, mode="sample", sample_seed=1))
-    random = completion("random", make_driver("random"))
-    print(f"route completion: lr {lr:g} {learned:.4f}, random {random:.4f}")
-    if lr > 1e-6:
-        assert learned > random + BC_MARGIN, (learned, random)
-    else:
-        assert learned < random + BC_MARGIN, (learned, random)
-
-
-BC_MARGIN = 0.015
-"""Route completion (share of the route) the clone must gain over random: test_train's PPO margin."""
+    policy = load_policy_driver(clone.checkpoint, mode="sample", sample_seed=1)
+    assert_learned_beats_random(sumo_home, policy, lr, SessionConfig(max_steps=200))

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import statistics
 from dataclasses import replace
 from pathlib import Path
 
@@ -11,8 +10,6 @@ import duckdb
 import pytest
 import torch
 
-from drivelog.ingest.recorder import Recorder, RunConfig
-from drivelog.ingest.sim.drivers import make_driver
 from drivelog.ingest.sim.session import SessionConfig
 from drivelog.ingest.sim.shaping import OBS_DIM
 from drivelog.store import codec
@@ -31,7 +28,7 @@ from drivelog.train.sources.rollout import PolicySnapshot, RolloutPart, Transiti
 from drivelog.train.sources.sim import SimSource
 from drivelog.train.trainer import Trainer, TrainResult
 
-from .support import run_cli
+from .support import assert_learned_beats_random, run_cli
 
 torch.set_num_threads(1)
 
@@ -194,14 +191,6 @@ def test_training_seeds_stay_out_of_the_evaluation_range() -> None:
     assert len(seeds) == 3 * 2000 * 4 and max(seeds) < TRAIN_RUN_SEEDS <= EVAL_RUN_SEED_BASE
 
 
-def _route_completion(home: Home, driver_spec: str, driver: object, max_steps: int) -> list[float]:
-    config = RunConfig(scenario="urban", driver=driver_spec, seed=EVAL_RUN_SEED_BASE + 1, episodes=4,
-                       session=SessionConfig(max_steps=max_steps, decision_ticks=LEARN.session.decision_ticks,
-                                             guard=LEARN.session.guard))
-    summary = Recorder(home, config, driver, write_mcap=False).record()  # type: ignore[arg-type]
-    return [e.metrics.route_completion for e in summary.episodes]
-
-
 LEARN = TrainConfig(algo="ppo", iterations=12, episodes_per_iteration=4, seed=1, envs=1,
                     session=train_session(max_steps=200, decision_ticks=2, guard="none"), assist=0.0, index_after=False,
                     ppo=PPOConfig(lr=1e-3))
@@ -219,17 +208,8 @@ def test_ppo_learns_to_cover_more_route_than_random(tmp_path: Path, lr: float) -
     home = Home(tmp_path)
     result = Trainer(home, replace(LEARN, ppo=PPOConfig(lr=lr))).run()
     policy = load_policy_driver(result.checkpoint, mode="sample", sample_seed=1)
-    learned = statistics.mean(_route_completion(home, "policy", policy, 200))
-    random = statistics.mean(_route_completion(home, "random", make_driver("random"), 200))
-    print(f"route completion: lr {lr:g} {learned:.4f}, random {random:.4f}")
-    if lr > 1e-6:
-        assert learned > random + MARGIN, (learned, random)
-    else:
-        assert learned < random + MARGIN, (learned, random)
-
-
-MARGIN = 0.015
-"""Route completion (share of the route) the learner must gain over random in the CI budget."""
+    assert_learned_beats_random(home, policy, lr, SessionConfig(
+        max_steps=200, decision_ticks=LEARN.session.decision_ticks, guard=LEARN.session.guard))
 
 
 def test_demo_hook_trains_a_few_lfppo_iterations(tmp_path: Path) -> None:

@@ -25,6 +25,29 @@ def record_run(root: Path, *, scenario: str = "urban", driver: str = "idm", seed
     return Recorder(Home(root), config, make_driver(driver)).record()
 
 
+ROUTE_MARGIN = 0.015
+"""Route completion (share of the route) a learner must gain over a uniform-random driver in 10 s of driving."""
+
+
+def assert_learned_beats_random(home: Home, policy: object, lr: float, session: SessionConfig) -> None:
+    """Route completion on 4 held-out urban episodes of ``session`` (run seed 1,000,001), the policy's against
+    the random driver's: above random by :data:`ROUTE_MARGIN` for a real learning rate, below that for a no-op
+    one (lr <= 1e-6: the learner did not move the initialisation)."""
+    from drivelog.train.base.seeds import EVAL_RUN_SEED_BASE
+
+    def completion(spec: str, driver: object) -> float:
+        config = RunConfig(scenario="urban", driver=spec, seed=EVAL_RUN_SEED_BASE + 1, episodes=4, session=session)
+        summary = Recorder(home, config, driver, write_mcap=False).record()  # type: ignore[arg-type]
+        return sum(e.metrics.route_completion for e in summary.episodes) / len(summary.episodes)
+
+    learned, random = completion("policy", policy), completion("random", make_driver("random"))
+    print(f"route completion: lr {lr:g} {learned:.4f}, random {random:.4f}")
+    if lr > 1e-6:
+        assert learned > random + ROUTE_MARGIN, (learned, random)
+    else:
+        assert learned < random + ROUTE_MARGIN, (learned, random)
+
+
 def run_cli(*args: str, env: dict[str, str] | None = None, timeout: float = 300) -> subprocess.CompletedProcess[str]:
     """Run ``python -m drivelog ARGS`` in a subprocess (real exit codes, real stderr)."""
     full_env = {**os.environ, **(env or {})}
