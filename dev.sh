@@ -72,7 +72,9 @@ run_tests() {
   trap '"$VENV/bin/drivelog" kafka down --data-dir "'"$kdir"'" >/dev/null 2>&1 || true; rm -rf "'"$kdir"'"' EXIT
   "$VENV/bin/drivelog" kafka up --port 19092 --data-dir "$kdir"
   export DRIVELOG_KAFKA=127.0.0.1:19092
-  "$VENV/bin/python" -m pytest -q -p no:cacheprovider --durations=40
+  # test files run side by side, one file per worker (its module fixtures built once): the suite waits on
+  # SUMO, Kafka and subprocesses more than on a core, and no test may depend on a free one
+  "$VENV/bin/python" -m pytest -q -p no:cacheprovider --durations=40 -n auto --maxprocesses 4 --dist loadfile
   for bench in bench/*.py; do
     echo "== $bench --quick"
     "$VENV/bin/python" "$bench" --quick

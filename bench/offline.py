@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -278,7 +279,10 @@ def main() -> int:
     cost = {k: steps.walls.get(k) for k in ("record", "dataset", "bc")}
     print(f"from logs / from scratch: {ratio} in minutes, {tick_ratio} in ticks (issue target <= 0.333); the logs' "
           f"own cost in seconds (this bench's runs of the steps): {cost}")
-    print(json.dumps({"bench": "offline", "quick": args.quick, "home": str(root), "seed": args.seed,
+    kept = not (args.quick and args.home is None)  # a quick run's own temporary home goes (a failed one stays)
+    if not kept:
+        shutil.rmtree(root, ignore_errors=True)
+    print(json.dumps({"bench": "offline", "quick": args.quick, "home": str(root) if kept else None, "seed": args.seed,
                       "init_temperature": args.init_temperature, "rule_version": v,
                       "dataset_episodes": counts["episodes"], "dataset_decisions": counts["transitions"],
                       "fidelity": {"value": fidelity.value, "low": fidelity.low, "high": fidelity.high,

@@ -177,7 +177,7 @@ def _payloads(path: Path) -> list[tuple[str, int, bytes]]:
         return [(ch.topic, m.log_time, m.data) for _s, ch, m in reader.iter_messages(log_time_order=False)]
 
 
-def test_compiled_and_python_capture_record_the_same_bytes(make_run, monkeypatch) -> None:
+def test_compiled_and_python_capture_record_the_same_bytes(make_run, monkeypatch, tmp_path: Path) -> None:
     """Whole recordings (SUMO's driver, random actions, an actor radius) are byte-identical either way."""
     from drivelog.ingest.sim import sumo
     def runs() -> list[list[tuple[str, int, bytes]]]:
@@ -187,7 +187,7 @@ def test_compiled_and_python_capture_record_the_same_bytes(make_run, monkeypatch
     def radius_run() -> list[tuple[str, int, bytes]]:
         config = RunConfig(scenario="urban", driver="random", seed=3, episodes=1, run_id="r-radius",
                            session=SessionConfig(max_steps=150, actor_radius_m=45.0))
-        home = Home(Path(tempfile.mkdtemp(prefix="drivelog-capture-")))
+        home = Home(Path(tempfile.mkdtemp(prefix="radius-", dir=tmp_path)))
         return _payloads(Recorder(home, config, make_driver("random")).record().path)
 
     assert SumoSim().captures_compiled, "drivelog.ingest._capture was not built (needs a C++ compiler)"

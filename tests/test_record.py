@@ -6,7 +6,6 @@ import json
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -140,7 +139,7 @@ def test_metadata_strings_stay_strings_and_old_files_still_decode() -> None:
     assert decode_metadata(legacy) == {"run_id": "r1", "seed": 7, "network": {"sha256": "ab"}}
 
 
-def test_step_releases_the_gil() -> None:
+def test_step_releases_the_gil(tmp_path: Path) -> None:
     """The install builds ingest/_sumostep.cpp; with it another Python thread runs while SUMO computes a tick.
 
     Checked by mechanism, not by a share of time: with a switch interval of minutes, a thread that wants the
@@ -157,7 +156,7 @@ def test_step_releases_the_gil() -> None:
     from drivelog.ingest.sim.session import Session
     from drivelog.store.home import Home
 
-    home = Home(Path(tempfile.mkdtemp(prefix="drivelog-gil-"))).ensure_writable()
+    home = Home(tmp_path).ensure_writable()
     scenario = get_scenario("urban")
     ran, stop = threading.Event(), threading.Event()
 
