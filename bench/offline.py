@@ -14,11 +14,12 @@ and clones is extended, never mixed up:
    driven back through SUMO from the recording's seeds (Wilson 95%);
 4. **offline learners**: BC on ``sumoV-urban`` (``--bc-epochs``) and CQL on ``mixrV-urban`` (``--cql-epochs``);
 5. **greedy evaluation** on ``--eval-episodes`` ``val`` episodes: SUMO's driver, the trivial baseline
-   ``action:follow`` (one action held all episode), BC and CQL (Wilson 95%);
+   (``action:follow``, one action held all episode; :data:`TASKS`), BC and CQL (Wilson 95%);
 6. **time to target**: PPO from scratch and PPO from the BC clone (``train --init``, its logits tempered by
    ``--init-temperature``, default 1: as cloned), started together so that they share the cores alike, each
    with ``drivelog train``'s defaults (2 envs, the ``skills`` actions inside the ``sumo`` guard, the ``signal``
-   reward, the assist curriculum, lr annealed over ``--ticks``) and its learning curve (``--curve-episodes``
+   reward, the assist curriculum, lr annealed over ``--ticks``; ``--task speed-sumolanes``: the ``speed``
+   actions and SUMO's lane changes instead, for the datasets, the learners and the baseline alike) and its learning curve (``--curve-episodes``
    fixed ``val`` episodes every ``--curve-every`` of the budget, off the training clock): the first curve point
    within 5 points of SUMO's success on the curve's episodes, in ticks and training minutes; the ratio
    from-logs / from-scratch (issue target: <= 1/3). The logs' own cost (recording, dataset, BC) is printed
@@ -30,6 +31,7 @@ and clones is extended, never mixed up:
 Prints each figure and a JSON last line; per-step wall times are kept in ``<home>/bench-offline.json``.
 
     python bench/offline.py --home /tmp/exp/offline     # 100 + 30 episodes, val 200, 1M ticks an arm (about 1 h)
+    python bench/offline.py --home /tmp/exp/speedlc --task speed-sumolanes   # the same in the speed actions
     python bench/offline.py --quick                     # CI: 3 + 1 episodes of 150 ticks, tiny learners
 """
 
@@ -55,8 +57,17 @@ from drivelog.train.evaluation.curve import CURVE_SEED_BASE, TARGET_GAP, curve_p
 from drivelog.train.evaluation.stats import wilson
 from drivelog.train.offline.inference import RULE_VERSION
 
-BASELINE = "action:follow"
-"""The trivial baseline: the ``skills`` set's ``follow`` held all episode, SUMO's guard bounding it."""
+TASKS: dict[str, dict[str, Any]] = {
+    "skills": {"suffix": "", "record": (), "dataset": (), "train": (), "baseline": ("--driver", "action:follow")},
+    "speed-sumolanes": {"suffix": "-speedlc", "record": ("--action-set", "speed", "--lane-changes", "sumo"),
+                        "dataset": ("--action-set", "speed"),
+                        "train": ("--action-set", "speed", "--lane-changes", "sumo"),
+                        "baseline": ("--driver", "action:speed/v100", "--lane-changes", "sumo")},
+}
+"""``--task``: the action set and lane changes the bench's datasets, learners and baseline act in, the flags that
+say so to each verb, and the suffix every name of a task other than release r2's (``skills``) carries. The
+trivial baseline holds one action all episode, SUMO's guard bounding it: ``follow`` (``skills``) or ``v100``
+(``speed``: the limit, SUMO's checks doing the rest)."""
 
 
 def drivelog(*args: str) -> str:
@@ -112,7 +123,7 @@ def ppo_command(name: str, args: argparse.Namespace, h: list[str], init: Path | 
     base = [sys.executable, "-m", "drivelog", "train", "--algo", "ppo", "--quiet", *h]
     if (Path(h[1]) / "checkpoints" / name).is_dir() and rows:
         return [*base, "--resume", name]
-    command = [*base, "--seed", str(args.seed), "--ticks", str(args.ticks), "--curve-episodes",
+    command = [*base, *TASKS[args.task]["train"], "--seed", str(args.seed), "--ticks", str(args.ticks), "--curve-episodes",
                str(args.curve_episodes), "--curve-every", str(args.curve_every), "--run-name", name]
     if args.quick:
         command += ["--max-steps", str(args.max_steps), "--episodes-per-iteration", "2"]
@@ -148,8 +159,9 @@ def mixall(args: argparse.Namespace, steps: Steps, home: Home, h: list[str], sou
     if not (home.root / "datasets" / name).exists():
         steps.run("index-rollouts", False, ("index", *h))
     where = f"({sumo_where}) OR run_id = '{random_run}' OR run_id IN ({', '.join(repr(r) for r in rollouts)})"
-    steps.run("mixall-dataset", (home.root / "datasets" / name).exists(), ("dataset", "build", name, "--where", where, *h))
-    run = f"cql-mixall{RULE_VERSION}-s{args.seed}"
+    steps.run("mixall-dataset", (home.root / "datasets" / name).exists(),
+              ("dataset", "build", name, "--where", where, *TASKS[args.task]["dataset"], *h))
+    run = f"cql-mixall{RULE_VERSION}{TASKS[args.task]['suffix']}-s{args.seed}"
     ckpt = home.root / "checkpoints" / run / f"iter-{args.cql_epochs:04d}.pt"
     steps.run("cql-mixall", ckpt.exists(), ("train", "--algo", "cql", "--dataset", name, "--epochs", str(args.cql_epochs),
                                           "--seed", str(args.seed), "--run-name", run, "--quiet", *h))
@@ -180,6 +192,9 @@ def main() -> int:
                         help="the last share of the from-scratch run's iterations whose rollouts join mixall")
     parser.add_argument("--init-temperature", type=float, default=1.0,
                         help="the clone's logits divided by this for PPO from the logs (1: as cloned)")
+    parser.add_argument("--task", choices=list(TASKS), default="skills",
+                        help="skills (release r2's task, the default) or speed-sumolanes (the speed actions with "
+                             "SUMO's lane changes): what the datasets are labelled in and the learners act in")
     parser.add_argument("--quick", action="store_true", help="CI: a tiny size; asserts nothing on success")
     args = parser.parse_args()
     args.max_steps = 2000
@@ -190,26 +205,29 @@ def main() -> int:
     home, h = Home(root), ["--home", str(root)]
     steps, short = Steps(root), (["--max-steps", str(args.max_steps)] if args.quick else [])
     datasets, v, signal = root / "datasets", RULE_VERSION, ("--reward", "signal")
-    sumo_ds, mixr_ds, mixall_ds = f"sumo{v}-urban", f"mixr{v}-urban", f"mixall{v}-urban"
-    sumo_run, random_run = "bench-sumo-s5", "bench-random-s6"
+    task, x = TASKS[args.task], TASKS[args.task]["suffix"]
+    sumo_ds, mixr_ds, mixall_ds = f"sumo{v}{x}-urban", f"mixr{v}{x}-urban", f"mixall{v}{x}-urban"
+    sumo_run, random_run = f"bench-sumo-s5{x}", f"bench-random-s6{x}"
     recorded = all(any(root.glob(f"runs/{run}.mcap")) for run in (sumo_run, random_run))
     steps.run("record", recorded,
               ("record", "--driver", "sumo", "--scenario", "urban", "--episodes", str(args.episodes), "--seed", "5",
-               "--run-id", sumo_run, *signal, "--quiet", *short, *h),
+               "--run-id", sumo_run, *signal, *task["record"], "--quiet", *short, *h),
               ("record", "--driver", "random", "--scenario", "urban", "--episodes", str(args.random_episodes),
-               "--seed", "6", "--run-id", random_run, *signal, "--quiet", *short, *h),
+               "--seed", "6", "--run-id", random_run, *signal, *task["record"], "--quiet", *short, *h),
               ("index", *h))
     sumo_where = f"run_id = '{sumo_run}'" + ("" if args.quick else " AND success")
-    steps.run("dataset", (datasets / sumo_ds).exists(), ("dataset", "build", sumo_ds, "--where", sumo_where, *h))
+    steps.run("dataset", (datasets / sumo_ds).exists(),
+              ("dataset", "build", sumo_ds, "--where", sumo_where, *task["dataset"], *h))
     steps.run("mixr-dataset", (datasets / mixr_ds).exists(),
-              ("dataset", "build", mixr_ds, "--where", f"({sumo_where}) OR run_id = '{random_run}'", *h))
+              ("dataset", "build", mixr_ds, "--where", f"({sumo_where}) OR run_id = '{random_run}'", *task["dataset"],
+               *h))
     manifest = json.loads(drivelog("dataset", "show", sumo_ds, *h))
     check_table = root / "tables" / "dataset_checks" / f"{sumo_ds}.parquet"
     steps.run("check", check_table.exists(), ("dataset", "check", sumo_ds, *h))
     checks = pq.read_table(check_table).to_pylist()
     reproduced = sum(bool(r["reproduced"]) for r in checks)
     fidelity = wilson(reproduced, len(checks))
-    bc, cql = f"bc{v}-s{args.seed}", f"cql-mixr{v}-s{args.seed}"
+    bc, cql = f"bc{v}{x}-s{args.seed}", f"cql-mixr{v}{x}-s{args.seed}"
     bc_ckpt = root / "checkpoints" / bc / f"iter-{args.bc_epochs:04d}.pt"
     cql_ckpt = root / "checkpoints" / cql / f"iter-{args.cql_epochs:04d}.pt"
     steps.run("bc", bc_ckpt.exists(), ("train", "--algo", "bc", "--dataset", sumo_ds, "--epochs",
@@ -217,9 +235,10 @@ def main() -> int:
     steps.run("cql", cql_ckpt.exists(), ("train", "--algo", "cql", "--dataset", mixr_ds, "--epochs",
                                          str(args.cql_epochs), "--seed", str(args.seed), "--run-name", cql, "--quiet", *h))
     n = args.eval_episodes
-    evals = {"sumo": ("--driver", "sumo"), "follow": ("--driver", BASELINE), "bc": ("--checkpoint", str(bc_ckpt)),
+    evals = {"sumo": ("--driver", "sumo"), "trivial": task["baseline"], "bc": ("--checkpoint", str(bc_ckpt)),
              "cql": ("--checkpoint", str(cql_ckpt))}
-    ids = {"sumo": f"sumo-val-n{n}", "follow": f"follow-val-n{n}", "bc": f"{bc}-val-n{n}", "cql": f"{cql}-val-n{n}"}
+    ids = {"sumo": f"sumo-val-n{n}", "trivial": f"{'follow' if args.task == 'skills' else 'trivial' + x}-val-n{n}",
+           "bc": f"{bc}-val-n{n}", "cql": f"{cql}-val-n{n}"}
     for name, driver in evals.items():
         steps.run(f"eval-{name}", evaluations.table_path(home, ids[name]).exists(),
                   ("eval", *driver, "--split", "val", "--episodes", str(n), "--eval-id", ids[name], "--quiet",
@@ -232,9 +251,9 @@ def main() -> int:
                "--episodes", str(args.curve_episodes), "--eval-id", clone_curve, "--quiet", *short, *h))
     clone_at_start = arm(home, clone_curve)
     # the two PPO arms start together: the cores are shared alike, as in release r2's runs
-    logs_run = (f"bc{v}ppo-s{args.seed}" if args.init_temperature == 1
-                else f"bc{v}ppo-t{args.init_temperature:g}-s{args.seed}")
-    ppo_runs = {"scratch": (f"ppo-scratch-s{args.seed}", None), "logs": (logs_run, bc_ckpt)}
+    logs_run = (f"bc{v}ppo{x}-s{args.seed}" if args.init_temperature == 1
+                else f"bc{v}ppo{x}-t{args.init_temperature:g}-s{args.seed}")
+    ppo_runs = {"scratch": (f"ppo-scratch{x}-s{args.seed}", None), "logs": (logs_run, bc_ckpt)}
     started, procs = time.perf_counter(), {}
     for label, (name, init) in ppo_runs.items():
         command = ppo_command(name, args, h, init)

@@ -8,6 +8,7 @@ recordings themselves: a random driver's own actions must drive the ego along it
 from __future__ import annotations
 
 import shutil
+from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -103,3 +104,35 @@ def test_bad_input_is_one_line_exit_2(home: Home) -> None:
     assert bad.returncode == 2 and "--max-distance" in bad.stderr and "Traceback" not in bad.stderr
     with pytest.raises(UsageError, match="--max-distance"):
         CheckConfig(name="rnd", max_distance_m=float("nan"))
+
+
+LANES_EPISODE, LANES_TICKS = 58, 560
+"""An urban episode of run seed 5 where SUMO's driver changes lanes to pass (found by ``dataset check`` on 92 such
+episodes): an ego that SUMO changes lanes for by route only is more than 5 m from it by tick 507."""
+
+
+def test_sumo_s_driver_is_reproduced_in_the_speed_actions_with_its_own_lane_changes(tmp_path: Path) -> None:
+    """Labelled in the ``speed`` set, SUMO's own driver is ``v100`` on every decision (drive at the limit, the
+    guard doing the rest); driven back with SUMO's lane changes it is reproduced, with route-only lane changes
+    (the same recording, labelled for that task) it is not: the lane setting reaches the re-simulation."""
+    from drivelog.ingest.recorder import Recorder, RunConfig
+    from drivelog.ingest.sim.drivers import make_driver
+    from drivelog.ingest.sim.session import SessionConfig
+
+    home = Home(tmp_path / "home")
+    for lanes in ("sumo", "route"):
+        session = SessionConfig(max_steps=LANES_TICKS, lane_changes=lanes)
+        Recorder(home, RunConfig(scenario="urban", driver="sumo", seed=5, episodes=1, only_episodes=(LANES_EPISODE,),
+                                 run_id=f"sumo-{lanes}", session=session), make_driver("sumo")).record()
+    _ok("index", "--home", str(home.root))
+    results = {}
+    for lanes in ("sumo", "route"):
+        _ok("dataset", "build", f"speed-{lanes}", "--where", f"run_id = 'sumo-{lanes}'", "--action-set", "speed",
+            "--home", str(home.root))
+        ds = read_dataset(home, f"speed-{lanes}")
+        assert ds.manifest["lane_changes"] == lanes and ds.session.lane_changes == lanes
+        assert set(ds.array("action").tolist()) == {ds.manifest["actions"].index("v100")}
+        results[lanes] = check_dataset(home, CheckConfig(name=f"speed-{lanes}")).episodes
+    (same,), (other,) = results["sumo"], results["route"]
+    assert same.reproduced and same.max_distance_m < 1.0, same
+    assert not other.reproduced and other.max_distance_m > 5.0 and other.departed_step is not None, other

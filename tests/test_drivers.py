@@ -113,3 +113,28 @@ def test_a_constant_action_drives_as_holding_it_in_the_gymnasium_env(tmp_path) -
     assert {r["algo"] for r in result.rows} == {"action:follow"} and result.eval_id.startswith("eval-action-follow-")
     with pytest.raises(UsageError, match="no action named"):
         EvalConfig(driver="action:fly", episodes=1)
+
+
+def test_action_set_slash_name_picks_that_set_s_action() -> None:
+    from drivelog.ingest.sim.drivers import ConstantDriver
+    from drivelog.ingest.sim.shaping import SPEED_ACTIONS
+
+    skills, speed = ConstantDriver("v100"), ConstantDriver("speed/v100")  # v100 is in both: skills first
+    assert skills.session_hints == {"action_set": "skills"} and speed.session_hints == {"action_set": "speed"}
+    assert SPEED_ACTIONS[speed.index].name == "v100" and not SPEED_ACTIONS[speed.index].follows_leader
+    with pytest.raises(UsageError, match="no action set 'fast'"):
+        ConstantDriver("fast/v100")
+    with pytest.raises(UsageError, match="no action named 'follow' in the speed set"):
+        ConstantDriver("speed/follow")
+
+
+def test_eval_ids_name_sumo_lane_changes_for_drivers_that_act() -> None:
+    from drivelog.train.evaluation.evaluate import EvalConfig, default_eval_id
+
+    lanes = SessionConfig(lane_changes="sumo")
+    assert default_eval_id({}, EvalConfig(driver="action:speed/v100", episodes=5, session=lanes), "urban") == \
+        "eval-action-speed-v100-sumolanes-urban-b0-n5"
+    assert default_eval_id({}, EvalConfig(driver="sumo", episodes=5, session=lanes), "urban") == \
+        "eval-sumo-urban-b0-n5"  # SUMO drives its own ego: the setting does not apply
+    assert default_eval_id({}, EvalConfig(driver="action:follow", episodes=5), "urban") == \
+        "eval-action-follow-urban-b0-n5"

@@ -1,7 +1,7 @@
 """Recordings are a contract: the same arguments give the same bytes, release after release.
 
-The digests below were retaken when session settings gained ``guard`` (session format 3: ``run_start`` names
-it, and the random driver's skills now drive inside SUMO's safety checks by default); any change to what a recording holds (a message's bytes, its log time, the embedded network or routes) changes
+The digests below were retaken when session settings gained ``lane_changes`` (session format 4: ``run_start``
+names it; nothing recorded drives differently: with the key left out the old digests come back); any change to what a recording holds (a message's bytes, its log time, the embedded network or routes) changes
 them. When a change of format is meant, bump ``FORMAT_VERSION`` and retake them (``python -m
 tests.test_recording_digests`` prints the new ones), saying why in the commit."""
 
@@ -18,10 +18,10 @@ from mcap.reader import make_reader
 from .support import record_run
 
 CASES: dict[tuple[str, str], str] = {
-    ("urban", "idm"): "7768e660da4af5e485d78fbd12a1993b7186d6c8eede814471de4701c6c9c109",
-    ("urban", "random"): "cbfe52d7db0c270f7ce4eac6695a3a9a5ae3f47fc54a288b38d3404dfc9f2b7a",
-    ("suburban", "idm"): "13f8faf82431be19ca18755a5fe4679606679d4e940bc0cb45524d4de9f8ac61",
-    ("suburban", "random"): "c61eba6dfa7142b889b30b9fcc5e640b277ba96e0b057371e5afe21ff30817c2",
+    ("urban", "idm"): "e4da5bbac250fcb7b00a38c8587a1eb86830284936aeea8eb695150b1739a71e",
+    ("urban", "random"): "172cc2ae6ac6112e1229de9897be9a6866f3e765da68c4b082cca4bb77ccbb14",
+    ("suburban", "idm"): "863502100ddbe52c06d33f0524e005b0aaf09e978a3a5ad8276c66d3b7e018d2",
+    ("suburban", "random"): "00e84afc8142ee5f0374167b7eac5237057c9cb6e7a56c80b5800a67fa756616",
 }
 """(scenario, driver) -> sha256 of a two-episode, 120-tick recording with seed 7 (see :func:`digest`)."""
 

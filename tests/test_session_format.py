@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from drivelog.errors import FormatError
+from drivelog.errors import ConfigError, FormatError
 from drivelog.ingest.sim.session_types import SESSION_FORMAT, SessionConfig
 from drivelog.ingest.sim.shaping import REWARD_PRESETS
 from drivelog.train.base.run_config import TRAIN_SESSION, TrainConfig, train_session
@@ -33,7 +33,7 @@ CUSTOM = replace(SIGNAL, success=7.0)
 ])
 def test_to_dict_round_trips_through_json(config: SessionConfig) -> None:
     data = config.to_dict()
-    assert data["session_format"] == SESSION_FORMAT == 3
+    assert data["session_format"] == SESSION_FORMAT == 4
     assert data["reward"] == ("signal" if config.reward == SIGNAL else "progress" if config.reward == PROGRESS
                               else asdict(CUSTOM))  # a preset's name, else the weights
     assert SessionConfig.from_dict(json.loads(json.dumps(data))) == config
@@ -45,13 +45,14 @@ def test_to_dict_round_trips_through_json(config: SessionConfig) -> None:
 def test_checkpoints_keep_their_flat_keys_and_name_the_format() -> None:
     config = TrainConfig(seed=4, assist=0.2, session=train_session(max_steps=300, decision_ticks=5, reward=CUSTOM))
     data = config.to_dict()
-    assert data["session_format"] == 3 and data["max_steps"] == 300 and data["assist"] == 0.2
+    assert data["session_format"] == 4 and data["max_steps"] == 300 and data["assist"] == 0.2
     assert "session" not in data and TrainConfig.from_dict(json.loads(json.dumps(data))) == config
 
 
-SHIPPED_FORMATS = {"urban-ppo": (SESSION_FORMAT, "sumo"), "urban-lfppo": (None, "none")}
+SHIPPED_FORMATS = {"urban-ppo": (3, "sumo"), "urban-lfppo": (None, "none")}
 """Each pinned ``train/policies/*.pt``: the session format its config names (None: flat keys from before the
-format key) and the guard that format means. urban-ppo is release r2's (guarded), urban-lfppo run lf2's."""
+format key) and the guard that format means. urban-ppo is release r2's (guarded), urban-lfppo run lf2's; neither
+format has lane changes, which means route."""
 
 
 @pytest.mark.parametrize("name", sorted(SHIPPED_FORMATS))
@@ -61,7 +62,7 @@ def test_the_shipped_policies_read_as_they_were_trained(name: str) -> None:
     assert cfg.get("session_format") == fmt and cfg["reward"] == "signal"
     assert TrainConfig.from_dict(cfg).session == replace(TRAIN_SESSION, guard=guard)
     assert policy_session(cfg) == {"decision_ticks": 10, "action_set": "skills", "guard": guard,
-                                   "idle_ticks": 300, "reward": SIGNAL}
+                                   "lane_changes": "route", "idle_ticks": 300, "reward": SIGNAL}
 
 
 def test_checkpoint_configs_of_every_era() -> None:
@@ -77,8 +78,8 @@ def test_checkpoint_configs_of_every_era() -> None:
     era0 = {"algo": "ppo", "scenario": "urban", "max_steps": 400, "actor_radius_m": None, "assist": 0.0}
     old = replace(SessionConfig(), max_steps=400, decision_ticks=1, action_set="accel", reward=LEGACY, guard="none")
     assert TrainConfig.from_dict(era0).session == old
-    assert policy_session(era0) == {"decision_ticks": 1, "action_set": "accel", "guard": "none", "idle_ticks": 300,
-                                    "reward": LEGACY}
+    assert policy_session(era0) == {"decision_ticks": 1, "action_set": "accel", "guard": "none",
+                                    "lane_changes": "route", "idle_ticks": 300, "reward": LEGACY}
 
 
 def test_bc_checkpoints_before_the_format_key_act_in_progress_rewards() -> None:
@@ -86,7 +87,7 @@ def test_bc_checkpoints_before_the_format_key_act_in_progress_rewards() -> None:
           "dataset": "all", "epochs": 2, "val_fraction": 0.1, "fit_value": False, "threads": 1, "run_name": "b",
           "ppo": {"lr": 3e-4}}
     assert policy_session(bc) == {"decision_ticks": 10, "action_set": "skills", "guard": "none",
-                                  "idle_ticks": 300, "reward": PROGRESS}
+                                  "lane_changes": "route", "idle_ticks": 300, "reward": PROGRESS}
 
 
 def test_the_policy_topic_header_of_learners_before_the_format_key() -> None:
@@ -117,13 +118,27 @@ def test_recordings_of_every_format() -> None:
     assert asdict(got.reward) == {**asdict(SessionConfig().reward), **weights}  # as resim read it before
 
 
+def test_lane_changes_arrived_in_format_4_and_older_data_means_route() -> None:
+    sumo_lanes = SessionConfig(lane_changes="sumo")
+    assert SessionConfig.from_dict(json.loads(json.dumps(sumo_lanes.to_dict()))) == sumo_lanes
+    three = {k: v for k, v in sumo_lanes.to_dict().items() if k != "lane_changes"} | {"session_format": 3}
+    assert SessionConfig.from_dict(three) == SessionConfig()
+    header = json.dumps({k: v for k, v in json.loads(session_header(replace(TRAIN_SESSION, lane_changes="sumo"))).items()
+                         if k != "lane_changes"} | {"session_format": 3}).encode()
+    assert adopt_session(SessionConfig(lane_changes="sumo"), header).lane_changes == "route"  # a format-3 learner's
+    with pytest.raises(ConfigError, match="lane changes") as exc:
+        SessionConfig(lane_changes="any")
+    assert exc.value.flag == "--lane-changes"
+
+
 def test_dataset_manifests_read_their_session_keys() -> None:
     m = {"decision_ticks": 5, "action_set": "speed", "reward": asdict(LEGACY), "name": "d"}
     assert manifest_session(m) == SessionConfig(decision_ticks=5, action_set="speed", reward=LEGACY, guard="none")
 
 
 @pytest.mark.parametrize(("data", "match"), [
-    ({"session_format": 4}, "format 4"),
+    ({"session_format": 5}, "format 5"),
+    ({"session_format": 4, "lane_changes": "all"}, "lane changes"),
     ({"session_format": "2"}, "format '2'"),
     ({"session_format": 2, "leader_lookahead_m": 1.0}, "leader_lookahead_m"),
     ({"decision_ticks": 10, "max_step": 5}, "max_step"),

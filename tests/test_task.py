@@ -3,6 +3,7 @@ discounting, the assist curriculum (never in evaluation), the gymnasium ids, and
 
 from __future__ import annotations
 
+import json
 import math
 import warnings
 from pathlib import Path
@@ -18,6 +19,7 @@ from drivelog.ingest.recorder import Recorder, RunConfig
 from drivelog.ingest.sim.drivers import make_driver
 from drivelog.ingest.sim.scenarios import EGO_ID
 from drivelog.ingest.sim.session import SPEED_MODE_ASSISTED, SPEED_MODE_CONTROLLED, Session, SessionConfig
+from drivelog.ingest.sim.session_types import LANE_CHANGE_MODE_CONTROLLED, LANE_CHANGE_MODE_SUMO, LANE_CHANGES
 from drivelog.ingest.sim.shaping import (
     ACCEL_ACTIONS,
     GUARDED_BRAKE,
@@ -47,7 +49,7 @@ from drivelog.train.env import DriveEnv, EnvConfig
 from drivelog.train.sources.rollout import TransitionCollector
 from drivelog.train.trainer import Trainer
 
-from .support import SHARED_NETWORKS
+from .support import SHARED_NETWORKS, run_cli
 
 RANDOM_SPEED_FLOOR_MPS = 2.0
 """A uniform-random policy on urban must move at least this fast on average (the old action set: 0.09 m/s)."""
@@ -193,6 +195,55 @@ def test_a_guarded_ego_drives_inside_sumos_checks_in_training_and_evaluation(mon
     assert modes == [SPEED_MODE_ASSISTED, SPEED_MODE_ASSISTED]  # the checkpoint carries its guard into evaluation
 
 
+def _lane_change_modes(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """Record the ego's SUMO lane-change mode at the start of every controlled episode any session begins."""
+    modes: list[int] = []
+    original = Session.begin_episode_raw
+
+    def spy(self: Session, episode: int, seed: int, *, controlled: bool, **kwargs):  # type: ignore[no-untyped-def]
+        raw = original(self, episode, seed, controlled=controlled, **kwargs)
+        modes.append(int(self._sim.t.vehicle.getLaneChangeMode(EGO_ID)))
+        return raw
+
+    monkeypatch.setattr(Session, "begin_episode_raw", spy)
+    return modes
+
+
+def test_sumo_lane_changes_reach_the_ego_and_travel_with_the_checkpoint(monkeypatch: pytest.MonkeyPatch,
+                                                                        tmp_path: Path) -> None:
+    from drivelog.train.evaluation.evaluate import EvalConfig, evaluate
+    from drivelog.train.trainer import Trainer
+
+    modes = _lane_change_modes(monkeypatch)
+    for lanes in LANE_CHANGES:
+        config = RunConfig(scenario="urban", driver="random", seed=5, episodes=1, run_id=f"lanes-{lanes}",
+                           session=SessionConfig(max_steps=20, lane_changes=lanes))
+        Recorder(Home(tmp_path), config, make_driver("random")).record()
+    assert modes == [LANE_CHANGE_MODE_CONTROLLED, LANE_CHANGE_MODE_SUMO]
+    home = Home(tmp_path / "train")
+    config = TrainConfig(iterations=1, episodes_per_iteration=1, envs=1, index_after=False, run_name="lanes",
+                         session=train_session(max_steps=30, lane_changes="sumo"))
+    result = Trainer(home, config).run()
+    assert modes[2:] == [LANE_CHANGE_MODE_SUMO]  # the training rollout
+    modes.clear()
+    evaluate(home, EvalConfig(checkpoint=result.checkpoint, episodes=1, session=SessionConfig(max_steps=30)))
+    assert modes == [LANE_CHANGE_MODE_SUMO]  # the checkpoint carries its lane changes into evaluation
+
+
+def test_record_gives_a_random_driver_its_action_set_and_lane_changes(tmp_path: Path) -> None:
+    out = run_cli("record", "--driver", "random", "--episodes", "1", "--max-steps", "20", "--action-set", "speed",
+                  "--lane-changes", "sumo", "--run-id", "rnd", "--quiet", "--home", str(tmp_path))
+    assert out.returncode == 0, out.stderr
+    assert run_cli("index", "--home", str(tmp_path)).returncode == 0
+    from drivelog.store.query import open_store
+    with open_store(Home(tmp_path)) as store:
+        info = store.sql("SELECT info_json FROM runs WHERE run_id = 'rnd'").to_pylist()[0]["info_json"]
+    session = SessionConfig.from_dict(json.loads(info)["session"])
+    assert (session.action_set, session.lane_changes) == ("speed", "sumo")
+    bad = run_cli("record", "--driver", "random", "--lane-changes", "all", "--home", str(tmp_path))
+    assert bad.returncode == 2 and "--lane-changes" in bad.stderr and "Traceback" not in bad.stderr
+
+
 def test_the_guard_stops_for_the_red_light_that_full_speed_runs() -> None:
     outcomes = {}
     for guard in GUARDS:  # the same episode, every decision v100 (full speed behind the leader)
@@ -250,7 +301,7 @@ def test_the_shipped_policy_drives_by_name(tmp_path: Path, name: str) -> None:
     assert info["algo"] == name.removeprefix("urban-")
     driver = make_driver(f"policy:{name}", load_policy_driver)
     assert driver.session_hints == {"decision_ticks": 10, "action_set": "skills", "guard": SHIPPED_GUARDS[name],
-                                    "idle_ticks": 300, "reward": REWARD_PRESETS["signal"]}
+                                    "lane_changes": "route", "idle_ticks": 300, "reward": REWARD_PRESETS["signal"]}
     config = RunConfig(scenario="urban", driver=f"policy:{name}", seed=3, episodes=1,
                        session=SessionConfig(max_steps=600, **driver.session_hints))  # type: ignore[arg-type]
     summary = Recorder(Home(tmp_path), config, driver).record()

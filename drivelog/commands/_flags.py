@@ -117,6 +117,7 @@ def add_session_fields(group: argparse._ActionsContainer, base: Any, names: Coll
     (its docstrings, types and validation) with ``base``'s values as defaults: every verb that runs sessions
     declares its session flags here, once. ``reward`` is a preset name (``REWARD_PRESETS``)."""
     from drivelog.ingest.sim.session import SessionConfig
+    from drivelog.ingest.sim.session_types import LANE_CHANGES
     from drivelog.ingest.sim.shaping import ACTION_SETS, GUARDS, REWARD_PRESETS, preset_name
 
     patched: dict[str, dict[str, Any]] = {}
@@ -129,6 +130,8 @@ def add_session_fields(group: argparse._ActionsContainer, base: Any, names: Coll
             patched[name]["choices"] = list(ACTION_SETS)
         if name == "guard":
             patched[name]["choices"] = list(GUARDS)
+        if name == "lane_changes":
+            patched[name]["choices"] = list(LANE_CHANGES)
         if name == "actor_radius_m":
             patched[name]["metavar"] = "M"
         patched[name].update((overrides or {}).get(name, {}))

@@ -13,8 +13,13 @@ from drivelog.commands._ranges import episode_list
 from drivelog.errors import UsageError
 from drivelog.train.evaluation.evaluate import BUILTIN_DRIVERS, EvalConfig
 
-_SESSION_FIELDS = ("max_steps", "actor_radius_m")
-"""Evaluation's session flags; what actions and rewards mean comes from the checkpoint or driver."""
+_SESSION_FIELDS = ("max_steps", "actor_radius_m", "lane_changes")
+"""Evaluation's session flags; what actions and rewards mean comes from the checkpoint or driver (a checkpoint's
+lane changes too: ``--lane-changes`` is for ``action:NAME`` and ``random``)."""
+_SESSION_OVERRIDES = {"lane_changes": {"help": "which lane changes SUMO makes for an action:NAME or random "
+                                               "driver's ego: route (to stay on its route) or sumo (every change "
+                                               "SUMO's own driver makes); a checkpoint changes lanes as it was "
+                                               "trained to"}}
 _OVERRIDES: dict[str, dict[str, Any]] = {
     "checkpoint": {"type": Path, "metavar": "CKPT"},
     "driver": {"metavar": "|".join((*BUILTIN_DRIVERS, "action:NAME"))},
@@ -32,7 +37,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     group = p.add_argument_group("evaluation")
     add_fields(group, EvalConfig, overrides=_OVERRIDES, skip=("session",))
-    add_session_fields(group, EvalConfig.session, _SESSION_FIELDS)
+    add_session_fields(group, EvalConfig.session, _SESSION_FIELDS, overrides=_SESSION_OVERRIDES)
     replay = p.add_argument_group("re-simulate a recorded run (--replay)")
     replay.add_argument("--replay", metavar="RUN", default=None,
                         help="re-simulate this run's episodes (run id or .mcap) with the checkpoint, side by side")

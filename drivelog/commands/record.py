@@ -27,15 +27,21 @@ _RUN_OVERRIDES: dict[str, dict[str, Any]] = {
     "driver": {"default": "idm", "metavar": "DRIVER"},
     "run_id": {"metavar": "ID"},
 }
-_SESSION_FIELDS = ("max_steps", "decision_ticks", "guard", "reward", "actor_radius_m")
+_SESSION_FIELDS = ("max_steps", "decision_ticks", "action_set", "guard", "lane_changes", "reward", "actor_radius_m")
 _SESSION_OVERRIDES: dict[str, dict[str, Any]] = {
     "decision_ticks": {"default": None, "help": "ticks each action of a random or policy driver is held "
                                                 "(default: the policy's own interval, 10 for random)"},
     "reward": {"default": None, "help": "reward weights the ticks are recorded with (default: a policy driver's "
                                         "own, progress for the others); give train's (signal) to mix the "
                                         "recording with training rollouts in one dataset"},
+    "action_set": {"default": None, "help": "what a random driver's actions mean (default skills; a policy or "
+                                            "action:NAME driver acts in its own set)"},
     "guard": {"help": "what bounds a random driver's actions: sumo (SUMO's safety checks) or none (a policy "
                       "driver acts in its own checkpoint's guard)"},
+    "lane_changes": {"help": "which lane changes SUMO makes for a random or action:NAME driver's ego: route "
+                             "(to stay on its route) or sumo (every change SUMO's own driver makes; a policy "
+                             "driver changes lanes as its checkpoint did). For SUMO's drivers: the task a "
+                             "dataset of the run labels its actions in"},
 }
 
 
@@ -84,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
     kafka = kafka_config(args, use_env=False)
     if args.no_mcap and kafka is None:
         raise UsageError("--no-mcap records to Kafka only: give --kafka HOST:PORT too", flag="--kafka")
-    session = build_session(args, SessionConfig(), ("max_steps", "guard", "actor_radius_m"))
+    session = build_session(args, SessionConfig(), ("max_steps", "guard", "lane_changes", "actor_radius_m"))
     config = build(RunConfig, args, skip=("only_episodes",), session=session, overwrite=args.overwrite,
                    writer=build(WriterConfig, args, skip=("chunk_size",)))
     home = Home(resolve_home(args.home)).ensure_writable()
@@ -97,6 +103,9 @@ def run(args: argparse.Namespace) -> int:
         decision_ticks = getattr(args, SESSION_PREFIX + "decision_ticks")
         if decision_ticks is not None:  # given: it overrides the driver's own
             hints["decision_ticks"] = decision_ticks
+        action_set = getattr(args, SESSION_PREFIX + "action_set")
+        if action_set is not None and "action_set" not in hints:  # a random driver's; a policy keeps its own
+            hints["action_set"] = action_set
         reward = getattr(args, SESSION_PREFIX + "reward")
         if reward is not None:  # given: it overrides the driver's own too (it weighs, it does not drive)
             hints["reward"] = reward_preset(reward)

@@ -138,16 +138,21 @@ PolicyLoader = Callable[[Path], Driver]
 class ConstantDriver:
     """One action for the whole episode (``action:<name>``): the baseline a learned policy has to beat. The name
     is an action of the ``skills`` set (``follow``, ``v100``...) or, failing that, of the first other set that
-    has it; the driver asks for that set (:attr:`session_hints`)."""
+    has it, or ``<set>/<name>`` for that set's (``speed/v100``); the driver asks for that set
+    (:attr:`session_hints`)."""
 
     name, controls = "action", True
 
     def __init__(self, action: str) -> None:
-        found = [(set_name, [a.name for a in actions].index(action))
-                 for set_name, actions in ACTION_SETS.items() if action in [a.name for a in actions]]
+        wanted, _, name = action.rpartition("/")
+        if wanted and wanted not in ACTION_SETS:
+            raise UsageError(f"no action set {wanted!r}; choose one of: {', '.join(ACTION_SETS)}", flag="--driver")
+        found = [(set_name, [a.name for a in actions].index(name)) for set_name, actions in ACTION_SETS.items()
+                 if set_name == (wanted or set_name) and name in [a.name for a in actions]]
         if not found:
-            names = sorted({a.name for actions in ACTION_SETS.values() for a in actions})
-            raise UsageError(f"no action named {action!r}; choose one of: {', '.join(names)}", flag="--driver")
+            names = sorted({a.name for s, actions in ACTION_SETS.items() if s == (wanted or s) for a in actions})
+            raise UsageError(f"no action named {name!r}{f' in the {wanted} set' if wanted else ''}; choose one "
+                             f"of: {', '.join(names)}", flag="--driver")
         self.version = action
         self.action_set, self.index = found[0]
         self.session_hints: dict[str, object] = {"action_set": self.action_set}

@@ -27,6 +27,7 @@ from drivelog.ingest.sim.session_types import (
     IDLE_CLEAR_LEADER_M,
     IDLE_CLEAR_TLS_M,
     LANE_CHANGE_MODE_CONTROLLED,
+    LANE_CHANGE_MODE_SUMO,
     SPEED_MODE_ASSISTED,
     SPEED_MODE_CONTROLLED,
     EpisodeState,
@@ -211,7 +212,8 @@ class Session:
         if controlled:
             guarded = ep.assisted or self.config.guard == "sumo"
             t.vehicle.setSpeedMode(EGO_ID, SPEED_MODE_ASSISTED if guarded else SPEED_MODE_CONTROLLED)
-            t.vehicle.setLaneChangeMode(EGO_ID, LANE_CHANGE_MODE_CONTROLLED)
+            t.vehicle.setLaneChangeMode(EGO_ID, LANE_CHANGE_MODE_SUMO if self.config.lane_changes == "sumo"
+                                        else LANE_CHANGE_MODE_CONTROLLED)
         ep.tls_ids = self._sim.tls_ids()
         xy = np.array([self.roadnet.tls_position(i) for i in ep.tls_ids], dtype=np.float32).reshape(-1, 2)
         ep.tls_x, ep.tls_y = xy[:, 0].copy(), xy[:, 1].copy()  # contiguous: encoded every tick

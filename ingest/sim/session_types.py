@@ -51,8 +51,14 @@ FOE_LOOKAHEAD_M = 60.0
 """How far ahead (m of the ego's route) SUMO's junction foes are looked for (:attr:`RawTick.foe`)."""
 LANE_CHANGE_MODE_CONTROLLED = 257
 """Strategic changes to stay on the route (bits 0–1 = 1) and collision-free TraCI lane requests (bits 8–9 = 1)."""
+LANE_CHANGE_MODE_SUMO = 1621
+"""SUMO's default, what its own driver changes lanes by: strategic, cooperative, speed-gain and keep-right
+changes (bits 0–7 = 01010101), TraCI requests that respect the others' gaps (bits 8–9 = 2), sublane 1."""
+LANE_CHANGES = ("route", "sumo")
+"""``SessionConfig.lane_changes``: route (:data:`LANE_CHANGE_MODE_CONTROLLED`: SUMO changes the ego's lane only
+to stay on its route) or sumo (:data:`LANE_CHANGE_MODE_SUMO`: every change SUMO's own driver makes)."""
 
-SESSION_FORMAT = 3
+SESSION_FORMAT = 4
 """The shape :meth:`SessionConfig.to_dict` writes, named by its :data:`FORMAT_KEY`. Session data without that key
 is older: format 1 when it has ``decision_ticks`` (everything written since decision intervals: checkpoint
 configs, recordings' ``run_start``, the policy topic's ``session`` header, dataset manifests), else format 0
@@ -63,15 +69,17 @@ FORMAT_DEFAULTS: dict[int, dict[str, Any]] = {
     1: {"reward": "progress", "guard": "none"},
     2: {"guard": "none"},
     3: {},
+    4: {},
 }
 """What a key absent from session data meant, by format; a key absent here too means :class:`SessionConfig`'s
 default. Format 0 decided every tick in the ``accel`` set with ``legacy`` rewards; format 1 data without
-``reward`` (behaviour-cloning checkpoints) acted in the ``progress`` rewards; formats before 3 had no guard. The one place these live."""
+``reward`` (behaviour-cloning checkpoints) acted in the ``progress`` rewards; formats before 3 had no guard;
+formats before 4 had no ``lane_changes`` (their egos changed lanes by route, the default). The one place these live."""
 DROPPED_KEYS = frozenset({"leader_lookahead_m"})
 """Keys that data of formats before 2 may carry and no setting reads any more."""
-POLICY_FIELDS = ("decision_ticks", "action_set", "guard", "idle_ticks", "reward")
+POLICY_FIELDS = ("decision_ticks", "action_set", "guard", "lane_changes", "idle_ticks", "reward")
 """The settings a policy acts in, which travel with it (a checkpoint's, a learner's weights): what its actions
-mean (decision interval, action set, guard) and what its rewards meant (stall rule, reward weights). The rest (episode
+mean (decision interval, action set, guard, lane changes) and what its rewards meant (stall rule, reward weights). The rest (episode
 length, recorded radius, insertion wait, assistance) are the episodes' own."""
 
 
@@ -96,6 +104,10 @@ class SessionConfig:
     """What bounds the ego's actions: sumo (SUMO's safety checks, speed mode 31: safe speed behind the leader,
     right of way at junctions, stopping for red lights; the actions themselves brake at most 3.5 m/s²) or none
     (the actions alone: collisions and red lights possible). Session data of formats before 3 means none."""
+    lane_changes: str = "route"
+    """Which lane changes SUMO makes for a controlled ego: route (only those that keep it on its route; the
+    policy's own lane actions aside) or sumo (every change SUMO's own driver makes: also to pass a slower or
+    stopped leader, to let others merge, to keep right). Session data of formats before 4 means route."""
     assist: float = 0.0
     """Probability that an episode of a controlled ego is *assisted*: SUMO keeps the ego at a safe speed
     behind leaders and stops it for red lights (speed mode 31). The training curriculum's knob; evaluation
@@ -120,6 +132,9 @@ class SessionConfig:
                               flag="--action-set")
         if self.guard not in GUARDS:
             raise ConfigError(f"unknown guard {self.guard!r}; choose one of: {', '.join(GUARDS)}", flag="--guard")
+        if self.lane_changes not in LANE_CHANGES:
+            raise ConfigError(f"unknown lane changes {self.lane_changes!r}; choose one of: {', '.join(LANE_CHANGES)}",
+                              flag="--lane-changes")
         if not 0.0 <= self.assist <= 1.0:
             raise ConfigError(f"assist must be in [0, 1], got {self.assist}", flag="--assist")
         if self.stall_ticks < 1 or self.idle_ticks < 1:

@@ -30,7 +30,7 @@ SOURCE_KINDS = ("sim", "kafka", "replay:<run>")
 TRAIN_SESSION = SessionConfig(reward=reward_preset("signal"))
 """The rollout episodes' settings by default: every ``SessionConfig`` default but the ``signal`` reward."""
 TRAIN_SESSION_FIELDS = ("max_steps", "decision_ticks", "idle_ticks", "reward", "action_set", "guard",
-                        "actor_radius_m")
+                        "lane_changes", "actor_radius_m")
 """The session fields ``drivelog train`` has flags for."""
 _RUN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
 _ACTOR_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")

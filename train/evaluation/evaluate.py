@@ -178,18 +178,19 @@ def checkpoint_identity(path: Path) -> dict[str, Any]:
 
 
 def driver_identity(driver: str) -> dict[str, Any]:
-    """The identity columns of a built-in driver's evaluation (no training run, no weights); ``session``: the
-    settings its actions assume (``action:<name>``'s action set)."""
+    """A built-in driver's identity columns (no run, no weights); ``session``: ``action:<name>``'s action set."""
     return {"train_run": "", "algo": driver, "scenario": "urban", "train_seed": -1, "iteration": 0,
             "lr": math.nan, "checkpoint_hash": "", "session": dict(drivers.make_driver(driver).session_hints)}
 
 
 def default_eval_id(ident: dict[str, Any], config: EvalConfig, scenario: str) -> str:
-    """``eval-<driver or train run and iteration>-<scenario>[-test]-b<seed base>[-<mode>]-n<episodes>`` (val, the
-    default split, is not named: its ids are the ids of every evaluation before the split)."""
+    """``eval-<driver[-sumolanes] or train run and iteration>-<scenario>[-test]-b<seed base>[-<mode>]-n<episodes>``
+    (val, the default split, is not named; ``-sumolanes``: an acting driver with ``--lane-changes sumo``)."""
     split = "-test" if config.split == "test" else ""
     if config.driver is not None:
-        return f"eval-{config.driver.replace(':', '-')}-{scenario}{split}-b{config.seed_base}-n{config.episodes}"
+        lanes = "-sumolanes" if config.session.lane_changes == "sumo" and config.driver not in ("sumo", "idm") else ""
+        driver = config.driver.replace(":", "-").replace("/", "-") + lanes
+        return f"eval-{driver}-{scenario}{split}-b{config.seed_base}-n{config.episodes}"
     return (f"eval-{ident['train_run']}-i{ident['iteration']:04d}-{scenario}{split}-b{config.seed_base}-"
             f"{config.mode}-n{config.episodes}")
 

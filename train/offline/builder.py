@@ -82,7 +82,7 @@ def build_dataset(home: Home, config: BuildConfig) -> BuildResult:
         episodes = _select(store, config.where)
         runs = _runs(store, home, sorted({e["run_id"] for e in episodes}))
         reward = _common_reward(runs)
-        guard = _common_guard(runs)
+        guard, lanes = _common(runs, "guard", "guards"), _common(runs, "lane_changes", "lane changes")
         parts, infos = [], []
         for run in runs:
             mine = [e for e in episodes if e["run_id"] == run["run_id"]]
@@ -96,7 +96,7 @@ def build_dataset(home: Home, config: BuildConfig) -> BuildResult:
     folder.mkdir(parents=True, exist_ok=True)
     size = write_table(table, folder / TRANSITIONS)
     manifest = _manifest(config, table, episodes, infos, reward, size, folder / TRANSITIONS)
-    manifest["guard"] = guard
+    manifest["guard"], manifest["lane_changes"] = guard, lanes
     write_json(manifest, folder / MANIFEST)
     return BuildResult(folder, manifest)
 
@@ -141,14 +141,15 @@ def _common_reward(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
     return dict(json.loads(next(iter(rewards))))
 
 
-def _common_guard(runs: Sequence[dict[str, Any]]) -> str:
-    """The guard every selected run's actions mean (``SessionConfig.guard``; for SUMO's driver, the task its
-    labels are inferred in); ConfigError when they differ. An empty selection means the default."""
-    guards = {r["session"].guard: r["run_id"] for r in runs}
-    if len(guards) > 1:
-        raise ConfigError(f"the selected runs were recorded with different guards ({', '.join(sorted(guards))}); "
+def _common(runs: Sequence[dict[str, Any]], field: str, what: str) -> str:
+    """The ``SessionConfig`` ``field`` (guard, lane changes) every selected run's actions mean (for SUMO's
+    driver: the task its labels are inferred in); ConfigError when they differ. An empty selection means the
+    default."""
+    values = {getattr(r["session"], field): r["run_id"] for r in runs}
+    if len(values) > 1:
+        raise ConfigError(f"the selected runs were recorded with different {what} ({', '.join(sorted(values))}); "
                           "select runs of one", flag="--where")
-    return next(iter(guards), SessionConfig.guard)
+    return next(iter(values), getattr(SessionConfig(), field))
 
 
 def _check_decided_run(run: dict[str, Any], config: BuildConfig) -> None:

@@ -183,7 +183,7 @@ def _sha(ds: Dataset) -> str:
 
 
 def _session(store: Store, run_id: str, ds: Dataset) -> SessionConfig:
-    """The run's recorded session settings with the dataset's decision interval and action set."""
+    """The run's recorded session settings with the dataset's decision interval, action set and lane changes."""
     rows = store.sql("SELECT info_json FROM runs WHERE run_id = ?", [run_id]).to_pylist()
     if not rows:
         raise NotFoundError(f"run {run_id} of dataset {ds.name!r} is not in the store (index it, or rebuild the "
@@ -193,7 +193,7 @@ def _session(store: Store, run_id: str, ds: Dataset) -> SessionConfig:
     except FormatError as exc:
         raise FormatError(f"run {run_id}: {exc}") from None
     return dataclasses.replace(session, decision_ticks=int(ds.manifest["decision_ticks"]),
-                               action_set=str(ds.manifest["action_set"]))
+                               action_set=str(ds.manifest["action_set"]), lane_changes=ds.session.lane_changes)
 
 
 def _recorded(store: Store, run_id: str, episodes: Sequence[int]) -> dict[int, _Recorded]:

@@ -71,9 +71,10 @@ def minari_id(name: str) -> str:
     return f"{MINARI_NAMESPACE}/{name.replace('.', '_')}-v0"
 
 
-MANIFEST_SESSION_KEYS = ("decision_ticks", "action_set", "guard", "reward")
+MANIFEST_SESSION_KEYS = ("decision_ticks", "action_set", "guard", "lane_changes", "reward")
 """The manifest's session keys (top level, as in every manifest of format 1): its decision interval, action set,
-guard (written since session format 3; a manifest without it means none) and the reward weights of its runs (a
+guard (written since session format 3; a manifest without it means none), lane changes (since format 4; without
+it: route) and the reward weights of its runs (a
 dict of weights, not a preset name)."""
 
 

@@ -55,16 +55,20 @@ def session_header(session: SessionConfig) -> bytes:
     return json.dumps(session.to_dict(), sort_keys=True).encode()
 
 
+_LATER_FIELDS = ("guard", "lane_changes")
+"""Policy fields added after learners first sent their settings: a header without them means its format's."""
+
+
 def adopt_session(base: SessionConfig, header: bytes) -> SessionConfig:
     """``base`` (an actor's own settings: episode length, actor radius) with the learner's ``POLICY_FIELDS``
     from ``header`` (any session format; learners before the format key sent four of them alone, and no
-    ``guard``: what their format says)."""
+    ``guard`` or ``lane_changes``: what their format says)."""
     if not header:
         return base
     try:
         wanted = json.loads(header)
-        missing = [k for k in POLICY_FIELDS if k not in wanted and k != "guard"] if isinstance(wanted, dict) \
-            else ["a mapping"]
+        missing = [k for k in POLICY_FIELDS if k not in wanted and k not in _LATER_FIELDS] \
+            if isinstance(wanted, dict) else ["a mapping"]
         if missing:
             raise FormatError(f"no {', '.join(missing)}")
         learner = SessionConfig.from_dict(wanted)
