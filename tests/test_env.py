@@ -21,7 +21,7 @@ from drivelog.store.mcap_io import RunFile
 from drivelog.train.core.policy_driver import load_policy_driver
 from drivelog.train.env import DriveEnv, EnvConfig, obs_bounds
 
-from .support import SHARED_NETWORKS
+from .support import SHARED_NETWORKS, UNGUARDED_POLICY
 
 FULL_SPEED, STOP = 7, 0  # the speed set's v100 and v000
 
@@ -145,10 +145,10 @@ def _play(env: DriveEnv, seed: int, choose: Callable[[int], int]) -> list[tuple[
 def test_lean_held_ticks_change_nothing_the_env_returns() -> None:
     """DriveEnv's held ticks read only the tick rules' inputs from SUMO (``lean``: the ego, its leader, next
     light and lane; no other vehicle, light state or junction foe). The same episodes with every tick read whole
-    return the same observations, rewards, ends and episode metrics, to the bit: a shipped unguarded policy's
-    (urban-lfppo: a success and a collision, following leaders through junctions) and random actions' (red
-    lights)."""
-    driver = load_policy_driver("urban-lfppo")
+    return the same observations, rewards, ends and episode metrics, to the bit: an unguarded policy's (run lf2,
+    ``UNGUARDED_POLICY``: a success and a collision, following leaders through junctions) and random actions'
+    (red lights)."""
+    driver = load_policy_driver(UNGUARDED_POLICY)
     rng = np.random.default_rng(5)
     random_plans = {seed: rng.integers(N_ACTIONS, size=100).tolist() for seed in (7001, 7006)}
     with DriveEnv(EnvConfig.of(max_steps=2000, **driver.session_hints), networks_dir=SHARED_NETWORKS) as env:

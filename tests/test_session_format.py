@@ -19,6 +19,7 @@ from drivelog.train.core.session_hints import policy_session
 from drivelog.train.evaluation.resim import session_of
 from drivelog.train.offline.layout import manifest_session
 from drivelog.train.sources.policy_bus import adopt_session, session_header
+from tests.support import UNGUARDED_POLICY
 
 POLICIES = Path(__file__).resolve().parents[1] / "train" / "policies"
 LEGACY, PROGRESS, SIGNAL = (REWARD_PRESETS[n] for n in ("legacy", "progress", "signal"))
@@ -49,16 +50,17 @@ def test_checkpoints_keep_their_flat_keys_and_name_the_format() -> None:
     assert "session" not in data and TrainConfig.from_dict(json.loads(json.dumps(data))) == config
 
 
-SHIPPED_FORMATS = {"urban-ppo": (3, "sumo"), "urban-lfppo": (None, "none")}
+SHIPPED_FORMATS = {"urban-ppo": (3, "sumo"), "urban-lfppo": (3, "sumo"), str(UNGUARDED_POLICY): (None, "none")}
 """Each pinned ``train/policies/*.pt``: the session format its config names (None: flat keys from before the
-format key) and the guard that format means. urban-ppo is release r2's (guarded), urban-lfppo run lf2's; neither
-format has lane changes, which means route."""
+format key) and the guard that format means: urban-ppo and urban-lfppo are release r2's (guarded), the suite's
+unguarded fixture is run lf2 (shipped as urban-lfppo before r2); no format among them has lane changes (route)."""
 
 
 @pytest.mark.parametrize("name", sorted(SHIPPED_FORMATS))
 def test_the_shipped_policies_read_as_they_were_trained(name: str) -> None:
     fmt, guard = SHIPPED_FORMATS[name]
-    cfg = torch.load(POLICIES / f"{name}.pt", map_location="cpu", weights_only=False)["config"]
+    path = Path(name) if name.endswith(".pt") else POLICIES / f"{name}.pt"
+    cfg = torch.load(path, map_location="cpu", weights_only=False)["config"]
     assert cfg.get("session_format") == fmt and cfg["reward"] == "signal"
     assert TrainConfig.from_dict(cfg).session == replace(TRAIN_SESSION, guard=guard)
     assert policy_session(cfg) == {"decision_ticks": 10, "action_set": "skills", "guard": guard,

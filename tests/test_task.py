@@ -283,7 +283,7 @@ def test_envs_by_id_pass_the_checker() -> None:
             env.close()  # closing twice is safe
 
 
-SHIPPED_GUARDS = {"urban-ppo": "sumo", "urban-lfppo": "none"}
+SHIPPED_GUARDS = {"urban-ppo": "sumo", "urban-lfppo": "sumo"}
 """The guard each shipped policy was trained in (its checkpoint says; the policy driver drives it so)."""
 
 

@@ -25,6 +25,11 @@ def record_run(root: Path, *, scenario: str = "urban", driver: str = "idm", seed
     return Recorder(Home(root), config, make_driver(driver)).record()
 
 
+UNGUARDED_POLICY = Path(__file__).parents[1] / "fixtures" / "lf2-unguarded.pt"
+"""Run lf2 (LFPPO, the unguarded task, session data from before the format key; shipped as ``policy:urban-lfppo``
+until release r2's LFPPO replaced it; provenance beside it): the suite's policy for unguarded driving, which
+collides and runs lights where the guard would not let it."""
+
 ROUTE_MARGIN = 0.015
 """Route completion (share of the route) a learner must gain over a uniform-random driver in 10 s of driving."""
 

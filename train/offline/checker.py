@@ -7,7 +7,7 @@ Reading order: :class:`CheckConfig`, :func:`check_dataset` (dataset -> its runs'
 An episode is a pure function of (scenario, episode seed, session settings, the actions): the session loads SUMO
 afresh for every episode with the traffic ``plan_episode`` derives from the seed (as ``eval --replay`` relies
 on). So each episode of the dataset is re-simulated from its run's scenario, run seed, episode number and
-recorded session settings (with the dataset's decision interval and action set), a
+recorded session settings (with the dataset's decision interval, action set and lane changes), a
 :class:`~drivelog.ingest.sim.drivers.ReplayDriver` playing the dataset's ``action`` column at its decision ticks:
 the driver's own actions where the recording holds them (``decided``), the inference rule's labels otherwise.
 SUMO does not drive the re-simulated ego: the actions do, through the session's controllers, as for a policy.
