@@ -11,8 +11,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "docs" / "results"
-RELEASES = ("ticks-r1", "guard-r2", "logs-rule2")
-DOCS = {"ticks-r1": "results.md", "guard-r2": "results.md", "logs-rule2": "datasets.md"}
+RELEASES = ("ticks-r1", "guard-r2", "logs-rule2", "logs-speedlc")
+DOCS = {"ticks-r1": "results.md", "guard-r2": "results.md", "logs-rule2": "datasets.md", "logs-speedlc": "datasets.md"}
 """The doc that quotes each table set's figures."""
 
 

@@ -91,7 +91,8 @@ def summarize(here: Path, runs: tuple[str, ...]) -> dict[str, Any]:
             "emergency_brakes": round(sum(float(r["emergency_brakes"]) for r in rows) / len(rows), 3),
             "mean_abs_jerk_mps3": round(sum(float(r["mean_abs_jerk_mps3"]) for r in rows) / len(rows), 3)}
     for key, e in evals.items():
-        split, arm, n = key.split("/")
+        split, rest = key.split("/", 1)
+        arm, n = rest.rsplit("/", 1)  # an arm may hold a "/" (action:speed/v100)
         expert = evals.get(f"{split}/sumo/{n}")
         if expert and arm != "sumo":
             e["vs_sumo_points"] = round(100 * (e["success"] - expert["success"]), 1)
@@ -121,7 +122,7 @@ def _pct(e: dict[str, Any]) -> str:
 def markdown(summary: dict[str, Any]) -> list[str]:
     """The release table of docs/results.md: one row per arm, val and test side by side, SUMO's row below."""
     ev, curves = summary["evaluations"], summary["curves"]
-    arms = sorted({key.split("/")[1] for key in ev})
+    arms = sorted({key.split("/", 1)[1].rsplit("/", 1)[0] for key in ev})
     lines = ["| arm | val curve (50 ep.): best, final | time to target | val, 200 episodes | test, 1,000 episodes "
              "| test vs SUMO | test collisions, red lights | test e-brakes, jerk vs SUMO |",
              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
