@@ -270,9 +270,11 @@ def kill(config: BrokerConfig) -> bool:
     return _end(config, graceful=False)
 
 
-_KILL_WAIT_S = 60.0
+_KILL_WAIT_S = 300.0
 """How long a SIGKILLed broker may take to be gone: the kernel tears a JVM down thread by thread, and a thread
-in uninterruptible I/O (an fsync on a slow disk) holds the rest; 10 s was once too short on a loaded VM."""
+in uninterruptible I/O (an fsync on a slow disk) holds the rest; 10 s was once too short on a loaded VM, and 60 s
+with the test files running two at a time (a thread still running after 60 s, the rest a zombie). The wait ends
+as soon as the process is gone; past it the broker is reported as surviving SIGKILL."""
 
 
 def _end(config: BrokerConfig, *, graceful: bool) -> bool:
