@@ -19,11 +19,11 @@ and clones is extended, never mixed up:
    ``--init-temperature``, default 1: as cloned), started together so that they share the cores alike, each
    with ``drivelog train``'s defaults (2 envs, the ``skills`` actions inside the ``sumo`` guard, the ``signal``
    reward, the assist curriculum, lr annealed over ``--ticks``; ``--task speed-sumolanes``: the ``speed``
-   actions and SUMO's lane changes instead, for the datasets, the learners and the baseline alike) and its learning curve (``--curve-episodes``
-   fixed ``val`` episodes every ``--curve-every`` of the budget, off the training clock): the first curve point
-   within 5 points of SUMO's success on the curve's episodes, in ticks and training minutes; the ratio
-   from-logs / from-scratch (issue target: <= 1/3). The logs' own cost (recording, dataset, BC) is printed
-   beside it, measured by this bench when it ran the step;
+   actions and SUMO's lane changes instead, for the datasets, the learners and the baseline alike) and its
+   learning curve (``--curve-episodes`` fixed ``val`` episodes every ``--curve-every`` of the budget, off the
+   training clock): the first curve point within 5 points of SUMO's success on the curve's episodes, in ticks
+   and training minutes; the ratio from-logs / from-scratch (issue target: <= 1/3). The logs' own cost
+   (recording, dataset, BC) is printed beside it, measured by this bench when it ran the step;
 7. **the three-way mix**: ``mixallV-urban`` = SUMO's successes + the random driver + the from-scratch PPO run's
    own rollouts of its last ``--rollout-share`` of iterations (actions decided, not inferred), CQL on it and its
    ``val`` evaluation beside the others.
@@ -123,8 +123,8 @@ def ppo_command(name: str, args: argparse.Namespace, h: list[str], init: Path | 
     base = [sys.executable, "-m", "drivelog", "train", "--algo", "ppo", "--quiet", *h]
     if (Path(h[1]) / "checkpoints" / name).is_dir() and rows:
         return [*base, "--resume", name]
-    command = [*base, *TASKS[args.task]["train"], "--seed", str(args.seed), "--ticks", str(args.ticks), "--curve-episodes",
-               str(args.curve_episodes), "--curve-every", str(args.curve_every), "--run-name", name]
+    command = [*base, *TASKS[args.task]["train"], "--seed", str(args.seed), "--ticks", str(args.ticks),
+               "--curve-episodes", str(args.curve_episodes), "--curve-every", str(args.curve_every), "--run-name", name]
     if args.quick:
         command += ["--max-steps", str(args.max_steps), "--episodes-per-iteration", "2"]
     return ([*command, "--init", str(init), "--init-temperature", f"{args.init_temperature:g}"] if init is not None

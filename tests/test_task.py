@@ -142,18 +142,23 @@ def test_curriculum_schedule_falls_to_zero_over_the_budget_share() -> None:
     assert assist_at(1.0, 0.0, 0.0) == 0.0
 
 
-def _speed_modes(monkeypatch: pytest.MonkeyPatch) -> list[int]:
-    """Record the ego's SUMO speed mode at the start of every episode any session begins."""
+def _ego_modes(monkeypatch: pytest.MonkeyPatch, getter: str) -> list[int]:
+    """Record the ego's SUMO mode that libsumo's ``vehicle.<getter>`` reads (``getSpeedMode``,
+    ``getLaneChangeMode``) at the start of every episode any session begins."""
     modes: list[int] = []
     original = Session.begin_episode_raw
 
     def spy(self: Session, episode: int, seed: int, *, controlled: bool, **kwargs):  # type: ignore[no-untyped-def]
         raw = original(self, episode, seed, controlled=controlled, **kwargs)
-        modes.append(int(self._sim.t.vehicle.getSpeedMode(EGO_ID)))
+        modes.append(int(getattr(self._sim.t.vehicle, getter)(EGO_ID)))
         return raw
 
     monkeypatch.setattr(Session, "begin_episode_raw", spy)
     return modes
+
+
+def _speed_modes(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    return _ego_modes(monkeypatch, "getSpeedMode")
 
 
 def test_assisted_training_episodes_let_sumo_enforce_lights(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
@@ -195,26 +200,12 @@ def test_a_guarded_ego_drives_inside_sumos_checks_in_training_and_evaluation(mon
     assert modes == [SPEED_MODE_ASSISTED, SPEED_MODE_ASSISTED]  # the checkpoint carries its guard into evaluation
 
 
-def _lane_change_modes(monkeypatch: pytest.MonkeyPatch) -> list[int]:
-    """Record the ego's SUMO lane-change mode at the start of every controlled episode any session begins."""
-    modes: list[int] = []
-    original = Session.begin_episode_raw
-
-    def spy(self: Session, episode: int, seed: int, *, controlled: bool, **kwargs):  # type: ignore[no-untyped-def]
-        raw = original(self, episode, seed, controlled=controlled, **kwargs)
-        modes.append(int(self._sim.t.vehicle.getLaneChangeMode(EGO_ID)))
-        return raw
-
-    monkeypatch.setattr(Session, "begin_episode_raw", spy)
-    return modes
-
-
 def test_sumo_lane_changes_reach_the_ego_and_travel_with_the_checkpoint(monkeypatch: pytest.MonkeyPatch,
                                                                         tmp_path: Path) -> None:
     from drivelog.train.evaluation.evaluate import EvalConfig, evaluate
     from drivelog.train.trainer import Trainer
 
-    modes = _lane_change_modes(monkeypatch)
+    modes = _ego_modes(monkeypatch, "getLaneChangeMode")
     for lanes in LANE_CHANGES:
         config = RunConfig(scenario="urban", driver="random", seed=5, episodes=1, run_id=f"lanes-{lanes}",
                            session=SessionConfig(max_steps=20, lane_changes=lanes))
