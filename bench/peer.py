@@ -9,6 +9,10 @@ Arms, run one after another on the same cores (``--envs`` processes each, one SU
 - ``sb3-ours``: SB3 PPO with drivelog's hyper-parameters (lr 3e-4 annealed over the budget, 128-sample
   minibatches, 10 epochs, clip 0.2, γ 0.99, λ 0.95, entropy 0.01, two tanh layers of 128, grad norm 1.0).
 
+``--task r3`` runs every arm in release r3's task instead (the ``gentle`` target speeds, SUMO's lane changes, the
+``smooth`` reward: ``drivelog train --action-set gentle --lane-changes sumo --reward smooth``, and the same three
+settings as ``gymnasium.make`` keywords for the SB3 arms); ``--task skills`` (the default) is every default.
+
 Each arm trains for the same env ticks (a tick is 0.05 s of simulation; an SB3 step is one decision, 10 ticks,
 counted exactly from ``info["step"]``) and is evaluated every 10% of the budget, off its training clock, greedily
 on the same 50 fixed ``val`` episodes (episode seeds from 1,000,500,000; drivelog's arm through its own curve
@@ -19,6 +23,7 @@ curve, each arm's time to the target (training minutes and ticks), the ratio dri
 
     python bench/peer.py                                   # 1M ticks an arm, 3 arms
     python bench/peer.py --ticks 300000 --arms drivelog,sb3
+    python bench/peer.py --task r3                         # release r3's task, 3 arms
     python bench/peer.py --quick                           # CI: 400 ticks an arm, 2 episodes of 40 ticks
 """
 
@@ -51,6 +56,16 @@ ARMS = ("drivelog", "sb3", "sb3-ours")
 OURS = {"learning_rate": 3e-4, "n_steps": 1024, "batch_size": 128, "n_epochs": 10, "gamma": 0.99,
         "gae_lambda": 0.95, "clip_range": 0.2, "ent_coef": 0.01, "vf_coef": 0.5, "max_grad_norm": 1.0}
 """drivelog's PPO settings in SB3's names (``sb3-ours``); the learning rate anneals linearly over the budget."""
+TASKS: dict[str, dict[str, str]] = {
+    "skills": {},
+    "r3": {"action_set": "gentle", "lane_changes": "sumo", "reward": "smooth"},
+}
+"""``--task``: the session settings every arm trains in (``SessionConfig`` fields; {}: the defaults)."""
+
+
+def task_flags(task: dict[str, str]) -> list[str]:
+    """``drivelog train``'s flags for a task's settings (``action_set`` -> ``--action-set``)."""
+    return [flag for name, value in task.items() for flag in ("--" + name.replace("_", "-"), value)]
 
 
 def curve_seeds(episodes: int) -> list[int]:
@@ -59,11 +74,13 @@ def curve_seeds(episodes: int) -> list[int]:
     return [run_seed * 1000 + k for k in range(episodes)]
 
 
-def run_drivelog(home: Path, ticks: int, envs: int, seed: int, episodes: int, max_steps: int) -> dict[str, Any]:
+def run_drivelog(home: Path, ticks: int, envs: int, seed: int, episodes: int, max_steps: int,
+                 task: dict[str, str]) -> dict[str, Any]:
     """``drivelog train`` in a subprocess; its curve from the ``train_iterations`` rows."""
-    name = f"peer-drivelog-s{seed}-t{ticks}"
+    name = f"peer-drivelog-s{seed}-t{ticks}" + ("-" + "-".join(task.values()) if task else "")
     cmd = [sys.executable, "-m", "drivelog", "train", "--home", str(home), "--ticks", str(ticks), "--envs",
-           str(envs), "--seed", str(seed), "--curve-episodes", str(episodes), "--run-name", name, "--quiet"]
+           str(envs), "--seed", str(seed), "--curve-episodes", str(episodes), "--run-name", name, "--quiet",
+           *task_flags(task)]
     if max_steps != 2000:
         cmd += ["--max-steps", str(max_steps), "--episodes-per-iteration", str(max(2, envs))]
     done = subprocess.run(cmd, capture_output=True, text=True)
@@ -74,17 +91,17 @@ def run_drivelog(home: Path, ticks: int, envs: int, seed: int, episodes: int, ma
             "points": curve_points(rows)}
 
 
-def _make_env(max_steps: int) -> Any:
+def _make_env(max_steps: int, task: dict[str, str]) -> Any:
     import gymnasium as gym
 
     import drivelog.train  # noqa: F401 - registers the ids
 
-    return gym.make("drivelog/Urban-v0", max_steps=max_steps)
+    return gym.make("drivelog/Urban-v0", max_steps=max_steps, **task)
 
 
-def greedy_success(policy: Any, seeds: list[int], max_steps: int) -> float:
+def greedy_success(policy: Any, seeds: list[int], max_steps: int, task: dict[str, str]) -> float:
     """Share of the episodes ``seeds`` that ``policy`` (SB3, deterministic) drives to success, in a DriveEnv."""
-    env = _make_env(max_steps)
+    env = _make_env(max_steps, task)
     wins = 0
     try:
         for seed in seeds:
@@ -101,7 +118,7 @@ def greedy_success(policy: Any, seeds: list[int], max_steps: int) -> float:
 
 
 def run_sb3(arm: str, ticks: int, envs: int, seed: int, episodes: int, max_steps: int, expert: float,
-            quick: bool) -> dict[str, Any]:
+            quick: bool, task: dict[str, str]) -> dict[str, Any]:
     """One SB3 arm: learn until ``ticks`` env ticks, a curve point every 10% of them (off the clock)."""
     from functools import partial
 
@@ -111,7 +128,7 @@ def run_sb3(arm: str, ticks: int, envs: int, seed: int, episodes: int, max_steps
     from stable_baselines3.common.vec_env import SubprocVecEnv
 
     seeds = curve_seeds(episodes)
-    vec = SubprocVecEnv([partial(_make_env, max_steps)] * envs, start_method="spawn")
+    vec = SubprocVecEnv([partial(_make_env, max_steps, task)] * envs, start_method="spawn")
     kwargs: dict[str, Any] = {}
     if arm == "sb3-ours":
         kwargs = {**OURS, "learning_rate": lambda left: OURS["learning_rate"] * left,
@@ -136,7 +153,7 @@ def run_sb3(arm: str, ticks: int, envs: int, seed: int, episodes: int, max_steps
             if curve_due(before / ticks, min(self.ticks / ticks, 1.0), 0.1):
                 minutes = (time.perf_counter() - self.started - self.eval_s) / 60
                 t0 = time.perf_counter()
-                success = greedy_success(self.model, seeds, max_steps)
+                success = greedy_success(self.model, seeds, max_steps, task)
                 self.eval_s += time.perf_counter() - t0
                 self.points.append(CurvePoint(len(self.points) + 1, self.ticks, minutes, success, expert))
             return self.ticks < ticks
@@ -156,6 +173,9 @@ def main() -> None:
     parser.add_argument("--arms", default=",".join(ARMS), help=f"comma-separated, of {', '.join(ARMS)}")
     parser.add_argument("--envs", type=int, default=2, help="env processes an arm (default 2: the machine's cores)")
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--task", choices=list(TASKS), default="skills",
+                        help="the session settings every arm trains in (default skills: every default; r3: release "
+                             "r3's gentle target speeds, SUMO's lane changes, smooth reward)")
     parser.add_argument("--curve-episodes", type=int, default=50)
     parser.add_argument("--home", type=Path, default=None, help="data home (default: a temporary one)")
     parser.add_argument("--quick", action="store_true", help="CI: a tiny budget; asserts nothing on success")
@@ -163,7 +183,7 @@ def main() -> None:
     arms = [a for a in args.arms.split(",") if a]
     if not arms or any(a not in ARMS for a in arms) or not 1 <= args.ticks <= 10**9 or not 1 <= args.envs <= 16:
         raise SystemExit(f"peer: --arms must be of {', '.join(ARMS)}; --ticks in [1, 1e9]; --envs in [1, 16]")
-    ticks, episodes, max_steps = args.ticks, args.curve_episodes, 2000
+    ticks, episodes, max_steps, task = args.ticks, args.curve_episodes, 2000, TASKS[args.task]
     if args.quick:
         ticks, episodes, max_steps = 400, 2, 40
     with tempfile.TemporaryDirectory(prefix="drivelog-peer-") as tmp:
@@ -172,15 +192,17 @@ def main() -> None:
         expert = expert_success(home, episodes, max_steps)
         results: dict[str, dict[str, Any]] = {}
         for arm in arms:
-            print(f"== {arm}: {ticks:,} ticks, {args.envs} envs, seed {args.seed}", flush=True)
+            print(f"== {arm}: {ticks:,} ticks, {args.envs} envs, seed {args.seed}, task {args.task}", flush=True)
             if arm == "drivelog":
-                results[arm] = run_drivelog(root, ticks, args.envs, args.seed, episodes, max_steps)
+                results[arm] = run_drivelog(root, ticks, args.envs, args.seed, episodes, max_steps, task)
             else:
-                results[arm] = run_sb3(arm, ticks, args.envs, args.seed, episodes, max_steps, expert, args.quick)
+                results[arm] = run_sb3(arm, ticks, args.envs, args.seed, episodes, max_steps, expert, args.quick,
+                                       task)
             for p in results[arm]["points"]:
                 print(f"   {p.ticks:>10,} ticks  {p.minutes:6.1f} min  val success {p.success:.0%}")
     print(f"SUMO's driver on the same {episodes} val episodes: {expert:.0%}; target {expert - TARGET_GAP:.0%}")
-    summary: dict[str, Any] = {"ticks": ticks, "envs": args.envs, "seed": args.seed, "episodes": episodes,
+    summary: dict[str, Any] = {"ticks": ticks, "envs": args.envs, "seed": args.seed, "task": args.task,
+                               "episodes": episodes,
                                "expert_success": expert, "arms": {}}
     for arm, res in results.items():
         hit = time_to(res["points"])

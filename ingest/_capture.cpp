@@ -221,15 +221,16 @@ bool read_rules(Rules& r, PyObject* lane_counts, PyObject* programs) {
     return true;
 }
 
-// actions: [(accel, target speed or NaN, follows leader, lane change, skill code, braking limit), ...].
+// actions: [(accel, target speed or NaN, follows leader, lane change, skill code, braking limit, gentle), ...].
 bool read_actions(Rules& r, PyObject* actions) {
     for (Py_ssize_t i = 0; i < PyList_GET_SIZE(actions); ++i) {
         Rules::Action a{};
-        int follows = 0;
-        if (!PyArg_ParseTuple(PyList_GET_ITEM(actions, i), "ddplld", &a.accel, &a.target, &follows, &a.lane_change,
-                              &a.skill, &a.brake))
+        int follows = 0, gentle = 0;
+        if (!PyArg_ParseTuple(PyList_GET_ITEM(actions, i), "ddplldp", &a.accel, &a.target, &follows, &a.lane_change,
+                              &a.skill, &a.brake, &gentle))
             return false;
         a.follows_leader = follows != 0;
+        a.gentle = gentle != 0;
         r.actions.push_back(a);
     }
     return true;
@@ -253,7 +254,7 @@ const Named kWeights[] = {
 // The Python constants the rules use (drivelog.ingest.sim.tickrules.RULE_CONSTANTS), none restated here.
 const Named kConstants[] = {
     {"max_accel", &Rules::max_accel}, {"max_brake", &Rules::max_brake}, {"speed_gain", &Rules::speed_gain},
-    {"idm_gap_m", &Rules::idm_gap}, {"idm_headway_s", &Rules::idm_headway},
+    {"gentle_gain", &Rules::gentle_gain}, {"gentle_settle", &Rules::gentle_settle}, {"idm_gap_m", &Rules::idm_gap}, {"idm_headway_s", &Rules::idm_headway},
     {"idm_comfort_decel", &Rules::idm_comfort}, {"emergency_brake_mps2", &Rules::emergency_brake_mps2},
     {"leader_lookahead_m", &Rules::leader_lookahead_m}, {"foe_time_cap_s", &Rules::foe_time_cap_s},
     {"tls_eta_cap_s", &Rules::tls_eta_cap_s}, {"stop_decel_cap", &Rules::stop_decel_cap},

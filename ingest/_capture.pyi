@@ -31,9 +31,9 @@ def columns(capture: _Capture, out: np.ndarray[Any, np.dtype[np.float32]], /) ->
 def rules_new(stall_ticks: int, idle_ticks: int, max_steps: int, clear_tls_m: float, clear_leader_m: float,
               tick_s: float, lane_counts: dict[str, int], programs: dict[str, list[tuple[float, str]]],
               weights: dict[str, float], red_approach_yellow: bool,
-              actions: list[tuple[float, float, bool, int, int, float]], constants: dict[str, float], /) -> _Rules:
+              actions: list[tuple[float, float, bool, int, int, float, bool]], constants: dict[str, float], /) -> _Rules:
     """A session's tick rules. ``weights``: ``RewardConfig``'s float fields by name; ``actions``: (accel,
-    target speed or NaN, follows leader, lane change, skill code, braking limit); ``constants``: ``tickrules.RULE_CONSTANTS``.
+    target speed or NaN, follows leader, lane change, skill code, braking limit, gentle); ``constants``: ``tickrules.RULE_CONSTANTS``.
     A missing or extra name in ``weights`` or ``constants`` raises KeyError."""
 
 def attach_rules(capture: _Capture, rules: _Rules, /) -> None:

@@ -151,8 +151,14 @@ inline double idm(const Rules& r, double speed, double limit, double gap, double
     return clamp_accel(r, r.max_accel * (free - std::pow(wanted / max_py(gap, 0.1), 2.0)));
 }
 
-inline double speed_control(const Rules& r, double target, double speed) {
+inline double speed_control(const Rules& r, double target, double speed, bool gentle) {
     const double error = target - speed, dt = r.tick_s;
+    if (gentle) {
+        double accel = r.gentle_gain * error;
+        if (std::fabs(accel) < r.gentle_settle)
+            accel = std::copysign(min_py(r.gentle_settle, std::fabs(error) / dt), error);
+        return clamp_accel(r, accel);
+    }
     if (std::fabs(error) <= r.max_accel * dt) return error > 0 ? error / dt : max_py(error / dt, -r.max_brake);
     return clamp_accel(r, r.speed_gain * error);
 }
@@ -168,7 +174,7 @@ inline double drive_accel(const Rules& r, const Rules::Action& a, const Ruled& e
     } else if (std::isnan(a.target)) {
         accel = a.accel;
     } else {
-        accel = speed_control(r, a.target * limit, speed);
+        accel = speed_control(r, a.target * limit, speed, a.gentle);
         if (a.follows_leader && std::isfinite(gap)) accel = min_py(accel, idm(r, speed, limit, gap, lspeed));
     }
     return max_py(accel, -a.brake);

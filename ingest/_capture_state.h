@@ -36,12 +36,13 @@ struct Rules {  // a session's fixed inputs: SessionConfig's limits and the netw
     // name in tickrules.RULE_CONSTANTS)
     struct Action {
         double accel, target;  // target NaN: no target speed
-        bool follows_leader;
+        bool follows_leader, gentle;  // gentle: the gentle set's controller (shaping.speed_control)
         long lane_change, skill;  // skill 0 none, 1 line, 2 follow
         double brake;  // the hardest braking the action asks for (m/s², > 0)
     };
     std::vector<Action> actions;
-    double max_accel = 0, max_brake = 0, speed_gain = 0, idm_gap = 0, idm_headway = 0, idm_comfort = 0;
+    double max_accel = 0, max_brake = 0, speed_gain = 0, gentle_gain = 0, gentle_settle = 0;
+    double idm_gap = 0, idm_headway = 0, idm_comfort = 0;
     // the metrics' and the observation's constants (tickrules.RULE_CONSTANTS: each the Python constant's value)
     double emergency_brake_mps2 = 0, leader_lookahead_m = 0, foe_time_cap_s = 0, tls_eta_cap_s = 0;
     double stop_decel_cap = 0, ttc_cap_s = 0;

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from drivelog.ingest.sim.shaping import preset_name
-from drivelog.train.base.run_config import TRAIN_SESSION, TrainConfig
+from drivelog.train.base.run_config import TRAIN_SESSION, TrainConfig, train_session
 
 BENCH = Path(__file__).resolve().parent.parent / "bench"
 TRAINS_WITH_DEFAULTS = ("learn.py", "train.py", "offline.py")
@@ -52,3 +52,20 @@ def test_every_bench_usage_line_names_a_quick_mode() -> None:
     """CI runs each bench in its short mode: every script's docstring shows that command."""
     for path in sorted(BENCH.glob("*.py")):
         assert f"python bench/{path.name} --quick" in _doc(path.name), path.name
+
+
+def test_the_peer_benchs_r3_task_is_release_r3s_recipe() -> None:
+    """``bench/peer.py --task r3`` trains every arm in the settings release r3's runs were made with."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("peer", BENCH / "peer.py")
+    assert spec is not None and spec.loader is not None
+    peer = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(peer)
+    run_sh = (BENCH.parent / "docs" / "results" / "gentle-r3" / "run.sh").read_text()
+    recipe = re.search(r'^RECIPE="([^"]*)"', run_sh, re.M)
+    assert recipe is not None
+    assert peer.task_flags(peer.TASKS["r3"]) == recipe.group(1).split()
+    session = train_session(**peer.TASKS["r3"])
+    assert (session.action_set, session.lane_changes, preset_name(session.reward)) == ("gentle", "sumo", "smooth")
+    assert peer.task_flags(peer.TASKS["skills"]) == []

@@ -200,7 +200,7 @@ def test_compiled_and_python_capture_record_the_same_bytes(make_run, monkeypatch
     assert compiled_radius == python_radius
 
 
-@pytest.mark.parametrize("action_set", ["skills", "accel", "speed"])
+@pytest.mark.parametrize("action_set", ["skills", "accel", "speed", "gentle"])
 def test_compiled_and_python_capture_give_the_env_the_same_transitions(monkeypatch, action_set: str) -> None:
     """DriveEnv's transitions either way: the compiled actions (ingest/_capture_rules.h) are
     ``tickrules.drive_accel`` and ``change_lane`` bit for bit, for each action set."""

@@ -68,8 +68,11 @@ def test_no_literal_in_the_compiled_rules_is_a_named_python_constant() -> None:
     ingest/_capture_rules.h only by name: a literal such as ``-4.0`` or ``100.0`` there would be a second source."""
     source = re.sub(r"//[^\n]*", "", (ROOT / "ingest" / "_capture_rules.h").read_text())
     literals = {float(x) for x in re.findall(r"(?<![\w.])-?\d+\.\d+(?:e-?\d+)?", source)}
-    # 3.0 (the reach floor, the lane-index scale) and 2.0 (v²/2d, the bounds' scaling) are arithmetic there that
-    # happens to equal MAX_ACCEL, SPEED_GAIN and IDM_GAP_M, which the rules read by name
-    named = {k: v for k, v in tickrules.RULE_CONSTANTS.items() if k not in ("max_accel", "speed_gain", "idm_gap_m")}
+    # 3.0 (the reach floor, the lane-index scale), 2.0 (v²/2d, the bounds' scaling), 1.0 (IDM's free term, a
+    # progress share's cap, one metre before the line) and 0.5 (a distance floor, as in shaping's max(d, 0.5)) are
+    # arithmetic there that happens to equal MAX_ACCEL, SPEED_GAIN, IDM_GAP_M, GENTLE_GAIN and GENTLE_SETTLE,
+    # which the rules read by name
+    arithmetic = ("max_accel", "speed_gain", "idm_gap_m", "gentle_gain", "gentle_settle")
+    named = {k: v for k, v in tickrules.RULE_CONSTANTS.items() if k not in arithmetic}
     clash = sorted(k for k, v in named.items() if v in literals)
     assert not clash and all(map(math.isfinite, named.values())), f"restated in _capture_rules.h: {clash}"

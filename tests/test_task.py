@@ -22,6 +22,8 @@ from drivelog.ingest.sim.session import SPEED_MODE_ASSISTED, SPEED_MODE_CONTROLL
 from drivelog.ingest.sim.session_types import LANE_CHANGE_MODE_CONTROLLED, LANE_CHANGE_MODE_SUMO, LANE_CHANGES
 from drivelog.ingest.sim.shaping import (
     ACCEL_ACTIONS,
+    GENTLE_ACTIONS,
+    GENTLE_SETTLE,
     GUARDED_BRAKE,
     GUARDS,
     MAX_BRAKE,
@@ -79,6 +81,30 @@ def test_stop_brakes_hard_enough_for_a_light_from_the_limit() -> None:
         travelled += speed * 0.05
         speed = max(0.0, speed + accel * 0.05)
     assert travelled < 25.0  # a stop line seen at 25 m is always reachable from 50 km/h
+
+
+def _drive_to(target: float, speed: float, *, gentle: bool, ticks: int = 200) -> list[float]:
+    """The accelerations the target-speed controller asks for, tick by tick, on a free road."""
+    accels = []
+    for _ in range(ticks):
+        accels.append(speed_control(target, speed, 0.05, gentle))
+        speed = max(0.0, speed + accels[-1] * 0.05)
+    return accels
+
+
+def test_the_gentle_controller_reaches_its_target_without_a_jump() -> None:
+    assert [a.target_speed for a in GENTLE_ACTIONS] == [a.target_speed for a in SPEED_ACTIONS]
+    assert all(a.gentle for a in GENTLE_ACTIONS) and not any(a.gentle for a in SPEED_ACTIONS)
+    for target, start in ((13.89, 12.5), (12.5, 13.89), (13.89, 0.0), (0.0, 5.0)):
+        sharp, gentle = _drive_to(target, start, gentle=False), _drive_to(target, start, gentle=True)
+        step = [abs(b - a) for a, b in zip(gentle, gentle[1:], strict=False)]
+        # the speed set's controller jumps to the error's rate on its last tick; the gentle one never jumps by
+        # more than its settling acceleration, and a change of target asks for less at its first tick
+        assert max(abs(b - a) for a, b in zip(sharp, sharp[1:], strict=False)) > 2.0
+        assert max(step) <= GENTLE_SETTLE + 1e-9, (target, start, max(step))
+        assert abs(gentle[0]) <= abs(sharp[0])
+        speed = start + 0.05 * sum(gentle)
+        assert abs(speed - target) < 1e-6 and gentle[-1] == 0.0  # arrived, and holds the target exactly
 
 
 def test_the_held_action_is_recorded_on_every_tick_of_its_interval(tmp_path: Path) -> None:

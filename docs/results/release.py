@@ -15,6 +15,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+from scipy import stats
+
 from drivelog.train.evaluation.stats import wilson
 
 EPISODE_COLUMNS = ("eval_id", "split", "arm", "seed", "episode_seed", "outcome", "success", "collisions",
@@ -113,6 +115,55 @@ def summarize(here: Path, runs: tuple[str, ...]) -> dict[str, Any]:
                        "minutes_to_target": float(hit["train_minutes"]) if hit else None,
                        "ticks_to_target": int(hit["ticks"]) if hit else None}
     return {"evaluations": evals, "curves": curves}
+
+
+def seeds_and_pairs(summary: dict[str, Any], here: Path, learners: tuple[str, str], seeds: tuple[int, ...],
+                    evals: dict[str, int]) -> dict[str, Any]:
+    """``summary`` with ``seeds`` (per learner and split: every seed's success, their mean, worst and IQM,
+    ``scipy.stats.trim_mean`` at 25%, and each one's distance from SUMO's success on the same episodes) and
+    ``paired`` (``learners[0]``, PPO, against ``learners[1]``, LFPPO, by seed and episode: the episodes only one
+    of the two completes and the exact McNemar test on them, ``scipy.stats.binomtest``). Runs are named
+    ``<learner>-s<seed>``, their evaluations ``<run>-<split>-n<episodes>``."""
+    ev = summary["evaluations"]
+    by_seed: dict[str, Any] = {}
+    for learner in learners:
+        for split, n in evals.items():
+            expert = ev.get(f"{split}/sumo/n{n}")
+            got = {seed: ev[key]["success"] for seed in seeds if (key := f"{split}/{learner}-s{seed}/n{n}") in ev}
+            if not got or expert is None:
+                continue
+            values = list(got.values())
+            mean = sum(values) / len(values)
+            by_seed[f"{split}/{learner}"] = {
+                "seeds": {str(k): v for k, v in got.items()}, "mean": round(mean, 4), "worst": min(values),
+                "iqm": round(float(stats.trim_mean(values, 0.25)), 4), "sumo": expert["success"],
+                "mean_vs_sumo_points": round(100 * (mean - expert["success"]), 1),
+                "worst_vs_sumo_points": round(100 * (min(values) - expert["success"]), 1)}
+    with open(here / "episodes.csv") as f:
+        rows = list(csv.DictReader(f))
+    outcome = {(r["eval_id"], r["episode_seed"]): int(r["success"]) for r in rows}
+    paired: dict[str, Any] = {}
+    for split, n in evals.items():
+        total_b = total_c = 0
+        for seed in seeds:
+            ppo, lf = (f"{learner}-s{seed}-{split}-n{n}" for learner in learners)
+            common = sorted({e for (i, e) in outcome if i == ppo} & {e for (i, e) in outcome if i == lf})
+            if not common:
+                continue
+            b = sum(outcome[(ppo, e)] and not outcome[(lf, e)] for e in common)  # PPO only
+            c = sum(outcome[(lf, e)] and not outcome[(ppo, e)] for e in common)  # LFPPO only
+            total_b, total_c = total_b + b, total_c + c
+            paired[f"{split}/s{seed}"] = _mcnemar(len(common), b, c)
+        if total_b + total_c:
+            paired[f"{split}/pooled"] = _mcnemar(None, total_b, total_c)
+    return {**summary, "seeds": by_seed, "paired": paired}
+
+
+def _mcnemar(episodes: int | None, ppo_only: int, lfppo_only: int) -> dict[str, Any]:
+    """The exact McNemar test: under no difference each discordant episode is PPO's or LFPPO's with p = 1/2."""
+    discordant = ppo_only + lfppo_only
+    p = stats.binomtest(ppo_only, discordant, 0.5).pvalue if discordant else 1.0
+    return {"episodes": episodes, "ppo_only": ppo_only, "lfppo_only": lfppo_only, "p_exact": round(float(p), 4)}
 
 
 def _pct(e: dict[str, Any]) -> str:

@@ -102,7 +102,8 @@ _SESSION_FLAG_NAMES = {"actor_radius_m": "--actor-radius"}
 
 
 _REWARD_HELP = ("Reward preset: signal (route progress dominates, infractions end the episode, a warning from a "
-                "yellow light the ego would reach under red), progress (the same without that warning) or legacy "
+                "yellow light the ego would reach under red), smooth (signal with ten times its jerk cost), "
+                "progress (signal without that warning) or legacy "
                 "(the weights of every run before decision intervals); docs/training.md lists the terms.")
 
 

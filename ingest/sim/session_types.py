@@ -99,7 +99,8 @@ class SessionConfig:
     ticks); telemetry stays 20 Hz: every tick is recorded, ego.action_held marks the ticks between decisions."""
     action_set: str = "skills"
     """What action indices mean: skills (stop, stop at the line, follow, target speeds), speed (target
-    speeds) or accel (the original accelerations and lane changes)."""
+    speeds), gentle (the same target speeds, reached gently) or accel (the original accelerations and lane
+    changes)."""
     guard: str = "sumo"
     """What bounds the ego's actions: sumo (SUMO's safety checks, speed mode 31: safe speed behind the leader,
     right of way at junctions, stopping for red lights; the actions themselves brake at most 3.5 m/s²) or none

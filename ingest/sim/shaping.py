@@ -20,6 +20,11 @@ from drivelog.store.metrics import LEADER_LOOKAHEAD_M, Outcome
 
 SPEED_GAIN = 3.0
 """Proportional gain of the target-speed controller (1/s): 1 m/s of error asks for 3 m/s²."""
+GENTLE_GAIN = 1.0
+"""The ``gentle`` set's controller gain (1/s): 1 m/s of error asks for 1 m/s²."""
+GENTLE_SETTLE = 0.5
+"""The ``gentle`` controller's settling acceleration (m/s²): near its target it asks for at least this much (or
+the rest of the error within the tick), so it arrives without a last tick's jump."""
 MAX_ACCEL = 3.0
 """The ego's acceleration limit (m/s², its vType's ``accel``)."""
 MAX_BRAKE = 6.0
@@ -39,6 +44,8 @@ class Action:
     follows_leader: bool = False
     """A target-speed action that also keeps IDM's distance to the ego's leader (an ACC-style controller: the
     lower of the two accelerations)."""
+    gentle: bool = False
+    """A target-speed action of the ``gentle`` set (:func:`speed_control`'s ``gentle`` controller)."""
     brake_mps2: float = MAX_BRAKE
     """The hardest braking the action itself asks for (m/s²): ``MAX_BRAKE``, or ``GUARDED_BRAKE`` in a guarded
     session (:func:`session_actions`), where SUMO's safety checks do any harder braking."""
@@ -59,6 +66,10 @@ SPEED_ACTIONS: tuple[Action, ...] = tuple(
     Action(f"v{round(100 * f):03d}", 0.0, 0, f) for f in (0.0, 0.15, 0.3, 0.45, 0.6, 0.75, 0.9, 1.0))
 """The ``speed`` set: eight target speeds, 0 to 100% of the lane's limit (v000 ... v100); lanes are SUMO's
 (its strategic lane changes keep the ego on its route)."""
+GENTLE_ACTIONS: tuple[Action, ...] = tuple(replace(a, gentle=True) for a in SPEED_ACTIONS)
+"""The ``gentle`` set: the ``speed`` set's eight targets, each reached by the gentle controller (gain
+``GENTLE_GAIN``, settling at ``GENTLE_SETTLE``): a change of target asks for a third of the acceleration, and the
+arrival has no jump, so the ego's jerk is lower for the same decisions."""
 SKILL_ACTIONS: tuple[Action, ...] = (
     Action("stop", 0.0, 0, 0.0),
     Action("line", 0.0, 0, skill="line"),
@@ -69,7 +80,7 @@ SKILL_ACTIONS: tuple[Action, ...] = (
 behind the leader as "follow" is (so no action drives into the car ahead; lights and crossing traffic are the
 policy's)."""
 ACTION_SETS: dict[str, tuple[Action, ...]] = {"skills": SKILL_ACTIONS, "speed": SPEED_ACTIONS,
-                                              "accel": ACCEL_ACTIONS}
+                                              "gentle": GENTLE_ACTIONS, "accel": ACCEL_ACTIONS}
 ACTIONS = SKILL_ACTIONS
 """The default action set (names for docs and views; a session uses its config's set)."""
 N_ACTIONS = len(ACTIONS)
@@ -125,10 +136,17 @@ def skill_accel(skill: str, speed_mps: float, limit_mps: float, leader_gap_m: fl
     return accel
 
 
-def speed_control(target_mps: float, speed_mps: float, dt_s: float) -> float:
+def speed_control(target_mps: float, speed_mps: float, dt_s: float, gentle: bool = False) -> float:
     """Acceleration (m/s²) towards ``target_mps``: ``SPEED_GAIN`` × error within [−MAX_BRAKE, MAX_ACCEL], and
-    exactly the error's rate when that reaches the target within one tick (no endless creep towards 0)."""
+    exactly the error's rate when that reaches the target within one tick (no endless creep towards 0).
+    ``gentle``: ``GENTLE_GAIN`` × error, at least ``GENTLE_SETTLE`` (or the error's rate when that is less) in
+    the error's direction, so that the last ticks before the target ask for no more than the ones before."""
     error = target_mps - speed_mps
+    if gentle:
+        accel = GENTLE_GAIN * error
+        if abs(accel) < GENTLE_SETTLE:
+            accel = math.copysign(min(GENTLE_SETTLE, abs(error) / dt_s), error)
+        return min(max(accel, -MAX_BRAKE), MAX_ACCEL)
     if abs(error) <= MAX_ACCEL * dt_s:
         return error / dt_s if error > 0 else max(error / dt_s, -MAX_BRAKE)
     return min(max(SPEED_GAIN * error, -MAX_BRAKE), MAX_ACCEL)
@@ -361,13 +379,15 @@ REWARD_TERMS = ("progress", "time", "idle", "jerk", "ttc", "red_approach", "over
 REWARD_PRESETS: dict[str, RewardConfig] = {
     "progress": RewardConfig(),
     "signal": RewardConfig(red_approach_yellow=True),
+    "smooth": RewardConfig(red_approach_yellow=True, jerk=-0.001),
     "legacy": RewardConfig(progress_per_m=0.1, time_per_tick=-0.01, idle_per_tick=0.0, jerk=-0.002, ttc=-0.05,
                            red_approach=0.0,
                            overspeed=-0.05, emergency_brake=-1.0, success=20.0, collision=-30.0,
                            red_light=-20.0, stalled=-10.0),
 }
 """Named reward weights: ``signal`` (the default of ``train`` since format 1.4's runs: ``progress`` with the
-yellow-light warning), ``progress`` (runs up to policy:urban-ppo e5) and ``legacy`` (every run before that)."""
+yellow-light warning), ``smooth`` (``signal`` with ten times its jerk cost: a change between target speeds
+costs as much as several ticks of progress), ``progress`` (runs up to policy:urban-ppo e5) and ``legacy`` (every run before that)."""
 
 
 def preset_name(reward: RewardConfig) -> str | None:

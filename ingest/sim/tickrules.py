@@ -28,6 +28,8 @@ from drivelog.errors import SimulationError
 from drivelog.ingest.sim.capture import TickState
 from drivelog.ingest.sim.shaping import (
     FOE_TIME_CAP_S,
+    GENTLE_GAIN,
+    GENTLE_SETTLE,
     IDM_COMFORT_DECEL,
     IDM_GAP_M,
     IDM_HEADWAY_S,
@@ -58,7 +60,8 @@ RECORD_FIELDS = Record._fields
 SERIES = Series._fields
 """The per-tick values an episode's metrics are computed from (``EpisodeState.series``, :class:`Series`)."""
 RULE_CONSTANTS: Mapping[str, float] = MappingProxyType({
-    "max_accel": MAX_ACCEL, "max_brake": MAX_BRAKE, "speed_gain": SPEED_GAIN, "idm_gap_m": IDM_GAP_M,
+    "max_accel": MAX_ACCEL, "max_brake": MAX_BRAKE, "speed_gain": SPEED_GAIN, "gentle_gain": GENTLE_GAIN,
+    "gentle_settle": GENTLE_SETTLE, "idm_gap_m": IDM_GAP_M,
     "idm_headway_s": IDM_HEADWAY_S, "idm_comfort_decel": IDM_COMFORT_DECEL,
     "emergency_brake_mps2": metrics.EMERGENCY_BRAKE_MPS2, "leader_lookahead_m": metrics.LEADER_LOOKAHEAD_M,
     "foe_time_cap_s": FOE_TIME_CAP_S, "tls_eta_cap_s": TLS_ETA_CAP_S, "stop_decel_cap": STOP_DECEL_CAP,
@@ -120,7 +123,7 @@ def drive_accel(spec: Action, speed: float, limit: float, leader: tuple[float, f
     elif spec.target_speed is None:
         accel = spec.accel_mps2
     else:
-        accel = speed_control(spec.target_speed * limit, speed, tick_s)
+        accel = speed_control(spec.target_speed * limit, speed, tick_s, spec.gentle)
         gap, _leader_speed = leader
         if spec.follows_leader and math.isfinite(gap):
             accel = min(accel, idm_accel(speed, limit, *leader))
@@ -340,7 +343,8 @@ def compiled_rules(module: Any, config: RuleConfig) -> Any:
     w = config.reward
     weights = {f.name: float(getattr(w, f.name)) for f in fields(w) if f.name != "red_approach_yellow"}
     actions = [(float(a.accel_mps2), math.nan if a.target_speed is None else float(a.target_speed),
-                a.follows_leader, a.lane_change, 1 if a.skill == "line" else 2 if a.skill else 0, float(a.brake_mps2))
+                a.follows_leader, a.lane_change, 1 if a.skill == "line" else 2 if a.skill else 0, float(a.brake_mps2),
+                a.gentle)
                for a in config.actions]
     return module.rules_new(config.stall_ticks, config.idle_ticks, config.max_steps, config.clear_tls_m,
                             config.clear_leader_m, config.tick_s, dict(config.lane_counts),
