@@ -11,8 +11,9 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "docs" / "results"
-RELEASES = ("ticks-r1", "guard-r2", "logs-rule2", "logs-speedlc")
-DOCS = {"ticks-r1": "results.md", "guard-r2": "results.md", "logs-rule2": "datasets.md", "logs-speedlc": "datasets.md"}
+RELEASES = ("ticks-r1", "guard-r2", "gentle-r3", "logs-rule2", "logs-speedlc")
+DOCS = {"ticks-r1": "results.md", "guard-r2": "results.md", "gentle-r3": "results.md", "logs-rule2": "datasets.md",
+        "logs-speedlc": "datasets.md"}
 """The doc that quotes each table set's figures."""
 
 
@@ -43,8 +44,10 @@ def test_results_md_quotes_every_evaluation_of_the_release(release: str) -> None
         assert quoted in " ".join(text.split()), f"docs/{DOCS[release]} does not quote {key}: {quoted}"
 
 
-def test_r2_pairs_ppo_and_lfppo_on_the_same_episodes() -> None:
-    kept = json.loads((RESULTS / "guard-r2" / "summary.json").read_text())
+@pytest.mark.parametrize("release", ["guard-r2", "gentle-r3"])
+def test_a_release_pairs_ppo_and_lfppo_on_the_same_episodes(release: str) -> None:
+    kept = json.loads((RESULTS / release / "summary.json").read_text())
+    assert kept["paired"] and kept["seeds"]
     for key, pair in kept["paired"].items():
         assert 0.0 <= pair["p_exact"] <= 1.0, key
         if pair["episodes"] is not None:  # per seed: the discordant episodes are some of the shared ones
@@ -53,7 +56,7 @@ def test_r2_pairs_ppo_and_lfppo_on_the_same_episodes() -> None:
         assert s["worst"] == min(s["seeds"].values()) and min(s["seeds"].values()) <= s["mean"], key
 
 
-RELEASE_DIRS = {"r1": "ticks-r1", "r2": "guard-r2"}
+RELEASE_DIRS = {"r1": "ticks-r1", "r2": "guard-r2", "r3": "gentle-r3"}
 
 
 def test_the_shipped_policies_provenance_quotes_its_release() -> None:

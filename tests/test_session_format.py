@@ -50,21 +50,27 @@ def test_checkpoints_keep_their_flat_keys_and_name_the_format() -> None:
     assert "session" not in data and TrainConfig.from_dict(json.loads(json.dumps(data))) == config
 
 
-SHIPPED_FORMATS = {"urban-ppo": (3, "sumo"), "urban-lfppo": (3, "sumo"), str(UNGUARDED_POLICY): (None, "none")}
+R3_TASK = {"action_set": "gentle", "lane_changes": "sumo", "reward": "smooth"}
+"""Release r3's task: what its shipped policies' checkpoints name beside the defaults."""
+SHIPPED_FORMATS = {"urban-ppo": (4, "sumo", R3_TASK), "urban-lfppo": (4, "sumo", R3_TASK),
+                   str(UNGUARDED_POLICY): (None, "none", {})}
 """Each pinned ``train/policies/*.pt``: the session format its config names (None: flat keys from before the
-format key) and the guard that format means: urban-ppo and urban-lfppo are release r2's (guarded), the suite's
-unguarded fixture is run lf2 (shipped as urban-lfppo before r2); no format among them has lane changes (route)."""
+format key), the guard that format means and the settings it was trained in beside the defaults: urban-ppo
+and urban-lfppo are release r3's (guarded, the gentle actions, SUMO's lane changes, the smooth reward), the
+suite's unguarded fixture is run lf2 (shipped as urban-lfppo before r2)."""
 
 
 @pytest.mark.parametrize("name", sorted(SHIPPED_FORMATS))
 def test_the_shipped_policies_read_as_they_were_trained(name: str) -> None:
-    fmt, guard = SHIPPED_FORMATS[name]
+    fmt, guard, task = SHIPPED_FORMATS[name]
     path = Path(name) if name.endswith(".pt") else POLICIES / f"{name}.pt"
     cfg = torch.load(path, map_location="cpu", weights_only=False)["config"]
-    assert cfg.get("session_format") == fmt and cfg["reward"] == "signal"
-    assert TrainConfig.from_dict(cfg).session == replace(TRAIN_SESSION, guard=guard)
+    reward = task.get("reward", "signal")
+    assert cfg.get("session_format") == fmt and cfg["reward"] == reward
+    assert TrainConfig.from_dict(cfg).session == train_session(guard=guard, **task)
     assert policy_session(cfg) == {"decision_ticks": 10, "action_set": "skills", "guard": guard,
-                                   "lane_changes": "route", "idle_ticks": 300, "reward": SIGNAL}
+                                   "lane_changes": "route", "idle_ticks": 300, **task,
+                                   "reward": REWARD_PRESETS[reward]}
 
 
 def test_checkpoint_configs_of_every_era() -> None:

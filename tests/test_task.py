@@ -300,8 +300,11 @@ def test_envs_by_id_pass_the_checker() -> None:
             env.close()  # closing twice is safe
 
 
+SHIPPED_TASK = {"decision_ticks": 10, "action_set": "gentle", "guard": "sumo", "lane_changes": "sumo",
+                "idle_ticks": 300, "reward": REWARD_PRESETS["smooth"]}
+"""The task both shipped policies (release r3's) were trained in: their checkpoints say, the policy driver
+drives them so."""
 SHIPPED_GUARDS = {"urban-ppo": "sumo", "urban-lfppo": "sumo"}
-"""The guard each shipped policy was trained in (its checkpoint says; the policy driver drives it so)."""
 
 
 @pytest.mark.parametrize("name", sorted(SHIPPED_GUARDS))
@@ -317,8 +320,7 @@ def test_the_shipped_policy_drives_by_name(tmp_path: Path, name: str) -> None:
     assert info["held_out"]["episodes"] >= 100
     assert info["algo"] == name.removeprefix("urban-")
     driver = make_driver(f"policy:{name}", load_policy_driver)
-    assert driver.session_hints == {"decision_ticks": 10, "action_set": "skills", "guard": SHIPPED_GUARDS[name],
-                                    "lane_changes": "route", "idle_ticks": 300, "reward": REWARD_PRESETS["signal"]}
+    assert driver.session_hints == {**SHIPPED_TASK, "guard": SHIPPED_GUARDS[name]}
     config = RunConfig(scenario="urban", driver=f"policy:{name}", seed=3, episodes=1,
                        session=SessionConfig(max_steps=600, **driver.session_hints))  # type: ignore[arg-type]
     summary = Recorder(Home(tmp_path), config, driver).record()
