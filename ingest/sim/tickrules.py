@@ -26,8 +26,7 @@ import numpy as np
 
 from drivelog.errors import SimulationError
 from drivelog.ingest.sim.capture import TickState
-from drivelog.ingest.sim.shaping import (
-    FOE_TIME_CAP_S,
+from drivelog.ingest.sim.controllers import (
     GENTLE_GAIN,
     GENTLE_SETTLE,
     IDM_COMFORT_DECEL,
@@ -36,15 +35,18 @@ from drivelog.ingest.sim.shaping import (
     MAX_ACCEL,
     MAX_BRAKE,
     SPEED_GAIN,
+    idm_accel,
+    skill_accel,
+    speed_control,
+)
+from drivelog.ingest.sim.shaping import (
+    FOE_TIME_CAP_S,
     STOP_DECEL_CAP,
     TLS_ETA_CAP_S,
     TTC_CAP_S,
     Action,
     RewardConfig,
-    idm_accel,
     red_ahead_m,
-    skill_accel,
-    speed_control,
 )
 from drivelog.ingest.sim.tick_records import Record, RuledTick, Series
 from drivelog.store import metrics
