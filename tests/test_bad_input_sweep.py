@@ -263,3 +263,14 @@ def test_every_numeric_flag_has_a_range_shown_in_its_help() -> None:
             ranged += 1
             assert str(found) in (action.help or ""), f"{verb} {action.option_strings[0]}: no range in --help"
     assert ranged > 80  # every verb's counts, steps, seeds, rates and learner settings
+
+
+def test_every_action_set_flag_offers_every_action_set() -> None:
+    """``dataset build --action-set`` listed three of the four sets by hand, so a gentle-set dataset (release
+    r3's actions) could not be built: every verb's flag offers the sets the simulator has."""
+    from drivelog.ingest.sim.shaping import ACTION_SETS
+
+    flags = [(verb, action) for verb, action in _actions(build_parser()) if "--action-set" in action.option_strings]
+    assert {verb for verb, _ in flags} >= {"drivelog train", "drivelog record", "drivelog dataset build"}
+    for verb, action in flags:
+        assert list(action.choices or []) == list(ACTION_SETS), verb

@@ -14,6 +14,8 @@ _ACTIONS = ("build", "check", "export", "show")
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    from drivelog.ingest.sim.shaping import ACTION_SETS
+
     parser = sub.add_parser("dataset", help="build offline RL datasets from SQL over episodes; export to Minari",
                             description=inspect.cleandoc(run.__doc__ or ""),
                             formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -24,7 +26,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                        help="condition over the episodes view, e.g. \"driver = 'idm' AND success\"")
     build.add_argument("--decision-ticks", type=FIELD_RANGES["SessionConfig"]["decision_ticks"], default=10, metavar="N",
                        help="ticks per decision (default 10, the policy's 0.5 s)")
-    build.add_argument("--action-set", default="skills", choices=["skills", "speed", "accel"],
+    build.add_argument("--action-set", default="skills", choices=list(ACTION_SETS),
                        help="the dataset's actions; inferred in this set for drivers that chose none "
                             "(default skills)")
     check = actions.add_parser("check", help="re-simulate each episode with the dataset's actions; label fidelity")
