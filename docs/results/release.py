@@ -1,10 +1,11 @@
 """A release's tables from a data home, or from the per-episode CSVs kept beside its ``tables.py``.
 
-Each release folder (``ticks-r1``, ``guard-r2``) holds ``episodes.csv`` (one row per evaluated episode: eval_id,
+Each release folder (``ticks-r1``, ``guard-r2``, ``gentle-r3``) holds ``episodes.csv`` (one row per evaluated episode: eval_id,
 split, arm, seed, episode_seed, outcome, success, collisions, red_light_violations, emergency_brakes,
 mean_abs_jerk_mps3, steps), ``curve.csv`` (every run's learning-curve points: train_run, iteration, ticks,
 train_minutes, val_success, val_expert_success) and ``summary.json``, what docs/results.md quotes; its
-``tables.py`` names the release's runs and calls :func:`main`, and a test recomputes the summary from the CSVs.
+``tables.py`` names the release's runs and calls :func:`main` (a seed sweep of PPO and LFPPO: a :class:`Sweep`),
+and a test recomputes the summary from the CSVs.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -157,6 +159,38 @@ def seeds_and_pairs(summary: dict[str, Any], here: Path, learners: tuple[str, st
         if total_b + total_c:
             paired[f"{split}/pooled"] = _mcnemar(None, total_b, total_c)
     return {**summary, "seeds": by_seed, "paired": paired}
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """A release's seed sweep: runs ``<learner>-s<seed>`` of ``learners`` (PPO's name, then LFPPO's) and
+    ``seeds``, each evaluated on ``evals`` (split: episodes) as ``<run>-<split>-n<episodes>``, SUMO's driver
+    (``sumo-<split>-n<episodes>``) beside them; its tables are in ``here``."""
+
+    here: Path
+    learners: tuple[str, str]
+    seeds: tuple[int, ...] = (1, 2, 3)
+    evals: dict[str, int] = field(default_factory=lambda: {"val": 200, "test": 1000})
+
+    @property
+    def runs(self) -> tuple[str, ...]:
+        return tuple(f"{learner}-s{seed}" for learner in self.learners for seed in self.seeds)
+
+    @property
+    def eval_ids(self) -> tuple[str, ...]:
+        return tuple(f"{arm}-{split}-n{n}" for arm in (*self.runs, "sumo") for split, n in self.evals.items())
+
+    def with_seeds(self, summary: dict[str, Any], here: Path) -> dict[str, Any]:
+        """``summary`` with the sweep's ``seeds`` and ``paired`` figures (:func:`seeds_and_pairs`)."""
+        return seeds_and_pairs(summary, here, self.learners, self.seeds, self.evals)
+
+    def summarize(self) -> dict[str, Any]:
+        """summary.json's content, from the CSVs in ``here``."""
+        return self.with_seeds(summarize(self.here, self.runs), self.here)
+
+    def main(self, doc: str | None) -> None:
+        """The release's command line (:func:`main`)."""
+        main(doc, self.here, self.runs, self.eval_ids, extra=self.with_seeds)
 
 
 def _mcnemar(episodes: int | None, ppo_only: int, lfppo_only: int) -> dict[str, Any]:

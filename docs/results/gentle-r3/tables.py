@@ -7,31 +7,21 @@ data home, or from the CSVs beside this file.
 The runs are made by ``run.sh`` beside this file. The shared columns and figures are ``docs/results/release.py``'s;
 on top of them, per learner (``r3-ppo``, ``r3-lfppo``) and split, every seed's success, their mean, worst and
 IQM, each one's distance from SUMO's success on the same episodes, and PPO against LFPPO paired by seed and
-episode (``release.seeds_and_pairs``). tests/test_results.py recomputes summary.json from the CSVs.
+episode (``release.Sweep``). tests/test_results.py recomputes summary.json from the CSVs.
 """
 
 from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Any
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 import release  # noqa: E402  (docs/results/release.py: the tables every release shares)
 
-SEEDS = (1, 2, 3)
-LEARNERS = ("r3-ppo", "r3-lfppo")
-RUNS = tuple(f"{learner}-s{seed}" for learner in LEARNERS for seed in SEEDS)
-EVALS = {"val": 200, "test": 1000}
-EVAL_IDS = tuple(f"{arm}-{split}-n{n}" for arm in (*RUNS, "sumo") for split, n in EVALS.items())
-
-
-def summarize() -> dict[str, Any]:
-    """summary.json's content, from the CSVs beside this file."""
-    return release.seeds_and_pairs(release.summarize(HERE, RUNS), HERE, LEARNERS, SEEDS, EVALS)
-
+SWEEP = release.Sweep(HERE, ("r3-ppo", "r3-lfppo"))
+summarize = SWEEP.summarize
+"""summary.json's content, from the CSVs beside this file."""
 
 if __name__ == "__main__":
-    release.main(__doc__, HERE, RUNS, EVAL_IDS,
-                 extra=lambda summary, here: release.seeds_and_pairs(summary, here, LEARNERS, SEEDS, EVALS))
+    SWEEP.main(__doc__)

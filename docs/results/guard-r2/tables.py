@@ -14,28 +14,14 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Any
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 import release  # noqa: E402  (docs/results/release.py: the tables every release shares)
 
-SEEDS = (1, 2, 3)
-LEARNERS = ("g-ppo", "g-lfppo")
-RUNS = tuple(f"{learner}-s{seed}" for learner in LEARNERS for seed in SEEDS)
-EVALS = {"val": 200, "test": 1000}
-EVAL_IDS = tuple(f"{arm}-{split}-n{n}" for arm in (*RUNS, "sumo") for split, n in EVALS.items())
-
-
-def seeds_and_pairs(summary: dict[str, Any], here: Path) -> dict[str, Any]:
-    """``summary`` with ``seeds`` (per learner and split) and ``paired`` (PPO against LFPPO) added."""
-    return release.seeds_and_pairs(summary, here, LEARNERS, SEEDS, EVALS)
-
-
-def summarize() -> dict[str, Any]:
-    """summary.json's content, from the CSVs beside this file."""
-    return seeds_and_pairs(release.summarize(HERE, RUNS), HERE)
-
+SWEEP = release.Sweep(HERE, ("g-ppo", "g-lfppo"))
+summarize = SWEEP.summarize
+"""summary.json's content, from the CSVs beside this file."""
 
 if __name__ == "__main__":
-    release.main(__doc__, HERE, RUNS, EVAL_IDS, extra=seeds_and_pairs)
+    SWEEP.main(__doc__)
