@@ -161,6 +161,31 @@ def test_minari_round_trip_matches_the_store(home: Home, monkeypatch: pytest.Mon
     assert again.returncode == 2 and "--overwrite" in again.stderr
 
 
+def test_minari_recovers_the_task_the_dataset_was_recorded_in(tmp_path: Any, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A dataset of release r3's task (gentle actions, SUMO's lane changes, the smooth reward) exported to Minari
+    recovers that task's env, not the id's defaults (the spec carried only the interval and the action set)."""
+    import minari
+
+    from drivelog.ingest.sim.shaping import preset_name
+
+    root = str(tmp_path / "home")
+    _ok("record", "--home", root, "--driver", "random", "--episodes", "1", "--max-steps", "60", "--seed", "3",
+        "--run-id", "r3-task", "--action-set", "gentle", "--lane-changes", "sumo", "--reward", "smooth",
+        "--guard", "none", "--quiet")
+    _ok("index", "--home", root)
+    _ok("dataset", "build", "r3", "--where", "true", "--action-set", "gentle", "--home", root)
+    _ok("dataset", "export", "r3", "--format", "minari", "--home", root)
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "home" / "minari"))
+    env = minari.load_dataset("drivelog/r3-v0").recover_environment()
+    try:
+        session = env.unwrapped.config.session
+        assert (session.action_set, session.lane_changes, session.guard) == ("gentle", "sumo", "none")
+        assert preset_name(session.reward) == "smooth"
+        assert session.decision_ticks == 10
+    finally:
+        env.close()
+
+
 def test_parquet_export_is_a_flat_table(home: Home) -> None:
     _ok("dataset", "export", "all", "--format", "parquet", "--home", str(home.root))
     flat = pq.read_table(home.root / "datasets" / "all" / "all.parquet")

@@ -105,7 +105,10 @@ def _spaces(manifest: dict[str, Any]) -> tuple[Any, Any]:
 
 
 def _env_spec(manifest: dict[str, Any]) -> Any:
-    """The gymnasium spec of the dataset's task when it has one scenario (``recover_environment`` makes it)."""
+    """The gymnasium spec of the dataset's task when it has one scenario (``recover_environment`` makes it):
+    the scenario's id with every session setting the dataset's decisions mean (its ``manifest_session``:
+    decision interval, action set, guard, lane changes and reward weights), so the recovered env is the
+    recorded task and not the id's defaults."""
     from drivelog.train.registration import ENV_IDS, register
 
     scenarios = manifest.get("scenarios", [])
@@ -119,8 +122,9 @@ def _env_spec(manifest: dict[str, Any]) -> Any:
     register()
     spec = gym.spec(ids[0])
     session = manifest_session(manifest)
-    return dataclasses.replace(spec, kwargs={**spec.kwargs, "decision_ticks": session.decision_ticks,
-                                             "action_set": session.action_set})
+    task = {"decision_ticks": session.decision_ticks, "action_set": session.action_set, "guard": session.guard,
+            "lane_changes": session.lane_changes, "reward": dataclasses.asdict(session.reward)}
+    return dataclasses.replace(spec, kwargs={**spec.kwargs, **task})
 
 
 def _metadata(dataset: Dataset, dataset_id: str) -> dict[str, Any]:
