@@ -176,7 +176,9 @@ def test_minari_recovers_the_task_the_dataset_was_recorded_in(tmp_path: Any, mon
     _ok("dataset", "build", "r3", "--where", "true", "--action-set", "gentle", "--home", root)
     _ok("dataset", "export", "r3", "--format", "minari", "--home", root)
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "home" / "minari"))
-    env = minari.load_dataset("drivelog/r3-v0").recover_environment()
+    loaded = minari.load_dataset("drivelog/r3-v0")
+    assert loaded.env_spec is not None and loaded.env_spec.id == "drivelog/Urban-v1"  # the id of r3's task
+    env = loaded.recover_environment()
     try:
         session = env.unwrapped.config.session
         assert (session.action_set, session.lane_changes, session.guard) == ("gentle", "sumo", "none")

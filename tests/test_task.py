@@ -307,6 +307,32 @@ drives them so."""
 SHIPPED_GUARDS = {"urban-ppo": "sumo", "urban-lfppo": "sumo"}
 
 
+def test_urban_v1_is_the_shipped_policies_task() -> None:
+    """``gymnasium.make("drivelog/Urban-v1")`` is the task release r3's policies were trained in (what they
+    drive in, below); ``Urban-v0`` stays release r2's, every default; keyword arguments override either."""
+    from drivelog.train.base.run_config import TRAIN_SESSION
+
+    env = gym.make("drivelog/Urban-v1")
+    try:
+        session = env.unwrapped.config.session  # type: ignore[attr-defined]
+        shipped = {k: getattr(session, k) for k in SHIPPED_TASK}
+        assert shipped == {**SHIPPED_TASK, "reward": REWARD_PRESETS["smooth"]}
+        assert env.unwrapped.config.scenario == "urban"  # type: ignore[attr-defined]
+    finally:
+        env.close()
+    v0 = gym.make("drivelog/Urban-v0")
+    try:
+        assert v0.unwrapped.config.session == TRAIN_SESSION  # type: ignore[attr-defined]
+    finally:
+        v0.close()
+    custom = gym.make("drivelog/Urban-v1", action_set="speed")
+    try:
+        assert custom.unwrapped.config.session.action_set == "speed"  # type: ignore[attr-defined]
+        assert custom.unwrapped.config.session.lane_changes == "sumo"  # type: ignore[attr-defined]
+    finally:
+        custom.close()
+
+
 @pytest.mark.parametrize("name", sorted(SHIPPED_GUARDS))
 def test_the_shipped_policy_drives_by_name(tmp_path: Path, name: str) -> None:
     import json

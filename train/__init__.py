@@ -10,7 +10,8 @@
 
 Public names are imported lazily (PEP 562), so ``import drivelog.train.core.config`` (what ``drivelog --help``
 needs) loads neither torch nor libsumo; importing this package registers the gymnasium ids
-``drivelog/Urban-v0`` and ``drivelog/Suburban-v0`` (:mod:`.registration`)::
+``drivelog/Urban-v1`` (release r3's task), ``drivelog/Urban-v0`` and ``drivelog/Suburban-v0``
+(:mod:`.registration`)::
 
     from drivelog.train import DriveEnv, TrainConfig, Trainer"""
 

@@ -109,19 +109,24 @@ def _env_spec(manifest: dict[str, Any]) -> Any:
     the scenario's id with every session setting the dataset's decisions mean (its ``manifest_session``:
     decision interval, action set, guard, lane changes and reward weights), so the recovered env is the
     recorded task and not the id's defaults."""
-    from drivelog.train.registration import ENV_IDS, register
+    import dataclasses
 
+    from drivelog.ingest.sim.shaping import preset_name
+    from drivelog.train.registration import ENV_IDS, TASKS, register
+
+    session = manifest_session(manifest)
+    settings = {"action_set": session.action_set, "lane_changes": session.lane_changes,
+                "reward": preset_name(session.reward)}
     scenarios = manifest.get("scenarios", [])
     ids = [env_id for env_id, scenario in ENV_IDS.items() if [scenario] == scenarios]
     if not ids:
         return None
-    import dataclasses
-
+    # the id whose own task is the dataset's (Urban-v1 for release r3's), else the scenario's first
+    named = [i for i in ids if TASKS.get(i) and TASKS[i].items() <= settings.items()]
     import gymnasium as gym
 
     register()
-    spec = gym.spec(ids[0])
-    session = manifest_session(manifest)
+    spec = gym.spec((named or ids)[0])
     task = {"decision_ticks": session.decision_ticks, "action_set": session.action_set, "guard": session.guard,
             "lane_changes": session.lane_changes, "reward": dataclasses.asdict(session.reward)}
     return dataclasses.replace(spec, kwargs={**spec.kwargs, **task})
