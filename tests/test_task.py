@@ -307,6 +307,19 @@ drives them so."""
 SHIPPED_GUARDS = {"urban-ppo": "sumo", "urban-lfppo": "sumo"}
 
 
+def test_train_help_shows_the_shipped_policys_recipe() -> None:
+    """``drivelog train --help`` leads its examples with the command that made ``urban-ppo`` (its provenance's,
+    up to the run name), so a user sees the shipped recipe where the flags are."""
+    import json
+
+    from drivelog.commands import train as train_command
+    from drivelog.train.core.policy_driver import resolve_policy
+
+    doc = " ".join((train_command.run.__doc__ or "").replace("\\\n", " ").split())
+    info = json.loads(resolve_policy("urban-ppo").with_suffix(".json").read_text())
+    assert info["command"].split(" --run-name")[0] in doc
+
+
 def test_urban_v1_is_the_shipped_policies_task() -> None:
     """``gymnasium.make("drivelog/Urban-v1")`` is the task release r3's policies were trained in (what they
     drive in, below); ``Urban-v0`` stays release r2's, every default; keyword arguments override either."""

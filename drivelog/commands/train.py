@@ -75,6 +75,8 @@ def run(args: argparse.Namespace) -> int:
     """Train a policy; checkpoints go to <home>/checkpoints/<run>/, metrics to the train_iterations table.
 
     examples:
+      drivelog train --algo ppo --seed 2 --action-set gentle --lane-changes sumo --reward smooth \\
+        --ticks 1000000 --curve-episodes 50 --curve-every 0.2    # release r3's recipe (urban-ppo: seed 2)
       drivelog train --algo lfppo --scenario urban --source sim --iterations 50 --seed 1
       drivelog train --algo ppo --iterations 5 --episodes-per-iteration 4 --max-steps 300 --lr 3e-4 --envs 2
       drivelog train --algo ppo --iterations 10 --seed 1 --resume          # continue the latest run
