@@ -6,8 +6,9 @@ action-inference rule's version ``V`` (``inference.RULE_VERSION``), so a home ho
 and clones is extended, never mixed up:
 
 1. **record** SUMO's driver (Krauss) on ``--episodes`` urban training episodes (run ``bench-sumo-s5``) and the
-   random driver on ``--random-episodes`` (run ``bench-random-s6``), both with the ``signal`` reward weights
-   that training rollouts carry (so PPO's own rollouts may join them in one dataset), then ``index``;
+   random driver on ``--random-episodes`` (run ``bench-random-s6``), both with the reward weights that the
+   task's training rollouts carry (``signal``; ``smooth`` in ``r3``: so PPO's own rollouts may join them in one
+   dataset), then ``index``;
 2. **datasets**: ``sumoV-urban`` (SUMO's successful episodes, actions inferred by the documented rule) and
    ``mixrV-urban`` (those plus the random driver's episodes);
 3. **label fidelity**: ``dataset check sumoV-urban``, the share of episodes the inferred actions reproduce when
@@ -22,8 +23,11 @@ and clones is extended, never mixed up:
    actions and SUMO's lane changes instead, for the datasets, the learners and the baseline alike) and its
    learning curve (``--curve-episodes`` fixed ``val`` episodes every ``--curve-every`` of the budget, off the
    training clock): the first curve point within 5 points of SUMO's success on the curve's episodes, in ticks
-   and training minutes; the ratio from-logs / from-scratch (issue target: <= 1/3). The logs' own cost
-   (recording, dataset, BC) is printed beside it, measured by this bench when it ran the step;
+   and training minutes; the ratio from-logs / from-scratch (issue target: <= 1/3). The clone itself, before
+   any PPO update, is evaluated on the same curve episodes: its point at 0 ticks. Where it already reaches the
+   target, the logs arm's time to target is BC's own training time and no PPO (``ratio_minutes_with_clone``:
+   BC's minutes plus PPO's minutes to target, over from scratch's). The logs' own cost (recording, dataset,
+   BC) is printed beside it, measured by this bench when it ran the step;
 7. **the three-way mix**: ``mixallV-urban`` = SUMO's successes + the random driver + the from-scratch PPO run's
    own rollouts of its last ``--rollout-share`` of iterations (actions decided, not inferred), CQL on it and its
    ``val`` evaluation beside the others.
@@ -32,6 +36,7 @@ Prints each figure and a JSON last line; per-step wall times are kept in ``<home
 
     python bench/offline.py --home /tmp/exp/offline     # 100 + 30 episodes, val 200, 1M ticks an arm (about 1 h)
     python bench/offline.py --home /tmp/exp/speedlc --task speed-sumolanes   # the same in the speed actions
+    python bench/offline.py --home /tmp/exp/r3 --task r3                     # release r3's task
     python bench/offline.py --quick                     # CI: 3 + 1 episodes of 150 ticks, tiny learners
 """
 
@@ -58,16 +63,24 @@ from drivelog.train.evaluation.stats import wilson
 from drivelog.train.offline.inference import RULE_VERSION
 
 TASKS: dict[str, dict[str, Any]] = {
-    "skills": {"suffix": "", "record": (), "dataset": (), "train": (), "baseline": ("--driver", "action:follow")},
-    "speed-sumolanes": {"suffix": "-speedlc", "record": ("--action-set", "speed", "--lane-changes", "sumo"),
+    "skills": {"suffix": "", "reward": "signal", "record": (), "dataset": (), "train": (),
+               "baseline": ("--driver", "action:follow")},
+    "speed-sumolanes": {"suffix": "-speedlc", "reward": "signal",
+                        "record": ("--action-set", "speed", "--lane-changes", "sumo"),
                         "dataset": ("--action-set", "speed"),
                         "train": ("--action-set", "speed", "--lane-changes", "sumo"),
                         "baseline": ("--driver", "action:speed/v100", "--lane-changes", "sumo")},
+    "r3": {"suffix": "-r3", "reward": "smooth", "record": ("--action-set", "gentle", "--lane-changes", "sumo"),
+           "dataset": ("--action-set", "gentle"),
+           "train": ("--action-set", "gentle", "--lane-changes", "sumo", "--reward", "smooth"),
+           "baseline": ("--driver", "action:gentle/v100", "--lane-changes", "sumo")},
 }
-"""``--task``: the action set and lane changes the bench's datasets, learners and baseline act in, the flags that
-say so to each verb, and the suffix every name of a task other than release r2's (``skills``) carries. The
-trivial baseline holds one action all episode, SUMO's guard bounding it: ``follow`` (``skills``) or ``v100``
-(``speed``: the limit, SUMO's checks doing the rest)."""
+"""``--task``: the action set, lane changes and reward weights the bench's recordings, datasets, learners and
+baseline act in, the flags that say so to each verb, and the suffix every name of a task other than release r2's
+(``skills``) carries; ``r3`` is release r3's task (``gentle`` actions, SUMO's lane changes, the ``smooth``
+reward, whose weights the recordings carry too, so that PPO's own rollouts may join them). The trivial baseline
+holds one action all episode, SUMO's guard bounding it: ``follow`` (``skills``) or ``v100`` (``speed``,
+``gentle``: the limit, SUMO's checks doing the rest)."""
 
 
 def drivelog(*args: str) -> str:
@@ -143,6 +156,23 @@ def curve_of(root: Path, name: str) -> dict[str, Any]:
             "last_point_below": ({"ticks": before[-1].ticks, "minutes": round(before[-1].minutes, 2)} if before else None)}
 
 
+def clone_time_to_target(clone: dict[str, Any], expert: float | None, logs: dict[str, Any], bc_s: float | None,
+                         scratch: dict[str, Any]) -> dict[str, Any]:
+    """The logs arm's time to target counting the clone's point at 0 ticks (its evaluation on the curve's
+    episodes before any PPO update) and BC's training seconds: BC alone where the clone reaches the target,
+    else BC plus PPO's minutes to the target; and its ratio to from scratch's minutes (None where unknown)."""
+    if expert is None or bc_s is None:
+        return {"minutes": None, "ratio": None, "how": "unknown: no curve or no BC time in this home"}
+    at_start = clone["success"] >= expert - TARGET_GAP - 1e-12
+    ppo = 0.0 if at_start else logs["minutes_to_target"]
+    minutes = None if ppo is None else round(bc_s / 60 + ppo, 2)
+    how = ("the clone is at the target before any PPO update: BC's time" if at_start
+           else "BC's time plus PPO's minutes to the target")
+    ratio = (round(minutes / scratch["minutes_to_target"], 3)
+             if minutes is not None and scratch["minutes_to_target"] else None)
+    return {"minutes": minutes, "ratio": ratio, "how": how}
+
+
 def show_curve(label: str, curve: dict[str, Any]) -> None:
     print(f"{label}: {curve['ticks']:,} ticks, {curve['train_minutes']:.1f} training minutes")
     for p in curve["points"]:
@@ -193,8 +223,9 @@ def main() -> int:
     parser.add_argument("--init-temperature", type=float, default=1.0,
                         help="the clone's logits divided by this for PPO from the logs (1: as cloned)")
     parser.add_argument("--task", choices=list(TASKS), default="skills",
-                        help="skills (release r2's task, the default) or speed-sumolanes (the speed actions with "
-                             "SUMO's lane changes): what the datasets are labelled in and the learners act in")
+                        help="skills (release r2's task, the default), speed-sumolanes (the speed actions with "
+                             "SUMO's lane changes) or r3 (release r3's task): what the datasets are labelled in "
+                             "and the learners act in")
     parser.add_argument("--quick", action="store_true", help="CI: a tiny size; asserts nothing on success")
     args = parser.parse_args()
     args.max_steps = 2000
@@ -204,16 +235,16 @@ def main() -> int:
     root = args.home or Path(tempfile.mkdtemp(prefix="drivelog-bench-offline-"))
     home, h = Home(root), ["--home", str(root)]
     steps, short = Steps(root), (["--max-steps", str(args.max_steps)] if args.quick else [])
-    datasets, v, signal = root / "datasets", RULE_VERSION, ("--reward", "signal")
     task, x = TASKS[args.task], TASKS[args.task]["suffix"]
+    datasets, v, weights = root / "datasets", RULE_VERSION, ("--reward", task["reward"])
     sumo_ds, mixr_ds, mixall_ds = f"sumo{v}{x}-urban", f"mixr{v}{x}-urban", f"mixall{v}{x}-urban"
     sumo_run, random_run = f"bench-sumo-s5{x}", f"bench-random-s6{x}"
     recorded = all(any(root.glob(f"runs/{run}.mcap")) for run in (sumo_run, random_run))
     steps.run("record", recorded,
               ("record", "--driver", "sumo", "--scenario", "urban", "--episodes", str(args.episodes), "--seed", "5",
-               "--run-id", sumo_run, *signal, *task["record"], "--quiet", *short, *h),
+               "--run-id", sumo_run, *weights, *task["record"], "--quiet", *short, *h),
               ("record", "--driver", "random", "--scenario", "urban", "--episodes", str(args.random_episodes),
-               "--seed", "6", "--run-id", random_run, *signal, *task["record"], "--quiet", *short, *h),
+               "--seed", "6", "--run-id", random_run, *weights, *task["record"], "--quiet", *short, *h),
               ("index", *h))
     sumo_where = f"run_id = '{sumo_run}'" + ("" if args.quick else " AND success")
     steps.run("dataset", (datasets / sumo_ds).exists(),
@@ -298,6 +329,9 @@ def main() -> int:
     cost = {k: steps.walls.get(k) for k in ("record", "dataset", "bc")}
     print(f"from logs / from scratch: {ratio} in minutes, {tick_ratio} in ticks (issue target <= 0.333); the logs' "
           f"own cost in seconds (this bench's runs of the steps): {cost}")
+    with_clone = clone_time_to_target(clone_at_start, expert, logs, cost["bc"], scratch)
+    print(f"counting the clone's point at 0 ticks and BC's own training: {with_clone['minutes']} minutes to the "
+          f"target from the logs ({with_clone['how']}), {with_clone['ratio']} of from scratch's in minutes")
     kept = not (args.quick and args.home is None)  # a quick run's own temporary home goes (a failed one stays)
     if not kept:
         shutil.rmtree(root, ignore_errors=True)
@@ -307,7 +341,8 @@ def main() -> int:
                       "fidelity": {"value": fidelity.value, "low": fidelity.low, "high": fidelity.high,
                                    "reproduced": reproduced, "episodes": len(checks)},
                       "arms": arms, "clone_on_curve_episodes": clone_at_start, "curves": curves, "ratio_minutes_to_target": ratio,
-                      "ratio_ticks_to_target": tick_ratio, "step_wall_s": steps.walls}))
+                      "ratio_ticks_to_target": tick_ratio, "ratio_minutes_with_clone": with_clone["ratio"],
+                      "minutes_with_clone": with_clone["minutes"], "step_wall_s": steps.walls}))
     return 0
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import ast
 import re
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -56,12 +57,7 @@ def test_every_bench_usage_line_names_a_quick_mode() -> None:
 
 def test_the_peer_benchs_r3_task_is_release_r3s_recipe() -> None:
     """``bench/peer.py --task r3`` trains every arm in the settings release r3's runs were made with."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("peer", BENCH / "peer.py")
-    assert spec is not None and spec.loader is not None
-    peer = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(peer)
+    peer: Any = _bench("peer")
     run_sh = (BENCH.parent / "docs" / "results" / "gentle-r3" / "run.sh").read_text()
     recipe = re.search(r'^RECIPE="([^"]*)"', run_sh, re.M)
     assert recipe is not None
@@ -69,3 +65,41 @@ def test_the_peer_benchs_r3_task_is_release_r3s_recipe() -> None:
     session = train_session(**peer.TASKS["r3"])
     assert (session.action_set, session.lane_changes, preset_name(session.reward)) == ("gentle", "sumo", "smooth")
     assert peer.task_flags(peer.TASKS["skills"]) == []
+
+
+def _bench(name: str) -> object:
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, BENCH / f"{name}.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_offline_benchs_r3_task_is_release_r3s_recipe() -> None:
+    """``bench/offline.py --task r3`` records, labels and trains in release r3's settings, its recordings
+    carrying the reward weights of r3's rollouts (so those may join a dataset with them)."""
+    offline: Any = _bench("offline")
+    run_sh = (BENCH.parent / "docs" / "results" / "gentle-r3" / "run.sh").read_text()
+    recipe = re.search(r'^RECIPE="([^"]*)"', run_sh, re.M)
+    assert recipe is not None
+    task = offline.TASKS["r3"]
+    assert list(task["train"]) == recipe.group(1).split()
+    assert ("--reward", task["reward"]) == tuple(task["train"][-2:])
+    assert task["dataset"] == ("--action-set", "gentle")
+    assert task["baseline"][:2] == ("--driver", "action:gentle/v100")
+
+
+def test_the_clone_at_the_target_needs_no_ppo_in_the_logs_arms_time() -> None:
+    """The logs arm's time counting the clone's point at 0 ticks: BC's seconds alone where the clone is at the
+    target before any update, BC plus PPO's minutes where it is not, unknown without BC's time."""
+    offline: Any = _bench("offline")
+    scratch, logs = {"minutes_to_target": 8.0}, {"minutes_to_target": 2.0}
+    at = offline.clone_time_to_target({"success": 0.84}, 0.86, logs, 60.0, scratch)
+    assert (at["minutes"], at["ratio"]) == (1.0, 0.125)
+    below = offline.clone_time_to_target({"success": 0.80}, 0.86, logs, 60.0, scratch)
+    assert (below["minutes"], below["ratio"]) == (3.0, 0.375)
+    never = offline.clone_time_to_target({"success": 0.5}, 0.86, {"minutes_to_target": None}, 60.0, scratch)
+    assert never["minutes"] is None and never["ratio"] is None
+    assert offline.clone_time_to_target({"success": 0.9}, 0.86, logs, None, scratch)["ratio"] is None
