@@ -11,7 +11,8 @@ Arms, run one after another on the same cores (``--envs`` processes each, one SU
 
 ``--task r3`` runs every arm in release r3's task instead (the ``gentle`` target speeds, SUMO's lane changes, the
 ``smooth`` reward: ``drivelog train --action-set gentle --lane-changes sumo --reward smooth``, and the same three
-settings as ``gymnasium.make`` keywords for the SB3 arms); ``--task skills`` (the default) is every default.
+settings for the SB3 arms: ``gymnasium.make("drivelog/Urban-v1")``, whose task they are); ``--task skills`` (the
+default) is every default.
 
 Each arm trains for the same env ticks (a tick is 0.05 s of simulation; an SB3 step is one decision, 10 ticks,
 counted exactly from ``info["step"]``) and is evaluated every 10% of the budget, off its training clock, greedily
@@ -94,9 +95,11 @@ def run_drivelog(home: Path, ticks: int, envs: int, seed: int, episodes: int, ma
 def _make_env(max_steps: int, task: dict[str, str]) -> Any:
     import gymnasium as gym
 
-    import drivelog.train  # noqa: F401 - registers the ids
+    from drivelog.train import registration  # importing drivelog.train registers the ids
 
-    return gym.make("drivelog/Urban-v0", max_steps=max_steps, **task)
+    # the id whose own task this is (Urban-v1: release r3's), else Urban-v0 (every default) with the settings
+    env_id = next((i for i, t in registration.TASKS.items() if t == task), "drivelog/Urban-v0")
+    return gym.make(env_id, max_steps=max_steps, **task)
 
 
 def greedy_success(policy: Any, seeds: list[int], max_steps: int, task: dict[str, str]) -> float:

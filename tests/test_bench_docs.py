@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import ast
 import re
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -65,6 +66,12 @@ def test_the_peer_benchs_r3_task_is_release_r3s_recipe() -> None:
     session = train_session(**peer.TASKS["r3"])
     assert (session.action_set, session.lane_changes, preset_name(session.reward)) == ("gentle", "sumo", "smooth")
     assert peer.task_flags(peer.TASKS["skills"]) == []
+    env = peer._make_env(100, peer.TASKS["r3"])  # the SB3 arms' env: the id of r3's task
+    try:
+        assert env.spec.id == "drivelog/Urban-v1"
+        assert env.unwrapped.config.session == replace(session, max_steps=100)
+    finally:
+        env.close()
 
 
 def _bench(name: str) -> object:
