@@ -11,9 +11,9 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "docs" / "results"
-RELEASES = ("ticks-r1", "guard-r2", "gentle-r3", "logs-rule2", "logs-speedlc")
+RELEASES = ("ticks-r1", "guard-r2", "gentle-r3", "logs-rule2", "logs-speedlc", "logs-r3")
 DOCS = {"ticks-r1": "results.md", "guard-r2": "results.md", "gentle-r3": "results.md", "logs-rule2": "datasets.md",
-        "logs-speedlc": "datasets.md"}
+        "logs-speedlc": "datasets.md", "logs-r3": "datasets.md"}
 """The doc that quotes each table set's figures."""
 
 
