@@ -74,6 +74,18 @@ def test_the_peer_benchs_r3_task_is_release_r3s_recipe() -> None:
         env.close()
 
 
+def test_the_peer_benchs_r4_task_is_release_r4s_recipe() -> None:
+    """``bench/peer.py --task r4`` trains drivelog's arm with release r4's recipe: r3's task, four episodes an
+    update; the ``sb3-ours`` arm's rollout mirrors that update size (256 decisions per env over 2 envs)."""
+    peer: Any = _bench("peer")
+    run_sh = (BENCH.parent / "docs" / "results" / "updates-r4" / "run.sh").read_text()
+    recipe = re.search(r'^RECIPE="([^"]*)"', run_sh, re.M)
+    assert recipe is not None
+    flags = [*peer.task_flags(peer.TASKS["r4"]), "--episodes-per-iteration", str(peer.ITERATION["r4"])]
+    assert flags == recipe.group(1).split()
+    assert peer.sb3_steps(peer.ITERATION["r4"], 2) == 256 and peer.sb3_steps(peer.ITERATION["r3"], 2) == 1024
+
+
 def _bench(name: str) -> object:
     import importlib.util
 
@@ -110,3 +122,33 @@ def test_the_clone_at_the_target_needs_no_ppo_in_the_logs_arms_time() -> None:
     never = offline.clone_time_to_target({"success": 0.5}, 0.86, {"minutes_to_target": None}, 60.0, scratch)
     assert never["minutes"] is None and never["ratio"] is None
     assert offline.clone_time_to_target({"success": 0.9}, 0.86, logs, None, scratch)["ratio"] is None
+
+
+def test_the_peer_ratio_is_drivelog_over_the_fastest_sb3_arm_that_reached_the_target() -> None:
+    """``bench/peer.py``'s per-seed ratio: drivelog's minutes to target over the faster SB3 arm's; none when an
+    arm never reached it (a ratio against nothing would read as a win)."""
+    peer: Any = _bench("peer")
+    arms = {"drivelog": {"minutes_to_target": 1.5}, "sb3": {"minutes_to_target": 8.0},
+            "sb3-ours": {"minutes_to_target": 3.0}}
+    assert peer.ratio_to_peer(arms) == 0.5
+    assert peer.ratio_to_peer({**arms, "sb3-ours": {"minutes_to_target": None}}) == 1.5 / 8.0
+    assert peer.ratio_to_peer({**arms, "drivelog": {"minutes_to_target": None}}) is None
+    assert peer.ratio_to_peer({"drivelog": arms["drivelog"]}) is None
+    # SB3 never on the target in its budget: no ratio, a bound from its training minutes
+    never = {"drivelog": {"minutes_to_target": 4.0}, "sb3-ours": {"minutes_to_target": None, "train_minutes": 16.0}}
+    assert peer.ratio_to_peer(never) is None and peer.ratio_at_most(never) == 0.25
+    assert peer.ratio_at_most(arms) is None  # known ratios need no bound
+    assert peer.ratio_at_most({**never, "drivelog": {"minutes_to_target": None}}) is None
+    assert peer.seed_list("1,2,3") == [1, 2, 3]
+    for bad in ("", "1,1", "1,x", "-1"):
+        with pytest.raises(SystemExit, match="--seeds"):
+            peer.seed_list(bad)
+
+
+def test_the_peer_sb3_ours_arm_anneals_its_learning_rate_over_the_tick_budget() -> None:
+    """SB3's own schedule runs over ``total_timesteps`` (decisions), which the bench sets far past the tick
+    budget as a cap; the ``sb3-ours`` arm's learning rate must instead fall to 0 over the ticks, as drivelog's."""
+    peer: Any = _bench("peer")
+    assert peer.annealed_lr(3e-4, 0, 1_000_000) == 3e-4
+    assert peer.annealed_lr(3e-4, 250_000, 1_000_000) == pytest.approx(2.25e-4)
+    assert peer.annealed_lr(3e-4, 1_000_019, 1_000_000) == 0.0  # the last iteration may overshoot the budget
