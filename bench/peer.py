@@ -16,7 +16,8 @@ default) is every default. ``--task r4`` is r3's task with release r4's recipe: 
 episodes (``--episodes-per-iteration 4``, r3's 16) and ``sb3-ours`` rolls out the same size, 256 decisions per env.
 
 Each arm trains for the same env ticks (a tick is 0.05 s of simulation; an SB3 step is one decision, 10 ticks,
-counted exactly from ``info["step"]``) and is evaluated every 10% of the budget, off its training clock, greedily
+counted exactly from ``info["step"]``) and is evaluated every 10% of the budget (``--curve-every``), off its
+training clock, greedily
 on the same 50 fixed ``val`` episodes (episode seeds from 1,000,500,000; drivelog's arm through its own curve
 evaluation, the SB3 arms through ``DriveEnv.reset(seed=...)`` on the same seeds: the same traffic and success
 rule). SUMO's driver on the same episodes sets the target: within 5 points of its success. The bench prints each
@@ -98,13 +99,15 @@ def curve_seeds(episodes: int) -> list[int]:
 
 
 def run_drivelog(home: Path, ticks: int, envs: int, seed: int, episodes: int, max_steps: int,
-                 task: dict[str, str], iteration: int = 16, until_target: bool = False) -> dict[str, Any]:
+                 task: dict[str, str], iteration: int = 16, until_target: bool = False,
+                 every: float = 0.1) -> dict[str, Any]:
     """``drivelog train`` in a subprocess; its curve from the ``train_iterations`` rows (``until_target``: the
     process is stopped once a row's curve point is on the target)."""
     name = (f"peer-drivelog-s{seed}-t{ticks}" + ("-" + "-".join(task.values()) if task else "")
             + (f"-e{iteration}" if iteration != 16 else ""))
     cmd = [sys.executable, "-m", "drivelog", "train", "--home", str(home), "--ticks", str(ticks), "--envs",
-           str(envs), "--seed", str(seed), "--curve-episodes", str(episodes), "--run-name", name, "--quiet",
+           str(envs), "--seed", str(seed), "--curve-episodes", str(episodes), "--curve-every", str(every),
+           "--run-name", name, "--quiet",
            "--overwrite", *task_flags(task)]
     if max_steps != 2000:  # --quick
         cmd += ["--max-steps", str(max_steps), "--episodes-per-iteration", str(max(2, envs))]
@@ -173,8 +176,9 @@ def greedy_success(policy: Any, seeds: list[int], max_steps: int, task: dict[str
 
 
 def run_sb3(arm: str, ticks: int, envs: int, seed: int, episodes: int, max_steps: int, expert: float,
-            quick: bool, task: dict[str, str], iteration: int = 16, until_target: bool = False) -> dict[str, Any]:
-    """One SB3 arm: learn until ``ticks`` env ticks, a curve point every 10% of them (off the clock); with
+            quick: bool, task: dict[str, str], iteration: int = 16, until_target: bool = False,
+            every: float = 0.1) -> dict[str, Any]:
+    """One SB3 arm: learn until ``ticks`` env ticks, a curve point every ``every`` of them (off the clock); with
     ``until_target``, until the first point on the target."""
     from functools import partial
 
@@ -200,7 +204,7 @@ def run_sb3(arm: str, ticks: int, envs: int, seed: int, episodes: int, max_steps
             for i, (info, done) in enumerate(zip(self.locals["infos"], self.locals["dones"])):
                 self.ticks += int(info["step"]) - self.last[i]
                 self.last[i] = 0 if done else int(info["step"])
-            if curve_due(before / ticks, min(self.ticks / ticks, 1.0), 0.1):
+            if curve_due(before / ticks, min(self.ticks / ticks, 1.0), every):
                 minutes = (time.perf_counter() - self.started - self.eval_s) / 60
                 t0 = time.perf_counter()
                 success = greedy_success(self.model, seeds, max_steps, task)
@@ -279,6 +283,8 @@ def main() -> None:
                              "r3's gentle target speeds, SUMO's lane changes, smooth reward; r4: r3's task with "
                              "release r4's four episodes an update)")
     parser.add_argument("--curve-episodes", type=int, default=50)
+    parser.add_argument("--curve-every", type=float, default=0.1,
+                        help="a curve point every this share of the budget, each arm (default 0.1)")
     parser.add_argument("--until-target", action="store_true",
                         help="stop each arm at its first curve point on the target (the rest of its curve is not "
                              "measured; the schedule still runs over --ticks)")
@@ -286,8 +292,10 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="CI: a tiny budget; asserts nothing on success")
     args = parser.parse_args()
     arms = [a for a in args.arms.split(",") if a]
-    if not arms or any(a not in ARMS for a in arms) or not 1 <= args.ticks <= 10**9 or not 1 <= args.envs <= 16:
-        raise SystemExit(f"peer: --arms must be of {', '.join(ARMS)}; --ticks in [1, 1e9]; --envs in [1, 16]")
+    if (not arms or any(a not in ARMS for a in arms) or not 1 <= args.ticks <= 10**9 or not 1 <= args.envs <= 16
+            or not 0.01 <= args.curve_every <= 1.0):
+        raise SystemExit(f"peer: --arms must be of {', '.join(ARMS)}; --ticks in [1, 1e9]; --envs in [1, 16]; "
+                         "--curve-every in [0.01, 1]")
     seeds = seed_list(args.seeds)
     ticks, episodes, max_steps, task = args.ticks, args.curve_episodes, 2000, TASKS[args.task]
     iteration = ITERATION[args.task]
@@ -304,16 +312,17 @@ def main() -> None:
                 print(f"== {arm}: {ticks:,} ticks, {args.envs} envs, seed {seed}, task {args.task}", flush=True)
                 if arm == "drivelog":
                     res = run_drivelog(root, ticks, args.envs, seed, episodes, max_steps, task, iteration,
-                                       args.until_target)
+                                       args.until_target, args.curve_every)
                 else:
                     res = run_sb3(arm, ticks, args.envs, seed, episodes, max_steps, expert, args.quick, task,
-                                  iteration, args.until_target)
+                                  iteration, args.until_target, args.curve_every)
                 results[seed][arm] = res
                 for p in res["points"]:
                     print(f"   {p.ticks:>10,} ticks  {p.minutes:6.1f} min  val success {p.success:.0%}", flush=True)
     print(f"SUMO's driver on the same {episodes} val episodes: {expert:.0%}; target {expert - TARGET_GAP:.0%}")
     summary: dict[str, Any] = {"ticks": ticks, "envs": args.envs, "seeds": seeds, "task": args.task,
-                               "episodes": episodes, "until_target": args.until_target,
+                               "episodes": episodes, "curve_every": args.curve_every,
+                               "until_target": args.until_target,
                                "expert_success": expert, "runs": {}}
     ratios: list[float | None] = []
     bounds: list[float | None] = []
