@@ -11,8 +11,9 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "docs" / "results"
-RELEASES = ("ticks-r1", "guard-r2", "gentle-r3", "logs-rule2", "logs-speedlc", "logs-r3")
-DOCS = {"ticks-r1": "results.md", "guard-r2": "results.md", "gentle-r3": "results.md", "logs-rule2": "datasets.md",
+RELEASES = ("ticks-r1", "guard-r2", "gentle-r3", "updates-r4", "logs-rule2", "logs-speedlc", "logs-r3")
+DOCS = {"ticks-r1": "results.md", "guard-r2": "results.md", "gentle-r3": "results.md", "updates-r4": "results.md",
+        "logs-rule2": "datasets.md",
         "logs-speedlc": "datasets.md", "logs-r3": "datasets.md"}
 """The doc that quotes each table set's figures."""
 
@@ -56,7 +57,7 @@ def test_a_release_pairs_ppo_and_lfppo_on_the_same_episodes(release: str) -> Non
         assert s["worst"] == min(s["seeds"].values()) and min(s["seeds"].values()) <= s["mean"], key
 
 
-RELEASE_DIRS = {"r1": "ticks-r1", "r2": "guard-r2", "r3": "gentle-r3"}
+RELEASE_DIRS = {"r1": "ticks-r1", "r2": "guard-r2", "r3": "gentle-r3", "r4": "updates-r4"}
 
 
 def test_the_shipped_policies_provenance_quotes_its_release() -> None:

@@ -1,5 +1,7 @@
 #!/bin/bash
-# Release r4's runs and evaluations, resumable, seed by seed (as run: H=/work/exp/r4/home, code of this commit):
+# Release r4's runs and evaluations, resumable, seed by seed (as run: H=/work/exp/r4/home, LEARNERS=ppo, code
+# f32cd15; SUMO's test evaluation was left running beside the first two runs, and r4-ppo-s3's test evaluation was
+# started by hand beside the others, the same command):
 #
 #   bash docs/results/updates-r4/run.sh H [LEARNERS]     # LEARNERS: "ppo lfppo" (the default), or one of them
 #
