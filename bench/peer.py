@@ -64,6 +64,8 @@ from drivelog.train.evaluation.curve import (
 )
 
 ARMS = ("drivelog", "sb3", "sb3-ours")
+PEERS = ARMS[1:]
+"""The SB3 arms, the peers drivelog's time to target is held against."""
 OURS = {"learning_rate": 3e-4, "batch_size": 128, "n_epochs": 10, "gamma": 0.99, "gae_lambda": 0.95,
         "clip_range": 0.2, "ent_coef": 0.01, "vf_coef": 0.5, "max_grad_norm": 1.0}
 """drivelog's PPO settings in SB3's names (``sb3-ours``); the learning rate anneals linearly over the budget, and
@@ -246,7 +248,7 @@ def arm_summary(res: dict[str, Any]) -> dict[str, Any]:
 def ratio_to_peer(arms: dict[str, dict[str, Any]]) -> float | None:
     """drivelog's time to target over the fastest SB3 arm's, one seed (None unless both reached it)."""
     ours = arms.get("drivelog", {}).get("minutes_to_target")
-    best_peer = min((arms[a]["minutes_to_target"] for a in ("sb3", "sb3-ours")
+    best_peer = min((arms[a]["minutes_to_target"] for a in PEERS
                      if a in arms and arms[a]["minutes_to_target"] is not None), default=None)
     return ours / best_peer if ours is not None and best_peer else None
 
@@ -255,7 +257,7 @@ def ratio_at_most(arms: dict[str, dict[str, Any]]) -> float | None:
     """An upper bound on drivelog's ratio where it is not known: drivelog reached the target and no SB3 arm did
     within its whole budget, so SB3's time to target is past its training minutes (None otherwise)."""
     ours = arms.get("drivelog", {}).get("minutes_to_target")
-    peers = [arms[a] for a in ("sb3", "sb3-ours") if a in arms]
+    peers = [arms[a] for a in PEERS if a in arms]
     if ours is None or not peers or any(p["minutes_to_target"] is not None for p in peers):
         return None
     return ours / min(p["train_minutes"] for p in peers)
